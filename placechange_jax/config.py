@@ -1,0 +1,270 @@
+"""Typed, read-only configuration: the schema of every Hydra config group.
+
+Each group under ``conf/`` (``dataset/``, ``features/``, ``upd/`` ...) is validated against one
+frozen dataclass here, registered in Hydra's ``ConfigStore``; a wrong key or type fails at start
+with Hydra's own message. ``cli.main`` converts the composed config to a :class:`Config` with
+``OmegaConf.to_object`` at the boundary, and everything downstream reads these plain frozen
+dataclasses (never a ``DictConfig``). Derived values live in locals, never written back.
+
+Range checks that a type cannot express (``Tn`` in [0, 100), ``Ts`` > 0 ...) are done by
+:func:`validate`, which names the offending setting.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from hydra.core.config_store import ConfigStore
+
+__all__ = [
+    "AnomalyConfig",
+    "ClassifierConfig",
+    "Config",
+    "ConfigError",
+    "DatasetConfig",
+    "ExperimentConfig",
+    "FeaturesConfig",
+    "LCFConfig",
+    "NuisanceConfig",
+    "PathsConfig",
+    "SelectionConfig",
+    "SiftConfig",
+    "UPDConfig",
+    "register_configs",
+    "validate",
+]
+
+
+class ConfigError(ValueError):
+    """An out-of-range or inconsistent setting; the message names the setting."""
+
+
+@dataclass(frozen=True)
+class PathsConfig:
+    # Root of everything that outlives a run. Default: the user's cache directory.
+    root: str = "${oc.env:PLACECHANGE_HOME,${oc.env:HOME}/.cache/placechange_jax}"
+    data_dir: str = "${.root}/data"  # generated datasets (synthetic city)
+    cache_dir: str = "${.root}/features"  # feature arrays, keyed by dataset + extractor config
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    name: str = "synthetic"  # synthetic | folder | malaga
+    # synthetic
+    size: str = "default"  # tiny | default | malaga
+    city_seed: int = 0  # the map's city; the visual experience uses experience_seed
+    experience_seed: int = 1
+    # folder / malaga
+    root: str | None = None
+    experience: str | None = None  # folder dataset or plain folder of images
+    changes: str | None = None  # malaga: user-made changes.csv (default: ROOT/changes.csv)
+    # loop-closing queries (DESIGN.md §3)
+    min_travel_m: float = 400.0
+    max_ref_dist_m: float = 10.0
+    n_queries: int = 109
+    query_seed: int = 0
+
+
+@dataclass(frozen=True)
+class SiftConfig:
+    nfeatures: int = 0  # 0 = keep all (OpenCV's convention)
+    contrast_threshold: float = 0.04
+    edge_threshold: float = 10.0
+    sigma: float = 1.6
+    image_scale: float = 1.0  # resize factor applied before detection; keypoints are reported in original pixels
+
+
+@dataclass(frozen=True)
+class LCFConfig:
+    extractor: str = "dense_sift"  # dense_sift (training-free) | vgg16 (needs weights)
+    weights: str | None = None  # local .npz of VGG16 conv weights (see README); never downloaded
+    image_width: int = 1024  # frames are resized to this before the trunk / grid
+    image_height: int = 768
+    grid_step: int = 32  # dense_sift: stride of the grid in resized pixels (32 -> 31x23 at 1024x768)
+    patch_size: float = 32.0  # dense_sift: keypoint size
+    dtype: str = "float16"  # storage dtype of the grid
+
+
+@dataclass(frozen=True)
+class FeaturesConfig:
+    sift: SiftConfig = field(default_factory=SiftConfig)
+    lcf: LCFConfig = field(default_factory=LCFConfig)
+    workers: int = 0  # extraction processes; 0 = number of cores
+    chunk_size: int = 64  # frames per resumable chunk
+    progress: bool = True
+
+
+@dataclass(frozen=True)
+class UPDConfig:
+    name: str = "appearance"  # baseline | time | appearance
+    chunk: int = 10  # baseline: frames per place
+    num_places: int | None = None  # time cue: K
+    threshold: float | None = None  # appearance cue: Ts
+    target_places: int | None = None  # appearance cue: pick Ts to give this many places
+    places_per_frame: float | None = None  # appearance/time: target K as a fraction of map frames
+    normalized: bool = True  # NBNN mean over the query grid instead of sum (labelled in results)
+    band: int = 64  # appearance cue: frames after a keyframe compared per compiled call
+
+
+@dataclass(frozen=True)
+class ClassifierConfig:
+    family: str = "linear_svm"  # linear_svm | mlp
+    loss: str = "hinge"  # hinge | squared_hinge
+    c: float | None = None  # None = SVMlight's default 1 / mean(x.x)
+    scaling: str = "l2"  # l2 | rootsift | none
+    steps: int = 300
+    tol: float = 1e-4
+    hidden: int = 64  # mlp only
+    learning_rate: float = 1e-2  # mlp only
+    place_chunk: int = 256  # places trained per compiled call (bounded memory)
+    max_points: int = 2048  # per-place cap on training points (seeded subsample beyond it)
+
+
+@dataclass(frozen=True)
+class NuisanceConfig:
+    enabled: bool = True
+    tn: float = 30.0  # percent of query features dropped as nuisance, in [0, 100)
+    ratio_test: float | None = None  # optional Lowe ratio on top of the mutual check
+    max_experience: int = 200_000  # features of the visual experience kept (seeded sample)
+
+
+@dataclass(frozen=True)
+class AnomalyConfig:
+    mining: str = "other_places"  # other_places | farthest
+    ratio: float = 1.0  # anomalies per normal
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class SelectionConfig:
+    name: str = "pose"  # pose | random
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    name: str = "main"
+    figures: bool = True
+    tn_sweep: tuple[float, ...] = ()  # extra Tn values evaluated on the trained banks (no retrain)
+
+
+@dataclass(frozen=True)
+class Config:
+    dataset: DatasetConfig = field(default_factory=DatasetConfig)
+    features: FeaturesConfig = field(default_factory=FeaturesConfig)
+    upd: UPDConfig = field(default_factory=UPDConfig)
+    nuisance: NuisanceConfig = field(default_factory=NuisanceConfig)
+    anomaly: AnomalyConfig = field(default_factory=AnomalyConfig)
+    classifier: ClassifierConfig = field(default_factory=ClassifierConfig)
+    selection: SelectionConfig = field(default_factory=SelectionConfig)
+    paths: PathsConfig = field(default_factory=PathsConfig)
+    experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
+    seed: int = 0
+    output_dir: str | None = None  # filled from Hydra's runtime.output_dir by the CLI
+
+
+_GROUPS: dict[str, type] = {
+    "dataset": DatasetConfig,
+    "features": FeaturesConfig,
+    "upd": UPDConfig,
+    "nuisance": NuisanceConfig,
+    "anomaly": AnomalyConfig,
+    "classifier": ClassifierConfig,
+    "selection": SelectionConfig,
+    "paths": PathsConfig,
+    "experiment": ExperimentConfig,
+}
+
+
+def register_configs() -> None:
+    """Registers the schema of the top-level config and of every group with Hydra."""
+    cs = ConfigStore.instance()
+    cs.store(name="config_schema", node=Config)
+    for group, node in _GROUPS.items():
+        cs.store(group=group, name=f"{group}_schema", node=node)
+
+
+def _fail(setting: str, value: Any, why: str) -> None:
+    raise ConfigError(f"{setting}={value!r}: {why}")
+
+
+def validate(cfg: Config) -> Config:
+    """Checks the ranges a type cannot express; returns ``cfg`` unchanged or raises ConfigError."""
+    d, u, n, c, a, s = cfg.dataset, cfg.upd, cfg.nuisance, cfg.classifier, cfg.anomaly, cfg.selection
+    if d.name not in ("synthetic", "folder", "malaga"):
+        _fail("dataset.name", d.name, "expected synthetic | folder | malaga")
+    if d.name == "synthetic" and d.size not in ("tiny", "default", "malaga"):
+        _fail("dataset.size", d.size, "expected tiny | default | malaga")
+    if d.name in ("folder", "malaga") and not d.root:
+        _fail("dataset.root", d.root, f"dataset={d.name} needs dataset.root=PATH")
+    if d.min_travel_m <= 0:
+        _fail("dataset.min_travel_m", d.min_travel_m, "must be > 0")
+    if d.max_ref_dist_m <= 0:
+        _fail("dataset.max_ref_dist_m", d.max_ref_dist_m, "must be > 0")
+    if d.n_queries < 1:
+        _fail("dataset.n_queries", d.n_queries, "must be >= 1")
+    if cfg.features.lcf.extractor not in ("dense_sift", "vgg16"):
+        _fail("features.lcf.extractor", cfg.features.lcf.extractor, "expected dense_sift | vgg16")
+    if cfg.features.lcf.extractor == "vgg16" and not cfg.features.lcf.weights:
+        _fail("features.lcf.weights", None, "the vgg16 extractor needs a local .npz weights file")
+    if cfg.features.sift.image_scale <= 0:
+        _fail("features.sift.image_scale", cfg.features.sift.image_scale, "must be > 0")
+    if cfg.features.workers < 0:
+        _fail("features.workers", cfg.features.workers, "must be >= 0 (0 = number of cores)")
+    if cfg.features.chunk_size < 1:
+        _fail("features.chunk_size", cfg.features.chunk_size, "must be >= 1")
+    if u.name not in ("baseline", "time", "appearance"):
+        _fail("upd.name", u.name, "expected baseline | time | appearance")
+    if u.chunk < 1:
+        _fail("upd.chunk", u.chunk, "must be >= 1")
+    if u.num_places is not None and u.num_places < 1:
+        _fail("upd.num_places", u.num_places, "must be >= 1")
+    if u.threshold is not None and not u.threshold > 0:
+        _fail("upd.threshold", u.threshold, "Ts must be > 0")
+    if u.target_places is not None and u.target_places < 1:
+        _fail("upd.target_places", u.target_places, "must be >= 1")
+    if u.places_per_frame is not None and not 0 < u.places_per_frame <= 1:
+        _fail("upd.places_per_frame", u.places_per_frame, "must be in (0, 1]")
+    if u.band < 1:
+        _fail("upd.band", u.band, "must be >= 1")
+    if not 0 <= n.tn < 100:
+        _fail("nuisance.tn", n.tn, "Tn is a percentage in [0, 100)")
+    if c.family not in ("linear_svm", "mlp"):
+        _fail("classifier.family", c.family, "expected linear_svm | mlp")
+    if c.loss not in ("hinge", "squared_hinge"):
+        _fail("classifier.loss", c.loss, "expected hinge | squared_hinge")
+    if c.c is not None and not c.c > 0:
+        _fail("classifier.c", c.c, "C must be > 0 (or null for SVMlight's default)")
+    if c.scaling not in ("l2", "rootsift", "none"):
+        _fail("classifier.scaling", c.scaling, "expected l2 | rootsift | none")
+    if c.steps < 1:
+        _fail("classifier.steps", c.steps, "must be >= 1")
+    if c.place_chunk < 1 or c.max_points < 2:
+        _fail("classifier.place_chunk/max_points", (c.place_chunk, c.max_points), "must be >= 1 / >= 2")
+    if a.mining not in ("other_places", "farthest"):
+        _fail("anomaly.mining", a.mining, "expected other_places | farthest")
+    if not a.ratio > 0:
+        _fail("anomaly.ratio", a.ratio, "must be > 0")
+    if s.name not in ("pose", "random"):
+        _fail("selection.name", s.name, "expected pose | random")
+    for tn in cfg.experiment.tn_sweep:
+        if not 0 <= tn < 100:
+            _fail("experiment.tn_sweep", tn, "every Tn is a percentage in [0, 100)")
+    return cfg
+
+
+def replace(cfg: Any, **changes: Any) -> Any:
+    """``dataclasses.replace`` that also takes dotted keys: ``replace(cfg, **{"upd.name": "time"})``."""
+    nested: dict[str, dict[str, Any]] = {}
+    flat: dict[str, Any] = {}
+    for key, value in changes.items():
+        head, _, rest = key.partition(".")
+        if rest:
+            nested.setdefault(head, {})[rest] = value
+        else:
+            flat[key] = value
+    for head, sub in nested.items():
+        flat[head] = replace(getattr(cfg, head), **sub)
+    return dataclasses.replace(cfg, **flat)
