@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
+from omegaconf import OmegaConf
 
 __all__ = [
     "AnomalyConfig",
@@ -73,16 +74,22 @@ class SiftConfig:
     contrast_threshold: float = 0.04
     edge_threshold: float = 10.0
     sigma: float = 1.6
-    image_scale: float = 1.0  # resize factor applied before detection; keypoints are reported in original pixels
+    image_scale: float = (
+        1.0  # resize factor applied before detection; keypoints are reported in original pixels
+    )
 
 
 @dataclass(frozen=True)
 class LCFConfig:
     extractor: str = "dense_sift"  # dense_sift (training-free) | vgg16 (needs weights)
     weights: str | None = None  # local .npz of VGG16 conv weights (see README); never downloaded
-    image_width: int = 1024  # frames are resized to this before the trunk / grid
-    image_height: int = 768
-    grid_step: int = 32  # dense_sift: stride of the grid in resized pixels (32 -> 31x23 at 1024x768)
+    # Frames are resized to this before the trunk / grid; 0 = the frame's own size (Malaga's
+    # 1024x768 then gives the paper's 31x23 grid).
+    image_width: int = 0
+    image_height: int = 0
+    grid_step: int = (
+        32  # dense_sift: stride of the grid in resized pixels (32 -> 31x23 at 1024x768)
+    )
     patch_size: float = 32.0  # dense_sift: keypoint size
     dtype: str = "float16"  # storage dtype of the grid
 
@@ -103,7 +110,9 @@ class UPDConfig:
     num_places: int | None = None  # time cue: K
     threshold: float | None = None  # appearance cue: Ts
     target_places: int | None = None  # appearance cue: pick Ts to give this many places
-    places_per_frame: float | None = None  # appearance/time: target K as a fraction of map frames
+    # appearance/time fallback when neither a count nor a threshold is given: K = round(F * frames);
+    # 0.038 is the paper's Ts=100 density (657 places for 17,310 frames).
+    places_per_frame: float | None = 0.038
     normalized: bool = True  # NBNN mean over the query grid instead of sum (labelled in results)
     band: int = 64  # appearance cue: frames after a keyframe compared per compiled call
 
@@ -127,7 +136,8 @@ class NuisanceConfig:
     enabled: bool = True
     tn: float = 30.0  # percent of query features dropped as nuisance, in [0, 100)
     ratio_test: float | None = None  # optional Lowe ratio on top of the mutual check
-    max_experience: int = 200_000  # features of the visual experience kept (seeded sample)
+    max_experience: int = 50_000  # features of the visual experience searched (seeded sample)
+    max_negatives: int = 1024  # per place: matched features kept as negatives (seeded sample)
 
 
 @dataclass(frozen=True)
@@ -181,9 +191,28 @@ _GROUPS: dict[str, type] = {
 def register_configs() -> None:
     """Registers the schema of the top-level config and of every group with Hydra."""
     cs = ConfigStore.instance()
-    cs.store(name="config_schema", node=Config)
+    cs.store(name="config_schema", node=_schema(Config))
     for group, node in _GROUPS.items():
-        cs.store(group=group, name=f"{group}_schema", node=node)
+        cs.store(group=group, name=f"{group}_schema", node=_schema(node))
+
+
+def _schema(node: type) -> Any:
+    """A typed OmegaConf node for ``node``; writable so that Hydra can compose into it.
+
+    OmegaConf marks frozen dataclasses read-only, which would stop Hydra from merging the YAML
+    groups; the frozen-ness is restored at the boundary by ``OmegaConf.to_object``.
+    """
+    conf = OmegaConf.structured(node)
+    _writable(conf)
+    return conf
+
+
+def _writable(conf: Any) -> None:
+    OmegaConf.set_readonly(conf, None)
+    for key in conf:
+        child = conf._get_node(key)
+        if OmegaConf.is_config(child):
+            _writable(child)
 
 
 def _fail(setting: str, value: Any, why: str) -> None:
@@ -192,7 +221,14 @@ def _fail(setting: str, value: Any, why: str) -> None:
 
 def validate(cfg: Config) -> Config:
     """Checks the ranges a type cannot express; returns ``cfg`` unchanged or raises ConfigError."""
-    d, u, n, c, a, s = cfg.dataset, cfg.upd, cfg.nuisance, cfg.classifier, cfg.anomaly, cfg.selection
+    d, u, n, c, a, s = (
+        cfg.dataset,
+        cfg.upd,
+        cfg.nuisance,
+        cfg.classifier,
+        cfg.anomaly,
+        cfg.selection,
+    )
     if d.name not in ("synthetic", "folder", "malaga"):
         _fail("dataset.name", d.name, "expected synthetic | folder | malaga")
     if d.name == "synthetic" and d.size not in ("tiny", "default", "malaga"):
@@ -242,7 +278,11 @@ def validate(cfg: Config) -> Config:
     if c.steps < 1:
         _fail("classifier.steps", c.steps, "must be >= 1")
     if c.place_chunk < 1 or c.max_points < 2:
-        _fail("classifier.place_chunk/max_points", (c.place_chunk, c.max_points), "must be >= 1 / >= 2")
+        _fail(
+            "classifier.place_chunk/max_points",
+            (c.place_chunk, c.max_points),
+            "must be >= 1 / >= 2",
+        )
     if a.mining not in ("other_places", "farthest"):
         _fail("anomaly.mining", a.mining, "expected other_places | farthest")
     if not a.ratio > 0:

@@ -1,0 +1,9 @@
+# One linear hinge-loss SVM per place; C=null -> SVMlight's default 1/mean(x.x).
+family: linear_svm
+loss: hinge
+c: null
+scaling: l2
+steps: 300
+tol: 1e-4
+place_chunk: 256
+max_points: 2048

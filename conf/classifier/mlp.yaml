@@ -1,0 +1,10 @@
+# A small flax MLP per place instead of the linear SVM (same bank code).
+family: mlp
+loss: hinge
+c: null
+scaling: l2
+steps: 300
+hidden: 64
+learning_rate: 1e-2
+place_chunk: 256
+max_points: 2048

@@ -1,0 +1,25 @@
+# placechange: the main job. `placechange --help` lists the groups; `placechange --cfg job` prints the config.
+defaults:
+  - config_schema
+  - dataset: synthetic
+  - features: default
+  - upd: appearance
+  - nuisance: "on"
+  - anomaly: other_places
+  - classifier: linear_svm
+  - selection: pose
+  - paths: default
+  - experiment: main
+  - row: null
+  - _self_
+
+seed: 0
+
+hydra:
+  run:
+    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

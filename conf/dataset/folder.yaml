@@ -1,0 +1,8 @@
+# Any dataset in the folder layout (DESIGN.md §5): dataset.root=PATH dataset.experience=PATH
+name: folder
+root: ???
+experience: null
+min_travel_m: 400.0
+max_ref_dist_m: 10.0
+n_queries: 109
+query_seed: 0

@@ -1,0 +1,3 @@
+# Nuisance predictor off (the baseline).
+enabled: false
+tn: 0.0

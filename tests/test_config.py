@@ -1,0 +1,71 @@
+"""The Hydra config: composition, typed schema errors, range checks naming the setting."""
+
+from __future__ import annotations
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException
+from omegaconf import OmegaConf
+from omegaconf.errors import ValidationError
+
+from placechange_jax.cli import CONF_DIR
+from placechange_jax.config import Config, ConfigError, register_configs, replace, validate
+
+register_configs()
+
+
+def _compose(overrides: list[str]) -> Config:
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        dcfg = compose(config_name="config", overrides=overrides)
+    return OmegaConf.to_object(dcfg)
+
+
+def test_defaults_compose_to_frozen_dataclasses():
+    cfg = _compose([])
+    assert isinstance(cfg, Config)
+    assert cfg.dataset.name == "synthetic" and cfg.upd.name == "appearance"
+    assert cfg.nuisance.enabled and cfg.nuisance.tn == 30.0
+    with pytest.raises(AttributeError):
+        cfg.seed = 3  # frozen
+
+
+def test_normative_overrides():
+    cfg = _compose([
+        "dataset.size=tiny", "upd=time", "upd.num_places=7", "nuisance=off", "anomaly.mining=farthest",
+        "selection=random", "seed=4",
+    ])  # fmt: skip
+    assert (cfg.dataset.size, cfg.upd.name, cfg.upd.num_places) == ("tiny", "time", 7)
+    assert not cfg.nuisance.enabled and cfg.anomaly.mining == "farthest"
+    assert cfg.selection.name == "random" and cfg.seed == 4
+    cfg = _compose(["nuisance=on", "nuisance.tn=50", "upd=appearance", "upd.threshold=0.5"])
+    assert cfg.nuisance.tn == 50.0 and cfg.upd.threshold == 0.5
+
+
+def test_table_a_rows_compose():
+    cfg = _compose(["experiment=table_a", "row=time80"])
+    assert cfg.upd.name == "time" and cfg.upd.places_per_frame == pytest.approx(0.02386)
+    assert list(cfg.experiment.tn_sweep) == [10, 20, 30, 40, 50]
+
+
+@pytest.mark.parametrize("override", ["upd.bogus=1", "nuisance.tn=abc", "dataset.n_queries=1.5"])
+def test_wrong_key_or_type_fails_at_start(override):
+    with pytest.raises((ConfigCompositionException, ValidationError)):
+        _compose([override])
+
+
+@pytest.mark.parametrize(
+    "changes, setting",
+    [
+        ({"nuisance.tn": 100.0}, "nuisance.tn"),
+        ({"nuisance.tn": -1.0}, "nuisance.tn"),
+        ({"upd.threshold": 0.0}, "upd.threshold"),
+        ({"upd.num_places": 0}, "upd.num_places"),
+        ({"dataset.name": "folder"}, "dataset.root"),
+        ({"classifier.c": -1.0}, "classifier.c"),
+        ({"selection.name": "gps"}, "selection.name"),
+        ({"experiment.tn_sweep": (10.0, 120.0)}, "experiment.tn_sweep"),
+    ],
+)
+def test_out_of_range_settings_are_named(changes, setting):
+    with pytest.raises(ConfigError, match=setting.replace(".", r"\.")):
+        validate(replace(Config(), **changes))
