@@ -90,7 +90,9 @@ class LCFConfig:
     grid_step: int = (
         32  # dense_sift: stride of the grid in resized pixels (32 -> 31x23 at 1024x768)
     )
-    patch_size: float = 32.0  # dense_sift: keypoint size
+    # dense_sift: keypoint size; OpenCV describes a window ~6x as wide (12 -> 72 px cells that overlap
+    # their neighbours a little, like a deep conv cell; 32 would be 192 px and ~10x slower).
+    patch_size: float = 12.0
     dtype: str = "float16"  # storage dtype of the grid
 
 

@@ -11,7 +11,7 @@ lcf:
   image_width: 0
   image_height: 0
   grid_step: 32
-  patch_size: 32.0
+  patch_size: 12.0
   dtype: float16
 workers: 0
 chunk_size: 64
