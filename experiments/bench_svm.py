@@ -1,0 +1,135 @@
+"""SVM-bank benchmark rows: ours (one compiled call) vs a scikit-learn ``LinearSVC`` loop.
+
+Run alone (about 2-4 minutes on a 2-core CPU; ``--quick`` for seconds)::
+
+    .venv/bin/python -m experiments.bench_svm [--quick]
+
+``experiments/bench_ops.py`` imports :func:`case_svm_256` and :func:`case_svm_1731` and prints
+them in its table. Data: per place, two overlapping classes of L2-normalised non-negative 128-d
+vectors (SIFT-like: ``max(0, base ± δ/2 + noise)`` normalised; ~82 % linearly separable), C =
+SVMlight's default ``1 / mean(x·x)`` (= 1 for unit vectors). The peer is scikit-learn's
+``LinearSVC(loss="hinge", dual=True, C=C)`` with its default ``tol=1e-4`` and ``max_iter=1000``,
+one place after the other; the objective of both is :func:`svm_objective` (liblinear's, with the
+regularised intercept). ``agree`` = our objective ≤ 1.01 × the peer's on every place (the
+issue's target); the minimum per-place agreement of the decision-value signs is in ``notes``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments.benchutil import matmul_gflops, peak_rss_mb, time_median
+from placechange_jax.ops.svm import SVMParams, svm_objective, svm_scores, svmlight_c, train_svm_bank
+
+SEP = 0.15  # class separation: smaller = more overlap
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3))
+def make_places(key: jax.Array, p: int, n: int, d: int) -> tuple[jax.Array, jax.Array]:
+    """SIFT-like two-class places: x (P, N, D) float32 unit vectors >= 0, y (P, N) in {-1, +1}.
+
+    Generated one place at a time (``lax.map``) so only the output buffer is large.
+    """
+
+    def one(k):
+        k1, k2, k3, k4 = jax.random.split(k, 4)
+        base = jnp.abs(jax.random.normal(k1, (1, d)))
+        delta = SEP * jax.random.normal(k2, (1, d))
+        y = jnp.where(jax.random.uniform(k3, (n,)) < 0.5, 1.0, -1.0)
+        x = jnp.maximum(base + 0.5 * y[:, None] * delta + jax.random.normal(k4, (n, d)), 0.0)
+        return x / jnp.maximum(jnp.linalg.norm(x, axis=-1, keepdims=True), 1e-12), y
+
+    return jax.lax.map(one, jax.random.split(key, p))
+
+
+def _peer_fit(xn: np.ndarray, yn: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray]:
+    """The peer: one scikit-learn LinearSVC per place. Returns w (P, D), b (P,)."""
+    from sklearn.svm import LinearSVC
+
+    w = np.zeros(xn.shape[::2], np.float32)
+    b = np.zeros(xn.shape[0], np.float32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # liblinear's ConvergenceWarning at max_iter
+        for i in range(xn.shape[0]):
+            clf = LinearSVC(loss="hinge", dual=True, C=c).fit(xn[i], yn[i])
+            w[i], b[i] = clf.coef_[0], clf.intercept_[0]
+    return w, b
+
+
+def _case(name: str, p: int, n: int, d: int, *, place_chunk: int, peer_repeats: int) -> dict:
+    x, y = make_places(jax.random.PRNGKey(0), p, n, d)
+    mask = jnp.ones((p, n), bool)
+    c = svmlight_c(x, mask)
+    fit = lambda: train_svm_bank(x, y, mask, c, place_chunk=place_chunk, return_info=True)
+    ours_s = time_median(fit, repeats=5)
+    params, info = fit()
+    ours_obj = np.asarray(svm_objective(params, x, y, mask, c))
+
+    xn, yn = np.asarray(x), np.asarray(y)  # zero-copy views of the CPU buffers
+    cf = float(c)
+    peer_s = time_median(lambda: _peer_fit(xn, yn, cf), repeats=peer_repeats, warmup=0)
+    pw, pb = _peer_fit(xn, yn, cf)
+    peer = SVMParams(jnp.asarray(pw), jnp.asarray(pb))
+    peer_obj = np.asarray(svm_objective(peer, x, y, mask, c))
+
+    ratio = ours_obj / peer_obj
+    same = np.mean(
+        np.sign(np.asarray(svm_scores(params, x))) == np.sign(np.asarray(svm_scores(peer, x))),
+        axis=1,
+    )
+    flops = 4.0 * p * n * (d + 1)  # one dual-CD pass: a dot and an axpy per point and place
+    floor_s = flops / (matmul_gflops() * 1e9)
+    epochs = np.asarray(info.epochs)
+    return {
+        "case": name,
+        "ours_s": ours_s,
+        "peer": "sklearn LinearSVC(hinge, dual, tol=1e-4) loop",
+        "peer_s": peer_s,
+        "speedup": peer_s / ours_s,
+        "agree": bool(np.all(ratio <= 1.01)),  # the issue's target; sign agreement in notes
+        "max_rel_err": float(np.max(np.abs(ratio - 1.0))),
+        "floor_s": floor_s,
+        "notes": (
+            f"P={p} N={n} D={d} C={cf:.3g} chunk={place_chunk}; objective ours/peer "
+            f"max {ratio.max():.4f} mean {ratio.mean():.4f}; sign agreement min {same.min():.4f}; "
+            f"dcd epochs median {np.median(epochs):.0f} max {epochs.max()}; "
+            f"floor = one dual-CD pass (4PN(D+1) flops); peer repeats {peer_repeats}, no warm-up; "
+            f"peak RSS so far {peak_rss_mb():.0f} MiB"
+        ),
+    }
+
+
+def case_svm_256(quick: bool = False) -> dict:
+    """256 places x 2,048 points x 128 (quick: 32 x 512 x 128)."""
+    if quick:
+        return _case("svm_bank_32x512x128", 32, 512, 128, place_chunk=256, peer_repeats=3)
+    return _case("svm_bank_256x2048x128", 256, 2048, 128, place_chunk=256, peer_repeats=5)
+
+
+def case_svm_1731(quick: bool = False) -> dict:
+    """1,731 places x 1,000 points x 128, chunked over places (quick: 173 x 200 x 128)."""
+    if quick:
+        return _case("svm_bank_173x200x128", 173, 200, 128, place_chunk=64, peer_repeats=3)
+    return _case("svm_bank_1731x1000x128", 1731, 1000, 128, place_chunk=256, peer_repeats=3)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="small sizes (seconds)")
+    ap.add_argument("--only", choices=["256", "1731"], default=None)
+    args = ap.parse_args()
+    cases = {"256": case_svm_256, "1731": case_svm_1731}
+    rows = [f(args.quick) for k, f in cases.items() if args.only in (None, k)]
+    for r in rows:
+        print(json.dumps(r))
+
+
+if __name__ == "__main__":
+    main()

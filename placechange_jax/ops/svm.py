@@ -1,0 +1,555 @@
+"""Hinge-loss linear SVM banks: every place's SVM trained in one compiled call (DESIGN.md §3).
+
+Per place ``p`` with padded points ``x[p] (N, D)``, labels ``y[p] (N,)`` and a validity mask, the
+bank minimises the liblinear primal
+
+    P(w, b) = ½ (‖w‖² + (b / s)²) + c_p Σ_{valid i} max(0, 1 − y_i (w·x_i + b))
+
+where ``s = intercept_scaling`` (default 1). This is how liblinear, and therefore scikit-learn's
+``LinearSVC``, handles the intercept: it appends a constant feature ``s`` to every point and
+learns its weight ``w_b`` like any other, so the bias ``b = s·w_b`` is regularised too. We do the
+same, so our objective and liblinear's are the same function and can be compared directly.
+
+Solvers:
+
+* ``solver="dcd"`` (default): liblinear's dual coordinate descent (Hsieh et al., ICML 2008),
+  vectorised across places. One ``lax.scan`` step updates dual coordinate ``i`` of every place in
+  the chunk at once ((P, D) vector ops); epochs run in a ``lax.while_loop`` over a seeded random
+  permutation shared by the places. A place stops (its coordinates freeze) when liblinear's
+  projected-gradient gap ``max PG − min PG`` drops below ``tol`` or its relative duality gap
+  ``(P(w) − D(α)) / P(w)`` drops below ``gap_tol``. Weak duality makes the second rule a
+  certificate: ``P(w) ≤ P* / (1 − gap_tol)``. Freezing is per place, so a place's result does not
+  depend on which other places share its chunk.
+* ``solver="optax"``: primal L-BFGS (``optax.lbfgs``) per place, ``vmap``-ped. ``squared_hinge``
+  is smooth and solved directly; ``hinge`` is solved by continuation on a Huber-smoothed hinge
+  whose smoothing width shrinks geometrically (the smoothed loss is within ``μ/2`` of the hinge
+  per point, so the last stage's optimum is within ``c·n·μ_last/2`` of the true optimum).
+
+Memory: places are processed ``place_chunk`` at a time with ``lax.map``; only one chunk's
+transposed copy (and the input dtype is kept until each (P, D) row is read) exists at a time.
+The last chunk is aligned to the end (its start is clamped), so ``P`` is never padded and the full
+``x`` is never copied.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from jax import lax
+
+LOSSES = ("hinge", "squared_hinge")
+SOLVERS = ("dcd", "optax")
+
+
+class SVMParams(NamedTuple):
+    """A bank of linear classifiers, stacked on a leading place axis.
+
+    Attributes:
+      w: (P, D) weights (or (D,) for a single classifier).
+      b: (P,) intercepts (or () for a single classifier).
+      trained: (P,) bool, False for places that could not be trained (one class or no valid
+        points); ``None`` when not known (e.g. params built by hand). Scoring ignores it.
+    """
+
+    w: jax.Array
+    b: jax.Array
+    trained: jax.Array | None = None
+
+
+class SVMInfo(NamedTuple):
+    """Solver diagnostics per place (returned with ``return_info=True``).
+
+    Attributes:
+      epochs: (P,) int32, epochs (dcd) or L-BFGS iterations (optax) the place ran.
+      pg_gap: (P,) liblinear's projected-gradient gap at the last epoch (dcd); the final
+        gradient norm of the (smoothed) objective (optax).
+      rel_gap: (P,) relative duality gap (P(w) − D(α)) / P(w) at the end (dcd); −1 (optax, no
+        dual iterate).
+    """
+
+    epochs: jax.Array
+    pg_gap: jax.Array
+    rel_gap: jax.Array
+
+
+# ----------------------------------------------------------------------------------------------
+# Scoring and objective
+# ----------------------------------------------------------------------------------------------
+
+
+def svm_scores(params: SVMParams, x: jax.Array) -> jax.Array:
+    """Decision values of each place's classifier on that place's own points.
+
+    Args:
+      params: ``w (P, D)``, ``b (P,)`` (or ``w (D,)``, ``b ()`` for one classifier).
+      x: (P, N, D) points, any real or integer dtype (or (N, D) with a single classifier).
+
+    Returns:
+      (P, N) float32 scores ``w_p · x_pn + b_p`` (or (N,)); higher = positive class.
+    """
+    w = jnp.asarray(params.w)
+    x = jnp.asarray(x)
+    dt = jnp.promote_types(w.dtype, jnp.float32)
+    if w.ndim == 1:
+        return x.astype(dt) @ w.astype(dt) + params.b  # (N, D) @ (D,) -> (N,)
+    # (P, N, D) . (P, D) -> (P, N)
+    return jnp.einsum("pnd,pd->pn", x.astype(dt), w.astype(dt)) + jnp.asarray(params.b)[:, None]
+
+
+def svm_scores_matrix(params: SVMParams, x: jax.Array) -> jax.Array:
+    """Scores every feature against every place: ``(N, D) @ (D, P) + b``.
+
+    Args:
+      params: ``w (P, D)``, ``b (P,)``.
+      x: (N, D) features (e.g. one query image's SIFT descriptors).
+
+    Returns:
+      (N, P) float32 scores.
+    """
+    w = jnp.asarray(params.w)
+    dt = jnp.promote_types(w.dtype, jnp.float32)
+    return jnp.asarray(x).astype(dt) @ w.astype(dt).T + jnp.asarray(params.b)[None, :]
+
+
+def _loss_terms(margin: jax.Array, loss: str) -> jax.Array:
+    """Per-point loss of margins ``y f(x)``: hinge ``max(0, 1 − m)`` or its square."""
+    h = jnp.maximum(0.0, 1.0 - margin)
+    return h if loss == "hinge" else h * h
+
+
+def svm_objective(
+    params: SVMParams,
+    x: jax.Array,
+    y: jax.Array,
+    mask: jax.Array | None,
+    c: jax.Array | float,
+    *,
+    loss: str = "hinge",
+    regularize_bias: bool = True,
+    intercept_scaling: float = 1.0,
+) -> jax.Array:
+    """Primal SVM objective of each place.
+
+    ``½ (‖w‖² + (b/s)²) + c Σ_valid max(0, 1 − y (w·x + b))`` with ``s = intercept_scaling``.
+    With ``regularize_bias=True`` (default) this is exactly the function liblinear /
+    scikit-learn ``LinearSVC(loss="hinge", dual=True, intercept_scaling=s)`` minimises, because
+    liblinear learns the intercept as the weight of an appended constant feature ``s`` (so
+    ``b = s · w_b`` is regularised). To compare with a fitted ``LinearSVC``, evaluate this
+    function on ``SVMParams(clf.coef_[0], clf.intercept_[0])``. ``regularize_bias=False`` gives
+    the textbook ``½‖w‖² + c Σ hinge`` (the form in DESIGN.md §3; it differs by ``½ (b/s)²``).
+    ``loss="squared_hinge"`` squares each hinge term (liblinear's L2-loss SVM).
+
+    Args:
+      params: ``w (P, D)``, ``b (P,)`` (or ``w (D,)``, ``b ()`` with ``x (N, D)``).
+      x: (P, N, D) points.
+      y: (P, N) labels; ``y > 0`` is the positive class, anything else negative.
+      mask: (P, N) bool, True for valid points (None: all valid).
+      c: scalar or (P,) misclassification cost.
+      loss: ``"hinge"`` or ``"squared_hinge"``.
+      regularize_bias: include ``½ (b/s)²``.
+      intercept_scaling: liblinear's ``s``.
+
+    Returns:
+      (P,) float32 objective (or a scalar for a single classifier).
+    """
+    _check_loss(loss)
+    y = jnp.asarray(y)
+    mask = jnp.ones(y.shape, bool) if mask is None else jnp.asarray(mask, bool)
+    yy = jnp.where(y > 0, 1.0, -1.0)
+    terms = jnp.where(mask, _loss_terms(yy * svm_scores(params, x), loss), 0.0)  # (P, N)
+    w = jnp.asarray(params.w, jnp.float32)
+    b = jnp.asarray(params.b, jnp.float32)
+    reg = 0.5 * jnp.sum(w * w, axis=-1)
+    if regularize_bias:
+        reg = reg + 0.5 * (b / intercept_scaling) ** 2
+    return reg + jnp.asarray(c, jnp.float32) * jnp.sum(terms, axis=-1)
+
+
+def svmlight_c(
+    x: jax.Array, mask: jax.Array | None = None, *, per_place: bool = False
+) -> jax.Array:
+    """SVMlight's default cost ``C = 1 / mean(x·x)`` over the valid points.
+
+    Args:
+      x: (P, N, D) or (N, D) points.
+      mask: (P, N) / (N,) bool validity (None: all valid).
+      per_place: one C per place ((P,)) instead of one over all valid points (scalar).
+
+    Returns:
+      Scalar (or (P,)) float32. A place (or input) with no valid points or all-zero points gets
+      ``C = 1`` so the result is always finite.
+    """
+    x = jnp.asarray(x)
+    sq = jnp.sum(jnp.square(x.astype(jnp.float32)), axis=-1)  # (..., N)
+    mask = jnp.ones(sq.shape, bool) if mask is None else jnp.asarray(mask, bool)
+    axes = (-1,) if per_place and x.ndim == 3 else None
+    tot = jnp.sum(jnp.where(mask, sq, 0.0), axis=axes)
+    cnt = jnp.sum(mask, axis=axes)
+    mean = tot / jnp.maximum(cnt, 1)
+    return jnp.where(mean > 0, 1.0 / jnp.where(mean > 0, mean, 1.0), 1.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# Chunking over places
+# ----------------------------------------------------------------------------------------------
+
+
+def map_place_chunks(fn: Callable[..., Any], args: tuple, n_places: int, place_chunk: int) -> Any:
+    """Applies ``fn`` to chunks of ``place_chunk`` places with ``lax.map``; bounded memory.
+
+    The chunk starts are ``min(k·chunk, P − chunk)``: the last chunk is aligned to the end
+    (overlapping its neighbour) instead of padding ``P``, so the inputs are never copied whole.
+    Each place's output is gathered from the chunk that owns it. ``fn`` must treat places
+    independently (a place's result may not depend on the other places in its chunk).
+
+    Args:
+      fn: ``fn(start, *chunk_args) -> pytree`` with a leading (chunk,) axis on every leaf;
+        ``start`` is the (traced) index of the chunk's first place.
+      args: pytree of arrays with a leading (P,) axis.
+      n_places: P.
+      place_chunk: places per chunk (clipped to P).
+
+    Returns:
+      ``fn``'s pytree with a leading (P,) axis.
+    """
+    chunk = max(1, min(int(place_chunk), n_places))
+    n_chunks = -(-n_places // chunk)
+    starts = jnp.minimum(jnp.arange(n_chunks) * chunk, n_places - chunk)  # (K,)
+    if n_chunks == 1:
+        return fn(jnp.int32(0), *args)
+
+    def one(start):
+        sl = jax.tree.map(lambda a: lax.dynamic_slice_in_dim(a, start, chunk, axis=0), args)
+        return fn(start, *sl)
+
+    outs = lax.map(one, starts)  # leaves (K, chunk, ...)
+    p = jnp.arange(n_places)
+    k = jnp.minimum(p // chunk, n_chunks - 1)  # owning chunk of each place
+    off = p - starts[k]
+    return jax.tree.map(lambda o: o[k, off], outs)
+
+
+# ----------------------------------------------------------------------------------------------
+# Dual coordinate descent (liblinear, Hsieh et al. 2008), vectorised over places
+# ----------------------------------------------------------------------------------------------
+
+
+class _DCDState(NamedTuple):
+    alpha: jax.Array  # (C, N) dual variables, 0 <= alpha <= U
+    w: jax.Array  # (C, D) w = sum_i alpha_i y_i x_i
+    wb: jax.Array  # (C,) weight of the constant feature s
+    active: jax.Array  # (C,) bool, place not yet converged
+    epochs: jax.Array  # (C,) int32
+    pg_gap: jax.Array  # (C,)
+    rel_gap: jax.Array  # (C,)
+    epoch: jax.Array  # () int32
+
+
+def _dcd_chunk(
+    start, x, y, mask, c, key, *, loss, tol, gap_tol, max_epochs, s, dtype, unroll, gap_every
+):
+    """Dual coordinate descent on one chunk of places. x (C, N, D), y/mask (C, N), c (C,).
+
+    liblinear's L1/L2-loss dual CD without shrinking, vectorised over the C places: each epoch
+    visits the coordinates in a fresh random order shared by the places (seeded by ``key`` and
+    the epoch only, so a place's iterates do not depend on its chunk), and step ``t`` updates
+    coordinate ``perm[t]`` of every place at once: a (C, D) slice of ``x``, one dot and one axpy.
+    Why no per-place order or shrinking: both need a per-place gather of ``x`` rows, which on
+    XLA:CPU is an element-wise loop several times slower than the contiguous slice used here.
+    Alpha is permuted into visiting order once per epoch, read as the scan's inputs and
+    written as its outputs, then scattered back (a scan carrying all of alpha copies it every
+    step on XLA:CPU).
+    """
+    del start  # the permutation is shared by all places
+    cp, n, _ = x.shape
+    yy = jnp.where(y > 0, 1.0, -1.0).astype(dtype)  # (C, N)
+    c = c.astype(dtype)
+    # L1 loss (hinge): box [0, C], no diagonal. L2 loss: [0, inf), diagonal 1 / (2C).
+    if loss == "hinge":
+        upper, diag = c, jnp.zeros_like(c)
+    else:
+        upper, diag = jnp.full_like(c, jnp.inf), 0.5 / c
+    sq = jnp.sum(jnp.square(x.astype(dtype)), axis=-1)  # (C, N) ‖x_i‖²
+    qd = sq + s * s + diag[:, None]  # Q_ii of the augmented point [x_i, s] (>= s² > 0)
+    inf = jnp.asarray(jnp.inf, dtype)
+
+    def step(carry, inp):
+        w, wb, active = carry
+        j, a, yi, qi, on = inp  # () and (C,) x4: coordinate j of every place
+        xi = lax.dynamic_index_in_dim(x, j, axis=1, keepdims=False).astype(dtype)  # (C, D)
+        g = yi * (jnp.sum(w * xi, axis=-1) + wb * s) - 1.0 + diag * a  # dual gradient
+        a_new = jnp.where(on & active, jnp.clip(a - g / qi, 0.0, upper), a)
+        d = (a_new - a) * yi  # (C,)
+        w = w + d[:, None] * xi
+        wb = wb + d * s
+        return (w, wb, active), a_new
+
+    def gaps(alpha, w, wb):
+        """(pg_gap, rel_gap) per place from one pass over the data at the current iterate.
+
+        pg_gap: liblinear's max PG − min PG over all valid coordinates (here evaluated at the
+        end-of-epoch w, i.e. a full-set check). rel_gap: (P(w) − D(α)) / P(w) with the dual
+        D(α) = Σα − ½‖w̃‖² − ½ Σ diag α²; weak duality makes it >= 0 up to rounding.
+        """
+        f = jnp.einsum("cnd,cd->cn", x.astype(dtype), w) + (wb * s)[:, None]  # (C, N)
+        g = yy * f - 1.0 + diag[:, None] * alpha  # (C, N) dual gradient
+        ub = upper[:, None]
+        pg = jnp.where(
+            alpha <= 0, jnp.minimum(g, 0.0), jnp.where(alpha >= ub, jnp.maximum(g, 0.0), g)
+        )
+        pg_gap = jnp.max(jnp.where(mask, pg, -inf), axis=1) - jnp.min(
+            jnp.where(mask, pg, inf), axis=1
+        )
+        pg_gap = jnp.where(jnp.any(mask, axis=1), pg_gap, 0.0)
+        terms = jnp.where(mask, _loss_terms(yy * f, loss), 0.0)
+        half_w2 = 0.5 * (jnp.sum(w * w, axis=-1) + wb * wb)
+        primal = half_w2 + c * jnp.sum(terms, axis=1)
+        dual = jnp.sum(alpha, axis=1) - half_w2 - 0.5 * diag * jnp.sum(alpha * alpha, axis=1)
+        return pg_gap, (primal - dual) / jnp.maximum(primal, jnp.finfo(dtype).tiny)
+
+    def epoch(st: _DCDState) -> _DCDState:
+        perm = jax.random.permutation(jax.random.fold_in(key, st.epoch), n).astype(jnp.int32)
+        take = lambda a: a[:, perm].T  # (N, C) in visiting order
+        xs = (perm, take(st.alpha), take(yy), take(qd), take(mask))
+        (w, wb, _), a_new = lax.scan(step, (st.w, st.wb, st.active), xs, unroll=unroll)
+        alpha = st.alpha.at[:, perm].set(a_new.T, unique_indices=True)
+        check = (st.epoch % gap_every == gap_every - 1) | (st.epoch == max_epochs - 1)
+        pg_gap, rel_gap = lax.cond(
+            check, gaps, lambda *_: (jnp.full_like(c, inf), jnp.full_like(c, inf)), alpha, w, wb
+        )
+        done = check & ((pg_gap <= tol) | (rel_gap <= gap_tol))
+        keep = lambda new, old: jnp.where(st.active & check, new, old)
+        return _DCDState(
+            alpha,
+            w,
+            wb,
+            st.active & ~done,
+            st.epochs + st.active.astype(jnp.int32),
+            keep(pg_gap, st.pg_gap),
+            keep(rel_gap, st.rel_gap),
+            st.epoch + 1,
+        )
+
+    st = _DCDState(
+        alpha=jnp.zeros((cp, n), dtype),
+        w=jnp.zeros((cp, x.shape[2]), dtype),
+        wb=jnp.zeros((cp,), dtype),
+        active=jnp.any(mask, axis=1),
+        epochs=jnp.zeros((cp,), jnp.int32),
+        pg_gap=jnp.zeros((cp,), dtype),
+        rel_gap=jnp.zeros((cp,), dtype),
+        epoch=jnp.int32(0),
+    )
+    st = lax.while_loop(lambda s_: jnp.any(s_.active) & (s_.epoch < max_epochs), epoch, st)
+    return st.w, st.wb * s, SVMInfo(st.epochs, st.pg_gap, st.rel_gap)
+
+
+# ----------------------------------------------------------------------------------------------
+# Primal L-BFGS with optax (smoothed hinge continuation / squared hinge)
+# ----------------------------------------------------------------------------------------------
+
+
+def _smooth_hinge(margin: jax.Array, mu: jax.Array) -> jax.Array:
+    """Huber-smoothed hinge: 0 (z<=0), z²/(2μ) (0<z<μ), z − μ/2 (z>=μ) with z = 1 − margin."""
+    z = 1.0 - margin
+    return jnp.where(z <= 0, 0.0, jnp.where(z < mu, z * z / (2 * mu), z - mu / 2))
+
+
+def _lbfgs_place(x, y, m, c, *, loss, steps, stages, mu0, s, dtype):
+    """L-BFGS on one place. x (N, D), y/m (N,), c () -> (w (D,), b (), iters, grad norm)."""
+    x = x.astype(dtype)
+    yy = jnp.where(y > 0, 1.0, -1.0).astype(dtype)
+    scale = jnp.maximum(jnp.sum(m), 1).astype(dtype)  # objective / n keeps L-BFGS well scaled
+
+    def objective(theta, mu):
+        w, wb = theta
+        margin = yy * (x @ w + wb * s)
+        if loss == "hinge":
+            terms = _smooth_hinge(margin, mu)
+        else:
+            terms = _loss_terms(margin, loss)
+        reg = 0.5 * (jnp.sum(w * w) + wb * wb)
+        return (reg + c * jnp.sum(jnp.where(m, terms, 0.0))) / scale
+
+    opt = optax.lbfgs()
+
+    def stage(theta, mu):
+        fn = functools.partial(objective, mu=mu)
+        vg = optax.value_and_grad_from_state(fn)
+
+        def it(carry, _):
+            theta, state = carry
+            value, grad = vg(theta, state=state)
+            upd, state = opt.update(grad, state, theta, value=value, grad=grad, value_fn=fn)
+            return (optax.apply_updates(theta, upd), state), None
+
+        (theta, _), _ = lax.scan(it, (theta, opt.init(theta)), None, length=steps)
+        return theta, optax.tree.norm(jax.grad(fn)(theta))
+
+    theta = (jnp.zeros(x.shape[1], dtype), jnp.zeros((), dtype))
+    mus = mu0 * (0.1 ** jnp.arange(stages, dtype=dtype))
+    theta, gnorm = lax.scan(stage, theta, mus)
+    return theta[0], theta[1] * s, jnp.int32(steps * stages), gnorm[-1]
+
+
+def _optax_chunk(start, x, y, mask, c, key, *, loss, steps, stages, mu0, s, dtype):
+    del start, key  # deterministic (zero init)
+    fit = functools.partial(
+        _lbfgs_place,
+        loss=loss,
+        steps=steps,
+        stages=stages if loss == "hinge" else 1,
+        mu0=mu0,
+        s=s,
+        dtype=dtype,
+    )
+    w, b, it, gn = jax.vmap(fit)(x, y, mask, c.astype(dtype))
+    return w, b, SVMInfo(it, gn, jnp.full_like(b, -1.0))
+
+
+# ----------------------------------------------------------------------------------------------
+# Public trainer
+# ----------------------------------------------------------------------------------------------
+
+
+def _check_loss(loss: str) -> None:
+    if loss not in LOSSES:
+        raise ValueError(f"svm loss={loss!r}: expected one of {LOSSES}")
+
+
+def _check_shapes(x, y, mask, c) -> None:
+    if x.ndim != 3:
+        raise ValueError(f"train_svm_bank: x must be (P, N, D), got shape {x.shape}")
+    if y.shape != x.shape[:2]:
+        raise ValueError(f"train_svm_bank: y must be (P, N) = {x.shape[:2]}, got {y.shape}")
+    if mask.shape != x.shape[:2]:
+        raise ValueError(f"train_svm_bank: mask must be (P, N) = {x.shape[:2]}, got {mask.shape}")
+    if c.shape not in ((), (x.shape[0],)):
+        raise ValueError(
+            f"train_svm_bank: c must be a scalar or (P,) = ({x.shape[0]},), got {c.shape}"
+        )
+
+
+@functools.partial(
+    jax.jit,
+    static_argnames=(
+        "loss",
+        "solver",
+        "max_epochs",
+        "place_chunk",
+        "intercept_scaling",
+        "dtype",
+        "unroll",
+        "gap_every",
+        "steps",
+        "stages",
+        "return_info",
+    ),
+)
+def train_svm_bank(
+    x: jax.Array,
+    y: jax.Array,
+    mask: jax.Array | None,
+    c: jax.Array | float,
+    key: jax.Array | None = None,
+    *,
+    loss: str = "hinge",
+    solver: str = "dcd",
+    tol: float = 1e-3,
+    gap_tol: float = 1e-3,
+    max_epochs: int = 1000,
+    place_chunk: int = 256,
+    intercept_scaling: float = 1.0,
+    dtype: Any = jnp.float32,
+    unroll: int = 1,
+    gap_every: int = 2,
+    steps: int = 100,
+    stages: int = 4,
+    mu0: float = 0.1,
+    return_info: bool = False,
+) -> SVMParams | tuple[SVMParams, SVMInfo]:
+    """Trains one linear SVM per place, all places in one compiled call.
+
+    Minimises ``½ (‖w‖² + (b/s)²) + c_p Σ_valid max(0, 1 − y (w·x + b))`` per place (see
+    :func:`svm_objective`; liblinear's intercept handling). ``c``, ``key``, ``tol``, ``gap_tol``
+    and ``mu0`` are traced: ``jax.vmap(train_svm_bank, in_axes=(None, None, None, 0))(x, y, m,
+    cs)`` sweeps C without retracing.
+
+    Places that cannot be trained (all valid labels equal, or no valid point) get ``w = 0`` and
+    ``b`` = their single label (±1), or 0 when empty, and ``trained = False``; never NaN.
+
+    Args:
+      x: (P, N, D) padded points; any float or integer dtype (uint8 SIFT, float16, ...). Cast to
+        ``dtype`` one (P, D) row at a time inside each chunk, so narrow inputs stay narrow.
+      y: (P, N) labels; ``y > 0`` is the positive class (+1), anything else negative (−1).
+      mask: (P, N) bool, True for valid points; None: all valid. Masked points keep α = 0.
+      c: scalar or (P,) cost (e.g. :func:`svmlight_c`).
+      key: PRNG key for the coordinate permutations (default ``PRNGKey(0)``).
+      loss: ``"hinge"`` (L1-loss SVM) or ``"squared_hinge"`` (L2-loss).
+      solver: ``"dcd"`` (exact dual coordinate descent) or ``"optax"`` (primal L-BFGS).
+      tol: dcd: stop a place when liblinear's projected-gradient gap is <= tol.
+      gap_tol: dcd: stop a place when its relative duality gap is <= gap_tol (certifies
+        ``P(w) <= P*/(1 − gap_tol)``).
+      max_epochs: dcd: epoch cap.
+      place_chunk: places trained together per ``lax.map`` step (memory bound).
+      intercept_scaling: liblinear's ``s``: value of the appended constant feature.
+      dtype: compute dtype (float32; float64 with ``jax_enable_x64``).
+      unroll: dcd: ``lax.scan`` unroll of the coordinate loop.
+      gap_every: dcd: epochs between duality-gap checks (each costs one pass over the data).
+      steps: optax: L-BFGS iterations per smoothing stage.
+      stages: optax hinge: smoothing stages, ``μ = mu0 · 10^−k``.
+      mu0: optax hinge: first smoothing width.
+      return_info: also return :class:`SVMInfo`.
+
+    Returns:
+      ``SVMParams(w (P, D), b (P,), trained (P,))`` in ``dtype``, and an :class:`SVMInfo` when
+      ``return_info``.
+    """
+    _check_loss(loss)
+    if solver not in SOLVERS:
+        raise ValueError(f"train_svm_bank: solver={solver!r}: expected one of {SOLVERS}")
+    x = jnp.asarray(x)
+    y = jnp.asarray(y)
+    mask = jnp.ones(y.shape, bool) if mask is None else jnp.asarray(mask, bool)
+    c = jnp.asarray(c, dtype)
+    _check_shapes(x, y, mask, c)
+    n_places = x.shape[0]
+    c = jnp.broadcast_to(c, (n_places,))
+    key = jax.random.PRNGKey(0) if key is None else key
+    s = float(intercept_scaling)
+
+    if solver == "dcd":
+        chunk_fn = functools.partial(
+            _dcd_chunk,
+            loss=loss,
+            tol=tol,
+            gap_tol=gap_tol,
+            max_epochs=max_epochs,
+            s=s,
+            dtype=dtype,
+            unroll=unroll,
+            gap_every=max(1, int(gap_every)),
+        )
+    else:
+        chunk_fn = functools.partial(
+            _optax_chunk, loss=loss, steps=steps, stages=stages, mu0=mu0, s=s, dtype=dtype
+        )
+
+    # The same key for every chunk: a place's permutations do not depend on its chunk.
+    w, b, info = map_place_chunks(
+        lambda start, *a: chunk_fn(start, *a, key), (x, y, mask, c), n_places, place_chunk
+    )
+
+    pos = jnp.any(mask & (y > 0), axis=1)  # (P,)
+    neg = jnp.any(mask & (y <= 0), axis=1)
+    trained = pos & neg
+    w = jnp.where(trained[:, None], w, 0.0).astype(dtype)
+    label = jnp.where(pos, 1.0, jnp.where(neg, -1.0, 0.0))
+    b = jnp.where(trained, b, label).astype(dtype)
+    params = SVMParams(w, b, trained)
+    return (params, info) if return_info else params

@@ -1,0 +1,151 @@
+"""The generic classifier bank trainer: every place's classifier in one compiled call.
+
+``train_bank`` does not know which family it trains. It ``vmap``s a per-place optax loop
+(``lax.scan`` over ``steps``) of ``family.loss`` over the places of a chunk and ``lax.map``s over
+chunks of ``place_chunk`` places (:func:`placechange_jax.ops.svm.map_place_chunks`), so memory
+stays bounded. A family with an exact batched solver (``family.fit``, e.g. the linear SVM's dual
+coordinate descent) is trained by it when ``solver="auto"``.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from jax import lax
+
+from placechange_jax.ops.svm import map_place_chunks
+from placechange_jax.predictors.families import ClassifierFamily
+
+SOLVERS = ("auto", "optax")
+
+
+class BankFit(NamedTuple):
+    """A trained bank.
+
+    Attributes:
+      params: the family's params pytree, every leaf stacked on a leading (P,) place axis.
+      trained: (P,) bool, False where the place has one class or no valid point (its params
+        are still finite: the optimum of the loss on what it has, or the family's default).
+      objective: (P,) ``family.loss`` at the returned params.
+    """
+
+    params: Any
+    trained: jax.Array
+    objective: jax.Array
+
+
+def _fit_one(family, x, y, mask, c, key, *, steps, tol, learning_rate):
+    """Adam on ``family.loss`` for one place; returns the best params seen (hinge is non-smooth).
+
+    A place stops moving once its gradient norm is <= ``tol`` (smooth losses reach it).
+    """
+    params = family.init(key, x.shape[-1])
+    opt = optax.adam(learning_rate)
+    loss_fn = lambda p: family.loss(p, x, y, mask, c)
+
+    def step(carry, _):
+        params, state, best, best_val, done = carry
+        val, grad = jax.value_and_grad(loss_fn)(params)
+        better = val < best_val
+        best = jax.tree.map(lambda b, p: jnp.where(better, p, b), best, params)
+        best_val = jnp.minimum(val, best_val)
+        done = done | (optax.tree.norm(grad) <= tol)
+        upd, new_state = opt.update(grad, state, params)
+        new_params = optax.apply_updates(params, upd)
+        params = jax.tree.map(lambda n, o: jnp.where(done, o, n), new_params, params)
+        return (params, new_state, best, best_val, done), None
+
+    init = (params, opt.init(params), params, jnp.asarray(jnp.inf), jnp.asarray(False))
+    (params, _, best, best_val, _), _ = lax.scan(step, init, None, length=steps)
+    last = loss_fn(params)
+    return jax.tree.map(lambda b, p: jnp.where(last <= best_val, p, b), best, params)
+
+
+@functools.partial(jax.jit, static_argnames=("family", "steps", "place_chunk", "solver"))
+def train_bank(
+    family: ClassifierFamily,
+    x: jax.Array,
+    y: jax.Array,
+    mask: jax.Array | None,
+    c: jax.Array | float,
+    key: jax.Array,
+    *,
+    steps: int = 300,
+    tol: float = 1e-4,
+    learning_rate: float = 1e-2,
+    place_chunk: int = 256,
+    solver: str = "auto",
+) -> BankFit:
+    """Trains one classifier of ``family`` per place, all places in one compiled call.
+
+    Args:
+      family: the classifier family (hashable; static).
+      x: (P, N, D) padded points (any dtype; cast per chunk by the family).
+      y: (P, N) labels, ``y > 0`` positive.
+      mask: (P, N) bool valid points (None: all valid).
+      c: scalar or (P,) cost of the loss (traced: vmap over it to sweep).
+      key: PRNG key; place ``p`` initialises from ``fold_in(key, p)`` (chunk-independent).
+      steps: optax steps per place (generic loop).
+      tol: generic loop: gradient-norm stop; exact solver: its tolerance (dcd ``gap_tol``).
+      learning_rate: Adam step size (generic loop; traced).
+      place_chunk: places per chunk.
+      solver: ``"auto"`` (``family.fit`` when the family has one, else optax) or ``"optax"``.
+
+    Returns:
+      :class:`BankFit` with params stacked on the place axis.
+    """
+    if solver not in SOLVERS:
+        raise ValueError(f"train_bank: solver={solver!r}: expected one of {SOLVERS}")
+    x = jnp.asarray(x)
+    if x.ndim != 3:
+        raise ValueError(f"train_bank: x must be (P, N, D), got shape {x.shape}")
+    y = jnp.asarray(y)
+    mask = jnp.ones(y.shape, bool) if mask is None else jnp.asarray(mask, bool)
+    if y.shape != x.shape[:2] or mask.shape != x.shape[:2]:
+        raise ValueError(
+            f"train_bank: y {y.shape} and mask {mask.shape} must be (P, N) = {x.shape[:2]}"
+        )
+    n_places = x.shape[0]
+    c = jnp.broadcast_to(jnp.asarray(c, jnp.float32), (n_places,))
+    trained = jnp.any(mask & (y > 0), axis=1) & jnp.any(mask & (y <= 0), axis=1)
+
+    if solver == "auto" and family.fit is not None:
+        params, trained = family.fit(x, y, mask, c, key, tol=tol, place_chunk=place_chunk)
+    else:
+
+        def chunk(start, xc, yc, mc, cc):
+            keys = jax.vmap(lambda p: jax.random.fold_in(key, p))(start + jnp.arange(cc.shape[0]))
+            fit = functools.partial(
+                _fit_one, family, steps=steps, tol=tol, learning_rate=learning_rate
+            )
+            return jax.vmap(fit)(xc, yc, mc, cc, keys)
+
+        params = map_place_chunks(chunk, (x, y, mask, c), n_places, place_chunk)
+
+    objective = map_place_chunks(
+        lambda start, p, xc, yc, mc, cc: jax.vmap(family.loss)(p, xc, yc, mc, cc),
+        (params, x, y, mask, c),
+        n_places,
+        place_chunk,
+    )
+    return BankFit(params, trained, objective)
+
+
+def score_bank(family: ClassifierFamily, params: Any, x: jax.Array) -> jax.Array:
+    """Scores with every place's classifier.
+
+    Args:
+      family: the family the params belong to.
+      params: params stacked on a leading (P,) axis.
+      x: (P, N, D) each place's own points, or (N, D) shared points scored by every place.
+
+    Returns:
+      (P, N) scores, higher = positive class.
+    """
+    x = jnp.asarray(x)
+    in_x = 0 if x.ndim == 3 else None
+    return jax.vmap(family.apply, in_axes=(0, in_x))(params, x)

@@ -1,0 +1,124 @@
+"""Classifier families through the generic bank trainer."""
+
+from __future__ import annotations
+
+import warnings
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+from sklearn.svm import LinearSVC
+
+from placechange_jax.ops import svm
+from placechange_jax.predictors import families, train
+
+
+def _two_class(rng, p, n, d):
+    y = np.where(rng.random((p, n)) < 0.5, 1, -1)
+    x = (rng.standard_normal((p, n, d)) + 0.8 * y[..., None]).astype(np.float32)
+    return x, y, rng.random((p, n)) < 0.9
+
+
+def test_factories_are_cached_and_hashable():
+    assert families.linear_svm() is families.linear_svm()
+    assert families.mlp(16) is families.mlp(16)
+    assert hash(families.mlp(16)) != hash(families.mlp(32))
+
+
+def test_linear_family_auto_uses_exact_solver():
+    rng = np.random.default_rng(0)
+    x, y, mask = _two_class(rng, 3, 90, 4)
+    fam = families.linear_svm()
+    fit = train.train_bank(fam, x, y, mask, 1.0, jax.random.PRNGKey(0), tol=1e-6)
+    assert np.asarray(fit.params.w).shape == (3, 4)
+    for i in range(3):
+        xi, yi = x[i][mask[i]], y[i][mask[i]]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            clf = LinearSVC(loss="hinge", dual=True, C=1.0, tol=1e-6, max_iter=100000).fit(xi, yi)
+        ref = float(
+            svm.svm_objective(svm.SVMParams(clf.coef_[0], clf.intercept_[0]), xi, yi, None, 1.0)
+        )
+        assert float(fit.objective[i]) <= 1.01 * ref
+    scores = train.score_bank(fam, fit.params, x)
+    np.testing.assert_allclose(
+        np.asarray(scores), np.asarray(svm.svm_scores(fit.params, x)), rtol=1e-5, atol=1e-5
+    )
+
+
+def test_generic_optax_loop_on_linear_family():
+    rng = np.random.default_rng(1)
+    x, y, mask = _two_class(rng, 2, 80, 3)
+    fam = families.linear_svm()
+    exact = train.train_bank(fam, x, y, mask, 1.0, jax.random.PRNGKey(0), tol=1e-6)
+    adam = train.train_bank(
+        fam, x, y, mask, 1.0, jax.random.PRNGKey(0), solver="optax", steps=600, learning_rate=3e-2
+    )
+    # Adam on the non-smooth hinge gets close to, never below, the exact optimum
+    assert np.all(np.asarray(adam.objective) >= np.asarray(exact.objective) * (1 - 1e-4))
+    assert np.all(np.asarray(adam.objective) <= np.asarray(exact.objective) * 1.05)
+
+
+def test_mlp_learns_xor_through_train_bank():
+    rng = np.random.default_rng(2)
+    p, n = 3, 400
+    centers = np.array([[1, 1], [-1, -1], [1, -1], [-1, 1]], np.float32)
+    lab = np.array([1, 1, -1, -1])
+    k = rng.integers(0, 4, (p, n))
+    x = (centers[k] + 0.25 * rng.standard_normal((p, n, 2))).astype(np.float32)
+    y = lab[k]
+    mask = np.ones((p, n), bool)
+    mask[2, 200:] = False  # a smaller place in the same bank
+    fam = families.mlp(hidden=32)
+    fit = train.train_bank(
+        fam, x, y, mask, 1.0, jax.random.PRNGKey(0), steps=400, learning_rate=1e-2
+    )
+    scores = np.asarray(train.score_bank(fam, fit.params, x))
+    acc = [np.mean(np.sign(scores[i][mask[i]]) == y[i][mask[i]]) for i in range(p)]
+    assert min(acc) > 0.95, acc
+    assert np.all(np.asarray(fit.trained))
+    # a linear SVM cannot do XOR: the MLP family is genuinely different
+    lin = families.linear_svm()
+    lfit = train.train_bank(lin, x, y, mask, 1.0, jax.random.PRNGKey(0))
+    lacc = np.mean(np.sign(np.asarray(train.score_bank(lin, lfit.params, x))[0]) == y[0])
+    assert lacc < 0.8
+
+
+def test_untrainable_places_and_shared_scoring():
+    rng = np.random.default_rng(3)
+    x, y, mask = _two_class(rng, 3, 30, 5)
+    y[1] = -1
+    mask[2] = False
+    fam = families.mlp(hidden=8)
+    fit = train.train_bank(fam, x, y, mask, 1.0, jax.random.PRNGKey(1), steps=50)
+    np.testing.assert_array_equal(np.asarray(fit.trained), [True, False, False])
+    assert all(np.all(np.isfinite(np.asarray(leaf))) for leaf in jax.tree.leaves(fit.params))
+    assert np.all(np.isfinite(np.asarray(fit.objective)))
+    shared = train.score_bank(fam, fit.params, x[0])  # (N, D) scored by every place
+    assert shared.shape == (3, 30)
+    np.testing.assert_allclose(
+        np.asarray(shared[0]), np.asarray(train.score_bank(fam, fit.params, x)[0]), rtol=1e-5
+    )
+
+
+def test_train_bank_compiles_once():
+    rng = np.random.default_rng(4)
+    x, y, mask = _two_class(rng, 2, 20, 3)
+    fam = families.mlp(hidden=4)
+    fn = jax.jit(
+        chex.assert_max_traces(train.train_bank.__wrapped__, n=1),
+        static_argnames=("family", "steps"),
+    )
+    fn(fam, x, y, mask, 1.0, jax.random.PRNGKey(0), steps=5)
+    out = fn(fam, x * 2, y, mask, 0.5, jax.random.PRNGKey(1), steps=5)
+    assert out.objective.shape == (2,)
+    cs = jnp.array([0.5, 2.0])
+    sweep = jax.jit(
+        jax.vmap(
+            lambda c: train.train_bank.__wrapped__(
+                fam, x, y, mask, c, jax.random.PRNGKey(0), steps=5
+            )
+        )
+    )
+    assert sweep(cs).objective.shape == (2, 2)

@@ -1,0 +1,200 @@
+"""ops/svm.py against scikit-learn's liblinear and NumPy on random inputs."""
+
+from __future__ import annotations
+
+import warnings
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from sklearn.svm import LinearSVC
+
+from placechange_jax.ops import svm
+
+TIGHT = dict(tol=1e-5, gap_tol=1e-6, max_epochs=3000)
+
+
+def _data(rng, p, n, d, sep, sizes=None):
+    """Two Gaussian classes per place; sep = distance of the class means (large = separable)."""
+    y = np.where(rng.random((p, n)) < 0.5, 1, -1)
+    mu = rng.standard_normal((p, 1, d))
+    mu *= sep / (2 * np.linalg.norm(mu, axis=-1, keepdims=True))
+    x = (rng.standard_normal((p, n, d)) + y[..., None] * mu).astype(np.float32)
+    if sizes is None:
+        mask = rng.random((p, n)) < 0.85
+    else:
+        mask = np.arange(n)[None, :] < np.asarray(sizes)[:, None]
+    y[:, 0], y[:, 1] = 1, -1  # every place has both classes among its first points
+    mask[:, :2] = True
+    return x, y, mask
+
+
+def _liblinear(x, y, c, loss="hinge"):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        clf = LinearSVC(loss=loss, dual=True, C=c, tol=1e-6, max_iter=100000).fit(x, y)
+    return svm.SVMParams(clf.coef_[0], clf.intercept_[0])
+
+
+@pytest.mark.parametrize(
+    "p,n,d,sep,loss",
+    [
+        (3, 80, 5, 6.0, "hinge"),  # separable
+        (4, 150, 12, 1.0, "hinge"),  # overlapping
+        pytest.param(2, 64, 30, 2.0, "hinge", marks=pytest.mark.slow),
+        pytest.param(3, 100, 8, 1.0, "squared_hinge", marks=pytest.mark.slow),
+    ],
+)
+def test_dcd_matches_liblinear(p, n, d, sep, loss):
+    rng = np.random.default_rng(p * 100 + n + d)
+    x, y, mask = _data(rng, p, n, d, sep)
+    c = 0.5
+    params, info = svm.train_svm_bank(x, y, mask, c, loss=loss, return_info=True, **TIGHT)
+    ours = np.asarray(svm.svm_objective(params, x, y, mask, c, loss=loss))
+    scores = np.asarray(svm.svm_scores(params, x))
+    assert np.all(np.asarray(params.trained))
+    for i in range(p):
+        xi, yi = x[i][mask[i]], y[i][mask[i]]
+        ref = _liblinear(xi, yi, c, loss)
+        ref_obj = float(svm.svm_objective(ref, xi, yi, None, c, loss=loss))
+        assert ours[i] <= 1.01 * ref_obj, (i, ours[i], ref_obj)
+        assert ours[i] >= 0.99 * ref_obj  # liblinear is not worse than us by much either
+        ref_sign = np.sign(np.asarray(svm.svm_scores(ref, xi)))
+        assert np.mean(np.sign(scores[i][mask[i]]) == ref_sign) >= 0.99
+    assert np.all(np.asarray(info.rel_gap) <= 1e-4)
+
+
+def test_places_of_very_different_sizes():
+    rng = np.random.default_rng(1)
+    sizes = [2, 3, 40, 250]
+    x, y, mask = _data(rng, 4, 250, 6, 1.5, sizes=sizes)
+    c = np.array([1.0, 0.3, 1.0, 0.1], np.float32)  # per-place C
+    params = svm.train_svm_bank(x, y, mask, c, **TIGHT)
+    ours = np.asarray(svm.svm_objective(params, x, y, mask, c))
+    for i, k in enumerate(sizes):
+        ref = _liblinear(x[i, :k], y[i, :k], float(c[i]))
+        ref_obj = float(svm.svm_objective(ref, x[i, :k], y[i, :k], None, c[i]))
+        assert ours[i] <= 1.01 * ref_obj + 1e-6, (k, ours[i], ref_obj)
+    # padded rows never influence a place: garbage there changes nothing
+    x2 = np.where(mask[..., None], x, 1e3).astype(np.float32)
+    params2 = svm.train_svm_bank(x2, y, mask, c, **TIGHT)
+    np.testing.assert_allclose(np.asarray(params2.w), np.asarray(params.w), atol=1e-5)
+
+
+def test_untrainable_places_flagged_and_finite():
+    rng = np.random.default_rng(2)
+    x, y, mask = _data(rng, 4, 30, 4, 2.0)
+    y[1] = 1  # one class (positive)
+    y[2] = -1  # one class (negative)
+    mask[3] = False  # empty
+    params = svm.train_svm_bank(x, y, mask, 1.0)
+    np.testing.assert_array_equal(np.asarray(params.trained), [True, False, False, False])
+    w, b = np.asarray(params.w), np.asarray(params.b)
+    assert np.all(np.isfinite(w)) and np.all(np.isfinite(b))
+    assert np.all(w[1:] == 0)
+    np.testing.assert_array_equal(b[1:], [1.0, -1.0, 0.0])
+    assert np.all(np.isfinite(np.asarray(svm.svm_objective(params, x, y, mask, 1.0))))
+
+
+def test_chunking_does_not_change_results():
+    rng = np.random.default_rng(3)
+    x, y, mask = _data(rng, 7, 50, 5, 1.0)
+    full = svm.train_svm_bank(x, y, mask, 1.0, place_chunk=256)
+    chunked = svm.train_svm_bank(x, y, mask, 1.0, place_chunk=3)  # chunks 0-2, 3-5, 4-6
+    np.testing.assert_allclose(np.asarray(chunked.w), np.asarray(full.w), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(chunked.b), np.asarray(full.b), rtol=1e-5, atol=1e-6)
+
+
+def test_uint8_input_matches_float():
+    rng = np.random.default_rng(4)
+    x8 = rng.integers(0, 40, (3, 60, 16)).astype(np.uint8)
+    y = np.where(x8[..., 0] + rng.integers(-8, 8, (3, 60)) > 20, 1, -1)
+    c = svm.svmlight_c(x8)
+    a = svm.train_svm_bank(x8, y, None, c, max_epochs=20)
+    b = svm.train_svm_bank(x8.astype(np.float32), y, None, c, max_epochs=20)
+    np.testing.assert_allclose(np.asarray(a.w), np.asarray(b.w), rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.slow
+def test_optax_solver_matches_liblinear():
+    rng = np.random.default_rng(5)
+    x, y, mask = _data(rng, 2, 120, 6, 1.0)
+    params = svm.train_svm_bank(x, y, mask, 1.0, solver="optax", steps=60, stages=3)
+    ours = np.asarray(svm.svm_objective(params, x, y, mask, 1.0))
+    for i in range(2):
+        xi, yi = x[i][mask[i]], y[i][mask[i]]
+        ref = float(svm.svm_objective(_liblinear(xi, yi, 1.0), xi, yi, None, 1.0))
+        assert ours[i] <= 1.01 * ref
+
+
+def test_compiles_once_and_c_sweep_vmaps():
+    rng = np.random.default_rng(6)
+    x, y, mask = _data(rng, 3, 40, 4, 1.0)
+    fn = jax.jit(chex.assert_max_traces(svm.train_svm_bank.__wrapped__, n=1))
+    a = fn(x, y, mask, 1.0)
+    fn(x + 1.0, -y, mask, 0.5)  # same shapes, new values: no retrace
+    assert np.asarray(a.w).shape == (3, 4)
+    cs = jnp.array([0.1, 1.0, 10.0])
+    sweep_impl = chex.assert_max_traces(
+        lambda c: svm.train_svm_bank.__wrapped__(x, y, mask, c), n=1
+    )
+    sweep = jax.jit(jax.vmap(sweep_impl))
+    out = sweep(cs)
+    sweep(cs * 2)
+    assert np.asarray(out.w).shape == (3, 3, 4)
+    for k, c in enumerate([0.1, 1.0, 10.0]):
+        one = svm.train_svm_bank(x, y, mask, c)
+        np.testing.assert_allclose(np.asarray(out.w[k]), np.asarray(one.w), rtol=1e-4, atol=1e-5)
+
+
+def test_float64_matches_float32():
+    rng = np.random.default_rng(7)
+    x, y, mask = _data(rng, 2, 60, 5, 1.0)
+    p32 = svm.train_svm_bank(x, y, mask, 1.0, **TIGHT)
+    with jax.enable_x64(True):
+        p64 = svm.train_svm_bank(x.astype(np.float64), y, mask, 1.0, dtype=jnp.float64, **TIGHT)
+        assert p64.w.dtype == jnp.float64
+        w64 = np.asarray(p64.w)
+    rel = np.linalg.norm(np.asarray(p32.w) - w64) / np.linalg.norm(w64)
+    assert rel < 1e-3
+
+
+def test_scores_objective_and_c_against_numpy():
+    rng = np.random.default_rng(8)
+    w = rng.standard_normal((5, 7)).astype(np.float32)
+    b = rng.standard_normal(5).astype(np.float32)
+    x = rng.standard_normal((5, 11, 7)).astype(np.float32)
+    y = np.where(rng.random((5, 11)) < 0.5, 1, -1)
+    mask = rng.random((5, 11)) < 0.7
+    params = svm.SVMParams(w, b)
+    ref = np.einsum("pnd,pd->pn", x, w) + b[:, None]
+    np.testing.assert_allclose(np.asarray(svm.svm_scores(params, x)), ref, rtol=1e-5, atol=1e-5)
+    q = x[0]
+    np.testing.assert_allclose(
+        np.asarray(svm.svm_scores_matrix(params, q)), q @ w.T + b, rtol=1e-5, atol=1e-5
+    )
+    hinge = np.maximum(0, 1 - y * ref) * mask
+    obj = 0.5 * (np.sum(w**2, 1) + b**2) + 0.7 * hinge.sum(1)
+    np.testing.assert_allclose(
+        np.asarray(svm.svm_objective(params, x, y, mask, 0.7)), obj, rtol=1e-5
+    )
+    obj_nb = obj - 0.5 * b**2
+    got = svm.svm_objective(params, x, y, mask, 0.7, regularize_bias=False)
+    np.testing.assert_allclose(np.asarray(got), obj_nb, rtol=1e-5)
+    sq = np.sum(x**2, -1)
+    np.testing.assert_allclose(float(svm.svmlight_c(x, mask)), 1 / sq[mask].mean(), rtol=1e-5)
+    per = np.asarray(svm.svmlight_c(x, mask, per_place=True))
+    ref_per = [1 / sq[i][mask[i]].mean() if mask[i].any() else 1.0 for i in range(5)]
+    np.testing.assert_allclose(per, ref_per, rtol=1e-5)
+
+
+def test_bad_shapes_raise():
+    x = np.zeros((2, 5, 3), np.float32)
+    with pytest.raises(ValueError, match="y must be"):
+        svm.train_svm_bank(x, np.ones((2, 4)), None, 1.0)
+    with pytest.raises(ValueError, match="c must be"):
+        svm.train_svm_bank(x, np.ones((2, 5)), None, np.ones(3))
+    with pytest.raises(ValueError, match="loss"):
+        svm.train_svm_bank(x, np.ones((2, 5)), None, 1.0, loss="log")
