@@ -1,0 +1,405 @@
+"""``run(cfg)``: the change-detection pipeline composed from its stages (DESIGN.md §2).
+
+dataset -> loop-closing queries -> features (cached) -> places (UPD) -> nuisance bank ->
+anomaly bank -> query stage (place selection, nuisance filter, anomaly ranking) -> reports.
+
+Each stage is a plain function over arrays; this module only wires them, times them and writes
+the run directory (``summary.json``, ``queries.csv``, ``banks/``, figures). What each setting
+recomputes: ``dataset.*``/``features.*`` -> everything (features are cached by extractor config,
+so a rerun only reloads them); ``upd.*`` -> places and both banks; ``nuisance.tn`` -> the query
+stage only (``experiment.tn_sweep`` evaluates several Tn on one pair of banks); ``selection.*``
+-> the query stage only; ``anomaly.*``/``classifier.*`` -> the banks.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from placechange_jax import evaluate
+from placechange_jax.bank import ClassifierBank, save_bank, score_queries
+from placechange_jax.config import ClassifierConfig, Config, ConfigError, validate
+from placechange_jax.data import load_dataset
+from placechange_jax.data.queries import Queries, select_queries
+from placechange_jax.data.sequence import DatasetError, Sequence
+from placechange_jax.features import SiftFeatures, extract_lcf, extract_sift, pad_frames
+from placechange_jax.ops.svm import svmlight_c
+from placechange_jax.places import PlaceTable, make_places
+from placechange_jax.predictors import sets as S
+from placechange_jax.predictors.families import ClassifierFamily, linear_svm, mlp
+from placechange_jax.predictors.scaling import scale_descriptors
+from placechange_jax.predictors.train import train_bank
+
+__all__ = [
+    "PipelineError",
+    "QueryBatch",
+    "evaluate_queries",
+    "make_family",
+    "run",
+    "with_output_dir",
+]
+
+console = Console(stderr=True)
+
+
+class PipelineError(RuntimeError):
+    """A stage cannot go on (empty place, no queries ...); the message says which and why."""
+
+
+def with_output_dir(cfg: Config, output_dir: str | Path) -> Config:
+    return dataclasses.replace(cfg, output_dir=str(output_dir))
+
+
+class _Timer:
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def __call__(self, stage: str):
+        console.log(f"[bold]{stage}[/bold] …")
+        t0 = time.perf_counter()
+        yield
+        self.seconds[stage] = round(time.perf_counter() - t0, 3)
+        console.log(f"[bold]{stage}[/bold] done in {self.seconds[stage]:.1f} s")
+
+
+def make_family(cfg: ClassifierConfig) -> ClassifierFamily:
+    if cfg.family == "linear_svm":
+        return linear_svm(loss=cfg.loss)
+    if cfg.family == "mlp":
+        return mlp(hidden=cfg.hidden)
+    raise ConfigError(f"classifier.family={cfg.family!r}: expected linear_svm | mlp")
+
+
+# ----------------------------------------------------------------------------- banks
+
+
+def train_sets(
+    family: ClassifierFamily,
+    pool: np.ndarray,
+    sets: S.TrainingSets,
+    cfg: ClassifierConfig,
+    key: jax.Array,
+    what: str,
+) -> ClassifierBank:
+    """Trains one predictor per place of ``sets``, in equal chunks of places (bounded memory).
+
+    Every chunk has the same shape (the last one is padded with empty places), so the trainer
+    compiles once whatever the number of places.
+    """
+    n_places = sets.rows.shape[0]
+    chunk = min(cfg.place_chunk, n_places)
+    fits = []
+    for start in range(0, n_places, chunk):
+        ids = np.arange(start, start + chunk)
+        valid = ids < n_places
+        x, y, mask = S.gather(pool, sets, np.minimum(ids, n_places - 1), cfg.scaling)
+        mask = mask & valid[:, None]
+        c = cfg.c if cfg.c is not None else svmlight_c(jnp.asarray(x), jnp.asarray(mask))
+        fit = train_bank(
+            family, jnp.asarray(x), jnp.asarray(y), jnp.asarray(mask), c,
+            jax.random.fold_in(key, start),
+            steps=cfg.steps, tol=cfg.tol, learning_rate=cfg.learning_rate, place_chunk=chunk,
+        )  # fmt: skip
+        n = int(valid.sum())
+        fits.append(jax.tree_util.tree_map(lambda leaf, n=n: np.asarray(leaf)[:n], fit))
+    params = jax.tree_util.tree_map(
+        lambda *leaves: np.concatenate(leaves), *[f.params for f in fits]
+    )
+    trained = np.concatenate([np.asarray(f.trained) for f in fits])
+    objective = np.concatenate([np.asarray(f.objective) for f in fits])
+    meta = {
+        "what": what,
+        "sizes": sets.sizes.tolist(),
+        "objective": objective.tolist(),
+        "n_untrained": int((~trained).sum()),
+    }
+    return ClassifierBank(family.name, params, trained, cfg.scaling, meta)
+
+
+def check_places(sift: SiftFeatures, place_of_frame: np.ndarray, table: PlaceTable) -> None:
+    """Every place must own at least one SIFT feature: an empty place cannot be modelled."""
+    per_place = np.bincount(
+        place_of_frame[place_of_frame >= 0],
+        weights=sift.counts()[place_of_frame >= 0],
+        minlength=table.n_places,
+    )
+    empty = np.flatnonzero(per_place == 0)
+    if len(empty):
+        p = int(empty[0])
+        raise PipelineError(
+            f"{len(empty)} place(s) have no SIFT features, e.g. place {p} "
+            f"(frames {int(table.first[p])}..{int(table.last[p])} of the map): "
+            "check those images, lower features.sift.contrast_threshold, or use fewer places"
+        )
+
+
+# ----------------------------------------------------------------------------- queries
+
+
+class QueryBatch(NamedTuple):
+    frames: np.ndarray  # (Q,) query frames
+    refs: np.ndarray  # (Q,) reference frames
+    place: np.ndarray  # (Q,) selected place
+    x: jax.Array  # (Q, F, D) scaled descriptors
+    mask: np.ndarray  # (Q, F)
+    xy: np.ndarray  # (Q, F, 2) keypoint positions
+    boxes: np.ndarray  # (Q, B, 4)
+    box_mask: np.ndarray  # (Q, B)
+
+
+def query_batch(
+    seq: Sequence, sift: SiftFeatures, queries: Queries, place: np.ndarray, scaling: str
+) -> QueryBatch:
+    padded = pad_frames(sift, queries.frames, multiple=128)
+    x = jnp.asarray(scale_descriptors(padded.descriptors, scaling)) * padded.mask[..., None]
+    per = [seq.boxes_of(int(q)) for q in queries.frames]
+    bmax = max(1, max(len(b) for b in per))
+    boxes = np.zeros((len(per), bmax, 4), np.float32)
+    box_mask = np.zeros((len(per), bmax), bool)
+    for i, b in enumerate(per):
+        boxes[i, : len(b)], box_mask[i, : len(b)] = b, True
+    return QueryBatch(
+        queries.frames, queries.refs, place, x, padded.mask,
+        padded.keypoints[..., :2], boxes, box_mask,
+    )  # fmt: skip
+
+
+def evaluate_queries(
+    batch: QueryBatch,
+    anomaly: jax.Array,
+    nuisance: jax.Array | None,
+    tn: float,
+) -> dict[str, Any]:
+    """Nuisance filter at ``tn`` % then anomaly ranking -> per-query arrays + metrics."""
+    if nuisance is None or tn == 0:
+        keep = jnp.asarray(batch.mask)
+    else:
+        keep = evaluate.nuisance_keep(nuisance, jnp.asarray(batch.mask), tn)
+    rank, miss, n_kept = evaluate.query_ranks(
+        anomaly, keep, jnp.asarray(batch.xy), jnp.asarray(batch.boxes), jnp.asarray(batch.box_mask)
+    )
+    rank, miss, n_kept = np.asarray(rank), np.asarray(miss), np.asarray(n_kept)
+    return {
+        "keep": np.asarray(keep),
+        "rank": rank,
+        "miss": miss,
+        "n_kept": n_kept,
+        "metrics": evaluate.rank_metrics(rank, miss, n_kept),
+    }
+
+
+# ----------------------------------------------------------------------------- run
+
+
+def run(cfg: Config) -> dict[str, Any]:
+    """Runs the whole pipeline for one configuration; returns (and writes) the summary."""
+    cfg = validate(cfg)
+    out = Path(cfg.output_dir or "outputs/run").absolute()
+    out.mkdir(parents=True, exist_ok=True)
+    timer = _Timer()
+    key = jax.random.key(cfg.seed)
+
+    with timer("dataset"):
+        seq, experience = load_dataset(cfg.dataset, cfg.paths)
+        d = cfg.dataset
+        queries = select_queries(
+            seq, min_travel_m=d.min_travel_m, max_ref_dist_m=d.max_ref_dist_m,
+            n_queries=d.n_queries, seed=d.query_seed,
+        )  # fmt: skip
+    map_frames = np.flatnonzero(seq.map_mask)
+    use_nuisance = cfg.nuisance.enabled and (cfg.nuisance.tn > 0 or any(cfg.experiment.tn_sweep))
+
+    with timer("features"):
+        sift = extract_sift(seq, cfg.features, cfg.paths.cache_dir)
+        exp_sift = (
+            extract_sift(experience, cfg.features, cfg.paths.cache_dir) if use_nuisance else None
+        )
+        lcf = (
+            extract_lcf(seq, cfg.features, cfg.paths.cache_dir)
+            if cfg.upd.name == "appearance"
+            else None
+        )
+
+    with timer("places"):
+        grid = None if lcf is None else np.asarray(lcf.grid)[map_frames]
+        table, upd_info = make_places(cfg.upd, len(map_frames), seq.xy[map_frames], grid)
+        place_of_frame = np.full(len(seq), -1, np.int64)
+        place_of_frame[map_frames] = table.place
+        check_places(sift, place_of_frame, table)
+
+    family = make_family(cfg.classifier)
+    ccfg = cfg.classifier
+    nuisance_bank = None
+    if use_nuisance:
+        with timer("nuisance"):
+            matched = S.matched_rows(
+                sift.descriptors, sift.offsets, map_frames, ratio=cfg.nuisance.ratio_test
+            )
+            rng = np.random.default_rng([cfg.seed, 3])
+            exp_rows = np.arange(len(exp_sift.descriptors))
+            if len(exp_rows) > cfg.nuisance.max_experience:
+                exp_rows = np.sort(rng.choice(exp_rows, cfg.nuisance.max_experience, replace=False))
+            nsets, npool = S.nuisance_sets(
+                sift.descriptors, sift.offsets, place_of_frame, table.n_places, matched,
+                exp_sift.descriptors[exp_rows], max_negatives=cfg.nuisance.max_negatives,
+                scaling=ccfg.scaling, seed=cfg.seed,
+            )  # fmt: skip
+            nuisance_bank = train_sets(
+                family, npool, nsets, ccfg, jax.random.fold_in(key, 1), "nuisance"
+            )
+            nuisance_bank.meta["matched_fraction"] = float(matched[sift.offsets[0] :].mean())
+
+    with timer("anomaly"):
+        asets, apool = S.anomaly_sets(
+            sift.descriptors, sift.offsets, place_of_frame, table.n_places, seq.xy, seq.travelled,
+            max_points=ccfg.max_points, ratio=cfg.anomaly.ratio, mining=cfg.anomaly.mining,
+            max_ref_dist_m=d.max_ref_dist_m, min_travel_m=d.min_travel_m, scaling=ccfg.scaling,
+            seed=cfg.anomaly.seed,
+        )  # fmt: skip
+        anomaly_bank = train_sets(family, apool, asets, ccfg, jax.random.fold_in(key, 2), "anomaly")
+
+    with timer("query"):
+        place = evaluate.select_places(
+            queries.refs, place_of_frame, table.n_places, cfg.selection.name, cfg.selection.seed
+        )
+        batch = query_batch(seq, sift, queries, np.asarray(place), ccfg.scaling)
+        anomaly = score_queries(family, anomaly_bank, batch.x, batch.place)
+        nuisance = (
+            None
+            if nuisance_bank is None
+            else score_queries(family, nuisance_bank, batch.x, batch.place)
+        )
+        tn = cfg.nuisance.tn if cfg.nuisance.enabled else 0.0
+        result = evaluate_queries(batch, anomaly, nuisance, tn)
+        sweep = {
+            f"{t:g}": evaluate_queries(batch, anomaly, nuisance, t)["metrics"]
+            for t in cfg.experiment.tn_sweep
+        }
+
+    with timer("outputs"):
+        save_bank(out / "banks" / "anomaly", _with_places(anomaly_bank, table))
+        if nuisance_bank is not None:
+            save_bank(out / "banks" / "nuisance", _with_places(nuisance_bank, table))
+        _write_queries_csv(out / "queries.csv", seq, batch, result)
+        figures = []
+        if cfg.experiment.figures:
+            from placechange_jax import figures as F
+
+            figures = F.run_figures(
+                out, seq, sift, table, batch, anomaly, nuisance, result, place_of_frame
+            )
+
+    summary = {
+        "dataset": {
+            "name": cfg.dataset.name,
+            "sequence": seq.name,
+            "size": cfg.dataset.size if cfg.dataset.name == "synthetic" else None,
+            "root": str(seq.root),
+            "n_frames": len(seq),
+            "n_map_frames": len(map_frames),
+            "experience": experience.name,
+        },
+        "settings": {
+            "upd": upd_info,
+            "nuisance": {"enabled": bool(cfg.nuisance.enabled), "tn": tn},
+            "anomaly": dataclasses.asdict(cfg.anomaly),
+            "selection": dataclasses.asdict(cfg.selection),
+            "classifier": dataclasses.asdict(cfg.classifier),
+            "loop_closing": {"min_travel_m": d.min_travel_m, "max_ref_dist_m": d.max_ref_dist_m},
+            "seed": cfg.seed,
+        },
+        "extractor": {"sift": sift.extractor, "lcf": None if lcf is None else lcf.extractor},
+        "n_places": int(table.n_places),
+        **result["metrics"],
+        "tn_sweep": sweep,
+        "bank_bytes": {
+            "anomaly": anomaly_bank.nbytes(),
+            "nuisance": 0 if nuisance_bank is None else nuisance_bank.nbytes(),
+        },
+        "untrained_places": {
+            "anomaly": anomaly_bank.meta["n_untrained"],
+            "nuisance": 0 if nuisance_bank is None else nuisance_bank.meta["n_untrained"],
+        },
+        "nuisance_matched_fraction": None
+        if nuisance_bank is None
+        else nuisance_bank.meta["matched_fraction"],
+        "seconds": timer.seconds,
+        "figures": [str(Path(f).relative_to(out)) for f in figures],
+        "output_dir": str(out),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_plain))
+    _print_summary(summary)
+    return summary
+
+
+def _with_places(bank: ClassifierBank, table: PlaceTable) -> ClassifierBank:
+    meta = dict(bank.meta)
+    meta["places"] = {k: np.asarray(v).tolist() for k, v in table._asdict().items()}
+    return bank._replace(meta=meta)
+
+
+def _write_queries_csv(path: Path, seq: Sequence, batch: QueryBatch, result: dict) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(
+            ["frame", "image", "reference", "place", "n_features", "n_survivors", "rank", "miss"]
+        )
+        for i, q in enumerate(batch.frames):
+            w.writerow([
+                int(q), seq.images[int(q)], int(batch.refs[i]), int(batch.place[i]),
+                int(batch.mask[i].sum()), int(result["n_kept"][i]), int(result["rank"][i]),
+                int(result["miss"][i]),
+            ])  # fmt: skip
+
+
+def _plain(x):
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, float) and math.isnan(x):
+        return None
+    return str(x)
+
+
+def _print_summary(s: dict) -> None:
+    t = Table(title=f"placechange — {s['dataset']['sequence']}", show_header=False)
+    t.add_column("key", style="bold")
+    t.add_column("value")
+    upd = s["settings"]["upd"]
+    rows = [
+        ("places (UPD)", f"{s['n_places']} ({upd.get('upd')}, Ts={upd.get('threshold')})"),
+        (
+            "nuisance",
+            f"Tn={s['settings']['nuisance']['tn']:g} %"
+            if s["settings"]["nuisance"]["enabled"]
+            else "off",
+        ),
+        ("selection", s["settings"]["selection"]["name"]),
+        ("queries", str(s["n_queries"])),
+        ("mean rank", f"{s['mean_rank']:.2f}"),
+        ("median rank", f"{s['median_rank']:.1f}"),
+        ("misses", str(s["misses"])),
+        ("recall@1/10/100", f"{s['recall@1']:.2f} / {s['recall@10']:.2f} / {s['recall@100']:.2f}"),
+        ("seconds", ", ".join(f"{k} {v:.1f}" for k, v in s["seconds"].items())),
+        ("output", s["output_dir"]),
+    ]
+    for k, v in rows:
+        t.add_row(k, v)
+    console.print(t)
+
+
+__all__ += ["DatasetError"]

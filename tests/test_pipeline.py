@@ -1,0 +1,128 @@
+"""End to end on the tiny synthetic city: run(cfg), the `placechange` command, a multirun, bad settings."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from placechange_jax import pipeline
+from placechange_jax.config import Config, ConfigError, replace
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _cfg(root: Path, out: Path, **changes) -> Config:
+    base = {
+        "dataset.size": "tiny",
+        "paths.root": str(root),
+        "paths.data_dir": str(root / "data"),
+        "paths.cache_dir": str(root / "features"),
+        "features.workers": 1,
+        "features.progress": False,
+        "upd.places_per_frame": 0.1,  # ~6 places on the 60-frame city
+        "output_dir": str(out),
+    }
+    return replace(Config(), **{**base, **changes})
+
+
+@pytest.fixture(scope="module")
+def home(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("home")
+
+
+@pytest.fixture(scope="module")
+def tiny_summary(home) -> dict:
+    return pipeline.run(_cfg(home, home / "run0", **{"experiment.tn_sweep": (10.0, 50.0)}))
+
+
+def test_run_writes_summary_and_queries(tiny_summary, home):
+    s = tiny_summary
+    out = home / "run0"
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert on_disk["mean_rank"] == pytest.approx(s["mean_rank"])
+    for key in (
+        "n_places",
+        "n_queries",
+        "mean_rank",
+        "median_rank",
+        "misses",
+        "mean_normalized_rank",
+        "recall@1",
+        "recall@10",
+        "recall@100",
+        "bank_bytes",
+        "seconds",
+        "extractor",
+    ):
+        assert key in s, key
+    assert s["n_queries"] >= 1 and s["n_places"] >= 2
+    assert 1 <= s["mean_rank"] and 0 <= s["recall@1"] <= s["recall@10"] <= s["recall@100"] <= 1
+    assert s["extractor"]["sift"].startswith("opencv-sift") and s["extractor"]["lcf"]
+    assert set(s["tn_sweep"]) == {"10", "50"}
+    with open(out / "queries.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == s["n_queries"]
+    for r in rows:
+        n, kept, rank = int(r["n_features"]), int(r["n_survivors"]), int(r["rank"])
+        assert kept <= n and 1 <= rank <= kept + 1
+        assert (r["miss"] == "1") == (rank == kept + 1)
+    assert (out / "banks" / "anomaly" / "meta.json").is_file()
+    assert all((out / f).is_file() for f in s["figures"])
+
+
+def test_tn_only_changes_the_query_stage(tiny_summary, home):
+    # the same banks evaluated at Tn=50 by the sweep and by a run with nuisance.tn=50
+    s50 = pipeline.run(
+        _cfg(home, home / "run50", **{"nuisance.tn": 50.0, "experiment.figures": False})
+    )
+    assert s50["mean_rank"] == pytest.approx(tiny_summary["tn_sweep"]["50"]["mean_rank"])
+    assert s50["n_places"] == tiny_summary["n_places"]
+
+
+def test_bad_settings_fail_clearly(home):
+    with pytest.raises(ConfigError, match="nuisance.tn"):
+        pipeline.run(_cfg(home, home / "bad", **{"nuisance.tn": 100.0}))
+    with pytest.raises(ConfigError, match="upd.threshold"):
+        pipeline.run(_cfg(home, home / "bad", **{"upd.threshold": -1.0}))
+    with pytest.raises(ConfigError, match="upd.num_places"):
+        pipeline.run(_cfg(home, home / "bad", **{"upd.name": "time", "upd.num_places": 10_000}))
+
+
+def test_no_valid_queries_fails_clearly(home):
+    from placechange_jax.data.sequence import DatasetError
+
+    with pytest.raises(DatasetError, match="max_ref_dist_m|min_travel_m|loop"):
+        pipeline.run(_cfg(home, home / "bad", **{"dataset.min_travel_m": 1e6}))
+
+
+def _env(home: Path) -> dict:
+    return {**os.environ, "PLACECHANGE_HOME": str(home), "JAX_PLATFORMS": "cpu"}
+
+
+def test_placechange_command(home, tmp_path):
+    run_dir = tmp_path / "cli"
+    cmd = [sys.executable, "-m", "placechange_jax.cli", "dataset.size=tiny", "upd=time", "upd.num_places=3",
+           "nuisance=off", "features.workers=1", "features.progress=false", "experiment.figures=false",
+           f"hydra.run.dir={run_dir}"]  # fmt: skip
+    subprocess.run(cmd, check=True, env=_env(home), cwd=REPO, timeout=600)
+    s = json.loads((run_dir / "summary.json").read_text())
+    assert s["n_places"] == 3 and not s["settings"]["nuisance"]["enabled"]
+    assert (run_dir / "queries.csv").is_file()
+
+
+def test_multirun_smoke(home, tmp_path):
+    sweep = tmp_path / "sweep"
+    cmd = [sys.executable, "-m", "placechange_jax.cli", "-m", "dataset.size=tiny", "upd=baseline",
+           "selection=pose,random", "nuisance=off", "features.workers=1", "features.progress=false",
+           "experiment.figures=false", f"hydra.sweep.dir={sweep}"]  # fmt: skip
+    subprocess.run(cmd, check=True, env=_env(home), cwd=REPO, timeout=600)
+    summaries = sorted(sweep.glob("*/summary.json"))
+    assert len(summaries) == 2
+    modes = {json.loads(p.read_text())["settings"]["selection"]["name"] for p in summaries}
+    assert modes == {"pose", "random"}
