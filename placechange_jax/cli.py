@@ -5,6 +5,7 @@ Kept short on purpose: everything else lives in ``pipeline.run(cfg)``, which tes
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import hydra
@@ -22,6 +23,8 @@ CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
 @hydra.main(config_path=CONF_DIR, config_name="config", version_base="1.3")
 def main(dcfg: DictConfig) -> float | None:
     from placechange_jax import pipeline  # import after Hydra has parsed argv: --help stays fast
+
+    logging.getLogger("jax").setLevel(logging.WARNING)  # Hydra logs INFO; JAX's backend probing is noise
 
     cfg: Config = OmegaConf.to_object(dcfg)
     cfg = pipeline.with_output_dir(cfg, HydraConfig.get().runtime.output_dir)

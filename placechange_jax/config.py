@@ -116,7 +116,7 @@ class UPDConfig:
     # 0.038 is the paper's Ts=100 density (657 places for 17,310 frames).
     places_per_frame: float | None = 0.038
     normalized: bool = True  # NBNN mean over the query grid instead of sum (labelled in results)
-    band: int = 64  # appearance cue: frames after a keyframe compared per compiled call
+    band: int = 16  # appearance cue: frames after a keyframe compared per compiled call
 
 
 @dataclass(frozen=True)
@@ -138,7 +138,7 @@ class NuisanceConfig:
     enabled: bool = True
     tn: float = 30.0  # percent of query features dropped as nuisance, in [0, 100)
     ratio_test: float | None = None  # optional Lowe ratio on top of the mutual check
-    max_experience: int = 50_000  # features of the visual experience searched (seeded sample)
+    max_experience: int = 20_000  # features of the visual experience searched (seeded sample)
     max_negatives: int = 1024  # per place: matched features kept as negatives (seeded sample)
 
 

@@ -16,8 +16,10 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import hashlib
 import json
 import math
+import os
 import time
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -35,6 +37,7 @@ from placechange_jax.data import load_dataset
 from placechange_jax.data.queries import Queries, select_queries
 from placechange_jax.data.sequence import DatasetError, Sequence
 from placechange_jax.features import SiftFeatures, extract_lcf, extract_sift, pad_frames
+from placechange_jax.features.store import cache_key
 from placechange_jax.ops.svm import svmlight_c
 from placechange_jax.places import PlaceTable, make_places
 from placechange_jax.predictors import sets as S
@@ -146,6 +149,34 @@ def check_places(sift: SiftFeatures, place_of_frame: np.ndarray, table: PlaceTab
         )
 
 
+def cached_matches(
+    seq: Sequence, sift: SiftFeatures, map_frames: np.ndarray, cfg: Config
+) -> np.ndarray:
+    """Non-nuisance rows (mutual-NN matches of successive map frames), cached beside the features.
+
+    They depend only on the SIFT arrays, the map frames and the matcher settings — not on the
+    places — so every job of a sweep over UPD / Tn / selection reuses one computation.
+    """
+    spec = {"sift": dataclasses.asdict(cfg.features.sift), "ratio": cfg.nuisance.ratio_test,
+            "map": hashlib.sha256(map_frames.tobytes()).hexdigest()[:16]}  # fmt: skip
+    path = (
+        Path(cfg.paths.cache_dir) / f"matches-{cache_key(seq, 'matches', spec, sift.extractor)}.npy"
+    )
+    if path.is_file():
+        matched = np.load(path)
+        if matched.shape == (sift.n_features,):
+            return matched
+    matched = S.matched_rows(
+        sift.descriptors, sift.offsets, map_frames, ratio=cfg.nuisance.ratio_test
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.save(f, matched)
+    tmp.replace(path)  # a reader never sees half a file
+    return matched
+
+
 # ----------------------------------------------------------------------------- queries
 
 
@@ -213,7 +244,8 @@ def run(cfg: Config) -> dict[str, Any]:
     key = jax.random.key(cfg.seed)
 
     with timer("dataset"):
-        seq, experience = load_dataset(cfg.dataset, cfg.paths)
+        workers = cfg.features.workers or os.cpu_count() or 1
+        seq, experience = load_dataset(cfg.dataset, cfg.paths, workers=workers)
         d = cfg.dataset
         queries = select_queries(
             seq, min_travel_m=d.min_travel_m, max_ref_dist_m=d.max_ref_dist_m,
@@ -245,9 +277,7 @@ def run(cfg: Config) -> dict[str, Any]:
     nuisance_bank = None
     if use_nuisance:
         with timer("nuisance"):
-            matched = S.matched_rows(
-                sift.descriptors, sift.offsets, map_frames, ratio=cfg.nuisance.ratio_test
-            )
+            matched = cached_matches(seq, sift, map_frames, cfg)
             rng = np.random.default_rng([cfg.seed, 3])
             exp_rows = np.arange(len(exp_sift.descriptors))
             if len(exp_rows) > cfg.nuisance.max_experience:

@@ -2,5 +2,5 @@
 enabled: true
 tn: 30.0
 ratio_test: null
-max_experience: 50000
+max_experience: 20000
 max_negatives: 1024

@@ -5,4 +5,4 @@ threshold: null
 target_places: null
 places_per_frame: 0.038
 normalized: true
-band: 64
+band: 16

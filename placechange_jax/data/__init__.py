@@ -59,8 +59,12 @@ def _required(value: str | None, setting: str, why: str) -> Path:
     return expand_path(value)
 
 
-def load_dataset(cfg: DatasetConfig, paths: PathsConfig) -> tuple[Sequence, Sequence]:
+def load_dataset(
+    cfg: DatasetConfig, paths: PathsConfig, *, workers: int = 1
+) -> tuple[Sequence, Sequence]:
     """-> (map sequence, visual experience sequence).
+
+    ``workers``: processes that render the synthetic city on first use (output is identical).
 
     * ``synthetic``: the procedural city of ``cfg.city_seed`` and, as the experience, the one of
       ``cfg.experience_seed`` (generated on first use under ``paths.data_dir``).
@@ -72,8 +76,10 @@ def load_dataset(cfg: DatasetConfig, paths: PathsConfig) -> tuple[Sequence, Sequ
         from placechange_jax.data.synthetic import ensure_city
 
         data_dir = expand_path(_resolved(paths).data_dir)
-        city = load_folder(ensure_city(data_dir, cfg.size, cfg.city_seed))
-        exp = load_folder(ensure_city(data_dir, cfg.size, cfg.experience_seed, experience=True))
+        city = load_folder(ensure_city(data_dir, cfg.size, cfg.city_seed, workers=workers))
+        exp = load_folder(
+            ensure_city(data_dir, cfg.size, cfg.experience_seed, experience=True, workers=workers)
+        )
         return city, exp
     if cfg.name == "folder":
         root = _required(cfg.root, "dataset.root", "dataset=folder needs dataset.root=PATH")

@@ -96,33 +96,37 @@ def matched_rows(
     frames: np.ndarray,
     *,
     batch: int = 8,
-    multiple: int = 128,
+    multiple: int = 512,
     ratio: float | None = None,
 ) -> np.ndarray:
     """Rows taking part in a mutual-NN match between successive frames of ``frames`` -> (F,) bool.
 
-    Every pair ``(frames[i], frames[i+1])`` is matched; pairs go through ``mutual_nn_batch`` in
-    batches of a fixed shape (features padded to one bucket), so the kernel compiles once.
+    Every pair ``(frames[i], frames[i+1])`` is matched by ``mutual_nn_batch`` in batches of a
+    fixed shape. Pairs are bucketed by their larger feature count rounded up to ``multiple``,
+    so the kernel compiles once per bucket (a handful) and a few crowded frames do not make
+    every pair pay for their padding (the cost is quadratic in the padded size).
     """
     counts = np.diff(offsets)
     matched = np.zeros(len(descriptors), bool)
     if len(frames) < 2:
         return matched
-    fmax = max(int(counts[frames].max()), 1)
-    fmax = -(-fmax // multiple) * multiple
     a_frames, b_frames = frames[:-1], frames[1:]
-    n_pairs = len(a_frames)
+    size = np.maximum(np.maximum(counts[a_frames], counts[b_frames]), 1)
+    bucket = -(-size // multiple) * multiple
     kwargs = {} if ratio is None else {"ratio": ratio}
-    for s in range(0, n_pairs, batch):
-        fa = _pad_index(a_frames[s : s + batch], batch)
-        fb = _pad_index(b_frames[s : s + batch], batch)
-        valid_pair = np.arange(batch) < min(batch, n_pairs - s)
-        da, ma, ra = _padded(descriptors, offsets, fa, fmax, valid_pair)
-        db, mb, rb = _padded(descriptors, offsets, fb, fmax, valid_pair)
-        idx = np.asarray(mutual_nn_batch(jnp.asarray(da), jnp.asarray(db), ma, mb, **kwargs))
-        hit = idx >= 0  # (batch, fmax) a-side matches
-        matched[ra[hit]] = True
-        matched[np.take_along_axis(rb, np.maximum(idx, 0), 1)[hit]] = True
+    for fmax in np.unique(bucket):
+        sel = np.flatnonzero(bucket == fmax)
+        for s in range(0, len(sel), batch):
+            pairs = sel[s : s + batch]
+            fa = _pad_index(a_frames[pairs], batch)
+            fb = _pad_index(b_frames[pairs], batch)
+            valid_pair = np.arange(batch) < len(pairs)
+            da, ma, ra = _padded(descriptors, offsets, fa, int(fmax), valid_pair)
+            db, mb, rb = _padded(descriptors, offsets, fb, int(fmax), valid_pair)
+            idx = np.asarray(mutual_nn_batch(jnp.asarray(da), jnp.asarray(db), ma, mb, **kwargs))
+            hit = idx >= 0  # (batch, fmax) a-side matches
+            matched[ra[hit]] = True
+            matched[np.take_along_axis(rb, np.maximum(idx, 0), 1)[hit]] = True
     return matched
 
 
