@@ -1,0 +1,332 @@
+"""Kernel benchmarks: our jitted kernels vs their peers, side by side in one process (issue 3).
+
+Run from the repository root (full size: about 12-15 minutes on a quiet 2-core CPU, most of it
+the peers and the 2.6-TFLOP farthest-point case; ``--quick``: about a minute)::
+
+    .venv/bin/python -m experiments.bench_ops [--quick] [--cases nbnn,mnn,far,svm256,svm1731]
+        [--out bench_ops.json]
+
+Cases (peer, target speedup = peer_s / ours_s):
+
+* ``nbnn``: 64 frame pairs of 713×512 LCF grids, ``nbnn_distances`` vs a Python loop of
+  ``scipy cdist(q, k, "cityblock").min(1).sum()`` in float64 (target ≥ 3×).
+* ``mnn``: 200 successive pairs of 1,500 uint8 SIFT descriptors, ``mutual_nn_batch`` vs a loop of
+  ``cv2.BFMatcher(cv2.NORM_L2, crossCheck=True).match`` on float32 copies (target ≥ 2×).
+* ``far``: farthest points, 50,000×128 queries against 200,000×128 points, vs faiss-cpu
+  ``IndexFlatIP`` on the augmented vectors ``[s, |s|²]`` / ``[−2q, 1]`` (2 threads, target ≥ 1×)
+  and vs a blocked NumPy brute force (second row).
+* ``svm256`` / ``svm1731``: the SVM-bank rows from :mod:`experiments.bench_svm` (another module;
+  skipped with a message if it cannot be imported).
+
+Timing: median of 5 runs after a warm-up, ``block_until_ready`` before the clock stops (the slow
+NumPy farthest-point peer runs once, without warm-up: noted in its row). ``floor_s`` is the
+case's FLOPs divided by the measured float32 matmul rate (``benchutil.matmul_gflops``); for L1
+NBNN, which has no matmul, the FLOPs are 3 per (query cell, key cell, channel): sub, abs, add.
+``agree``/``max_rel_err``: NBNN distances within 1e-5 relative; mutual NN identical match sets
+(``max_rel_err`` = fraction of pairs whose sets differ); farthest points: the chosen points'
+distances within 1e-5 relative. Peak RSS (``resource``) is printed after every case; the
+largest case (farthest points) runs last by default.
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+if __package__ in (None, ""):  # run as a script: make ``experiments`` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from experiments.benchutil import matmul_gflops, peak_rss_mb, time_median  # noqa: E402
+from placechange_jax.ops import farthest_points, mutual_nn_batch, nbnn_distances  # noqa: E402
+
+ALL_CASES = ("nbnn", "mnn", "svm256", "svm1731", "far")
+REPEATS = 5
+
+
+def _row(case, ours_s, peer, peer_s, agree, max_rel_err, flops, gflops, notes) -> dict:
+    return {
+        "case": case,
+        "ours_s": float(ours_s),
+        "peer": peer,
+        "peer_s": float(peer_s),
+        "speedup": float(peer_s / ours_s),
+        "agree": bool(agree),
+        "max_rel_err": float(max_rel_err),
+        "floor_s": float(flops / (gflops * 1e9)),
+        "notes": notes,
+    }
+
+
+# ----------------------------------------------------------------------------- NBNN
+
+
+def case_nbnn(quick: bool, gflops: float) -> list[dict]:
+    """64 pairs of 713×512 LCF grids (quick: 8 pairs of 200×512)."""
+    from scipy.spatial.distance import cdist
+
+    b, g, c = (8, 200, 512) if quick else (64, 713, 512)
+    rng = np.random.default_rng(0)
+    # LCF-like: non-negative (post-ReLU), sparse-ish activations.
+    q = np.maximum(rng.standard_normal((b, g, c), np.float32), 0.0)
+    k = np.maximum(rng.standard_normal((b, g, c), np.float32), 0.0)
+    qj, kj = jnp.asarray(q), jnp.asarray(k)
+    ours = lambda: nbnn_distances(qj, kj)
+    ours_s = time_median(ours, repeats=REPEATS)
+    got = np.asarray(ours(), np.float64)
+
+    q64, k64 = q.astype(np.float64), k.astype(np.float64)
+    peer = lambda: [cdist(q64[i], k64[i], "cityblock").min(1).sum() for i in range(b)]
+    peer_s = time_median(peer, repeats=REPEATS)
+    want = np.asarray(peer())
+    rel = np.abs(got - want) / np.abs(want)
+    flops = 3.0 * b * g * g * c
+    notes = (
+        f"B={b} grid {g}x{c} float32 (peer float64); floor counts 3 flops (sub, abs, add) per "
+        f"cell pair and channel; peak RSS so far {peak_rss_mb():.0f} MiB"
+    )
+    peer_name = "scipy cdist(cityblock).min(1).sum() loop, float64"
+    return [
+        _row(
+            f"nbnn_{b}x{g}x{c}",
+            ours_s,
+            peer_name,
+            peer_s,
+            rel.max() < 1e-5,
+            rel.max(),
+            flops,
+            gflops,
+            notes,
+        )
+    ]
+
+
+# ----------------------------------------------------------------------------- mutual NN
+
+
+def _sift_like_frames(f: int, n: int, rng: np.random.Generator) -> np.ndarray:
+    """(f, n, 128) uint8: each frame a noisy permutation of the previous one, 20 % fresh rows."""
+    frames = [rng.integers(0, 120, (n, 128))]
+    for _ in range(f - 1):
+        nxt = frames[-1][rng.permutation(n)] + rng.integers(-8, 9, (n, 128))
+        fresh = rng.random(n) < 0.2
+        nxt[fresh] = rng.integers(0, 120, (int(fresh.sum()), 128))
+        frames.append(np.clip(nxt, 0, 255))
+    return np.stack(frames).astype(np.uint8)
+
+
+def case_mnn(quick: bool, gflops: float) -> list[dict]:
+    """200 successive pairs of 1,500 SIFT each (quick: 20 pairs of 500)."""
+    import cv2
+
+    pairs, n = (20, 500) if quick else (200, 1500)
+    frames = _sift_like_frames(pairs + 1, n, np.random.default_rng(1))
+    a, b = jnp.asarray(frames[:-1]), jnp.asarray(frames[1:])  # (P, N, 128) successive pairs
+    ours = lambda: mutual_nn_batch(a, b)
+    ours_s = time_median(ours, repeats=REPEATS)
+    got = np.asarray(ours())
+
+    ff = frames.astype(np.float32)  # BFMatcher wants float32 descriptors
+    bf = cv2.BFMatcher(cv2.NORM_L2, crossCheck=True)
+    peer = lambda: [bf.match(ff[i], ff[i + 1]) for i in range(pairs)]
+    peer_s = time_median(peer, repeats=REPEATS)
+    matches = peer()
+    differ = 0
+    for i, ms in enumerate(matches):
+        want = {(m.queryIdx, m.trainIdx) for m in ms}
+        have = {(j, int(t)) for j, t in enumerate(got[i]) if t >= 0}
+        differ += want != have
+    flops = 2.0 * pairs * n * n * 128
+    notes = (
+        f"{pairs} pairs x {n} uint8 SIFT-like (noisy permutations, 20 % fresh); "
+        f"{(got >= 0).sum() / pairs:.0f} matches/pair; {differ} pairs with different match sets; "
+        f"peak RSS so far {peak_rss_mb():.0f} MiB"
+    )
+    peer_name = "cv2.BFMatcher(NORM_L2, crossCheck=True) loop, float32"
+    return [
+        _row(
+            f"mutual_nn_{pairs}x{n}x128",
+            ours_s,
+            peer_name,
+            peer_s,
+            differ == 0,
+            differ / pairs,
+            flops,
+            gflops,
+            notes,
+        )
+    ]
+
+
+# ----------------------------------------------------------------------------- farthest points
+
+
+def _faiss_farthest(q: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """faiss brute force: max inner product of [−2q, 1] with [s, |s|²] = argmax |q − s|²."""
+    import faiss
+
+    index = faiss.IndexFlatIP(s.shape[1] + 1)
+    index.add(np.hstack([s, (s * s).sum(1, keepdims=True)]))
+    _, idx = index.search(np.hstack([-2.0 * q, np.ones((len(q), 1), np.float32)]), 1)
+    return idx[:, 0]
+
+
+def _numpy_farthest(q: np.ndarray, s: np.ndarray, block: int = 2048) -> np.ndarray:
+    """Blocked NumPy brute force in float32: argmax_s (|s|² − 2 q·s), ``block`` queries at a time."""
+    ns = (s * s).sum(1)
+    out = np.empty(len(q), np.int64)
+    for i in range(0, len(q), block):
+        out[i : i + block] = (ns[None, :] - 2.0 * (q[i : i + block] @ s.T)).argmax(1)
+    return out
+
+
+def _sq_dists(q: np.ndarray, s: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    return ((q.astype(np.float64) - s[idx].astype(np.float64)) ** 2).sum(1)
+
+
+def case_far(quick: bool, gflops: float) -> list[dict]:
+    """50,000×128 queries against 200,000×128 points (quick: 2,000 × 8,000)."""
+    import faiss
+
+    faiss.omp_set_num_threads(2)
+    nq, ns = (2000, 8000) if quick else (50_000, 200_000)
+    rng = np.random.default_rng(2)
+    q = rng.random((nq, 128), np.float32)
+    s = rng.random((ns, 128), np.float32)
+    qj, sj = jnp.asarray(q), jnp.asarray(s)
+    ours = lambda: farthest_points(qj, sj)
+    ours_s = time_median(ours, repeats=REPEATS)
+    got = np.asarray(ours())
+    d_ours = _sq_dists(q, s, got)
+    flops = 2.0 * nq * ns * 128
+
+    faiss_s = time_median(lambda: _faiss_farthest(q, s), repeats=REPEATS)
+    d_faiss = _sq_dists(q, s, _faiss_farthest(q, s))
+    rel_f = np.abs(np.sqrt(d_ours) - np.sqrt(d_faiss)) / np.sqrt(d_faiss)
+    rss = peak_rss_mb()
+    rows = [
+        _row(
+            f"farthest_{nq}x{ns}x128",
+            ours_s,
+            "faiss-cpu IndexFlatIP [s,|s|²]·[-2q,1], 2 threads",
+            faiss_s,
+            rel_f.max() < 1e-5,
+            rel_f.max(),
+            flops,
+            gflops,
+            f"same index on {np.mean(got == _faiss_farthest(q, s)):.5f} of queries; "
+            f"peak RSS so far {rss:.0f} MiB",
+        )
+    ]
+    np_repeats, np_warmup = (REPEATS, 1) if quick else (1, 0)
+    numpy_s = time_median(lambda: _numpy_farthest(q, s), repeats=np_repeats, warmup=np_warmup)
+    d_np = _sq_dists(q, s, _numpy_farthest(q, s)) if quick else None
+    if d_np is None:  # full size: score agreement on a sample (another full pass costs ~minutes)
+        sub = rng.choice(nq, 2000, replace=False)
+        d_np = _sq_dists(q[sub], s, _numpy_farthest(q[sub], s))
+        d_cmp = d_ours[sub]
+    else:
+        d_cmp = d_ours
+    rel_n = np.abs(np.sqrt(d_cmp) - np.sqrt(d_np)) / np.sqrt(d_np)
+    rows.append(
+        _row(
+            f"farthest_{nq}x{ns}x128_vs_numpy",
+            ours_s,
+            "NumPy blocked brute force (2048-query blocks), float32",
+            numpy_s,
+            rel_n.max() < 1e-5,
+            rel_n.max(),
+            flops,
+            gflops,
+            f"peer timed {np_repeats}x after {np_warmup} warm-up; agreement on "
+            f"{len(d_np)} queries; peak RSS so far {peak_rss_mb():.0f} MiB",
+        )
+    )
+    return rows
+
+
+# ----------------------------------------------------------------------------- SVM (bench_svm)
+
+
+def _svm_case(name: str):
+    def run(quick: bool, gflops: float) -> list[dict]:
+        try:
+            from experiments import bench_svm
+        except Exception as e:  # noqa: BLE001 - another module; report, do not fail the table
+            print(f"[bench_ops] {name}: experiments.bench_svm not importable ({e!r}): skipped")
+            return []
+        fn = getattr(bench_svm, f"case_{name[:3]}_{name[3:]}", None)
+        if fn is None:
+            print(
+                f"[bench_ops] {name}: experiments.bench_svm has no case_{name[:3]}_{name[3:]}: skipped"
+            )
+            return []
+        row = fn(quick) if inspect.signature(fn).parameters else fn()
+        return [row]
+
+    return run
+
+
+CASES = {
+    "nbnn": case_nbnn,
+    "mnn": case_mnn,
+    "far": case_far,
+    "svm256": _svm_case("svm256"),
+    "svm1731": _svm_case("svm1731"),
+}
+
+
+def markdown_table(rows: list[dict]) -> str:
+    head = "| case | ours_s | peer | peer_s | speedup | agree | max_rel_err | floor_s |"
+    lines = [head, "|---|---:|---|---:|---:|---|---:|---:|"]
+    for r in rows:
+        peer = r["peer"].replace("|", "\\|")  # a pipe in a cell would end it
+        lines.append(
+            f"| {r['case']} | {r['ours_s']:.3f} | {peer} | {r['peer_s']:.3f} | "
+            f"{r['speedup']:.2f}x | {r['agree']} | {r['max_rel_err']:.2e} | {r['floor_s']:.3f} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cases", default=",".join(ALL_CASES), help=f"comma list of {','.join(CASES)}")
+    ap.add_argument("--quick", action="store_true", help="small sizes (smoke run, about a minute)")
+    ap.add_argument("--out", default="bench_ops.json", help="json output path")
+    args = ap.parse_args(argv)
+    names = [c.strip() for c in args.cases.split(",") if c.strip()]
+    unknown = [c for c in names if c not in CASES]
+    if unknown:
+        ap.error(f"--cases: unknown case(s) {unknown}; choose from {sorted(CASES)}")
+
+    gflops = matmul_gflops()
+    print(
+        f"[bench_ops] jax {jax.__version__} on {jax.devices()[0].platform}; matmul {gflops:.1f} GFLOP/s"
+    )
+    rows: list[dict] = []
+    for name in names:
+        new = CASES[name](args.quick, gflops)
+        for r in new:
+            print(json.dumps(r), flush=True)
+        rows += new
+        print(f"[bench_ops] after {name}: peak RSS {peak_rss_mb():.0f} MiB", flush=True)
+
+    print()
+    print(markdown_table(rows))
+    print(f"\npeak RSS of the whole run: {peak_rss_mb():.0f} MiB; matmul rate {gflops:.1f} GFLOP/s")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(rows, indent=2))  # a list of rows, one per case
+    print(f"[bench_ops] wrote {out}")
+    return rows
+
+
+if __name__ == "__main__":
+    main()

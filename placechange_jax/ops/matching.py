@@ -1,0 +1,287 @@
+"""Mutual-NN matching and farthest-point mining (DESIGN.md §3), as blocked matmul kernels.
+
+Both reduce a squared-L2 score matrix built with the matmul expansion
+``|a − b|² = |a|² − 2 a·b + |b|²`` without ever materialising it whole:
+
+* :func:`mutual_nn` walks the rows of ``a`` in tiles (``lax.scan``); each ``(tile, M)`` block
+  gives the row argmins directly and updates a running column (min, argmin) for ``b``'s side.
+* :func:`farthest_points` is two-phase. Phase 1 scans ``s`` in chunks and keeps, per query, only
+  the best score and *which chunk* holds it (a plain max per tile: the fastest reduction XLA's CPU
+  backend emits, no index pass over the big tile). Phase 2 recomputes the scores of each query
+  against its winning chunk alone (``chunk`` rows, <1 % of the work) and takes the argmax there.
+
+Ties go to the lowest index (NumPy ``argmin``/``argmax`` semantics): within a tile the first
+extremal index is taken, across tiles only a strictly better value replaces the running best.
+uint8 SIFT descriptors are cast to float32; for them every term of the expansion is an integer
+below 2**24, so float32 distances are exact and ties are resolved exactly. Masked-out rows never
+win and never count; rows with nothing valid to match get −1.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["sq_l2_distances", "mutual_nn", "mutual_nn_batch", "farthest_points"]
+
+
+def _compute_dtype(*xs: jax.Array) -> jnp.dtype:
+    """float64 if any input is float64 (x64 mode), else float32 (uint8 / f16 / bf16 are cast)."""
+    if any(x.dtype == jnp.float64 for x in xs):
+        return jnp.dtype(jnp.float64)
+    return jnp.dtype(jnp.float32)
+
+
+def _check(fn: str, a_name: str, a, b_name: str, b, ndim: int = 2) -> None:
+    if a.ndim != ndim or b.ndim != ndim:
+        raise ValueError(
+            f"{fn}: {a_name} and {b_name} must have {ndim} dims, got {a.shape} and {b.shape}"
+        )
+    if a.shape[-1] != b.shape[-1]:
+        raise ValueError(
+            f"{fn}: {a_name} and {b_name} must share the last dim, got {a.shape} and {b.shape}"
+        )
+
+
+def _check_mask(fn: str, name: str, mask, shape: tuple[int, ...]) -> None:
+    if mask is not None and tuple(mask.shape) != tuple(shape):
+        raise ValueError(f"{fn}: {name} must have shape {shape}, got {tuple(mask.shape)}")
+
+
+def _pad_rows(x: jax.Array, size: int, fill=0) -> jax.Array:
+    """Pads axis 0 of ``x`` up to a multiple of ``size`` with ``fill``."""
+    pad = (-x.shape[0]) % size
+    return jnp.pad(x, [(0, pad)] + [(0, 0)] * (x.ndim - 1), constant_values=fill)
+
+
+def _first_extreme(x: jax.Array, axis: int, mode: str) -> tuple[jax.Array, jax.Array]:
+    """(min|max, first index attaining it) along ``axis``.
+
+    Two plain reductions (value, then the smallest index equal to it) vectorise far better on
+    XLA:CPU than the variadic ``argmin`` reduce.
+    """
+    v = x.min(axis, keepdims=True) if mode == "min" else x.max(axis, keepdims=True)
+    n = x.shape[axis]
+    shape = [1] * x.ndim
+    shape[axis] = n
+    iota = jnp.arange(n, dtype=jnp.int32).reshape(shape)
+    idx = jnp.min(jnp.where(x == v, iota, n), axis=axis)
+    return v.squeeze(axis), idx
+
+
+def sq_l2_distances(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Pairwise squared L2 distances by the matmul expansion.
+
+    Args:
+      a: (N, D) rows (any real dtype; cast to float32, float64 kept under x64).
+      b: (M, D) rows.
+
+    Returns:
+      (N, M) ``|a_i|² − 2 a_i·b_j + |b_j|²`` (may be slightly negative by rounding for
+      near-duplicates of float inputs; exact for uint8 inputs).
+    """
+    _check("sq_l2_distances", "a", a, "b", b)
+    dtype = _compute_dtype(a, b)
+    a, b = a.astype(dtype), b.astype(dtype)
+    na, nb = (a * a).sum(1), (b * b).sum(1)  # (N,), (M,)
+    return na[:, None] - 2.0 * (a @ b.T) + nb[None, :]  # (N, D) @ (D, M) -> (N, M)
+
+
+# ----------------------------------------------------------------------------- mutual NN
+
+
+def _mutual_nn(
+    a: jax.Array,
+    b: jax.Array,
+    a_mask: jax.Array | None = None,
+    b_mask: jax.Array | None = None,
+    *,
+    ratio: float | None = None,
+    tile: int = 512,
+) -> jax.Array:
+    """Mutual L2 nearest neighbours (the cross-check of ``cv2.BFMatcher(crossCheck=True)``).
+
+    ``a_i`` and ``b_j`` match iff ``j = argmin_j' |a_i − b_j'|`` and ``i = argmin_i' |a_i' − b_j|``
+    over valid rows (ties: lowest index). With ``ratio`` (Lowe's test, a→b side) a match also
+    needs ``|a_i − b_j| < ratio · |a_i − b_second|``; a row with a single valid candidate passes.
+
+    Args:
+      a: (N, D) descriptors of the first frame (uint8 SIFT or float).
+      b: (M, D) descriptors of the second frame.
+      a_mask: (N,) bool valid rows of ``a`` (None: all valid).
+      b_mask: (M,) bool valid rows of ``b`` (None: all valid).
+      ratio: Lowe ratio threshold in (0, 1], or None for no ratio test (static).
+      tile: rows of ``a`` per scan step (static; bounds memory at ``tile × M``).
+
+    Returns:
+      (N,) int32 index into ``b`` of ``a_i``'s mutual nearest neighbour, −1 where none.
+    """
+    _check("mutual_nn", "a", a, "b", b)
+    _check_mask("mutual_nn", "a_mask", a_mask, a.shape[:1])
+    _check_mask("mutual_nn", "b_mask", b_mask, b.shape[:1])
+    if ratio is not None and not 0.0 < ratio <= 1.0:
+        raise ValueError(f"mutual_nn: ratio must lie in (0, 1] or be None, got {ratio}")
+    n, m = a.shape[0], b.shape[0]
+    if n == 0 or m == 0:
+        return jnp.full((n,), -1, jnp.int32)
+    dtype = _compute_dtype(a, b)
+    a, b = a.astype(dtype), b.astype(dtype)
+    a_mask = jnp.ones((n,), bool) if a_mask is None else a_mask.astype(bool)
+    b_mask = jnp.ones((m,), bool) if b_mask is None else b_mask.astype(bool)
+    # Masked rows get an infinite norm: their whole row / column of the distance matrix is +inf.
+    na = jnp.where(a_mask, (a * a).sum(1), jnp.inf)  # (N,)
+    nb = jnp.where(b_mask, (b * b).sum(1), jnp.inf)  # (M,)
+    tile = max(1, min(tile, n))
+    a_t = _pad_rows(a, tile).reshape(-1, tile, a.shape[1])  # (T, tile, D)
+    na_t = _pad_rows(na, tile, jnp.inf).reshape(-1, tile)  # (T, tile)
+    b2 = -2.0 * b  # fold the −2 into b once
+
+    def step(carry, x):
+        col_min, col_arg, offset = carry
+        at, nat = x
+        d = nat[:, None] + at @ b2.T + nb[None, :]  # (tile, D) @ (D, M) -> (tile, M)
+        row_min, row_arg = _first_extreme(d, 1, "min")  # (tile,), (tile,)
+        if ratio is None:
+            second = jnp.full_like(row_min, jnp.inf)
+        else:
+            taken = jnp.arange(m)[None, :] == row_arg[:, None]
+            second = jnp.where(taken, jnp.inf, d).min(1)  # (tile,)
+        c_min, c_arg = _first_extreme(d, 0, "min")  # (M,), (M,)
+        better = c_min < col_min  # strict: an earlier tile keeps ties
+        carry = (
+            jnp.where(better, c_min, col_min),
+            jnp.where(better, c_arg + offset, col_arg),
+            offset + tile,
+        )
+        return carry, (row_min, row_arg, second)
+
+    init = (jnp.full((m,), jnp.inf, dtype), jnp.zeros((m,), jnp.int32), jnp.int32(0))
+    (_, col_arg, _), (row_min, row_arg, second) = jax.lax.scan(step, init, (a_t, na_t))
+    row_min, row_arg, second = (x.reshape(-1)[:n] for x in (row_min, row_arg, second))
+    mutual = jnp.isfinite(row_min) & (col_arg[row_arg] == jnp.arange(n, dtype=jnp.int32))
+    if ratio is not None:
+        # |a − b1| < r |a − b2|  <=>  d1 < r² d2 on squared distances (clamped at 0).
+        d1, d2 = jnp.maximum(row_min, 0.0), jnp.maximum(second, 0.0)
+        mutual = mutual & (d1 < (ratio * ratio) * d2)
+    return jnp.where(mutual, row_arg, -1).astype(jnp.int32)
+
+
+def _mutual_nn_batch(
+    a: jax.Array,
+    b: jax.Array,
+    a_mask: jax.Array | None = None,
+    b_mask: jax.Array | None = None,
+    *,
+    ratio: float | None = None,
+    tile: int = 512,
+    batch_size: int = 1,
+) -> jax.Array:
+    """:func:`mutual_nn` over a batch of frame pairs (``lax.map``, ``batch_size`` pairs vmapped).
+
+    Args:
+      a: (B, N, D) first frames, padded.
+      b: (B, M, D) second frames, padded.
+      a_mask: (B, N) bool valid rows (None: all valid).
+      b_mask: (B, M) bool valid rows (None: all valid).
+      ratio, tile: as :func:`mutual_nn` (static).
+      batch_size: pairs computed together (static; memory ~ batch_size × tile × M).
+
+    Returns:
+      (B, N) int32 indices into each pair's ``b``, −1 where no mutual match.
+    """
+    _check("mutual_nn_batch", "a", a, "b", b, ndim=3)
+    if a.shape[0] != b.shape[0]:
+        raise ValueError(
+            f"mutual_nn_batch: a and b must have the same batch size, got {a.shape} and {b.shape}"
+        )
+    _check_mask("mutual_nn_batch", "a_mask", a_mask, a.shape[:2])
+    _check_mask("mutual_nn_batch", "b_mask", b_mask, b.shape[:2])
+    a_mask = jnp.ones(a.shape[:2], bool) if a_mask is None else a_mask
+    b_mask = jnp.ones(b.shape[:2], bool) if b_mask is None else b_mask
+
+    def pair(x):
+        return _mutual_nn(*x, ratio=ratio, tile=tile)
+
+    return jax.lax.map(pair, (a, b, a_mask, b_mask), batch_size=max(1, min(batch_size, a.shape[0])))
+
+
+# ----------------------------------------------------------------------------- farthest points
+
+
+def _farthest_points(
+    q: jax.Array,
+    s: jax.Array,
+    q_mask: jax.Array | None = None,
+    s_mask: jax.Array | None = None,
+    *,
+    q_chunk: int = 4096,
+    s_chunk: int = 256,
+    refine_batch: int = 128,
+) -> jax.Array:
+    """Farthest valid point of ``s`` for every query: ``argmax_s |q − s|_2``.
+
+    ``|q − s|² = |q|² + (|s|² − 2 q·s)`` and ``|q|²`` is constant per query, so the kernel
+    maximises the score ``|s|² − 2 q·s`` (the inner product of ``[s, |s|²]`` with ``[−2q, 1]``).
+
+    Args:
+      q: (N, D) queries (any real dtype; float32 compute, float64 under x64).
+      s: (M, D) candidate points.
+      q_mask: (N,) bool valid queries (None: all valid).
+      s_mask: (M,) bool valid candidates (None: all valid).
+      q_chunk: queries per ``lax.map`` step (static).
+      s_chunk: candidates per scan step (static); the score tile is ``q_chunk × s_chunk``.
+      refine_batch: queries re-scored together in phase 2 (static; memory
+        ``refine_batch × s_chunk × D``).
+
+    Returns:
+      (N,) int32 index into ``s``; −1 for masked queries or when no candidate is valid.
+    """
+    _check("farthest_points", "q", q, "s", s)
+    _check_mask("farthest_points", "q_mask", q_mask, q.shape[:1])
+    _check_mask("farthest_points", "s_mask", s_mask, s.shape[:1])
+    n, m, d = q.shape[0], s.shape[0], q.shape[1]
+    if n == 0 or m == 0:
+        return jnp.full((n,), -1, jnp.int32)
+    dtype = _compute_dtype(q, s)
+    q, s = q.astype(dtype), s.astype(dtype)
+    s_mask = jnp.ones((m,), bool) if s_mask is None else s_mask.astype(bool)
+    s_chunk = max(1, min(s_chunk, m))
+    q_chunk = max(1, min(q_chunk, n))
+    ns = jnp.where(s_mask, (s * s).sum(1), -jnp.inf)  # (M,): masked candidates never win
+    s_c = _pad_rows(s, s_chunk).reshape(-1, s_chunk, d)  # (C, s_chunk, D)
+    ns_c = _pad_rows(ns, s_chunk, -jnp.inf).reshape(-1, s_chunk)  # (C, s_chunk)
+    n_chunks = s_c.shape[0]
+    q2 = _pad_rows(-2.0 * q, q_chunk).reshape(-1, q_chunk, d)  # (Q, q_chunk, D)
+
+    def query_chunk(qq):  # (q_chunk, D) -> (q_chunk,)
+        # Phase 1: best score and the chunk holding it (strict >: earlier chunks keep ties).
+        def step(carry, x):
+            best, best_chunk = carry
+            sc, nsc, c = x
+            score = (nsc[None, :] + qq @ sc.T).max(1)  # (q_chunk, D) @ (D, s_chunk) -> max
+            better = score > best
+            return (jnp.where(better, score, best), jnp.where(better, c, best_chunk)), None
+
+        init = (jnp.full((qq.shape[0],), -jnp.inf, dtype), jnp.zeros((qq.shape[0],), jnp.int32))
+        xs = (s_c, ns_c, jnp.arange(n_chunks, dtype=jnp.int32))
+        (best, best_chunk), _ = jax.lax.scan(step, init, xs)
+
+        # Phase 2: re-score each query against its winning chunk only; first argmax there.
+        def refine(x):
+            qr, c = x  # (D,), ()
+            score = ns_c[c] + s_c[c] @ qr  # (s_chunk, D) @ (D,) -> (s_chunk,)
+            return _first_extreme(score, 0, "max")[1] + c * s_chunk
+
+        idx = jax.lax.map(refine, (qq, best_chunk), batch_size=min(refine_batch, qq.shape[0]))
+        return jnp.where(jnp.isfinite(best), idx, -1)
+
+    idx = jax.lax.map(query_chunk, q2).reshape(-1)[:n]
+    if q_mask is not None:
+        idx = jnp.where(q_mask.astype(bool), idx, -1)
+    return idx.astype(jnp.int32)
+
+
+mutual_nn = jax.jit(_mutual_nn, static_argnames=("ratio", "tile"))
+mutual_nn_batch = jax.jit(_mutual_nn_batch, static_argnames=("ratio", "tile", "batch_size"))
+farthest_points = jax.jit(_farthest_points, static_argnames=("q_chunk", "s_chunk", "refine_batch"))
+sq_l2_distances = jax.jit(sq_l2_distances)
