@@ -1,12 +1,14 @@
 """Table A, Table B and Fig. E of the paper on the synthetic city, beside the paper's numbers.
 
-    python -m experiments.table_a [--size default] [--out experiments/results/table_a] [--collect DIR]
+    python -m experiments.table_a [--size default] [--seeds 0,1,2] [--out experiments/results/table_a] [--collect DIR]
 
 Runs one Hydra multirun over the rows (``experiment=table_a row=...``, see ``conf/row/``), then
 collects every job's ``summary.json`` into ``table_a.md`` / ``table_a.csv`` / ``table_a.json``
 and plots ``fig_e.png`` (a: mean rank vs Tn with the baseline as a line; b: Tn x Ts curves).
-About 6-9 min on 2 cores once the features are cached (the first job extracts them, about
-1-2 min more on a cold cache). ``--collect DIR`` only re-collects an existing sweep directory.
+About 7 min on 2 cores for 3 seeds x 11 rows once the features are cached (the first job
+computes the successive-frame matches, ~1 min, every later job reuses them; a cold cache adds the
+extraction, ~2-3 min). Every row runs with every seed: the mean rank over ~90 queries of one
+small city is heavy-tailed, so the table reports the mean and spread over seeds. ``--collect DIR`` only re-collects an existing sweep directory.
 
 What each row recomputes: features are cached (never re-extracted); places and both banks are
 retrained per row (rows differ in UPD); Tn in {10..50} is evaluated inside each job on its own
@@ -18,9 +20,12 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
+
+import numpy as np
 
 ROWS = [
     # (row config, label as in the paper, paper's mean rank, paper's # SVMs)
@@ -39,47 +44,64 @@ ROWS = [
 TNS = [10, 20, 30, 40, 50]
 
 
-def run_sweep(size: str, sweep_dir: Path, extra: list[str]) -> None:
+def run_sweep(size: str, seeds: list[int], sweep_dir: Path, extra: list[str]) -> None:
     rows = ",".join(r[0] for r in ROWS)
     cmd = [
         sys.executable, "-m", "placechange_jax.cli", "-m", "experiment=table_a",
-        f"row={rows}", f"dataset.size={size}", f"hydra.sweep.dir={sweep_dir}", *extra,
+        f"row={rows}", f"seed={','.join(map(str, seeds))}", f"dataset.size={size}",
+        f"hydra.sweep.dir={sweep_dir}", *extra,
     ]  # fmt: skip
     print(" ".join(cmd), flush=True)
     subprocess.run(cmd, check=True)
 
 
-def collect(sweep_dir: Path) -> dict[str, dict]:
-    out = {}
+def collect(sweep_dir: Path) -> dict[str, list[dict]]:
+    """Row -> the summaries of its jobs (one per seed)."""
+    out: dict[str, list[dict]] = {}
     for summary in sorted(sweep_dir.glob("*/summary.json")):
-        row = summary.parent.name.split("_", 1)[1]
-        out[row] = json.loads(summary.read_text())
+        overrides = (summary.parent / ".hydra" / "overrides.yaml").read_text()
+        row = re.search(r"row=(\w+)", overrides).group(1)
+        out.setdefault(row, []).append(json.loads(summary.read_text()))
     missing = [r for r, *_ in ROWS if r not in out]
     if missing:
         raise SystemExit(f"{sweep_dir}: no summary.json for rows {missing} (did a job fail?)")
     return out
 
 
-def write_tables(results: dict[str, dict], out: Path) -> list[dict]:
-    base = results["baseline"]["mean_rank"]
+def _mean(jobs: list[dict], get) -> float:
+    return float(np.mean([get(j) for j in jobs]))
+
+
+def _std(jobs: list[dict], get) -> float:
+    return float(np.std([get(j) for j in jobs], ddof=1)) if len(jobs) > 1 else 0.0
+
+
+def write_tables(results: dict[str, list[dict]], out: Path) -> list[dict]:
+    def rank(j):
+        return j["mean_rank"]
+
+    base = _mean(results["baseline"], rank)
     paper_base = 50.15
     table = []
     for row, label, paper, paper_svms in ROWS:
-        s = results[row]
+        jobs = results[row]
         table.append({
             "row": row,
             "method": label,
-            "mean_rank": round(s["mean_rank"], 2),
-            "vs_baseline": round(base - s["mean_rank"], 2),
-            "median_rank": s["median_rank"],
-            "misses": s["misses"],
-            "recall@10": round(s["recall@10"], 3),
-            "n_places": s["n_places"],
-            "Ts": s["settings"]["upd"].get("threshold"),
+            "mean_rank": round(_mean(jobs, rank), 2),
+            "std_over_seeds": round(_std(jobs, rank), 2),
+            "per_seed": [round(j["mean_rank"], 2) for j in jobs],
+            "vs_baseline": round(base - _mean(jobs, rank), 2),
+            "median_rank": round(_mean(jobs, lambda j: j["median_rank"]), 1),
+            "misses": round(_mean(jobs, lambda j: j["misses"]), 1),
+            "recall@10": round(_mean(jobs, lambda j: j["recall@10"]), 3),
+            "n_places": jobs[0]["n_places"],
+            "Ts": jobs[0]["settings"]["upd"].get("threshold"),
             "paper_rank": paper,
             "paper_vs_baseline": None if paper is None else round(paper_base - paper, 2),
             "paper_svms": paper_svms,
-            "n_queries": s["n_queries"],
+            "n_queries": jobs[0]["n_queries"],
+            "n_seeds": len(jobs),
         })  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "table_a.csv", "w", newline="") as f:
@@ -93,26 +115,28 @@ def write_tables(results: dict[str, dict], out: Path) -> list[dict]:
         ("ts80", "80", 413),
     ]
     table_b = [
-        {"Ts_paper": lab, "Ts_ours": results[r]["settings"]["upd"].get("threshold"),
-         "n_svms": results[r]["n_places"], "paper_svms": p}
+        {"Ts_paper": lab, "Ts_ours": results[r][0]["settings"]["upd"].get("threshold"),
+         "n_svms": results[r][0]["n_places"], "paper_svms": p}
         for r, lab, p in ts_rows
     ]  # fmt: skip
-    s0 = results["baseline"]
+    s0 = results["baseline"][0]
     lines = [
-        f"# Table A — {s0['dataset']['sequence']} ({s0['n_queries']} queries, {s0['dataset']['n_map_frames']} map frames)",
+        f"# Table A — {s0['dataset']['sequence']} ({s0['n_queries']} queries, "
+        f"{s0['dataset']['n_map_frames']} map frames, {len(results['baseline'])} seeds)",
         "",
-        "Mean rank of the first true change feature (lower is better); in brackets the gain over the",
-        "baseline (positive = better), as in the paper. Paper: Malaga, 109 queries.",
+        "Mean rank of the first true change feature (lower is better), averaged over seeds (± the",
+        "standard deviation over seeds); in brackets the gain over the baseline (positive = better),",
+        "as in the paper. Paper: Malaga, 109 queries, one run.",
         "",
-        "| method | mean rank | (vs baseline) | median | misses | recall@10 | # places | paper rank | (paper vs baseline) | paper # SVMs |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| method | mean rank | ± seeds | (vs baseline) | median | misses | recall@10 | # places | paper rank | (paper vs baseline) | paper # SVMs |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for t in table:
         pvb = "—" if t["paper_vs_baseline"] is None else f"({t['paper_vs_baseline']:+.2f})"
         lines.append(
-            f"| {t['method']} | {t['mean_rank']:.2f} | ({t['vs_baseline']:+.2f}) | {t['median_rank']} | "
-            f"{t['misses']} | {t['recall@10']:.2f} | {t['n_places']} | {t['paper_rank'] or '—'} | "
-            f"{pvb} | {t['paper_svms'] or '—'} |"
+            f"| {t['method']} | {t['mean_rank']:.2f} | {t['std_over_seeds']:.2f} | ({t['vs_baseline']:+.2f}) | "
+            f"{t['median_rank']} | {t['misses']} | {t['recall@10']:.2f} | {t['n_places']} | "
+            f"{t['paper_rank'] or '—'} | {pvb} | {t['paper_svms'] or '—'} |"
         )
     lines += [
         "",
@@ -126,52 +150,45 @@ def write_tables(results: dict[str, dict], out: Path) -> list[dict]:
         lines.append(f"| {b['Ts_paper']} | {ts} | {b['n_svms']} | {b['paper_svms']} |")
     lines += [
         "",
-        "# Fig. E data — mean rank vs Tn",
+        "# Fig. E data — mean rank vs Tn (mean over seeds)",
         "",
-        "| row | " + " | ".join(f"Tn={t}" for t in TNS) + " |",
-        "|---|" + "---|" * len(TNS),
+        "| row | Tn=0 | " + " | ".join(f"Tn={t}" for t in TNS) + " |",
+        "|---|---|" + "---|" * len(TNS),
     ]
     for row in ("baseline", "ts80", "ts100", "ts120"):
-        sw = results[row]["tn_sweep"]
-        lines.append(
-            f"| {row} | " + " | ".join(f"{sw[str(t)]['mean_rank']:.2f}" for t in TNS) + " |"
-        )
+        jobs = results[row]
+        cells = [_mean(jobs, rank)] + [
+            _mean(jobs, lambda j, t=t: j["tn_sweep"][str(t)]["mean_rank"]) for t in TNS
+        ]
+        lines.append(f"| {row} | " + " | ".join(f"{c:.2f}" for c in cells) + " |")
     (out / "table_a.md").write_text("\n".join(lines) + "\n")
     (out / "table_a.json").write_text(json.dumps({"table_a": table, "table_b": table_b,
-        "tn_sweep": {r: results[r]["tn_sweep"] for r in results}}, indent=2))  # fmt: skip
+        "tn_sweep": {r: [j["tn_sweep"] for j in results[r]] for r in results}}, indent=2))  # fmt: skip
     return table
 
 
-def plot_fig_e(results: dict[str, dict], out: Path) -> Path:
+def _curve(jobs: list[dict]) -> tuple[float, list[float]]:
+    """(mean rank at Tn=0, mean rank at each Tn of TNS), averaged over seeds."""
+    at0 = _mean(jobs, lambda j: j["mean_rank"])
+    return at0, [_mean(jobs, lambda j, t=t: j["tn_sweep"][str(t)]["mean_rank"]) for t in TNS]
+
+
+def plot_fig_e(results: dict[str, list[dict]], out: Path) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
-    base = results["baseline"]
-    a.plot(
-        TNS,
-        [base["tn_sweep"][str(t)]["mean_rank"] for t in TNS],
-        "o-",
-        label="nuisance predictor (baseline places)",
-    )
-    a.axhline(base["mean_rank"], color="k", ls="--", label="baseline (no nuisance)")
+    base0, base = _curve(results["baseline"])
+    a.plot(TNS, base, "o-", label="nuisance predictor (baseline places)")
+    a.axhline(base0, color="k", ls="--", label="baseline (no nuisance)")
     a.set(xlabel="Tn [%]", ylabel="mean rank", title="(a) rank vs Tn")
     a.legend()
-    for row, lab in (
-        ("ts80", "Ts=80"),
-        ("ts100", "Ts=100"),
-        ("ts120", "Ts=120"),
-        ("baseline", "Ts=∞ (baseline)"),
-    ):
-        r = results[row]
-        b.plot(
-            [0, *TNS],
-            [r["mean_rank"], *(r["tn_sweep"][str(t)]["mean_rank"] for t in TNS)],
-            "o-",
-            label=lab,
-        )
+    rows = [("ts80", "Ts=80"), ("ts100", "Ts=100"), ("ts120", "Ts=120"), ("baseline", "Ts=∞")]
+    for row, lab in rows:
+        at0, sweep = _curve(results[row])
+        b.plot([0, *TNS], [at0, *sweep], "o-", label=lab)
     b.set(xlabel="Tn [%]", ylabel="mean rank", title="(b) Tn x Ts")
     b.legend()
     fig.tight_layout()
@@ -184,12 +201,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", default="default")
     ap.add_argument("--out", type=Path, default=Path("experiments/results/table_a"))
+    ap.add_argument(
+        "--seeds", default="0,1,2", help="seeds of the sweep (training, sampling, random ref)"
+    )
     ap.add_argument("--collect", type=Path, default=None, help="only collect this sweep dir")
     ap.add_argument("overrides", nargs="*", help="extra Hydra overrides for every row")
     args = ap.parse_args()
     sweep = args.collect or (args.out / "sweep").absolute()
     if args.collect is None:
-        run_sweep(args.size, sweep, args.overrides)
+        run_sweep(args.size, [int(x) for x in args.seeds.split(",")], sweep, args.overrides)
     results = collect(sweep)
     write_tables(results, args.out)
     plot_fig_e(results, args.out)

@@ -56,8 +56,8 @@ def fig_a(seq, table, place: int, n: int = 7) -> np.ndarray:
     """Up to ``n`` evenly spaced frames of one place, side by side."""
     first, last = int(table.first[place]), int(table.last[place])
     frames = np.unique(np.linspace(first, last, min(n, last - first + 1)).round().astype(int))
-    tiles = [_label(_read(seq.path(f)), f"frame {f}") for f in frames]
-    return _grid(tiles, cols=len(tiles), title_scale=1)
+    tiles = [_label(_thumb(_read(seq.path(f))), f"frame {f}") for f in frames]
+    return _grid(tiles, cols=len(tiles))
 
 
 def fig_c(img, xy, mask, nuisance, tns=(10, 30, 50)) -> np.ndarray:
@@ -82,7 +82,15 @@ def fig_d(img, xy, keep, anomaly, boxes, top: int = 100) -> np.ndarray:
     return _label(out, f"top-{len(order)} change features, {len(boxes)} true change box(es)")
 
 
-def _grid(tiles, cols: int, title_scale: int = 1) -> np.ndarray:
+def _thumb(img: np.ndarray, width: int = 320) -> np.ndarray:
+    if img.shape[1] <= width:
+        return img
+    return cv2.resize(
+        img, (width, round(img.shape[0] * width / img.shape[1])), interpolation=cv2.INTER_AREA
+    )
+
+
+def _grid(tiles, cols: int) -> np.ndarray:
     h, w = tiles[0].shape[:2]
     tiles = [cv2.resize(t, (w, h)) for t in tiles]
     while len(tiles) % cols:

@@ -1,4 +1,4 @@
 # Anomalies = for each normal feature, the farthest feature of the rest of the map (L2).
 mining: farthest
 ratio: 1.0
-seed: 0
+seed: ${seed}

@@ -1,4 +1,4 @@
 # Anomalies = a seeded sample of the other places' features (revisits of the place left out).
 mining: other_places
 ratio: 1.0
-seed: 0
+seed: ${seed}

@@ -1,3 +1,3 @@
 # Pose prior: the place holding the query's reference frame.
 name: pose
-seed: 0
+seed: ${seed}

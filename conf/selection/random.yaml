@@ -1,3 +1,3 @@
 # "random ref": a seeded uniformly random place per query.
 name: random
-seed: 0
+seed: ${seed}
