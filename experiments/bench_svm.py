@@ -97,7 +97,8 @@ def _case(name: str, p: int, n: int, d: int, *, place_chunk: int, peer_repeats: 
         "max_rel_err": float(np.max(np.abs(ratio - 1.0))),
         "floor_s": floor_s,
         "notes": (
-            f"P={p} N={n} D={d} C={cf:.3g} chunk={place_chunk}; objective ours/peer "
+            f"P={p} N={n} D={d} C={cf:.3g} chunk={place_chunk} dcd_block=16 (default); "
+            f"ours and peer timed in the same process on the same data and C; objective ours/peer "
             f"max {ratio.max():.4f} mean {ratio.mean():.4f}; sign agreement min {same.min():.4f}; "
             f"dcd epochs median {np.median(epochs):.0f} max {epochs.max()}; "
             f"floor = one dual-CD pass (4PN(D+1) flops); peer repeats {peer_repeats}, no warm-up; "

@@ -31,7 +31,7 @@ __all__ = [
     "score_queries",
 ]
 
-BANK_FORMAT = 1
+BANK_FORMAT = 2
 
 # orbax reports every save step at INFO through absl; a run directory wants warnings only.
 logging.getLogger("absl").setLevel(logging.WARNING)
@@ -106,7 +106,11 @@ def save_bank(path: str | Path, bank: ClassifierBank) -> Path:
     if path.exists():
         shutil.rmtree(path)
     path.mkdir(parents=True)
-    tree = {"params": bank.params, "trained": np.asarray(bank.trained)}
+    # The family's pytree (a NamedTuple, a flax dict ...) is stored as its flat leaves; load_bank
+    # rebuilds it from the family's own structure, so any family round-trips.
+    leaves = jax.tree_util.tree_leaves(bank.params)
+    tree = {"leaves": {f"{i:03d}": np.asarray(x) for i, x in enumerate(leaves)},
+            "trained": np.asarray(bank.trained)}  # fmt: skip
     with ocp.StandardCheckpointer() as ckpt:
         ckpt.save(path / "arrays", tree)
     meta = {
@@ -122,8 +126,9 @@ def save_bank(path: str | Path, bank: ClassifierBank) -> Path:
     return path
 
 
-def load_bank(path: str | Path) -> ClassifierBank:
-    """Reads a bank written by :func:`save_bank`."""
+def load_bank(path: str | Path, family: ClassifierFamily, dim: int = 128) -> ClassifierBank:
+    """Reads a bank written by :func:`save_bank`; ``family`` (and the feature ``dim``) give the
+    structure of its params."""
     path = Path(path).absolute()
     if not (path / "meta.json").is_file():
         raise BankError(
@@ -138,7 +143,16 @@ def load_bank(path: str | Path) -> ClassifierBank:
     trained = np.asarray(tree["trained"])
     if trained.shape != (meta["n_places"],):
         raise BankError(f"{path}: {trained.shape[0]} trained flags for {meta['n_places']} places")
-    return ClassifierBank(meta["family"], tree["params"], trained, meta["scaling"], meta["meta"])
+    if meta["family"] != family.name:
+        raise BankError(f"{path}: a {meta['family']} bank, not {family.name}")
+    treedef = jax.tree_util.tree_structure(family.init(jax.random.key(0), dim))
+    leaves = [tree["leaves"][k] for k in sorted(tree["leaves"])]
+    if len(leaves) != treedef.num_leaves:
+        raise BankError(
+            f"{path}: {len(leaves)} arrays, the {family.name} family has {treedef.num_leaves}"
+        )
+    params = jax.tree_util.tree_unflatten(treedef, leaves)
+    return ClassifierBank(meta["family"], params, trained, meta["scaling"], meta["meta"])
 
 
 def _json_default(x):

@@ -12,48 +12,74 @@ from placechange_jax.bank import (
     remove_places,
     replace_places,
     save_bank,
+    score_queries,
 )
+from placechange_jax.ops.svm import SVMParams
+from placechange_jax.predictors.families import linear_svm, mlp
+
+D = 8
 
 
-def _bank(p=5, d=8):
+def _bank(p=5, d=D):
     rng = np.random.default_rng(0)
-    params = {
-        "w": rng.standard_normal((p, d)).astype(np.float32),
-        "b": rng.standard_normal(p).astype(np.float32),
-    }
-    return ClassifierBank(
-        "linear_svm", params, np.array([True] * (p - 1) + [False]), "l2", {"what": "anomaly"}
+    params = SVMParams(
+        rng.standard_normal((p, d)).astype(np.float32), rng.standard_normal(p).astype(np.float32)
     )
-
-
-def _leaves(params):
-    return {k: np.asarray(v) for k, v in params.items()}
+    flags = np.array([True] * (p - 1) + [False])
+    return ClassifierBank("linear_svm", params, flags, "l2", {"what": "anomaly"})
 
 
 def test_round_trip(tmp_path):
     bank = _bank()
     save_bank(tmp_path / "bank", bank)
-    back = load_bank(tmp_path / "bank")
+    back = load_bank(tmp_path / "bank", linear_svm(), D)
     assert back.family == "linear_svm" and back.scaling == "l2" and back.meta == {"what": "anomaly"}
     np.testing.assert_array_equal(back.trained, bank.trained)
-    for k, v in _leaves(bank.params).items():
-        np.testing.assert_array_equal(np.asarray(back.params[k]), v)
+    assert isinstance(back.params, SVMParams)
+    np.testing.assert_array_equal(np.asarray(back.params.w), bank.params.w)
+    np.testing.assert_array_equal(np.asarray(back.params.b), bank.params.b)
     assert back.nbytes() == 5 * 8 * 4 + 5 * 4
+    # the loaded bank scores queries exactly like the one in memory
+    x = np.random.default_rng(1).standard_normal((3, 4, D)).astype(np.float32)
+    place = np.array([0, 4, 2])
+    family = linear_svm()
+    np.testing.assert_allclose(
+        score_queries(family, back, x, place), score_queries(family, bank, x, place)
+    )
+    with pytest.raises(BankError, match="not mlp"):
+        load_bank(tmp_path / "bank", mlp(), D)
+
+
+def test_mlp_bank_round_trip(tmp_path):
+    import jax
+
+    family = mlp(hidden=4)
+    keys = jax.random.split(jax.random.key(0), 3)
+    params = jax.vmap(lambda k: family.init(k, D))(keys)
+    bank = ClassifierBank("mlp", params, np.ones(3, bool), "l2", {})
+    save_bank(tmp_path / "mlp", bank)
+    back = load_bank(tmp_path / "mlp", family, D)
+    x = np.random.default_rng(2).standard_normal((2, 5, D)).astype(np.float32)
+    np.testing.assert_allclose(
+        score_queries(family, back, x, np.array([2, 0])),
+        score_queries(family, bank, x, np.array([2, 0])),
+        rtol=1e-6,
+    )
 
 
 def test_half_written_checkpoint_is_refused(tmp_path):
     save_bank(tmp_path / "bank", _bank())
     (tmp_path / "bank" / "meta.json").unlink()  # as if the run died before the last write
     with pytest.raises(BankError, match="half-written"):
-        load_bank(tmp_path / "bank")
+        load_bank(tmp_path / "bank", linear_svm(), D)
 
 
 def test_remove_and_replace_places():
     bank = _bank()
     smaller = remove_places(bank, [1, 3])
-    np.testing.assert_array_equal(np.asarray(smaller.params["w"]), bank.params["w"][[0, 2, 4]])
+    np.testing.assert_array_equal(np.asarray(smaller.params.w), bank.params.w[[0, 2, 4]])
     assert smaller.n_places == 3
-    new = {"w": np.zeros((1, 8), np.float32), "b": np.ones(1, np.float32)}
+    new = SVMParams(np.zeros((1, D), np.float32), np.ones(1, np.float32))
     upd = replace_places(bank, [4], new, [True])
-    assert upd.trained.all() and float(np.asarray(upd.params["b"])[4]) == 1.0
-    np.testing.assert_array_equal(np.asarray(upd.params["w"])[:4], bank.params["w"][:4])
+    assert upd.trained.all() and float(np.asarray(upd.params.b)[4]) == 1.0
+    np.testing.assert_array_equal(np.asarray(upd.params.w)[:4], bank.params.w[:4])

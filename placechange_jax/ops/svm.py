@@ -20,6 +20,15 @@ Solvers:
   ``(P(w) − D(α)) / P(w)`` drops below ``gap_tol``. Weak duality makes the second rule a
   certificate: ``P(w) ≤ P* / (1 − gap_tol)``. Freezing is per place, so a place's result does not
   depend on which other places share its chunk.
+  Speed: a coordinate step is memory-bound (it reads a (B, D) slice and reads/writes w), so
+  each chunk is solved ``dcd_block`` (16) places at a time: a block's points stay in cache
+  across its epochs, about 2× faster than streaming a 256-place chunk from DRAM every epoch,
+  and a block stops as soon as its own slowest place converges. Tried and not kept (slower
+  on a 2-core XLA:CPU): liblinear-style shrinking with a per-place row table (the per-step
+  (B, D) row gather costs ~4× a contiguous slice, eating the ~2.5× fewer steps) or with a
+  physical per-phase reordering of the block (the copy per phase and per-step projected-
+  gradient tracking cost about what the skipped coordinates save, because the active set
+  only shrinks after ~10 full epochs on overlapping classes); unrolling the step.
 * ``solver="optax"``: primal L-BFGS (``optax.lbfgs``) per place, ``vmap``-ped. ``squared_hinge``
   is smooth and solved directly; ``hinge`` is solved by continuation on a Huber-smoothed hinge
   whose smoothing width shrinks geometrically (the smoothed loss is within ``μ/2`` of the hinge
@@ -446,6 +455,7 @@ def _check_shapes(x, y, mask, c) -> None:
         "dtype",
         "unroll",
         "gap_every",
+        "dcd_block",
         "steps",
         "stages",
         "return_info",
@@ -468,6 +478,7 @@ def train_svm_bank(
     dtype: Any = jnp.float32,
     unroll: int = 1,
     gap_every: int = 2,
+    dcd_block: int = 16,
     steps: int = 100,
     stages: int = 4,
     mu0: float = 0.1,
@@ -501,6 +512,10 @@ def train_svm_bank(
       dtype: compute dtype (float32; float64 with ``jax_enable_x64``).
       unroll: dcd: ``lax.scan`` unroll of the coordinate loop.
       gap_every: dcd: epochs between duality-gap checks (each costs one pass over the data).
+      dcd_block: dcd: places solved together inside a chunk (``lax.map`` over blocks). Every
+        epoch streams the block's points once, so a block small enough to stay in cache
+        (16 × 2,048 × 128 float32 = 16 MiB) runs each coordinate step about 2× faster than
+        a 256-place block streamed from DRAM; a place's result does not depend on it.
       steps: optax: L-BFGS iterations per smoothing stage.
       stages: optax hinge: smoothing stages, ``μ = mu0 · 10^−k``.
       mu0: optax hinge: first smoothing width.
@@ -524,7 +539,7 @@ def train_svm_bank(
     s = float(intercept_scaling)
 
     if solver == "dcd":
-        chunk_fn = functools.partial(
+        block_fn = functools.partial(
             _dcd_chunk,
             loss=loss,
             tol=tol,
@@ -535,6 +550,12 @@ def train_svm_bank(
             unroll=unroll,
             gap_every=max(1, int(gap_every)),
         )
+
+        def chunk_fn(start, x_, y_, m_, c_, key_):
+            # Cache blocking: the chunk is solved dcd_block places at a time (lax.map), so one
+            # block's points (dcd_block·N·D values) stay in cache across its epochs.
+            fn = lambda st, *a: block_fn(st, *a, key_)
+            return map_place_chunks(fn, (x_, y_, m_, c_), x_.shape[0], dcd_block)
     else:
         chunk_fn = functools.partial(
             _optax_chunk, loss=loss, steps=steps, stages=stages, mu0=mu0, s=s, dtype=dtype
