@@ -338,7 +338,7 @@ def test_load_dataset_synthetic_branch(tmp_path, monkeypatch):
 
     calls = []
 
-    def ensure_city(data_dir, size, seed, experience=False):
+    def ensure_city(data_dir, size, seed, experience=False, workers=1):
         root = Path(data_dir) / f"city-{size}-{seed}-{experience}"
         if not root.exists():
             _dataset(root, n=3 if experience else 4)
