@@ -24,7 +24,8 @@ CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
 def main(dcfg: DictConfig) -> float | None:
     from placechange_jax import pipeline  # import after Hydra has parsed argv: --help stays fast
 
-    logging.getLogger("jax").setLevel(logging.WARNING)  # Hydra logs INFO; JAX's backend probing is noise
+    # Hydra logs at INFO; JAX's backend probing at that level is noise.
+    logging.getLogger("jax").setLevel(logging.WARNING)
 
     cfg: Config = OmegaConf.to_object(dcfg)
     cfg = pipeline.with_output_dir(cfg, HydraConfig.get().runtime.output_dir)
