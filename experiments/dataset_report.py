@@ -4,13 +4,14 @@
 
 Starts from an empty ``--root`` (cold: generation + SIFT + LCF extraction of the map and the
 visual experience), prints a table of seconds and peak memory per step (this process and its
-worker processes), then writes ``experiments/figures/synthetic_pair.png``: a first-lap map frame
+worker processes), then writes ``experiments/figures/synthetic_SIZE_pair.jpg``: a first-lap map frame
 beside its second-lap loop-closing query with the change boxes drawn. About 1-2 min on 2 cores.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import shutil
 import time
@@ -53,7 +54,7 @@ def main() -> None:
     )
     rows = []
     t0 = time.perf_counter()
-    seq, exp = load_dataset(cfg.dataset, cfg.paths)
+    seq, exp = load_dataset(cfg.dataset, cfg.paths, workers=os.cpu_count() or 1)
     rows.append(("generate + load (map and experience)", time.perf_counter() - t0, *_peak_mb()))
     t0 = time.perf_counter()
     sift = extract_sift(seq, cfg.features, cfg.paths.cache_dir)
@@ -85,8 +86,8 @@ def main() -> None:
             img, text, (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 255), 2, cv2.LINE_AA
         )
     FIGURES.mkdir(parents=True, exist_ok=True)
-    out = FIGURES / f"synthetic_{args.size}_pair.png"
-    cv2.imwrite(str(out), np.hstack([a, b]))
+    out = FIGURES / f"synthetic_{args.size}_pair.jpg"
+    cv2.imwrite(str(out), np.hstack([a, b]), [cv2.IMWRITE_JPEG_QUALITY, 85])
     print(f"\nwrote {out} (reference {ref}, query {frame}, {q.ref_dist[i]:.1f} m apart)")
 
 
