@@ -1,5 +1,7 @@
 """SVM-bank benchmark rows: ours (one compiled call) vs a scikit-learn ``LinearSVC`` loop.
 
+Ours = ``train_svm_bank_threaded``: one compiled dual-CD call per slice of places, a slice per core.
+
 Run alone (about 2-4 minutes on a 2-core CPU; ``--quick`` for seconds)::
 
     .venv/bin/python -m experiments.bench_svm [--quick]
@@ -19,6 +21,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import os
 import warnings
 
 import jax
@@ -26,7 +29,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.benchutil import matmul_gflops, peak_rss_mb, time_median
-from placechange_jax.ops.svm import SVMParams, svm_objective, svm_scores, svmlight_c, train_svm_bank
+from placechange_jax.ops.svm import (
+    SVMParams,
+    svm_objective,
+    svm_scores,
+    svmlight_c,
+    train_svm_bank_threaded,
+)
 
 SEP = 0.15  # class separation: smaller = more overlap
 
@@ -67,7 +76,7 @@ def _case(name: str, p: int, n: int, d: int, *, place_chunk: int, peer_repeats: 
     x, y = make_places(jax.random.PRNGKey(0), p, n, d)
     mask = jnp.ones((p, n), bool)
     c = svmlight_c(x, mask)
-    fit = lambda: train_svm_bank(x, y, mask, c, place_chunk=place_chunk, return_info=True)
+    fit = lambda: train_svm_bank_threaded(x, y, mask, c, place_chunk=place_chunk, return_info=True)
     ours_s = time_median(fit, repeats=5)
     params, info = fit()
     ours_obj = np.asarray(svm_objective(params, x, y, mask, c))
@@ -97,7 +106,7 @@ def _case(name: str, p: int, n: int, d: int, *, place_chunk: int, peer_repeats: 
         "max_rel_err": float(np.max(np.abs(ratio - 1.0))),
         "floor_s": floor_s,
         "notes": (
-            f"P={p} N={n} D={d} C={cf:.3g} chunk={place_chunk} dcd_block=16 (default); "
+            f"P={p} N={n} D={d} C={cf:.3g} chunk={place_chunk} dcd_block=16 (default), places split over {os.cpu_count()} threads; "
             f"ours and peer timed in the same process on the same data and C; objective ours/peer "
             f"max {ratio.max():.4f} mean {ratio.mean():.4f}; sign agreement min {same.min():.4f}; "
             f"dcd epochs median {np.median(epochs):.0f} max {epochs.max()}; "

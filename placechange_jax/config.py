@@ -130,6 +130,7 @@ class ClassifierConfig:
     hidden: int = 64  # mlp only
     learning_rate: float = 1e-2  # mlp only
     place_chunk: int = 256  # places trained per compiled call (bounded memory)
+    threads: int = 0  # slices of places trained at once from separate threads; 0 = cores
     max_points: int = 2048  # per-place cap on training points (seeded subsample beyond it)
 
 
@@ -279,6 +280,8 @@ def validate(cfg: Config) -> Config:
         _fail("classifier.scaling", c.scaling, "expected l2 | rootsift | none")
     if c.steps < 1:
         _fail("classifier.steps", c.steps, "must be >= 1")
+    if c.threads < 0:
+        _fail("classifier.threads", c.threads, "must be >= 0 (0 = number of cores)")
     if c.place_chunk < 1 or c.max_points < 2:
         _fail(
             "classifier.place_chunk/max_points",

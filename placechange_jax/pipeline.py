@@ -35,7 +35,7 @@ from placechange_jax.bank import ClassifierBank, save_bank, score_queries
 from placechange_jax.config import ClassifierConfig, Config, ConfigError, validate
 from placechange_jax.data import load_dataset
 from placechange_jax.data.queries import Queries, select_queries
-from placechange_jax.data.sequence import DatasetError, Sequence
+from placechange_jax.data.sequence import Sequence
 from placechange_jax.features import SiftFeatures, extract_lcf, extract_sift, pad_frames
 from placechange_jax.features.store import cache_key
 from placechange_jax.ops.svm import svmlight_c
@@ -43,7 +43,7 @@ from placechange_jax.places import PlaceTable, make_places
 from placechange_jax.predictors import sets as S
 from placechange_jax.predictors.families import ClassifierFamily, linear_svm, mlp
 from placechange_jax.predictors.scaling import scale_descriptors
-from placechange_jax.predictors.train import train_bank
+from placechange_jax.predictors.train import train_bank_threaded
 
 __all__ = [
     "PipelineError",
@@ -111,9 +111,9 @@ def train_sets(
         x, y, mask = S.gather(pool, sets, np.minimum(ids, n_places - 1), cfg.scaling)
         mask = mask & valid[:, None]
         c = cfg.c if cfg.c is not None else svmlight_c(jnp.asarray(x), jnp.asarray(mask))
-        fit = train_bank(
+        fit = train_bank_threaded(
             family, jnp.asarray(x), jnp.asarray(y), jnp.asarray(mask), c,
-            jax.random.fold_in(key, start),
+            jax.random.fold_in(key, start), threads=cfg.threads or os.cpu_count() or 1,
             steps=cfg.steps, tol=cfg.tol, learning_rate=cfg.learning_rate, place_chunk=chunk,
         )  # fmt: skip
         n = int(valid.sum())
@@ -430,6 +430,3 @@ def _print_summary(s: dict) -> None:
     for k, v in rows:
         t.add_row(k, v)
     console.print(t)
-
-
-__all__ += ["DatasetError"]

@@ -122,3 +122,21 @@ def test_train_bank_compiles_once():
         )
     )
     assert sweep(cs).objective.shape == (2, 2)
+
+
+def test_train_bank_threaded_equals_train_bank():
+    from placechange_jax.predictors.train import train_bank_threaded
+
+    rng = np.random.default_rng(12)
+    x = rng.standard_normal((4, 30, 5)).astype(np.float32)
+    y = np.where(x[..., 1] > 0, 1.0, -1.0).astype(np.float32)
+    y[3] = 1.0  # a one-class place keeps its flag through the slicing
+    mask = np.ones((4, 30), bool)
+    key = jax.random.key(0)
+    one = train.train_bank(families.linear_svm(), x, y, mask, 1.0, key)
+    two = train_bank_threaded(families.linear_svm(), x, y, mask, 1.0, key, threads=3)
+    np.testing.assert_array_equal(np.asarray(two.trained), np.asarray(one.trained))
+    np.testing.assert_allclose(np.asarray(two.objective), np.asarray(one.objective), rtol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(two.params.w), np.asarray(one.params.w), rtol=1e-5, atol=1e-6
+    )

@@ -128,3 +128,31 @@ def test_multirun_smoke(home, tmp_path):
     assert len(summaries) == 2
     modes = {json.loads(p.read_text())["settings"]["selection"]["name"] for p in summaries}
     assert modes == {"pose", "random"}
+
+
+def test_a_place_without_features_is_named():
+    import numpy as np
+
+    from placechange_jax.config import UPDConfig
+    from placechange_jax.features import SiftFeatures
+    from placechange_jax.places import make_places
+
+    counts = np.array([5, 3, 0, 0, 4, 2])  # frames 2-3 (place 1 of the time cue) have no SIFT
+    sift = SiftFeatures(
+        np.zeros((counts.sum(), 128), np.uint8),
+        np.zeros((counts.sum(), 5), np.float32),
+        np.concatenate([[0], np.cumsum(counts)]),
+        "test",
+    )
+    table, _ = make_places(UPDConfig(name="time", num_places=3), 6, np.zeros((6, 2)))
+    with pytest.raises(pipeline.PipelineError, match=r"place 1 \(frames 2\.\.3"):
+        pipeline.check_places(sift, table.place.astype(np.int64), table)
+
+
+def test_mlp_family_runs_end_to_end(home):
+    s = pipeline.run(
+        _cfg(home, home / "mlp", **{"classifier.family": "mlp", "classifier.hidden": 8,
+                                    "classifier.steps": 30, "experiment.figures": False})
+    )  # fmt: skip
+    assert s["settings"]["classifier"]["family"] == "mlp"
+    assert 1 <= s["mean_rank"] and s["n_queries"] >= 1

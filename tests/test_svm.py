@@ -198,3 +198,17 @@ def test_bad_shapes_raise():
         svm.train_svm_bank(x, np.ones((2, 5)), None, np.ones(3))
     with pytest.raises(ValueError, match="loss"):
         svm.train_svm_bank(x, np.ones((2, 5)), None, 1.0, loss="log")
+
+
+def test_threaded_bank_equals_one_call():
+    from placechange_jax.ops.svm import train_svm_bank_threaded
+
+    rng = np.random.default_rng(11)
+    p, n, d = 5, 40, 6  # 5 places over 2 threads: slices of 3, the second aligned to the end
+    x = rng.standard_normal((p, n, d)).astype(np.float32)
+    y = np.where(x[..., 0] + 0.3 * rng.standard_normal((p, n)) > 0, 1.0, -1.0).astype(np.float32)
+    mask = rng.random((p, n)) < 0.9
+    one = svm.train_svm_bank(x, y, mask, 1.0)
+    two = train_svm_bank_threaded(x, y, mask, 1.0, threads=2)
+    np.testing.assert_allclose(np.asarray(two.w), np.asarray(one.w), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(two.b), np.asarray(one.b), rtol=1e-5, atol=1e-6)

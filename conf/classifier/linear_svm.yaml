@@ -6,4 +6,5 @@ scaling: l2
 steps: 300
 tol: 1e-4
 place_chunk: 256
+threads: 0
 max_points: 2048

@@ -7,4 +7,5 @@ steps: 300
 hidden: 64
 learning_rate: 1e-2
 place_chunk: 256
+threads: 0
 max_points: 2048

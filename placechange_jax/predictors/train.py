@@ -10,6 +10,7 @@ coordinate descent) is trained by it when ``solver="auto"``.
 from __future__ import annotations
 
 import functools
+import os
 from typing import Any, NamedTuple
 
 import jax
@@ -17,7 +18,7 @@ import jax.numpy as jnp
 import optax
 from jax import lax
 
-from placechange_jax.ops.svm import map_place_chunks
+from placechange_jax.ops.svm import map_place_chunks, thread_place_slices
 from placechange_jax.predictors.families import ClassifierFamily
 
 SOLVERS = ("auto", "optax")
@@ -133,6 +134,33 @@ def train_bank(
         place_chunk,
     )
     return BankFit(params, trained, objective)
+
+
+def train_bank_threaded(
+    family: ClassifierFamily,
+    x: jax.Array,
+    y: jax.Array,
+    mask: jax.Array | None,
+    c: jax.Array | float,
+    key: jax.Array,
+    *,
+    threads: int | None = None,
+    **kwargs: Any,
+) -> BankFit:
+    """:func:`train_bank` over ``threads`` (default: all cores) slices of the place axis at once.
+
+    Each slice is one compiled call dispatched from its own thread (see
+    ``ops.svm.thread_place_slices``); all slices share ``key``. Host-level: inside ``jit`` or
+    ``vmap`` (a C sweep) call :func:`train_bank` itself.
+    """
+    n_places = x.shape[0]
+    mask = jnp.ones(jnp.shape(y), bool) if mask is None else mask
+    c = jnp.broadcast_to(jnp.asarray(c, jnp.float32), (n_places,))
+
+    def fn(xs, ys, ms, cs):
+        return train_bank(family, xs, ys, ms, cs, key, **kwargs)
+
+    return thread_place_slices(fn, (x, y, mask, c), n_places, threads or os.cpu_count() or 1)
 
 
 def score_bank(family: ClassifierFamily, params: Any, x: jax.Array) -> jax.Array:
