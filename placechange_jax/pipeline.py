@@ -405,13 +405,17 @@ def _plain(x):
     return str(x)
 
 
+def _ts(threshold: float | None) -> str:
+    return "" if threshold is None else f", Ts={threshold:.4g}"
+
+
 def _print_summary(s: dict) -> None:
     t = Table(title=f"placechange — {s['dataset']['sequence']}", show_header=False)
     t.add_column("key", style="bold")
     t.add_column("value")
     upd = s["settings"]["upd"]
     rows = [
-        ("places (UPD)", f"{s['n_places']} ({upd.get('upd')}, Ts={upd.get('threshold')})"),
+        ("places (UPD)", f"{s['n_places']} ({upd.get('upd')}" + _ts(upd.get("threshold")) + ")"),
         (
             "nuisance",
             f"Tn={s['settings']['nuisance']['tn']:g} %"
