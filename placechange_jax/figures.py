@@ -98,11 +98,8 @@ def _grid(tiles, cols: int) -> np.ndarray:
     return np.vstack([np.hstack(tiles[i : i + cols]) for i in range(0, len(tiles), cols)])
 
 
-def run_figures(
-    out: Path, seq, sift, table, batch, anomaly, nuisance, result, place_of_frame
-) -> list[Path]:
+def run_figures(out: Path, seq, table, batch, anomaly, nuisance, result) -> list[Path]:
     """Writes Fig. A, C (when there is a nuisance bank) and D for the best-ranked query."""
-    del sift, place_of_frame
     out = Path(out)
     paths = []
     q = int(np.argmin(np.where(result["miss"], np.iinfo(np.int32).max, result["rank"])))

@@ -18,7 +18,6 @@ import csv
 import dataclasses
 import hashlib
 import json
-import math
 import os
 import time
 from pathlib import Path
@@ -110,7 +109,8 @@ def train_sets(
         valid = ids < n_places
         x, y, mask = S.gather(pool, sets, np.minimum(ids, n_places - 1), cfg.scaling)
         mask = mask & valid[:, None]
-        c = cfg.c if cfg.c is not None else svmlight_c(jnp.asarray(x), jnp.asarray(mask))
+        # SVMlight's default C is a property of each SVM's own training set: one per place.
+        c = cfg.c if cfg.c is not None else svmlight_c(x, mask, per_place=True)
         fit = train_bank_threaded(
             family, jnp.asarray(x), jnp.asarray(y), jnp.asarray(mask), c,
             jax.random.fold_in(key, start), threads=cfg.threads or os.cpu_count() or 1,
@@ -290,7 +290,8 @@ def run(cfg: Config) -> dict[str, Any]:
             nuisance_bank = train_sets(
                 family, npool, nsets, ccfg, jax.random.fold_in(key, 1), "nuisance"
             )
-            nuisance_bank.meta["matched_fraction"] = float(matched[sift.offsets[0] :].mean())
+            map_rows = place_of_frame[np.repeat(np.arange(len(seq)), sift.counts())] >= 0
+            nuisance_bank.meta["matched_fraction"] = float(matched[map_rows].mean())
 
     with timer("anomaly"):
         asets, apool = S.anomaly_sets(
@@ -328,9 +329,7 @@ def run(cfg: Config) -> dict[str, Any]:
         if cfg.experiment.figures:
             from placechange_jax import figures as F
 
-            figures = F.run_figures(
-                out, seq, sift, table, batch, anomaly, nuisance, result, place_of_frame
-            )
+            figures = F.run_figures(out, seq, table, batch, anomaly, nuisance, result)
 
     summary = {
         "dataset": {
@@ -400,8 +399,6 @@ def _plain(x):
         return x.item()
     if isinstance(x, np.ndarray):
         return x.tolist()
-    if isinstance(x, float) and math.isnan(x):
-        return None
     return str(x)
 
 
