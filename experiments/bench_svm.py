@@ -1,6 +1,7 @@
 """SVM-bank benchmark rows: ours (one compiled call) vs a scikit-learn ``LinearSVC`` loop.
 
-Ours = ``train_svm_bank_threaded``: one compiled dual-CD call per slice of places, a slice per core.
+Ours = ``train_svm_bank_threaded``: one compiled dual-CD call per slice of places, a slice per core,
+with the solver's defaults (16-place cache blocks; two full sweeps, then working-set phases).
 
 Run alone (about 2-4 minutes on a 2-core CPU; ``--quick`` for seconds)::
 
@@ -106,7 +107,7 @@ def _case(name: str, p: int, n: int, d: int, *, place_chunk: int, peer_repeats: 
         "max_rel_err": float(np.max(np.abs(ratio - 1.0))),
         "floor_s": floor_s,
         "notes": (
-            f"P={p} N={n} D={d} C={cf:.3g} chunk={place_chunk} dcd_block=16 (default), places split over {os.cpu_count()} threads; "
+            f"P={p} N={n} D={d} C={cf:.3g} chunk={place_chunk} solver defaults (dcd_block=16, full_epochs=2, working_set=0.2, ws_epochs=4), places split over {os.cpu_count()} threads; "
             f"ours and peer timed in the same process on the same data and C; objective ours/peer "
             f"max {ratio.max():.4f} mean {ratio.mean():.4f}; sign agreement min {same.min():.4f}; "
             f"dcd epochs median {np.median(epochs):.0f} max {epochs.max()}; "

@@ -212,3 +212,53 @@ def test_threaded_bank_equals_one_call():
     two = train_svm_bank_threaded(x, y, mask, 1.0, threads=2)
     np.testing.assert_allclose(np.asarray(two.w), np.asarray(one.w), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(two.b), np.asarray(one.b), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("k", [1, 7, 40, 299])
+def test_smallest_selects_the_k_smallest(k):
+    rng = np.random.default_rng(k)
+    s = rng.standard_normal((5, 300)).astype(np.float32) * 10.0 ** rng.uniform(-3, 3, (5, 1))
+    s[rng.random(s.shape) < 0.1] = np.inf  # never selected
+    s[0, 3:8] = -np.inf  # always selected first
+    s[1, :] = np.inf  # nothing to select
+    s[2, 10:60] = 0.5  # ties
+    idx, filled = (np.asarray(a) for a in svm._smallest(jnp.asarray(s), k))
+    assert idx.shape == filled.shape == (5, k)
+    for r in range(5):
+        got = idx[r][filled[r]]
+        assert len(set(got.tolist())) == len(got)  # no index twice
+        finite_or_neg = np.flatnonzero(s[r] < np.inf)
+        if len(finite_or_neg) == 0:
+            assert len(got) == 0
+            continue
+        assert np.all(s[r][got] < np.inf)
+        order = np.sort(s[r][finite_or_neg])
+        kth = order[min(k, len(order)) - 1]
+        # everything strictly below the k-th smallest is in; nothing above it is
+        assert set(np.flatnonzero(s[r] < kth).tolist()) <= set(got.tolist())
+        assert np.all(s[r][got] <= kth)
+        # all of the k-th value's ties that fit are taken, unless they would overflow k
+        assert len(got) == k or len(got) == np.sum(s[r] <= kth) or len(got) == np.sum(s[r] < kth)
+
+
+def test_working_set_phases_reach_the_full_sweep_optimum():
+    rng = np.random.default_rng(12)
+    x, y, mask = _data(rng, 6, 400, 10, 1.0)  # overlapping classes: many bounded α
+    kw = dict(tol=1e-6, gap_tol=1e-5, max_epochs=5000, return_info=True)
+    full, info_f = svm.train_svm_bank(x, y, mask, 1.0, working_set=1.0, **kw)
+    ws, info_w = svm.train_svm_bank(x, y, mask, 1.0, working_set=0.1, ws_epochs=3, **kw)
+    assert np.all(np.asarray(info_w.rel_gap) <= 1e-5) and np.all(np.asarray(info_f.rel_gap) <= 1e-5)
+    of = np.asarray(svm.svm_objective(full, x, y, mask, 1.0))
+    ow = np.asarray(svm.svm_objective(ws, x, y, mask, 1.0))
+    np.testing.assert_allclose(ow, of, rtol=2e-5)
+    # at the default certified gap both are within 0.1 % of the optimum
+    d, info_d = svm.train_svm_bank(x, y, mask, 1.0, return_info=True)
+    assert np.all(np.asarray(info_d.rel_gap) <= 1e-3)
+    assert np.all(np.asarray(svm.svm_objective(d, x, y, mask, 1.0)) <= of * 1.001 + 1e-6)
+
+
+@pytest.mark.parametrize("bad", [0.0, -0.5, 1.5])
+def test_working_set_out_of_range_raises(bad):
+    x = np.zeros((2, 50, 3), np.float32)
+    with pytest.raises(ValueError, match="working_set"):
+        svm.train_svm_bank(x, np.ones((2, 50)), None, 1.0, working_set=bad)

@@ -20,15 +20,22 @@ Solvers:
   ``(P(w) − D(α)) / P(w)`` drops below ``gap_tol``. Weak duality makes the second rule a
   certificate: ``P(w) ≤ P* / (1 − gap_tol)``. Freezing is per place, so a place's result does not
   depend on which other places share its chunk.
-  Speed: a coordinate step is memory-bound (it reads a (B, D) slice and reads/writes w), so
-  each chunk is solved ``dcd_block`` (16) places at a time: a block's points stay in cache
-  across its epochs, about 2× faster than streaming a 256-place chunk from DRAM every epoch,
-  and a block stops as soon as its own slowest place converges. Tried and not kept (slower
-  on a 2-core XLA:CPU): liblinear-style shrinking with a per-place row table (the per-step
-  (B, D) row gather costs ~4× a contiguous slice, eating the ~2.5× fewer steps) or with a
-  physical per-phase reordering of the block (the copy per phase and per-step projected-
-  gradient tracking cost about what the skipped coordinates save, because the active set
-  only shrinks after ~10 full epochs on overlapping classes); unrolling the step.
+  Speed: each chunk is solved ``dcd_block`` (16) places at a time, so a block's points stay
+  in cache across its sweeps (about 2× faster than streaming a 256-place chunk from DRAM),
+  and a block stops as soon as its own slowest place converges. After ``full_epochs`` (2)
+  full sweeps, the hinge solver shrinks in bulk: each phase takes a full pass to compute
+  every gradient, keeps per place the ``working_set`` fraction (20 %) of coordinates least
+  settled at a bound, copies their points into one contiguous block and runs ``ws_epochs``
+  (4) sweeps over those only; a place stops only on the full-data check. On the benchmark's
+  overlapping classes this is 1.3-2× faster than full sweeps to the same certified gap.
+  Tried and not kept (slower on a 2-core XLA:CPU): liblinear's per-step shrinking with a
+  per-place row table (the per-step (B, D) row gather costs ~4× a contiguous slice); a
+  Gram-blocked sweep (B coordinates per step from a precomputed B×B Gram: fixed blocks need
+  ~2× the epochs of a fresh permutation, and batched small matvecs are no faster on XLA:CPU
+  than the step itself); extrapolating along the last epoch's dual direction (28 → 19
+  epochs for 1.5 more passes each); ``lax.top_k`` for the working set (half a sweep per call;
+  :func:`_smallest` bisects a threshold instead); unrolling the step or splitting its
+  reduction.
 * ``solver="optax"``: primal L-BFGS (``optax.lbfgs``) per place, ``vmap``-ped. ``squared_hinge``
   is smooth and solved directly; ``hinge`` is solved by continuation on a Huber-smoothed hinge
   whose smoothing width shrinks geometrically (the smoothed loss is within ``μ/2`` of the hinge
@@ -313,33 +320,104 @@ def _train_slice(x, y, mask, c, *, key, kwargs):
 # ----------------------------------------------------------------------------------------------
 
 
+def _smallest(score: jax.Array, k: int, iters: int = 16) -> tuple[jax.Array, jax.Array]:
+    """Indices of up to ``k`` smallest finite-or-``-inf`` entries per row; cheaper than top_k.
+
+    A bisection on the threshold (``iters`` compare-and-count passes over (C, N)) finds the
+    largest ``τ`` with ``#{score <= τ} <= k``, then a cumulative sum compacts the selected
+    indices (ascending) into ``k`` slots. ``+inf`` entries are never selected; if more than
+    ``k`` entries are ``-inf`` the first ``k`` of them are kept. (``lax.top_k`` over (16, 2048)
+    costs about half a coordinate sweep on XLA:CPU; this costs a few percent.)
+
+    Returns:
+      ``idx (C, k)`` int32 (unfilled slots point at 0) and ``filled (C, k)`` bool.
+    """
+    finite = jnp.isfinite(score)
+    lo = jnp.min(jnp.where(finite, score, jnp.inf), axis=1)
+    hi = jnp.max(jnp.where(finite, score, -jnp.inf), axis=1)
+    lo, hi = jnp.where(jnp.isfinite(lo), lo, 0.0), jnp.where(jnp.isfinite(hi), hi, 0.0)
+    count = lambda t: jnp.sum(score <= t[:, None], axis=1)
+
+    def bisect(_, bounds):
+        lo, hi = bounds
+        mid = 0.5 * (lo + hi)
+        ok = count(mid) <= k
+        return jnp.where(ok, mid, lo), jnp.where(ok, hi, mid)
+
+    lo = jnp.nextafter(lo, -jnp.inf)  # count(lo) counts only the -inf entries
+    lo, hi = lax.fori_loop(0, iters, bisect, (lo, hi))
+    tau = jnp.where(count(hi) <= k, hi, lo)
+    sel = score <= tau[:, None]
+    pos = jnp.cumsum(sel, axis=1) - 1  # slot of each selected entry
+    n = score.shape[1]
+    lanes = jnp.arange(score.shape[0])[:, None]
+    idx = jnp.zeros((score.shape[0], k), jnp.int32)
+    idx = idx.at[lanes, jnp.where(sel & (pos < k), pos, k)].set(
+        jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32), score.shape), mode="drop"
+    )
+    filled = jnp.arange(k)[None, :] < jnp.minimum(jnp.sum(sel, axis=1), k)[:, None]
+    return idx, filled
+
+
 class _DCDState(NamedTuple):
     alpha: jax.Array  # (C, N) dual variables, 0 <= alpha <= U
     w: jax.Array  # (C, D) w = sum_i alpha_i y_i x_i
     wb: jax.Array  # (C,) weight of the constant feature s
     active: jax.Array  # (C,) bool, place not yet converged
-    epochs: jax.Array  # (C,) int32
+    epochs: jax.Array  # (C,) int32 sweeps (full or working-set) the place ran
     pg_gap: jax.Array  # (C,)
     rel_gap: jax.Array  # (C,)
-    epoch: jax.Array  # () int32
+    sweeps: jax.Array  # () int32 sweeps the block ran (the epoch cap counts these)
+    phase: jax.Array  # () int32 working-set phases done
 
 
 def _dcd_chunk(
-    start, x, y, mask, c, key, *, loss, tol, gap_tol, max_epochs, s, dtype, unroll, gap_every
+    start,
+    x,
+    y,
+    mask,
+    c,
+    key,
+    *,
+    loss,
+    tol,
+    gap_tol,
+    max_epochs,
+    s,
+    dtype,
+    unroll,
+    gap_every,
+    full_epochs,
+    ws_size,
+    ws_epochs,
 ):
-    """Dual coordinate descent on one chunk of places. x (C, N, D), y/mask (C, N), c (C,).
+    """Dual coordinate descent on one block of places. x (C, N, D), y/mask (C, N), c (C,).
 
-    liblinear's L1/L2-loss dual CD without shrinking, vectorised over the C places: each epoch
-    visits the coordinates in a fresh random order shared by the places (seeded by ``key`` and
-    the epoch only, so a place's iterates do not depend on its chunk), and step ``t`` updates
-    coordinate ``perm[t]`` of every place at once: a (C, D) slice of ``x``, one dot and one axpy.
-    Why no per-place order or shrinking: both need a per-place gather of ``x`` rows, which on
-    XLA:CPU is an element-wise loop several times slower than the contiguous slice used here.
-    Alpha is permuted into visiting order once per epoch, read as the scan's inputs and
-    written as its outputs, then scattered back (a scan carrying all of alpha copies it every
-    step on XLA:CPU).
+    liblinear's L1/L2-loss dual CD vectorised over the C places: step ``t`` of a sweep updates
+    coordinate ``perm[t]`` of every place at once (a (C, D) slice of points, one dot and one
+    axpy), in a fresh random order per sweep shared by the places (seeded by ``key``, the phase
+    and the sweep only, so a place's iterates do not depend on its block).
+
+    Two stages:
+
+    1. ``full_epochs`` sweeps over all N coordinates (a duality-gap check every ``gap_every``).
+    2. Working-set phases (shrinking, done in bulk): from the gradient of a full pass over the
+       data, each place keeps the ``ws_size`` coordinates least settled at a bound (free ones
+       first, then those whose gradient pushes them off their bound, then those at a bound with
+       the smallest gradient; free ones by largest |g| first, so none starves when they
+       outnumber the slots), gathers their points into a contiguous (ws_size, C, D) copy, and
+       runs up to ``ws_epochs`` sweeps over only those (stopping a place when liblinear's
+       projected-gradient gap over its working set is <= ``tol``). The other α stay fixed.
+       Every phase starts with the full check, so a place stops only on a full-data
+       certificate: ``pg_gap <= tol`` or ``rel_gap <= gap_tol`` over all of its points.
+
+    Why bulk phases instead of liblinear's per-step shrinking: skipping coordinates one at a
+    time needs a per-place row gather every step (several times a contiguous slice on
+    XLA:CPU); one gather per phase costs a fraction of a sweep, and a working set of a fifth of
+    the points makes each of its sweeps ~5× cheaper. A place's iterates do not depend on its
+    block except through the block's sweep cap (``max_epochs`` counts the block's sweeps).
     """
-    del start  # the permutation is shared by all places
+    del start  # the permutations are shared by all places
     cp, n, _ = x.shape
     yy = jnp.where(y > 0, 1.0, -1.0).astype(dtype)  # (C, N)
     c = c.astype(dtype)
@@ -352,30 +430,48 @@ def _dcd_chunk(
     qd = sq + s * s + diag[:, None]  # Q_ii of the augmented point [x_i, s] (>= s² > 0)
     inf = jnp.asarray(jnp.inf, dtype)
 
-    def step(carry, inp):
-        w, wb, active = carry
-        j, a, yi, qi, on = inp  # () and (C,) x4: coordinate j of every place
-        xi = lax.dynamic_index_in_dim(x, j, axis=1, keepdims=False).astype(dtype)  # (C, D)
-        g = yi * (jnp.sum(w * xi, axis=-1) + wb * s) - 1.0 + diag * a  # dual gradient
-        a_new = jnp.where(on & active, jnp.clip(a - g / qi, 0.0, upper), a)
-        d = (a_new - a) * yi  # (C,)
-        w = w + d[:, None] * xi
-        wb = wb + d * s
-        return (w, wb, active), a_new
+    def projected(g, a, ub):
+        return jnp.where(a <= 0, jnp.minimum(g, 0.0), jnp.where(a >= ub, jnp.maximum(g, 0.0), g))
 
-    def gaps(alpha, w, wb):
-        """(pg_gap, rel_gap) per place from one pass over the data at the current iterate.
+    def sweep(row, w, wb, perm, alpha, yv, qv, track):
+        """One DCD pass in the order ``perm`` over slots of (C, M) arrays; ``row(j)`` -> (C, D).
 
-        pg_gap: liblinear's max PG − min PG over all valid coordinates (here evaluated at the
-        end-of-epoch w, i.e. a full-set check). rel_gap: (P(w) − D(α)) / P(w) with the dual
-        D(α) = Σα − ½‖w̃‖² − ½ Σ diag α²; weak duality makes it >= 0 up to rounding.
+        ``qv`` is Q_ii, or +inf for a slot that must not move (padding, a converged place):
+        its step ``g / Q_ii`` is then exactly 0, so no mask is needed in the step. Returns the
+        new ``w, wb, alpha`` and, when ``track``, liblinear's projected-gradient gap over the
+        movable slots (``-inf`` for a place with none).
+        """
+
+        def step(carry, inp):
+            w, wb, *hilo = carry
+            j, a, yi, qi = inp  # () and (C,) x3: slot j of every place
+            xi = row(j).astype(dtype)  # (C, D)
+            g = yi * (jnp.sum(w * xi, axis=-1) + wb * s) - 1.0 + diag * a  # dual gradient
+            a_new = jnp.clip(a - g / qi, 0.0, upper)
+            d = (a_new - a) * yi  # (C,)
+            if track:
+                pg = jnp.where(qi < inf, projected(g, a, upper), 0.0)
+                hilo = [jnp.maximum(hilo[0], pg), jnp.minimum(hilo[1], pg)]
+            return (w + d[:, None] * xi, wb + d * s, *hilo), a_new
+
+        take = lambda a: a[:, perm].T  # (M, C) in visiting order
+        init = (w, wb) + ((jnp.full_like(c, -inf), jnp.full_like(c, inf)) if track else ())
+        (w, wb, *hilo), a_new = lax.scan(
+            step, init, (perm, take(alpha), take(yv), take(qv)), unroll=unroll
+        )
+        alpha = alpha.at[:, perm].set(a_new.T, unique_indices=True)
+        return w, wb, alpha, (hilo[0] - hilo[1] if track else None)
+
+    def full_check(alpha, w, wb):
+        """(pg_gap, rel_gap, g) per place from one pass over all points at the current iterate.
+
+        pg_gap: liblinear's max PG − min PG over all valid coordinates. rel_gap:
+        (P(w) − D(α)) / P(w) with the dual D(α) = Σα − ½‖w̃‖² − ½ Σ diag α²; weak duality makes
+        it >= 0 up to rounding. g: (C, N) dual gradient.
         """
         f = jnp.einsum("cnd,cd->cn", x.astype(dtype), w) + (wb * s)[:, None]  # (C, N)
         g = yy * f - 1.0 + diag[:, None] * alpha  # (C, N) dual gradient
-        ub = upper[:, None]
-        pg = jnp.where(
-            alpha <= 0, jnp.minimum(g, 0.0), jnp.where(alpha >= ub, jnp.maximum(g, 0.0), g)
-        )
+        pg = projected(g, alpha, upper[:, None])
         pg_gap = jnp.max(jnp.where(mask, pg, -inf), axis=1) - jnp.min(
             jnp.where(mask, pg, inf), axis=1
         )
@@ -384,29 +480,84 @@ def _dcd_chunk(
         half_w2 = 0.5 * (jnp.sum(w * w, axis=-1) + wb * wb)
         primal = half_w2 + c * jnp.sum(terms, axis=1)
         dual = jnp.sum(alpha, axis=1) - half_w2 - 0.5 * diag * jnp.sum(alpha * alpha, axis=1)
-        return pg_gap, (primal - dual) / jnp.maximum(primal, jnp.finfo(dtype).tiny)
+        return pg_gap, (primal - dual) / jnp.maximum(primal, jnp.finfo(dtype).tiny), g
 
-    def epoch(st: _DCDState) -> _DCDState:
-        perm = jax.random.permutation(jax.random.fold_in(key, st.epoch), n).astype(jnp.int32)
-        take = lambda a: a[:, perm].T  # (N, C) in visiting order
-        xs = (perm, take(st.alpha), take(yy), take(qd), take(mask))
-        (w, wb, _), a_new = lax.scan(step, (st.w, st.wb, st.active), xs, unroll=unroll)
-        alpha = st.alpha.at[:, perm].set(a_new.T, unique_indices=True)
-        check = (st.epoch % gap_every == gap_every - 1) | (st.epoch == max_epochs - 1)
-        pg_gap, rel_gap = lax.cond(
-            check, gaps, lambda *_: (jnp.full_like(c, inf), jnp.full_like(c, inf)), alpha, w, wb
-        )
+    def record(st, pg_gap, rel_gap, check):
         done = check & ((pg_gap <= tol) | (rel_gap <= gap_tol))
         keep = lambda new, old: jnp.where(st.active & check, new, old)
-        return _DCDState(
+        return st._replace(
+            active=st.active & ~done,
+            pg_gap=keep(pg_gap, st.pg_gap),
+            rel_gap=keep(rel_gap, st.rel_gap),
+        )
+
+    # Stage 1: full sweeps.
+    def full_epoch(st: _DCDState) -> _DCDState:
+        perm = jax.random.permutation(jax.random.fold_in(key, st.sweeps), n).astype(jnp.int32)
+        row = lambda j: lax.dynamic_index_in_dim(x, j, axis=1, keepdims=False)
+        q = jnp.where(mask & st.active[:, None], qd, inf)
+        w, wb, alpha, _ = sweep(row, st.w, st.wb, perm, st.alpha, yy, q, False)
+        st = st._replace(
+            alpha=alpha,
+            w=w,
+            wb=wb,
+            epochs=st.epochs + st.active.astype(jnp.int32),
+            sweeps=st.sweeps + 1,
+        )
+        check = (st.sweeps % gap_every == 0) | (st.sweeps == max_epochs)
+        pg_gap, rel_gap = lax.cond(
+            check,
+            lambda *a: full_check(*a)[:2],
+            lambda *_: (jnp.full_like(c, inf), jnp.full_like(c, inf)),
             alpha,
             w,
             wb,
-            st.active & ~done,
-            st.epochs + st.active.astype(jnp.int32),
-            keep(pg_gap, st.pg_gap),
-            keep(rel_gap, st.rel_gap),
-            st.epoch + 1,
+        )
+        return record(st, pg_gap, rel_gap, check)
+
+    # Stage 2: working-set phases.
+    lanes = jnp.arange(cp)[:, None]
+
+    def phase(st: _DCDState) -> _DCDState:
+        pg_gap, rel_gap, g = full_check(st.alpha, st.w, st.wb)
+        st = record(st, pg_gap, rel_gap, jnp.bool_(True))
+        # How settled each coordinate is: at a bound, the gradient's push into it (negative:
+        # it would leave the bound). Free ones come first (below every bound one), the
+        # farthest from optimality (largest |g|) first, so none starves when they outnumber M.
+        top = jnp.max(jnp.where(mask, jnp.abs(g), 0.0), axis=1, keepdims=True) + 1.0
+        settled = jnp.where(
+            st.alpha <= 0, g, jnp.where(st.alpha >= upper[:, None], -g, -top - jnp.abs(g))
+        )
+        idx, filled = _smallest(jnp.where(mask, settled, inf), ws_size)  # (C, M)
+        xw = x[lanes.T, idx.T]  # (M, C, D): slot j of every place is one contiguous slab
+        pick = lambda a: jnp.take_along_axis(a, idx, axis=1)
+        yw = pick(yy)
+        qw = jnp.where(filled & st.active[:, None], pick(qd), inf)
+        row = lambda j: lax.dynamic_index_in_dim(xw, j, axis=0, keepdims=False)
+        pkey = jax.random.fold_in(key, -1 - st.phase)
+
+        def inner_cond(carry):
+            _, _, _, live, _, e, sweeps = carry
+            return jnp.any(live) & (e < ws_epochs) & (sweeps < max_epochs)
+
+        def inner(carry):
+            aw, w, wb, live, ran, e, sweeps = carry
+            perm = jax.random.permutation(jax.random.fold_in(pkey, e), ws_size).astype(jnp.int32)
+            w, wb, aw, gap = sweep(
+                row, w, wb, perm, aw, yw, jnp.where(live[:, None], qw, inf), True
+            )
+            ran = ran + live.astype(jnp.int32)
+            return aw, w, wb, live & ~(gap <= tol), ran, e + 1, sweeps + 1
+
+        carry = (pick(st.alpha), st.w, st.wb, st.active, jnp.zeros_like(st.epochs), 0, st.sweeps)
+        aw, w, wb, _, ran, _, sweeps = lax.while_loop(inner_cond, inner, carry)
+        return st._replace(
+            alpha=st.alpha.at[lanes, jnp.where(filled, idx, n)].set(aw, mode="drop"),
+            w=w,
+            wb=wb,
+            epochs=st.epochs + ran,
+            sweeps=sweeps,
+            phase=st.phase + 1,
         )
 
     st = _DCDState(
@@ -417,9 +568,20 @@ def _dcd_chunk(
         epochs=jnp.zeros((cp,), jnp.int32),
         pg_gap=jnp.zeros((cp,), dtype),
         rel_gap=jnp.zeros((cp,), dtype),
-        epoch=jnp.int32(0),
+        sweeps=jnp.int32(0),
+        phase=jnp.int32(0),
     )
-    st = lax.while_loop(lambda s_: jnp.any(s_.active) & (s_.epoch < max_epochs), epoch, st)
+    full_cap = max_epochs if ws_size >= n else min(full_epochs, max_epochs)
+    st = lax.while_loop(lambda s_: jnp.any(s_.active) & (s_.sweeps < full_cap), full_epoch, st)
+    if ws_size < n:
+        st = lax.while_loop(lambda s_: jnp.any(s_.active) & (s_.sweeps < max_epochs), phase, st)
+        # The epoch cap can end a phase before its check: one last full check records the gap.
+        st = lax.cond(
+            jnp.any(st.active),
+            lambda s_: record(s_, *full_check(s_.alpha, s_.w, s_.wb)[:2], s_.active),
+            lambda s_: s_,
+            st,
+        )
     return st.w, st.wb * s, SVMInfo(st.epochs, st.pg_gap, st.rel_gap)
 
 
@@ -491,6 +653,13 @@ def _optax_chunk(start, x, y, mask, c, key, *, loss, steps, stages, mu0, s, dtyp
 # ----------------------------------------------------------------------------------------------
 
 
+def _ws_size(n: int, fraction: float) -> int:
+    """Working-set size of the dcd solver's shrinking phases: ``fraction`` of N, at least 32."""
+    if not 0.0 < fraction <= 1.0:
+        raise ValueError(f"train_svm_bank: working_set={fraction!r}: expected a fraction in (0, 1]")
+    return min(n, max(32, -(-int(round(fraction * n * 1e6)) // 1_000_000)))
+
+
 def _check_loss(loss: str) -> None:
     if loss not in LOSSES:
         raise ValueError(f"svm loss={loss!r}: expected one of {LOSSES}")
@@ -521,6 +690,9 @@ def _check_shapes(x, y, mask, c) -> None:
         "unroll",
         "gap_every",
         "dcd_block",
+        "full_epochs",
+        "working_set",
+        "ws_epochs",
         "steps",
         "stages",
         "return_info",
@@ -544,6 +716,9 @@ def train_svm_bank(
     unroll: int = 1,
     gap_every: int = 2,
     dcd_block: int = 16,
+    full_epochs: int = 2,
+    working_set: float = 0.2,
+    ws_epochs: int = 4,
     steps: int = 100,
     stages: int = 4,
     mu0: float = 0.1,
@@ -581,6 +756,12 @@ def train_svm_bank(
         epoch streams the block's points once, so a block small enough to stay in cache
         (16 × 2,048 × 128 float32 = 16 MiB) runs each coordinate step about 2× faster than
         a 256-place block streamed from DRAM; a place's result does not depend on it.
+      full_epochs: dcd hinge: full sweeps before the working-set phases.
+      working_set: dcd hinge: fraction of each place's points (at least 32) its working-set
+        phases sweep; 1 turns shrinking off (full sweeps until convergence). squared_hinge
+        always sweeps fully (most of its α are free, so there is little to shrink).
+      ws_epochs: dcd hinge: sweeps over the working set per phase (a place leaves the phase
+        early when liblinear's projected-gradient gap over its working set is <= tol).
       steps: optax: L-BFGS iterations per smoothing stage.
       stages: optax hinge: smoothing stages, ``μ = mu0 · 10^−k``.
       mu0: optax hinge: first smoothing width.
@@ -614,6 +795,9 @@ def train_svm_bank(
             dtype=dtype,
             unroll=unroll,
             gap_every=max(1, int(gap_every)),
+            full_epochs=max(0, int(full_epochs)),
+            ws_size=_ws_size(x.shape[1], working_set) if loss == "hinge" else x.shape[1],
+            ws_epochs=max(1, int(ws_epochs)),
         )
 
         def chunk_fn(start, x_, y_, m_, c_, key_):
