@@ -492,6 +492,8 @@ def _dcd_chunk(
         )
 
     # Stage 1: full sweeps.
+    full_cap = max_epochs if ws_size >= n else min(full_epochs, max_epochs)
+
     def full_epoch(st: _DCDState) -> _DCDState:
         perm = jax.random.permutation(jax.random.fold_in(key, st.sweeps), n).astype(jnp.int32)
         row = lambda j: lax.dynamic_index_in_dim(x, j, axis=1, keepdims=False)
@@ -504,7 +506,8 @@ def _dcd_chunk(
             epochs=st.epochs + st.active.astype(jnp.int32),
             sweeps=st.sweeps + 1,
         )
-        check = (st.sweeps % gap_every == 0) | (st.sweeps == max_epochs)
+        # The first working-set phase starts with a full check: none needed just before it.
+        check = ((st.sweeps % gap_every == 0) & (st.sweeps < full_cap)) | (st.sweeps == max_epochs)
         pg_gap, rel_gap = lax.cond(
             check,
             lambda *a: full_check(*a)[:2],
@@ -571,7 +574,6 @@ def _dcd_chunk(
         sweeps=jnp.int32(0),
         phase=jnp.int32(0),
     )
-    full_cap = max_epochs if ws_size >= n else min(full_epochs, max_epochs)
     st = lax.while_loop(lambda s_: jnp.any(s_.active) & (s_.sweeps < full_cap), full_epoch, st)
     if ws_size < n:
         st = lax.while_loop(lambda s_: jnp.any(s_.active) & (s_.sweeps < max_epochs), phase, st)
