@@ -83,7 +83,8 @@ class SVMInfo(NamedTuple):
     """Solver diagnostics per place (returned with ``return_info=True``).
 
     Attributes:
-      epochs: (P,) int32, epochs (dcd) or L-BFGS iterations (optax) the place ran.
+      epochs: (P,) int32, sweeps (dcd: full and working-set sweeps; a working-set sweep visits
+        only ``working_set`` of the points) or L-BFGS iterations (optax) the place ran.
       pg_gap: (P,) liblinear's projected-gradient gap at the last epoch (dcd); the final
         gradient norm of the (smoothed) objective (optax).
       rel_gap: (P,) relative duality gap (P(w) − D(α)) / P(w) at the end (dcd); −1 (optax, no
@@ -748,7 +749,7 @@ def train_svm_bank(
       tol: dcd: stop a place when liblinear's projected-gradient gap is <= tol.
       gap_tol: dcd: stop a place when its relative duality gap is <= gap_tol (certifies
         ``P(w) <= P*/(1 − gap_tol)``).
-      max_epochs: dcd: epoch cap.
+      max_epochs: dcd: cap on the sweeps (full or working-set) a block of places runs.
       place_chunk: places trained together per ``lax.map`` step (memory bound).
       intercept_scaling: liblinear's ``s``: value of the appended constant feature.
       dtype: compute dtype (float32; float64 with ``jax_enable_x64``).
