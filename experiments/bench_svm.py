@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import inspect
 import json
 import os
 import warnings
@@ -35,6 +36,7 @@ from placechange_jax.ops.svm import (
     svm_objective,
     svm_scores,
     svmlight_c,
+    train_svm_bank,
     train_svm_bank_threaded,
 )
 
@@ -57,6 +59,13 @@ def make_places(key: jax.Array, p: int, n: int, d: int) -> tuple[jax.Array, jax.
         return x / jnp.maximum(jnp.linalg.norm(x, axis=-1, keepdims=True), 1e-12), y
 
     return jax.lax.map(one, jax.random.split(key, p))
+
+
+def _solver_defaults() -> str:
+    """The dcd speed settings ours runs with, read from ``train_svm_bank``'s signature."""
+    params = inspect.signature(train_svm_bank).parameters
+    names = ("dcd_block", "full_epochs", "working_set", "ws_epochs", "gap_tol")
+    return ", ".join(f"{k}={params[k].default}" for k in names)
 
 
 def _peer_fit(xn: np.ndarray, yn: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray]:
@@ -107,7 +116,7 @@ def _case(name: str, p: int, n: int, d: int, *, place_chunk: int, peer_repeats: 
         "max_rel_err": float(np.max(np.abs(ratio - 1.0))),
         "floor_s": floor_s,
         "notes": (
-            f"P={p} N={n} D={d} C={cf:.3g} chunk={place_chunk} solver defaults (dcd_block=16, full_epochs=2, working_set=0.2, ws_epochs=4), places split over {os.cpu_count()} threads; "
+            f"P={p} N={n} D={d} C={cf:.3g} chunk={place_chunk} solver defaults ({_solver_defaults()}), places split over {os.cpu_count()} threads; "
             f"ours and peer timed in the same process on the same data and C; objective ours/peer "
             f"max {ratio.max():.4f} mean {ratio.mean():.4f}; sign agreement min {same.min():.4f}; "
             f"dcd epochs median {np.median(epochs):.0f} max {epochs.max()}; "

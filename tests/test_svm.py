@@ -258,7 +258,8 @@ def test_working_set_phases_reach_the_full_sweep_optimum():
 
 
 @pytest.mark.parametrize("bad", [0.0, -0.5, 1.5])
-def test_working_set_out_of_range_raises(bad):
+@pytest.mark.parametrize("loss", ["hinge", "squared_hinge"])
+def test_working_set_out_of_range_raises(bad, loss):
     x = np.zeros((2, 50, 3), np.float32)
     with pytest.raises(ValueError, match="working_set"):
-        svm.train_svm_bank(x, np.ones((2, 50)), None, 1.0, working_set=bad)
+        svm.train_svm_bank(x, np.ones((2, 50)), None, 1.0, loss=loss, working_set=bad)

@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import functools
+import math
 import os
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -660,7 +661,7 @@ def _ws_size(n: int, fraction: float) -> int:
     """Working-set size of the dcd solver's shrinking phases: ``fraction`` of N, at least 32."""
     if not 0.0 < fraction <= 1.0:
         raise ValueError(f"train_svm_bank: working_set={fraction!r}: expected a fraction in (0, 1]")
-    return min(n, max(32, -(-int(round(fraction * n * 1e6)) // 1_000_000)))
+    return min(n, max(32, math.ceil(fraction * n)))
 
 
 def _check_loss(loss: str) -> None:
@@ -782,6 +783,7 @@ def train_svm_bank(
     mask = jnp.ones(y.shape, bool) if mask is None else jnp.asarray(mask, bool)
     c = jnp.asarray(c, dtype)
     _check_shapes(x, y, mask, c)
+    ws_size = _ws_size(x.shape[1], working_set)
     n_places = x.shape[0]
     c = jnp.broadcast_to(c, (n_places,))
     key = jax.random.PRNGKey(0) if key is None else key
@@ -799,7 +801,7 @@ def train_svm_bank(
             unroll=unroll,
             gap_every=max(1, int(gap_every)),
             full_epochs=max(0, int(full_epochs)),
-            ws_size=_ws_size(x.shape[1], working_set) if loss == "hinge" else x.shape[1],
+            ws_size=ws_size if loss == "hinge" else x.shape[1],
             ws_epochs=max(1, int(ws_epochs)),
         )
 
