@@ -217,28 +217,34 @@ def test_threaded_bank_equals_one_call():
 @pytest.mark.parametrize("k", [1, 7, 40, 299])
 def test_smallest_selects_the_k_smallest(k):
     rng = np.random.default_rng(k)
-    s = rng.standard_normal((5, 300)).astype(np.float32) * 10.0 ** rng.uniform(-3, 3, (5, 1))
+    s = rng.standard_normal((6, 300)).astype(np.float32) * 10.0 ** rng.uniform(-3, 3, (6, 1))
     s[rng.random(s.shape) < 0.1] = np.inf  # never selected
     s[0, 3:8] = -np.inf  # always selected first
     s[1, :] = np.inf  # nothing to select
-    s[2, 10:60] = 0.5  # ties
+    s[2, 10:60] = 0.5  # exact ties
+    # a cluster of near-ties (closer than the bisection resolution) below everything else: the
+    # solver stalled on this when only the entries strictly below the band were taken
+    s[3, :] = 5.0 + rng.random(300).astype(np.float32)
+    s[3, 100:250] = -2.0 + 1e-7 * np.arange(150, dtype=np.float32)
     idx, filled = (np.asarray(a) for a in svm._smallest(jnp.asarray(s), k))
-    assert idx.shape == filled.shape == (5, k)
-    for r in range(5):
+    assert idx.shape == filled.shape == (6, k)
+    for r in range(6):
         got = idx[r][filled[r]]
         assert len(set(got.tolist())) == len(got)  # no index twice
         finite_or_neg = np.flatnonzero(s[r] < np.inf)
+        # always filled when there are k candidates
+        assert len(got) == min(k, len(finite_or_neg))
         if len(finite_or_neg) == 0:
-            assert len(got) == 0
             continue
         assert np.all(s[r][got] < np.inf)
         order = np.sort(s[r][finite_or_neg])
         kth = order[min(k, len(order)) - 1]
-        # everything strictly below the k-th smallest is in; nothing above it is
-        assert set(np.flatnonzero(s[r] < kth).tolist()) <= set(got.tolist())
-        assert np.all(s[r][got] <= kth)
-        # all of the k-th value's ties that fit are taken, unless they would overflow k
-        assert len(got) == k or len(got) == np.sum(s[r] <= kth) or len(got) == np.sum(s[r] < kth)
+        fin = s[r][np.isfinite(s[r])]
+        res = 2.0 * (fin.max() - fin.min()) * 2.0**-16 if fin.size else 0.0  # bisection resolution
+        # the k smallest up to the resolution: everything clearly below the k-th is in, nothing
+        # clearly above it
+        assert set(np.flatnonzero(s[r] < kth - res).tolist()) <= set(got.tolist())
+        assert np.all(s[r][got] <= kth + res)
 
 
 def test_working_set_phases_reach_the_full_sweep_optimum():
@@ -263,3 +269,39 @@ def test_working_set_out_of_range_raises(bad, loss):
     x = np.zeros((2, 50, 3), np.float32)
     with pytest.raises(ValueError, match="working_set"):
         svm.train_svm_bank(x, np.ones((2, 50)), None, 1.0, loss=loss, working_set=bad)
+
+
+@pytest.mark.parametrize("n", [1, 5, 16, 31, 32, 100, 128, 129, 300])
+def test_lane_sum_matches_sum(n):
+    v = np.random.default_rng(n).standard_normal((3, 4, n)).astype(np.float32)
+    got = np.asarray(svm._lane_sum(jnp.asarray(v)))
+    np.testing.assert_allclose(got, v.astype(np.float64).sum(-1), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 12, 410, 2048, svm._AFFINE_MAX_N + 3])
+def test_sweep_order_is_a_permutation(n):
+    key = jax.random.PRNGKey(n)
+    base = jax.random.permutation(jax.random.PRNGKey(1), n).astype(jnp.int32)
+    orders = [np.asarray(svm._sweep_order(jax.random.fold_in(key, e), n)) for e in range(3)]
+    for o in orders + [np.asarray(svm._sweep_order(key, n, base))]:
+        assert o.dtype == np.int32
+        np.testing.assert_array_equal(np.sort(o), np.arange(n))
+    if n >= 12:  # different sweeps visit in different orders
+        assert len({o.tobytes() for o in orders}) > 1
+
+
+@pytest.mark.parametrize(
+    "p,chunk,multiple", [(866, 256, 16), (1731, 256, 16), (128, 256, 16), (100, 16, 1), (5, 3, 1)]
+)
+def test_place_chunks_are_balanced_and_cover_every_place(p, chunk, multiple):
+    size = svm._balanced_chunk(p, chunk, multiple)
+    assert 1 <= size <= min(p, chunk)
+    n_chunks = -(-p // size)
+    assert n_chunks == -(-p // min(p, chunk))  # no more chunks than the plain split
+    assert n_chunks * size - p < size  # the aligned last chunk repeats less than one chunk
+    starts = np.minimum(np.arange(n_chunks) * size, p - size)
+    out = svm.map_place_chunks(
+        lambda start, a: a * 2 + start * 0, (jnp.arange(p, dtype=jnp.float32),), p, chunk, multiple
+    )
+    np.testing.assert_array_equal(np.asarray(out), 2 * np.arange(p))
+    assert starts[-1] + size == p

@@ -28,14 +28,21 @@ Solvers:
   settled at a bound, copies their points into one contiguous block and runs ``ws_epochs``
   (4) sweeps over those only; a place stops only on the full-data check. On the benchmark's
   overlapping classes this is 1.3-2× faster than full sweeps to the same certified gap.
+  On XLA:CPU a coordinate step of a 16-place block is ~1 µs, of which each XLA kernel costs
+  ~60 ns to dispatch, so the step is kept to a few kernels: the row dot adds 16-wide slices
+  before its reduce (:func:`_lane_sum`, 1.5-1.9× faster than ``jnp.sum``), no per-step
+  bookkeeping (an early stop inside a phase cost ~40 % of each working-set sweep and almost
+  never fired), and sweep orders are random affine maps over a once-drawn random order
+  (:func:`_sweep_order`) instead of a sorted permutation per sweep (0.8 ms for 2,048 slots).
   Tried and not kept (slower on a 2-core XLA:CPU): liblinear's per-step shrinking with a
   per-place row table (the per-step (B, D) row gather costs ~4× a contiguous slice); a
   Gram-blocked sweep (B coordinates per step from a precomputed B×B Gram: fixed blocks need
   ~2× the epochs of a fresh permutation, and batched small matvecs are no faster on XLA:CPU
   than the step itself); extrapolating along the last epoch's dual direction (28 → 19
   epochs for 1.5 more passes each); ``lax.top_k`` for the working set (half a sweep per call;
-  :func:`_smallest` bisects a threshold instead); unrolling the step or splitting its
-  reduction.
+  :func:`_smallest` bisects a threshold instead); appending the constant feature to the data
+  or to ``w`` (one kernel fewer, but more memory traffic or an in-kernel concatenate: slower);
+  alternating forward/backward sweeps (16 % more sweeps); unrolling the step.
 * ``solver="optax"``: primal L-BFGS (``optax.lbfgs``) per place, ``vmap``-ped. ``squared_hinge``
   is smooth and solved directly; ``hinge`` is solved by continuation on a Huber-smoothed hinge
   whose smoothing width shrinks geometrically (the smoothed loss is within ``μ/2`` of the hinge
@@ -219,12 +226,29 @@ def svmlight_c(
 # ----------------------------------------------------------------------------------------------
 
 
-def map_place_chunks(fn: Callable[..., Any], args: tuple, n_places: int, place_chunk: int) -> Any:
-    """Applies ``fn`` to chunks of ``place_chunk`` places with ``lax.map``; bounded memory.
+def _balanced_chunk(n_places: int, place_chunk: int, multiple: int = 1) -> int:
+    """Chunk size for ``n_places``: at most ``place_chunk``, as even as the chunk count allows.
 
-    The chunk starts are ``min(k·chunk, P − chunk)``: the last chunk is aligned to the end
-    (overlapping its neighbour) instead of padding ``P``, so the inputs are never copied whole.
-    Each place's output is gathered from the chunk that owns it. ``fn`` must treat places
+    ``ceil(P / ceil(P / place_chunk))``, rounded up to a multiple of ``multiple`` when that stays
+    within ``place_chunk`` (so chunks split into whole inner blocks). With P = 866 and
+    ``place_chunk`` 256 this gives four chunks of 224 instead of four of 256 whose last one
+    repeats 158 places.
+    """
+    chunk = max(1, min(int(place_chunk), n_places))
+    even = -(-n_places // -(-n_places // chunk))
+    rounded = -(-even // multiple) * multiple
+    return min(n_places, rounded if rounded <= chunk else even)
+
+
+def map_place_chunks(
+    fn: Callable[..., Any], args: tuple, n_places: int, place_chunk: int, multiple: int = 1
+) -> Any:
+    """Applies ``fn`` to chunks of at most ``place_chunk`` places with ``lax.map``; bounded memory.
+
+    Chunks are as even as their count allows (:func:`_balanced_chunk`), and their starts are
+    ``min(k·chunk, P − chunk)``: the last chunk is aligned to the end (overlapping its neighbour
+    by less than one chunk's rounding) instead of padding ``P``, so the inputs are never copied
+    whole. Each place's output is gathered from the chunk that owns it. ``fn`` must treat places
     independently (a place's result may not depend on the other places in its chunk).
 
     Args:
@@ -232,12 +256,13 @@ def map_place_chunks(fn: Callable[..., Any], args: tuple, n_places: int, place_c
         ``start`` is the (traced) index of the chunk's first place.
       args: pytree of arrays with a leading (P,) axis.
       n_places: P.
-      place_chunk: places per chunk (clipped to P).
+      place_chunk: most places per chunk (clipped to P).
+      multiple: round the chunk size up to a multiple of this when it stays <= place_chunk.
 
     Returns:
       ``fn``'s pytree with a leading (P,) axis.
     """
-    chunk = max(1, min(int(place_chunk), n_places))
+    chunk = _balanced_chunk(n_places, place_chunk, multiple)
     n_chunks = -(-n_places // chunk)
     starts = jnp.minimum(jnp.arange(n_chunks) * chunk, n_places - chunk)  # (K,)
     if n_chunks == 1:
@@ -322,14 +347,71 @@ def _train_slice(x, y, mask, c, *, key, kwargs):
 # ----------------------------------------------------------------------------------------------
 
 
-def _smallest(score: jax.Array, k: int, iters: int = 16) -> tuple[jax.Array, jax.Array]:
-    """Indices of up to ``k`` smallest finite-or-``-inf`` entries per row; cheaper than top_k.
+_LANES = 16  # one AVX-512 register of float32 (two AVX2 ones)
 
-    A bisection on the threshold (``iters`` compare-and-count passes over (C, N)) finds the
-    largest ``τ`` with ``#{score <= τ} <= k``, then a cumulative sum compacts the selected
-    indices (ascending) into ``k`` slots. ``+inf`` entries are never selected; if more than
-    ``k`` entries are ``-inf`` the first ``k`` of them are kept. (``lax.top_k`` over (16, 2048)
-    costs about half a coordinate sweep on XLA:CPU; this costs a few percent.)
+
+def _lane_sum(v: jax.Array) -> jax.Array:
+    """``jnp.sum(v, axis=-1)`` as 16-wide slice adds, then one 16-element reduce.
+
+    XLA:CPU emits a scalar loop for a reduce over a long minor axis (about 1 element per cycle);
+    adding the 16-wide slices is one vectorised elementwise fusion, and only 16 elements are left
+    for the reduce. In the coordinate step (a (16, 128) row dot) this is 1.5-1.9x faster than
+    ``jnp.sum``; wider slices (64+) fall back to the slow reduce. Sums in a different order than
+    ``jnp.sum`` (rounding differs in the last bits).
+    """
+    n = v.shape[-1]
+    if n < 2 * _LANES:
+        return jnp.sum(v, axis=-1)
+    full = n - n % _LANES
+    acc = v[..., :_LANES]
+    for i in range(_LANES, full, _LANES):
+        acc = acc + v[..., i : i + _LANES]
+    out = jnp.sum(acc, axis=-1)
+    return out + jnp.sum(v[..., full:], axis=-1) if full < n else out
+
+
+def _coprimes(n: int) -> tuple[int, ...]:
+    """Multipliers ``a`` in [1, n) with gcd(a, n) = 1 (``(1,)`` for n <= 2)."""
+    return tuple(a for a in range(1, n) if math.gcd(a, n) == 1) or (1,)
+
+
+_AFFINE_MAX_N = 46340  # a * t < n² must fit in int32
+
+
+def _sweep_order(key: jax.Array, n: int, base: jax.Array | None = None) -> jax.Array:
+    """A random visiting order of ``n`` slots for one sweep, without a sort.
+
+    ``jax.random.permutation`` sorts random keys: on XLA:CPU that costs ~0.8 ms for 2,048 slots,
+    as much as half a coordinate sweep of a 16-place block. Instead each sweep visits
+    ``t -> (a·t + b) mod n`` (a random multiplier coprime to n, a random offset), composed with
+    ``base``, a random permutation drawn once (per block, or per working set, where the gather
+    into visiting order is free). Measured: the same number of sweeps to the same certified gap
+    as a fresh permutation per sweep. Falls back to ``jax.random.permutation`` when ``a·t`` could
+    overflow int32.
+    """
+    if n > _AFFINE_MAX_N:
+        perm = jax.random.permutation(key, n).astype(jnp.int32)
+        return perm if base is None else base[perm]
+    ka, kb = jax.random.split(key)
+    cop = jnp.asarray(_coprimes(n), jnp.int32)
+    a = cop[jax.random.randint(ka, (), 0, cop.shape[0])]
+    b = jax.random.randint(kb, (), 0, n, dtype=jnp.int32)
+    order = (a * jnp.arange(n, dtype=jnp.int32) + b) % n
+    return order if base is None else base[order]
+
+
+def _smallest(score: jax.Array, k: int, iters: int = 16) -> tuple[jax.Array, jax.Array]:
+    """Indices of the ``k`` smallest finite-or-``-inf`` entries per row; cheaper than top_k.
+
+    A bisection on the threshold (``iters`` compare-and-count passes over (C, N)) narrows a band
+    ``(lo, hi]`` with ``#{score <= lo} <= k < #{score <= hi}``. Every entry ``<= lo`` is taken,
+    then entries of the band fill the remaining slots in index order, so the slots are always
+    filled when there are ``k`` candidates, even when many entries tie (or nearly tie, closer
+    than the bisection resolution) at the threshold. Within the band the choice is by index, not
+    value: the result is the k smallest up to ``(max − min)·2^−iters``. ``+inf`` entries are
+    never selected; if more than ``k`` entries are ``-inf`` the first ``k`` of them are kept.
+    (``lax.top_k`` over (16, 2048) costs about half a coordinate sweep on XLA:CPU; this costs
+    about a tenth of one.)
 
     Returns:
       ``idx (C, k)`` int32 (unfilled slots point at 0) and ``filled (C, k)`` bool.
@@ -338,7 +420,7 @@ def _smallest(score: jax.Array, k: int, iters: int = 16) -> tuple[jax.Array, jax
     lo = jnp.min(jnp.where(finite, score, jnp.inf), axis=1)
     hi = jnp.max(jnp.where(finite, score, -jnp.inf), axis=1)
     lo, hi = jnp.where(jnp.isfinite(lo), lo, 0.0), jnp.where(jnp.isfinite(hi), hi, 0.0)
-    count = lambda t: jnp.sum(score <= t[:, None], axis=1)
+    count = lambda t: _lane_sum((score <= t[:, None]).astype(jnp.int32))
 
     def bisect(_, bounds):
         lo, hi = bounds
@@ -348,16 +430,22 @@ def _smallest(score: jax.Array, k: int, iters: int = 16) -> tuple[jax.Array, jax
 
     lo = jnp.nextafter(lo, -jnp.inf)  # count(lo) counts only the -inf entries
     lo, hi = lax.fori_loop(0, iters, bisect, (lo, hi))
-    tau = jnp.where(count(hi) <= k, hi, lo)
-    sel = score <= tau[:, None]
-    pos = jnp.cumsum(sel, axis=1) - 1  # slot of each selected entry
+    lo = jnp.where(count(hi) <= k, hi, lo)  # everything fits: no band
+    below = score <= lo[:, None]
+    band = (score > lo[:, None]) & (score <= hi[:, None])
+    # Slot of each selected entry: the ones below the band first, then the band's. Prefix sums
+    # by associative_scan (half the time of jnp.cumsum's reduce-window on XLA:CPU).
+    scan = lambda m: lax.associative_scan(jnp.add, m.astype(jnp.int32), axis=1)
+    n_below = jnp.sum(below, axis=1)
+    pos = jnp.where(below, scan(below) - 1, jnp.where(band, n_below[:, None] + scan(band) - 1, k))
     n = score.shape[1]
     lanes = jnp.arange(score.shape[0])[:, None]
     idx = jnp.zeros((score.shape[0], k), jnp.int32)
-    idx = idx.at[lanes, jnp.where(sel & (pos < k), pos, k)].set(
+    idx = idx.at[lanes, jnp.minimum(pos, k)].set(
         jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32), score.shape), mode="drop"
     )
-    filled = jnp.arange(k)[None, :] < jnp.minimum(jnp.sum(sel, axis=1), k)[:, None]
+    n_sel = jnp.minimum(n_below + jnp.sum(band, axis=1), k)
+    filled = jnp.arange(k)[None, :] < n_sel[:, None]
     return idx, filled
 
 
@@ -397,8 +485,8 @@ def _dcd_chunk(
 
     liblinear's L1/L2-loss dual CD vectorised over the C places: step ``t`` of a sweep updates
     coordinate ``perm[t]`` of every place at once (a (C, D) slice of points, one dot and one
-    axpy), in a fresh random order per sweep shared by the places (seeded by ``key``, the phase
-    and the sweep only, so a place's iterates do not depend on its block).
+    axpy), in a random order per sweep shared by the places (:func:`_sweep_order`, seeded by
+    ``key``, the phase and the sweep only, so a place's iterates do not depend on its block).
 
     Two stages:
 
@@ -407,9 +495,9 @@ def _dcd_chunk(
        data, each place keeps the ``ws_size`` coordinates least settled at a bound (free ones
        first, then those whose gradient pushes them off their bound, then those at a bound with
        the smallest gradient; free ones by largest |g| first, so none starves when they
-       outnumber the slots), gathers their points into a contiguous (ws_size, C, D) copy, and
-       runs up to ``ws_epochs`` sweeps over only those (stopping a place when liblinear's
-       projected-gradient gap over its working set is <= ``tol``). The other α stay fixed.
+       outnumber the slots), gathers their points into a contiguous (ws_size, C, D) copy in a
+       random slot order, and runs ``ws_epochs`` sweeps over only those (each in a random
+       affine order of the slots). The other α stay fixed.
        Every phase starts with the full check, so a place stops only on a full-data
        certificate: ``pg_gap <= tol`` or ``rel_gap <= gap_tol`` over all of its points.
 
@@ -435,34 +523,30 @@ def _dcd_chunk(
     def projected(g, a, ub):
         return jnp.where(a <= 0, jnp.minimum(g, 0.0), jnp.where(a >= ub, jnp.maximum(g, 0.0), g))
 
-    def sweep(row, w, wb, perm, alpha, yv, qv, track):
+    def sweep(row, w, wb, perm, alpha, yv, qv):
         """One DCD pass in the order ``perm`` over slots of (C, M) arrays; ``row(j)`` -> (C, D).
 
         ``qv`` is Q_ii, or +inf for a slot that must not move (padding, a converged place):
         its step ``g / Q_ii`` is then exactly 0, so no mask is needed in the step. Returns the
-        new ``w, wb, alpha`` and, when ``track``, liblinear's projected-gradient gap over the
-        movable slots (``-inf`` for a place with none).
+        new ``w, wb, alpha``. The step is kept to as few XLA kernels as possible (each costs
+        ~60 ns of dispatch on XLA:CPU, about as much as the arithmetic of a 16-place step).
         """
 
         def step(carry, inp):
-            w, wb, *hilo = carry
+            w, wb = carry
             j, a, yi, qi = inp  # () and (C,) x3: slot j of every place
             xi = row(j).astype(dtype)  # (C, D)
-            g = yi * (jnp.sum(w * xi, axis=-1) + wb * s) - 1.0 + diag * a  # dual gradient
+            g = yi * (_lane_sum(w * xi) + wb * s) - 1.0 + diag * a  # dual gradient
             a_new = jnp.clip(a - g / qi, 0.0, upper)
             d = (a_new - a) * yi  # (C,)
-            if track:
-                pg = jnp.where(qi < inf, projected(g, a, upper), 0.0)
-                hilo = [jnp.maximum(hilo[0], pg), jnp.minimum(hilo[1], pg)]
-            return (w + d[:, None] * xi, wb + d * s, *hilo), a_new
+            return (w + d[:, None] * xi, wb + d * s), a_new
 
         take = lambda a: a[:, perm].T  # (M, C) in visiting order
-        init = (w, wb) + ((jnp.full_like(c, -inf), jnp.full_like(c, inf)) if track else ())
-        (w, wb, *hilo), a_new = lax.scan(
-            step, init, (perm, take(alpha), take(yv), take(qv)), unroll=unroll
+        (w, wb), a_new = lax.scan(
+            step, (w, wb), (perm, take(alpha), take(yv), take(qv)), unroll=unroll
         )
         alpha = alpha.at[:, perm].set(a_new.T, unique_indices=True)
-        return w, wb, alpha, (hilo[0] - hilo[1] if track else None)
+        return w, wb, alpha
 
     def full_check(alpha, w, wb):
         """(pg_gap, rel_gap, g) per place from one pass over all points at the current iterate.
@@ -496,11 +580,14 @@ def _dcd_chunk(
     # Stage 1: full sweeps.
     full_cap = max_epochs if ws_size >= n else min(full_epochs, max_epochs)
 
+    # One random base order per block (a sort, once); each full sweep composes it with an affine map.
+    base = jax.random.permutation(jax.random.fold_in(key, 2**31 - 1), n).astype(jnp.int32)
+
     def full_epoch(st: _DCDState) -> _DCDState:
-        perm = jax.random.permutation(jax.random.fold_in(key, st.sweeps), n).astype(jnp.int32)
+        perm = _sweep_order(jax.random.fold_in(key, st.sweeps), n, base)
         row = lambda j: lax.dynamic_index_in_dim(x, j, axis=1, keepdims=False)
         q = jnp.where(mask & st.active[:, None], qd, inf)
-        w, wb, alpha, _ = sweep(row, st.w, st.wb, perm, st.alpha, yy, q, False)
+        w, wb, alpha = sweep(row, st.w, st.wb, perm, st.alpha, yy, q)
         st = st._replace(
             alpha=alpha,
             w=w,
@@ -534,33 +621,32 @@ def _dcd_chunk(
             st.alpha <= 0, g, jnp.where(st.alpha >= upper[:, None], -g, -top - jnp.abs(g))
         )
         idx, filled = _smallest(jnp.where(mask, settled, inf), ws_size)  # (C, M)
+        # A random slot order per phase, folded into the gather (free); each sweep then walks
+        # the slots in a random affine order (no sort per sweep).
+        pkey = jax.random.fold_in(key, -1 - st.phase)
+        order = jax.random.permutation(pkey, ws_size).astype(jnp.int32)
+        idx, filled = idx[:, order], filled[:, order]
         xw = x[lanes.T, idx.T]  # (M, C, D): slot j of every place is one contiguous slab
         pick = lambda a: jnp.take_along_axis(a, idx, axis=1)
         yw = pick(yy)
         qw = jnp.where(filled & st.active[:, None], pick(qd), inf)
         row = lambda j: lax.dynamic_index_in_dim(xw, j, axis=0, keepdims=False)
-        pkey = jax.random.fold_in(key, -1 - st.phase)
-
-        def inner_cond(carry):
-            _, _, _, live, _, e, sweeps = carry
-            return jnp.any(live) & (e < ws_epochs) & (sweeps < max_epochs)
 
         def inner(carry):
-            aw, w, wb, live, ran, e, sweeps = carry
-            perm = jax.random.permutation(jax.random.fold_in(pkey, e), ws_size).astype(jnp.int32)
-            w, wb, aw, gap = sweep(
-                row, w, wb, perm, aw, yw, jnp.where(live[:, None], qw, inf), True
-            )
-            ran = ran + live.astype(jnp.int32)
-            return aw, w, wb, live & ~(gap <= tol), ran, e + 1, sweeps + 1
+            aw, w, wb, e, sweeps = carry
+            perm = _sweep_order(jax.random.fold_in(pkey, e), ws_size)
+            w, wb, aw = sweep(row, w, wb, perm, aw, yw, qw)
+            return aw, w, wb, e + 1, sweeps + 1
 
-        carry = (pick(st.alpha), st.w, st.wb, st.active, jnp.zeros_like(st.epochs), 0, st.sweeps)
-        aw, w, wb, _, ran, _, sweeps = lax.while_loop(inner_cond, inner, carry)
+        carry = (pick(st.alpha), st.w, st.wb, 0, st.sweeps)
+        aw, w, wb, ran, sweeps = lax.while_loop(
+            lambda cr: (cr[3] < ws_epochs) & (cr[4] < max_epochs), inner, carry
+        )
         return st._replace(
             alpha=st.alpha.at[lanes, jnp.where(filled, idx, n)].set(aw, mode="drop"),
             w=w,
             wb=wb,
-            epochs=st.epochs + ran,
+            epochs=st.epochs + jnp.where(st.active, ran, 0).astype(jnp.int32),
             sweeps=sweeps,
             phase=st.phase + 1,
         )
@@ -751,7 +837,8 @@ def train_svm_bank(
       gap_tol: dcd: stop a place when its relative duality gap is <= gap_tol (certifies
         ``P(w) <= P*/(1 − gap_tol)``).
       max_epochs: dcd: cap on the sweeps (full or working-set) a block of places runs.
-      place_chunk: places trained together per ``lax.map`` step (memory bound).
+      place_chunk: most places trained together per ``lax.map`` step (memory bound); the
+        chunks are made as even as their count allows, in whole ``dcd_block`` blocks.
       intercept_scaling: liblinear's ``s``: value of the appended constant feature.
       dtype: compute dtype (float32; float64 with ``jax_enable_x64``).
       unroll: dcd: ``lax.scan`` unroll of the coordinate loop.
@@ -764,8 +851,8 @@ def train_svm_bank(
       working_set: dcd hinge: fraction of each place's points (at least 32) its working-set
         phases sweep; 1 turns shrinking off (full sweeps until convergence). squared_hinge
         always sweeps fully (most of its α are free, so there is little to shrink).
-      ws_epochs: dcd hinge: sweeps over the working set per phase (a place leaves the phase
-        early when liblinear's projected-gradient gap over its working set is <= tol).
+      ws_epochs: dcd hinge: sweeps over the working set per phase (the stopping rules are
+        checked on all points between phases).
       steps: optax: L-BFGS iterations per smoothing stage.
       stages: optax hinge: smoothing stages, ``μ = mu0 · 10^−k``.
       mu0: optax hinge: first smoothing width.
@@ -817,7 +904,11 @@ def train_svm_bank(
 
     # The same key for every chunk: a place's permutations do not depend on its chunk.
     w, b, info = map_place_chunks(
-        lambda start, *a: chunk_fn(start, *a, key), (x, y, mask, c), n_places, place_chunk
+        lambda start, *a: chunk_fn(start, *a, key),
+        (x, y, mask, c),
+        n_places,
+        place_chunk,
+        multiple=dcd_block if solver == "dcd" else 1,
     )
 
     pos = jnp.any(mask & (y > 0), axis=1)  # (P,)
