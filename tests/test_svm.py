@@ -305,3 +305,22 @@ def test_place_chunks_are_balanced_and_cover_every_place(p, chunk, multiple):
     )
     np.testing.assert_array_equal(np.asarray(out), 2 * np.arange(p))
     assert starts[-1] + size == p
+
+
+def test_working_set_converges_when_free_points_outnumber_it():
+    # Low-dimensional, heavily overlapping places: after the first sweeps most α are free, many
+    # more than the working set holds. Choosing the free ones by |g| then picked one class's
+    # points whenever w passed near 0, and these places crawled at a ~50 % gap to max_epochs.
+    rng = np.random.default_rng(12)
+    _data(rng, 64, 400, 10, 1.0)  # (advances rng to the draw that showed it)
+    x, y, mask = _data(rng, 64, 2000, 16, 1.0)
+    pick = [13, 15, 19, 32, 47]
+    x, y, mask = x[pick], y[pick], mask[pick]
+    params, info = svm.train_svm_bank(x, y, mask, 1.0, return_info=True)
+    assert np.all(np.asarray(info.rel_gap) <= 1e-3)
+    assert np.all(np.asarray(info.epochs) < 1000)
+    full, _ = svm.train_svm_bank(x, y, mask, 1.0, working_set=1.0, return_info=True)
+    ratio = np.asarray(svm.svm_objective(params, x, y, mask, 1.0)) / np.asarray(
+        svm.svm_objective(full, x, y, mask, 1.0)
+    )
+    assert np.all(np.abs(ratio - 1.0) <= 2e-3)

@@ -494,8 +494,8 @@ def _dcd_chunk(
     2. Working-set phases (shrinking, done in bulk): from the gradient of a full pass over the
        data, each place keeps the ``ws_size`` coordinates least settled at a bound (free ones
        first, then those whose gradient pushes them off their bound, then those at a bound with
-       the smallest gradient; free ones by largest |g| first, so none starves when they
-       outnumber the slots), gathers their points into a contiguous (ws_size, C, D) copy in a
+       the smallest gradient; a random subset of the free ones when they outnumber the slots),
+       gathers their points into a contiguous (ws_size, C, D) copy in a
        random slot order, and runs ``ws_epochs`` sweeps over only those (each in a random
        affine order of the slots). The other α stay fixed.
        Every phase starts with the full check, so a place stops only on a full-data
@@ -614,17 +614,22 @@ def _dcd_chunk(
         pg_gap, rel_gap, g = full_check(st.alpha, st.w, st.wb)
         st = record(st, pg_gap, rel_gap, jnp.bool_(True))
         # How settled each coordinate is: at a bound, the gradient's push into it (negative:
-        # it would leave the bound). Free ones come first (below every bound one), the
-        # farthest from optimality (largest |g|) first, so none starves when they outnumber M.
+        # it would leave the bound). Free ones come first (below every bound one), in a random
+        # order, so when they outnumber M each phase takes a fresh random subset of them.
+        # (Ranking them by |g| instead picked one class's points whenever w passed near 0 — all
+        # free points of a class then share g = ±b − 1 — and a phase on those swings b between
+        # ±1: some places crawled at a 50 % gap to max_epochs. A random subset has no such bias
+        # and also needed ~15 % fewer sweeps on the benchmark.)
+        k_free, k_order, k_sweep = jax.random.split(jax.random.fold_in(key, -1 - st.phase), 3)
         top = jnp.max(jnp.where(mask, jnp.abs(g), 0.0), axis=1, keepdims=True) + 1.0
-        settled = jnp.where(
-            st.alpha <= 0, g, jnp.where(st.alpha >= upper[:, None], -g, -top - jnp.abs(g))
-        )
+        # one random rank per coordinate index, shared by the places (as the sweep orders are),
+        # so a place's working sets do not depend on its block
+        free_rank = -top * (1.0 + jax.random.uniform(k_free, (n,), dtype))
+        settled = jnp.where(st.alpha <= 0, g, jnp.where(st.alpha >= upper[:, None], -g, free_rank))
         idx, filled = _smallest(jnp.where(mask, settled, inf), ws_size)  # (C, M)
         # A random slot order per phase, folded into the gather (free); each sweep then walks
         # the slots in a random affine order (no sort per sweep).
-        pkey = jax.random.fold_in(key, -1 - st.phase)
-        order = jax.random.permutation(pkey, ws_size).astype(jnp.int32)
+        order = jax.random.permutation(k_order, ws_size).astype(jnp.int32)
         idx, filled = idx[:, order], filled[:, order]
         xw = x[lanes.T, idx.T]  # (M, C, D): slot j of every place is one contiguous slab
         pick = lambda a: jnp.take_along_axis(a, idx, axis=1)
@@ -634,7 +639,7 @@ def _dcd_chunk(
 
         def inner(carry):
             aw, w, wb, e, sweeps = carry
-            perm = _sweep_order(jax.random.fold_in(pkey, e), ws_size)
+            perm = _sweep_order(jax.random.fold_in(k_sweep, e), ws_size)
             w, wb, aw = sweep(row, w, wb, perm, aw, yw, qw)
             return aw, w, wb, e + 1, sweeps + 1
 
