@@ -492,9 +492,9 @@ def _dcd_chunk(
 
     1. ``full_epochs`` sweeps over all N coordinates (a duality-gap check every ``gap_every``).
     2. Working-set phases (shrinking, done in bulk): from the gradient of a full pass over the
-       data, each place keeps the ``ws_size`` coordinates least settled at a bound (free ones
-       first, then those whose gradient pushes them off their bound, then those at a bound with
-       the smallest gradient; a random subset of the free ones when they outnumber the slots),
+       data, each place keeps the ``ws_size`` coordinates least settled at a bound (first, in
+       a random order, the free ones and those whose gradient pushes them off their bound — a
+       random subset when they outnumber the slots — then those held least firmly at a bound),
        gathers their points into a contiguous (ws_size, C, D) copy in a
        random slot order, and runs ``ws_epochs`` sweeps over only those (each in a random
        affine order of the slots). The other α stay fixed.
@@ -613,19 +613,21 @@ def _dcd_chunk(
     def phase(st: _DCDState) -> _DCDState:
         pg_gap, rel_gap, g = full_check(st.alpha, st.w, st.wb)
         st = record(st, pg_gap, rel_gap, jnp.bool_(True))
-        # How settled each coordinate is: at a bound, the gradient's push into it (negative:
-        # it would leave the bound). Free ones come first (below every bound one), in a random
-        # order, so when they outnumber M each phase takes a fresh random subset of them.
-        # (Ranking them by |g| instead picked one class's points whenever w passed near 0 — all
-        # free points of a class then share g = ±b − 1 — and a phase on those swings b between
-        # ±1: some places crawled at a 50 % gap to max_epochs. A random subset has no such bias
-        # and also needed ~15 % fewer sweeps on the benchmark.)
+        # Which coordinates to sweep: first, in a random order, every one that can move — the
+        # free ones and those whose gradient pushes them off their bound — so when they
+        # outnumber M each phase takes a fresh random subset; then the bound ones held least
+        # firmly (smallest push into their bound). Ranking the free ones by |g| instead picked
+        # one class's points whenever w passed near 0 (all free points of a class then share
+        # g = ±b − 1), and a phase on those swung b between ±1: some places crawled at a 50 %
+        # gap to max_epochs. The random ranks also need ~15-20 % fewer sweeps on the benchmark.
+        # One rank per coordinate index, shared by the places (as the sweep orders are), so a
+        # place's working sets do not depend on its block.
         k_free, k_order, k_sweep = jax.random.split(jax.random.fold_in(key, -1 - st.phase), 3)
         top = jnp.max(jnp.where(mask, jnp.abs(g), 0.0), axis=1, keepdims=True) + 1.0
-        # one random rank per coordinate index, shared by the places (as the sweep orders are),
-        # so a place's working sets do not depend on its block
-        free_rank = -top * (1.0 + jax.random.uniform(k_free, (n,), dtype))
-        settled = jnp.where(st.alpha <= 0, g, jnp.where(st.alpha >= upper[:, None], -g, free_rank))
+        push = jnp.where(st.alpha <= 0, g, -g)  # at a bound: how firmly it is held there
+        movable = ((st.alpha > 0) & (st.alpha < upper[:, None])) | (push < 0)
+        rank = -top * (1.0 + jax.random.uniform(k_free, (n,), dtype))  # below every push
+        settled = jnp.where(movable, rank, push)
         idx, filled = _smallest(jnp.where(mask, settled, inf), ws_size)  # (C, M)
         # A random slot order per phase, folded into the gather (free); each sweep then walks
         # the slots in a random affine order (no sort per sweep).
