@@ -51,13 +51,30 @@ def test_generic_optax_loop_on_linear_family():
     rng = np.random.default_rng(1)
     x, y, mask = _two_class(rng, 2, 80, 3)
     fam = families.linear_svm()
-    exact = train.train_bank(fam, x, y, mask, 1.0, jax.random.PRNGKey(0), tol=1e-6)
+    # the reference: dual CD run until its duality gap certifies the optimum to 1e-6 (a tiny
+    # degenerate place like this can need thousands of sweeps, more than the family's default)
+    ref, info = svm.train_svm_bank(
+        x,
+        y,
+        mask,
+        1.0,
+        jax.random.PRNGKey(0),
+        tol=0.0,
+        gap_tol=1e-6,
+        max_epochs=50000,
+        return_info=True,
+    )
+    assert np.all(np.asarray(info.rel_gap) <= 1e-6)
+    optimum = np.asarray(svm.svm_objective(ref, x, y, mask, 1.0))
     adam = train.train_bank(
         fam, x, y, mask, 1.0, jax.random.PRNGKey(0), solver="optax", steps=600, learning_rate=3e-2
     )
-    # Adam on the non-smooth hinge gets close to, never below, the exact optimum
-    assert np.all(np.asarray(adam.objective) >= np.asarray(exact.objective) * (1 - 1e-4))
-    assert np.all(np.asarray(adam.objective) <= np.asarray(exact.objective) * 1.05)
+    # Adam on the non-smooth hinge gets close to, never below, the certified optimum
+    assert np.all(np.asarray(adam.objective) >= optimum * (1 - 1e-5))
+    assert np.all(np.asarray(adam.objective) <= optimum * 1.05)
+    # and the family's exact solver (at its default epoch cap) is no worse than Adam's 5 %
+    exact = train.train_bank(fam, x, y, mask, 1.0, jax.random.PRNGKey(0), tol=1e-6)
+    assert np.all(np.asarray(exact.objective) <= optimum * 1.001)
 
 
 def test_mlp_learns_xor_through_train_bank():

@@ -278,16 +278,31 @@ def test_lane_sum_matches_sum(n):
     np.testing.assert_allclose(got, v.astype(np.float64).sum(-1), rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("n", [1, 2, 7, 12, 410, 2048, svm._AFFINE_MAX_N + 3])
-def test_sweep_order_is_a_permutation(n):
+@pytest.mark.parametrize("n", [1, 2, 3, 7, 12, 80, 410, 2048, 70001])
+def test_sweep_order_is_a_random_permutation(n):
     key = jax.random.PRNGKey(n)
-    base = jax.random.permutation(jax.random.PRNGKey(1), n).astype(jnp.int32)
-    orders = [np.asarray(svm._sweep_order(jax.random.fold_in(key, e), n)) for e in range(3)]
-    for o in orders + [np.asarray(svm._sweep_order(key, n, base))]:
+    orders = [np.asarray(svm._sweep_order(jax.random.fold_in(key, e), n)) for e in range(4)]
+    for o in orders:
         assert o.dtype == np.int32
         np.testing.assert_array_equal(np.sort(o), np.arange(n))
-    if n >= 12:  # different sweeps visit in different orders
-        assert len({o.tobytes() for o in orders}) > 1
+    if n >= 12:
+        assert len({o.tobytes() for o in orders}) == len(orders)  # a fresh order per sweep
+    if n >= 80:
+        # not a fixed-stride walk (what an affine order is): the steps between consecutive
+        # visits take many values, and two sweeps' orders are uncorrelated
+        steps = np.diff(orders[0]) % n
+        assert len(np.unique(steps)) > n // 4
+        assert abs(np.corrcoef(orders[0], orders[1])[0, 1]) < 0.3
+
+
+def test_sweep_order_positions_are_uniform():
+    n, trials = 7, 3500
+    keys = jax.random.split(jax.random.PRNGKey(0), trials)
+    orders = np.asarray(jax.vmap(lambda k: svm._sweep_order(k, n))(keys))  # (trials, n)
+    counts = np.stack([(orders == i).sum(0) for i in range(n)])  # where each index lands
+    # each index is equally likely in each slot: 500 expected, sd ~22; over 49 cells a uniform
+    # draw stays within 4.5 sd (a 4-round network put one index in one slot at +6.3 sd)
+    assert np.all(np.abs(counts - trials / n) < 4.5 * np.sqrt(trials / n))
 
 
 @pytest.mark.parametrize(

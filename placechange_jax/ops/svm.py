@@ -32,8 +32,8 @@ Solvers:
   ~60 ns to dispatch, so the step is kept to a few kernels: the row dot adds 16-wide slices
   before its reduce (:func:`_lane_sum`, 1.5-1.9× faster than ``jnp.sum``), no per-step
   bookkeeping (an early stop inside a phase cost ~40 % of each working-set sweep and almost
-  never fired), and sweep orders are random affine maps over a once-drawn random order
-  (:func:`_sweep_order`) instead of a sorted permutation per sweep (0.8 ms for 2,048 slots).
+  never fired), and sweep orders are keyed Feistel permutations (:func:`_sweep_order`,
+  elementwise integer ops) instead of a sorted permutation per sweep (0.8 ms for 2,048 slots).
   Tried and not kept (slower on a 2-core XLA:CPU): liblinear's per-step shrinking with a
   per-place row table (the per-step (B, D) row gather costs ~4× a contiguous slice); a
   Gram-blocked sweep (B coordinates per step from a precomputed B×B Gram: fixed blocks need
@@ -370,34 +370,37 @@ def _lane_sum(v: jax.Array) -> jax.Array:
     return out + jnp.sum(v[..., full:], axis=-1) if full < n else out
 
 
-def _coprimes(n: int) -> tuple[int, ...]:
-    """Multipliers ``a`` in [1, n) with gcd(a, n) = 1 (``(1,)`` for n <= 2)."""
-    return tuple(a for a in range(1, n) if math.gcd(a, n) == 1) or (1,)
+def _feistel(v: jax.Array, keys: jax.Array, half: int) -> jax.Array:
+    """A Feistel bijection of ``[0, 2^(2·half))``, one round per key (uint32 in and out)."""
+    low = jnp.uint32((1 << half) - 1)
+    left, right = v >> half, v & low
+    for i in range(keys.shape[0]):
+        h = (right ^ keys[i]) * jnp.uint32(0x9E3779B1)  # multiply-xorshift mixing, mod 2^32
+        h = (h ^ (h >> 15)) * jnp.uint32(0x85EBCA77)
+        left, right = right, left ^ ((h ^ (h >> 13)) & low)
+    return (left << half) | right
 
 
-_AFFINE_MAX_N = 46340  # a * t < n² must fit in int32
-
-
-def _sweep_order(key: jax.Array, n: int, base: jax.Array | None = None) -> jax.Array:
-    """A random visiting order of ``n`` slots for one sweep, without a sort.
+def _sweep_order(key: jax.Array, n: int) -> jax.Array:
+    """A pseudo-random permutation of ``range(n)`` (int32) for one sweep, without a sort.
 
     ``jax.random.permutation`` sorts random keys: on XLA:CPU that costs ~0.8 ms for 2,048 slots,
-    as much as half a coordinate sweep of a 16-place block. Instead each sweep visits
-    ``t -> (a·t + b) mod n`` (a random multiplier coprime to n, a random offset), composed with
-    ``base``, a random permutation drawn once (per block, or per working set, where the gather
-    into visiting order is free). Measured: the same number of sweeps to the same certified gap
-    as a fresh permutation per sweep. Falls back to ``jax.random.permutation`` when ``a·t`` could
-    overflow int32.
+    as much as half a coordinate sweep of a 16-place block. Here each index goes through a keyed
+    6-round Feistel network on the next even power of two of bits, and indices that land at or
+    above ``n`` walk the cycle until they are back in range (fewer than 2 steps on average), so
+    the result is a bijection made of elementwise integer ops. (Affine orders
+    ``(a·t + b) mod n`` are cheaper still and were as good on the benchmark, but on an 80-point
+    place they needed 8× the sweeps of random orders: consecutive visits a fixed stride apart.)
     """
-    if n > _AFFINE_MAX_N:
-        perm = jax.random.permutation(key, n).astype(jnp.int32)
-        return perm if base is None else base[perm]
-    ka, kb = jax.random.split(key)
-    cop = jnp.asarray(_coprimes(n), jnp.int32)
-    a = cop[jax.random.randint(ka, (), 0, cop.shape[0])]
-    b = jax.random.randint(kb, (), 0, n, dtype=jnp.int32)
-    order = (a * jnp.arange(n, dtype=jnp.int32) + b) % n
-    return order if base is None else base[order]
+    if n <= 1:
+        return jnp.zeros((n,), jnp.int32)
+    bits = max(2, (n - 1).bit_length())
+    half = (bits + 1) // 2
+    keys = jax.random.bits(key, (6,), jnp.uint32)  # 6 rounds: 4 left positions biased for n < 20
+    first = _feistel(jnp.arange(n, dtype=jnp.uint32), keys, half)
+    walk = lambda v: jnp.where(v >= n, _feistel(v, keys, half), v)
+    order = lax.while_loop(lambda v: jnp.any(v >= n), walk, first)
+    return order.astype(jnp.int32)
 
 
 def _smallest(score: jax.Array, k: int, iters: int = 16) -> tuple[jax.Array, jax.Array]:
@@ -492,12 +495,12 @@ def _dcd_chunk(
 
     1. ``full_epochs`` sweeps over all N coordinates (a duality-gap check every ``gap_every``).
     2. Working-set phases (shrinking, done in bulk): from the gradient of a full pass over the
-       data, each place keeps the ``ws_size`` coordinates least settled at a bound (first, in
-       a random order, the free ones and those whose gradient pushes them off their bound — a
-       random subset when they outnumber the slots — then those held least firmly at a bound),
+       data, each place keeps the ``ws_size`` coordinates least settled at a bound (the free
+       ones first, in a random order — a random subset when they outnumber the slots — then
+       those whose gradient pushes them off their bound, then those held least firmly there),
        gathers their points into a contiguous (ws_size, C, D) copy in a
-       random slot order, and runs ``ws_epochs`` sweeps over only those (each in a random
-       affine order of the slots). The other α stay fixed.
+       random slot order, and runs ``ws_epochs`` sweeps over only those (each in a fresh
+       random order of the slots). The other α stay fixed.
        Every phase starts with the full check, so a place stops only on a full-data
        certificate: ``pg_gap <= tol`` or ``rel_gap <= gap_tol`` over all of its points.
 
@@ -580,11 +583,8 @@ def _dcd_chunk(
     # Stage 1: full sweeps.
     full_cap = max_epochs if ws_size >= n else min(full_epochs, max_epochs)
 
-    # One random base order per block (a sort, once); each full sweep composes it with an affine map.
-    base = jax.random.permutation(jax.random.fold_in(key, 2**31 - 1), n).astype(jnp.int32)
-
     def full_epoch(st: _DCDState) -> _DCDState:
-        perm = _sweep_order(jax.random.fold_in(key, st.sweeps), n, base)
+        perm = _sweep_order(jax.random.fold_in(key, st.sweeps), n)
         row = lambda j: lax.dynamic_index_in_dim(x, j, axis=1, keepdims=False)
         q = jnp.where(mask & st.active[:, None], qd, inf)
         w, wb, alpha = sweep(row, st.w, st.wb, perm, st.alpha, yy, q)
@@ -613,25 +613,25 @@ def _dcd_chunk(
     def phase(st: _DCDState) -> _DCDState:
         pg_gap, rel_gap, g = full_check(st.alpha, st.w, st.wb)
         st = record(st, pg_gap, rel_gap, jnp.bool_(True))
-        # Which coordinates to sweep: first, in a random order, every one that can move — the
-        # free ones and those whose gradient pushes them off their bound — so when they
-        # outnumber M each phase takes a fresh random subset; then the bound ones held least
-        # firmly (smallest push into their bound). Ranking the free ones by |g| instead picked
-        # one class's points whenever w passed near 0 (all free points of a class then share
-        # g = ±b − 1), and a phase on those swung b between ±1: some places crawled at a 50 %
-        # gap to max_epochs. The random ranks also need ~15-20 % fewer sweeps on the benchmark.
-        # One rank per coordinate index, shared by the places (as the sweep orders are), so a
-        # place's working sets do not depend on its block.
+        # Which coordinates to sweep: the free ones first, in a random order, so when they
+        # outnumber M each phase takes a fresh random subset of them; then those whose gradient
+        # pushes them off their bound, most pushed first; then the bound ones held least firmly.
+        # Ranking the free ones by |g| instead picked one class's points whenever w passed near
+        # 0 (all free points of a class then share g = ±b − 1), and a phase on those swung b
+        # between ±1: some places crawled at a 50 % gap to max_epochs; the random ranks also need
+        # ~15 % fewer sweeps on the benchmark. (Mixing the pushed-off ones into the random ranks
+        # too was as fast there but slow at tight tolerances, where tiny pushes abound.) One rank
+        # per coordinate index, shared by the places (as the sweep orders are), so a place's
+        # working sets do not depend on its block.
         k_free, k_order, k_sweep = jax.random.split(jax.random.fold_in(key, -1 - st.phase), 3)
         top = jnp.max(jnp.where(mask, jnp.abs(g), 0.0), axis=1, keepdims=True) + 1.0
         push = jnp.where(st.alpha <= 0, g, -g)  # at a bound: how firmly it is held there
-        movable = ((st.alpha > 0) & (st.alpha < upper[:, None])) | (push < 0)
+        free = (st.alpha > 0) & (st.alpha < upper[:, None])
         rank = -top * (1.0 + jax.random.uniform(k_free, (n,), dtype))  # below every push
-        settled = jnp.where(movable, rank, push)
+        settled = jnp.where(free, rank, push)
         idx, filled = _smallest(jnp.where(mask, settled, inf), ws_size)  # (C, M)
-        # A random slot order per phase, folded into the gather (free); each sweep then walks
-        # the slots in a random affine order (no sort per sweep).
-        order = jax.random.permutation(k_order, ws_size).astype(jnp.int32)
+        # A random slot order per phase, folded into the gather, and a random order per sweep.
+        order = _sweep_order(k_order, ws_size)
         idx, filled = idx[:, order], filled[:, order]
         xw = x[lanes.T, idx.T]  # (M, C, D): slot j of every place is one contiguous slab
         pick = lambda a: jnp.take_along_axis(a, idx, axis=1)
