@@ -9,7 +9,8 @@ on the same data, then the peer once::
     .venv/bin/python -m experiments.ab_svm --base /tmp/base/placechange_jax/ops/svm.py \\
         --places 1731 --points 1000
 
-Prints one line per solver: median and min wall time, sweeps (median, max), speedup over the
+Data as in ``bench_svm`` (unit-norm SIFT-like places), C = 1 (SVMlight's default for unit vectors,
+what the benchmark's ``svmlight_c`` gives). Prints one line per solver: median and min wall time, sweeps (median, max), speedup over the
 peer and the worst per-place objective ratio to the peer.
 """
 

@@ -306,20 +306,26 @@ def test_sweep_order_positions_are_uniform():
 
 
 @pytest.mark.parametrize(
-    "p,chunk,multiple", [(866, 256, 16), (1731, 256, 16), (128, 256, 16), (100, 16, 1), (5, 3, 1)]
+    "p,chunk,multiple,size",
+    [
+        (866, 256, 16, 224),
+        (1731, 256, 16, 256),
+        (128, 256, 16, 128),
+        (100, 16, 1, 15),
+        (5, 3, 1, 3),
+    ],
 )
-def test_place_chunks_are_balanced_and_cover_every_place(p, chunk, multiple):
-    size = svm._balanced_chunk(p, chunk, multiple)
-    assert 1 <= size <= min(p, chunk)
+def test_place_chunks_are_balanced_and_cover_every_place(p, chunk, multiple, size):
+    assert svm._balanced_chunk(p, chunk, multiple) == size
     n_chunks = -(-p // size)
     assert n_chunks == -(-p // min(p, chunk))  # no more chunks than the plain split
-    assert n_chunks * size - p < size  # the aligned last chunk repeats less than one chunk
-    starts = np.minimum(np.arange(n_chunks) * size, p - size)
+    # places computed twice (the end-aligned last chunk) stay below one inner block per chunk;
+    # the plain split of 866 into 256s repeated 158
+    assert n_chunks * size - p < n_chunks * multiple
     out = svm.map_place_chunks(
         lambda start, a: a * 2 + start * 0, (jnp.arange(p, dtype=jnp.float32),), p, chunk, multiple
     )
     np.testing.assert_array_equal(np.asarray(out), 2 * np.arange(p))
-    assert starts[-1] + size == p
 
 
 def test_working_set_converges_when_free_points_outnumber_it():

@@ -439,16 +439,16 @@ def _smallest(score: jax.Array, k: int, iters: int = 16) -> tuple[jax.Array, jax
     # Slot of each selected entry: the ones below the band first, then the band's. Prefix sums
     # by associative_scan (half the time of jnp.cumsum's reduce-window on XLA:CPU).
     scan = lambda m: lax.associative_scan(jnp.add, m.astype(jnp.int32), axis=1)
-    n_below = jnp.sum(below, axis=1)
-    pos = jnp.where(below, scan(below) - 1, jnp.where(band, n_below[:, None] + scan(band) - 1, k))
+    below_pos, band_pos = scan(below), scan(band)  # inclusive counts; the last column = totals
+    n_below = below_pos[:, -1:]
+    pos = jnp.where(below, below_pos - 1, jnp.where(band, n_below + band_pos - 1, k))
     n = score.shape[1]
     lanes = jnp.arange(score.shape[0])[:, None]
     idx = jnp.zeros((score.shape[0], k), jnp.int32)
     idx = idx.at[lanes, jnp.minimum(pos, k)].set(
         jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32), score.shape), mode="drop"
     )
-    n_sel = jnp.minimum(n_below + jnp.sum(band, axis=1), k)
-    filled = jnp.arange(k)[None, :] < n_sel[:, None]
+    filled = jnp.arange(k)[None, :] < jnp.minimum(n_below + band_pos[:, -1:], k)
     return idx, filled
 
 
