@@ -247,6 +247,76 @@ def test_smallest_selects_the_k_smallest(k):
         assert np.all(s[r][got] <= kth + res)
 
 
+def test_smallest_puts_the_lead_entries_first():
+    rng = np.random.default_rng(5)
+    s = rng.standard_normal((5, 300)).astype(np.float32)
+    s[1, :] = np.inf  # nothing to select
+    s[2, :] = -1.0 - rng.random(300)  # every entry leads, more than k
+    k = 40
+    lead = s < 0
+    idx, filled = (np.asarray(a) for a in svm._smallest(jnp.asarray(s), k, lead=jnp.asarray(lead)))
+    base_idx, base_filled = (np.asarray(a) for a in svm._smallest(jnp.asarray(s), k))
+    for r in range(5):
+        got = idx[r][filled[r]]
+        # the same selection as without a lead mask, reordered: leads first, each group by index
+        assert sorted(got.tolist()) == sorted(base_idx[r][base_filled[r]].tolist())
+        first = lead[r][got]
+        n_first = int(first.sum())
+        assert np.all(first[:n_first]) and not np.any(first[n_first:])
+        assert np.all(np.diff(got[:n_first]) > 0) and np.all(np.diff(got[n_first:]) > 0)
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (3, 63), (16, 64), (4, 410), (2, 3, 2048), (2, 5000)])
+def test_prefix_count_matches_cumsum(shape):
+    m = np.random.default_rng(shape[-1]).random(shape) < 0.4
+    got = np.asarray(svm._prefix_count(jnp.asarray(m)))
+    assert got.dtype == np.int32
+    np.testing.assert_array_equal(got, np.cumsum(m, axis=-1))
+
+
+def test_compact_below_keeps_each_orders_relative_order():
+    m = 410
+    orders = np.asarray(
+        jax.vmap(lambda k: svm._sweep_order(k, m))(jax.random.split(jax.random.PRNGKey(3), 4))
+    )
+    for bound in (1, 37, 200, 409, 410):
+        got = np.asarray(svm._compact_below(jnp.asarray(orders), jnp.int32(bound)))
+        for o, g in zip(orders, got, strict=True):
+            # the entries below the bound, in the order they had: a permutation of range(bound)
+            np.testing.assert_array_equal(g[:bound], o[o < bound])
+
+
+def test_uniform_values_are_distinct_and_in_range():
+    u = np.asarray(svm._uniform(jax.random.PRNGKey(0), 5000, jnp.float32))
+    assert u.shape == (5000,) and np.all((u >= 0) & (u < 1))
+    assert len(np.unique(u)) == 5000
+    assert abs(u.mean() - 0.5) < 0.02 and abs(np.median(u) - 0.5) < 0.03
+    v = np.asarray(svm._uniform(jax.random.PRNGKey(1), 5000, jnp.float32))
+    assert abs(np.corrcoef(u, v)[0, 1]) < 0.1  # another key, other values
+
+
+@pytest.mark.parametrize("margin", [0.0, 0.25, 10.0])
+def test_working_set_margin_reaches_the_same_optimum(margin):
+    rng = np.random.default_rng(12)
+    x, y, mask = _data(rng, 6, 400, 10, 1.0)
+    kw = dict(tol=1e-6, gap_tol=1e-5, max_epochs=5000, return_info=True)
+    full, _ = svm.train_svm_bank(x, y, mask, 1.0, working_set=1.0, **kw)
+    ws, info = svm.train_svm_bank(x, y, mask, 1.0, ws_margin=margin, **kw)
+    assert np.all(np.asarray(info.rel_gap) <= 1e-5)
+    np.testing.assert_allclose(
+        np.asarray(svm.svm_objective(ws, x, y, mask, 1.0)),
+        np.asarray(svm.svm_objective(full, x, y, mask, 1.0)),
+        rtol=2e-5,
+    )
+
+
+@pytest.mark.parametrize("bad", [-0.1, float("nan"), float("inf")])
+def test_working_set_margin_out_of_range_raises(bad):
+    x = np.zeros((2, 50, 3), np.float32)
+    with pytest.raises(ValueError, match="ws_margin"):
+        svm.train_svm_bank(x, np.ones((2, 50)), None, 1.0, ws_margin=bad)
+
+
 def test_working_set_phases_reach_the_full_sweep_optimum():
     rng = np.random.default_rng(12)
     x, y, mask = _data(rng, 6, 400, 10, 1.0)  # overlapping classes: many bounded α

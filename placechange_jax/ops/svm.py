@@ -27,7 +27,10 @@ Solvers:
   every gradient, keeps per place the ``working_set`` fraction (20 %) of coordinates least
   settled at a bound, copies their points into one contiguous block and runs ``ws_epochs``
   (4) sweeps over those only; a place stops only on the full-data check. On the benchmark's
-  overlapping classes this is 1.3-2× faster than full sweeps to the same certified gap.
+  overlapping classes this is 1.3-2× faster than full sweeps to the same certified gap. A
+  place's sweeps visit only its unsettled slots (free, or pushed off their bound) plus
+  ``ws_margin`` (25 %) more: late phases need about 40 % of the slots (an optimum has at most
+  about D + 1 free points), so their sweeps shrink to the block's largest such count.
   On XLA:CPU a coordinate step of a 16-place block is ~1 µs, of which each XLA kernel costs
   ~60 ns to dispatch, so the step is kept to a few kernels: the row dot adds 16-wide slices
   before its reduce (:func:`_lane_sum`, 1.5-1.9× faster than ``jnp.sum``), no per-step
@@ -347,6 +350,8 @@ def _train_slice(x, y, mask, c, *, key, kwargs):
 # ----------------------------------------------------------------------------------------------
 
 
+_ORDERS = 16  # random slot orders the working-set sweeps cycle through
+_CHUNK = 32  # steps per static scan in a working-set sweep of traced length
 _LANES = 16  # one AVX-512 register of float32 (two AVX2 ones)
 
 
@@ -403,7 +408,55 @@ def _sweep_order(key: jax.Array, n: int) -> jax.Array:
     return order.astype(jnp.int32)
 
 
-def _smallest(score: jax.Array, k: int, iters: int = 16) -> tuple[jax.Array, jax.Array]:
+def _prefix_count(m: jax.Array, block: int = 64) -> jax.Array:
+    """Inclusive prefix counts of a (..., N) bool array along its last axis, as int32.
+
+    Two small matmuls with triangular ones (within blocks of 64, then over the block totals)
+    instead of ``jnp.cumsum``'s reduce-window or an ``associative_scan``: on XLA:CPU two
+    associative scans of (16, 2,048) masks cost ~0.5 ms, these ~0.15 ms. Exact: the sums are
+    integers below 2^24 in float32.
+    """
+    *lead, n = m.shape
+    nb = -(-n // block)
+    v = jnp.pad(m.astype(jnp.float32), [(0, 0)] * len(lead) + [(0, nb * block - n)])
+    v = v.reshape(*lead, nb, block)
+    hi = lax.Precision.HIGHEST
+    within = jnp.matmul(v, jnp.triu(jnp.ones((block, block), jnp.float32)), precision=hi)
+    before = jnp.triu(jnp.ones((nb, nb), jnp.float32), 1)  # sums of the earlier blocks
+    offset = jnp.matmul(within[..., -1], before, precision=hi)
+    out = (within + offset[..., None]).reshape(*lead, nb * block)[..., :n]
+    return out.astype(jnp.int32)
+
+
+def _uniform(key: jax.Array, n: int, dtype: Any) -> jax.Array:
+    """``n`` distinct pseudo-random values in [0, 1): a keyed Feistel bijection of the indices.
+
+    Elementwise integer ops; ``jax.random.uniform`` runs threefry over all n values (~0.3 ms for
+    2,048 on XLA:CPU, most of a late-phase sweep). Distinct for n <= 2^24 (as float32).
+    """
+    if n > 1 << 24:
+        raise ValueError(f"_uniform: n={n}: at most 2^24 distinct float32 values in [0, 1)")
+    keys = jax.random.bits(key, (6,), jnp.uint32)
+    v = _feistel(jnp.arange(n, dtype=jnp.uint32), keys, 12)  # a bijection of [0, 2^24)
+    return (v.astype(jnp.float32) * (1.0 / (1 << 24))).astype(dtype)  # exact in float32
+
+
+def _compact_below(orders: jax.Array, bound: jax.Array) -> jax.Array:
+    """Each row of ``orders`` (R, M) with its entries ``< bound`` moved to the front, in order.
+
+    The rows' remaining slots are 0. For a permutation of ``range(M)`` the first ``bound``
+    entries are then a permutation of ``range(bound)``: the same relative order for any bound,
+    which is what keeps a place's sweep order independent of its block's sweep length.
+    """
+    keep = orders < bound
+    pos = jnp.where(keep, _prefix_count(keep) - 1, orders.shape[1])
+    rows = jnp.arange(orders.shape[0])[:, None]
+    return jnp.zeros_like(orders).at[rows, pos].set(orders, mode="drop")
+
+
+def _smallest(
+    score: jax.Array, k: int, iters: int = 16, lead: jax.Array | None = None
+) -> tuple[jax.Array, jax.Array]:
     """Indices of the ``k`` smallest finite-or-``-inf`` entries per row; cheaper than top_k.
 
     A bisection on the threshold (``iters`` compare-and-count passes over (C, N)) narrows a band
@@ -415,6 +468,9 @@ def _smallest(score: jax.Array, k: int, iters: int = 16) -> tuple[jax.Array, jax
     never selected; if more than ``k`` entries are ``-inf`` the first ``k`` of them are kept.
     (``lax.top_k`` over (16, 2048) costs about half a coordinate sweep on XLA:CPU; this costs
     about a tenth of one.)
+
+    Slots hold the selected entries in index order; with a ``lead`` mask (C, N), the selected
+    entries where it is True come first (in index order), then the others.
 
     Returns:
       ``idx (C, k)`` int32 (unfilled slots point at 0) and ``filled (C, k)`` bool.
@@ -436,19 +492,23 @@ def _smallest(score: jax.Array, k: int, iters: int = 16) -> tuple[jax.Array, jax
     lo = jnp.where(count(hi) <= k, hi, lo)  # everything fits: no band
     below = score <= lo[:, None]
     band = (score > lo[:, None]) & (score <= hi[:, None])
-    # Slot of each selected entry: the ones below the band first, then the band's. Prefix sums
-    # by associative_scan (half the time of jnp.cumsum's reduce-window on XLA:CPU).
-    scan = lambda m: lax.associative_scan(jnp.add, m.astype(jnp.int32), axis=1)
-    below_pos, band_pos = scan(below), scan(band)  # inclusive counts; the last column = totals
-    n_below = below_pos[:, -1:]
-    pos = jnp.where(below, below_pos - 1, jnp.where(band, n_below + band_pos - 1, k))
+    n_below = _lane_sum(below.astype(jnp.int32))[:, None]
+    chosen = below | (band & (_prefix_count(band) <= k - n_below))  # at most k per row
+    if lead is None:
+        pos = _prefix_count(chosen) - 1
+    else:
+        first = chosen & lead
+        counts = _prefix_count(jnp.stack([first, chosen]))
+        n_first = counts[0, :, -1:]
+        pos = jnp.where(first, counts[0] - 1, n_first + counts[1] - counts[0] - 1)
+    pos = jnp.where(chosen, pos, k)
     n = score.shape[1]
     lanes = jnp.arange(score.shape[0])[:, None]
     idx = jnp.zeros((score.shape[0], k), jnp.int32)
-    idx = idx.at[lanes, jnp.minimum(pos, k)].set(
+    idx = idx.at[lanes, pos].set(
         jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32), score.shape), mode="drop"
     )
-    filled = jnp.arange(k)[None, :] < jnp.minimum(n_below + band_pos[:, -1:], k)
+    filled = jnp.arange(k)[None, :] < _lane_sum(chosen.astype(jnp.int32))[:, None]
     return idx, filled
 
 
@@ -483,6 +543,7 @@ def _dcd_chunk(
     full_epochs,
     ws_size,
     ws_epochs,
+    ws_margin,
 ):
     """Dual coordinate descent on one block of places. x (C, N, D), y/mask (C, N), c (C,).
 
@@ -498,9 +559,10 @@ def _dcd_chunk(
        data, each place keeps the ``ws_size`` coordinates least settled at a bound (the free
        ones first, in a random order — a random subset when they outnumber the slots — then
        those whose gradient pushes them off their bound, then those held least firmly there),
-       gathers their points into a contiguous (ws_size, C, D) copy in a
-       random slot order, and runs ``ws_epochs`` sweeps over only those (each in a fresh
-       random order of the slots). The other α stay fixed.
+       gathers their points into a contiguous (ws_size, C, D) copy, the unsettled ones (free
+       or pushed off) first, and runs ``ws_epochs`` sweeps over only those. Place p's sweeps
+       visit its first ``L_p`` slots (its unsettled count plus ``ws_margin`` of it), each in a
+       random order; the block's sweeps run ``max L_p`` steps. The other α stay fixed.
        Every phase starts with the full check, so a place stops only on a full-data
        certificate: ``pg_gap <= tol`` or ``rel_gap <= gap_tol`` over all of its points.
 
@@ -527,7 +589,9 @@ def _dcd_chunk(
         return jnp.where(a <= 0, jnp.minimum(g, 0.0), jnp.where(a >= ub, jnp.maximum(g, 0.0), g))
 
     def sweep(row, w, wb, perm, alpha, yv, qv):
-        """One DCD pass in the order ``perm`` over slots of (C, M) arrays; ``row(j)`` -> (C, D).
+        """DCD steps on the coordinates ``perm`` (T,), ``row(j)`` -> (C, D); returns new α (T, C).
+
+        ``alpha/yv/qv (T, C)`` are the visited coordinates' values, in visiting order.
 
         ``qv`` is Q_ii, or +inf for a slot that must not move (padding, a converged place):
         its step ``g / Q_ii`` is then exactly 0, so no mask is needed in the step. Returns the
@@ -544,11 +608,36 @@ def _dcd_chunk(
             d = (a_new - a) * yi  # (C,)
             return (w + d[:, None] * xi, wb + d * s), a_new
 
-        take = lambda a: a[:, perm].T  # (M, C) in visiting order
-        (w, wb), a_new = lax.scan(
-            step, (w, wb), (perm, take(alpha), take(yv), take(qv)), unroll=unroll
-        )
-        alpha = alpha.at[:, perm].set(a_new.T, unique_indices=True)
+        (w, wb), a_new = lax.scan(step, (w, wb), (perm, alpha, yv, qv), unroll=unroll)
+        return w, wb, a_new
+
+    def sweep_prefix(xs, w, wb, perm, length, lengths, alpha, yv, qv):
+        """:func:`sweep` over the first ``length`` (traced) entries of ``perm``, slot-major.
+
+        ``xs (M, C, D)``, ``alpha/yv/qv (M, C)``; place ``c`` moves only at slots below
+        ``lengths[c]`` (<= length). Runs whole static scans of ``_CHUNK`` steps (a ``lax.scan``
+        step is about half the cost of a ``fori_loop`` step with a traced bound) until
+        ``length`` is covered; the steps past it are masked (Q = +inf).
+        """
+        m = perm.shape[0]
+        pad = -(-m // _CHUNK) * _CHUNK - m
+        live = jnp.arange(m + pad) < length
+        perm_p = jnp.pad(perm, (0, pad))
+        take = lambda a: jnp.pad(a, ((0, pad), (0, 0)))[perm_p]  # (M', C) in visiting order
+        a_v, y_v = take(alpha), take(yv)
+        moves = live[:, None] & (perm_p[:, None] < lengths[None, :])
+        q_v = jnp.where(moves, take(qv), inf)
+        row = lambda j: lax.dynamic_index_in_dim(xs, j, axis=0, keepdims=False)
+
+        def chunk(carry):
+            k, w, wb, out = carry
+            sl = lambda a: lax.dynamic_slice_in_dim(a, k * _CHUNK, _CHUNK, axis=0)
+            w, wb, a_new = sweep(row, w, wb, sl(perm_p), sl(a_v), sl(y_v), sl(q_v))
+            return k + 1, w, wb, lax.dynamic_update_slice_in_dim(out, a_new, k * _CHUNK, 0)
+
+        n_chunks = (length + _CHUNK - 1) // _CHUNK
+        _, w, wb, out = lax.while_loop(lambda c: c[0] < n_chunks, chunk, (0, w, wb, a_v))
+        alpha = alpha.at[jnp.where(live, perm_p, m)].set(out, mode="drop")
         return w, wb, alpha
 
     def full_check(alpha, w, wb):
@@ -587,7 +676,9 @@ def _dcd_chunk(
         perm = _sweep_order(jax.random.fold_in(key, st.sweeps), n)
         row = lambda j: lax.dynamic_index_in_dim(x, j, axis=1, keepdims=False)
         q = jnp.where(mask & st.active[:, None], qd, inf)
-        w, wb, alpha = sweep(row, st.w, st.wb, perm, st.alpha, yy, q)
+        take = lambda a: a[:, perm].T  # (N, C) in visiting order
+        w, wb, a_new = sweep(row, st.w, st.wb, perm, take(st.alpha), take(yy), take(q))
+        alpha = st.alpha.at[:, perm].set(a_new.T, unique_indices=True)
         st = st._replace(
             alpha=alpha,
             w=w,
@@ -609,6 +700,11 @@ def _dcd_chunk(
 
     # Stage 2: working-set phases.
     lanes = jnp.arange(cp)[:, None]
+    # The working-set sweeps cycle through a table of random orders of the M slots, made once
+    # per block (a fresh Feistel order per sweep cost ~0.1 ms of key derivation and cycle
+    # walking, a quarter of a late-phase sweep).
+    order_keys = jax.random.split(jax.random.fold_in(key, 1 << 30), _ORDERS)
+    orders_table = jax.vmap(lambda k: _sweep_order(k, ws_size))(order_keys)  # (T, M)
 
     def phase(st: _DCDState) -> _DCDState:
         pg_gap, rel_gap, g = full_check(st.alpha, st.w, st.wb)
@@ -623,26 +719,34 @@ def _dcd_chunk(
         # too was as fast there but slow at tight tolerances, where tiny pushes abound.) One rank
         # per coordinate index, shared by the places (as the sweep orders are), so a place's
         # working sets do not depend on its block.
-        k_free, k_order, k_sweep = jax.random.split(jax.random.fold_in(key, -1 - st.phase), 3)
+        k_free = jax.random.fold_in(key, -1 - st.phase)
         top = jnp.max(jnp.where(mask, jnp.abs(g), 0.0), axis=1, keepdims=True) + 1.0
         push = jnp.where(st.alpha <= 0, g, -g)  # at a bound: how firmly it is held there
         free = (st.alpha > 0) & (st.alpha < upper[:, None])
-        rank = -top * (1.0 + jax.random.uniform(k_free, (n,), dtype))  # below every push
-        settled = jnp.where(free, rank, push)
-        idx, filled = _smallest(jnp.where(mask, settled, inf), ws_size)  # (C, M)
-        # A random slot order per phase, folded into the gather, and a random order per sweep.
-        order = _sweep_order(k_order, ws_size)
-        idx, filled = idx[:, order], filled[:, order]
+        rank = -top * (1.0 + _uniform(k_free, n, dtype))  # below every push
+        settled = jnp.where(mask, jnp.where(free, rank, push), inf)
+        # The unsettled ones (free, or pushed off their bound: settled < 0) take the first
+        # slots, so each sweep can stop after the block's largest count of them (plus a margin
+        # of the next least firmly bound): late phases need ~40 % of the slots (the free set
+        # of an optimum is at most about D + 1 points), and their sweeps shrink with it.
+        idx, filled = _smallest(settled, ws_size, lead=settled < 0)  # (C, M)
+        n_unsettled = jnp.sum(filled & (jnp.take_along_axis(settled, idx, axis=1) < 0), axis=1)
+        # Place p sweeps its first L_p slots; the block's sweeps run max L_p steps. Each sweep
+        # visits the slots below that in the order of one fixed random permutation of all M,
+        # so a place's visits (and its iterates) do not depend on the other places' L.
+        extra = (n_unsettled * ws_margin).astype(jnp.int32) + 1
+        lengths = jnp.where(st.active, jnp.minimum(ws_size, n_unsettled + extra), 0)
+        length = jnp.max(lengths)
+        rows = (st.phase * ws_epochs + jnp.arange(ws_epochs)) % orders_table.shape[0]
+        orders = _compact_below(orders_table[rows], length)  # (E, M): slots < length first
         xw = x[lanes.T, idx.T]  # (M, C, D): slot j of every place is one contiguous slab
-        pick = lambda a: jnp.take_along_axis(a, idx, axis=1)
+        pick = lambda a: jnp.take_along_axis(a, idx, axis=1).T  # (M, C)
         yw = pick(yy)
-        qw = jnp.where(filled & st.active[:, None], pick(qd), inf)
-        row = lambda j: lax.dynamic_index_in_dim(xw, j, axis=0, keepdims=False)
+        qw = jnp.where((filled & st.active[:, None]).T, pick(qd), inf)
 
         def inner(carry):
             aw, w, wb, e, sweeps = carry
-            perm = _sweep_order(jax.random.fold_in(k_sweep, e), ws_size)
-            w, wb, aw = sweep(row, w, wb, perm, aw, yw, qw)
+            w, wb, aw = sweep_prefix(xw, w, wb, orders[e], length, lengths, aw, yw, qw)
             return aw, w, wb, e + 1, sweeps + 1
 
         carry = (pick(st.alpha), st.w, st.wb, 0, st.sweeps)
@@ -650,7 +754,7 @@ def _dcd_chunk(
             lambda cr: (cr[3] < ws_epochs) & (cr[4] < max_epochs), inner, carry
         )
         return st._replace(
-            alpha=st.alpha.at[lanes, jnp.where(filled, idx, n)].set(aw, mode="drop"),
+            alpha=st.alpha.at[lanes, jnp.where(filled, idx, n)].set(aw.T, mode="drop"),
             w=w,
             wb=wb,
             epochs=st.epochs + jnp.where(st.active, ran, 0).astype(jnp.int32),
@@ -750,6 +854,11 @@ def _optax_chunk(start, x, y, mask, c, key, *, loss, steps, stages, mu0, s, dtyp
 # ----------------------------------------------------------------------------------------------
 
 
+def _check_ws_margin(margin: float) -> None:
+    if not (math.isfinite(margin) and margin >= 0):
+        raise ValueError(f"train_svm_bank: ws_margin={margin!r}: expected a finite value >= 0")
+
+
 def _ws_size(n: int, fraction: float) -> int:
     """Working-set size of the dcd solver's shrinking phases: ``fraction`` of N, at least 32."""
     if not 0.0 < fraction <= 1.0:
@@ -790,6 +899,7 @@ def _check_shapes(x, y, mask, c) -> None:
         "full_epochs",
         "working_set",
         "ws_epochs",
+        "ws_margin",
         "steps",
         "stages",
         "return_info",
@@ -816,6 +926,7 @@ def train_svm_bank(
     full_epochs: int = 2,
     working_set: float = 0.2,
     ws_epochs: int = 4,
+    ws_margin: float = 0.25,
     steps: int = 100,
     stages: int = 4,
     mu0: float = 0.1,
@@ -860,6 +971,9 @@ def train_svm_bank(
         always sweeps fully (most of its α are free, so there is little to shrink).
       ws_epochs: dcd hinge: sweeps over the working set per phase (the stopping rules are
         checked on all points between phases).
+      ws_margin: dcd hinge: besides its unsettled slots (free, or pushed off their bound), a
+        place's working-set sweeps visit this fraction of their count more of the least firmly
+        bound ones (capped at the working set); 0 sweeps the unsettled ones only.
       steps: optax: L-BFGS iterations per smoothing stage.
       stages: optax hinge: smoothing stages, ``μ = mu0 · 10^−k``.
       mu0: optax hinge: first smoothing width.
@@ -878,6 +992,7 @@ def train_svm_bank(
     c = jnp.asarray(c, dtype)
     _check_shapes(x, y, mask, c)
     ws_size = _ws_size(x.shape[1], working_set)
+    _check_ws_margin(ws_margin)
     n_places = x.shape[0]
     c = jnp.broadcast_to(c, (n_places,))
     key = jax.random.PRNGKey(0) if key is None else key
@@ -897,6 +1012,7 @@ def train_svm_bank(
             full_epochs=max(0, int(full_epochs)),
             ws_size=ws_size if loss == "hinge" else x.shape[1],
             ws_epochs=max(1, int(ws_epochs)),
+            ws_margin=float(ws_margin),
         )
 
         def chunk_fn(start, x_, y_, m_, c_, key_):
