@@ -2,16 +2,17 @@
 
 This VM's speed moves by ±30 % within minutes, so two ``bench_svm`` runs minutes apart do not
 compare solvers well. This script loads another version of ``placechange_jax/ops/svm.py`` (e.g.
-from ``git worktree add /tmp/base <rev>``) beside the installed one and times both, interleaved,
-on the same data, then the peer once::
+from ``git worktree add /tmp/base <rev>``) beside the installed one and times both, interleaved
+(which one goes first alternates), on the same data, then the peer once::
 
-    git worktree add /tmp/base 74c387bc
+    git worktree add /tmp/base 1e3f5bc4
     .venv/bin/python -m experiments.ab_svm --base /tmp/base/placechange_jax/ops/svm.py \\
         --places 1731 --points 1000
 
 Data as in ``bench_svm`` (unit-norm SIFT-like places), C = 1 (SVMlight's default for unit vectors,
-what the benchmark's ``svmlight_c`` gives). Prints one line per solver: median and min wall time, sweeps (median, max), speedup over the
-peer and the worst per-place objective ratio to the peer.
+what the benchmark's ``svmlight_c`` gives). Prints one line per solver (median and min wall time,
+sweeps (median, max), speedup over the peer, the worst per-place objective ratio to the peer),
+then the median and quartiles of the per-repeat time ratio ours/base: the steadiest figure here.
 """
 
 from __future__ import annotations
@@ -55,10 +56,11 @@ def main() -> None:
     }
     results = {k: jax.block_until_ready(f()) for k, f in fits.items()}  # warm-up (compiles)
     times = {k: [] for k in fits}
-    for _ in range(args.repeats):
-        for k, f in fits.items():
+    for r in range(args.repeats):
+        # alternate which solver goes first, so a drift of the VM's speed hits both alike
+        for k in list(fits) if r % 2 == 0 else list(fits)[::-1]:
             t = time.perf_counter()
-            jax.block_until_ready(f())
+            jax.block_until_ready(fits[k]())
             times[k].append(time.perf_counter() - t)
 
     peer_s = peer_obj = None
@@ -80,6 +82,11 @@ def main() -> None:
             obj = np.asarray(ours.svm_objective(params, x, y, mask, 1.0))
             line += f" | peer {peer_s:.2f} s: {peer_s / med:.2f}x, objective/peer max {(obj / peer_obj).max():.4f}"
         print(line, flush=True)
+    ratio = np.asarray(times["ours"]) / np.asarray(times["base"])  # paired, run by run
+    q25, med, q75 = np.quantile(ratio, [0.25, 0.5, 0.75])
+    print(
+        f"ours/base time, paired by repeat: median {med:.3f} (IQR {q25:.3f}-{q75:.3f})", flush=True
+    )
 
 
 if __name__ == "__main__":

@@ -45,7 +45,12 @@ Solvers:
   epochs for 1.5 more passes each); ``lax.top_k`` for the working set (half a sweep per call;
   :func:`_smallest` bisects a threshold instead); appending the constant feature to the data
   or to ``w`` (one kernel fewer, but more memory traffic or an in-kernel concatenate: slower);
-  alternating forward/backward sweeps (16 % more sweeps); unrolling the step.
+  alternating forward/backward sweeps (16 % more sweeps); unrolling the step; two or four
+  coordinates per step solved exactly from their 2×2 / 4×4 Gram (the same iterates, but
+  slower per coordinate); a place-minor layout (places in the vector lanes: 2× slower per
+  step); XLA's small-while-loop hoisting for the step loop (no change); a projected Newton step
+  on the free set (the step leaves the box at once); keeping the best primal iterate for the
+  certificate (26.1 → 25.5 sweeps). A step costs ~0.35 µs fixed plus ~60 ns per place.
 * ``solver="optax"``: primal L-BFGS (``optax.lbfgs``) per place, ``vmap``-ped. ``squared_hinge``
   is smooth and solved directly; ``hinge`` is solved by continuation on a Huber-smoothed hinge
   whose smoothing width shrinks geometrically (the smoothed loss is within ``μ/2`` of the hinge
