@@ -107,6 +107,22 @@ def test_chunking_does_not_change_results():
     np.testing.assert_allclose(np.asarray(chunked.b), np.asarray(full.b), rtol=1e-5, atol=1e-6)
 
 
+def test_a_place_trains_the_same_alone_as_in_a_bank():
+    # The working-set sweeps run as long as the block's longest unsettled list; a place only
+    # moves within its own, in an order that does not depend on the others' lengths.
+    rng = np.random.default_rng(21)
+    x, y, mask = _data(rng, 6, 400, 10, 1.0)
+    x[3:] *= 3.0  # a few harder places (more unsettled points) in the same block
+    bank, info = svm.train_svm_bank(x, y, mask, 1.0, return_info=True)
+    assert len(set(np.asarray(info.epochs).tolist())) > 1  # the places did converge apart
+    for i in range(6):
+        one = svm.train_svm_bank(x[i : i + 1], y[i : i + 1], mask[i : i + 1], 1.0)
+        np.testing.assert_allclose(
+            np.asarray(one.w[0]), np.asarray(bank.w[i]), rtol=1e-5, atol=1e-6
+        )
+        np.testing.assert_allclose(float(one.b[0]), float(bank.b[i]), rtol=1e-5, atol=1e-6)
+
+
 def test_uint8_input_matches_float():
     rng = np.random.default_rng(4)
     x8 = rng.integers(0, 40, (3, 60, 16)).astype(np.uint8)
