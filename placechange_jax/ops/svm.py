@@ -36,7 +36,10 @@ Solvers:
   before its reduce (:func:`_lane_sum`, 1.5-1.9× faster than ``jnp.sum``), no per-step
   bookkeeping (an early stop inside a phase cost ~40 % of each working-set sweep and almost
   never fired), and sweep orders are keyed Feistel permutations (:func:`_sweep_order`,
-  elementwise integer ops) instead of a sorted permutation per sweep (0.8 ms for 2,048 slots).
+  elementwise integer ops) instead of a sorted permutation per sweep (0.8 ms for 2,048 slots);
+  the working-set sweeps cycle through a table of 16 made once per block, and the per-phase
+  selection counts with triangular matmuls (:func:`_prefix_count`) and draws its random ranks
+  from a Feistel bijection (:func:`_uniform`) instead of threefry.
   Tried and not kept (slower on a 2-core XLA:CPU): liblinear's per-step shrinking with a
   per-place row table (the per-step (B, D) row gather costs ~4× a contiguous slice); a
   Gram-blocked sweep (B coordinates per step from a precomputed B×B Gram: fixed blocks need
@@ -416,21 +419,25 @@ def _sweep_order(key: jax.Array, n: int) -> jax.Array:
 def _prefix_count(m: jax.Array, block: int = 64) -> jax.Array:
     """Inclusive prefix counts of a (..., N) bool array along its last axis, as int32.
 
-    Two small matmuls with triangular ones (within blocks of 64, then over the block totals)
-    instead of ``jnp.cumsum``'s reduce-window or an ``associative_scan``: on XLA:CPU two
-    associative scans of (16, 2,048) masks cost ~0.5 ms, these ~0.15 ms. Exact: the sums are
-    integers below 2^24 in float32.
+    Blocks of 64 are summed by a matmul with a triangular matrix of ones, and the block totals'
+    prefix sums come from the same function, recursively (two levels for N <= 4,096), instead of
+    ``jnp.cumsum``'s reduce-window or an ``associative_scan`` over all N: on XLA:CPU two
+    associative scans of (16, 2,048) masks cost ~0.5 ms, these ~0.15 ms. Exact for N < 2^24
+    (the partial sums are integers in float32).
     """
-    *lead, n = m.shape
+    return _prefix_sum(m.astype(jnp.float32), block).astype(jnp.int32)
+
+
+def _prefix_sum(v: jax.Array, block: int) -> jax.Array:
+    *lead, n = v.shape
     nb = -(-n // block)
-    v = jnp.pad(m.astype(jnp.float32), [(0, 0)] * len(lead) + [(0, nb * block - n)])
-    v = v.reshape(*lead, nb, block)
-    hi = lax.Precision.HIGHEST
-    within = jnp.matmul(v, jnp.triu(jnp.ones((block, block), jnp.float32)), precision=hi)
-    before = jnp.triu(jnp.ones((nb, nb), jnp.float32), 1)  # sums of the earlier blocks
-    offset = jnp.matmul(within[..., -1], before, precision=hi)
-    out = (within + offset[..., None]).reshape(*lead, nb * block)[..., :n]
-    return out.astype(jnp.int32)
+    v = jnp.pad(v, [(0, 0)] * len(lead) + [(0, nb * block - n)]).reshape(*lead, nb, block)
+    tri = jnp.triu(jnp.ones((block, block), jnp.float32))
+    within = jnp.matmul(v, tri, precision=lax.Precision.HIGHEST)
+    if nb > 1:
+        totals = within[..., -1]
+        within = within + (_prefix_sum(totals, block) - totals)[..., None]  # earlier blocks
+    return within.reshape(*lead, nb * block)[..., :n]
 
 
 def _uniform(key: jax.Array, n: int, dtype: Any) -> jax.Array:
