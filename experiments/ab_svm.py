@@ -43,6 +43,7 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=2048)
     ap.add_argument("--dim", type=int, default=128)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=None, help="place slices (default: all cores)")
     ap.add_argument("--no-peer", action="store_true")
     args = ap.parse_args()
 
@@ -51,7 +52,11 @@ def main() -> None:
     mask = jnp.ones((p, n), bool)
     solvers = {"base": _load(args.base), "ours": ours}
     fits = {
-        k: (lambda m=m: m.train_svm_bank_threaded(x, y, mask, 1.0, return_info=True))
+        k: (
+            lambda m=m: m.train_svm_bank_threaded(
+                x, y, mask, 1.0, threads=args.threads, return_info=True
+            )
+        )
         for k, m in solvers.items()
     }
     results = {k: jax.block_until_ready(f()) for k, f in fits.items()}  # warm-up (compiles)

@@ -607,8 +607,8 @@ def _dcd_chunk(
 
         ``qv`` is Q_ii, or +inf for a slot that must not move (padding, a converged place):
         its step ``g / Q_ii`` is then exactly 0, so no mask is needed in the step. Returns the
-        new ``w, wb, alpha``. The step is kept to as few XLA kernels as possible (each costs
-        ~60 ns of dispatch on XLA:CPU, about as much as the arithmetic of a 16-place step).
+        new ``w, wb`` and the visited coordinates' new α. The step is kept to as few XLA
+        kernels as possible (each costs ~60 ns of dispatch on XLA:CPU).
         """
 
         def step(carry, inp):
@@ -738,14 +738,13 @@ def _dcd_chunk(
         rank = -top * (1.0 + _uniform(k_free, n, dtype))  # below every push
         settled = jnp.where(mask, jnp.where(free, rank, push), inf)
         # The unsettled ones (free, or pushed off their bound: settled < 0) take the first
-        # slots, so each sweep can stop after the block's largest count of them (plus a margin
-        # of the next least firmly bound): late phases need ~40 % of the slots (the free set
-        # of an optimum is at most about D + 1 points), and their sweeps shrink with it.
+        # slots, and place p sweeps only its first L_p (them plus a ws_margin of the next least
+        # firmly bound): late phases need ~40 % of the slots (an optimum has at most about D + 1
+        # free points). The block's sweeps run max L_p steps; each visits the slots in the order
+        # of one fixed random permutation of all M restricted below that, so a place's visits
+        # (and its iterates) do not depend on the other places' L.
         idx, filled = _smallest(settled, ws_size, lead=settled < 0)  # (C, M)
         n_unsettled = jnp.sum(filled & (jnp.take_along_axis(settled, idx, axis=1) < 0), axis=1)
-        # Place p sweeps its first L_p slots; the block's sweeps run max L_p steps. Each sweep
-        # visits the slots below that in the order of one fixed random permutation of all M,
-        # so a place's visits (and its iterates) do not depend on the other places' L.
         extra = (n_unsettled * ws_margin).astype(jnp.int32) + 1
         lengths = jnp.where(st.active, jnp.minimum(ws_size, n_unsettled + extra), 0)
         length = jnp.max(lengths)
