@@ -453,6 +453,13 @@ def _uniform(key: jax.Array, n: int, dtype: Any) -> jax.Array:
     return (v.astype(jnp.float32) * (1.0 / (1 << 24))).astype(dtype)  # exact in float32
 
 
+def _put_rows(values: jax.Array, pos: jax.Array, size: int) -> jax.Array:
+    """``out[r, pos[r, i]] = values[r, i]`` into zeros (R, size); positions >= size are dropped."""
+    rows = jnp.arange(values.shape[0])[:, None]
+    out = jnp.zeros((values.shape[0], size), values.dtype)
+    return out.at[rows, pos].set(values, mode="drop")
+
+
 def _compact_below(orders: jax.Array, bound: jax.Array) -> jax.Array:
     """Each row of ``orders`` (R, M) with its entries ``< bound`` moved to the front, in order.
 
@@ -461,9 +468,9 @@ def _compact_below(orders: jax.Array, bound: jax.Array) -> jax.Array:
     which is what keeps a place's sweep order independent of its block's sweep length.
     """
     keep = orders < bound
-    pos = jnp.where(keep, _prefix_count(keep) - 1, orders.shape[1])
-    rows = jnp.arange(orders.shape[0])[:, None]
-    return jnp.zeros_like(orders).at[rows, pos].set(orders, mode="drop")
+    return _put_rows(
+        orders, jnp.where(keep, _prefix_count(keep) - 1, orders.shape[1]), orders.shape[1]
+    )
 
 
 def _smallest(
@@ -506,21 +513,13 @@ def _smallest(
     band = (score > lo[:, None]) & (score <= hi[:, None])
     n_below = _lane_sum(below.astype(jnp.int32))[:, None]
     chosen = below | (band & (_prefix_count(band) <= k - n_below))  # at most k per row
-    if lead is None:
-        pos = _prefix_count(chosen) - 1
-    else:
-        first = chosen & lead
-        counts = _prefix_count(jnp.stack([first, chosen]))
-        n_first = counts[0, :, -1:]
-        pos = jnp.where(first, counts[0] - 1, n_first + counts[1] - counts[0] - 1)
-    pos = jnp.where(chosen, pos, k)
-    n = score.shape[1]
-    lanes = jnp.arange(score.shape[0])[:, None]
-    idx = jnp.zeros((score.shape[0], k), jnp.int32)
-    idx = idx.at[lanes, pos].set(
-        jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32), score.shape), mode="drop"
-    )
-    filled = jnp.arange(k)[None, :] < _lane_sum(chosen.astype(jnp.int32))[:, None]
+    first = chosen & (False if lead is None else lead)
+    counts = _prefix_count(jnp.stack([first, chosen]))  # inclusive; the last column = totals
+    n_first = counts[0, :, -1:]
+    pos = jnp.where(first, counts[0] - 1, n_first + counts[1] - counts[0] - 1)
+    index = jnp.broadcast_to(jnp.arange(score.shape[1], dtype=jnp.int32), score.shape)
+    idx = _put_rows(index, jnp.where(chosen, pos, k), k)
+    filled = jnp.arange(k)[None, :] < counts[1, :, -1:]
     return idx, filled
 
 
