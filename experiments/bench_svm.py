@@ -13,7 +13,10 @@ vectors (SIFT-like: ``max(0, base ± δ/2 + noise)`` normalised; ~82 % linearly 
 SVMlight's default ``1 / mean(x·x)`` (= 1 for unit vectors). The peer is scikit-learn's
 ``LinearSVC(loss="hinge", dual=True, C=C)`` with its default ``tol=1e-4`` and ``max_iter=1000``,
 one place after the other; the objective of both is :func:`svm_objective` (liblinear's, with the
-regularised intercept). ``agree`` = our objective ≤ 1.01 × the peer's on every place (the
+regularised intercept). Timing: five rounds, each running ours and the peer once, the order
+alternating (``benchutil.time_interleaved``), after a compile run of ours and a one-place fit
+of the peer; ``ours_s`` / ``peer_s`` are the medians, and the notes give the median speedup per
+round (this VM's speed drifts by tens of percent within minutes). ``agree`` = our objective ≤ 1.01 × the peer's on every place (the
 issue's target); the minimum per-place agreement of the decision-value signs is in ``notes``.
 """
 
@@ -30,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.benchutil import matmul_gflops, peak_rss_mb, time_median
+from experiments.benchutil import matmul_gflops, peak_rss_mb, time_interleaved
 from placechange_jax.ops.svm import (
     SVMParams,
     svm_objective,
@@ -82,18 +85,22 @@ def _peer_fit(xn: np.ndarray, yn: np.ndarray, c: float) -> tuple[np.ndarray, np.
     return w, b
 
 
-def _case(name: str, p: int, n: int, d: int, *, place_chunk: int, peer_repeats: int) -> dict:
+def _case(name: str, p: int, n: int, d: int, *, place_chunk: int, repeats: int) -> dict:
     x, y = make_places(jax.random.PRNGKey(0), p, n, d)
     mask = jnp.ones((p, n), bool)
     c = svmlight_c(x, mask)
     fit = lambda: train_svm_bank_threaded(x, y, mask, c, place_chunk=place_chunk, return_info=True)
-    ours_s = time_median(fit, repeats=5)
-    params, info = fit()
-    ours_obj = np.asarray(svm_objective(params, x, y, mask, c))
-
     xn, yn = np.asarray(x), np.asarray(y)  # zero-copy views of the CPU buffers
     cf = float(c)
-    peer_s = time_median(lambda: _peer_fit(xn, yn, cf), repeats=peer_repeats, warmup=0)
+    times = time_interleaved(
+        {"ours": fit, "peer": lambda: _peer_fit(xn, yn, cf)},
+        repeats=repeats,
+        warmups={"peer": lambda: _peer_fit(xn[:1], yn[:1], cf)},  # imports, one place
+    )
+    ours_s, peer_s = float(np.median(times["ours"])), float(np.median(times["peer"]))
+    per_round = np.asarray(times["peer"]) / np.asarray(times["ours"])
+    params, info = fit()
+    ours_obj = np.asarray(svm_objective(params, x, y, mask, c))
     pw, pb = _peer_fit(xn, yn, cf)
     peer = SVMParams(jnp.asarray(pw), jnp.asarray(pb))
     peer_obj = np.asarray(svm_objective(peer, x, y, mask, c))
@@ -120,7 +127,9 @@ def _case(name: str, p: int, n: int, d: int, *, place_chunk: int, peer_repeats: 
             f"ours and peer timed in the same process on the same data and C; objective ours/peer "
             f"max {ratio.max():.4f} mean {ratio.mean():.4f}; sign agreement min {same.min():.4f}; "
             f"dcd epochs median {np.median(epochs):.0f} max {epochs.max()}; "
-            f"floor = one dual-CD pass (4PN(D+1) flops); peer repeats {peer_repeats}, no warm-up; "
+            f"floor = one dual-CD pass (4PN(D+1) flops); {repeats} rounds, ours and peer interleaved "
+            f"(order alternating), speedup per round median {np.median(per_round):.2f} "
+            f"(min {per_round.min():.2f}, max {per_round.max():.2f}); "
             f"peak RSS so far {peak_rss_mb():.0f} MiB"
         ),
     }
@@ -129,15 +138,15 @@ def _case(name: str, p: int, n: int, d: int, *, place_chunk: int, peer_repeats: 
 def case_svm_256(quick: bool = False) -> dict:
     """256 places x 2,048 points x 128 (quick: 32 x 512 x 128)."""
     if quick:
-        return _case("svm_bank_32x512x128", 32, 512, 128, place_chunk=256, peer_repeats=3)
-    return _case("svm_bank_256x2048x128", 256, 2048, 128, place_chunk=256, peer_repeats=5)
+        return _case("svm_bank_32x512x128", 32, 512, 128, place_chunk=256, repeats=5)
+    return _case("svm_bank_256x2048x128", 256, 2048, 128, place_chunk=256, repeats=5)
 
 
 def case_svm_1731(quick: bool = False) -> dict:
     """1,731 places x 1,000 points x 128, chunked over places (quick: 173 x 200 x 128)."""
     if quick:
-        return _case("svm_bank_173x200x128", 173, 200, 128, place_chunk=64, peer_repeats=3)
-    return _case("svm_bank_1731x1000x128", 1731, 1000, 128, place_chunk=256, peer_repeats=3)
+        return _case("svm_bank_173x200x128", 173, 200, 128, place_chunk=64, repeats=5)
+    return _case("svm_bank_1731x1000x128", 1731, 1000, 128, place_chunk=256, repeats=5)
 
 
 def main() -> None:

@@ -1,4 +1,4 @@
-"""Shared timing helpers for the benchmark scripts (median of timed runs after a warm-up)."""
+"""Shared timing helpers for the benchmark scripts (median of timed runs after a warm-up, or interleaved)."""
 
 from __future__ import annotations
 
@@ -31,6 +31,31 @@ def time_median(fn: Callable[[], Any], repeats: int = 5, warmup: int = 1) -> flo
         block(fn())
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
+
+
+def time_interleaved(
+    fns: dict[str, Callable[[], Any]],
+    repeats: int = 5,
+    warmups: dict[str, Callable[[], Any]] | None = None,
+) -> dict[str, list[float]]:
+    """Wall times in seconds of each ``fns[k]()`` over ``repeats`` rounds, the functions interleaved.
+
+    Each round runs every function once; the order reverses every other round. On a VM whose
+    speed drifts by tens of percent within minutes, timing one side's repeats after the other's
+    puts the drift into the ratio; interleaving gives both sides the same conditions. The
+    ratio of medians and the median of the per-round ratios are then both fair. ``warmups[k]``
+    (default: ``fns[k]``) runs once before the rounds.
+    """
+    for k, fn in fns.items():
+        block((warmups or {}).get(k, fn)())
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    order = list(fns)
+    for r in range(repeats):
+        for k in order if r % 2 == 0 else order[::-1]:
+            t0 = time.perf_counter()
+            block(fns[k]())
+            times[k].append(time.perf_counter() - t0)
+    return times
 
 
 def matmul_gflops(n: int = 2048, repeats: int = 5) -> float:
