@@ -53,7 +53,14 @@ Solvers:
   slower per coordinate); a place-minor layout (places in the vector lanes: 2× slower per
   step); XLA's small-while-loop hoisting for the step loop (no change); a projected Newton step
   on the free set (the step leaves the box at once); keeping the best primal iterate for the
-  certificate (26.1 → 25.5 sweeps). A step costs ~0.35 µs fixed plus ~60 ns per place.
+  certificate (26.1 → 25.5 sweeps); more working-set sweeps in later phases (4 + 2 per phase
+  up to 8–16: paired 0.82–1.03, nothing at 1,731 places); ending a place's phase on its
+  working-set projected-gradient gap (an extra pass per sweep: 3× slower); in
+  :func:`_smallest`, a matvec row count, one encoded prefix sum for both counts and a flat
+  scatter (no measurable change). A step costs ~0.35 µs fixed plus ~60 ns per place. Where a
+  16-place block of 2,048 points spends its ~50 ms on one thread: setup and the two full
+  sweeps ~9 ms, each of ~14 phases ~1.1–1.3 ms of full check, selection and gather (the
+  selection ~0.6 ms of it), ~17,000 working-set steps at ~0.7–1.5 µs.
 * ``solver="optax"``: primal L-BFGS (``optax.lbfgs``) per place, ``vmap``-ped. ``squared_hinge``
   is smooth and solved directly; ``hinge`` is solved by continuation on a Huber-smoothed hinge
   whose smoothing width shrinks geometrically (the smoothed loss is within ``μ/2`` of the hinge
