@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.bench_svm import _peer_fit, make_places
+from experiments.benchutil import time_interleaved
 from placechange_jax.ops import svm as ours
 
 
@@ -59,14 +60,8 @@ def main() -> None:
         )
         for k, m in solvers.items()
     }
-    results = {k: jax.block_until_ready(f()) for k, f in fits.items()}  # warm-up (compiles)
-    times = {k: [] for k in fits}
-    for r in range(args.repeats):
-        # alternate which solver goes first, so a drift of the VM's speed hits both alike
-        for k in list(fits) if r % 2 == 0 else list(fits)[::-1]:
-            t = time.perf_counter()
-            jax.block_until_ready(fits[k]())
-            times[k].append(time.perf_counter() - t)
+    # a warm-up run each (compiles), then rounds alternating which solver goes first
+    times, results = time_interleaved(fits, repeats=args.repeats)
 
     peer_s = peer_obj = None
     if not args.no_peer:

@@ -21,7 +21,8 @@ Cases (peer, target speedup = peer_s / ours_s):
 Timing: median of 5 runs after a warm-up, ``block_until_ready`` before the clock stops (the slow
 NumPy farthest-point peer runs once, without warm-up: noted in its row). The SVM rows, whose
 speedups sit near their target, interleave ours and the peer in 5 rounds instead
-(``benchutil.time_interleaved``), so a drift of this VM's speed reaches both sides alike. ``floor_s`` is the
+(``benchutil.time_interleaved``), so a drift of this VM's speed reaches both sides alike.
+``floor_s`` is the
 case's FLOPs divided by the measured float32 matmul rate (``benchutil.matmul_gflops``); for L1
 NBNN, which has no matmul, the FLOPs are 3 per (query cell, key cell, channel): sub, abs, add.
 ``agree``/``max_rel_err``: NBNN distances within 1e-5 relative; mutual NN identical match sets

@@ -15,8 +15,9 @@ SVMlight's default ``1 / mean(x·x)`` (= 1 for unit vectors). The peer is scikit
 one place after the other; the objective of both is :func:`svm_objective` (liblinear's, with the
 regularised intercept). Timing: five rounds, each running ours and the peer once, the order
 alternating (``benchutil.time_interleaved``), after a compile run of ours and a one-place fit
-of the peer; ``ours_s`` / ``peer_s`` are the medians, and the notes give the median speedup per
-round (this VM's speed drifts by tens of percent within minutes). ``agree`` = our objective ≤ 1.01 × the peer's on every place (the
+of the peer; ``ours_s`` / ``peer_s`` are the medians, and the notes give the median speedup
+per round (this VM's speed drifts by tens of percent within minutes). ``agree`` = our
+objective ≤ 1.01 × the peer's on every place (the
 issue's target); the minimum per-place agreement of the decision-value signs is in ``notes``.
 """
 
@@ -92,17 +93,16 @@ def _case(name: str, p: int, n: int, d: int, *, place_chunk: int, repeats: int) 
     fit = lambda: train_svm_bank_threaded(x, y, mask, c, place_chunk=place_chunk, return_info=True)
     xn, yn = np.asarray(x), np.asarray(y)  # zero-copy views of the CPU buffers
     cf = float(c)
-    times = time_interleaved(
+    times, results = time_interleaved(
         {"ours": fit, "peer": lambda: _peer_fit(xn, yn, cf)},
         repeats=repeats,
         warmups={"peer": lambda: _peer_fit(xn[:1], yn[:1], cf)},  # imports, one place
     )
     ours_s, peer_s = float(np.median(times["ours"])), float(np.median(times["peer"]))
     per_round = np.asarray(times["peer"]) / np.asarray(times["ours"])
-    params, info = fit()
+    params, info = results["ours"]
     ours_obj = np.asarray(svm_objective(params, x, y, mask, c))
-    pw, pb = _peer_fit(xn, yn, cf)
-    peer = SVMParams(jnp.asarray(pw), jnp.asarray(pb))
+    peer = SVMParams(*map(jnp.asarray, results["peer"]))
     peer_obj = np.asarray(svm_objective(peer, x, y, mask, c))
 
     ratio = ours_obj / peer_obj

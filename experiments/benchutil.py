@@ -1,4 +1,4 @@
-"""Shared timing helpers for the benchmark scripts (median of timed runs after a warm-up, or interleaved)."""
+"""Shared timing helpers for the benchmark scripts: medians of timed runs, interleaved A/B rounds."""
 
 from __future__ import annotations
 
@@ -37,25 +37,30 @@ def time_interleaved(
     fns: dict[str, Callable[[], Any]],
     repeats: int = 5,
     warmups: dict[str, Callable[[], Any]] | None = None,
-) -> dict[str, list[float]]:
+) -> tuple[dict[str, list[float]], dict[str, Any]]:
     """Wall times in seconds of each ``fns[k]()`` over ``repeats`` rounds, the functions interleaved.
 
     Each round runs every function once; the order reverses every other round. On a VM whose
-    speed drifts by tens of percent within minutes, timing one side's repeats after the other's
-    puts the drift into the ratio; interleaving gives both sides the same conditions. The
-    ratio of medians and the median of the per-round ratios are then both fair. ``warmups[k]``
-    (default: ``fns[k]``) runs once before the rounds.
+    speed drifts by tens of percent within minutes, timing one side's repeats after the
+    other's puts the drift into the ratio; interleaving gives both sides the same conditions.
+    ``warmups[k]`` (default: ``fns[k]``) runs once before the rounds. An even ``repeats``
+    gives every function each position equally often.
+
+    Returns:
+      ``(times, results)``: ``times[k]`` the ``repeats`` wall times, ``results[k]`` the value
+      of ``fns[k]()``'s last timed run (so callers need not run it again for its output).
     """
     for k, fn in fns.items():
         block((warmups or {}).get(k, fn)())
     times: dict[str, list[float]] = {k: [] for k in fns}
+    results: dict[str, Any] = {}
     order = list(fns)
     for r in range(repeats):
         for k in order if r % 2 == 0 else order[::-1]:
             t0 = time.perf_counter()
-            block(fns[k]())
+            results[k] = block(fns[k]())
             times[k].append(time.perf_counter() - t0)
-    return times
+    return times, results
 
 
 def matmul_gflops(n: int = 2048, repeats: int = 5) -> float:
