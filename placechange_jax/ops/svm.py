@@ -57,7 +57,9 @@ Solvers:
   up to 8–16: paired 0.82–1.03, nothing at 1,731 places); ending a place's phase on its
   working-set projected-gradient gap (an extra pass per sweep: 3× slower); in
   :func:`_smallest`, a matvec row count, one encoded prefix sum for both counts and a flat
-  scatter (no measurable change). A step costs ~0.35 µs fixed plus ~60 ns per place. Where a
+  scatter (no measurable change); the free coordinates' ranks from a per-block table (XLA
+  fuses the Feistel rounds into the (C, N) ranking and runs them per row: one block 0.93–0.96,
+  but 1.02 / 1.06 for the threaded 256 / 1,731-place banks). A step costs ~0.35 µs fixed plus ~60 ns per place. Where a
   16-place block of 2,048 points spends its ~50 ms on one thread: setup and the two full
   sweeps ~9 ms, each of ~14 phases ~1.1–1.3 ms of full check, selection and gather (the
   selection ~0.6 ms of it), ~17,000 working-set steps at ~0.7–1.5 µs.
