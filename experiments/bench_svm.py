@@ -1,7 +1,8 @@
 """SVM-bank benchmark rows: ours (one compiled call) vs a scikit-learn ``LinearSVC`` loop.
 
-Ours = ``train_svm_bank_threaded``: one compiled dual-CD call per slice of places, a slice per core,
-with the solver's defaults (16-place cache blocks; two full sweeps, then working-set phases).
+Ours = ``train_svm_bank_threaded``: one compiled dual-CD call per slice of places, its default
+slices (``default_slices``: up to four per core) run from separate threads, with the solver's
+defaults (16-place cache blocks; two full sweeps, then working-set phases).
 
 Run alone (about 2-4 minutes on a 2-core CPU; ``--quick`` for seconds)::
 
@@ -37,6 +38,7 @@ import numpy as np
 from experiments.benchutil import matmul_gflops, peak_rss_mb, time_interleaved
 from placechange_jax.ops.svm import (
     SVMParams,
+    default_slices,
     svm_objective,
     svm_scores,
     svmlight_c,
@@ -123,7 +125,7 @@ def _case(name: str, p: int, n: int, d: int, *, place_chunk: int, repeats: int) 
         "max_rel_err": float(np.max(np.abs(ratio - 1.0))),
         "floor_s": floor_s,
         "notes": (
-            f"P={p} N={n} D={d} C={cf:.3g} chunk={place_chunk} solver defaults ({_solver_defaults()}), places split over {os.cpu_count()} threads; "
+            f"P={p} N={n} D={d} C={cf:.3g} chunk={place_chunk} solver defaults ({_solver_defaults()}), places split into {default_slices(p)} slices on {os.cpu_count()} cores; "
             f"ours and peer timed in the same process on the same data and C; objective ours/peer "
             f"max {ratio.max():.4f} mean {ratio.mean():.4f}; sign agreement min {same.min():.4f}; "
             f"dcd epochs median {np.median(epochs):.0f} max {epochs.max()}; "

@@ -299,7 +299,27 @@ def map_place_chunks(
     return jax.tree.map(lambda o: o[k, off], outs)
 
 
-def thread_place_slices(fn: Callable[..., Any], args: tuple, n_places: int, threads: int) -> Any:
+_SLICES_PER_CORE = 4
+_MIN_SLICE = 64  # places: four 16-place blocks
+
+
+def default_slices(n_places: int) -> int:
+    """How many slices :func:`thread_place_slices` cuts P places into by default.
+
+    Up to four per core, each of at least 64 places, and never fewer than one per core (P
+    allowing). More slices than cores keep both cores busy while a slice's loop of small XLA
+    kernels waits between them, and even out when the slices finish: on this project's 2-core
+    machine 8 slices trained the 1,731-place benchmark bank 0.80-0.89x the time of 2 (paired,
+    three runs; identical results, lower peak memory), while 256 places (4 slices) were
+    unchanged.
+    """
+    cores = os.cpu_count() or 1
+    return max(1, min(n_places, max(cores, min(_SLICES_PER_CORE * cores, n_places // _MIN_SLICE))))
+
+
+def thread_place_slices(
+    fn: Callable[..., Any], args: tuple, n_places: int, threads: int | None = None
+) -> Any:
     """Runs ``fn`` on ``threads`` equal slices of the place axis, each dispatched from its own thread.
 
     XLA:CPU runs one compiled coordinate-descent loop on one core; independent calls dispatched
@@ -312,12 +332,13 @@ def thread_place_slices(fn: Callable[..., Any], args: tuple, n_places: int, thre
       fn: ``fn(*slice_args) -> pytree`` with a leading (slice,) axis on every leaf.
       args: pytree of arrays with a leading (P,) axis.
       n_places: P.
-      threads: number of slices (clipped to P); 1 calls ``fn`` once.
+      threads: number of slices (clipped to P); 1 calls ``fn`` once; ``None`` or 0:
+        :func:`default_slices`.
 
     Returns:
       ``fn``'s pytree with a leading (P,) axis.
     """
-    k = max(1, min(int(threads), n_places))
+    k = max(1, min(int(threads or default_slices(n_places)), n_places))
     if k == 1:
         return fn(*args)
     size = -(-n_places // k)
@@ -346,7 +367,8 @@ def train_svm_bank_threaded(
     threads: int | None = None,
     **kwargs: Any,
 ) -> Any:
-    """:func:`train_svm_bank` over ``threads`` (default: all cores) slices of places in parallel.
+    """:func:`train_svm_bank` over ``threads`` slices of places in parallel (default:
+    :func:`default_slices`).
 
     Places are independent and every slice uses the same ``key`` (the same per-epoch
     permutation), so the result equals one :func:`train_svm_bank` call.
@@ -355,7 +377,7 @@ def train_svm_bank_threaded(
     mask = jnp.ones(y.shape, bool) if mask is None else mask
     c = jnp.broadcast_to(jnp.asarray(c, jnp.float32), (n_places,))
     fn = functools.partial(_train_slice, key=key, kwargs=tuple(sorted(kwargs.items())))
-    return thread_place_slices(fn, (x, y, mask, c), n_places, threads or os.cpu_count() or 1)
+    return thread_place_slices(fn, (x, y, mask, c), n_places, threads)
 
 
 def _train_slice(x, y, mask, c, *, key, kwargs):

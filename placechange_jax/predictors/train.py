@@ -10,7 +10,6 @@ coordinate descent) is trained by it when ``solver="auto"``.
 from __future__ import annotations
 
 import functools
-import os
 from typing import Any, NamedTuple
 
 import jax
@@ -147,7 +146,8 @@ def train_bank_threaded(
     threads: int | None = None,
     **kwargs: Any,
 ) -> BankFit:
-    """:func:`train_bank` over ``threads`` (default: all cores) slices of the place axis at once.
+    """:func:`train_bank` over ``threads`` slices of the place axis at once (default:
+    ``ops.svm.default_slices``).
 
     Each slice is one compiled call dispatched from its own thread (see
     ``ops.svm.thread_place_slices``); all slices share ``key``. Host-level: inside ``jit`` or
@@ -160,7 +160,7 @@ def train_bank_threaded(
     def fn(xs, ys, ms, cs):
         return train_bank(family, xs, ys, ms, cs, key, **kwargs)
 
-    return thread_place_slices(fn, (x, y, mask, c), n_places, threads or os.cpu_count() or 1)
+    return thread_place_slices(fn, (x, y, mask, c), n_places, threads)
 
 
 def score_bank(family: ClassifierFamily, params: Any, x: jax.Array) -> jax.Array:
