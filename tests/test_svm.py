@@ -232,8 +232,8 @@ def test_threaded_bank_equals_one_call():
 
 @pytest.mark.parametrize(
     "cores, places, slices",
-    [(2, 1, 1), (2, 5, 2), (2, 100, 2), (2, 256, 4), (2, 1731, 8), (2, 10**5, 8), (1, 10, 1),
-     (1, 300, 4), (8, 5, 5), (8, 256, 8), (8, 4000, 32)],
+    [(2, 1, 1), (2, 5, 2), (2, 256, 2), (2, 600, 4), (2, 1731, 8), (2, 10**5, 8), (1, 10, 1),
+     (1, 300, 2), (8, 5, 5), (8, 256, 8), (8, 4000, 31)],
 )  # fmt: skip
 def test_default_slices(monkeypatch, cores, places, slices):
     monkeypatch.setattr(svm.os, "cpu_count", lambda: cores)
@@ -242,12 +242,12 @@ def test_default_slices(monkeypatch, cores, places, slices):
 
 def test_thread_place_slices_default_covers_every_place(monkeypatch):
     monkeypatch.setattr(svm.os, "cpu_count", lambda: 2)
-    p = 300  # default_slices: 4 slices of 75
+    p = 600  # default_slices: 4 slices of 150
     seen = svm.thread_place_slices(
         lambda a: (a * 2, jnp.full(a.shape, a.shape[0])), (jnp.arange(p),), p
     )
     np.testing.assert_array_equal(np.asarray(seen[0]), 2 * np.arange(p))
-    assert set(np.asarray(seen[1]).tolist()) == {75}
+    assert set(np.asarray(seen[1]).tolist()) == {150}
 
 
 @pytest.mark.parametrize("k", [1, 7, 40, 299])

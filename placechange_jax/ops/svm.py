@@ -300,18 +300,18 @@ def map_place_chunks(
 
 
 _SLICES_PER_CORE = 4
-_MIN_SLICE = 64  # places: four 16-place blocks
+_MIN_SLICE = 128  # places: eight 16-place blocks
 
 
 def default_slices(n_places: int) -> int:
     """How many slices :func:`thread_place_slices` cuts P places into by default.
 
-    Up to four per core, each of at least 64 places, and never fewer than one per core (P
+    Up to four per core, each of at least 128 places, and never fewer than one per core (P
     allowing). More slices than cores keep both cores busy while a slice's loop of small XLA
     kernels waits between them, and even out when the slices finish: on this project's 2-core
-    machine 8 slices trained the 1,731-place benchmark bank 0.80-0.89x the time of 2 (paired,
-    three runs; identical results, lower peak memory), while 256 places (4 slices) were
-    unchanged.
+    machine 8 slices trained the 1,731-place benchmark bank in 0.80-0.89x the time of 2
+    (paired, three runs; identical results, lower peak memory). For 256 places 4 slices were
+    0.90-1.09x (three runs): no gain, so smaller banks keep one slice per core.
     """
     cores = os.cpu_count() or 1
     return max(1, min(n_places, max(cores, min(_SLICES_PER_CORE * cores, n_places // _MIN_SLICE))))
