@@ -44,7 +44,9 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=2048)
     ap.add_argument("--dim", type=int, default=128)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--threads", type=int, default=None, help="place slices (default: all cores)")
+    ap.add_argument(
+        "--threads", type=int, default=None, help="place slices (default: ops.svm.default_slices)"
+    )
     ap.add_argument("--no-peer", action="store_true")
     args = ap.parse_args()
 
