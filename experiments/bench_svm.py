@@ -1,8 +1,8 @@
 """SVM-bank benchmark rows: ours (one compiled call) vs a scikit-learn ``LinearSVC`` loop.
 
-Ours = ``train_svm_bank_threaded``: one compiled dual-CD call per slice of places, its default
-slices (``default_slices``: up to four per core) run from separate threads, with the solver's
-defaults (16-place cache blocks; two full sweeps, then working-set phases).
+Ours = ``train_svm_bank_threaded``: one compiled dual-CD call per slice of places, a slice per core
+(``default_slices``) run from separate threads, with the solver's defaults (16-place cache
+blocks; two full sweeps, then working-set phases).
 
 Run alone (about 2-4 minutes on a 2-core CPU; ``--quick`` for seconds)::
 
@@ -88,11 +88,11 @@ def _peer_fit(xn: np.ndarray, yn: np.ndarray, c: float) -> tuple[np.ndarray, np.
     return w, b
 
 
-def _case(name: str, p: int, n: int, d: int, *, place_chunk: int, repeats: int) -> dict:
+def _case(name: str, p: int, n: int, d: int, *, repeats: int) -> dict:
     x, y = make_places(jax.random.PRNGKey(0), p, n, d)
     mask = jnp.ones((p, n), bool)
     c = svmlight_c(x, mask)
-    fit = lambda: train_svm_bank_threaded(x, y, mask, c, place_chunk=place_chunk, return_info=True)
+    fit = lambda: train_svm_bank_threaded(x, y, mask, c, return_info=True)
     xn, yn = np.asarray(x), np.asarray(y)  # zero-copy views of the CPU buffers
     cf = float(c)
     times, results = time_interleaved(
@@ -125,7 +125,7 @@ def _case(name: str, p: int, n: int, d: int, *, place_chunk: int, repeats: int) 
         "max_rel_err": float(np.max(np.abs(ratio - 1.0))),
         "floor_s": floor_s,
         "notes": (
-            f"P={p} N={n} D={d} C={cf:.3g} chunk={place_chunk} solver defaults ({_solver_defaults()}), places split into {default_slices(p)} slices on {os.cpu_count()} cores; "
+            f"P={p} N={n} D={d} C={cf:.3g} solver defaults ({_solver_defaults()}), places split into {default_slices(p)} slices on {os.cpu_count()} cores; "
             f"ours and peer timed in the same process on the same data and C; objective ours/peer "
             f"max {ratio.max():.4f} mean {ratio.mean():.4f}; sign agreement min {same.min():.4f}; "
             f"dcd epochs median {np.median(epochs):.0f} max {epochs.max()}; "
@@ -140,15 +140,15 @@ def _case(name: str, p: int, n: int, d: int, *, place_chunk: int, repeats: int) 
 def case_svm_256(quick: bool = False) -> dict:
     """256 places x 2,048 points x 128 (quick: 32 x 512 x 128)."""
     if quick:
-        return _case("svm_bank_32x512x128", 32, 512, 128, place_chunk=256, repeats=5)
-    return _case("svm_bank_256x2048x128", 256, 2048, 128, place_chunk=256, repeats=5)
+        return _case("svm_bank_32x512x128", 32, 512, 128, repeats=5)
+    return _case("svm_bank_256x2048x128", 256, 2048, 128, repeats=5)
 
 
 def case_svm_1731(quick: bool = False) -> dict:
     """1,731 places x 1,000 points x 128, chunked over places (quick: 173 x 200 x 128)."""
     if quick:
-        return _case("svm_bank_173x200x128", 173, 200, 128, place_chunk=64, repeats=5)
-    return _case("svm_bank_1731x1000x128", 1731, 1000, 128, place_chunk=256, repeats=5)
+        return _case("svm_bank_173x200x128", 173, 200, 128, repeats=5)
+    return _case("svm_bank_1731x1000x128", 1731, 1000, 128, repeats=5)
 
 
 def main() -> None:

@@ -98,11 +98,14 @@ def test_untrainable_places_flagged_and_finite():
     assert np.all(np.isfinite(np.asarray(svm.svm_objective(params, x, y, mask, 1.0))))
 
 
-def test_chunking_does_not_change_results():
+@pytest.mark.parametrize(
+    "solver, grouping", [("dcd", "dcd_block"), ("optax", "place_chunk")]
+)  # dcd groups places in blocks; place_chunk only chunks the optax solver
+def test_chunking_does_not_change_results(solver, grouping):
     rng = np.random.default_rng(3)
     x, y, mask = _data(rng, 7, 50, 5, 1.0)
-    full = svm.train_svm_bank(x, y, mask, 1.0, place_chunk=256)
-    chunked = svm.train_svm_bank(x, y, mask, 1.0, place_chunk=3)  # chunks 0-2, 3-5, 4-6
+    full = svm.train_svm_bank(x, y, mask, 1.0, solver=solver, **{grouping: 256})
+    chunked = svm.train_svm_bank(x, y, mask, 1.0, solver=solver, **{grouping: 3})  # 0-2, 3-5, 4-6
     np.testing.assert_allclose(np.asarray(chunked.w), np.asarray(full.w), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(chunked.b), np.asarray(full.b), rtol=1e-5, atol=1e-6)
 
@@ -230,18 +233,14 @@ def test_threaded_bank_equals_one_call():
     np.testing.assert_allclose(np.asarray(two.b), np.asarray(one.b), rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize(
-    "cores, places, slices",
-    [(2, 1, 1), (2, 5, 2), (2, 256, 2), (2, 600, 4), (2, 1731, 8), (2, 10**5, 8), (1, 10, 1),
-     (1, 300, 2), (8, 5, 5), (8, 256, 8), (8, 4000, 31)],
-)  # fmt: skip
+@pytest.mark.parametrize("cores, places, slices", [(2, 1, 1), (2, 5, 2), (2, 1731, 2), (8, 5, 5)])
 def test_default_slices(monkeypatch, cores, places, slices):
     monkeypatch.setattr(svm.os, "cpu_count", lambda: cores)
     assert svm.default_slices(places) == slices
 
 
 def test_thread_place_slices_default_covers_every_place(monkeypatch):
-    monkeypatch.setattr(svm.os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(svm.os, "cpu_count", lambda: 4)
     p = 600  # default_slices: 4 slices of 150
     seen = svm.thread_place_slices(
         lambda a: (a * 2, jnp.full(a.shape, a.shape[0])), (jnp.arange(p),), p

@@ -68,10 +68,11 @@ Solvers:
   whose smoothing width shrinks geometrically (the smoothed loss is within ``μ/2`` of the hinge
   per point, so the last stage's optimum is within ``c·n·μ_last/2`` of the true optimum).
 
-Memory: places are processed ``place_chunk`` at a time with ``lax.map``; only one chunk's
-transposed copy (and the input dtype is kept until each (P, D) row is read) exists at a time.
-The last chunk is aligned to the end (its start is clamped), so ``P`` is never padded and the full
-``x`` is never copied.
+Memory: places are processed a block (dcd: ``dcd_block`` places) or a chunk (optax:
+``place_chunk`` places) at a time with ``lax.map``; only that slice of the data is copied at a
+time (and the input dtype is kept until each (P, D) row is read). The last block or chunk is
+aligned to the end (its start is clamped), so ``P`` is never padded and the full ``x`` is never
+copied.
 """
 
 from __future__ import annotations
@@ -299,22 +300,14 @@ def map_place_chunks(
     return jax.tree.map(lambda o: o[k, off], outs)
 
 
-_SLICES_PER_CORE = 4
-_MIN_SLICE = 128  # places: eight 16-place blocks
-
-
 def default_slices(n_places: int) -> int:
-    """How many slices :func:`thread_place_slices` cuts P places into by default.
+    """How many slices :func:`thread_place_slices` cuts P places into by default: one per core.
 
-    Up to four per core, each of at least 128 places, and never fewer than one per core (P
-    allowing). More slices than cores keep both cores busy while a slice's loop of small XLA
-    kernels waits between them, and even out when the slices finish: on this project's 2-core
-    machine 8 slices trained the 1,731-place benchmark bank in 0.80-0.89x the time of 2
-    (paired, three runs; identical results, lower peak memory). For 256 places 4 slices were
-    0.90-1.09x (three runs): no gain, so smaller banks keep one slice per core.
+    (More slices than cores were 0.80-0.89x the time of two for 1,731 places only while each
+    slice also cut its places into chunks, whose copies the extra threads overlapped; without
+    the chunk level 8 slices and 2 take the same time.)
     """
-    cores = os.cpu_count() or 1
-    return max(1, min(n_places, max(cores, min(_SLICES_PER_CORE * cores, n_places // _MIN_SLICE))))
+    return max(1, min(n_places, os.cpu_count() or 1))
 
 
 def thread_place_slices(
@@ -996,8 +989,9 @@ def train_svm_bank(
       gap_tol: dcd: stop a place when its relative duality gap is <= gap_tol (certifies
         ``P(w) <= P*/(1 − gap_tol)``).
       max_epochs: dcd: cap on the sweeps (full or working-set) a block of places runs.
-      place_chunk: most places trained together per ``lax.map`` step (memory bound); the
-        chunks are made as even as their count allows, in whole ``dcd_block`` blocks.
+      place_chunk: optax: most places trained together per ``lax.map`` step (memory bound);
+        the chunks are made as even as their count allows. dcd ignores it: its ``dcd_block``
+        blocks, one at a time, already bound the memory.
       intercept_scaling: liblinear's ``s``: value of the appended constant feature.
       dtype: compute dtype (float32; float64 with ``jax_enable_x64``).
       unroll: dcd: ``lax.scan`` unroll of the coordinate loop.
@@ -1056,24 +1050,20 @@ def train_svm_bank(
             ws_margin=float(ws_margin),
         )
 
-        def chunk_fn(start, x_, y_, m_, c_, key_):
-            # Cache blocking: the chunk is solved dcd_block places at a time (lax.map), so one
-            # block's points (dcd_block·N·D values) stay in cache across its epochs.
-            fn = lambda st, *a: block_fn(st, *a, key_)
-            return map_place_chunks(fn, (x_, y_, m_, c_), x_.shape[0], dcd_block)
+        # Cache blocking: the places are solved dcd_block at a time (lax.map), so one block's
+        # points (dcd_block·N·D values) stay in cache across its epochs. The blocks also bound
+        # the memory, so no place chunks are cut around them: a chunk level only added a copy
+        # of each chunk (1,731 places in chunks of 224: 0.77x the time without it).
+        # The same key for every block: a place's permutations do not depend on its block.
+        fn = lambda start, *a: block_fn(start, *a, key)
+        w, b, info = map_place_chunks(fn, (x, y, mask, c), n_places, dcd_block)
     else:
         chunk_fn = functools.partial(
             _optax_chunk, loss=loss, steps=steps, stages=stages, mu0=mu0, s=s, dtype=dtype
         )
-
-    # The same key for every chunk: a place's permutations do not depend on its chunk.
-    w, b, info = map_place_chunks(
-        lambda start, *a: chunk_fn(start, *a, key),
-        (x, y, mask, c),
-        n_places,
-        place_chunk,
-        multiple=dcd_block if solver == "dcd" else 1,
-    )
+        w, b, info = map_place_chunks(
+            lambda start, *a: chunk_fn(start, *a, key), (x, y, mask, c), n_places, place_chunk
+        )
 
     pos = jnp.any(mask & (y > 0), axis=1)  # (P,)
     neg = jnp.any(mask & (y <= 0), axis=1)
