@@ -19,9 +19,9 @@ Solvers:
   projected-gradient gap ``max PG − min PG`` drops below ``tol`` or its relative duality gap
   ``(P(w) − D(α)) / P(w)`` drops below ``gap_tol``. Weak duality makes the second rule a
   certificate: ``P(w) ≤ P* / (1 − gap_tol)``. Freezing is per place, so a place's result does not
-  depend on which other places share its chunk.
-  Speed: each chunk is solved ``dcd_block`` (16) places at a time, so a block's points stay
-  in cache across its sweeps (about 2× faster than streaming a 256-place chunk from DRAM),
+  depend on which other places share its block.
+  Speed: the places are solved ``dcd_block`` (16) at a time, so a block's points stay in
+  cache across its sweeps (about 2× faster than streaming 256 places from DRAM),
   and a block stops as soon as its own slowest place converges. After ``full_epochs`` (2)
   full sweeps, the hinge solver shrinks in bulk: each phase takes a full pass to compute
   every gradient, keeps per place the ``working_set`` fraction (20 %) of coordinates least
@@ -59,8 +59,8 @@ Solvers:
   :func:`_smallest`, a matvec row count, one encoded prefix sum for both counts and a flat
   scatter (no measurable change); the free coordinates' ranks from a per-block table (XLA
   fuses the Feistel rounds into the (C, N) ranking and runs them per row: one block 0.93–0.96,
-  but 1.02 / 1.06 for the threaded 256 / 1,731-place banks). A step costs ~0.35 µs fixed plus ~60 ns per place. Where a
-  16-place block of 2,048 points spends its ~50 ms on one thread: setup and the two full
+  but 1.02 / 1.06 for the threaded 256 / 1,731-place banks). A step costs ~0.35 µs fixed
+  plus ~60 ns per place. Where a 16-place block of 2,048 points spends its ~50 ms on one thread: setup and the two full
   sweeps ~9 ms, each of ~14 phases ~1.1–1.3 ms of full check, selection and gather (the
   selection ~0.6 ms of it), ~17,000 working-set steps at ~0.7–1.5 µs.
 * ``solver="optax"``: primal L-BFGS (``optax.lbfgs``) per place, ``vmap``-ped. ``squared_hinge``
