@@ -60,9 +60,10 @@ Solvers:
   scatter (no measurable change); the free coordinates' ranks from a per-block table (XLA
   fuses the Feistel rounds into the (C, N) ranking and runs them per row: one block 0.93–0.96,
   but 1.02 / 1.06 for the threaded 256 / 1,731-place banks). A step costs ~0.35 µs fixed
-  plus ~60 ns per place. Where a 16-place block of 2,048 points spends its ~50 ms on one thread: setup and the two full
-  sweeps ~9 ms, each of ~14 phases ~1.1–1.3 ms of full check, selection and gather (the
-  selection ~0.6 ms of it), ~17,000 working-set steps at ~0.7–1.5 µs.
+  plus ~60 ns per place. Where a 16-place block of 2,048 points spends its ~50 ms on one
+  thread: setup and the two full sweeps ~9 ms, each of ~14 phases ~1.1–1.3 ms of full check,
+  selection and gather (the selection ~0.6 ms of it), ~17,000 working-set steps at
+  ~0.7–1.5 µs.
 * ``solver="optax"``: primal L-BFGS (``optax.lbfgs``) per place, ``vmap``-ped. ``squared_hinge``
   is smooth and solved directly; ``hinge`` is solved by continuation on a Huber-smoothed hinge
   whose smoothing width shrinks geometrically (the smoothed loss is within ``μ/2`` of the hinge
