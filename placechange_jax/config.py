@@ -130,7 +130,7 @@ class ClassifierConfig:
     hidden: int = 64  # mlp only
     learning_rate: float = 1e-2  # mlp only
     place_chunk: int = 256  # places trained per compiled call (bounded memory)
-    threads: int = 0  # slices of places trained at once from separate threads; 0 = default_slices
+    threads: int = 0  # slices of places trained at once from separate threads; 0 = one per core
     max_points: int = 2048  # per-place cap on training points (seeded subsample beyond it)
 
 
@@ -281,7 +281,7 @@ def validate(cfg: Config) -> Config:
     if c.steps < 1:
         _fail("classifier.steps", c.steps, "must be >= 1")
     if c.threads < 0:
-        _fail("classifier.threads", c.threads, "must be >= 0 (0 = ops.svm.default_slices)")
+        _fail("classifier.threads", c.threads, "must be >= 0 (0 = one per core)")
     if c.place_chunk < 1 or c.max_points < 2:
         _fail(
             "classifier.place_chunk/max_points",

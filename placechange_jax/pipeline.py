@@ -113,7 +113,7 @@ def train_sets(
         c = cfg.c if cfg.c is not None else svmlight_c(x, mask, per_place=True)
         fit = train_bank_threaded(
             family, jnp.asarray(x), jnp.asarray(y), jnp.asarray(mask), c,
-            jax.random.fold_in(key, start), threads=cfg.threads or None,
+            jax.random.fold_in(key, start), threads=cfg.threads,
             steps=cfg.steps, tol=cfg.tol, learning_rate=cfg.learning_rate, place_chunk=chunk,
         )  # fmt: skip
         n = int(valid.sum())
