@@ -1,0 +1,362 @@
+"""Work sliced over worker processes, one pinned to each core (host-level parallelism).
+
+Why processes and not threads: XLA:CPU runs a computation's thunks on the process's intra-op
+thread pool, handing independent thunks of a loop body to the pool's other threads. Two slices
+dispatched from two threads of one process therefore keep swapping threads (and cores) and
+waiting for each other's tasks. On this project's 2-core VM one 128-place SVM slice takes
+0.57-0.68 s in a default process but 0.32-0.38 s in a process whose pool has a single thread
+(its CPU affinity one core when JAX starts), and two such processes, one per core, run side by
+side at 0.31-0.39 s each. A worker here is such a process:
+
+* started with ``subprocess`` (not ``fork``: the parent's XLA runtime has threads; not
+  ``multiprocessing`` spawn, which would re-import the parent's ``__main__``), it pins itself
+  to its core with ``os.sched_setaffinity`` *before* importing JAX, so XLA sizes its pool to
+  one thread on that core;
+* it serves calls until closed: a call names a module-level function, the shared-memory files
+  holding its array arguments and the slice of their leading axis to run it on; the worker
+  wraps its slice of the files as arrays without a copy (``jax.device_put`` of an aligned
+  read-only view aliases it) and sends the function's pytree back as NumPy, pickled;
+* the arguments are copied once per call into files in ``/dev/shm`` (memory, not disk), one
+  per argument, that the pool keeps and reuses for calls of the same sizes (pages faulted in
+  once; the workers keep their mappings). A background thread copies slice after slice and
+  each is handed out as soon as it is written; a worker that answers gets the next slice.
+
+Each worker compiles its function on the first call of a shape (seconds), so a pool pays off
+for large or repeated calls; :func:`pool` keeps one per worker count for the whole process,
+closed at exit (a parent killed outright leaves its ``/dev/shm/placechange_jax_*`` folder
+behind; the workers exit on their own). Results equal one in-process call on all items (the
+same compiled code on the same data) when the function treats items independently.
+Host-level: not traceable; inside ``jit``/``vmap`` call the kernel itself.
+"""
+
+from __future__ import annotations
+
+import atexit
+import importlib
+import math
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import traceback
+from collections.abc import Callable
+from multiprocessing.connection import Connection, wait
+from typing import Any
+
+import numpy as np
+
+_WORKER = (
+    "import os, sys\n"
+    "fd, core = int(sys.argv[1]), sys.argv[2]\n"
+    "if core != '-':\n"
+    "    os.sched_setaffinity(0, {int(core)})  # before JAX starts: a one-thread XLA pool\n"
+    "from placechange_jax.ops.procs import _serve\n"
+    "_serve(fd)\n"
+)
+
+
+def usable_cores() -> list[int]:
+    """The cores this process may run on (its affinity), or ``range(cpu_count)`` where the OS
+    has no affinity call."""
+    if hasattr(os, "sched_getaffinity"):
+        return sorted(os.sched_getaffinity(0))
+    return list(range(os.cpu_count() or 1))
+
+
+class WorkerError(RuntimeError):
+    """A worker process failed a call (its traceback is in the message) or died."""
+
+
+class _Arena:
+    """Shared-memory files for call arguments, one per argument position, kept between calls.
+
+    A file is replaced (under a new name) only when an argument outgrows it, so repeated calls
+    of one size write into pages that already exist.
+    """
+
+    def __init__(self) -> None:
+        base = "/dev/shm" if os.path.isdir("/dev/shm") else None
+        self.dir = tempfile.mkdtemp(prefix="placechange_jax_", dir=base)
+        self._slots: dict[int, tuple[str, np.memmap]] = {}
+        self._made = 0
+
+    def reserve(self, i: int, shape: tuple[int, ...], dtype: np.dtype) -> tuple[tuple, np.ndarray]:
+        """A writable (shape, dtype) view of slot ``i``, and its (path, shape, dtype) spec."""
+        nbytes = math.prod(shape) * dtype.itemsize
+        slot = self._slots.get(i)
+        if slot is None or slot[1].size < nbytes:
+            if slot is not None:
+                del self._slots[i]
+                os.unlink(slot[0])
+            self._made += 1
+            path = os.path.join(self.dir, f"arg{i}_{self._made}")
+            slot = (path, np.memmap(path, np.uint8, "w+", shape=(max(1, nbytes),)))
+            self._slots[i] = slot
+        return (slot[0], tuple(shape), dtype.str), np.ndarray(shape, dtype, buffer=slot[1])
+
+    def close(self) -> None:
+        self._slots.clear()
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+class _Worker:
+    def __init__(self, core: int | None) -> None:
+        ours, theirs = socket.socketpair()
+        self.core = core
+        self.proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-c",
+                _WORKER,
+                str(theirs.fileno()),
+                "-" if core is None else str(core),
+            ],
+            pass_fds=(theirs.fileno(),),
+            env={**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)},
+        )
+        theirs.close()
+        self.conn = Connection(ours.detach())
+
+    def close(self, timeout: float = 5.0) -> None:
+        try:
+            self.conn.send(None)
+        except OSError:
+            pass
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        self.conn.close()
+
+
+class WorkerPool:
+    """``n`` worker processes, worker ``i`` pinned to the ``i``-th usable core (cycling).
+
+    Args:
+      n: number of workers (default: one per usable core).
+    """
+
+    def __init__(self, n: int | None = None) -> None:
+        cores = usable_cores()
+        self.n = max(1, int(n or len(cores)))
+        pin = hasattr(os, "sched_setaffinity")
+        self._workers = [_Worker(cores[i % len(cores)] if pin else None) for i in range(self.n)]
+        self._arena = _Arena()
+        self._lock = threading.Lock()  # one call at a time: the workers answer in order
+        self.closed = False
+
+    @property
+    def pids(self) -> list[int]:
+        return [w.proc.pid for w in self._workers]
+
+    def peak_rss_mb(self) -> list[float]:
+        """Each worker's peak resident memory so far (Linux ``VmHWM``), in MiB; NaN if unknown."""
+        out = []
+        for pid in self.pids:
+            try:
+                with open(f"/proc/{pid}/status") as f:
+                    kb = next(int(ln.split()[1]) for ln in f if ln.startswith("VmHWM:"))
+                out.append(kb / 1024)
+            except (OSError, StopIteration, ValueError):
+                out.append(float("nan"))
+        return out
+
+    def map_slices(
+        self,
+        fn: Callable[..., Any],
+        args: tuple[Any, ...],
+        n_items: int,
+        kwargs: dict[str, Any] | None = None,
+        *,
+        slices: int | None = None,
+        multiple: int = 1,
+    ) -> Any:
+        """``fn(*args_slice, **kwargs)`` over equal slices of the leading axis, spread on the workers.
+
+        The slices (default: 4 per worker) have one size, a multiple of ``multiple`` where the
+        items allow (the last slice is aligned to the end, overlapping its neighbour), so each
+        worker compiles ``fn`` once per shape. A worker that finishes a slice gets the next
+        one: a core slowed by other load does not hold the others up. The arguments are copied
+        once into shared memory, slice by slice in a background thread, and a slice is handed
+        out as soon as it is written. ``fn`` must be a module-level function the workers can
+        import, and must treat items independently; ``kwargs`` must pickle (they go whole to
+        every slice). Returns ``fn``'s pytree with every leaf stitched back to a leading
+        (n_items,) axis, as NumPy arrays.
+
+        Raises:
+          WorkerError: ``fn`` raised in a worker (its traceback is in the message; the other
+            slices' answers are drained first, so the pool stays usable) or a worker died (the
+            pool closes; the module-level :func:`pool` then starts a new one).
+        """
+        if self.closed:
+            raise WorkerError("map_slices: this WorkerPool is closed")
+        if n_items < 1:
+            raise ValueError(f"map_slices: n_items={n_items}: need at least one item")
+        target = f"{fn.__module__}:{fn.__qualname__}"
+        m = max(1, min(int(slices or 4 * self.n), n_items))
+        size = -(-n_items // m)
+        size = min(n_items, -(-size // multiple) * multiple)
+        m = -(-n_items // size)
+        starts = [min(j * size, n_items - size) for j in range(m)]
+        config = {"jax_enable_x64": _x64_enabled()}
+        arrays = [np.asarray(a) for a in args]  # zero-copy views of CPU jax arrays
+
+        with self._lock:
+            placed = [self._arena.reserve(i, a.shape, a.dtype) for i, a in enumerate(arrays)]
+            specs = [spec for spec, _ in placed]
+            ready = [threading.Event() for _ in range(m)]
+
+            def copy() -> None:
+                for j, st in enumerate(starts):
+                    for a, (_, view) in zip(arrays, placed, strict=True):
+                        view[st : st + size] = a[st : st + size]
+                    ready[j].set()
+
+            copier = threading.Thread(target=copy, daemon=True)
+            copier.start()
+            results: list[Any] = [None] * m
+            failure: tuple[int, str] | None = None
+            pending: dict[Any, tuple[_Worker, int]] = {}
+            todo = iter(range(m))
+
+            def hand_out(w: _Worker) -> None:
+                j = next(todo, None)
+                if j is not None:
+                    ready[j].wait()
+                    self._send(w, (target, specs, starts[j], size, kwargs or {}, config))
+                    pending[w.conn] = (w, j)
+
+            try:
+                for w in self._workers:
+                    hand_out(w)
+                while pending:
+                    for conn in wait(list(pending)):
+                        w, j = pending.pop(conn)
+                        ok, out = self._receive(w, starts[j], size)
+                        if ok:
+                            results[j] = out
+                        elif failure is None:
+                            failure = (starts[j], out)
+                        if failure is None:
+                            hand_out(w)
+            finally:
+                copier.join()
+        if failure is not None:
+            start, tb = failure
+            raise WorkerError(
+                f"{target} failed in a worker process on items {start}..{start + size - 1} "
+                f"of {n_items}:\n{tb}"
+            )
+        owner = np.minimum(np.arange(n_items) // size, m - 1)
+        off = np.arange(n_items) - np.asarray(starts)[owner]
+        import jax
+
+        return jax.tree.map(lambda *leaves: np.stack(leaves)[owner, off], *results)
+
+    def _send(self, w: _Worker, msg: Any) -> None:
+        try:
+            w.conn.send(msg)
+        except OSError as err:
+            self._died(w, err)
+
+    def _receive(self, w: _Worker, start: int, size: int) -> tuple[bool, Any]:
+        try:
+            status, out = w.conn.recv()
+        except (EOFError, OSError) as err:
+            self._died(w, err, start, size)
+        return status == "ok", out
+
+    def _died(self, w: _Worker, err: Exception, start: int = -1, size: int = 0) -> None:
+        code = w.proc.poll()
+        self.close()
+        where = f" on items {start}..{start + size - 1}" if start >= 0 else ""
+        raise WorkerError(
+            f"worker process {w.proc.pid} (core {w.core}) died{where} (exit code {code}): "
+            f"{err!r}; the pool is closed, the next call starts a new one"
+        ) from err
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        for w in self._workers:
+            w.close()
+        self._arena.close()
+
+
+def _x64_enabled() -> bool:
+    import jax
+
+    return jax.dtypes.canonicalize_dtype(np.float64) == np.float64
+
+
+_POOLS: dict[int, WorkerPool] = {}
+_POOLS_LOCK = threading.Lock()
+
+
+def pool(n: int | None = None) -> WorkerPool:
+    """The process-wide :class:`WorkerPool` of ``n`` workers (default one per usable core),
+    started on first use and closed at exit; a closed one (a worker died) is replaced."""
+    n = max(1, int(n or len(usable_cores())))
+    with _POOLS_LOCK:
+        p = _POOLS.get(n)
+        if p is None or p.closed:
+            p = _POOLS[n] = WorkerPool(n)
+        return p
+
+
+@atexit.register
+def close_pools() -> None:
+    """Closes every pool :func:`pool` started."""
+    with _POOLS_LOCK:
+        for p in _POOLS.values():
+            p.close()
+        _POOLS.clear()
+
+
+def _resolve(target: str) -> Callable[..., Any]:
+    module, _, name = target.partition(":")
+    obj: Any = importlib.import_module(module)
+    for part in name.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def _serve(fd: int) -> None:
+    """The worker's loop: answers calls on the socket ``fd`` until it receives None or EOF."""
+    import jax
+
+    conn = Connection(fd)
+    maps: dict[str, np.memmap] = {}
+    while True:
+        try:
+            msg = conn.recv()
+        except EOFError:
+            return
+        if msg is None:
+            return
+        target, specs, start, size, kwargs, config = msg
+        try:
+            for name, value in config.items():
+                jax.config.update(name, value)
+            # Keep the mappings of this call's files; drop those the parent has replaced.
+            maps = {
+                path: maps[path] if path in maps else np.memmap(path, np.uint8, "r")
+                for path, _, _ in specs
+            }
+            # device_put of an aligned read-only view aliases it: no copy into XLA's memory.
+            args = [
+                jax.device_put(
+                    np.ndarray(shape, np.dtype(dt), buffer=maps[path])[start : start + size]
+                )
+                for path, shape, dt in specs
+            ]
+            out = jax.block_until_ready(_resolve(target)(*args, **kwargs))
+            del args
+            conn.send(("ok", jax.tree.map(np.asarray, out)))
+        except Exception:  # noqa: BLE001 - the parent re-raises it with the traceback
+            conn.send(("error", traceback.format_exc()))

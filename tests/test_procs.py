@@ -1,0 +1,137 @@
+"""Worker processes (ops.procs) and the process-sliced SVM bank: results, errors, pinning."""
+
+from __future__ import annotations
+
+import os
+import signal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from placechange_jax.ops import procs, svm
+
+pytestmark = pytest.mark.skipif(
+    not hasattr(os, "sched_setaffinity"), reason="worker pinning needs Linux sched_setaffinity"
+)
+
+
+def affine_rows(a, b, *, scale):
+    """A worker function: per-item results, plus the worker's pid and the slice length."""
+    n = a.shape[0]
+    return np.asarray(a) * scale + np.asarray(b)[:, None], np.full(n, os.getpid()), np.full(n, n)
+
+
+def fails_on_negative(a):
+    if np.any(np.asarray(a) < 0):
+        raise ValueError("negative item in this slice")
+    return np.asarray(a) + 1
+
+
+def xla_threads(a):
+    """The worker's affinity and its number of XLA intra-op (Eigen) threads, per item."""
+    jnp.ones(4).block_until_ready()  # the XLA client exists
+    names = [
+        open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task")
+    ]
+    n = a.shape[0]
+    return (
+        np.full(n, len(os.sched_getaffinity(0))),
+        np.full(n, sum(name == "tf_XLAEigen" for name in names)),
+        np.full(n, min(os.sched_getaffinity(0))),
+    )
+
+
+def test_map_slices_stitches_every_item_and_uses_every_worker():
+    pool = procs.pool(2)
+    rng = np.random.default_rng(0)
+    n = 37  # 8 slices of 5 (multiple=5), the last aligned to the end
+    a = rng.standard_normal((n, 3)).astype(np.float32)
+    b = jnp.asarray(rng.standard_normal(n).astype(np.float32))  # a jax array goes too
+    out, pids, lengths = pool.map_slices(affine_rows, (a, b), n, {"scale": 2.0}, multiple=5)
+    np.testing.assert_allclose(out, 2.0 * a + np.asarray(b)[:, None], rtol=1e-6)
+    assert set(pids.tolist()) == set(pool.pids)  # each worker got a first slice
+    assert set(lengths.tolist()) == {5}
+    # A second call of another size reuses the workers and grows the shared files.
+    a2 = rng.standard_normal((90, 3)).astype(np.float32)
+    out2, pids2, _ = pool.map_slices(affine_rows, (a2, np.zeros(90)), 90, {"scale": -1.0})
+    np.testing.assert_allclose(out2, -a2, rtol=1e-6)
+    assert set(pids2.tolist()) <= set(pool.pids)
+
+
+def test_workers_are_pinned_with_a_one_thread_xla_pool():
+    pool = procs.pool(2)
+    ncores, eigen, core = pool.map_slices(xla_threads, (np.zeros(2),), 2, slices=2)
+    assert ncores.tolist() == [1, 1]  # each worker runs on one core...
+    assert eigen.tolist() == [1, 1]  # ...so XLA gave it a one-thread intra-op pool
+    cores = procs.usable_cores()
+    if len(cores) >= 2:
+        assert sorted(core.tolist()) == cores[:2]  # and the two workers on different cores
+
+
+def test_worker_error_names_the_slice_and_the_pool_survives():
+    pool = procs.pool(2)
+    a = np.arange(20.0)
+    a[13] = -1.0
+    with pytest.raises(procs.WorkerError, match=r"items 10\.\.14 of 20[\s\S]*negative item"):
+        pool.map_slices(fails_on_negative, (a,), 20, slices=4)
+    assert not pool.closed
+    np.testing.assert_array_equal(
+        pool.map_slices(fails_on_negative, (np.arange(6.0),), 6), np.arange(1.0, 7.0)
+    )
+
+
+def test_dead_worker_is_reported_and_the_pool_replaced():
+    pool = procs.pool(2)
+    pool.map_slices(fails_on_negative, (np.arange(4.0),), 4)  # started and answering
+    os.kill(pool.pids[0], signal.SIGKILL)
+    pool._workers[0].proc.wait()
+    with pytest.raises(procs.WorkerError, match="died"):
+        pool.map_slices(fails_on_negative, (np.arange(4.0),), 4)
+    assert pool.closed
+    fresh = procs.pool(2)
+    assert fresh is not pool and set(fresh.pids).isdisjoint(pool.pids)
+    np.testing.assert_array_equal(
+        fresh.map_slices(fails_on_negative, (np.arange(3.0),), 3), [1, 2, 3]
+    )
+
+
+def test_map_slices_rejects_no_items():
+    with pytest.raises(ValueError, match="n_items=0"):
+        procs.pool(2).map_slices(fails_on_negative, (np.zeros(0),), 0)
+
+
+def _places(seed, p=37, n=40, d=6):
+    rng = np.random.default_rng(seed)
+    x = rng.standard_normal((p, n, d)).astype(np.float32)
+    y = np.where(x[..., 0] + 0.3 * rng.standard_normal((p, n)) > 0, 1.0, -1.0).astype(np.float32)
+    mask = rng.random((p, n)) < 0.9
+    y[3] = 1.0  # a one-class place: untrained, b = +1
+    mask[5] = False  # an empty place: untrained, b = 0
+    return x, y, mask
+
+
+def test_process_bank_equals_one_call():
+    x, y, mask = _places(3)
+    c = np.linspace(0.5, 2.0, x.shape[0]).astype(np.float32)  # per-place C travels with its slice
+    key = jax.random.PRNGKey(7)
+    one, info1 = svm.train_svm_bank(x, y, mask, c, key, dcd_block=4, return_info=True)
+    got, info = svm.train_svm_bank_processes(
+        x, y, mask, c, key, processes=2, dcd_block=4, return_info=True
+    )  # slices of whole 4-place blocks: 8 of them, the last overlapping
+    np.testing.assert_allclose(np.asarray(got.w), np.asarray(one.w), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(got.b), np.asarray(one.b), rtol=1e-6, atol=1e-7)
+    np.testing.assert_array_equal(np.asarray(got.trained), np.asarray(one.trained))
+    assert not bool(got.trained[3]) and float(got.b[3]) == 1.0 and float(got.b[5]) == 0.0
+    np.testing.assert_array_equal(np.asarray(info.epochs), np.asarray(info1.epochs))
+    assert isinstance(got.w, jax.Array)
+
+
+def test_process_bank_follows_float64():
+    x, y, mask = _places(4, p=9)
+    with jax.enable_x64(True):
+        one = svm.train_svm_bank(x, y, mask, 1.0, dtype=jnp.float64)
+        got = svm.train_svm_bank_processes(x, y, mask, 1.0, processes=2, dtype=jnp.float64)
+        assert got.w.dtype == jnp.float64
+        np.testing.assert_allclose(np.asarray(got.w), np.asarray(one.w), rtol=1e-10, atol=1e-12)
