@@ -87,6 +87,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from jax import lax
 
@@ -378,6 +379,54 @@ def _train_slice(x, y, mask, c, *, key, kwargs):
     return train_svm_bank(x, y, mask, c, key, **dict(kwargs))
 
 
+def train_svm_bank_processes(
+    x: jax.Array,
+    y: jax.Array,
+    mask: jax.Array | None,
+    c: jax.Array | float,
+    key: jax.Array | None = None,
+    *,
+    processes: int | None = None,
+    slices: int | None = None,
+    **kwargs: Any,
+) -> Any:
+    """:func:`train_svm_bank` on slices of places spread over worker processes, one pinned to
+    each core (``processes``, default one per usable core).
+
+    The fastest way to train a large bank on a multi-core CPU: each worker process runs one
+    XLA computation on its own core, where :func:`train_svm_bank_threaded`'s computations share
+    one process's thread pool and keep trading its threads (:mod:`placechange_jax.ops.procs`
+    says why and what it costs; 256 × 2,048 places on 2 cores: ~0.4 s against ~0.6 s). The
+    places are cut into ``slices`` (default 4 per worker) of whole ``dcd_block`` blocks, and a
+    worker that finishes a slice takes the next, so a core slowed by other load does not hold
+    the other up. The workers start on the first call and compile on the first call of each
+    shape (seconds): use it for large or repeated banks. Same result as one
+    :func:`train_svm_bank` call (the same ``key`` for every slice); arrays come back on the
+    default device.
+    """
+    from placechange_jax.ops import procs
+
+    n_places = x.shape[0]
+    y = jnp.asarray(y)
+    mask = jnp.ones(y.shape, bool) if mask is None else jnp.asarray(mask, bool)
+    c = jnp.broadcast_to(jnp.asarray(c, jnp.float32), (n_places,))
+    key = jax.random.PRNGKey(0) if key is None else key
+    out = procs.pool(processes).map_slices(
+        _train_slice_worker,
+        (x, y, mask, c),
+        n_places,
+        {"key": np.asarray(key), "kwargs": tuple(sorted(kwargs.items()))},
+        slices=slices,
+        multiple=int(kwargs.get("dcd_block", _DCD_BLOCK)),  # whole cache blocks per slice
+    )
+    return jax.tree.map(jnp.asarray, out)
+
+
+def _train_slice_worker(x, y, mask, c, *, key, kwargs):
+    """One slice, run in a worker (its arrays alias the shared-memory files)."""
+    return train_svm_bank(*map(jnp.asarray, (x, y, mask, c)), jnp.asarray(key), **dict(kwargs))
+
+
 # ----------------------------------------------------------------------------------------------
 # Dual coordinate descent (liblinear, Hsieh et al. 2008), vectorised over places
 # ----------------------------------------------------------------------------------------------
@@ -386,6 +435,7 @@ def _train_slice(x, y, mask, c, *, key, kwargs):
 _ORDERS = 16  # random slot orders the working-set sweeps cycle through
 _CHUNK = 32  # steps per static scan in a working-set sweep of traced length
 _LANES = 16  # one AVX-512 register of float32 (two AVX2 ones)
+_DCD_BLOCK = 16  # places per dcd cache block (train_svm_bank's default)
 
 
 def _lane_sum(v: jax.Array) -> jax.Array:
@@ -957,7 +1007,7 @@ def train_svm_bank(
     dtype: Any = jnp.float32,
     unroll: int = 1,
     gap_every: int = 2,
-    dcd_block: int = 16,
+    dcd_block: int = _DCD_BLOCK,
     full_epochs: int = 2,
     working_set: float = 0.2,
     ws_epochs: int = 4,
