@@ -22,15 +22,20 @@ Solvers:
   depend on which other places share its block.
   Speed: the places are solved ``dcd_block`` (16) at a time, so a block's points stay in
   cache across its sweeps (about 2× faster than streaming 256 places from DRAM),
-  and a block stops as soon as its own slowest place converges. After ``full_epochs`` (2)
+  and a block stops as soon as its own slowest place converges. After ``full_epochs`` (4)
   full sweeps, the hinge solver shrinks in bulk: each phase takes a full pass to compute
   every gradient, keeps per place the ``working_set`` fraction (20 %) of coordinates least
   settled at a bound, copies their points into one contiguous block and runs ``ws_epochs``
-  (4) sweeps over those only; a place stops only on the full-data check. On the benchmark's
+  (10) sweeps over those only; a place stops only on the full-data check. On the benchmark's
   overlapping classes this is 1.3-2× faster than full sweeps to the same certified gap. A
   place's sweeps visit only its unsettled slots (free, or pushed off their bound) plus
-  ``ws_margin`` (25 %) more: late phases need about 40 % of the slots (an optimum has at most
+  ``ws_margin`` (0) more: late phases need about 40 % of the slots (an optimum has at most
   about D + 1 free points), so their sweeps shrink to the block's largest such count.
+  (Defaults re-tuned on one pinned core, where timings repeat within ~2 %: 4 full sweeps, 10
+  working-set sweeps a phase and no margin took 0.92× the time of 2 / 4 / 25 % at 1,000
+  points and 0.89× at 2,048 — a phase's full check, selection and gather cost about as much
+  as seven of its sweeps, so fewer, longer phases pay; 8–12 sweeps, 3–5 full sweeps and
+  working sets of 15–25 % were within 3 % of it.)
   On XLA:CPU a coordinate step of a 16-place block is ~1 µs, of which each XLA kernel costs
   ~60 ns to dispatch, so the step is kept to a few kernels: the row dot adds 16-wide slices
   before its reduce (:func:`_lane_sum`, 1.5-1.9× faster than ``jnp.sum``), no per-step
@@ -1008,10 +1013,10 @@ def train_svm_bank(
     unroll: int = 1,
     gap_every: int = 2,
     dcd_block: int = _DCD_BLOCK,
-    full_epochs: int = 2,
+    full_epochs: int = 4,
     working_set: float = 0.2,
-    ws_epochs: int = 4,
-    ws_margin: float = 0.25,
+    ws_epochs: int = 10,
+    ws_margin: float = 0.0,
     steps: int = 100,
     stages: int = 4,
     mu0: float = 0.1,
