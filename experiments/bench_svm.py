@@ -1,8 +1,10 @@
 """SVM-bank benchmark rows: ours (one compiled call) vs a scikit-learn ``LinearSVC`` loop.
 
-Ours = ``train_svm_bank_threaded``: one compiled dual-CD call per slice of places, a slice per core
-(``default_slices``) run from separate threads, with the solver's defaults (16-place cache
-blocks; two full sweeps, then working-set phases).
+Ours = ``train_svm_bank_processes``: one compiled dual-CD call per slice of places, a slice per
+core, each in a worker process pinned to its core (``placechange_jax.ops.procs``), with the
+solver's defaults (16-place cache blocks; three full sweeps, then working-set phases). The
+time includes copying the inputs into the workers' shared memory. ``--threads`` times
+``train_svm_bank_threaded`` (the slices from threads of this process) instead.
 
 Run alone (about 2-4 minutes on a 2-core CPU; ``--quick`` for seconds)::
 
@@ -43,6 +45,7 @@ from placechange_jax.ops.svm import (
     svm_scores,
     svmlight_c,
     train_svm_bank,
+    train_svm_bank_processes,
     train_svm_bank_threaded,
 )
 
@@ -74,6 +77,13 @@ def _solver_defaults() -> str:
     return ", ".join(f"{k}={params[k].default}" for k in names)
 
 
+def _workers_peak_mb() -> str:
+    """Peak resident memory (VmHWM) of each SVM worker process, in MiB."""
+    from placechange_jax.ops import procs
+
+    return " + ".join(f"{m:.0f}" for m in procs.pool().peak_rss_mb())
+
+
 def _peer_fit(xn: np.ndarray, yn: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray]:
     """The peer: one scikit-learn LinearSVC per place. Returns w (P, D), b (P,)."""
     from sklearn.svm import LinearSVC
@@ -88,11 +98,12 @@ def _peer_fit(xn: np.ndarray, yn: np.ndarray, c: float) -> tuple[np.ndarray, np.
     return w, b
 
 
-def _case(name: str, p: int, n: int, d: int, *, repeats: int) -> dict:
+def _case(name: str, p: int, n: int, d: int, *, repeats: int, threads: bool = False) -> dict:
     x, y = make_places(jax.random.PRNGKey(0), p, n, d)
     mask = jnp.ones((p, n), bool)
     c = svmlight_c(x, mask)
-    fit = lambda: train_svm_bank_threaded(x, y, mask, c, return_info=True)
+    train = train_svm_bank_threaded if threads else train_svm_bank_processes
+    fit = lambda: train(x, y, mask, c, return_info=True)
     xn, yn = np.asarray(x), np.asarray(y)  # zero-copy views of the CPU buffers
     cf = float(c)
     times, results = time_interleaved(
@@ -125,39 +136,42 @@ def _case(name: str, p: int, n: int, d: int, *, repeats: int) -> dict:
         "max_rel_err": float(np.max(np.abs(ratio - 1.0))),
         "floor_s": floor_s,
         "notes": (
-            f"P={p} N={n} D={d} C={cf:.3g} solver defaults ({_solver_defaults()}), places split into {default_slices(p)} slices on {os.cpu_count()} cores; "
+            f"P={p} N={n} D={d} C={cf:.3g} solver defaults ({_solver_defaults()}), places split into {default_slices(p)} slices on {os.cpu_count()} cores, "
+            f"{'threads of this process' if threads else 'one worker process per core'}; "
             f"ours and peer timed in the same process on the same data and C; objective ours/peer "
             f"max {ratio.max():.4f} mean {ratio.mean():.4f}; sign agreement min {same.min():.4f}; "
             f"dcd epochs median {np.median(epochs):.0f} max {epochs.max()}; "
             f"floor = one dual-CD pass (4PN(D+1) flops); {repeats} rounds, ours and peer interleaved "
             f"(order alternating), speedup per round median {np.median(per_round):.2f} "
             f"(min {per_round.min():.2f}, max {per_round.max():.2f}); "
-            f"peak RSS so far {peak_rss_mb():.0f} MiB"
+            f"peak RSS so far {peak_rss_mb():.0f} MiB in this process"
+            + ("" if threads else f", {_workers_peak_mb()} MiB in the workers")
         ),
     }
 
 
-def case_svm_256(quick: bool = False) -> dict:
+def case_svm_256(quick: bool = False, threads: bool = False) -> dict:
     """256 places x 2,048 points x 128 (quick: 32 x 512 x 128)."""
     if quick:
-        return _case("svm_bank_32x512x128", 32, 512, 128, repeats=5)
-    return _case("svm_bank_256x2048x128", 256, 2048, 128, repeats=5)
+        return _case("svm_bank_32x512x128", 32, 512, 128, repeats=5, threads=threads)
+    return _case("svm_bank_256x2048x128", 256, 2048, 128, repeats=5, threads=threads)
 
 
-def case_svm_1731(quick: bool = False) -> dict:
-    """1,731 places x 1,000 points x 128, chunked over places (quick: 173 x 200 x 128)."""
+def case_svm_1731(quick: bool = False, threads: bool = False) -> dict:
+    """1,731 places x 1,000 points x 128, in 16-place blocks (quick: 173 x 200 x 128)."""
     if quick:
-        return _case("svm_bank_173x200x128", 173, 200, 128, repeats=5)
-    return _case("svm_bank_1731x1000x128", 1731, 1000, 128, repeats=5)
+        return _case("svm_bank_173x200x128", 173, 200, 128, repeats=5, threads=threads)
+    return _case("svm_bank_1731x1000x128", 1731, 1000, 128, repeats=5, threads=threads)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small sizes (seconds)")
     ap.add_argument("--only", choices=["256", "1731"], default=None)
+    ap.add_argument("--threads", action="store_true", help="time train_svm_bank_threaded")
     args = ap.parse_args()
     cases = {"256": case_svm_256, "1731": case_svm_1731}
-    rows = [f(args.quick) for k, f in cases.items() if args.only in (None, k)]
+    rows = [f(args.quick, args.threads) for k, f in cases.items() if args.only in (None, k)]
     for r in rows:
         print(json.dumps(r))
 
