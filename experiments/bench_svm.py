@@ -30,7 +30,6 @@ import argparse
 import functools
 import inspect
 import json
-import os
 import warnings
 
 import jax
@@ -38,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.benchutil import matmul_gflops, peak_rss_mb, time_interleaved
+from placechange_jax.ops import procs
 from placechange_jax.ops.svm import (
     SVMParams,
     default_slices,
@@ -79,8 +79,6 @@ def _solver_defaults() -> str:
 
 def _workers_peak_mb() -> str:
     """Peak resident memory (VmHWM) of each SVM worker process, in MiB."""
-    from placechange_jax.ops import procs
-
     return " + ".join(f"{m:.0f}" for m in procs.pool().peak_rss_mb())
 
 
@@ -136,9 +134,15 @@ def _case(name: str, p: int, n: int, d: int, *, repeats: int, threads: bool = Fa
         "max_rel_err": float(np.max(np.abs(ratio - 1.0))),
         "floor_s": floor_s,
         "notes": (
-            f"P={p} N={n} D={d} C={cf:.3g} solver defaults ({_solver_defaults()}), places split into {default_slices(p)} slices on {os.cpu_count()} cores, "
-            f"{'threads of this process' if threads else 'one worker process per core'}; "
-            f"ours and peer timed in the same process on the same data and C; objective ours/peer "
+            f"P={p} N={n} D={d} C={cf:.3g} solver defaults ({_solver_defaults()}), "
+            + (
+                f"places in {default_slices(p)} slices from threads of this process; "
+                if threads
+                else f"places in slices of whole 16-place blocks (4 per worker) handed to "
+                f"{len(procs.usable_cores())} worker processes pinned one per core as they "
+                f"free up, input copy included; "
+            )
+            + f"ours and peer timed in the same process on the same data and C; objective ours/peer "
             f"max {ratio.max():.4f} mean {ratio.mean():.4f}; sign agreement min {same.min():.4f}; "
             f"dcd epochs median {np.median(epochs):.0f} max {epochs.max()}; "
             f"floor = one dual-CD pass (4PN(D+1) flops); {repeats} rounds, ours and peer interleaved "
