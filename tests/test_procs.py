@@ -118,8 +118,8 @@ def test_process_bank_equals_one_call():
     key = jax.random.PRNGKey(7)
     one, info1 = svm.train_svm_bank(x, y, mask, c, key, dcd_block=4, return_info=True)
     got, info = svm.train_svm_bank_processes(
-        x, y, mask, c, key, processes=2, dcd_block=4, return_info=True
-    )  # slices of whole 4-place blocks: 8 of them, the last overlapping
+        x, y, mask, c, jax.random.key(7), processes=2, dcd_block=4, return_info=True
+    )  # slices of whole 4-place blocks: 8 of them, the last overlapping; a typed key works too
     np.testing.assert_allclose(np.asarray(got.w), np.asarray(one.w), rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(np.asarray(got.b), np.asarray(one.b), rtol=1e-6, atol=1e-7)
     np.testing.assert_array_equal(np.asarray(got.trained), np.asarray(one.trained))

@@ -416,6 +416,8 @@ def train_svm_bank_processes(
     mask = jnp.ones(y.shape, bool) if mask is None else jnp.asarray(mask, bool)
     c = jnp.broadcast_to(jnp.asarray(c, jnp.float32), (n_places,))
     key = jax.random.PRNGKey(0) if key is None else key
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)  # raw bits pickle; fold_in treats them alike
     out = procs.pool(processes).map_slices(
         _train_slice_worker,
         (x, y, mask, c),
