@@ -135,3 +135,34 @@ def test_process_bank_follows_float64():
         got = svm.train_svm_bank_processes(x, y, mask, 1.0, processes=2, dtype=jnp.float64)
         assert got.w.dtype == jnp.float64
         np.testing.assert_allclose(np.asarray(got.w), np.asarray(one.w), rtol=1e-10, atol=1e-12)
+
+
+def test_a_failed_copy_raises_and_leaves_no_answer_behind(monkeypatch):
+    pool = procs.pool(2)
+    reserve = procs._Arena.reserve
+
+    def read_only_after_first_slice(self, i, shape, dtype):
+        spec, view = reserve(self, i, shape, dtype)
+        return spec, _FailsAfter(view, 4)
+
+    monkeypatch.setattr(procs._Arena, "reserve", read_only_after_first_slice)
+    with pytest.raises(ValueError, match="copy refused"):
+        pool.map_slices(fails_on_negative, (np.arange(16.0),), 16, slices=4)
+    monkeypatch.undo()
+    # The first slice went out before the copy failed; its answer was drained, so this call
+    # gets its own answers.
+    np.testing.assert_array_equal(
+        pool.map_slices(fails_on_negative, (np.arange(5.0),), 5), np.arange(1.0, 6.0)
+    )
+
+
+class _FailsAfter:
+    """A view that accepts writes to items below ``limit`` only."""
+
+    def __init__(self, view, limit):
+        self.view, self.limit = view, limit
+
+    def __setitem__(self, key, value):
+        if key.start >= self.limit:
+            raise ValueError("copy refused")
+        self.view[key] = value

@@ -46,6 +46,7 @@ from collections.abc import Callable
 from multiprocessing.connection import Connection, wait
 from typing import Any
 
+import jax
 import numpy as np
 
 _WORKER = (
@@ -210,11 +211,18 @@ class WorkerPool:
             specs = [spec for spec, _ in placed]
             ready = [threading.Event() for _ in range(m)]
 
+            copy_error: list[BaseException] = []
+
             def copy() -> None:
-                for j, st in enumerate(starts):
-                    for a, (_, view) in zip(arrays, placed, strict=True):
-                        view[st : st + size] = a[st : st + size]
-                    ready[j].set()
+                try:
+                    for j, st in enumerate(starts):
+                        for a, (_, view) in zip(arrays, placed, strict=True):
+                            view[st : st + size] = a[st : st + size]
+                        ready[j].set()
+                except BaseException as err:  # noqa: BLE001 - re-raised in the calling thread
+                    copy_error.append(err)
+                    for event in ready:
+                        event.set()  # nobody waits for a slice that will never come
 
             copier = threading.Thread(target=copy, daemon=True)
             copier.start()
@@ -227,6 +235,8 @@ class WorkerPool:
                 j = next(todo, None)
                 if j is not None:
                     ready[j].wait()
+                    if copy_error:
+                        return  # answers still out are drained, then the error is raised
                     self._send(w, (target, specs, starts[j], size, kwargs or {}, config))
                     pending[w.conn] = (w, j)
 
@@ -245,6 +255,8 @@ class WorkerPool:
                             hand_out(w)
             finally:
                 copier.join()
+        if copy_error:
+            raise copy_error[0]
         if failure is not None:
             start, tb = failure
             raise WorkerError(
@@ -253,8 +265,6 @@ class WorkerPool:
             )
         owner = np.minimum(np.arange(n_items) // size, m - 1)
         off = np.arange(n_items) - np.asarray(starts)[owner]
-        import jax
-
         return jax.tree.map(lambda *leaves: np.stack(leaves)[owner, off], *results)
 
     def _send(self, w: _Worker, msg: Any) -> None:
@@ -289,8 +299,6 @@ class WorkerPool:
 
 
 def _x64_enabled() -> bool:
-    import jax
-
     return jax.dtypes.canonicalize_dtype(np.float64) == np.float64
 
 
@@ -328,8 +336,6 @@ def _resolve(target: str) -> Callable[..., Any]:
 
 def _serve(fd: int) -> None:
     """The worker's loop: answers calls on the socket ``fd`` until it receives None or EOF."""
-    import jax
-
     conn = Connection(fd)
     maps: dict[str, np.memmap] = {}
     while True:

@@ -96,6 +96,8 @@ import numpy as np
 import optax
 from jax import lax
 
+from placechange_jax.ops import procs
+
 LOSSES = ("hinge", "squared_hinge")
 SOLVERS = ("dcd", "optax")
 
@@ -373,14 +375,19 @@ def train_svm_bank_threaded(
     Places are independent and every slice uses the same ``key`` (the same per-epoch
     permutation), so the result equals one :func:`train_svm_bank` call.
     """
-    n_places = x.shape[0]
-    mask = jnp.ones(y.shape, bool) if mask is None else mask
-    c = jnp.broadcast_to(jnp.asarray(c, jnp.float32), (n_places,))
+    args = _slice_args(x, y, mask, c)
     fn = functools.partial(_train_slice, key=key, kwargs=tuple(sorted(kwargs.items())))
-    return thread_place_slices(fn, (x, y, mask, c), n_places, threads)
+    return thread_place_slices(fn, args, x.shape[0], threads)
+
+
+def _slice_args(x, y, mask, c) -> tuple:
+    """(x, y, mask, c) with the defaults filled in and ``c`` one per place, for slicing."""
+    mask = jnp.ones(jnp.shape(y), bool) if mask is None else mask
+    return x, y, mask, jnp.broadcast_to(jnp.asarray(c, jnp.float32), (x.shape[0],))
 
 
 def _train_slice(x, y, mask, c, *, key, kwargs):
+    """One slice of places (in this process or in a worker process)."""
     return train_svm_bank(x, y, mask, c, key, **dict(kwargs))
 
 
@@ -401,7 +408,8 @@ def train_svm_bank_processes(
     The fastest way to train a large bank on a multi-core CPU: each worker process runs one
     XLA computation on its own core, where :func:`train_svm_bank_threaded`'s computations share
     one process's thread pool and keep trading its threads (:mod:`placechange_jax.ops.procs`
-    says why and what it costs; 256 × 2,048 places on 2 cores: ~0.4 s against ~0.6 s). The
+    says why and what it costs). Interleaved on this project's 2-core VM: 256 × 2,048 places
+    0.50-0.52 s against 0.68-0.73 s with threads, 1,731 × 1,000 1.37 s against 1.99 s. The
     places are cut into ``slices`` (default 4 per worker) of whole ``dcd_block`` blocks, and a
     worker that finishes a slice takes the next, so a core slowed by other load does not hold
     the other up. The workers start on the first call and compile on the first call of each
@@ -409,29 +417,18 @@ def train_svm_bank_processes(
     :func:`train_svm_bank` call (the same ``key`` for every slice); arrays come back on the
     default device.
     """
-    from placechange_jax.ops import procs
-
-    n_places = x.shape[0]
-    y = jnp.asarray(y)
-    mask = jnp.ones(y.shape, bool) if mask is None else jnp.asarray(mask, bool)
-    c = jnp.broadcast_to(jnp.asarray(c, jnp.float32), (n_places,))
     key = jax.random.PRNGKey(0) if key is None else key
     if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
         key = jax.random.key_data(key)  # raw bits pickle; fold_in treats them alike
     out = procs.pool(processes).map_slices(
-        _train_slice_worker,
-        (x, y, mask, c),
-        n_places,
+        _train_slice,
+        _slice_args(x, jnp.asarray(y), mask, c),
+        x.shape[0],
         {"key": np.asarray(key), "kwargs": tuple(sorted(kwargs.items()))},
         slices=slices,
         multiple=int(kwargs.get("dcd_block", _DCD_BLOCK)),  # whole cache blocks per slice
     )
     return jax.tree.map(jnp.asarray, out)
-
-
-def _train_slice_worker(x, y, mask, c, *, key, kwargs):
-    """One slice, run in a worker (its arrays alias the shared-memory files)."""
-    return train_svm_bank(*map(jnp.asarray, (x, y, mask, c)), jnp.asarray(key), **dict(kwargs))
 
 
 # ----------------------------------------------------------------------------------------------
