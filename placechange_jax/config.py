@@ -130,7 +130,9 @@ class ClassifierConfig:
     hidden: int = 64  # mlp only
     learning_rate: float = 1e-2  # mlp only
     place_chunk: int = 256  # places trained per compiled call (bounded memory)
-    threads: int = 0  # slices of places trained at once from separate threads; 0 = one per core
+    threads: int = 0  # slices of places trained at once (threads or processes); 0 = one per core
+    workers: str = "threads"  # threads | processes (worker processes pinned one per core:
+    # faster for large banks once started; they start and compile in seconds)
     max_points: int = 2048  # per-place cap on training points (seeded subsample beyond it)
 
 
@@ -282,6 +284,8 @@ def validate(cfg: Config) -> Config:
         _fail("classifier.steps", c.steps, "must be >= 1")
     if c.threads < 0:
         _fail("classifier.threads", c.threads, "must be >= 0 (0 = one per core)")
+    if c.workers not in ("threads", "processes"):
+        _fail("classifier.workers", c.workers, "expected threads | processes")
     if c.place_chunk < 1 or c.max_points < 2:
         _fail(
             "classifier.place_chunk/max_points",

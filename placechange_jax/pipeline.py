@@ -42,7 +42,7 @@ from placechange_jax.places import PlaceTable, make_places
 from placechange_jax.predictors import sets as S
 from placechange_jax.predictors.families import ClassifierFamily, linear_svm, mlp
 from placechange_jax.predictors.scaling import scale_descriptors
-from placechange_jax.predictors.train import train_bank_threaded
+from placechange_jax.predictors.train import train_bank_processes, train_bank_threaded
 
 __all__ = [
     "PipelineError",
@@ -111,9 +111,13 @@ def train_sets(
         mask = mask & valid[:, None]
         # SVMlight's default C is a property of each SVM's own training set: one per place.
         c = cfg.c if cfg.c is not None else svmlight_c(x, mask, per_place=True)
-        fit = train_bank_threaded(
+        if cfg.workers == "processes":
+            train, slices = train_bank_processes, {"processes": cfg.threads or None}
+        else:
+            train, slices = train_bank_threaded, {"threads": cfg.threads}
+        fit = train(
             family, jnp.asarray(x), jnp.asarray(y), jnp.asarray(mask), c,
-            jax.random.fold_in(key, start), threads=cfg.threads,
+            jax.random.fold_in(key, start), **slices,
             steps=cfg.steps, tol=cfg.tol, learning_rate=cfg.learning_rate, place_chunk=chunk,
         )  # fmt: skip
         n = int(valid.sum())

@@ -156,3 +156,14 @@ def test_mlp_family_runs_end_to_end(home):
     )  # fmt: skip
     assert s["settings"]["classifier"]["family"] == "mlp"
     assert 1 <= s["mean_rank"] and s["n_queries"] >= 1
+
+
+def test_worker_processes_train_the_same_banks(tiny_summary, home):
+    s = pipeline.run(
+        _cfg(home, home / "procs", **{"classifier.workers": "processes",
+                                      "experiment.tn_sweep": (10.0, 50.0)})
+    )  # fmt: skip
+    assert s["settings"]["classifier"]["workers"] == "processes"
+    # Same solver, same data: the ranks agree up to a rare flip from last-bit differences.
+    assert s["mean_rank"] == pytest.approx(tiny_summary["mean_rank"], abs=0.05)
+    assert s["n_queries"] == tiny_summary["n_queries"]

@@ -166,3 +166,40 @@ class _FailsAfter:
         if key.start >= self.limit:
             raise ValueError("copy refused")
         self.view[key] = value
+
+
+def test_family_bank_in_processes_equals_one_call():
+    from placechange_jax.predictors import families, train
+
+    x, y, mask = _places(5, p=37)
+    key = jax.random.key(2)
+    svm_family = families.linear_svm()
+    one = train.train_bank(svm_family, x, y, mask, 1.0, key)
+    got = train.train_bank_processes(svm_family, x, y, mask, 1.0, key, processes=2)
+    np.testing.assert_array_equal(np.asarray(got.trained), np.asarray(one.trained))
+    np.testing.assert_allclose(np.asarray(got.objective), np.asarray(one.objective), rtol=1e-6)
+    # Slices of one 16-place block compile to other code than 37 places in three blocks, so the
+    # last bits differ after hundreds of sweeps (as for train_bank_threaded's test).
+    np.testing.assert_allclose(np.asarray(got.params.w), np.asarray(one.params.w), atol=2e-5)
+    np.testing.assert_allclose(np.asarray(got.params.b), np.asarray(one.params.b), atol=2e-5)
+    # The MLP is rebuilt from its recipe in the workers. Its places' init keys follow their
+    # index within a slice (as with train_bank_threaded), so compare with the slices trained
+    # here: slices of 16, the last (places 21-36) aligned to the end.
+    net = families.mlp(hidden=4)
+    got = train.train_bank_processes(net, x, y, mask, 1.0, key, processes=2, steps=15)
+    for lo, owned in [(0, range(0, 16)), (16, range(16, 32)), (21, range(32, 37))]:
+        sl = slice(lo, lo + 16)
+        ref = train.train_bank(net, x[sl], y[sl], mask[sl], 1.0, key, steps=15)
+        rows = np.asarray(owned)
+        np.testing.assert_allclose(
+            np.asarray(got.objective)[rows], np.asarray(ref.objective)[rows - lo], rtol=1e-5
+        )
+
+
+def test_family_without_recipe_cannot_go_to_processes():
+    from placechange_jax.predictors import families, train
+
+    handmade = families.linear_svm()._replace(recipe=None)
+    x, y, mask = _places(6, p=8)
+    with pytest.raises(ValueError, match="no recipe"):
+        train.train_bank_processes(handmade, x, y, mask, 1.0, jax.random.key(0))

@@ -7,4 +7,5 @@ steps: 300
 tol: 1e-4
 place_chunk: 256
 threads: 0
+workers: threads  # or processes: worker processes pinned one per core (large banks)
 max_points: 2048

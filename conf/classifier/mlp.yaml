@@ -8,4 +8,5 @@ hidden: 64
 learning_rate: 1e-2
 place_chunk: 256
 threads: 0
+workers: threads  # or processes: worker processes pinned one per core (large banks)
 max_points: 2048

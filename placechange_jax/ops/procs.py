@@ -326,7 +326,8 @@ def close_pools() -> None:
         _POOLS.clear()
 
 
-def _resolve(target: str) -> Callable[..., Any]:
+def resolve(target: str) -> Callable[..., Any]:
+    """The object named ``"module:qualified.name"`` (what workers call)."""
     module, _, name = target.partition(":")
     obj: Any = importlib.import_module(module)
     for part in name.split("."):
@@ -361,7 +362,7 @@ def _serve(fd: int) -> None:
                 )
                 for path, shape, dt in specs
             ]
-            out = jax.block_until_ready(_resolve(target)(*args, **kwargs))
+            out = jax.block_until_ready(resolve(target)(*args, **kwargs))
             del args
             conn.send(("ok", jax.tree.map(np.asarray, out)))
         except Exception:  # noqa: BLE001 - the parent re-raises it with the traceback

@@ -14,9 +14,11 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from jax import lax
 
+from placechange_jax.ops import procs
 from placechange_jax.ops.svm import map_place_chunks, thread_place_slices
 from placechange_jax.predictors.families import ClassifierFamily
 
@@ -161,6 +163,55 @@ def train_bank_threaded(
         return train_bank(family, xs, ys, ms, cs, key, **kwargs)
 
     return thread_place_slices(fn, (x, y, mask, c), n_places, threads)
+
+
+def train_bank_processes(
+    family: ClassifierFamily,
+    x: jax.Array,
+    y: jax.Array,
+    mask: jax.Array | None,
+    c: jax.Array | float,
+    key: jax.Array,
+    *,
+    processes: int | None = None,
+    **kwargs: Any,
+) -> BankFit:
+    """:func:`train_bank` on slices of the place axis spread over worker processes pinned one
+    per core (default one per usable core; ``ops.procs``, ``ops.svm.train_svm_bank_processes``).
+
+    Faster than :func:`train_bank_threaded` for large banks (one XLA computation per core
+    instead of two sharing a thread pool) once the workers have started and compiled (seconds,
+    once per shape). Each worker rebuilds the family from ``family.recipe``; slices are whole
+    16-place blocks (the linear SVM's cache blocks). Same result as one :func:`train_bank`
+    call; all slices share ``key``.
+
+    Raises:
+      ValueError: the family has no recipe (built by hand): use :func:`train_bank_threaded`.
+    """
+    if family.recipe is None:
+        raise ValueError(
+            f"train_bank_processes: family {family.name!r} has no recipe, so worker processes "
+            "cannot build it; use train_bank_threaded"
+        )
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    n_places = x.shape[0]
+    mask = jnp.ones(jnp.shape(y), bool) if mask is None else mask
+    c = jnp.broadcast_to(jnp.asarray(c, jnp.float32), (n_places,))
+    out = procs.pool(processes).map_slices(
+        _train_family_slice,
+        (x, y, mask, c),
+        n_places,
+        {"recipe": family.recipe, "key": np.asarray(key), "kwargs": tuple(sorted(kwargs.items()))},
+        multiple=16,
+    )
+    return jax.tree.map(jnp.asarray, out)
+
+
+def _train_family_slice(x, y, mask, c, *, recipe, key, kwargs):
+    """One slice in a worker process: the family rebuilt from its recipe, then trained."""
+    factory, args = recipe
+    return train_bank(procs.resolve(factory)(**dict(args)), x, y, mask, c, key, **dict(kwargs))
 
 
 def score_bank(family: ClassifierFamily, params: Any, x: jax.Array) -> jax.Array:
