@@ -138,7 +138,8 @@ def _case(name: str, p: int, n: int, d: int, *, repeats: int, threads: bool = Fa
             + (
                 f"places in {default_slices(p)} slices from threads of this process; "
                 if threads
-                else f"places in slices of whole 16-place blocks (4 per worker) handed to "
+                else f"places in slices of whole 16-place blocks ({procs.SLICES_PER_WORKER} per worker) "
+                f"handed to "
                 f"{len(procs.usable_cores())} worker processes pinned one per core as they "
                 f"free up, input copy included; "
             )

@@ -47,6 +47,7 @@ from multiprocessing.connection import Connection, wait
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 _WORKER = (
@@ -57,6 +58,17 @@ _WORKER = (
     "from placechange_jax.ops.procs import _serve\n"
     "_serve(fd)\n"
 )
+
+
+SLICES_PER_WORKER = 4  # map_slices' default slice count per worker (balances uneven cores)
+
+
+def portable_key(key: Any) -> np.ndarray:
+    """A PRNG key as NumPy raw bits, which pickle (typed keys do not); ``fold_in`` and the
+    samplers treat a default-impl key and its raw bits alike."""
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    return np.asarray(key)
 
 
 def usable_cores() -> list[int]:
@@ -178,7 +190,7 @@ class WorkerPool:
     ) -> Any:
         """``fn(*args_slice, **kwargs)`` over equal slices of the leading axis, spread on the workers.
 
-        The slices (default: 4 per worker) have one size, a multiple of ``multiple`` where the
+        The slices (default: ``SLICES_PER_WORKER`` per worker) have one size, a multiple of ``multiple`` where the
         items allow (the last slice is aligned to the end, overlapping its neighbour), so each
         worker compiles ``fn`` once per shape. A worker that finishes a slice gets the next
         one: a core slowed by other load does not hold the others up. The arguments are copied
@@ -198,7 +210,7 @@ class WorkerPool:
         if n_items < 1:
             raise ValueError(f"map_slices: n_items={n_items}: need at least one item")
         target = f"{fn.__module__}:{fn.__qualname__}"
-        m = max(1, min(int(slices or 4 * self.n), n_items))
+        m = max(1, min(int(slices or SLICES_PER_WORKER * self.n), n_items))
         size = -(-n_items // m)
         size = min(n_items, -(-size // multiple) * multiple)
         m = -(-n_items // size)

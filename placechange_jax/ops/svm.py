@@ -92,7 +92,6 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from jax import lax
 
@@ -375,13 +374,14 @@ def train_svm_bank_threaded(
     Places are independent and every slice uses the same ``key`` (the same per-epoch
     permutation), so the result equals one :func:`train_svm_bank` call.
     """
-    args = _slice_args(x, y, mask, c)
+    args = slice_args(x, y, mask, c)
     fn = functools.partial(_train_slice, key=key, kwargs=tuple(sorted(kwargs.items())))
     return thread_place_slices(fn, args, x.shape[0], threads)
 
 
-def _slice_args(x, y, mask, c) -> tuple:
-    """(x, y, mask, c) with the defaults filled in and ``c`` one per place, for slicing."""
+def slice_args(x, y, mask, c) -> tuple:
+    """(x, y, mask, c) with the defaults filled in and ``c`` one per place, for the host-level
+    slicers here and in ``predictors.train``."""
     mask = jnp.ones(jnp.shape(y), bool) if mask is None else mask
     return x, y, mask, jnp.broadcast_to(jnp.asarray(c, jnp.float32), (x.shape[0],))
 
@@ -410,7 +410,7 @@ def train_svm_bank_processes(
     one process's thread pool and keep trading its threads (:mod:`placechange_jax.ops.procs`
     says why and what it costs). Interleaved on this project's 2-core VM: 256 × 2,048 places
     0.50-0.52 s against 0.68-0.73 s with threads, 1,731 × 1,000 1.37 s against 1.99 s. The
-    places are cut into ``slices`` (default 4 per worker) of whole ``dcd_block`` blocks, and a
+    places are cut into ``slices`` (default ``procs.SLICES_PER_WORKER`` per worker) of whole ``dcd_block`` blocks, and a
     worker that finishes a slice takes the next, so a core slowed by other load does not hold
     the other up. The workers start on the first call and compile on the first call of each
     shape (seconds): use it for large or repeated banks. Same result as one
@@ -418,15 +418,13 @@ def train_svm_bank_processes(
     default device.
     """
     key = jax.random.PRNGKey(0) if key is None else key
-    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
-        key = jax.random.key_data(key)  # raw bits pickle; fold_in treats them alike
     out = procs.pool(processes).map_slices(
         _train_slice,
-        _slice_args(x, jnp.asarray(y), mask, c),
+        slice_args(x, jnp.asarray(y), mask, c),
         x.shape[0],
-        {"key": np.asarray(key), "kwargs": tuple(sorted(kwargs.items()))},
+        {"key": procs.portable_key(key), "kwargs": tuple(sorted(kwargs.items()))},
         slices=slices,
-        multiple=int(kwargs.get("dcd_block", _DCD_BLOCK)),  # whole cache blocks per slice
+        multiple=int(kwargs.get("dcd_block", DCD_BLOCK)),  # whole cache blocks per slice
     )
     return jax.tree.map(jnp.asarray, out)
 
@@ -439,7 +437,7 @@ def train_svm_bank_processes(
 _ORDERS = 16  # random slot orders the working-set sweeps cycle through
 _CHUNK = 32  # steps per static scan in a working-set sweep of traced length
 _LANES = 16  # one AVX-512 register of float32 (two AVX2 ones)
-_DCD_BLOCK = 16  # places per dcd cache block (train_svm_bank's default)
+DCD_BLOCK = 16  # places per dcd cache block (train_svm_bank's default)
 
 
 def _lane_sum(v: jax.Array) -> jax.Array:
@@ -1011,7 +1009,7 @@ def train_svm_bank(
     dtype: Any = jnp.float32,
     unroll: int = 1,
     gap_every: int = 2,
-    dcd_block: int = _DCD_BLOCK,
+    dcd_block: int = DCD_BLOCK,
     full_epochs: int = 4,
     working_set: float = 0.2,
     ws_epochs: int = 10,

@@ -14,12 +14,11 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from jax import lax
 
 from placechange_jax.ops import procs
-from placechange_jax.ops.svm import map_place_chunks, thread_place_slices
+from placechange_jax.ops.svm import DCD_BLOCK, map_place_chunks, slice_args, thread_place_slices
 from placechange_jax.predictors.families import ClassifierFamily
 
 SOLVERS = ("auto", "optax")
@@ -155,14 +154,11 @@ def train_bank_threaded(
     ``ops.svm.thread_place_slices``); all slices share ``key``. Host-level: inside ``jit`` or
     ``vmap`` (a C sweep) call :func:`train_bank` itself.
     """
-    n_places = x.shape[0]
-    mask = jnp.ones(jnp.shape(y), bool) if mask is None else mask
-    c = jnp.broadcast_to(jnp.asarray(c, jnp.float32), (n_places,))
 
     def fn(xs, ys, ms, cs):
         return train_bank(family, xs, ys, ms, cs, key, **kwargs)
 
-    return thread_place_slices(fn, (x, y, mask, c), n_places, threads)
+    return thread_place_slices(fn, slice_args(x, y, mask, c), x.shape[0], threads)
 
 
 def train_bank_processes(
@@ -182,8 +178,9 @@ def train_bank_processes(
     Faster than :func:`train_bank_threaded` for large banks (one XLA computation per core
     instead of two sharing a thread pool) once the workers have started and compiled (seconds,
     once per shape). Each worker rebuilds the family from ``family.recipe``; slices are whole
-    16-place blocks (the linear SVM's cache blocks). Same result as one :func:`train_bank`
-    call; all slices share ``key``.
+    16-place blocks (the linear SVM's cache blocks). All slices share ``key``: the linear SVM
+    gives one :func:`train_bank` call's result (up to the last bits), while an MLP place's
+    init key follows its index within its slice, as with :func:`train_bank_threaded`.
 
     Raises:
       ValueError: the family has no recipe (built by hand): use :func:`train_bank_threaded`.
@@ -193,17 +190,16 @@ def train_bank_processes(
             f"train_bank_processes: family {family.name!r} has no recipe, so worker processes "
             "cannot build it; use train_bank_threaded"
         )
-    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
-        key = jax.random.key_data(key)
-    n_places = x.shape[0]
-    mask = jnp.ones(jnp.shape(y), bool) if mask is None else mask
-    c = jnp.broadcast_to(jnp.asarray(c, jnp.float32), (n_places,))
     out = procs.pool(processes).map_slices(
         _train_family_slice,
-        (x, y, mask, c),
-        n_places,
-        {"recipe": family.recipe, "key": np.asarray(key), "kwargs": tuple(sorted(kwargs.items()))},
-        multiple=16,
+        slice_args(x, y, mask, c),
+        x.shape[0],
+        {
+            "recipe": family.recipe,
+            "key": procs.portable_key(key),
+            "kwargs": tuple(sorted(kwargs.items())),
+        },
+        multiple=DCD_BLOCK,  # whole cache blocks of the linear SVM
     )
     return jax.tree.map(jnp.asarray, out)
 
