@@ -52,15 +52,20 @@ class PathsConfig:
 
 @dataclass(frozen=True)
 class DatasetConfig:
-    name: str = "synthetic"  # synthetic | folder | malaga
-    # synthetic
+    name: str = "synthetic"  # synthetic | folder | malaga | pcd
+    # synthetic (pcd: the size / experience_seed of its synthetic experience city)
     size: str = "default"  # tiny | default | malaga
     city_seed: int = 0  # the map's city; the visual experience uses experience_seed
     experience_seed: int = 1
-    # folder / malaga
+    # folder / malaga / pcd
     root: str | None = None
     experience: str | None = None  # folder dataset or plain folder of images
     changes: str | None = None  # malaga: user-made changes.csv (default: ROOT/changes.csv)
+    camera: str = "left"  # malaga: left | right
+    # pcd: each pair's map is `crops` crops of t0, `crop_width` of its width; t1 is the query
+    crops: int = 10
+    crop_width: float = 0.3
+    pairs: str | None = None  # pcd: "start:stop" or "0,3,7" (pair indices); None = all
     # loop-closing queries (DESIGN.md §3)
     min_travel_m: float = 400.0
     max_ref_dist_m: float = 10.0

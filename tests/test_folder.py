@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from placechange_jax.config import DatasetConfig, PathsConfig
-from placechange_jax.data import load_dataset
-from placechange_jax.data.folder import image_size, list_images, load_experience, load_folder
+from placechange_jax.data import load_dataset, load_experience
+from placechange_jax.data.folder import load_folder
+from placechange_jax.data.readers import image_size, list_images
 from placechange_jax.data.sequence import DatasetError, Sequence, write_folder
 
 W, H = 64, 48

@@ -12,8 +12,7 @@ import numpy as np
 import pytest
 
 from placechange_jax.config import DatasetConfig, PathsConfig
-from placechange_jax.data import load_dataset
-from placechange_jax.data.folder import load_experience
+from placechange_jax.data import load_dataset, load_experience
 from placechange_jax.data.malaga import GPS_COLUMNS, is_malaga, load_malaga, parse_gps
 from placechange_jax.data.sequence import DatasetError
 

@@ -157,7 +157,7 @@ def test_select_queries_with_split():
     xy = np.concatenate([map_xy, query_xy])
     split = ["map"] * 20 + ["query"] * 4
     seq = _seq(xy, box_frames=[20, 21, 22, 5], split=split)  # frame 5 is a map frame: ignored
-    with pytest.warns(UserWarning, match="1 query frames with change boxes are farther"):
+    with pytest.warns(UserWarning, match="1 query frames with ground truth are farther"):
         qs = select_queries(seq, max_ref_dist_m=10.0, seed=int(rng.integers(100)))
     np.testing.assert_array_equal(qs.frames, [20, 21])  # 22 is 300 m away; 23 has no box
     np.testing.assert_array_equal(qs.refs, [2, 10])

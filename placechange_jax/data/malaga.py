@@ -15,7 +15,8 @@ contain spaces ("Local X", "rawlog ID"), so columns are taken by position (``GPS
 the header is only checked to start with ``Time Lat Lon Alt fix``. Lat/Lon are WGS84 radians.
 
 Positions: rows with ``fix == 0`` (signal lost) are dropped, then Local X/Y are linearly
-interpolated (``np.interp``) at each *left* image's time, parsed from its file name. Where Local
+interpolated (``np.interp``) at each image's time (of the chosen camera, default left),
+parsed from its file name. Where Local
 X/Y are absent or all zero, lat/lon are projected to metres about the first trusted fix
 (equirectangular, with the WGS84 radii of curvature at that latitude).
 """
@@ -28,10 +29,11 @@ from pathlib import Path
 
 import numpy as np
 
-from placechange_jax.data.folder import _dataset_name, image_size, read_changes
-from placechange_jax.data.sequence import DatasetError, Sequence
+from placechange_jax.data.errors import DatasetError
+from placechange_jax.data.readers import dataset_name, image_size, read_changes
+from placechange_jax.data.sequence import Sequence
 
-__all__ = ["GPS_COLUMNS", "is_malaga", "load_malaga", "parse_gps", "project_latlon"]
+__all__ = ["CAMERAS", "GPS_COLUMNS", "is_malaga", "load_malaga", "parse_gps", "project_latlon"]
 
 # Column order of ``*_all-sensors_GPS.txt`` (MRPT rawlog-edit --export-gps-txt).
 GPS_COLUMNS = (
@@ -42,7 +44,13 @@ GPS_COLUMNS = (
 )  # fmt: skip
 _TIME, _LAT, _LON, _FIX, _LX, _LY = 0, 1, 2, 4, 8, 9
 
-_LEFT = re.compile(r"^img_[A-Za-z0-9]+_(\d+(?:\.\d*)?)_left\.(?:jpe?g|png)$", re.IGNORECASE)
+CAMERAS = ("left", "right")
+
+
+def _name_pattern(camera: str) -> re.Pattern:
+    """``img_CAMERA1_<unix time>_<camera>.jpg``; group 1 is the time."""
+    return re.compile(rf"^img_[A-Za-z0-9]+_(\d+(?:\.\d*)?)_{camera}\.(?:jpe?g|png)$", re.IGNORECASE)
+
 
 # WGS84 ellipsoid.
 _A = 6378137.0
@@ -172,52 +180,29 @@ def _interp_xy(t: np.ndarray, gt: np.ndarray, gxy: np.ndarray) -> np.ndarray:
     return out
 
 
-def load_malaga(
-    root: str | Path,
-    *,
-    changes: str | Path | None = None,
-    check_images: bool = True,
-    max_extrapolation_s: float = 1.0,
-    max_gap_s: float = 2.0,
-) -> Sequence:
-    """Loads one Malaga extract: left images, GPS positions, change boxes.
-
-    Args:
-      root: the extract folder (or a folder holding exactly one extract folder).
-      changes: change boxes (folder ``changes.csv`` layout, image names = left image file
-        names); default ``ROOT/changes.csv`` when it exists.
-      check_images: check every left image exists and is readable.
-      max_extrapolation_s: images up to this long before the first / after the last trusted
-        fix get linearly extrapolated positions; images farther out are dropped (a warning
-        gives the count). 0 drops every image outside the trusted GPS time range.
-      max_gap_s: warn about images farther than this from every trusted fix (GPS outage).
-
-    Returns:
-      A Sequence of the left images in time order; ``t`` is UNIX time in seconds, ``xy`` is
-      Local X/Y in metres.
-    """
-    root = _extract_dir(Path(root))
-    gps_path = _find_gps(root)
-    assert gps_path is not None
-    img_dir = _image_dir(root)
-
-    # --- left images and their times (from the file name)
+def _camera_images(root: Path, img_dir: Path, camera: str) -> tuple[list[str], np.ndarray, str]:
+    """-> (image file names of ``camera`` in time order, (N,) their times, where they came from)."""
+    tag = f"_{camera}."
     lists = sorted(root.glob("*_IMAGES.txt"))
     if lists:
         names = [Path(ln.strip()).name for ln in lists[0].read_text().splitlines() if ln.strip()]
-        names = [n for n in names if "_left." in n.lower()]
+        names = [n for n in names if tag in n.lower()]
         source = str(lists[0])
     else:
-        names = [p.name for p in img_dir.iterdir() if "_left." in p.name.lower()]
+        names = [p.name for p in img_dir.iterdir() if tag in p.name.lower()]
         source = str(img_dir)
     if not names:
-        raise DatasetError(f"Malaga extract {root}: no *_left.jpg images listed in {source}")
+        raise DatasetError(
+            f"Malaga extract {root}: no *_{camera}.jpg images listed in {source} "
+            "(dataset.camera=left|right picks the camera)"
+        )
+    pattern = _name_pattern(camera)
     times = []
     for n in names:
-        m = _LEFT.match(n)
+        m = pattern.match(n)
         if m is None:
             raise DatasetError(
-                f"{source}: image name {n!r} is not img_CAMERA1_<unix time>_left.jpg"
+                f"{source}: image name {n!r} is not img_CAMERA1_<unix time>_{camera}.jpg"
             )
         times.append(float(m.group(1)))
     t_img = np.asarray(times, np.float64)
@@ -229,8 +214,11 @@ def load_malaga(
         raise DatasetError(
             f"{source}: images {names[dup[0]]!r} and {names[dup[0] + 1]!r} have the same time"
         )
+    return names, t_img, source
 
-    # --- trusted GPS fixes
+
+def _trusted_fixes(gps_path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """-> (R,) times and (R, 2) metres of the GPS rows with a fix, sorted, one per time."""
     gps = parse_gps(gps_path)
     trusted = gps[gps[:, _FIX] != 0]
     if not len(trusted):
@@ -250,65 +238,118 @@ def load_malaga(
         raise DatasetError(
             f"{gps_path}: non-finite time or position in trusted fix at t={float(gt[r])!r}"
         )
+    return gt, gxy
 
-    # --- images outside the trusted time range
+
+def _within_gps_range(
+    root: Path, gps_path: Path, names: list[str], t_img: np.ndarray, gt: np.ndarray,
+    max_extrapolation_s: float, camera: str,
+) -> np.ndarray:  # fmt: skip
+    """(N,) bool images at most ``max_extrapolation_s`` outside the trusted time range."""
     inside = (t_img >= gt[0] - max_extrapolation_s) & (t_img <= gt[-1] + max_extrapolation_s)
     if not inside.any():
         raise DatasetError(
-            f"Malaga extract {root}: no left image lies within the trusted GPS time range "
+            f"Malaga extract {root}: no {camera} image lies within the trusted GPS time range "
             f"[{gt[0]:.3f}, {gt[-1]:.3f}] s of {gps_path.name} (images span "
             f"[{t_img[0]:.3f}, {t_img[-1]:.3f}] s)"
         )
     if not inside.all():
         warnings.warn(
-            f"Malaga extract {root}: dropped {int((~inside).sum())} of {len(names)} left images "
-            f"more than {max_extrapolation_s} s outside the trusted GPS time range "
+            f"Malaga extract {root}: dropped {int((~inside).sum())} of {len(names)} {camera} "
+            f"images more than {max_extrapolation_s} s outside the trusted GPS time range "
             f"[{gt[0]:.3f}, {gt[-1]:.3f}] s",
-            stacklevel=2,
+            stacklevel=3,
         )
-    names = [n for n, k in zip(names, inside, strict=True) if k]
-    t_img = t_img[inside]
-    xy = _interp_xy(t_img, gt, gxy)
+    return inside
+
+
+def _warn_gaps(root: Path, names, t_img, gt, max_gap_s: float, camera: str) -> None:
     j = np.searchsorted(gt, t_img)  # gt[j - 1] < t <= gt[j]: the fixes either side
     lo, hi = np.clip(j - 1, 0, len(gt) - 1), np.clip(j, 0, len(gt) - 1)
     gap = np.minimum(np.abs(t_img - gt[lo]), np.abs(t_img - gt[hi]))  # (N,) s to nearest fix
     far = gap > max_gap_s
     if far.any():
         warnings.warn(
-            f"Malaga extract {root}: {int(far.sum())} left images are more than {max_gap_s} s "
+            f"Malaga extract {root}: {int(far.sum())} {camera} images are more than {max_gap_s} s "
             f"from any trusted GPS fix (first: {names[int(np.argmax(far))]}); their positions "
             "are interpolated across the gap",
-            stacklevel=2,
+            stacklevel=3,
         )
 
-    rel = [f"{img_dir.name}/{n}" for n in names]
+
+def _malaga_boxes(
+    root: Path, names: list[str], rel: list[str], changes, check_images: bool, camera: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """Change boxes of the kept images (``changes`` or ``ROOT/changes.csv``), bounds-checked."""
+    what = f"Malaga {camera} image"
     sizes: dict[int, tuple[int, int]] = {}
     if check_images:
         for i, r in enumerate(rel):
-            sizes[i] = image_size(root / r, what="Malaga left image")
+            sizes[i] = image_size(root / r, what=what)
 
     def size_of(i: int) -> tuple[int, int] | None:
         if i not in sizes:
             p = root / rel[i]
             if not p.is_file():
                 return None
-            sizes[i] = image_size(p, what="Malaga left image")
+            sizes[i] = image_size(p, what=what)
         return sizes[i]
 
-    box_frame = np.zeros((0,), np.int64)
-    boxes = np.zeros((0, 4), np.float32)
     changes_path = Path(changes).expanduser() if changes is not None else root / "changes.csv"
     if changes is not None and not changes_path.is_file():
         raise DatasetError(f"dataset.changes: {changes_path} does not exist")
-    if changes_path.is_file():
-        frame_of = {n: i for i, n in enumerate(names)} | {r: i for i, r in enumerate(rel)}
-        box_frame, boxes = read_changes(
-            changes_path,
-            frame_of,
-            size_of,
-            missing_hint=f"the left images of {root} that have GPS positions",
-        )
+    if not changes_path.is_file():
+        return np.zeros((0,), np.int64), np.zeros((0, 4), np.float32)
+    frame_of = {n: i for i, n in enumerate(names)} | {r: i for i, r in enumerate(rel)}
+    return read_changes(
+        changes_path,
+        frame_of,
+        size_of,
+        missing_hint=f"the {camera} images of {root} that have GPS positions",
+    )
 
+
+def load_malaga(
+    root: str | Path,
+    *,
+    changes: str | Path | None = None,
+    check_images: bool = True,
+    max_extrapolation_s: float = 1.0,
+    max_gap_s: float = 2.0,
+    camera: str = "left",
+) -> Sequence:
+    """Loads one Malaga extract: one camera's images, GPS positions, change boxes.
+
+    Args:
+      root: the extract folder (or a folder holding exactly one extract folder).
+      changes: change boxes (folder ``changes.csv`` layout, image names = the camera's image
+        file names); default ``ROOT/changes.csv`` when it exists.
+      check_images: check every image of the camera exists and is readable.
+      max_extrapolation_s: images up to this long before the first / after the last trusted
+        fix get linearly extrapolated positions; images farther out are dropped (a warning
+        gives the count). 0 drops every image outside the trusted GPS time range.
+      max_gap_s: warn about images farther than this from every trusted fix (GPS outage).
+      camera: ``left`` or ``right``: which camera's images (``*_left.jpg`` / ``*_right.jpg``).
+
+    Returns:
+      A Sequence of the camera's images in time order; ``t`` is UNIX time in seconds, ``xy``
+      is Local X/Y in metres.
+    """
+    if camera not in CAMERAS:
+        raise DatasetError(f"dataset.camera={camera!r}: expected left | right")
+    root = _extract_dir(Path(root))
+    gps_path = _find_gps(root)
+    assert gps_path is not None
+    img_dir = _image_dir(root)
+    names, t_img, _ = _camera_images(root, img_dir, camera)
+    gt, gxy = _trusted_fixes(gps_path)
+    inside = _within_gps_range(root, gps_path, names, t_img, gt, max_extrapolation_s, camera)
+    names = [n for n, k in zip(names, inside, strict=True) if k]
+    t_img = t_img[inside]
+    xy = _interp_xy(t_img, gt, gxy)
+    _warn_gaps(root, names, t_img, gt, max_gap_s, camera)
+    rel = [f"{img_dir.name}/{n}" for n in names]
+    box_frame, boxes = _malaga_boxes(root, names, rel, changes, check_images, camera)
     return Sequence(
         root=root,
         images=tuple(rel),
@@ -316,5 +357,5 @@ def load_malaga(
         xy=xy,
         box_frame=box_frame,
         boxes=boxes,
-        name=_dataset_name(root, gps_path.read_bytes(), "\n".join(rel).encode()),
+        name=dataset_name(root, gps_path.read_bytes(), "\n".join(rel).encode()),
     )

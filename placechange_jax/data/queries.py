@@ -3,8 +3,8 @@
 For a frame ``q`` the candidate references are the map frames ``r`` with
 ``d_q - d_r >= min_travel_m`` (``d`` = travelled distance): the robot has driven at least that far
 since it saw ``r``. The reference is the candidate nearest to ``p_q``; ``q`` is a valid query when
-that distance is ``<= max_ref_dist_m``. Evaluated queries are valid queries with ground-truth change
-boxes, a seeded sample of ``n_queries`` of them. A dataset with a ``split`` column names its query
+that distance is ``<= max_ref_dist_m``. Evaluated queries are valid queries with ground truth
+(change boxes or a change mask), a seeded sample of ``n_queries`` of them. A dataset with a ``split`` column names its query
 frames instead, and their reference is the nearest map frame (no travel rule).
 
 Plain NumPy: this runs once per dataset, on (N, 2) positions. The all-pairs search is chunked over
@@ -142,10 +142,11 @@ def select_queries(
     n_queries: int = 109,
     seed: int = 0,
 ) -> Queries:
-    """The evaluated queries of ``seq``: valid queries with change boxes, seeded sample.
+    """The evaluated queries of ``seq``: valid queries with ground truth, seeded sample.
 
-    Without a ``split`` column, queries are loop-closing frames (see module doc). With one,
-    the ``split == "query"`` frames that have boxes, each with its nearest map frame within
+    Ground truth is change boxes or a change mask (``seq.truth_frames``). Without a ``split``
+    column, queries are loop-closing frames (see module doc). With one, the
+    ``split == "query"`` frames that have ground truth, each with its nearest map frame within
     ``max_ref_dist_m``. ``n_queries`` are drawn uniformly with ``seed`` (all if fewer), sorted.
 
     Raises:
@@ -159,9 +160,11 @@ def select_queries(
     if n_queries < 1:
         raise ConfigError(f"dataset.n_queries={n_queries!r}: must be >= 1")
     n = len(seq)
-    has_box = np.zeros(n, bool)
-    has_box[np.asarray(seq.box_frame, np.int64)] = True
-    boxed = f"{len(seq.boxes)} change boxes on {int(has_box.sum())} frames"
+    has_box = seq.truth_frames  # (N,) bool: boxes or a mask
+    n_masks = 0 if seq.masks is None else sum(m is not None for m in seq.masks)
+    boxed = (
+        f"{len(seq.boxes)} change boxes and {n_masks} change masks on {int(has_box.sum())} frames"
+    )
     where = f"sequence {seq.name!r} ({n} frames)"
 
     if seq.split is None:
@@ -185,7 +188,7 @@ def select_queries(
         if not ok.any():
             raise DatasetError(
                 f"{where}: {int(valid.sum())} frames are valid loop-closing queries but none "
-                f"of them has a change box ({boxed}; add boxes to changes.csv)"
+                f"of them has a change box or mask ({boxed}; add boxes to changes.csv or masks/)"
             )
     else:
         is_query = seq.split == "query"
@@ -196,7 +199,7 @@ def select_queries(
             raise DatasetError(f"{where}: the split column names no 'map' frame")
         if not (is_query & has_box).any():
             raise DatasetError(
-                f"{where}: {int(is_query.sum())} query frames but none has a change box ({boxed})"
+                f"{where}: {int(is_query.sum())} query frames but none has a change box or mask ({boxed})"
             )
         valid, ref, dist = nearest_map_refs(seq.xy, is_map, max_ref_dist_m)
         ok = valid & is_query & has_box
@@ -204,14 +207,14 @@ def select_queries(
             cand = np.flatnonzero(is_query & has_box)
             q = int(cand[np.argmin(dist[cand])])
             raise DatasetError(
-                f"{where}: no query frame with change boxes lies within max_ref_dist_m="
+                f"{where}: no query frame with ground truth lies within max_ref_dist_m="
                 f"{max_ref_dist_m:g} of a map frame (closest: frame {q}, {dist[q]:.1f} m from "
                 f"map frame {ref[q]})"
             )
         far = int((is_query & has_box & ~valid).sum())
         if far:
             warnings.warn(
-                f"{where}: {far} query frames with change boxes are farther than "
+                f"{where}: {far} query frames with ground truth are farther than "
                 f"max_ref_dist_m={max_ref_dist_m:g} from every map frame and are not evaluated",
                 stacklevel=2,
             )

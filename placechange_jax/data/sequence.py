@@ -1,18 +1,18 @@
-"""The one in-memory form of every dataset: a view-sequence map with poses and change boxes."""
+"""The one in-memory form of every dataset: a view-sequence map with poses and ground truth."""
 
 from __future__ import annotations
 
 import csv
 import dataclasses
+import shutil
 from pathlib import Path
 
 import numpy as np
 
+from placechange_jax.data.errors import DatasetError
+from placechange_jax.data.readers import mask_name, read_mask
+
 __all__ = ["DatasetError", "Sequence", "travelled_distance", "write_folder"]
-
-
-class DatasetError(ValueError):
-    """Bad dataset input; the message names the file, row, column or frame."""
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -28,6 +28,8 @@ class Sequence:
       box_frame: (B,) int64 frame index of each change box.
       boxes: (B, 4) float32 change boxes ``x0, y0, x1, y1`` in pixels of the original image.
       name: a short identity used in cache keys and reports.
+      masks: (N,) change-mask paths relative to ``root`` (None for a frame without one), or None
+        when no frame has a mask; read one with :meth:`mask_of`.
     """
 
     root: Path
@@ -38,6 +40,14 @@ class Sequence:
     box_frame: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0,), np.int64))
     boxes: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 4), np.float32))
     name: str = "sequence"
+    masks: tuple[str | None, ...] | None = None
+
+    def __post_init__(self):
+        if self.masks is not None and len(self.masks) != len(self.images):
+            raise DatasetError(
+                f"sequence {self.name!r}: {len(self.masks)} mask entries for "
+                f"{len(self.images)} frames"
+            )
 
     def __len__(self) -> int:
         return len(self.images)
@@ -51,6 +61,25 @@ class Sequence:
     def boxes_of(self, i: int) -> np.ndarray:
         """(k, 4) change boxes of frame ``i`` (k may be 0)."""
         return self.boxes[self.box_frame == i]
+
+    def mask_of(self, i: int) -> np.ndarray | None:
+        """(H, W) bool change mask of frame ``i`` (any non-zero channel), or None without one.
+
+        A keypoint ``(x, y)`` in original-image pixels is inside a change when
+        ``mask[round(y), round(x)]`` (indices clipped to the image) is set.
+        """
+        if self.masks is None or self.masks[i] is None:
+            return None
+        return read_mask(Path(self.root) / self.masks[i])
+
+    @property
+    def truth_frames(self) -> np.ndarray:
+        """(N,) bool: frames with ground truth, change boxes or a change mask."""
+        has = np.zeros(len(self), bool)
+        has[np.asarray(self.box_frame, np.int64)] = True
+        if self.masks is not None:
+            has |= np.array([m is not None for m in self.masks], bool)
+        return has
 
     @property
     def map_mask(self) -> np.ndarray:
@@ -74,7 +103,8 @@ def write_folder(seq: Sequence, root: Path | None = None) -> Path:
     """Writes ``sequence.csv`` (and ``changes.csv`` when there are boxes) in DESIGN.md §5 layout.
 
     Images are not copied: ``seq.images`` must already lie under ``root`` (default ``seq.root``).
-    Each CSV is written to a temporary name and renamed, so a reader never sees half a file.
+    Change masks are copied to ``root/masks/<image>.png`` when they lie elsewhere. Each file is
+    written to a temporary name and renamed, so a reader never sees half a file.
     """
     root = Path(root if root is not None else seq.root)
     root.mkdir(parents=True, exist_ok=True)
@@ -92,7 +122,21 @@ def write_folder(seq: Sequence, root: Path | None = None) -> Path:
             for f, b in zip(seq.box_frame, seq.boxes, strict=True)
         ]
         _write_csv(root / "changes.csv", ["image", "x0", "y0", "x1", "y1"], box_rows)
+    _write_masks(seq, root)
     return root
+
+
+def _write_masks(seq: Sequence, root: Path) -> None:
+    if seq.masks is None or Path(seq.root).resolve() == root.resolve():
+        return  # already in place
+    for image, mask in zip(seq.images, seq.masks, strict=True):
+        if mask is None:
+            continue
+        src, dst = Path(seq.root) / mask, root / mask_name(image)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        tmp = dst.with_name(dst.name + ".tmp")
+        shutil.copyfile(src, tmp)
+        tmp.replace(dst)
 
 
 def _write_csv(path: Path, header: list[str], rows: list[list[str]]) -> None:
