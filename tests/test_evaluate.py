@@ -214,3 +214,236 @@ def test_select_places_random():
     assert a.shape == (200,) and a.min() >= 0 and a.max() < 7
     assert len(np.unique(a)) == 7  # uniform over all places (200 draws)
     assert evaluate.select_places([], place, 7, "random", 0).shape == (0,)
+
+
+# ------------------------------------------------------------------ ground truth as "inside"
+
+
+def _random_boxes(rng, q, f, b):
+    xy = rng.integers(0, 50, size=(q, f, 2)).astype(np.float64)  # integer pixels: edge hits
+    lo = rng.integers(0, 40, size=(q, b, 2))
+    hi = lo + rng.integers(0, 12, size=(q, b, 2))
+    boxes = np.concatenate([lo, hi], -1).astype(np.float64)
+    box_mask = np.arange(b)[None] < rng.integers(0, b + 1, size=q)[:, None]
+    return xy, boxes, box_mask
+
+
+def test_ranks_from_inside_boxes_equal_query_ranks():
+    rng = np.random.default_rng(1)
+    q, f, b = 20, 33, 3
+    scores = np.round(rng.normal(size=(q, f)), 1)
+    valid = np.arange(f)[None] < rng.integers(0, f + 1, size=q)[:, None]
+    keep = valid & (rng.random((q, f)) > 0.3)
+    xy, boxes, box_mask = _random_boxes(rng, q, f, b)
+    inside = np.asarray(evaluate.inside_boxes(xy, boxes, box_mask))
+    want = evaluate.query_ranks(scores, keep, xy, boxes, box_mask)
+    for g, w in zip(evaluate.ranks_from_inside(scores, keep, inside), want, strict=True):
+        np.testing.assert_array_equal(g, w)
+    loop = _rank_reference(scores, keep, xy, boxes, box_mask)
+    np.testing.assert_array_equal(want[0], loop[0])
+    with pytest.raises(ValueError, match="inside"):
+        evaluate.ranks_from_inside(scores, keep, inside[:, :-1])
+
+
+def test_inside_mask_rounds_and_clips():
+    mask = np.zeros((4, 6), bool)
+    mask[1, 2] = True
+    mask[3, 5] = True  # bottom-right corner
+    xy = np.array([[2.4, 0.6], [1.6, 1.4], [2.5, 1.0], [99.0, 99.0], [-5.0, -5.0], [2.0, 1.0]])
+    valid = np.array([1, 1, 1, 1, 1, 0], bool)
+    # rint: (2.4,0.6)->(2,1) in; (1.6,1.4)->(2,1) in; (2.5,1)->(2,1) (half to even) in;
+    # (99,99) clips to (5,3) in; (-5,-5) clips to (0,0) out; the last is padding.
+    np.testing.assert_array_equal(evaluate.inside_mask(xy, valid, mask), [1, 1, 1, 1, 0, 0])
+    with pytest.raises(ValueError, match="mask"):
+        evaluate.inside_mask(xy, valid, np.zeros((2, 3, 4)))
+
+
+# ---------------------------------------------------------------------------- AP and AUROC
+
+
+def _ap_auroc_sklearn(scores, keep, valid, inside):
+    from sklearn.metrics import average_precision_score, roc_auc_score
+
+    ap, auroc = [], []
+    for q in range(scores.shape[0]):
+        v = valid[q]
+        y = inside[q][v]
+        s = np.where(keep[q], scores[q], scores.min() - 1e6)[v]  # dropped: last, tied
+        ap.append(average_precision_score(y, s) if y.any() else np.nan)
+        auroc.append(roc_auc_score(y, s) if y.any() and (~y).any() else np.nan)
+    return np.array(ap), np.array(auroc)
+
+
+def test_ap_auroc_vs_sklearn_with_ties_and_padding():
+    rng = np.random.default_rng(2)
+    q, f = 40, 29
+    scores = np.round(rng.normal(size=(q, f)), 1)  # ties
+    valid = np.arange(f)[None] < rng.integers(0, f + 1, size=q)[:, None]
+    keep = valid & (rng.random((q, f)) > 0.3)
+    inside = rng.random((q, f)) > 0.7
+    inside[0] = False  # no positive
+    inside[1] = valid[1]  # no negative
+    valid[2], keep[2] = True, True
+    ap, auroc = evaluate.ap_auroc(scores, keep, valid, inside)
+    want_ap, want_auroc = _ap_auroc_sklearn(scores, keep, valid, inside)
+    np.testing.assert_allclose(ap, want_ap, rtol=1e-5, equal_nan=True)
+    np.testing.assert_allclose(auroc, want_auroc, rtol=1e-5, equal_nan=True)
+    assert np.isnan(ap[0]) and np.isnan(auroc[1]) and np.isfinite(want_ap).sum() > 30
+    # keep outside valid (padding marked kept by mistake) is ignored
+    ap2, _ = evaluate.ap_auroc(scores, keep | ~valid, valid, inside)
+    np.testing.assert_allclose(ap2, want_ap, rtol=1e-5, equal_nan=True)
+
+
+def test_ap_auroc_hand():
+    # survivors 0.9 (pos), 0.5 (neg), 0.5 (pos); dropped feature (pos) last; padding ignored.
+    scores = np.array([[0.9, 0.5, 0.5, 7.0, 9.0]])
+    keep = np.array([[1, 1, 1, 0, 0]], bool)
+    valid = np.array([[1, 1, 1, 1, 0]], bool)
+    inside = np.array([[1, 0, 1, 1, 1]], bool)
+    ap, auroc = evaluate.ap_auroc(scores, keep, valid, inside)
+    # AP: 1/3 * (1/1 + 2/3 + 3/4); AUROC: the one negative ties one positive, is above one.
+    assert float(ap[0]) == pytest.approx((1 + 2 / 3 + 3 / 4) / 3, rel=1e-6)
+    assert float(auroc[0]) == pytest.approx((1 + 0.5 + 0) / 3, rel=1e-6)
+
+
+def test_anomaly_metrics_excludes_undefined():
+    m = evaluate.anomaly_metrics([0.5, np.nan, 1.0, 0.2], [0.7, np.nan, np.nan, 0.3])
+    assert m == {"mean_ap": pytest.approx(1.7 / 3), "mean_auroc": pytest.approx(0.5),
+                 "n_no_positive": 1, "n_no_negative": 1}  # fmt: skip
+    none = evaluate.anomaly_metrics([np.nan], [np.nan])
+    assert none["mean_ap"] is None and none["mean_auroc"] is None
+    json.dumps(none, allow_nan=False)
+
+
+def test_nuisance_keep_decision():
+    scores = np.array([[0.5, -0.1, 0.0, 2.0], [-1.0, 1e-6, -3.0, 4.0]])
+    mask = np.array([[1, 1, 1, 0], [1, 1, 1, 1]], bool)
+    keep = evaluate.nuisance_keep_decision(scores, mask)
+    np.testing.assert_array_equal(keep, [[0, 1, 1, 0], [1, 0, 1, 0]])
+    np.testing.assert_array_equal(keep, mask & ~(scores > 0))
+    with pytest.raises(ValueError, match="mask"):
+        evaluate.nuisance_keep_decision(scores, mask[:, :2])
+
+
+# ------------------------------------------------------------------ dense change map, pixel F1
+
+
+def test_change_map_hand():
+    xy = np.array([[1.0, 1.0], [3.0, 1.0], [0.0, 4.0], [4.0, 4.0]])
+    sizes = np.array([2.0, 2.0, 4.0, 2.0])  # radii 1, 1, 2, 1
+    scores = np.array([1.0, 3.0, 2.0, 100.0])  # -> 0, 1, 0.5 over survivors; last is dropped
+    keep = np.array([1, 1, 1, 0], bool)
+    got = evaluate.change_map(xy, sizes, scores, keep, (5, 5))
+    n = -1.0  # no survivor
+    want = np.array([
+        [n, 0.0, n, 1.0, n],
+        [0.0, 0.0, 1.0, 1.0, 1.0],  # (2, 1) is in both unit discs: the max, 1
+        [0.5, 0.0, n, 1.0, n],
+        [0.5, 0.5, n, n, n],
+        [0.5, 0.5, 0.5, n, n],
+    ])  # fmt: skip
+    np.testing.assert_array_equal(got, want)
+    assert (evaluate.change_map(xy, sizes, scores, np.zeros(4, bool), (5, 5)) == -1).all()
+    # all survivors with equal scores -> 1
+    flat = evaluate.change_map(xy[:1], sizes[:1], scores[:1], keep[:1], (3, 3))
+    assert flat.max() == 1.0
+
+
+def test_pixel_f1_hand_and_brute_force():
+    m1 = np.array([[0.2, 1.0], [-1.0, 0.5]], np.float32)
+    g1 = np.array([[0, 1], [0, 1]], bool)
+    m2 = np.array([[0.5, -1.0, 0.0]], np.float32)
+    g2 = np.array([[1, 0, 0]], bool)
+    out = evaluate.pixel_f1([m1, m2], [g1, g2])
+    # pooled: t=0.5 predicts 3 pixels, all changed, of 3 changed -> F1 1.
+    assert out["threshold"] == 0.5 and out["pixel_f1"] == pytest.approx(1.0)
+    np.testing.assert_allclose(out["query_f1"], [1.0, 1.0])
+    rng = np.random.default_rng(3)
+    maps = [np.round(rng.random((4, 5)), 1) - 0.2 for _ in range(3)]
+    masks = [rng.random((4, 5)) > 0.6 for _ in range(3)]
+    out = evaluate.pixel_f1(maps, masks)
+    best = -1.0
+    allm, allg = (
+        np.concatenate([m.ravel() for m in maps]),
+        np.concatenate([g.ravel() for g in masks]),
+    )
+    for t in np.unique(allm[allm >= 0]):
+        p = allm >= t
+        best = max(best, 2 * (p & allg).sum() / (p.sum() + allg.sum()))
+    assert out["pixel_f1"] == pytest.approx(best)
+    with pytest.raises(ValueError, match="query 0"):
+        evaluate.pixel_f1([m1], [g2])
+
+
+# ------------------------------------------------------------ the query stage on a stub sequence
+
+
+class _StubSequence:
+    """Three frames: frame 1 has a box, frame 2 a mask (and a box the mask overrides)."""
+
+    images = ("a.png", "b.png", "c.png")
+
+    def __init__(self):
+        self.mask = np.zeros((20, 30), bool)
+        self.mask[5:10, 5:10] = True
+
+    def boxes_of(self, i):
+        return np.array([[0, 0, 4, 4]], np.float32) if i in (1, 2) else np.zeros((0, 4))
+
+    def mask_of(self, i):
+        return self.mask if i == 2 else None
+
+
+def _stub_batch(rng):
+    from placechange_jax.data.queries import Queries
+    from placechange_jax.features import SiftFeatures
+    from placechange_jax.pipeline import query_batch
+
+    counts = np.array([5, 6, 7])
+    n = counts.sum()
+    kp = np.zeros((n, 5), np.float32)
+    kp[:, :2] = rng.integers(0, 12, size=(n, 2))
+    kp[:, 2] = 3.0
+    sift = SiftFeatures(
+        rng.integers(0, 255, size=(n, 128)).astype(np.uint8), kp,
+        np.concatenate([[0], np.cumsum(counts)]), "stub",
+    )  # fmt: skip
+    queries = Queries(np.array([1, 2]), np.array([0, 0]), np.zeros(2))
+    return query_batch(_StubSequence(), sift, queries, np.array([0, 0]), "l2"), kp
+
+
+def test_query_batch_inside_from_mask_or_boxes():
+    batch, kp = _stub_batch(np.random.default_rng(4))
+    xy1, xy2 = kp[5:11, :2], kp[11:18, :2]
+    f = batch.mask.shape[1]
+    want1 = (xy1 <= 4).all(1)  # frame 1: the box [0, 4]^2
+    want2 = ((xy2 >= 5) & (xy2 <= 9)).all(1)  # frame 2: the mask [5, 9]^2, not the box
+    np.testing.assert_array_equal(batch.inside[0, :6], want1)
+    np.testing.assert_array_equal(batch.inside[1, :7], want2)
+    assert not batch.inside[:, 7:].any() and f >= 7
+    assert batch.gt_masks[0] is None and batch.gt_masks[1].shape == (20, 30)
+    np.testing.assert_array_equal(batch.sizes[1, :7], 3.0)
+
+
+def test_evaluate_queries_metrics_and_drop():
+    from placechange_jax.pipeline import evaluate_queries
+
+    rng = np.random.default_rng(5)
+    batch, _ = _stub_batch(rng)
+    q, f = batch.mask.shape
+    anomaly = jnp.asarray(rng.normal(size=(q, f)), jnp.float32)
+    nuisance = jnp.asarray(rng.normal(size=(q, f)), jnp.float32)
+    res = evaluate_queries(batch, anomaly, nuisance, 30.0)
+    np.testing.assert_array_equal(res["keep"], evaluate.nuisance_keep(nuisance, batch.mask, 30.0))
+    want = evaluate.ranks_from_inside(anomaly, res["keep"], batch.inside)
+    np.testing.assert_array_equal(res["rank"], want[0])
+    ap, auroc = evaluate.ap_auroc(anomaly, res["keep"], batch.mask, batch.inside)
+    np.testing.assert_allclose(res["ap"], ap)
+    m = res["metrics"]
+    assert {"mean_rank", "mean_ap", "mean_auroc", "n_no_positive", "pixel_f1"} <= set(m)
+    assert m["n_masked_queries"] == 1 and np.isnan(res["pixel_f1"][0])
+    json.dumps(m, allow_nan=False)
+    dec = evaluate_queries(batch, anomaly, nuisance, 30.0, drop="decision")
+    np.testing.assert_array_equal(dec["keep"], batch.mask & ~(np.asarray(nuisance) > 0))
+    with pytest.raises(ConfigError, match="nuisance.drop"):
+        evaluate_queries(batch, anomaly, nuisance, 30.0, drop="top")
