@@ -193,11 +193,19 @@ class QueryBatch(NamedTuple):
     xy: np.ndarray  # (Q, F, 2) keypoint positions
     boxes: np.ndarray  # (Q, B, 4)
     box_mask: np.ndarray  # (Q, B)
+    inside: np.ndarray | None = None  # (Q, F) bool keypoint inside a change (mask, else boxes)
+    sizes: np.ndarray | None = None  # (Q, F) keypoint sizes (diameters) in pixels
+    gt_masks: tuple[np.ndarray | None, ...] = ()  # (Q,) of (H, W) bool change masks or None
 
 
 def query_batch(
     seq: Sequence, sift: SiftFeatures, queries: Queries, place: np.ndarray, scaling: str
 ) -> QueryBatch:
+    """Pads the queries' features and computes their ground truth ``inside`` on the host.
+
+    A query whose frame has a change mask (``seq.mask_of``) takes "inside a change" from the mask
+    pixel under each keypoint (:func:`evaluate.inside_mask`); the others from the change boxes.
+    """
     padded = pad_frames(sift, queries.frames, multiple=128)
     x = jnp.asarray(scale_descriptors(padded.descriptors, scaling)) * padded.mask[..., None]
     per = [seq.boxes_of(int(q)) for q in queries.frames]
@@ -206,10 +214,52 @@ def query_batch(
     box_mask = np.zeros((len(per), bmax), bool)
     for i, b in enumerate(per):
         boxes[i, : len(b)], box_mask[i, : len(b)] = b, True
+    xy = padded.keypoints[..., :2]
+    inside = np.asarray(evaluate.inside_boxes(xy, boxes, box_mask)) & padded.mask  # (Q, F)
+    mask_of = getattr(seq, "mask_of", None)
+    gt_masks = tuple(None if mask_of is None else mask_of(int(q)) for q in queries.frames)
+    for i, m in enumerate(gt_masks):
+        if m is not None:
+            inside[i] = evaluate.inside_mask(xy[i], padded.mask[i], m)
     return QueryBatch(
-        queries.frames, queries.refs, place, x, padded.mask,
-        padded.keypoints[..., :2], boxes, box_mask,
+        queries.frames, queries.refs, place, x, padded.mask, xy, boxes, box_mask,
+        inside, padded.keypoints[..., 2], gt_masks,
     )  # fmt: skip
+
+
+def _keep(batch: QueryBatch, nuisance: jax.Array | None, tn: float, drop: str) -> jax.Array:
+    """(Q, F) survivors of the nuisance filter (``nuisance.drop``: percent | decision)."""
+    mask = jnp.asarray(batch.mask)
+    if nuisance is None:
+        return mask
+    if drop == "decision":
+        return evaluate.nuisance_keep_decision(nuisance, mask)
+    if drop != "percent":
+        raise ConfigError(f"nuisance.drop={drop!r}: expected percent | decision")
+    return mask if tn == 0 else evaluate.nuisance_keep(nuisance, mask, tn)
+
+
+def _pixel_scores(batch: QueryBatch, anomaly: np.ndarray, keep: np.ndarray) -> dict[str, Any]:
+    """Pixel F1 of the dense change maps over the queries with a change mask."""
+    with_mask = [i for i, m in enumerate(batch.gt_masks) if m is not None]
+    query_f1 = np.full(len(batch.frames), np.nan)
+    if not with_mask:
+        return {"metrics": {}, "query_f1": query_f1}
+    maps = [
+        evaluate.change_map(batch.xy[i], batch.sizes[i], anomaly[i], keep[i],
+                            batch.gt_masks[i].shape)
+        for i in with_mask
+    ]  # fmt: skip
+    f1 = evaluate.pixel_f1(maps, [batch.gt_masks[i] for i in with_mask])
+    query_f1[with_mask] = f1["query_f1"]
+    finite = query_f1[np.isfinite(query_f1)]
+    metrics = {
+        "pixel_f1": f1["pixel_f1"],
+        "pixel_f1_threshold": f1["threshold"],
+        "mean_query_pixel_f1": float(finite.mean()) if finite.size else None,
+        "n_masked_queries": len(with_mask),
+    }
+    return {"metrics": metrics, "query_f1": query_f1}
 
 
 def evaluate_queries(
@@ -217,23 +267,29 @@ def evaluate_queries(
     anomaly: jax.Array,
     nuisance: jax.Array | None,
     tn: float,
+    drop: str = "percent",
 ) -> dict[str, Any]:
-    """Nuisance filter at ``tn`` % then anomaly ranking -> per-query arrays + metrics."""
-    if nuisance is None or tn == 0:
-        keep = jnp.asarray(batch.mask)
-    else:
-        keep = evaluate.nuisance_keep(nuisance, jnp.asarray(batch.mask), tn)
-    rank, miss, n_kept = evaluate.query_ranks(
-        anomaly, keep, jnp.asarray(batch.xy), jnp.asarray(batch.boxes), jnp.asarray(batch.box_mask)
-    )
-    rank, miss, n_kept = np.asarray(rank), np.asarray(miss), np.asarray(n_kept)
-    return {
-        "keep": np.asarray(keep),
-        "rank": rank,
-        "miss": miss,
-        "n_kept": n_kept,
-        "metrics": evaluate.rank_metrics(rank, miss, n_kept),
+    """Nuisance filter (``drop``: top ``tn`` % | decision) then anomaly ranking.
+
+    Returns per-query arrays (``keep``, ``rank``, ``miss``, ``n_kept``, ``ap``, ``auroc``,
+    ``pixel_f1``) and ``metrics``: :func:`evaluate.rank_metrics`, :func:`evaluate.anomaly_metrics`
+    and, where queries have change masks, the pooled pixel F1 of their dense change maps.
+    """
+    keep = _keep(batch, nuisance, tn, drop)
+    inside = batch.inside
+    if inside is None:  # a batch made without ground truth ``inside``: the box rule
+        inside = evaluate.inside_boxes(batch.xy, batch.boxes, batch.box_mask)
+    rank, miss, n_kept = map(np.asarray, evaluate.ranks_from_inside(anomaly, keep, inside))
+    ap, auroc = map(np.asarray, evaluate.ap_auroc(anomaly, keep, batch.mask, inside))
+    keep = np.asarray(keep)
+    pixel = _pixel_scores(batch, np.asarray(anomaly), keep)
+    metrics = {
+        **evaluate.rank_metrics(rank, miss, n_kept),
+        **evaluate.anomaly_metrics(ap, auroc),
+        **pixel["metrics"],
     }
+    return {"keep": keep, "rank": rank, "miss": miss, "n_kept": n_kept, "ap": ap,
+            "auroc": auroc, "pixel_f1": pixel["query_f1"], "metrics": metrics}  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- run
@@ -385,16 +441,24 @@ def _with_places(bank: ClassifierBank, table: PlaceTable) -> ClassifierBank:
 
 
 def _write_queries_csv(path: Path, seq: Sequence, batch: QueryBatch, result: dict) -> None:
+    """One row per query; ``ap`` / ``auroc`` / ``pixel_f1`` are empty where undefined."""
+    nq = len(batch.frames)
+    ap = result.get("ap", np.full(nq, np.nan))
+    auroc = result.get("auroc", np.full(nq, np.nan))
+    pf1 = result.get("pixel_f1", np.full(nq, np.nan))
+
+    def num(v) -> str:
+        return f"{float(v):.6g}" if np.isfinite(v) else ""
+
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(
-            ["frame", "image", "reference", "place", "n_features", "n_survivors", "rank", "miss"]
-        )
+        w.writerow(["frame", "image", "reference", "place", "n_features", "n_survivors", "rank",
+                    "miss", "ap", "auroc", "pixel_f1"])  # fmt: skip
         for i, q in enumerate(batch.frames):
             w.writerow([
                 int(q), seq.images[int(q)], int(batch.refs[i]), int(batch.place[i]),
                 int(batch.mask[i].sum()), int(result["n_kept"][i]), int(result["rank"][i]),
-                int(result["miss"][i]),
+                int(result["miss"][i]), num(ap[i]), num(auroc[i]), num(pf1[i]),
             ])  # fmt: skip
 
 
