@@ -11,6 +11,7 @@ defaults:
   - paths: default
   - experiment: main
   - row: null
+  - override hydra/help: placechange
   - _self_
 
 seed: 0

@@ -1,11 +1,15 @@
 """The ``placechange`` console script: a Hydra app that converts its config and calls ``run``.
 
 Kept short on purpose: everything else lives in ``pipeline.run(cfg)``, which tests call too.
+``placechange --help`` is the template in ``conf/hydra/help/placechange.yaml``; its group list
+comes from :func:`config_groups`.
 """
 
 from __future__ import annotations
 
 import logging
+import textwrap
+from collections.abc import Mapping
 from pathlib import Path
 
 import hydra
@@ -18,6 +22,33 @@ register_configs()
 
 # The config tree lives at the repository top (`conf/`); the project installs in editable mode.
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
+
+
+def config_groups(
+    descriptions: Mapping[str, str], choices: Mapping[str, str | None], conf_dir: str = CONF_DIR
+) -> str:
+    """The help page's list of config groups, read from the YAML files under ``conf_dir``.
+
+    Args:
+      descriptions: group -> one-line description (``hydra.help.groups``).
+      choices: group -> chosen option (``hydra.runtime.choices``); the chosen one is starred.
+      conf_dir: the config tree; its ``hydra/`` folder is Hydra's, not the app's.
+
+    Returns:
+      Two lines per group: the group and its description, then its options. The ``*_schema``
+      entries of the ConfigStore are not files here, so they are never offered.
+    """
+    lines = []
+    for folder in sorted(p for p in Path(conf_dir).iterdir() if p.is_dir() and p.name != "hydra"):
+        options = sorted(f.stem for f in folder.glob("*.yaml"))
+        chosen = choices.get(folder.name)
+        shown = ", ".join(f"{o}*" if o == chosen else o for o in options)
+        lines.append(f"  {folder.name:<12}{descriptions.get(folder.name, '')}")
+        lines += textwrap.wrap(shown, 98, initial_indent=" " * 14, subsequent_indent=" " * 14)
+    return "\n".join(lines) + "\n"
+
+
+OmegaConf.register_new_resolver("placechange_groups", config_groups, replace=True)
 
 
 @hydra.main(config_path=CONF_DIR, config_name="config", version_base="1.3")

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 from omegaconf.errors import ValidationError
 
-from placechange_jax.cli import CONF_DIR
+from placechange_jax.cli import CONF_DIR, config_groups
 from placechange_jax.config import Config, ConfigError, register_configs, replace, validate
 
 register_configs()
@@ -70,3 +74,38 @@ def test_wrong_key_or_type_fails_at_start(override):
 def test_out_of_range_settings_are_named(changes, setting):
     with pytest.raises(ConfigError, match=setting.replace(".", r"\.")):
         validate(replace(Config(), **changes))
+
+
+def _cli(*args: str) -> str:
+    cmd = [sys.executable, "-m", "placechange_jax.cli", *args]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=True,
+                          cwd=Path(CONF_DIR).parent)  # fmt: skip
+    return done.stdout
+
+
+def test_help_names_the_app_and_offers_no_schema():
+    text = _cli("--help")
+    assert text.startswith("placechange:") and "powered by Hydra" not in text
+    assert "_schema" not in text
+    groups = [p.name for p in Path(CONF_DIR).iterdir() if p.is_dir() and p.name != "hydra"]
+    for group in groups:  # every group is listed with its own description line
+        line = next((ln for ln in text.splitlines() if ln.startswith(f"  {group} ")), None)
+        assert line is not None and len(line.split()) > 2, group
+    assert "synthetic*" in text and "appearance*" in text  # the current choices
+    assert "time*" in _cli("upd=time", "--help")
+
+
+def test_cfg_job_still_prints_the_config():
+    text = _cli("--cfg", "job", "nuisance.tn=12")
+    assert "tn: 12" in text and "dataset:" in text and "hydra:" not in text
+
+
+def test_config_groups_lists_files_only(tmp_path):
+    for rel in ("b/x.yaml", "b/y.yaml", "a/only.yaml", "hydra/help/h.yaml"):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text("")
+    text = config_groups({"a": "the a group"}, {"b": "y", "a": None}, str(tmp_path))
+    assert text.splitlines() == [
+        "  a           the a group", "              only",
+        "  b           ", "              x, y*",
+    ]  # fmt: skip
