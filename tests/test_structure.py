@@ -1,0 +1,173 @@
+"""The package's shape (issue 13): no import cycle, no function over 120 lines, short module docs.
+
+Read from the source with ``ast`` (nothing is imported), so a failure names the file and line.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parents[1] / "placechange_jax"
+MAX_FUNCTION_LINES = 120
+MAX_DOCSTRING_LINES = 30
+
+
+def _modules(package: Path = PACKAGE) -> dict[str, Path]:
+    """Dotted module name -> source file, for every ``.py`` under ``package``."""
+    found = {}
+    for path in sorted(package.rglob("*.py")):
+        parts = list(path.relative_to(package.parent).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        found[".".join(parts)] = path
+    return found
+
+
+def _resolve(module: str, is_package: bool, node: ast.ImportFrom) -> str:
+    """The absolute module an ``ImportFrom`` names (relative imports resolved)."""
+    if node.level == 0:
+        return node.module or ""
+    base = module.split(".") if is_package else module.split(".")[:-1]
+    base = base[: len(base) - (node.level - 1)]
+    return ".".join(base + ([node.module] if node.module else []))
+
+
+def import_graph(package: Path = PACKAGE) -> dict[str, set[str]]:
+    """Module -> the package modules it imports, at module level or inside functions.
+
+    ``from pkg import name`` where ``pkg.name`` is a module is an edge to ``pkg.name``; otherwise
+    it is an edge to ``pkg`` (whose ``__init__`` runs). Importing ``a.b.c`` also runs ``a.b``'s
+    ``__init__``, but a parent package importing its own submodule is not a cycle worth flagging,
+    so only the named module counts.
+    """
+    modules = _modules(package)
+    root = package.name
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        edges: set[str] = set()
+        is_package = path.name == "__init__.py"
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                targets = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = _resolve(name, is_package, node)
+                targets = [
+                    f"{base}.{a.name}" if f"{base}.{a.name}" in modules else base
+                    for a in node.names
+                ]
+            else:
+                continue
+            edges |= {t for t in targets if t in modules and t.split(".")[0] == root}
+        edges.discard(name)
+        graph[name] = edges
+    return graph
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One cycle of ``graph`` as ``[a, b, ..., a]``, or None when it is acyclic (iterative DFS)."""
+    state: dict[str, int] = {}  # 1 = on the current path, 2 = done
+    for start in sorted(graph):
+        if state.get(start):
+            continue
+        path, stack = [start], [iter(sorted(graph[start]))]
+        state[start] = 1
+        while stack:
+            nxt = next(stack[-1], None)
+            if nxt is None:
+                state[path.pop()] = 2
+                stack.pop()
+            elif state.get(nxt) == 1:
+                return path[path.index(nxt) :] + [nxt]
+            elif not state.get(nxt):
+                state[nxt] = 1
+                path.append(nxt)
+                stack.append(iter(sorted(graph.get(nxt, ()))))
+    return None
+
+
+def long_functions(package: Path = PACKAGE, limit: int = MAX_FUNCTION_LINES) -> list[str]:
+    """``file:line name (n lines)`` for every function or method longer than ``limit`` lines."""
+    found = []
+    for path in sorted(package.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                first = min([node.lineno] + [d.lineno for d in node.decorator_list])
+                n = node.end_lineno - first + 1
+                if n > limit:
+                    rel = path.relative_to(package.parent)
+                    found.append(f"{rel}:{node.lineno} {node.name} ({n} lines)")
+    return found
+
+
+def long_docstrings(package: Path = PACKAGE, limit: int = MAX_DOCSTRING_LINES) -> list[str]:
+    """``file (n lines)`` for every module docstring longer than ``limit`` lines."""
+    found = []
+    for path in sorted(package.rglob("*.py")):
+        doc = ast.get_docstring(ast.parse(path.read_text(), str(path)), clean=False)
+        if doc and len(doc.strip().splitlines()) > limit:
+            n = len(doc.strip().splitlines())
+            found.append(f"{path.relative_to(package.parent)} ({n} lines)")
+    return found
+
+
+# ----------------------------------------------------------------------------- the checks
+
+
+def test_no_import_cycle_in_the_package():
+    graph = import_graph()
+    assert "placechange_jax.pipeline" in graph and graph["placechange_jax.pipeline"]
+    cycle = find_cycle(graph)
+    assert cycle is None, "import cycle: " + " -> ".join(cycle)
+
+
+def test_no_function_over_120_lines():
+    found = long_functions()
+    assert not found, "functions over 120 lines:\n" + "\n".join(found)
+
+
+def test_module_docstrings_are_short():
+    found = long_docstrings()
+    assert not found, f"module docstrings over {MAX_DOCSTRING_LINES} lines:\n" + "\n".join(found)
+
+
+# ----------------------------------------------------------------------------- the checkers
+
+
+def _write(root: Path, files: dict[str, str]) -> Path:
+    for rel, text in files.items():
+        (root / rel).parent.mkdir(parents=True, exist_ok=True)
+        (root / rel).write_text(text)
+    return root / "pkg"
+
+
+def test_the_graph_sees_every_import_form(tmp_path):
+    pkg = _write(tmp_path, {
+        "pkg/__init__.py": "",
+        "pkg/a.py": "from pkg.sub import b\n",  # `from package import module`
+        "pkg/sub/__init__.py": "",
+        "pkg/sub/b.py": "def f():\n    from ..c import g\n",  # relative, inside a function
+        "pkg/c.py": "import pkg.a\ndef g(): pass\n",  # plain import
+        "pkg/d.py": "from . import c\nimport os\nfrom pkg.c import g\n",
+    })  # fmt: skip
+    graph = import_graph(pkg)
+    assert graph["pkg.a"] == {"pkg.sub.b"}
+    assert graph["pkg.sub.b"] == {"pkg.c"}
+    assert graph["pkg.c"] == {"pkg.a"}
+    assert graph["pkg.d"] == {"pkg.c"}
+    cycle = find_cycle(graph)
+    assert cycle is not None and cycle[0] == cycle[-1]
+    assert set(cycle) == {"pkg.a", "pkg.sub.b", "pkg.c"}
+    del graph["pkg.c"]
+    assert find_cycle(graph) is None
+
+
+def test_long_functions_and_docstrings_are_found(tmp_path):
+    body = "\n".join(f"    x{i} = {i}" for i in range(120))
+    doc = "\n".join(f"line {i}" for i in range(31))
+    pkg = _write(tmp_path, {
+        "pkg/__init__.py": f'"""{doc}"""\n',
+        "pkg/m.py": f'"""Short."""\n\ndef big():\n{body}\n\ndef small():\n    pass\n',
+    })  # fmt: skip
+    assert long_functions(pkg) == ["pkg/m.py:3 big (121 lines)"]
+    assert long_docstrings(pkg) == ["pkg/__init__.py (31 lines)"]
