@@ -28,8 +28,9 @@ def _bf_matches(a, b, a_mask=None, b_mask=None) -> set[tuple[int, int]]:
     return {(int(ia[m.queryIdx]), int(ib[m.trainIdx])) for m in ms}
 
 
-def _np_mutual(a, b, a_mask=None, b_mask=None, ratio=None) -> np.ndarray:
-    """NumPy float64 brute-force mutual NN (argmin ties -> lowest index), optional ratio test."""
+def _np_mutual(a, b, a_mask=None, b_mask=None, ratio=None, symmetric=False) -> np.ndarray:
+    """NumPy float64 brute-force mutual NN (argmin ties -> lowest index), optional ratio test
+    (a→b side, and b→a too with ``symmetric``)."""
     d = cdist(np.asarray(a, np.float64), np.asarray(b, np.float64), "sqeuclidean")
     if a_mask is not None:
         d[~a_mask] = np.inf
@@ -43,6 +44,10 @@ def _np_mutual(a, b, a_mask=None, b_mask=None, ratio=None) -> np.ndarray:
         if np.isfinite(d[i, j]) and ba[j] == i:
             if ratio is not None:
                 second = np.partition(d[i], 1)[1] if d.shape[1] > 1 else np.inf
+                if not d[i, j] < ratio**2 * second:
+                    continue
+            if symmetric:
+                second = np.partition(d[:, j], 1)[1] if d.shape[0] > 1 else np.inf
                 if not d[i, j] < ratio**2 * second:
                     continue
             out[i] = j
@@ -173,6 +178,40 @@ def test_mutual_nn_ratio_test(ratio):
         mutual_nn(a, b, ratio=1.5)
 
 
+@pytest.mark.parametrize("ratio,tile", [(0.6, 512), (0.8, 1), (0.8, 7), (0.8, 512), (1.0, 7)])
+def test_mutual_nn_symmetric_ratio_test(ratio, tile):
+    """Lowe's test on both sides: the b→a second-nearest is tracked across tiles."""
+    rng = np.random.default_rng(15)
+    a = rng.random((60, 10)).astype(np.float32)
+    b = np.concatenate([a[:30] + 0.05 * rng.random((30, 10)), rng.random((40, 10))])
+    # a[30+k] mirrors a[k] about b[k] at 1.1x the distance: b[k]'s two nearest rows of a are
+    # a[k] and a[30+k] (ratio 0.91), while a[k]'s second-nearest b is far: only b→a rejects.
+    a[30:40] = b[:10] + 1.1 * (b[:10] - a[:10])
+    b = b.astype(np.float32)
+    am = rng.random(60) < 0.9
+    got = np.asarray(mutual_nn(a, b, am, None, ratio=ratio, symmetric=True, tile=tile))
+    np.testing.assert_array_equal(got, _np_mutual(a, b, am, None, ratio=ratio, symmetric=True))
+    one_sided = np.asarray(mutual_nn(a, b, am, None, ratio=ratio, tile=tile))
+    assert _as_set(got) <= _as_set(one_sided)
+    if ratio == 0.8:
+        assert 0 < len(_as_set(got)) < len(_as_set(one_sided))
+    with pytest.raises(ValueError, match="symmetric"):
+        mutual_nn(a, b, symmetric=True)
+
+
+@pytest.mark.parametrize("n,m", [(1, 1), (1, 5), (5, 1), (2, 2)])
+def test_mutual_nn_symmetric_ratio_tiny_frames(n, m):
+    """A frame with a single (valid) feature has no second neighbour: its side passes."""
+    rng = np.random.default_rng(n * 10 + m)
+    a = rng.integers(0, 256, (n, 128)).astype(np.uint8)
+    b = rng.integers(0, 256, (m, 128)).astype(np.uint8)
+    b[0] = a[0]
+    for bm in (None, np.arange(m) == 0):
+        got = np.asarray(mutual_nn(a, b, None, bm, ratio=0.8, symmetric=True))
+        np.testing.assert_array_equal(got, _np_mutual(a, b, None, bm, ratio=0.8, symmetric=True))
+    assert np.asarray(mutual_nn(a, b, None, np.arange(m) == 0, ratio=0.8, symmetric=True))[0] == 0
+
+
 @pytest.mark.parametrize("bsz", [1, 2, 4])
 def test_mutual_nn_batch_matches_loop(bsz):
     rng = np.random.default_rng(6)
@@ -233,6 +272,58 @@ def test_mutual_nn_bad_input():
         mutual_nn(np.zeros((3, 4)), np.zeros((3, 4)), np.ones(2, bool))
     with pytest.raises(ValueError, match="batch size"):
         mutual_nn_batch(np.zeros((2, 3, 4)), np.zeros((3, 3, 4)))
+
+
+# ----------------------------------------------------------------------------- tracks
+
+
+def _np_track_lengths(nxt: np.ndarray) -> np.ndarray:
+    """Plain loop: follow each chain from its head, give every row its chain's length."""
+    prev = np.full(len(nxt), -1)
+    for r, q in enumerate(nxt):
+        if q >= 0:
+            prev[q] = r
+    out = np.zeros(len(nxt), int)
+    for head in np.flatnonzero(prev < 0):
+        chain = [head]
+        while nxt[chain[-1]] >= 0:
+            chain.append(nxt[chain[-1]])
+        out[chain] = len(chain)
+    return out
+
+
+def _random_chains(n_rows: int, n_chains: int, rng) -> np.ndarray:
+    """One-to-one successor links: random disjoint chains over a permutation of the rows."""
+    order = rng.permutation(n_rows)
+    cuts = np.sort(rng.choice(np.arange(1, n_rows), n_chains - 1, replace=False))
+    nxt = np.full(n_rows, -1)
+    for chain in np.split(order, cuts):
+        nxt[chain[:-1]] = chain[1:]
+    return nxt
+
+
+@pytest.mark.parametrize("cap", [1, 2, 3, 5, 40])
+def test_track_lengths_match_loop(cap):
+    rng = np.random.default_rng(cap)
+    nxt = _random_chains(200, 60, rng)
+    ref = _np_track_lengths(nxt)
+    assert ref.max() > 5 and (ref == 1).any()  # the fixture has long chains and lone rows
+    got = np.asarray(matching.track_lengths(jnp.asarray(nxt, jnp.int32), cap=cap))
+    assert got.dtype == np.int32
+    np.testing.assert_array_equal(got, np.minimum(ref, cap))
+
+
+def test_track_lengths_edge_cases():
+    empty = np.asarray(matching.track_lengths(jnp.zeros((0,), jnp.int32), cap=3))
+    assert empty.shape == (0,)
+    lone = np.asarray(matching.track_lengths(jnp.full((4,), -1, jnp.int32), cap=3))
+    assert lone.tolist() == [1, 1, 1, 1]
+    two = np.asarray(matching.track_lengths(jnp.asarray([1, -1, -1], jnp.int32), cap=3))
+    assert two.tolist() == [2, 2, 1]
+    with pytest.raises(ValueError, match="cap"):
+        matching.track_lengths(jnp.zeros((3,), jnp.int32), cap=0)
+    with pytest.raises(ValueError, match="1 dim"):
+        matching.track_lengths(jnp.zeros((3, 2), jnp.int32), cap=3)
 
 
 # ----------------------------------------------------------------------------- farthest points

@@ -22,7 +22,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["sq_l2_distances", "mutual_nn", "mutual_nn_batch", "farthest_points"]
+__all__ = ["sq_l2_distances", "mutual_nn", "mutual_nn_batch", "track_lengths", "farthest_points"]
 
 
 def _compute_dtype(*xs: jax.Array) -> jnp.dtype:
@@ -97,6 +97,7 @@ def _mutual_nn(
     b_mask: jax.Array | None = None,
     *,
     ratio: float | None = None,
+    symmetric: bool = False,
     tile: int = 512,
 ) -> jax.Array:
     """Mutual L2 nearest neighbours (the cross-check of ``cv2.BFMatcher(crossCheck=True)``).
@@ -104,6 +105,7 @@ def _mutual_nn(
     ``a_i`` and ``b_j`` match iff ``j = argmin_j' |a_i − b_j'|`` and ``i = argmin_i' |a_i' − b_j|``
     over valid rows (ties: lowest index). With ``ratio`` (Lowe's test, a→b side) a match also
     needs ``|a_i − b_j| < ratio · |a_i − b_second|``; a row with a single valid candidate passes.
+    With ``symmetric`` the test is also applied b→a: ``|a_i − b_j| < ratio · |a_second − b_j|``.
 
     Args:
       a: (N, D) descriptors of the first frame (uint8 SIFT or float).
@@ -111,6 +113,7 @@ def _mutual_nn(
       a_mask: (N,) bool valid rows of ``a`` (None: all valid).
       b_mask: (M,) bool valid rows of ``b`` (None: all valid).
       ratio: Lowe ratio threshold in (0, 1], or None for no ratio test (static).
+      symmetric: apply the ratio test on both sides (static; needs ``ratio``).
       tile: rows of ``a`` per scan step (static; bounds memory at ``tile × M``).
 
     Returns:
@@ -121,6 +124,8 @@ def _mutual_nn(
     _check_mask("mutual_nn", "b_mask", b_mask, b.shape[:1])
     if ratio is not None and not 0.0 < ratio <= 1.0:
         raise ValueError(f"mutual_nn: ratio must lie in (0, 1] or be None, got {ratio}")
+    if symmetric and ratio is None:
+        raise ValueError("mutual_nn: symmetric=True needs a ratio")
     n, m = a.shape[0], b.shape[0]
     if n == 0 or m == 0:
         return jnp.full((n,), -1, jnp.int32)
@@ -137,7 +142,7 @@ def _mutual_nn(
     b2 = -2.0 * b  # fold the −2 into b once
 
     def step(carry, x):
-        col_min, col_arg, offset = carry
+        col_min, col_arg, col_second, offset = carry
         at, nat = x
         d = nat[:, None] + at @ b2.T + nb[None, :]  # (tile, D) @ (D, M) -> (tile, M)
         row_min, row_arg = _first_extreme(d, 1, "min")  # (tile,), (tile,)
@@ -148,21 +153,33 @@ def _mutual_nn(
             second = jnp.where(taken, jnp.inf, d).min(1)  # (tile,)
         c_min, c_arg = _first_extreme(d, 0, "min")  # (M,), (M,)
         better = c_min < col_min  # strict: an earlier tile keeps ties
+        if symmetric:
+            # Running second-smallest of each column: the tile's own second, or the old best.
+            taken = jnp.arange(tile)[:, None] == c_arg[None, :]
+            c_second = jnp.where(taken, jnp.inf, d).min(0)  # (M,)
+            col_second = jnp.where(
+                better, jnp.minimum(col_min, c_second), jnp.minimum(col_second, c_min)
+            )
         carry = (
             jnp.where(better, c_min, col_min),
             jnp.where(better, c_arg + offset, col_arg),
+            col_second,
             offset + tile,
         )
         return carry, (row_min, row_arg, second)
 
-    init = (jnp.full((m,), jnp.inf, dtype), jnp.zeros((m,), jnp.int32), jnp.int32(0))
-    (_, col_arg, _), (row_min, row_arg, second) = jax.lax.scan(step, init, (a_t, na_t))
+    inf_m = jnp.full((m,), jnp.inf, dtype)
+    init = (inf_m, jnp.zeros((m,), jnp.int32), inf_m, jnp.int32(0))
+    (_, col_arg, col_second, _), (row_min, row_arg, second) = jax.lax.scan(step, init, (a_t, na_t))
     row_min, row_arg, second = (x.reshape(-1)[:n] for x in (row_min, row_arg, second))
     mutual = jnp.isfinite(row_min) & (col_arg[row_arg] == jnp.arange(n, dtype=jnp.int32))
     if ratio is not None:
         # |a − b1| < r |a − b2|  <=>  d1 < r² d2 on squared distances (clamped at 0).
         d1, d2 = jnp.maximum(row_min, 0.0), jnp.maximum(second, 0.0)
         mutual = mutual & (d1 < (ratio * ratio) * d2)
+    if symmetric:
+        # b→a side: the match distance against b_j's second-nearest row of a.
+        mutual = mutual & (d1 < (ratio * ratio) * jnp.maximum(col_second[row_arg], 0.0))
     return jnp.where(mutual, row_arg, -1).astype(jnp.int32)
 
 
@@ -173,6 +190,7 @@ def _mutual_nn_batch(
     b_mask: jax.Array | None = None,
     *,
     ratio: float | None = None,
+    symmetric: bool = False,
     tile: int = 512,
     batch_size: int = 1,
 ) -> jax.Array:
@@ -183,7 +201,7 @@ def _mutual_nn_batch(
       b: (B, M, D) second frames, padded.
       a_mask: (B, N) bool valid rows (None: all valid).
       b_mask: (B, M) bool valid rows (None: all valid).
-      ratio, tile: as :func:`mutual_nn` (static).
+      ratio, symmetric, tile: as :func:`mutual_nn` (static).
       batch_size: pairs computed together (static; memory ~ batch_size × tile × M).
 
     Returns:
@@ -200,9 +218,56 @@ def _mutual_nn_batch(
     b_mask = jnp.ones(b.shape[:2], bool) if b_mask is None else b_mask
 
     def pair(x):
-        return _mutual_nn(*x, ratio=ratio, tile=tile)
+        return _mutual_nn(*x, ratio=ratio, symmetric=symmetric, tile=tile)
 
     return jax.lax.map(pair, (a, b, a_mask, b_mask), batch_size=max(1, min(batch_size, a.shape[0])))
+
+
+# ----------------------------------------------------------------------------- tracks
+
+
+def _track_lengths(next_row: jax.Array, cap: int) -> jax.Array:
+    """Length (in frames) of the chain of matches through each row, capped at ``cap``.
+
+    ``next_row[r]`` is the row that ``r`` matches in the next frame (−1: none). Links must be
+    one-to-one, as mutual matches are: every row has at most one successor and one predecessor,
+    so the rows split into disjoint chains ``r → next_row[r] → …``. Each row walks ``cap − 1``
+    links forward and backward (a gather per step, ``lax.scan``); its chain's length is
+    ``1 + forward + backward``, exact below ``cap``. Cost: ``2 (cap − 1)`` gathers of R rows.
+
+    Args:
+      next_row: (R,) int32 successor of each row, −1 where none.
+      cap: the largest length worth counting (static, ≥ 1).
+
+    Returns:
+      (R,) int32 ``min(chain length, cap)``; 1 for a row matched to nothing.
+    """
+    if next_row.ndim != 1:
+        raise ValueError(f"track_lengths: next_row must have 1 dim, got {next_row.shape}")
+    if cap < 1:
+        raise ValueError(f"track_lengths: cap must be >= 1, got {cap}")
+    r = next_row.shape[0]
+    next_row = next_row.astype(jnp.int32)
+    rows = jnp.arange(r, dtype=jnp.int32)
+    # Predecessors by scatter: row next_row[i] has predecessor i (−1 links go out of bounds).
+    prev_row = (
+        jnp.full((r,), -1, jnp.int32)
+        .at[jnp.where(next_row >= 0, next_row, r)]
+        .set(rows, mode="drop")
+    )
+
+    def walk(links):  # (R,) -> (R,) min(links that can be followed from each row, cap - 1)
+        def step(carry, _):
+            pos, steps = carry  # pos: the row reached after `steps` links, −1 once off the end
+            alive = pos >= 0
+            pos = jnp.where(alive, links[jnp.maximum(pos, 0)], -1)
+            return (pos, steps + alive), None
+
+        init = (links, jnp.zeros((r,), jnp.int32))
+        (_, steps), _ = jax.lax.scan(step, init, None, length=cap - 1)
+        return steps
+
+    return jnp.minimum(1 + walk(next_row) + walk(prev_row), cap).astype(jnp.int32)
 
 
 # ----------------------------------------------------------------------------- farthest points
@@ -281,7 +346,10 @@ def _farthest_points(
     return idx.astype(jnp.int32)
 
 
-mutual_nn = jax.jit(_mutual_nn, static_argnames=("ratio", "tile"))
-mutual_nn_batch = jax.jit(_mutual_nn_batch, static_argnames=("ratio", "tile", "batch_size"))
+mutual_nn = jax.jit(_mutual_nn, static_argnames=("ratio", "symmetric", "tile"))
+mutual_nn_batch = jax.jit(
+    _mutual_nn_batch, static_argnames=("ratio", "symmetric", "tile", "batch_size")
+)
+track_lengths = jax.jit(_track_lengths, static_argnames=("cap",))
 farthest_points = jax.jit(_farthest_points, static_argnames=("q_chunk", "s_chunk", "refine_batch"))
 sq_l2_distances = jax.jit(sq_l2_distances)
