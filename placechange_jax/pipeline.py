@@ -35,7 +35,13 @@ from placechange_jax.config import ClassifierConfig, Config, ConfigError, valida
 from placechange_jax.data import load_dataset
 from placechange_jax.data.queries import Queries, select_queries
 from placechange_jax.data.sequence import Sequence
-from placechange_jax.features import SiftFeatures, extract_lcf, extract_sift, pad_frames
+from placechange_jax.features import (
+    LCFGrid,
+    SiftFeatures,
+    extract_lcf,
+    extract_sift,
+    pad_frames,
+)
 from placechange_jax.features.store import cache_key
 from placechange_jax.ops.svm import svmlight_c
 from placechange_jax.places import PlaceTable, make_places
@@ -43,6 +49,7 @@ from placechange_jax.predictors import sets as S
 from placechange_jax.predictors.families import ClassifierFamily, linear_svm, mlp
 from placechange_jax.predictors.scaling import scale_descriptors
 from placechange_jax.predictors.train import train_bank_processes, train_bank_threaded
+from placechange_jax.provenance import provenance
 
 __all__ = [
     "PipelineError",
@@ -292,142 +299,284 @@ def evaluate_queries(
             "auroc": auroc, "pixel_f1": pixel["query_f1"], "metrics": metrics}  # fmt: skip
 
 
+# ----------------------------------------------------------------------------- stages
+
+
+class Inputs(NamedTuple):
+    """The dataset stage's output."""
+
+    seq: Sequence  # the map sequence (and its query frames)
+    experience: Sequence  # the visual experience (another sequence than the map)
+    queries: Queries  # the evaluated loop-closing queries and their reference frames
+    map_frames: np.ndarray  # (M,) frames of ``seq`` that make the map
+
+
+class Features(NamedTuple):
+    """The features stage's output (arrays cached on disk by extractor config)."""
+
+    sift: SiftFeatures  # SIFT of ``seq`` (CSR over frames)
+    experience: SiftFeatures | None  # SIFT of the visual experience; None without nuisance stage
+    lcf: LCFGrid | None  # LCF grids of ``seq``; None unless the appearance cue needs them
+
+
+class Places(NamedTuple):
+    """The places stage's output (UPD)."""
+
+    table: PlaceTable  # the places of the map
+    info: dict[str, Any]  # what UPD did (cue, threshold ...), recorded in the summary
+    of_frame: np.ndarray  # (N,) place of every frame of ``seq``; -1 for frames not in the map
+
+
+class Banks(NamedTuple):
+    """The two predictors of every place."""
+
+    anomaly: ClassifierBank
+    nuisance: ClassifierBank | None  # None when the nuisance stage is off
+
+
+class QueryStage(NamedTuple):
+    """The query stage's output: scores, the filter at the run's Tn, and the Tn sweep."""
+
+    batch: QueryBatch
+    anomaly: jax.Array  # (Q, F) anomaly scores of the query features
+    nuisance: jax.Array | None  # (Q, F) nuisance scores; None without nuisance stage
+    tn: float  # the Tn the run reports (0 when the nuisance stage is off)
+    result: dict[str, Any]  # ``evaluate_queries`` at ``tn``
+    sweep: dict[str, dict[str, Any]]  # metrics at every ``experiment.tn_sweep`` value
+
+
+def uses_nuisance(cfg: Config) -> bool:
+    """Whether the run trains a nuisance bank (on, and some Tn > 0 is evaluated)."""
+    return cfg.nuisance.enabled and (cfg.nuisance.tn > 0 or any(cfg.experiment.tn_sweep))
+
+
+def load_inputs(cfg: Config) -> Inputs:
+    """Dataset stage: the sequence, its visual experience and the loop-closing queries."""
+    workers = cfg.features.workers or os.cpu_count() or 1
+    seq, experience = load_dataset(cfg.dataset, cfg.paths, workers=workers)
+    d = cfg.dataset
+    queries = select_queries(
+        seq, min_travel_m=d.min_travel_m, max_ref_dist_m=d.max_ref_dist_m,
+        n_queries=d.n_queries, seed=d.query_seed,
+    )  # fmt: skip
+    return Inputs(seq, experience, queries, np.flatnonzero(seq.map_mask))
+
+
+def extract_features(cfg: Config, inputs: Inputs) -> Features:
+    """Features stage: SIFT of the map (and of the experience), LCF for the appearance cue."""
+    cache = cfg.paths.cache_dir
+    sift = extract_sift(inputs.seq, cfg.features, cache)
+    experience = (
+        extract_sift(inputs.experience, cfg.features, cache) if uses_nuisance(cfg) else None
+    )
+    lcf = extract_lcf(inputs.seq, cfg.features, cache) if cfg.upd.name == "appearance" else None
+    return Features(sift, experience, lcf)
+
+
+def discover_places(cfg: Config, inputs: Inputs, feats: Features) -> Places:
+    """Places stage (UPD) over the map frames; every place must own SIFT features."""
+    map_frames = inputs.map_frames
+    grid = None if feats.lcf is None else np.asarray(feats.lcf.grid)[map_frames]
+    table, info = make_places(cfg.upd, len(map_frames), inputs.seq.xy[map_frames], grid)
+    of_frame = np.full(len(inputs.seq), -1, np.int64)
+    of_frame[map_frames] = table.place
+    check_places(feats.sift, of_frame, table)
+    return Places(table, info, of_frame)
+
+
+def train_nuisance_bank(
+    cfg: Config,
+    family: ClassifierFamily,
+    inputs: Inputs,
+    feats: Features,
+    places: Places,
+    key: jax.Array,
+) -> ClassifierBank:
+    """Nuisance stage: matched map features (-1) against the farthest experience features (+1)."""
+    sift = feats.sift
+    matched = cached_matches(inputs.seq, sift, inputs.map_frames, cfg)
+    rng = np.random.default_rng([cfg.seed, 3])
+    exp_rows = np.arange(len(feats.experience.descriptors))
+    if len(exp_rows) > cfg.nuisance.max_experience:
+        exp_rows = np.sort(rng.choice(exp_rows, cfg.nuisance.max_experience, replace=False))
+    nsets, npool = S.nuisance_sets(
+        sift.descriptors, sift.offsets, places.of_frame, places.table.n_places, matched,
+        feats.experience.descriptors[exp_rows], max_negatives=cfg.nuisance.max_negatives,
+        scaling=cfg.classifier.scaling, seed=cfg.seed,
+    )  # fmt: skip
+    bank = train_sets(family, npool, nsets, cfg.classifier, key, "nuisance")
+    map_rows = places.of_frame[np.repeat(np.arange(len(inputs.seq)), sift.counts())] >= 0
+    bank.meta["matched_fraction"] = float(matched[map_rows].mean())
+    return bank
+
+
+def train_anomaly_bank(
+    cfg: Config,
+    family: ClassifierFamily,
+    inputs: Inputs,
+    feats: Features,
+    places: Places,
+    key: jax.Array,
+) -> ClassifierBank:
+    """Anomaly stage: each place's features (-1) against features mined outside it (+1)."""
+    sift, seq, d, ccfg = feats.sift, inputs.seq, cfg.dataset, cfg.classifier
+    asets, apool = S.anomaly_sets(
+        sift.descriptors, sift.offsets, places.of_frame, places.table.n_places, seq.xy,
+        seq.travelled, max_points=ccfg.max_points, ratio=cfg.anomaly.ratio,
+        mining=cfg.anomaly.mining, max_ref_dist_m=d.max_ref_dist_m, min_travel_m=d.min_travel_m,
+        scaling=ccfg.scaling, seed=cfg.anomaly.seed,
+    )  # fmt: skip
+    return train_sets(family, apool, asets, ccfg, key, "anomaly")
+
+
+def run_queries(
+    cfg: Config,
+    family: ClassifierFamily,
+    inputs: Inputs,
+    feats: Features,
+    places: Places,
+    banks: Banks,
+) -> QueryStage:
+    """Query stage: select each query's place, score its features, filter at Tn and rank."""
+    place = evaluate.select_places(
+        inputs.queries.refs, places.of_frame, places.table.n_places, cfg.selection.name,
+        cfg.selection.seed,
+    )  # fmt: skip
+    batch = query_batch(inputs.seq, feats.sift, inputs.queries, np.asarray(place),
+                        cfg.classifier.scaling)  # fmt: skip
+    anomaly = score_queries(family, banks.anomaly, batch.x, batch.place)
+    nuisance = (
+        None
+        if banks.nuisance is None
+        else score_queries(family, banks.nuisance, batch.x, batch.place)
+    )
+    tn = cfg.nuisance.tn if cfg.nuisance.enabled else 0.0
+    result = evaluate_queries(batch, anomaly, nuisance, tn)
+    sweep = {
+        f"{t:g}": evaluate_queries(batch, anomaly, nuisance, t)["metrics"]
+        for t in cfg.experiment.tn_sweep
+    }
+    return QueryStage(batch, anomaly, nuisance, tn, result, sweep)
+
+
+def write_outputs(
+    cfg: Config, out: Path, inputs: Inputs, places: Places, banks: Banks, stage: QueryStage
+) -> list[str]:
+    """Outputs stage: both banks (with their place table), ``queries.csv`` and the figures."""
+    save_bank(out / "banks" / "anomaly", _with_places(banks.anomaly, places.table))
+    if banks.nuisance is not None:
+        save_bank(out / "banks" / "nuisance", _with_places(banks.nuisance, places.table))
+    _write_queries_csv(out / "queries.csv", inputs.seq, stage.batch, stage.result)
+    if not cfg.experiment.figures:
+        return []
+    from placechange_jax import figures as F
+
+    figures = F.run_figures(
+        out, inputs.seq, places.table, stage.batch, stage.anomaly, stage.nuisance, stage.result
+    )
+    return [str(Path(f).relative_to(out)) for f in figures]
+
+
+def summarize(
+    cfg: Config,
+    inputs: Inputs,
+    feats: Features,
+    places: Places,
+    banks: Banks,
+    stage: QueryStage,
+) -> dict[str, Any]:
+    """The run's ``summary.json`` (less the stage timings and figures, which ``run`` adds)."""
+    nb = banks.nuisance
+    return {
+        "dataset": _dataset_summary(cfg, inputs),
+        "settings": _settings_summary(cfg, places, stage.tn),
+        "extractor": {
+            "sift": feats.sift.extractor,
+            "lcf": None if feats.lcf is None else feats.lcf.extractor,
+        },
+        "n_places": int(places.table.n_places),
+        **stage.result["metrics"],
+        "tn_sweep": stage.sweep,
+        "bank_bytes": {
+            "anomaly": banks.anomaly.nbytes(),
+            "nuisance": 0 if nb is None else nb.nbytes(),
+        },
+        "untrained_places": {
+            "anomaly": banks.anomaly.meta["n_untrained"],
+            "nuisance": 0 if nb is None else nb.meta["n_untrained"],
+        },
+        "nuisance_matched_fraction": None if nb is None else nb.meta["matched_fraction"],
+    }
+
+
+def _dataset_summary(cfg: Config, inputs: Inputs) -> dict[str, Any]:
+    seq = inputs.seq
+    return {
+        "name": cfg.dataset.name,
+        "sequence": seq.name,
+        "size": cfg.dataset.size if cfg.dataset.name == "synthetic" else None,
+        "root": str(seq.root),
+        "n_frames": len(seq),
+        "n_map_frames": len(inputs.map_frames),
+        "experience": inputs.experience.name,
+    }
+
+
+def _settings_summary(cfg: Config, places: Places, tn: float) -> dict[str, Any]:
+    d = cfg.dataset
+    return {
+        "upd": places.info,
+        "nuisance": {"enabled": bool(cfg.nuisance.enabled), "tn": tn},
+        "anomaly": dataclasses.asdict(cfg.anomaly),
+        "selection": dataclasses.asdict(cfg.selection),
+        "classifier": dataclasses.asdict(cfg.classifier),
+        "loop_closing": {"min_travel_m": d.min_travel_m, "max_ref_dist_m": d.max_ref_dist_m},
+        "seed": cfg.seed,
+    }
+
+
 # ----------------------------------------------------------------------------- run
 
 
 def run(cfg: Config) -> dict[str, Any]:
-    """Runs the whole pipeline for one configuration; returns (and writes) the summary."""
+    """Runs the whole pipeline for one configuration; returns (and writes) the summary.
+
+    Stages: dataset -> features -> places -> nuisance bank -> anomaly bank -> query -> outputs,
+    each timed under its name in ``summary["seconds"]``.
+    """
     cfg = validate(cfg)
     out = Path(cfg.output_dir or "outputs/run").absolute()
     out.mkdir(parents=True, exist_ok=True)
     timer = _Timer()
     key = jax.random.key(cfg.seed)
+    family = make_family(cfg.classifier)
 
     with timer("dataset"):
-        workers = cfg.features.workers or os.cpu_count() or 1
-        seq, experience = load_dataset(cfg.dataset, cfg.paths, workers=workers)
-        d = cfg.dataset
-        queries = select_queries(
-            seq, min_travel_m=d.min_travel_m, max_ref_dist_m=d.max_ref_dist_m,
-            n_queries=d.n_queries, seed=d.query_seed,
-        )  # fmt: skip
-    map_frames = np.flatnonzero(seq.map_mask)
-    use_nuisance = cfg.nuisance.enabled and (cfg.nuisance.tn > 0 or any(cfg.experiment.tn_sweep))
-
+        inputs = load_inputs(cfg)
     with timer("features"):
-        sift = extract_sift(seq, cfg.features, cfg.paths.cache_dir)
-        exp_sift = (
-            extract_sift(experience, cfg.features, cfg.paths.cache_dir) if use_nuisance else None
-        )
-        lcf = (
-            extract_lcf(seq, cfg.features, cfg.paths.cache_dir)
-            if cfg.upd.name == "appearance"
-            else None
-        )
-
+        feats = extract_features(cfg, inputs)
     with timer("places"):
-        grid = None if lcf is None else np.asarray(lcf.grid)[map_frames]
-        table, upd_info = make_places(cfg.upd, len(map_frames), seq.xy[map_frames], grid)
-        place_of_frame = np.full(len(seq), -1, np.int64)
-        place_of_frame[map_frames] = table.place
-        check_places(sift, place_of_frame, table)
-
-    family = make_family(cfg.classifier)
-    ccfg = cfg.classifier
-    nuisance_bank = None
-    if use_nuisance:
+        places = discover_places(cfg, inputs, feats)
+    nuisance = None
+    if uses_nuisance(cfg):
         with timer("nuisance"):
-            matched = cached_matches(seq, sift, map_frames, cfg)
-            rng = np.random.default_rng([cfg.seed, 3])
-            exp_rows = np.arange(len(exp_sift.descriptors))
-            if len(exp_rows) > cfg.nuisance.max_experience:
-                exp_rows = np.sort(rng.choice(exp_rows, cfg.nuisance.max_experience, replace=False))
-            nsets, npool = S.nuisance_sets(
-                sift.descriptors, sift.offsets, place_of_frame, table.n_places, matched,
-                exp_sift.descriptors[exp_rows], max_negatives=cfg.nuisance.max_negatives,
-                scaling=ccfg.scaling, seed=cfg.seed,
-            )  # fmt: skip
-            nuisance_bank = train_sets(
-                family, npool, nsets, ccfg, jax.random.fold_in(key, 1), "nuisance"
+            nuisance = train_nuisance_bank(
+                cfg, family, inputs, feats, places, jax.random.fold_in(key, 1)
             )
-            map_rows = place_of_frame[np.repeat(np.arange(len(seq)), sift.counts())] >= 0
-            nuisance_bank.meta["matched_fraction"] = float(matched[map_rows].mean())
-
     with timer("anomaly"):
-        asets, apool = S.anomaly_sets(
-            sift.descriptors, sift.offsets, place_of_frame, table.n_places, seq.xy, seq.travelled,
-            max_points=ccfg.max_points, ratio=cfg.anomaly.ratio, mining=cfg.anomaly.mining,
-            max_ref_dist_m=d.max_ref_dist_m, min_travel_m=d.min_travel_m, scaling=ccfg.scaling,
-            seed=cfg.anomaly.seed,
-        )  # fmt: skip
-        anomaly_bank = train_sets(family, apool, asets, ccfg, jax.random.fold_in(key, 2), "anomaly")
-
+        anomaly = train_anomaly_bank(cfg, family, inputs, feats, places, jax.random.fold_in(key, 2))
+    banks = Banks(anomaly, nuisance)
     with timer("query"):
-        place = evaluate.select_places(
-            queries.refs, place_of_frame, table.n_places, cfg.selection.name, cfg.selection.seed
-        )
-        batch = query_batch(seq, sift, queries, np.asarray(place), ccfg.scaling)
-        anomaly = score_queries(family, anomaly_bank, batch.x, batch.place)
-        nuisance = (
-            None
-            if nuisance_bank is None
-            else score_queries(family, nuisance_bank, batch.x, batch.place)
-        )
-        tn = cfg.nuisance.tn if cfg.nuisance.enabled else 0.0
-        result = evaluate_queries(batch, anomaly, nuisance, tn)
-        sweep = {
-            f"{t:g}": evaluate_queries(batch, anomaly, nuisance, t)["metrics"]
-            for t in cfg.experiment.tn_sweep
-        }
-
+        stage = run_queries(cfg, family, inputs, feats, places, banks)
     with timer("outputs"):
-        save_bank(out / "banks" / "anomaly", _with_places(anomaly_bank, table))
-        if nuisance_bank is not None:
-            save_bank(out / "banks" / "nuisance", _with_places(nuisance_bank, table))
-        _write_queries_csv(out / "queries.csv", seq, batch, result)
-        figures = []
-        if cfg.experiment.figures:
-            from placechange_jax import figures as F
-
-            figures = F.run_figures(out, seq, table, batch, anomaly, nuisance, result)
+        figures = write_outputs(cfg, out, inputs, places, banks, stage)
 
     summary = {
-        "dataset": {
-            "name": cfg.dataset.name,
-            "sequence": seq.name,
-            "size": cfg.dataset.size if cfg.dataset.name == "synthetic" else None,
-            "root": str(seq.root),
-            "n_frames": len(seq),
-            "n_map_frames": len(map_frames),
-            "experience": experience.name,
-        },
-        "settings": {
-            "upd": upd_info,
-            "nuisance": {"enabled": bool(cfg.nuisance.enabled), "tn": tn},
-            "anomaly": dataclasses.asdict(cfg.anomaly),
-            "selection": dataclasses.asdict(cfg.selection),
-            "classifier": dataclasses.asdict(cfg.classifier),
-            "loop_closing": {"min_travel_m": d.min_travel_m, "max_ref_dist_m": d.max_ref_dist_m},
-            "seed": cfg.seed,
-        },
-        "extractor": {"sift": sift.extractor, "lcf": None if lcf is None else lcf.extractor},
-        "n_places": int(table.n_places),
-        **result["metrics"],
-        "tn_sweep": sweep,
-        "bank_bytes": {
-            "anomaly": anomaly_bank.nbytes(),
-            "nuisance": 0 if nuisance_bank is None else nuisance_bank.nbytes(),
-        },
-        "untrained_places": {
-            "anomaly": anomaly_bank.meta["n_untrained"],
-            "nuisance": 0 if nuisance_bank is None else nuisance_bank.meta["n_untrained"],
-        },
-        "nuisance_matched_fraction": None
-        if nuisance_bank is None
-        else nuisance_bank.meta["matched_fraction"],
+        **summarize(cfg, inputs, feats, places, banks, stage),
         "seconds": timer.seconds,
-        "figures": [str(Path(f).relative_to(out)) for f in figures],
+        "figures": figures,
         "output_dir": str(out),
+        "provenance": provenance(),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_plain))
     _print_summary(summary)

@@ -74,6 +74,12 @@ def test_run_writes_summary_and_queries(tiny_summary, home):
         assert (r["miss"] == "1") == (rank == kept + 1)
     assert (out / "banks" / "anomaly" / "meta.json").is_file()
     assert all((out / f).is_file() for f in s["figures"])
+    # every stage is timed under its name, and the summary says what produced it
+    assert set(s["seconds"]) == {"dataset", "features", "places", "nuisance", "anomaly", "query",
+                                 "outputs"}  # fmt: skip
+    prov = on_disk["provenance"]
+    assert prov["versions"]["jax"] and prov["devices"][0]["count"] >= 1
+    assert prov["cpu"]["cores"] >= 1 and "commit" in prov["git"]
 
 
 def test_tn_only_changes_the_query_stage(tiny_summary, home):

@@ -1,0 +1,102 @@
+"""What produced a result: the code's git commit, the library versions, the devices and CPU.
+
+``provenance()`` is recorded under ``"provenance"`` in every ``summary.json`` so that a number in
+a table can be traced to the commit (and whether the tree had uncommitted changes), the
+jax / jaxlib / opencv / numpy / flax / optax / python versions, and the machine it ran on.
+Nothing here raises: what cannot be found is recorded as ``None`` with the reason beside it.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import subprocess
+from collections import Counter
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+__all__ = ["cpu_model", "devices", "git_state", "provenance", "versions"]
+
+PACKAGE_DIR = Path(__file__).resolve().parent
+
+_LIBRARIES = ("jax", "jaxlib", "numpy", "flax", "optax")
+
+
+def _git(args: list[str], cwd: Path) -> str:
+    done = subprocess.run(
+        ["git", *args], cwd=cwd, capture_output=True, text=True, timeout=10, check=True
+    )
+    return done.stdout.strip()
+
+
+def git_state(directory: str | Path = PACKAGE_DIR) -> dict[str, Any]:
+    """The git commit of ``directory``'s checkout and whether its tree is dirty.
+
+    Args:
+      directory: a folder of the package's source (default: this package's own).
+
+    Returns:
+      ``{"commit": sha, "dirty": bool}``; ``{"commit": None, "dirty": None, "error": why}`` when
+      ``directory`` holds no tracked ``__init__.py`` of a git checkout (or git is missing).
+    """
+    cwd = Path(directory)
+    try:
+        # the package must be tracked there: an installed copy inside some other repository
+        # (a virtualenv in a checkout) is not that repository's code
+        _git(["ls-files", "--error-unmatch", "__init__.py"], cwd)
+        commit = _git(["rev-parse", "HEAD"], cwd)
+        # tracked changes only: untracked run outputs beside the code do not make it dirty
+        dirty = bool(_git(["status", "--porcelain", "--untracked-files=no"], cwd))
+    except (OSError, subprocess.SubprocessError) as e:
+        why = getattr(e, "stderr", None) or str(e)
+        return {"commit": None, "dirty": None, "error": f"not a git checkout: {why.strip()}"}
+    return {"commit": commit, "dirty": dirty}
+
+
+def versions() -> dict[str, str | None]:
+    """Installed versions of the libraries behind a number (None when one is not installed)."""
+    found: dict[str, str | None] = {"python": platform.python_version()}
+    for name in _LIBRARIES:
+        try:
+            found[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            found[name] = None
+    try:
+        import cv2  # its wheel has several names; the module knows its own version
+
+        found["opencv"] = cv2.__version__
+    except ImportError:
+        found["opencv"] = None
+    return found
+
+
+def devices() -> list[dict[str, Any]]:
+    """JAX's devices grouped by (platform, kind): ``[{"platform", "kind", "count"}, ...]``."""
+    import jax
+
+    groups = Counter((d.platform, d.device_kind) for d in jax.devices())
+    return [{"platform": p, "kind": k, "count": n} for (p, k), n in sorted(groups.items())]
+
+
+def cpu_model(cpuinfo: str | Path = "/proc/cpuinfo") -> str | None:
+    """The CPU's model name from ``/proc/cpuinfo``; ``platform.processor()`` where it is absent."""
+    try:
+        for line in Path(cpuinfo).read_text(errors="replace").splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() in ("model name", "Model", "Hardware") and value.strip():
+                return value.strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or None
+
+
+def provenance() -> dict[str, Any]:
+    """Everything above in one JSON-ready dict, as ``summary.json`` records it."""
+    return {
+        "git": git_state(),
+        "versions": versions(),
+        "devices": devices(),
+        "cpu": {"model": cpu_model(), "cores": os.cpu_count()},
+        "platform": platform.platform(),
+    }
