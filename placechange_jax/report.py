@@ -1,0 +1,460 @@
+"""``placechange-report DIR...``: paired comparisons of runs (DESIGN.md §3 "Comparisons").
+
+Reads every run below the given folders (a ``summary.json`` beside a ``queries.csv``: single
+runs, Hydra runs and multiruns alike), pools each distinct config's runs into one row, and
+compares every row with a reference row on the queries both ran: the mean-rank gain
+``1 - mean(A)/mean(B)`` with a stratified 95 % bootstrap CI, the per-query win share and a
+Wilcoxon signed-rank p. Writes ``report.md``, ``report.csv`` and ``report.png``.
+
+A config's name is its ``row=`` override when it has one, else its Hydra overrides minus the
+seed-like keys (:data:`SEED_KEYS`), else (no ``.hydra/``) the run folder's name. The seed-like
+values and the dataset's sequence name form the query's *group* (its city / seed): queries are
+paired by (group, query frame) and resampled within their group.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import re
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+__all__ = [
+    "SEED_KEYS",
+    "ReportError",
+    "Row",
+    "RunDir",
+    "bootstrap_sums",
+    "build_report",
+    "compare",
+    "find_runs",
+    "main",
+    "pool_rows",
+    "wilcoxon_p",
+    "write_report",
+]
+
+SEED_KEYS = ("seed", "dataset.city_seed", "dataset.experience_seed")
+LOWER_IS_BETTER = {"rank": True, "ap": False, "auroc": False}
+N_BOOT = 10_000
+
+
+class ReportError(ValueError):
+    """Bad report input; the message names the folder, file, row or setting."""
+
+
+class RunDir(NamedTuple):
+    path: Path  # the run folder
+    row: str  # the config's name
+    group: str  # city / seed of its queries
+    summary: dict[str, Any]
+    queries: dict[str, np.ndarray]  # column -> (Q,) values (frame, rank, miss, ap, auroc ...)
+
+
+class Row(NamedTuple):
+    name: str
+    keys: np.ndarray  # (Q,) str "group|frame", unique
+    group: np.ndarray  # (Q,) str
+    values: dict[str, np.ndarray]  # "rank", "miss", "ap", "auroc" -> (Q,) float64
+    pixel_f1: list[float]  # the runs' pooled pixel F1, where they have one
+    n_runs: int
+
+
+# ----------------------------------------------------------------------------- reading runs
+
+
+def _overrides(run: Path) -> list[str] | None:
+    path = run / ".hydra" / "overrides.yaml"
+    if not path.is_file():
+        return None
+    import yaml
+
+    try:
+        items = yaml.safe_load(path.read_text()) or []
+    except yaml.YAMLError as e:
+        raise ReportError(f"{path}: not a YAML list of overrides ({e})") from e
+    if not isinstance(items, list):
+        raise ReportError(f"{path}: expected a YAML list of overrides, got {type(items).__name__}")
+    return [str(o) for o in items]
+
+
+def _split(override: str) -> tuple[str, str]:
+    key, _, value = override.partition("=")
+    return key.lstrip("+~"), value
+
+
+def config_name(overrides: list[str] | None, fallback: str) -> str:
+    """The row a run belongs to (see the module docstring)."""
+    if overrides is None:
+        return fallback
+    pairs = [_split(o) for o in overrides]
+    for key, value in pairs:
+        if key == "row":
+            return value
+    kept = [f"{k}={v}" for k, v in pairs if k not in SEED_KEYS and not k.startswith("hydra.")]
+    return " ".join(kept) or "default"
+
+
+def group_key(overrides: list[str] | None, summary: dict) -> str:
+    """The dataset's sequence name and the seed-like values (summary first, then overrides)."""
+    given = dict(_split(o) for o in overrides or [])
+    found = {
+        "seed": summary.get("settings", {}).get("seed"),
+        "dataset.city_seed": summary.get("dataset", {}).get("city_seed"),
+        "dataset.experience_seed": summary.get("dataset", {}).get("experience_seed"),
+    }
+    parts = [str(summary.get("dataset", {}).get("sequence", ""))]
+    for key in SEED_KEYS:
+        value = found[key] if found[key] is not None else given.get(key)
+        if value is not None:
+            parts.append(f"{key}={value}")
+    return ",".join(parts)
+
+
+def _float(path: Path, line: int, col: str, text: str) -> float:
+    if text.strip() == "":
+        return math.nan
+    try:
+        return float(text)
+    except ValueError:
+        raise ReportError(
+            f"{path}: line {line}: column {col!r} is not a number: {text!r}"
+        ) from None
+
+
+def read_queries(path: Path) -> dict[str, np.ndarray]:
+    """``queries.csv`` -> column arrays; ``ap``/``auroc``/``pixel_f1`` NaN where empty/absent."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+        header = rows[0].keys() if rows else []
+    missing = [c for c in ("frame", "rank", "miss") if c not in header]
+    if rows and missing:
+        raise ReportError(f"{path}: missing column(s) {missing}")
+    out = {}
+    for col in ("frame", "rank", "miss", "n_survivors", "ap", "auroc", "pixel_f1"):
+        out[col] = np.array(
+            [_float(path, i + 2, col, r[col]) if col in r else math.nan for i, r in enumerate(rows)]
+        )
+    for col in ("frame", "rank", "miss"):
+        if np.isnan(out[col]).any():
+            i = int(np.flatnonzero(np.isnan(out[col]))[0])
+            raise ReportError(f"{path}: line {i + 2}: column {col!r} is empty")
+    return out
+
+
+def _natural(path: Path) -> list:
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", str(path))]
+
+
+def find_runs(dirs: Sequence[str | Path]) -> list[RunDir]:
+    """Every run (``summary.json`` beside ``queries.csv``) below ``dirs``, in natural path order."""
+    seen: dict[Path, None] = {}
+    for d in dirs:
+        d = Path(d)
+        if not d.is_dir():
+            raise ReportError(f"{d}: not a folder")
+        for s in d.rglob("summary.json"):
+            if (s.parent / "queries.csv").is_file():
+                seen.setdefault(s.parent.resolve(), None)
+    runs = []
+    for run in sorted(seen, key=_natural):
+        try:
+            summary = json.loads((run / "summary.json").read_text())
+        except json.JSONDecodeError as e:
+            raise ReportError(f"{run / 'summary.json'}: not JSON ({e})") from e
+        overrides = _overrides(run)
+        runs.append(RunDir(run, config_name(overrides, run.name), group_key(overrides, summary),
+                           summary, read_queries(run / "queries.csv")))  # fmt: skip
+    if not runs:
+        raise ReportError(f"{', '.join(map(str, dirs))}: no run (summary.json + queries.csv) found")
+    return runs
+
+
+def pool_rows(runs: Sequence[RunDir]) -> dict[str, Row]:
+    """Runs of one config pooled into a row; a repeated (group, frame) keeps its first run."""
+    by_name: dict[str, list[RunDir]] = {}
+    for r in runs:
+        by_name.setdefault(r.row, []).append(r)
+    rows = {}
+    for name, rs in by_name.items():
+        keys = np.concatenate(
+            [
+                np.array([f"{r.group}|{int(f)}" for f in r.queries["frame"]], dtype=object)
+                for r in rs
+            ]
+        )
+        group = np.concatenate([np.full(len(r.queries["frame"]), r.group, object) for r in rs])
+        _, first = np.unique(keys, return_index=True)
+        first = np.sort(first)
+        values = {c: np.concatenate([r.queries[c] for r in rs])[first]
+                  for c in ("rank", "miss", "ap", "auroc")}  # fmt: skip
+        pf1 = [float(r.summary["pixel_f1"]) for r in rs if r.summary.get("pixel_f1") is not None]
+        rows[name] = Row(name, keys[first], group[first], values, pf1, len(rs))
+    return rows
+
+
+# ----------------------------------------------------------------------------- statistics
+
+
+def bootstrap_sums(arrays, groups, n_boot: int = N_BOOT, seed: int = 0) -> np.ndarray:
+    """Stratified bootstrap: resampled sums of each array, queries drawn within their group.
+
+    For every group in sorted order, ``rng.integers(0, n_g, size=(n_boot, n_g))`` draws the
+    resamples of that group's ``n_g`` queries (``rng = np.random.default_rng(seed)``).
+
+    Args:
+      arrays: sequence of k (Q,) arrays aligned with ``groups``.
+      groups: (Q,) group labels.
+
+    Returns:
+      (n_boot, k) float64 sums over each resample.
+    """
+    rng = np.random.default_rng(seed)
+    groups = np.asarray(groups)
+    vals = np.stack([np.asarray(a, np.float64) for a in arrays], 1)  # (Q, k)
+    sums = np.zeros((n_boot, vals.shape[1]))
+    for g in np.unique(groups):
+        v = vals[groups == g]  # (n_g, k)
+        draws = rng.integers(0, len(v), size=(n_boot, len(v)))  # (R, n_g)
+        sums += v[draws].sum(1)  # (R, n_g, k) -> (R, k)
+    return sums
+
+
+def _rankdata(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Average ranks (1-based) and the sizes of the tie groups."""
+    _, inv, counts = np.unique(x, return_inverse=True, return_counts=True)
+    starts = np.cumsum(counts) - counts  # 0-based first position of each value
+    return (starts + (counts + 1) / 2.0)[inv], counts
+
+
+def wilcoxon_p(d) -> float | None:
+    """Two-sided Wilcoxon signed-rank p of differences ``d`` (normal approximation).
+
+    As ``scipy.stats.wilcoxon(d, zero_method="wilcox", correction=False, method="approx")``:
+    zero differences are dropped, |d| ranked with ties averaged, the variance reduced by
+    ``sum(t^3 - t) / 48`` over tie groups. None when no difference is non-zero.
+    """
+    d = np.asarray(d, np.float64)
+    d = d[d != 0]
+    n = d.size
+    if n == 0:
+        return None
+    r, t = _rankdata(np.abs(d))
+    r_plus = float(r[d > 0].sum())
+    mean = n * (n + 1) / 4.0
+    var = (n * (n + 1) * (2 * n + 1) - np.sum(t**3 - t) / 2.0) / 24.0
+    if var <= 0:
+        return None
+    z = (r_plus - mean) / math.sqrt(var)
+    return math.erfc(abs(z) / math.sqrt(2.0))
+
+
+def _gain(sum_a, sum_b, lower_is_better: bool):
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.asarray(sum_a, np.float64) / np.asarray(sum_b, np.float64)
+    return 1.0 - ratio if lower_is_better else ratio - 1.0
+
+
+def _finite(x) -> float | None:
+    return float(x) if x is not None and np.isfinite(x) else None
+
+
+def compare(a: Row, b: Row, metric: str = "rank", n_boot: int = N_BOOT, seed: int = 0) -> dict:
+    """Row ``a`` against reference ``b`` on the queries both have (paired by group and frame).
+
+    ``gain`` is ``1 - mean(a)/mean(b)`` for rank (lower is better), ``mean(a)/mean(b) - 1`` for
+    AP / AUROC; its 95 % CI is the percentile interval of :func:`bootstrap_sums`. ``win`` /
+    ``tie`` / ``loss`` are the shares of paired queries where ``a`` is better / equal / worse.
+    """
+    lower = LOWER_IS_BETTER[metric]
+    common, ia, ib = np.intersect1d(a.keys, b.keys, return_indices=True)
+    va, vb = a.values[metric][ia], b.values[metric][ib]
+    ok = np.isfinite(va) & np.isfinite(vb)  # AP / AUROC are undefined for some queries
+    va, vb, groups = va[ok], vb[ok], a.group[ia][ok]
+    out = {"n_paired": int(ok.sum()), "gain": None, "ci_low": None, "ci_high": None,
+           "win": None, "tie": None, "loss": None, "wilcoxon_p": None}  # fmt: skip
+    if va.size == 0:
+        return out
+    sums = bootstrap_sums([va, vb], groups, n_boot, seed)
+    gains = _gain(sums[:, 0], sums[:, 1], lower)
+    gains = gains[np.isfinite(gains)]
+    better = va < vb if lower else va > vb
+    worse = va > vb if lower else va < vb
+    out.update(
+        gain=_finite(_gain(va.sum(), vb.sum(), lower)),
+        ci_low=float(np.percentile(gains, 2.5)) if gains.size else None,
+        ci_high=float(np.percentile(gains, 97.5)) if gains.size else None,
+        win=float(better.mean()),
+        tie=float((va == vb).mean()),
+        loss=float(worse.mean()),
+        wilcoxon_p=wilcoxon_p(va - vb),
+    )
+    return out
+
+
+def row_metrics(row: Row, n_boot: int = N_BOOT, seed: int = 0) -> dict:
+    """The row's own numbers, with a stratified bootstrap 95 % CI of its mean rank."""
+    rank, miss = row.values["rank"], row.values["miss"].astype(bool)
+    sums = bootstrap_sums([rank], row.group, n_boot, seed)[:, 0] / len(rank)
+    out = {
+        "row": row.name,
+        "n_runs": row.n_runs,
+        "n_queries": len(rank),
+        "mean_rank": float(rank.mean()),
+        "mean_rank_ci_low": float(np.percentile(sums, 2.5)),
+        "mean_rank_ci_high": float(np.percentile(sums, 97.5)),
+        "median_rank": float(np.median(rank)),
+        "misses": int(miss.sum()),
+    }
+    for k in (1, 10, 100):
+        out[f"recall@{k}"] = float(np.mean(~miss & (rank <= k)))
+    for m in ("ap", "auroc"):
+        v = row.values[m][np.isfinite(row.values[m])]
+        out[f"mean_{m}"] = float(v.mean()) if v.size else None
+    out["pixel_f1"] = float(np.mean(row.pixel_f1)) if row.pixel_f1 else None
+    return out
+
+
+def build_report(
+    runs: Sequence[RunDir], ref: str | None = None, metric: str = "rank",
+    n_boot: int = N_BOOT, seed: int = 0,
+) -> list[dict]:  # fmt: skip
+    """One dict per row (the reference first): :func:`row_metrics` + :func:`compare` vs ``ref``."""
+    if metric not in LOWER_IS_BETTER:
+        raise ReportError(f"--metric {metric!r}: expected one of {sorted(LOWER_IS_BETTER)}")
+    rows = pool_rows(runs)
+    names = list(rows)
+    if ref is None:
+        ref = next((n for n in names if n == "baseline"), None)
+        ref = ref or next((n for n in names if "baseline" in n), names[0])
+    if ref not in rows:
+        raise ReportError(f"--ref {ref!r}: no such row; the rows are {names}")
+    table = []
+    for name in [ref] + [n for n in names if n != ref]:
+        entry = {**row_metrics(rows[name], n_boot, seed), "ref": ref, "metric": metric}
+        if name != ref:
+            entry.update(compare(rows[name], rows[ref], metric, n_boot, seed))
+        else:  # the reference row: the paired columns stay empty
+            entry.update({k: None for k in compare(rows[ref], rows[ref], metric, 1, seed)})
+        table.append(entry)
+    return table
+
+
+# ----------------------------------------------------------------------------- writing
+
+
+COLUMNS = [
+    ("row", "row"), ("n_queries", "n"), ("mean_rank", "mean rank"), ("median_rank", "median"),
+    ("misses", "misses"), ("recall@1", "R@1"), ("recall@10", "R@10"), ("recall@100", "R@100"),
+    ("mean_ap", "AP"), ("mean_auroc", "AUROC"), ("pixel_f1", "pixel F1"),
+    ("n_paired", "paired"), ("gain", "gain"), ("ci", "95 % CI"), ("wlt", "win/tie/loss"),
+    ("wilcoxon_p", "Wilcoxon p"),
+]  # fmt: skip
+
+
+def _cell(entry: dict, key: str) -> str:
+    v = entry.get(key)
+    if key == "ci":
+        lo, hi = entry.get("ci_low"), entry.get("ci_high")
+        return "" if lo is None else f"{lo:+.1%} … {hi:+.1%}"
+    if key == "wlt":
+        w = entry.get("win")
+        return "" if w is None else f"{w:.0%} / {entry['tie']:.0%} / {entry['loss']:.0%}"
+    if v is None:
+        return "—" if key in ("mean_ap", "mean_auroc", "pixel_f1") else ""
+    if key == "gain":
+        return f"{v:+.1%}"
+    if key == "wilcoxon_p":
+        return f"{v:.2g}"
+    if isinstance(v, float):
+        return f"{v:.3f}" if key.startswith(("recall", "mean_a", "pixel")) else f"{v:.2f}"
+    return str(v)
+
+
+def markdown(table: list[dict]) -> str:
+    """The report as a markdown table (gain and its CI are against the first row)."""
+    head = "| " + " | ".join(h for _, h in COLUMNS) + " |"
+    rule = "|" + "|".join("---" for _ in COLUMNS) + "|"
+    body = ["| " + " | ".join(_cell(e, k) for k, _ in COLUMNS) + " |" for e in table]
+    ref, metric = table[0]["ref"], table[0]["metric"]
+    note = (f"Paired against `{ref}` on {metric} over the queries both rows ran (group, frame); "
+            "gain CI: stratified bootstrap within each city/seed, "
+            f"{N_BOOT:,} resamples.")  # fmt: skip
+    return "\n".join([head, rule, *body, "", note, ""])
+
+
+def _figure(table: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [e["row"] for e in table]
+    mean = np.array([e["mean_rank"] for e in table])
+    lo = mean - np.array([e["mean_rank_ci_low"] for e in table])
+    hi = np.array([e["mean_rank_ci_high"] for e in table]) - mean
+    fig, ax = plt.subplots(figsize=(6, 0.4 * len(table) + 1.2))
+    y = np.arange(len(table))[::-1]
+    ax.errorbar(mean, y, xerr=[lo, hi], fmt="o", capsize=3)
+    ax.axvline(mean[0], color="grey", ls="--", lw=0.8)
+    ax.set_yticks(y, names)
+    ax.set_xlabel("mean rank (95 % bootstrap CI; lower is better)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_report(table: list[dict], out: Path) -> list[Path]:
+    """Writes ``report.md``, ``report.csv`` and ``report.png`` into ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / "report.md", out / "report.csv", out / "report.png"]
+    paths[0].write_text(markdown(table))
+    keys = list(dict.fromkeys(k for e in table for k in e))
+    with open(paths[1], "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows([{k: ("" if e.get(k) is None else e.get(k)) for k in keys} for e in table])
+    _figure(table, paths[2])
+    return paths
+
+
+def _print(table: list[dict]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"placechange report (paired vs {table[0]['ref']}, {table[0]['metric']})")
+    for _, h in COLUMNS:
+        t.add_column(h)
+    for e in table:
+        t.add_row(*(_cell(e, k) for k, _ in COLUMNS))
+    console = Console()
+    console.width = max(console.width, 200)  # 16 columns: never squash them into 80
+    console.print(t)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="placechange-report", description=__doc__.splitlines()[0])
+    p.add_argument("dirs", nargs="+", type=Path, help="run or Hydra multirun folders")
+    p.add_argument("--ref", default=None, help="reference row (default: baseline, or the first)")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default: first DIR)")
+    p.add_argument("--metric", default="rank", choices=sorted(LOWER_IS_BETTER))
+    p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    args = p.parse_args(argv)
+    try:
+        table = build_report(find_runs(args.dirs), args.ref, args.metric, seed=args.seed)
+        paths = write_report(table, args.out or args.dirs[0])
+    except ReportError as e:
+        p.exit(2, f"placechange-report: {e}\n")
+    _print(table)
+    print("wrote " + ", ".join(map(str, paths)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

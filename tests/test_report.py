@@ -1,0 +1,149 @@
+"""placechange-report on fake run folders: pairing, bootstrap vs a loop, Wilcoxon vs scipy."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from placechange_jax import report
+
+HEADER = ["frame", "image", "reference", "place", "n_features", "n_survivors", "rank", "miss",
+          "ap", "auroc", "pixel_f1"]  # fmt: skip
+
+
+def _write_run(d: Path, ranks: dict[int, int], *, seed=0, city="city-0", overrides=None,
+               pixel_f1=None, ap=None) -> Path:  # fmt: skip
+    """A fake run folder: summary.json, queries.csv and (optionally) .hydra/overrides.yaml."""
+    d.mkdir(parents=True)
+    summary = {"dataset": {"sequence": city}, "settings": {"seed": seed}, "pixel_f1": pixel_f1}
+    (d / "summary.json").write_text(json.dumps(summary))
+    with open(d / "queries.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(HEADER)
+        for i, (frame, rank) in enumerate(ranks.items()):
+            a = "" if ap is None else ap[i]
+            w.writerow([frame, f"{frame}.png", 0, 0, 50, 40, rank, int(rank == 41), a, "", ""])
+    if overrides is not None:
+        (d / ".hydra").mkdir()
+        (d / ".hydra" / "overrides.yaml").write_text("".join(f"- {o}\n" for o in overrides))
+    return d
+
+
+def test_wilcoxon_vs_scipy():
+    from scipy.stats import wilcoxon
+
+    rng = np.random.default_rng(0)
+    for trial in range(20):
+        n = int(rng.integers(5, 60))
+        d = rng.integers(-6, 7, size=n).astype(float)  # zeros and ties
+        if trial % 3 == 0:
+            d = rng.normal(size=n)
+        if not d.any():
+            continue
+        want = wilcoxon(d, zero_method="wilcox", correction=False, method="approx").pvalue
+        assert report.wilcoxon_p(d) == pytest.approx(want, rel=1e-9), trial
+    assert report.wilcoxon_p(np.zeros(5)) is None
+
+
+def test_bootstrap_vs_plain_loop():
+    rng = np.random.default_rng(1)
+    a, b = rng.integers(1, 50, 17).astype(float), rng.integers(1, 50, 17).astype(float)
+    groups = np.array(["c1"] * 5 + ["c0"] * 9 + ["c2"] * 3)
+    n_boot, seed = 300, 7
+    got = report.bootstrap_sums([a, b], groups, n_boot, seed)
+    # the same draws, consumed by a plain loop: groups in sorted order, (n_boot, n_g) each
+    loop_rng = np.random.default_rng(seed)
+    want = [[0.0, 0.0] for _ in range(n_boot)]
+    for g in sorted(set(groups)):
+        idx = [i for i in range(len(a)) if groups[i] == g]
+        draws = loop_rng.integers(0, len(idx), size=(n_boot, len(idx)))
+        for r in range(n_boot):
+            for j in draws[r]:
+                want[r][0] += a[idx[j]]
+                want[r][1] += b[idx[j]]
+    np.testing.assert_allclose(got, np.array(want))
+    # stratified: each resample keeps every group's size, so a constant per group is exact
+    const = np.where(groups == "c0", 1.0, 0.0)
+    np.testing.assert_array_equal(report.bootstrap_sums([const], groups, 50, 0)[:, 0], 9.0)
+
+
+def test_paired_alignment_rows_with_different_queries(tmp_path):
+    # baseline has frames 1..4 of city-0 and 1..2 of city-1; "better" lacks frame 4 of city-0,
+    # has an extra frame 9, and city-1's frame 1 -- only (city, frame) present in both count.
+    _write_run(tmp_path / "b0", {1: 10, 2: 20, 3: 30, 4: 40}, overrides=["row=baseline"])
+    _write_run(tmp_path / "b1", {1: 8, 2: 8}, city="city-1", overrides=["row=baseline"])
+    _write_run(tmp_path / "a0", {1: 5, 2: 20, 3: 40, 9: 1}, overrides=["row=better"])
+    _write_run(tmp_path / "a1", {1: 4}, city="city-1", overrides=["row=better"])
+    table = report.build_report(report.find_runs([tmp_path]), n_boot=500)
+    assert [e["row"] for e in table] == ["baseline", "better"]
+    base, better = table
+    assert base["n_queries"] == 6 and better["n_queries"] == 5 and base["gain"] is None
+    assert better["n_paired"] == 4  # city-0 frames 1, 2, 3 and city-1 frame 1
+    # paired means: A = (5 + 20 + 40 + 4) / 4, B = (10 + 20 + 30 + 8) / 4
+    assert better["gain"] == pytest.approx(1 - 69 / 68)
+    assert (better["win"], better["tie"], better["loss"]) == (0.5, 0.25, 0.25)
+    assert better["ci_low"] <= better["gain"] <= better["ci_high"]
+    assert better["wilcoxon_p"] == pytest.approx(report.wilcoxon_p([-5, 0, 10, -4]))
+
+
+def test_multirun_dir_names_rows_and_pools_seeds(tmp_path, capsys):
+    sweep = tmp_path / "multirun" / "2025-01-01"
+    rng = np.random.default_rng(2)
+    for job, (upd, seed) in enumerate([(u, s) for u in ("baseline", "time") for s in (0, 1)]):
+        ranks = {f: int(r) for f, r in zip(range(10, 40), rng.integers(1, 41, 30), strict=True)}
+        if upd == "time":
+            ranks = {f: max(1, r - 5) for f, r in ranks.items()}
+        _write_run(sweep / f"{job}", ranks, seed=seed,
+                   overrides=[f"upd={upd}", f"seed={seed}", "dataset.city_seed=3"],
+                   ap=[0.5] * 30, pixel_f1=0.25)  # fmt: skip
+    assert report.main([str(tmp_path / "multirun"), "--ref", "upd=baseline"]) == 0
+    out = sweep.parent
+    for name in ("report.md", "report.csv", "report.png"):
+        assert (out / name).is_file(), name
+    with open(out / "report.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["row"] for r in rows] == ["upd=baseline", "upd=time"]
+    assert all(r["n_queries"] == "60" and r["n_runs"] == "2" for r in rows)  # seeds pooled
+    assert float(rows[1]["n_paired"]) == 60 and float(rows[1]["gain"]) > 0
+    assert float(rows[0]["mean_ap"]) == 0.5 and float(rows[0]["pixel_f1"]) == 0.25
+    assert "upd=time" in (out / "report.md").read_text() and "upd=time" in capsys.readouterr().out
+
+
+def test_loose_run_dirs_and_default_ref(tmp_path):
+    a = _write_run(tmp_path / "x" / "full", {1: 3, 2: 5})  # no .hydra: named by its folder
+    b = _write_run(tmp_path / "y" / "plain_baseline", {1: 6, 2: 5})
+    c = _write_run(tmp_path / "z", {1: 2, 2: 2}, overrides=[])  # a Hydra run, no overrides
+    runs = report.find_runs([a, b, c])
+    assert sorted(r.row for r in runs) == ["default", "full", "plain_baseline"]
+    table = report.build_report(runs, n_boot=200)
+    assert table[0]["row"] == "plain_baseline"  # the row named like "baseline"
+    full = next(e for e in table if e["row"] == "full")
+    assert full["gain"] == pytest.approx(1 - 8 / 11) and full["n_paired"] == 2
+    assert full["mean_ap"] is None  # empty ap column: no NaN in the report
+    report.write_report(table, tmp_path / "out")
+    assert "nan" not in (tmp_path / "out" / "report.csv").read_text().lower()
+    assert not math.isnan(table[0]["mean_rank"])
+
+
+def test_bad_input_is_named(tmp_path):
+    with pytest.raises(report.ReportError, match="no run"):
+        report.find_runs([tmp_path])
+    d = _write_run(tmp_path / "r", {1: 3})
+    (d / "queries.csv").write_text("frame,rank,miss\n1,three,0\n")
+    with pytest.raises(report.ReportError, match=r"queries.csv: line 2: column 'rank'"):
+        report.find_runs([tmp_path])
+    (d / "queries.csv").write_text("frame,miss\n1,0\n")
+    with pytest.raises(report.ReportError, match=r"missing column\(s\) \['rank'\]"):
+        report.find_runs([tmp_path])
+    _write_run(tmp_path / "s", {1: 3})
+    (d / "queries.csv").unlink()
+    runs = report.find_runs([tmp_path])
+    with pytest.raises(report.ReportError, match="--ref 'nope'"):
+        report.build_report(runs, ref="nope", n_boot=10)
+    with pytest.raises(report.ReportError, match="--metric"):
+        report.build_report(runs, metric="f1", n_boot=10)
