@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import pytest
 
+from placechange_jax.config import Config, ConfigError, replace, validate
 from placechange_jax.predictors import sets as S
 from placechange_jax.predictors.scaling import scale_descriptors
 
@@ -133,3 +135,230 @@ def test_farthest_anomaly_mining():
     dist = ((q[:, None] - s[None]) ** 2).sum(-1)
     got = ((q - scale_descriptors(desc[anomalies], "l2")) ** 2).sum(-1)
     np.testing.assert_allclose(got, dist.max(1), rtol=1e-5)
+
+
+# ----------------------------------------------------------------------------- nuisance options
+
+
+def _np_links(desc, offsets, frames, ratio=None, symmetric=False) -> np.ndarray:
+    """Plain loop over successive frame pairs, brute-force L2 distances -> (F,) successor rows."""
+    nxt = np.full(len(desc), -1)
+    for fa, fb in zip(frames[:-1], frames[1:], strict=True):
+        a = desc[offsets[fa] : offsets[fa + 1]].astype(np.float64)
+        b = desc[offsets[fb] : offsets[fb + 1]].astype(np.float64)
+        if len(a) == 0 or len(b) == 0:
+            continue
+        d = ((a[:, None] - b[None]) ** 2).sum(-1)
+        for i in range(len(a)):
+            j = int(d[i].argmin())
+            if int(d[:, j].argmin()) != i:
+                continue
+            row = np.sort(d[i])
+            col = np.sort(d[:, j])
+            if ratio is not None and len(row) > 1 and not d[i, j] < ratio**2 * row[1]:
+                continue
+            if symmetric and len(col) > 1 and not d[i, j] < ratio**2 * col[1]:
+                continue
+            nxt[offsets[fa] + i] = offsets[fb] + j
+    return nxt
+
+
+def _np_matched(nxt, matcher, min_track=3) -> np.ndarray:
+    prev = np.full(len(nxt), -1)
+    prev[nxt[nxt >= 0]] = np.flatnonzero(nxt >= 0)
+    if matcher != "track":
+        return (nxt >= 0) | (prev >= 0)
+    length = np.zeros(len(nxt), int)
+    for head in np.flatnonzero(prev < 0):
+        chain = [head]
+        while nxt[chain[-1]] >= 0:
+            chain.append(nxt[chain[-1]])
+        length[chain] = len(chain)
+    return length >= min_track
+
+
+def _track_city(seed=8):
+    """Frames 0..7 (with a 0-feature and a 1-feature frame) where frame k+1 copies part of k."""
+    counts = [30, 28, 0, 25, 1, 27, 30, 26]
+    desc, offsets = _csr(counts, seed=seed)
+    rng = np.random.default_rng(seed + 1)
+    for a, b in [(0, 1), (3, 4), (4, 5), (5, 6), (6, 7)]:
+        n = min(counts[a], counts[b]) * 2 // 3
+        src = desc[offsets[a] : offsets[a] + n].astype(int)
+        desc[offsets[b] : offsets[b] + n] = np.clip(src + rng.integers(-4, 5, src.shape), 0, 255)
+    return desc, offsets
+
+
+@pytest.mark.parametrize("matcher", ["mutual", "ratio", "track"])
+def test_matched_rows_options_equal_numpy_loop(matcher):
+    desc, offsets = _track_city()
+    frames = np.arange(8)
+    got = S.matched_rows(desc, offsets, frames, matcher=matcher, min_track=3, batch=3, multiple=8)
+    ratio = 0.8 if matcher == "ratio" else None
+    nxt = _np_links(desc, offsets, frames, ratio=ratio, symmetric=matcher == "ratio")
+    links = S.match_links(desc, offsets, frames, ratio=ratio, symmetric=matcher == "ratio",
+                          batch=3, multiple=8)  # fmt: skip
+    np.testing.assert_array_equal(links, nxt)
+    ref = _np_matched(nxt, matcher)
+    np.testing.assert_array_equal(got, ref)
+    assert ref.any() and not ref.all()
+
+
+def test_matcher_options_are_nested():
+    """ratio and track keep a subset of the mutual matches; longer tracks keep fewer rows."""
+    desc, offsets = _track_city(seed=11)
+    frames = np.arange(8)
+    mutual = S.matched_rows(desc, offsets, frames, multiple=8)
+    ratio = S.matched_rows(desc, offsets, frames, matcher="ratio", ratio=0.7, multiple=8)
+    tracks = [S.matched_rows(desc, offsets, frames, matcher="track", min_track=t, multiple=8)
+              for t in (2, 3, 4, 5)]  # fmt: skip
+    np.testing.assert_array_equal(tracks[0], mutual)  # a track of 2 frames is one mutual match
+    assert not (ratio & ~mutual).any() and ratio.sum() < mutual.sum()
+    for longer, shorter in zip(tracks[1:], tracks[:-1], strict=True):
+        assert not (longer & ~shorter).any()
+    # frames 3 -> 4 (1 feature) -> 5 -> 6 -> 7 carry chains of up to 5 frames; 0 -> 1 only 2
+    assert tracks[3].any() and not tracks[1][offsets[0] : offsets[2]].any()
+    with pytest.raises(ValueError, match="matcher"):
+        S.matched_rows(desc, offsets, frames, matcher="lowe")
+
+
+def _nuisance_fixture(seed=12):
+    desc, offsets = _csr([40, 40, 40, 40], seed=seed)
+    exp = np.random.default_rng(seed + 1).integers(0, 256, (300, 128)).astype(np.uint8)
+    matched = np.random.default_rng(seed + 2).random(len(desc)) < 0.6
+    return desc, offsets, exp, matched, np.array([0, 0, 1, 1])
+
+
+def _split(sets, p):
+    neg = sets.rows[p][sets.mask[p] & (sets.y[p] < 0)]
+    pos = sets.rows[p][sets.mask[p] & (sets.y[p] > 0)]
+    return neg, pos
+
+
+def test_unmatched_positives_are_the_place_s_own_unmatched_rows():
+    desc, offsets, exp, matched, place_of_frame = _nuisance_fixture()
+    sets, pool = S.nuisance_sets(
+        desc, offsets, place_of_frame, 2, matched, None, max_negatives=30, scaling="l2",
+        positives="unmatched",
+    )  # fmt: skip
+    assert pool.shape == desc.shape  # positives come from the map itself
+    frame_of_row = np.repeat(np.arange(4), 40)
+    for p in range(2):
+        neg, pos = _split(sets, p)
+        own = np.flatnonzero(place_of_frame[frame_of_row] == p)
+        assert len(neg) == min(30, matched[own].sum())
+        assert len(pos) == min(30, (~matched[own]).sum()) > 0
+        assert set(neg) <= set(own[matched[own]]) and set(pos) <= set(own[~matched[own]])
+    # under the cap, every unmatched row of the place is a positive
+    sets, _ = S.nuisance_sets(
+        desc, offsets, place_of_frame, 2, matched, None, max_negatives=80, scaling="l2",
+        positives="unmatched",
+    )  # fmt: skip
+    own = np.flatnonzero(place_of_frame[frame_of_row] == 0)
+    np.testing.assert_array_equal(_split(sets, 0)[1], own[~matched[own]])
+
+
+def test_random_experience_positives():
+    desc, offsets, exp, matched, place_of_frame = _nuisance_fixture()
+    kw = dict(max_negatives=25, scaling="l2", positives="random_experience")
+    a, pool = S.nuisance_sets(desc, offsets, place_of_frame, 2, matched, exp, **kw, seed=0)
+    b, _ = S.nuisance_sets(desc, offsets, place_of_frame, 2, matched, exp, **kw, seed=1)
+    assert pool.shape == (len(desc) + len(exp), 128)
+    for p in range(2):
+        neg, pos = _split(a, p)
+        assert len(pos) == len(neg) == 25 and len(np.unique(pos)) == 25
+        assert (pos >= len(desc)).all() and (pos < len(pool)).all()
+    assert not np.array_equal(_split(a, 0)[1], _split(a, 1)[1])  # a sample per place
+    assert not np.array_equal(_split(a, 0)[1], _split(b, 0)[1])  # ... keyed by the seed
+    with pytest.raises(ValueError, match="experience"):
+        S.nuisance_sets(desc, offsets, place_of_frame, 2, matched, exp[:0], **kw)
+    with pytest.raises(ValueError, match="positives"):
+        S.nuisance_sets(desc, offsets, place_of_frame, 2, matched, exp, max_negatives=5,
+                        scaling="l2", positives="nearest")  # fmt: skip
+
+
+def test_strided_rule():
+    np.testing.assert_array_equal(S.strided(5, 10), np.arange(5))
+    got = S.strided(100, 10)
+    np.testing.assert_array_equal(got, np.arange(5, 100, 10))
+    got = S.strided(1001, 7)
+    assert len(np.unique(got)) == 7 and got.min() >= 0 and got.max() < 1001
+    np.testing.assert_array_equal(np.diff(got) // 10, np.full(6, 14))  # evenly spaced (~143)
+    np.testing.assert_array_equal(S.experience_rows(50, 100, sampling="strided"), np.arange(50))
+    np.testing.assert_array_equal(
+        S.experience_rows(1000, 10, seed=3),
+        np.sort(np.random.default_rng([3, 3]).choice(np.arange(1000), 10, replace=False)),
+    )
+    with pytest.raises(ValueError, match="sampling"):
+        S.experience_rows(10, 5, sampling="random")
+
+
+@pytest.mark.parametrize("positives", ["farthest_experience", "unmatched", "random_experience"])
+def test_strided_nuisance_sets_do_not_depend_on_the_seed(positives):
+    desc, offsets, exp, matched, place_of_frame = _nuisance_fixture()
+    kw = dict(max_negatives=20, scaling="l2", positives=positives)
+    sets = {
+        (sampling, seed): S.nuisance_sets(
+            desc, offsets, place_of_frame, 2, matched, exp, **kw, seed=seed, sampling=sampling
+        )[0]
+        for sampling in ("seeded", "strided")
+        for seed in (0, 1)
+    }
+    for field in ("rows", "y", "mask"):
+        np.testing.assert_array_equal(
+            getattr(sets["strided", 0], field), getattr(sets["strided", 1], field)
+        )
+    # the control: the paper's seeded sample moves with the seed
+    assert not np.array_equal(sets["seeded", 0].rows, sets["seeded", 1].rows)
+    neg, _ = _split(sets["strided", 0], 0)
+    own_matched = np.flatnonzero(matched[:80])
+    np.testing.assert_array_equal(neg, own_matched[S.strided(len(own_matched), 20)])
+
+
+@pytest.mark.parametrize("mining", ["other_places", "farthest"])
+def test_strided_anomaly_sets_do_not_depend_on_the_seed(mining):
+    desc, offsets = _csr([30] * 8, seed=13)
+    xy = np.stack([np.arange(8) * 100.0, np.zeros(8)], 1)
+    kw = dict(
+        max_points=40, ratio=1.0, mining=mining, max_ref_dist_m=1.0, min_travel_m=400.0,
+        scaling="l2", farthest_pool=64,
+    )  # fmt: skip
+    place_of_frame = np.repeat(np.arange(4), 2)
+    args = (desc, offsets, place_of_frame, 4, xy, np.arange(8) * 100.0)
+    s0, _ = S.anomaly_sets(*args, **kw, seed=0, sampling="strided")
+    s1, _ = S.anomaly_sets(*args, **kw, seed=1, sampling="strided")
+    r0, _ = S.anomaly_sets(*args, **kw, seed=0)
+    r1, _ = S.anomaly_sets(*args, **kw, seed=1)
+    np.testing.assert_array_equal(s0.rows, s1.rows)
+    np.testing.assert_array_equal(s0.y, s1.y)
+    assert not np.array_equal(r0.rows, r1.rows)
+    normals, anomalies = _split(s0, 0)
+    np.testing.assert_array_equal(normals, np.arange(60)[S.strided(60, 20)])
+    assert len(anomalies) == 20 and (anomalies >= 60).all()
+    if mining == "other_places":  # evenly spread over the other places' 180 rows
+        np.testing.assert_array_equal(anomalies, 60 + S.strided(180, 20))
+
+
+@pytest.mark.parametrize(
+    "key,value",
+    [
+        ("nuisance.positives", "nearest"),
+        ("nuisance.matcher", "lowe"),
+        ("nuisance.drop", "half"),
+        ("nuisance.ratio", 1.5),
+        ("nuisance.min_track", 1),
+        ("nuisance.ratio_test", 0.0),
+        ("nuisance.max_negatives", 0),
+        ("classifier.sampling", "random"),
+    ],
+)
+def test_nuisance_and_sampling_settings_are_validated(key, value):
+    defaults = validate(Config())
+    assert (defaults.nuisance.positives, defaults.nuisance.matcher, defaults.nuisance.drop) == (
+        "farthest_experience", "mutual", "percent",
+    )  # fmt: skip
+    assert defaults.classifier.sampling == "seeded"
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        validate(replace(Config(), **{key: value}))
+    with pytest.raises(ConfigError, match="nuisance.ratio_test"):
+        validate(replace(Config(), **{"nuisance.matcher": "ratio", "nuisance.ratio_test": 0.7}))

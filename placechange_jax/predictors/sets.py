@@ -7,10 +7,14 @@ training (:func:`gather`), so memory stays bounded by one chunk whatever the pla
 
 * **Nuisance set** of place P: negatives (-1) are P's *non-nuisance* features — those taking part
   in a mutual-NN match between successive map frames — and pseudo-positives (+1) are, for each
-  negative ``q``, ``argmax_{s in S} |q - s|_2`` over the visual experience ``S``.
+  negative ``q``, ``argmax_{s in S} |q - s|_2`` over the visual experience ``S`` (the paper; other
+  matchers and positives are options: ``nuisance.matcher``, ``nuisance.positives``).
 * **Anomaly set** of place P: normals (-1) are P's features; anomalies (+1) are mined from the map
   outside P, leaving out the frames that revisit P (within ``max_ref_dist_m`` of one of P's frames
   but at least ``min_travel_m`` of travel away from it), so a revisit is never taught as a change.
+
+Points beyond a cap are a ``seed``-keyed sample (the paper's runs) or, with ``sampling="strided"``,
+evenly spaced rows in frame order, so that retraining with another seed gives the same sets.
 """
 
 from __future__ import annotations
@@ -21,16 +25,21 @@ import jax.numpy as jnp
 import numpy as np
 
 from placechange_jax.ops import farthest_points, mutual_nn_batch
+from placechange_jax.ops.matching import track_lengths
 from placechange_jax.predictors.scaling import scale_descriptors
 
 __all__ = [
     "TrainingSets",
     "anomaly_sets",
+    "experience_rows",
     "gather",
+    "match_links",
+    "matched_from_links",
     "matched_rows",
     "nuisance_sets",
     "revisit_frames",
     "rows_by_place",
+    "strided",
 ]
 
 
@@ -60,10 +69,43 @@ def rows_by_place(
     return [order[bounds[p] : bounds[p + 1]] for p in range(n_places)]
 
 
-def _subsample(rows: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+SAMPLINGS = ("seeded", "strided")
+
+
+def strided(n: int, k: int) -> np.ndarray:
+    """``min(n, k)`` evenly spaced positions in ``range(n)``: the middle of each of k equal bins.
+
+    The deterministic rule of ``sampling="strided"``: rows are in frame order, so a strided
+    subsample takes every frame's features in proportion to its count, whatever the seed.
+    """
+    if n <= k:
+        return np.arange(n)
+    return ((np.arange(k) + 0.5) * (n / k)).astype(np.int64)  # strictly increasing: n / k > 1
+
+
+def _subsample(rows: np.ndarray, k: int, rng: np.random.Generator, sampling: str) -> np.ndarray:
+    """Up to k of ``rows``: all of them if they fit, else a seeded or strided subsample."""
     if len(rows) <= k:
         return rows
+    if sampling == "strided":
+        return rows[strided(len(rows), k)]
     return np.sort(rng.choice(rows, size=k, replace=False))
+
+
+def _check_sampling(sampling: str) -> None:
+    if sampling not in SAMPLINGS:
+        raise ValueError(f"sampling={sampling!r}: expected {' | '.join(SAMPLINGS)}")
+
+
+def experience_rows(n: int, cap: int, *, sampling: str = "seeded", seed: int = 0) -> np.ndarray:
+    """Rows of the visual experience searched for pseudo-positives: all n, or ``cap`` of them.
+
+    ``seeded`` draws them with ``default_rng([seed, 3])`` (the paper's run); ``strided`` takes
+    :func:`strided` rows, independent of the seed.
+    """
+    _check_sampling(sampling)
+    rows = np.arange(n)
+    return _subsample(rows, cap, np.random.default_rng([seed, 3]), sampling)
 
 
 def _pack(parts: list[tuple[np.ndarray, np.ndarray]], width: int) -> TrainingSets:
@@ -90,16 +132,65 @@ def gather(pool: np.ndarray, sets: TrainingSets, places: np.ndarray, scaling: st
 # ----------------------------------------------------------------------------- nuisance
 
 
+MATCHERS = ("mutual", "ratio", "track")
+
+
 def matched_rows(
     descriptors: np.ndarray,
     offsets: np.ndarray,
     frames: np.ndarray,
     *,
+    matcher: str = "mutual",
+    ratio: float | None = None,
+    min_track: int = 3,
     batch: int = 8,
     multiple: int = 512,
-    ratio: float | None = None,
 ) -> np.ndarray:
-    """Rows taking part in a mutual-NN match between successive frames of ``frames`` -> (F,) bool.
+    """Non-nuisance rows of ``frames`` under a matcher of successive frames -> (F,) bool.
+
+    * ``mutual`` (the paper): rows taking part in a mutual-NN match between ``frames[i]`` and
+      ``frames[i+1]``; ``ratio``, if given, adds Lowe's test on the a→b side only (also to the
+      links of ``track``).
+    * ``ratio``: mutual NN plus Lowe's test on both sides (``ratio``, default 0.8): the match
+      distance is below ``ratio`` times the second-nearest distance of either row.
+    * ``track``: rows on a chain of mutual matches spanning ≥ ``min_track`` successive frames.
+    """
+    if matcher not in MATCHERS:
+        raise ValueError(f"matcher={matcher!r}: expected {' | '.join(MATCHERS)}")
+    if matcher == "ratio":
+        ratio = 0.8 if ratio is None else ratio
+    nxt = match_links(
+        descriptors, offsets, frames, ratio=ratio, symmetric=matcher == "ratio",
+        batch=batch, multiple=multiple,
+    )  # fmt: skip
+    return matched_from_links(nxt, matcher, min_track)
+
+
+def matched_from_links(nxt: np.ndarray, matcher: str, min_track: int = 3) -> np.ndarray:
+    """(F,) successor rows of :func:`match_links` -> (F,) bool non-nuisance rows.
+
+    ``track``: rows whose chain of links spans ≥ ``min_track`` frames; otherwise every row with
+    a successor or a predecessor.
+    """
+    if matcher == "track":
+        lengths = track_lengths(jnp.asarray(nxt, jnp.int32), cap=int(min_track))
+        return np.asarray(lengths) >= min_track
+    matched = nxt >= 0
+    matched[nxt[matched]] = True
+    return matched
+
+
+def match_links(
+    descriptors: np.ndarray,
+    offsets: np.ndarray,
+    frames: np.ndarray,
+    *,
+    ratio: float | None = None,
+    symmetric: bool = False,
+    batch: int = 8,
+    multiple: int = 512,
+) -> np.ndarray:
+    """Mutual-NN match of every row in the next frame of ``frames`` -> (F,) int64 row, −1 if none.
 
     Every pair ``(frames[i], frames[i+1])`` is matched by ``mutual_nn_batch`` in batches of a
     fixed shape. Pairs are bucketed by their larger feature count rounded up to ``multiple``,
@@ -107,13 +198,13 @@ def matched_rows(
     every pair pay for their padding (the cost is quadratic in the padded size).
     """
     counts = np.diff(offsets)
-    matched = np.zeros(len(descriptors), bool)
+    nxt = np.full(len(descriptors), -1, np.int64)
     if len(frames) < 2:
-        return matched
+        return nxt
     a_frames, b_frames = frames[:-1], frames[1:]
     size = np.maximum(np.maximum(counts[a_frames], counts[b_frames]), 1)
     bucket = -(-size // multiple) * multiple
-    kwargs = {} if ratio is None else {"ratio": ratio}
+    kwargs = {} if ratio is None else {"ratio": ratio, "symmetric": symmetric}
     for fmax in np.unique(bucket):
         sel = np.flatnonzero(bucket == fmax)
         for s in range(0, len(sel), batch):
@@ -125,9 +216,8 @@ def matched_rows(
             db, mb, rb = _padded(descriptors, offsets, fb, int(fmax), valid_pair)
             idx = np.asarray(mutual_nn_batch(jnp.asarray(da), jnp.asarray(db), ma, mb, **kwargs))
             hit = idx >= 0  # (batch, fmax) a-side matches
-            matched[ra[hit]] = True
-            matched[np.take_along_axis(rb, np.maximum(idx, 0), 1)[hit]] = True
-    return matched
+            nxt[ra[hit]] = np.take_along_axis(rb, np.maximum(idx, 0), 1)[hit]
+    return nxt
 
 
 def _pad_index(frames: np.ndarray, batch: int) -> np.ndarray:
@@ -147,38 +237,87 @@ def _padded(descriptors, offsets, frames, fmax, valid_pair):
     return desc, mask, rows
 
 
+POSITIVES = ("farthest_experience", "unmatched", "random_experience")
+
+
 def nuisance_sets(
     descriptors: np.ndarray,
     offsets: np.ndarray,
     place_of_frame: np.ndarray,
     n_places: int,
     matched: np.ndarray,
-    experience: np.ndarray,
+    experience: np.ndarray | None,
     *,
     max_negatives: int,
     scaling: str,
     seed: int = 0,
+    positives: str = "farthest_experience",
+    sampling: str = "seeded",
 ) -> tuple[TrainingSets, np.ndarray]:
     """-> (sets, pool): pool = [map descriptors; experience descriptors] (uint8, 128 columns).
 
-    ``experience`` is the (S, 128) descriptor sample of the visual experience. Pseudo-positives of
-    every place are mined in one ``farthest_points`` call over all places' negatives.
+    Negatives are up to ``max_negatives`` of the place's ``matched`` rows. Positives:
+
+    * ``farthest_experience`` (the paper): for each negative, its farthest (L2) row of the
+      (S, 128) ``experience``, mined in one ``farthest_points`` call over all places' negatives;
+    * ``unmatched`` (place-specific positive-unlabelled learning): up to ``max_negatives`` of the
+      place's own rows that ``matched`` leaves out (matched in neither neighbour frame); the pool
+      is then the map's descriptors alone and ``experience`` may be None;
+    * ``random_experience``: a uniform sample of the experience, as many as the negatives.
+
+    ``sampling`` picks every subsample beyond a cap: ``seeded`` (keyed by ``seed`` and the place)
+    or ``strided`` (evenly spaced rows, :func:`strided`: two seeds give the same sets).
     """
+    if positives not in POSITIVES:
+        raise ValueError(f"positives={positives!r}: expected {' | '.join(POSITIVES)}")
+    _check_sampling(sampling)
     per_place = rows_by_place(offsets, place_of_frame, n_places)
-    negatives = []
-    for p, rows in enumerate(per_place):
-        rng = np.random.default_rng([seed, 1, p])
-        negatives.append(_subsample(rows[matched[rows]], max_negatives, rng))
-    all_neg = np.concatenate(negatives) if negatives else np.zeros(0, np.int64)
-    if len(experience) == 0:
-        raise ValueError("the visual experience has no SIFT features: nuisance mining needs some")
-    far = _farthest(descriptors[all_neg], experience, scaling)
-    split = np.cumsum([len(n) for n in negatives])[:-1]
-    positives = np.split(len(descriptors) + far, split)
-    pool = np.concatenate([descriptors, experience])
-    width = max(1, max(2 * len(n) for n in negatives))
+    rngs = [np.random.default_rng([seed, 1, p]) for p in range(n_places)]
+    negatives = [
+        _subsample(rows[matched[rows]], max_negatives, rng, sampling)
+        for rows, rng in zip(per_place, rngs, strict=True)
+    ]
+    if positives == "unmatched":
+        pos = [
+            _subsample(rows[~matched[rows]], max_negatives, rng, sampling)
+            for rows, rng in zip(per_place, rngs, strict=True)
+        ]
+        return _pack_balanced(negatives, pos), descriptors
+    if experience is None or len(experience) == 0:
+        raise ValueError(
+            f"nuisance positives={positives!r}: the visual experience has no SIFT features "
+            "to mine from"
+        )
+    if positives == "farthest_experience":
+        all_neg = np.concatenate(negatives) if negatives else np.zeros(0, np.int64)
+        far = _farthest(descriptors[all_neg], experience, scaling)
+        pos = np.split(far, np.cumsum([len(n) for n in negatives])[:-1])
+    else:
+        pos = [
+            _sample_experience(len(experience), len(n), p, seed, sampling)
+            for p, n in enumerate(negatives)
+        ]
+    pos = [len(descriptors) + q for q in pos]
+    return _pack_balanced(negatives, pos), np.concatenate([descriptors, experience])
+
+
+def _pack_balanced(negatives: list[np.ndarray], positives: list[np.ndarray]) -> TrainingSets:
+    """Packs per-place (negatives, positives) at a width that fits every place, rounded to 64."""
+    width = max([1] + [len(n) + len(q) for n, q in zip(negatives, positives, strict=True)])
     width = -(-width // 64) * 64
-    return _pack(list(zip(negatives, positives, strict=True)), width), pool
+    return _pack(list(zip(negatives, positives, strict=True)), width)
+
+
+def _sample_experience(n: int, k: int, place: int, seed: int, sampling: str) -> np.ndarray:
+    """``random_experience`` positives of one place: min(k, n) experience rows.
+
+    ``seeded``: a uniform sample keyed by (seed, place); ``strided``: the same evenly spaced
+    rows for every place (independent of the seed).
+    """
+    if sampling == "strided":
+        return strided(n, k)
+    rng = np.random.default_rng([seed, 4, place])
+    return np.sort(rng.choice(n, size=min(k, n), replace=False))
 
 
 def _farthest(queries: np.ndarray, pool: np.ndarray, scaling: str, chunk: int = 8192) -> np.ndarray:
@@ -233,13 +372,17 @@ def anomaly_sets(
     scaling: str,
     seed: int = 0,
     farthest_pool: int = 20_000,
+    sampling: str = "seeded",
 ) -> tuple[TrainingSets, np.ndarray]:
     """-> (sets, pool) with pool = the map descriptors.
 
     ``mining="other_places"``: anomalies are a seeded uniform sample of the allowed rows (map rows
     outside P and outside its revisits), ``ratio`` per normal. ``mining="farthest"``: for each normal,
-    the farthest (L2) row of a seeded sample of ``farthest_pool`` allowed rows.
+    the farthest (L2) row of a seeded sample of ``farthest_pool`` allowed rows. With
+    ``sampling="strided"`` the normals beyond the cap and both samples of allowed rows are evenly
+    spaced rows instead (:func:`strided`), so the sets do not depend on ``seed``.
     """
+    _check_sampling(sampling)
     counts = np.diff(offsets)
     per_place = rows_by_place(offsets, place_of_frame, n_places)
     map_frames = np.flatnonzero(place_of_frame >= 0)
@@ -247,7 +390,7 @@ def anomaly_sets(
     parts = []
     for p, rows in enumerate(per_place):
         rng = np.random.default_rng([seed, 2, p])
-        normals = _subsample(rows, n_normal_max, rng)
+        normals = _subsample(rows, n_normal_max, rng, sampling)
         frames_p = np.flatnonzero(place_of_frame == p)
         others = map_frames[place_of_frame[map_frames] != p]
         if len(others) and len(frames_p):
@@ -258,9 +401,9 @@ def anomaly_sets(
             others = others[keep]
         if mining == "other_places":
             n_anom = int(np.ceil(ratio * len(normals)))
-            anomalies = _sample_rows(offsets, counts, others, n_anom, rng)
+            anomalies = _sample_rows(offsets, counts, others, n_anom, rng, sampling)
         elif mining == "farthest":
-            cand = _sample_rows(offsets, counts, others, farthest_pool, rng)
+            cand = _sample_rows(offsets, counts, others, farthest_pool, rng, sampling)
             anomalies = _farthest_masked(
                 descriptors, normals, cand, farthest_pool, max_points, scaling
             )
@@ -272,13 +415,16 @@ def anomaly_sets(
     return _pack(parts, width), descriptors
 
 
-def _sample_rows(offsets, counts, frames, k, rng) -> np.ndarray:
-    """Seeded uniform sample (without replacement) of up to k rows of the given frames."""
+def _sample_rows(offsets, counts, frames, k, rng, sampling="seeded") -> np.ndarray:
+    """Seeded uniform (or strided) sample without replacement of up to k rows of the frames."""
     cum = np.cumsum(counts[frames])
     total = int(cum[-1]) if len(cum) else 0
     if total == 0 or k <= 0:
         return np.zeros(0, np.int64)
-    r = np.sort(rng.choice(total, size=min(k, total), replace=False))
+    if sampling == "strided":
+        r = strided(total, k)
+    else:
+        r = np.sort(rng.choice(total, size=min(k, total), replace=False))
     which = np.searchsorted(cum, r, side="right")
     before = cum[which] - counts[frames][which]
     return offsets[frames[which]] + (r - before)
