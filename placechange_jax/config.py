@@ -138,16 +138,32 @@ class ClassifierConfig:
     threads: int = 0  # slices of places trained at once (threads or processes); 0 = one per core
     workers: str = "threads"  # threads | processes (worker processes pinned one per core:
     # faster for large banks once started; they start and compile in seconds)
-    max_points: int = 2048  # per-place cap on training points (seeded subsample beyond it)
+    max_points: int = 2048  # per-place cap on training points (subsample beyond it)
+    # How both predictors' sets are subsampled beyond their caps (max_points, anomaly.ratio,
+    # nuisance.max_negatives / max_experience): seeded = keyed by `seed` (the paper's runs) |
+    # strided = evenly spaced rows in frame order, the same sets whatever the seed.
+    sampling: str = "seeded"
 
 
 @dataclass(frozen=True)
 class NuisanceConfig:
     enabled: bool = True
     tn: float = 30.0  # percent of query features dropped as nuisance, in [0, 100)
-    ratio_test: float | None = None  # optional Lowe ratio on top of the mutual check
-    max_experience: int = 20_000  # features of the visual experience searched (seeded sample)
-    max_negatives: int = 1024  # per place: matched features kept as negatives (seeded sample)
+    # Query-time rule: percent = drop the top Tn % (the paper) | decision = drop score > 0.
+    drop: str = "percent"
+    # Non-nuisance (matched) features: mutual = mutual NN of successive frames (the paper) |
+    # ratio = mutual NN + Lowe's test on both sides at `ratio` | track = on a chain of mutual
+    # matches spanning >= `min_track` successive frames.
+    matcher: str = "mutual"
+    ratio: float = 0.8  # matcher=ratio: nearest / second-nearest L2 distance must be below it
+    min_track: int = 3  # matcher=track: frames a chain of matches must span
+    ratio_test: float | None = None  # mutual/track: optional Lowe ratio, a->b side only
+    # Pseudo-positives: farthest_experience = farthest experience feature of each negative (the
+    # paper) | unmatched = the place's own features matched in neither neighbour frame |
+    # random_experience = a uniform sample of the experience, as many as the negatives.
+    positives: str = "farthest_experience"
+    max_experience: int = 20_000  # features of the visual experience searched (sampled)
+    max_negatives: int = 1024  # per place: matched features kept as negatives (sampled)
 
 
 @dataclass(frozen=True)
@@ -277,6 +293,7 @@ def validate(cfg: Config) -> Config:
         _fail("upd.band", u.band, "must be >= 1")
     if not 0 <= n.tn < 100:
         _fail("nuisance.tn", n.tn, "Tn is a percentage in [0, 100)")
+    _validate_nuisance(n)
     if c.family not in ("linear_svm", "mlp"):
         _fail("classifier.family", c.family, "expected linear_svm | mlp")
     if c.loss not in ("hinge", "squared_hinge"):
@@ -291,6 +308,8 @@ def validate(cfg: Config) -> Config:
         _fail("classifier.threads", c.threads, "must be >= 0 (0 = one per core)")
     if c.workers not in ("threads", "processes"):
         _fail("classifier.workers", c.workers, "expected threads | processes")
+    if c.sampling not in ("seeded", "strided"):
+        _fail("classifier.sampling", c.sampling, "expected seeded | strided")
     if c.place_chunk < 1 or c.max_points < 2:
         _fail(
             "classifier.place_chunk/max_points",
@@ -307,6 +326,31 @@ def validate(cfg: Config) -> Config:
         if not 0 <= tn < 100:
             _fail("experiment.tn_sweep", tn, "every Tn is a percentage in [0, 100)")
     return cfg
+
+
+def _validate_nuisance(n: NuisanceConfig) -> None:
+    """The nuisance stage's choices (drop rule, matcher, positives) and their numbers."""
+    if n.drop not in ("percent", "decision"):
+        _fail("nuisance.drop", n.drop, "expected percent | decision")
+    if n.matcher not in ("mutual", "ratio", "track"):
+        _fail("nuisance.matcher", n.matcher, "expected mutual | ratio | track")
+    if not 0 < n.ratio <= 1:
+        _fail("nuisance.ratio", n.ratio, "Lowe's ratio must lie in (0, 1]")
+    if n.min_track < 2:
+        _fail("nuisance.min_track", n.min_track, "a track spans >= 2 frames")
+    if n.ratio_test is not None and not 0 < n.ratio_test <= 1:
+        _fail("nuisance.ratio_test", n.ratio_test, "Lowe's ratio must lie in (0, 1] (or null)")
+    if n.ratio_test is not None and n.matcher == "ratio":
+        _fail("nuisance.ratio_test", n.ratio_test, "matcher=ratio uses nuisance.ratio instead")
+    if n.positives not in ("farthest_experience", "unmatched", "random_experience"):
+        _fail(
+            "nuisance.positives", n.positives,
+            "expected farthest_experience | unmatched | random_experience",
+        )  # fmt: skip
+    if n.max_negatives < 1:
+        _fail("nuisance.max_negatives", n.max_negatives, "must be >= 1")
+    if n.max_experience < 1:
+        _fail("nuisance.max_experience", n.max_experience, "must be >= 1")
 
 
 def replace(cfg: Any, **changes: Any) -> Any:
