@@ -276,3 +276,26 @@ def test_experience_and_dispatcher(tmp_path):
     np.testing.assert_allclose(exp2.xy, [(0, 0), (10, 0), (20, 5)], atol=1e-6)
     with pytest.raises(DatasetError, match="dataset.experience"):
         load_dataset(DatasetConfig(name="malaga", root=str(ext_a)), PathsConfig())
+
+
+def test_camera_right_reads_the_right_images(extract, tmp_path):
+    ext, left = extract
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        lseq = load_malaga(ext)
+        rseq = load_malaga(ext, camera="right")
+    assert all(im.endswith("_right.jpg") for im in rseq.images)
+    assert [im.replace("_right", "_left") for im in rseq.images] == list(lseq.images)
+    np.testing.assert_array_equal(rseq.t, lseq.t)
+    np.testing.assert_allclose(rseq.xy, EXPECTED_XY)
+    assert rseq.name != lseq.name  # other images, other feature cache
+    with pytest.raises(DatasetError, match="dataset.camera='middle': expected left | right"):
+        load_malaga(ext, camera="middle")
+    only_left, _ = _write_extract(tmp_path / "l", [T0 + s for s in TIMES], GPS, right=False)
+    with pytest.raises(DatasetError, match=r"no \*_right.jpg images .*dataset.camera"):
+        load_malaga(only_left, camera="right")
+    cfg = DatasetConfig(name="malaga", root=str(ext), experience=str(ext), camera="right")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        seq, _ = load_dataset(cfg, PathsConfig(root=str(tmp_path)))
+    assert seq.images == rseq.images

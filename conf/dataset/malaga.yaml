@@ -8,3 +8,4 @@ min_travel_m: 400.0
 max_ref_dist_m: 10.0
 n_queries: 109
 query_seed: 0
+camera: left
