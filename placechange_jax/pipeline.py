@@ -163,29 +163,31 @@ def check_places(sift: SiftFeatures, place_of_frame: np.ndarray, table: PlaceTab
 def cached_matches(
     seq: Sequence, sift: SiftFeatures, map_frames: np.ndarray, cfg: Config
 ) -> np.ndarray:
-    """Non-nuisance rows (mutual-NN matches of successive map frames), cached beside the features.
+    """Non-nuisance rows of the map under ``nuisance.matcher`` -> (F,) bool.
 
-    They depend only on the SIFT arrays, the map frames and the matcher settings — not on the
-    places — so every job of a sweep over UPD / Tn / selection reuses one computation.
+    The mutual-NN links of successive map frames are cached beside the features: they depend
+    only on the SIFT arrays, the map frames and the ratio test — not on the places or on
+    ``nuisance.min_track`` — so every job of a sweep over UPD / Tn / selection / track length
+    reuses one computation; the matched rows are derived from them in a moment.
     """
-    spec = {"sift": dataclasses.asdict(cfg.features.sift), "ratio": cfg.nuisance.ratio_test,
+    n = cfg.nuisance
+    ratio = n.ratio if n.matcher == "ratio" else n.ratio_test
+    spec = {"sift": dataclasses.asdict(cfg.features.sift), "ratio": ratio,
+            "symmetric": n.matcher == "ratio",
             "map": hashlib.sha256(map_frames.tobytes()).hexdigest()[:16]}  # fmt: skip
-    path = (
-        Path(cfg.paths.cache_dir) / f"matches-{cache_key(seq, 'matches', spec, sift.extractor)}.npy"
-    )
-    if path.is_file():
-        matched = np.load(path)
-        if matched.shape == (sift.n_features,):
-            return matched
-    matched = S.matched_rows(
-        sift.descriptors, sift.offsets, map_frames, ratio=cfg.nuisance.ratio_test
-    )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        np.save(f, matched)
-    tmp.replace(path)  # a reader never sees half a file
-    return matched
+    name = f"links-{cache_key(seq, 'match_links', spec, sift.extractor)}.npy"
+    path = Path(cfg.paths.cache_dir) / name
+    links = np.load(path) if path.is_file() else None
+    if links is None or links.shape != (sift.n_features,):
+        links = S.match_links(
+            sift.descriptors, sift.offsets, map_frames, ratio=ratio, symmetric=n.matcher == "ratio"
+        )
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "wb") as f:
+            np.save(f, links)
+        tmp.replace(path)  # a reader never sees half a file
+    return S.matched_from_links(links, n.matcher, n.min_track)
 
 
 # ----------------------------------------------------------------------------- queries
