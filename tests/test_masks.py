@@ -8,7 +8,7 @@ import pytest
 
 from placechange_jax.data.folder import load_folder
 from placechange_jax.data.queries import select_queries
-from placechange_jax.data.readers import mask_name
+from placechange_jax.data.readers import mask_hits, mask_name
 from placechange_jax.data.sequence import DatasetError, write_folder
 
 W, H = 40, 30
@@ -101,3 +101,15 @@ def test_write_folder_copies_masks_to_a_new_root(tmp_path):
     back = load_folder(dst)
     assert back.masks == (None, None, None, mask_name(names[3]))
     np.testing.assert_array_equal(back.mask_of(3), m != 0)
+
+
+def test_mask_hits_matches_a_plain_loop():
+    rng = np.random.default_rng(1)
+    mask = rng.random((H, W)) < 0.3
+    xy = rng.uniform(-3, W + 3, size=(200, 2)) * [1, H / W]  # some outside the image
+    xy[:5] = [[0.5, 0.5], [1.5, 2.5], [W - 0.4, H - 0.6], [-2, 3], [W + 2, H + 2]]
+    want = [
+        mask[min(max(int(round(y)), 0), H - 1), min(max(int(round(x)), 0), W - 1)] for x, y in xy
+    ]
+    np.testing.assert_array_equal(mask_hits(mask, xy), want)
+    assert mask_hits(mask, np.zeros((0, 2))).shape == (0,)

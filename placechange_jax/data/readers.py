@@ -32,6 +32,7 @@ __all__ = [
     "image_size",
     "find_masks",
     "list_images",
+    "mask_hits",
     "mask_name",
     "read_changes",
     "read_csv",
@@ -371,3 +372,20 @@ def read_mask(path: str | Path) -> np.ndarray:
     if m is None:
         raise DatasetError(f"change mask {path} is unreadable (cv2.imread returns None)")
     return np.any(m != 0, axis=2) if m.ndim == 3 else m != 0
+
+
+def mask_hits(mask: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Whether keypoints lie inside a change: ``mask[round(y), round(x)]``, clipped to the image.
+
+    Args:
+      mask: (H, W) bool change mask (:meth:`Sequence.mask_of`).
+      xy: (K, 2) keypoint ``x, y`` in pixels of the original image.
+
+    Returns:
+      (K,) bool.
+    """
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    h, w = mask.shape
+    col = np.clip(np.rint(xy[:, 0]).astype(np.int64), 0, w - 1)  # (K,)
+    row = np.clip(np.rint(xy[:, 1]).astype(np.int64), 0, h - 1)  # (K,)
+    return np.asarray(mask, bool)[row, col]
