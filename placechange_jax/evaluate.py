@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from placechange_jax.config import ConfigError
+from placechange_jax.data.readers import mask_hits
 
 __all__ = [
     "anomaly_metrics",
@@ -190,8 +191,8 @@ def inside_boxes(kp_xy, boxes, box_mask) -> jax.Array:
 def inside_mask(kp_xy: np.ndarray, valid: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """One query on the host: the change-mask pixel under each keypoint -> (F,) bool.
 
-    ``inside = mask[clip(rint(y)), clip(rint(x))]`` (``rint``: round half to even), False for
-    padded features (``valid`` False).
+    ``inside = mask[clip(rint(y)), clip(rint(x))]`` (``rint``: round half to even), the dataset's
+    own rule (:func:`placechange_jax.data.readers.mask_hits`); False for padded features.
 
     Args:
       kp_xy: (F, 2) keypoint ``x, y`` in original-image pixels.
@@ -201,11 +202,8 @@ def inside_mask(kp_xy: np.ndarray, valid: np.ndarray, mask: np.ndarray) -> np.nd
     mask = np.asarray(mask)
     if mask.ndim != 2:
         raise ValueError(f"mask: expected an (H, W) change mask, got shape {mask.shape}")
-    h, w = mask.shape
-    xy = np.nan_to_num(np.asarray(kp_xy, np.float64))
-    col = np.clip(np.rint(xy[:, 0]), 0, w - 1).astype(np.int64)
-    row = np.clip(np.rint(xy[:, 1]), 0, h - 1).astype(np.int64)
-    return (mask[row, col] != 0) & np.asarray(valid, bool)
+    xy = np.nan_to_num(np.asarray(kp_xy, np.float64))  # padded slots may hold anything
+    return mask_hits(mask != 0, xy) & np.asarray(valid, bool)
 
 
 def ranks_from_inside(anomaly_scores, keep, inside):
