@@ -255,12 +255,18 @@ def validate(cfg: Config) -> Config:
         cfg.anomaly,
         cfg.selection,
     )
-    if d.name not in ("synthetic", "folder", "malaga"):
-        _fail("dataset.name", d.name, "expected synthetic | folder | malaga")
-    if d.name == "synthetic" and d.size not in ("tiny", "default", "malaga"):
+    if d.name not in ("synthetic", "folder", "malaga", "pcd"):
+        _fail("dataset.name", d.name, "expected synthetic | folder | malaga | pcd")
+    if d.name in ("synthetic", "pcd") and d.size not in ("tiny", "default", "malaga"):
         _fail("dataset.size", d.size, "expected tiny | default | malaga")
-    if d.name in ("folder", "malaga") and not d.root:
+    if d.name in ("folder", "malaga", "pcd") and not d.root:
         _fail("dataset.root", d.root, f"dataset={d.name} needs dataset.root=PATH")
+    if d.camera not in ("left", "right"):
+        _fail("dataset.camera", d.camera, "expected left | right")
+    if d.name == "pcd" and d.crops < 1:
+        _fail("dataset.crops", d.crops, "must be >= 1")
+    if d.name == "pcd" and not 0 < d.crop_width <= 1:
+        _fail("dataset.crop_width", d.crop_width, "a fraction of the panorama width, in (0, 1]")
     if d.min_travel_m <= 0:
         _fail("dataset.min_travel_m", d.min_travel_m, "must be > 0")
     if d.max_ref_dist_m <= 0:
