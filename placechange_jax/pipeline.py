@@ -368,9 +368,9 @@ def extract_features(cfg: Config, inputs: Inputs) -> Features:
     """Features stage: SIFT of the map (and of the experience), LCF for the appearance cue."""
     cache = cfg.paths.cache_dir
     sift = extract_sift(inputs.seq, cfg.features, cache)
-    experience = (
-        extract_sift(inputs.experience, cfg.features, cache) if uses_nuisance(cfg) else None
-    )
+    # nuisance.positives=unmatched mines the place's own features: no experience to extract
+    mine = uses_nuisance(cfg) and cfg.nuisance.positives != "unmatched"
+    experience = extract_sift(inputs.experience, cfg.features, cache) if mine else None
     lcf = extract_lcf(inputs.seq, cfg.features, cache) if cfg.upd.name == "appearance" else None
     return Features(sift, experience, lcf)
 
@@ -394,17 +394,23 @@ def train_nuisance_bank(
     places: Places,
     key: jax.Array,
 ) -> ClassifierBank:
-    """Nuisance stage: matched map features (-1) against the farthest experience features (+1)."""
-    sift = feats.sift
+    """Nuisance stage: matched map features (-1) against pseudo-nuisances (+1).
+
+    The positives are ``nuisance.positives``: the farthest experience feature of each negative
+    (the paper), a random experience sample, or the place's own unmatched features.
+    """
+    sift, n, sampling = feats.sift, cfg.nuisance, cfg.classifier.sampling
     matched = cached_matches(inputs.seq, sift, inputs.map_frames, cfg)
-    rng = np.random.default_rng([cfg.seed, 3])
-    exp_rows = np.arange(len(feats.experience.descriptors))
-    if len(exp_rows) > cfg.nuisance.max_experience:
-        exp_rows = np.sort(rng.choice(exp_rows, cfg.nuisance.max_experience, replace=False))
+    experience = None
+    if feats.experience is not None:
+        rows = S.experience_rows(
+            len(feats.experience.descriptors), n.max_experience, sampling=sampling, seed=cfg.seed
+        )
+        experience = feats.experience.descriptors[rows]
     nsets, npool = S.nuisance_sets(
         sift.descriptors, sift.offsets, places.of_frame, places.table.n_places, matched,
-        feats.experience.descriptors[exp_rows], max_negatives=cfg.nuisance.max_negatives,
-        scaling=cfg.classifier.scaling, seed=cfg.seed,
+        experience, max_negatives=n.max_negatives, scaling=cfg.classifier.scaling,
+        seed=cfg.seed, positives=n.positives, sampling=sampling,
     )  # fmt: skip
     bank = train_sets(family, npool, nsets, cfg.classifier, key, "nuisance")
     map_rows = places.of_frame[np.repeat(np.arange(len(inputs.seq)), sift.counts())] >= 0
@@ -426,7 +432,7 @@ def train_anomaly_bank(
         sift.descriptors, sift.offsets, places.of_frame, places.table.n_places, seq.xy,
         seq.travelled, max_points=ccfg.max_points, ratio=cfg.anomaly.ratio,
         mining=cfg.anomaly.mining, max_ref_dist_m=d.max_ref_dist_m, min_travel_m=d.min_travel_m,
-        scaling=ccfg.scaling, seed=cfg.anomaly.seed,
+        scaling=ccfg.scaling, seed=cfg.anomaly.seed, sampling=ccfg.sampling,
     )  # fmt: skip
     return train_sets(family, apool, asets, ccfg, key, "anomaly")
 
@@ -453,9 +459,10 @@ def run_queries(
         else score_queries(family, banks.nuisance, batch.x, batch.place)
     )
     tn = cfg.nuisance.tn if cfg.nuisance.enabled else 0.0
-    result = evaluate_queries(batch, anomaly, nuisance, tn)
+    drop = cfg.nuisance.drop
+    result = evaluate_queries(batch, anomaly, nuisance, tn, drop)
     sweep = {
-        f"{t:g}": evaluate_queries(batch, anomaly, nuisance, t)["metrics"]
+        f"{t:g}": evaluate_queries(batch, anomaly, nuisance, t, drop)["metrics"]
         for t in cfg.experiment.tn_sweep
     }
     return QueryStage(batch, anomaly, nuisance, tn, result, sweep)
@@ -528,7 +535,11 @@ def _settings_summary(cfg: Config, places: Places, tn: float) -> dict[str, Any]:
     d = cfg.dataset
     return {
         "upd": places.info,
-        "nuisance": {"enabled": bool(cfg.nuisance.enabled), "tn": tn},
+        "nuisance": {
+            **dataclasses.asdict(cfg.nuisance),
+            "enabled": bool(cfg.nuisance.enabled),
+            "tn": tn,
+        },
         "anomaly": dataclasses.asdict(cfg.anomaly),
         "selection": dataclasses.asdict(cfg.selection),
         "classifier": dataclasses.asdict(cfg.classifier),

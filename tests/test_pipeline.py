@@ -173,3 +173,16 @@ def test_worker_processes_train_the_same_banks(tiny_summary, home):
     # Same solver, same data: the ranks agree up to a rare flip from last-bit differences.
     assert s["mean_rank"] == pytest.approx(tiny_summary["mean_rank"], abs=0.05)
     assert s["n_queries"] == tiny_summary["n_queries"]
+
+
+def test_nuisance_options_reach_the_stages(home):
+    s = pipeline.run(
+        _cfg(home, home / "options", **{"nuisance.positives": "unmatched",
+                                        "nuisance.drop": "decision", "classifier.sampling": "strided",
+                                        "experiment.figures": False})
+    )  # fmt: skip
+    n = s["settings"]["nuisance"]
+    assert (n["positives"], n["drop"], n["enabled"]) == ("unmatched", "decision", True)
+    assert s["settings"]["classifier"]["sampling"] == "strided"
+    assert s["n_queries"] >= 1 and 1 <= s["mean_rank"]
+    assert "nuisance" in s["seconds"] and s["bank_bytes"]["nuisance"] > 0
