@@ -90,7 +90,7 @@ def test_tn_only_changes_the_query_stage(tiny_summary, home):
     assert s50["mean_rank"] == pytest.approx(tiny_summary["tn_sweep"]["50"]["mean_rank"])
     assert s50["n_places"] == tiny_summary["n_places"]
     # the successive-frame matches are cached beside the features and reused by the second run
-    assert len(list((home / "features").glob("matches-*.npy"))) == 1
+    assert len(list((home / "features").glob("links-*.npy"))) == 1
 
 
 def test_bad_settings_fail_clearly(home):
