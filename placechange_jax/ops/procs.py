@@ -1,36 +1,15 @@
-"""Work sliced over worker processes, one pinned to each core (host-level parallelism).
+"""A pool of worker processes, one pinned to each core, that run a function over slices of arrays.
 
-Why processes and not threads: XLA:CPU runs a computation's thunks on the process's intra-op
-thread pool, handing independent thunks of a loop body to the pool's other threads. Two slices
-dispatched from two threads of one process therefore keep swapping threads (and cores) and
-waiting for each other's tasks. On this project's 2-core VM one 128-place SVM slice takes
-0.57-0.68 s in a default process but 0.32-0.38 s in a process whose pool has a single thread
-(its CPU affinity one core when JAX starts), and two such processes, one per core, run side by
-side at 0.31-0.39 s each. A worker here is such a process:
-
-* started with ``subprocess`` (not ``fork``: the parent's XLA runtime has threads; not
-  ``multiprocessing`` spawn, which would re-import the parent's ``__main__``), it pins itself
-  to its core with ``os.sched_setaffinity`` *before* importing JAX, so XLA sizes its pool to
-  one thread on that core;
-* it serves calls until closed: a call names a module-level function, the shared-memory files
-  holding its array arguments and the slice of their leading axis to run it on; the worker
-  wraps its slice of the files as arrays without a copy (``jax.device_put`` of an aligned
-  read-only view aliases it) and sends the function's pytree back as NumPy, pickled;
-* the arguments are copied once per call into files in ``/dev/shm`` (memory, not disk), one
-  per argument, that the pool keeps and reuses for calls of the same sizes (pages faulted in
-  once; the workers keep their mappings). A background thread copies slice after slice and
-  each is handed out as soon as it is written; a worker that answers gets the next slice;
-* during a call a worker waits for its next slice by polling its socket, not by blocking:
-  on a VM a vCPU that halts, even for the millisecond between two slices, came back at about
-  half speed for the next one (the host hands an idle vCPU's core to others). The call's
-  start (``_WAKE``) and end (``_REST``) bound the polling, so between calls the workers sleep.
-
-Each worker compiles its function on the first call of a shape (seconds), so a pool pays off
-for large or repeated calls; :func:`pool` keeps one per worker count for the whole process,
-closed at exit (when a parent is killed outright, its workers see the socket close, remove
-its ``/dev/shm/placechange_jax_*`` folder and exit). Results equal one in-process call on all
-items (the same compiled code on the same data) when the function treats items independently.
-Host-level: not traceable; inside ``jit``/``vmap`` call the kernel itself.
+The one idea: XLA:CPU shares a process's intra-op thread pool between the computations that
+threads of the process dispatch, so two slices of a bank run from two threads keep trading
+threads and cores. A worker here is a process pinned to one core *before* it imports JAX (XLA then
+sizes its pool to one thread on that core); the pool copies a call's array arguments once into
+shared memory (``/dev/shm``) and hands slices of their leading axis to the workers, the next one
+to whichever answers first. During a call the workers poll for their next slice (a halted vCPU on
+a VM comes back slow); between calls they sleep. Results equal one in-process call on all items
+when the function treats items independently. Host-level: not traceable. Why and how much, with
+the commands that measure it: ``docs/notes/worker-pool.md``; :mod:`placechange_jax.ops.spread`
+cuts banks over this pool.
 """
 
 from __future__ import annotations
@@ -65,20 +44,13 @@ _WORKER = (
 )
 
 
-# map_slices' default slice count per worker: enough for a core slowed by other load not to
-# hold the other up, and for the first slice to go out after a small part of the input copy.
-# 16 slices against 8 for two workers: 1,731 SVM places (0.9 GB) 0.88x in a first A/B, 0.99x
-# in `python -m experiments.bench_pool --places 1731 --points 1000 --slices 8,16 --rounds 6`;
-# 256 places 0.98x (`... bench_pool --slices 8,16`). No worse, sometimes better.
+# map_slices' default slice count per worker: a core slowed by other load does not hold the
+# others up (docs/notes/worker-pool.md: 16 against 8 no worse, sometimes better).
 SLICES_PER_WORKER = 8
 
-# During a call a worker polls its socket for the next slice instead of blocking in recv (for
-# at most SPIN_S after its last message; the parent sends _WAKE when a call starts and _REST
-# after its last answer, so no worker spins between calls). A worker that blocks lets its vCPU
-# halt for the millisecond the parent takes to hand out the next slice, and on this project's
-# VM the next slice then ran at about half speed: 0.08-0.20 s per 32-place SVM slice against
-# 0.055-0.06 s when polling, 0.80-1.20 s against 0.48 s for a 256-place bank on one worker
-# (`python -m experiments.bench_pool` times WorkerPool(spin_s=0) against the default).
+# During a call a worker polls its socket for the next slice for at most SPIN_S after its last
+# message instead of blocking in recv: a vCPU that halts between slices came back at about half
+# speed (docs/notes/worker-pool.md). _WAKE / _REST bound the polling to the call.
 SPIN_S = 0.2
 _WAKE = "wake"  # a call starts: poll while its first slice is being copied
 _REST = "rest"  # the call is over: block until the next one

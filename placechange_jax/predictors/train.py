@@ -2,7 +2,7 @@
 
 ``train_bank`` does not know which family it trains. It ``vmap``s a per-place optax loop
 (``lax.scan`` over ``steps``) of ``family.loss`` over the places of a chunk and ``lax.map``s over
-chunks of ``place_chunk`` places (:func:`placechange_jax.ops.svm.map_place_chunks`), so memory
+chunks of ``place_chunk`` places (:func:`placechange_jax.ops.spread.map_place_chunks`), so memory
 stays bounded. A family with an exact batched solver (``family.fit``, e.g. the linear SVM's dual
 coordinate descent) is trained by it when ``solver="auto"``.
 """
@@ -19,7 +19,13 @@ import optax
 from jax import lax
 
 from placechange_jax.ops import procs
-from placechange_jax.ops.svm import DCD_BLOCK, map_place_chunks, slice_args, thread_place_slices
+from placechange_jax.ops.spread import (
+    map_place_chunks,
+    process_place_slices,
+    slice_args,
+    thread_place_slices,
+)
+from placechange_jax.ops.svm import DCD_BLOCK
 from placechange_jax.predictors.families import ClassifierFamily
 
 SOLVERS = ("auto", "optax")
@@ -159,10 +165,10 @@ def train_bank_threaded(
     **kwargs: Any,
 ) -> BankFit:
     """:func:`train_bank` over ``threads`` slices of the place axis at once (default:
-    ``ops.svm.default_slices``).
+    ``ops.spread.default_slices``).
 
     Each slice is one compiled call dispatched from its own thread (see
-    ``ops.svm.thread_place_slices``); all slices share ``key`` and each place keeps its index
+    ``ops.spread.thread_place_slices``); all slices share ``key`` and each place keeps its index
     in the bank (``place_index``), so the result is one :func:`train_bank` call's (up to the
     last bits of the compiled code). Host-level: inside ``jit`` or ``vmap`` (a C sweep) call
     :func:`train_bank` itself.
@@ -187,7 +193,7 @@ def train_bank_processes(
     **kwargs: Any,
 ) -> BankFit:
     """:func:`train_bank` on slices of the place axis spread over worker processes pinned one
-    per core (default one per usable core; ``ops.procs``, ``ops.svm.train_svm_bank_processes``).
+    per core (default one per usable core; ``ops.spread.process_place_slices``).
 
     Faster than :func:`train_bank_threaded` for large banks (one XLA computation per core
     instead of two sharing a thread pool) once the workers have started and compiled (seconds,
@@ -204,7 +210,7 @@ def train_bank_processes(
             f"train_bank_processes: family {family.name!r} has no recipe, so worker processes "
             "cannot build it; use train_bank_threaded"
         )
-    out = procs.pool(processes).map_slices(
+    return process_place_slices(
         _train_family_slice,
         (*slice_args(x, y, mask, c), np.arange(x.shape[0], dtype=np.int32)),
         x.shape[0],
@@ -213,9 +219,9 @@ def train_bank_processes(
             "key": procs.portable_key(key),
             "kwargs": tuple(sorted(kwargs.items())),
         },
+        processes=processes,
         multiple=DCD_BLOCK,  # whole cache blocks of the linear SVM
     )
-    return jax.tree.map(jnp.asarray, out)
 
 
 def _train_family_slice(x, y, mask, c, index, *, recipe, key, kwargs):
