@@ -15,7 +15,7 @@ Cases (peer, target speedup = peer_s / ours_s):
 * ``far``: farthest points, 50,000×128 queries against 200,000×128 points, vs faiss-cpu
   ``IndexFlatIP`` on the augmented vectors ``[s, |s|²]`` / ``[−2q, 1]`` (2 threads, target ≥ 1×)
   and vs a blocked NumPy brute force (second row).
-* ``svm256`` / ``svm1731``: the SVM-bank rows from :mod:`experiments.bench_svm` (another module;
+* ``svm256`` / ``svm1731``: the SVM-bank rows from :mod:`experiments.tuning.bench_svm` (another module;
   skipped with a message if it cannot be imported).
 
 Timing: median of 5 runs after a warm-up, ``block_until_ready`` before the clock stops (the slow
@@ -261,14 +261,16 @@ def case_far(quick: bool, gflops: float) -> list[dict]:
 def _svm_case(name: str):
     def run(quick: bool, gflops: float) -> list[dict]:
         try:
-            from experiments import bench_svm
+            from experiments.tuning import bench_svm
         except Exception as e:  # noqa: BLE001 - another module; report, do not fail the table
-            print(f"[bench_ops] {name}: experiments.bench_svm not importable ({e!r}): skipped")
+            print(
+                f"[bench_ops] {name}: experiments.tuning.bench_svm not importable ({e!r}): skipped"
+            )
             return []
         fn = getattr(bench_svm, f"case_{name[:3]}_{name[3:]}", None)
         if fn is None:
             print(
-                f"[bench_ops] {name}: experiments.bench_svm has no case_{name[:3]}_{name[3:]}: skipped"
+                f"[bench_ops] {name}: experiments.tuning.bench_svm has no case_{name[:3]}_{name[3:]}: skipped"
             )
             return []
         row = fn(quick) if inspect.signature(fn).parameters else fn()

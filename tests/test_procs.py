@@ -303,7 +303,7 @@ def test_family_without_recipe_cannot_go_to_processes():
 
 
 def test_bench_pool_rows_agree(capsys):
-    from experiments import bench_pool
+    from experiments.tuning import bench_pool
 
     bench_pool.main(["--places", "16", "--points", "64", "--rounds", "2"])
     out = capsys.readouterr().out

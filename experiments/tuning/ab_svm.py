@@ -1,12 +1,15 @@
-"""A/B of two SVM-bank solvers and the scikit-learn peer, side by side in one process.
+"""Run: ``python -m experiments.tuning.ab_svm --base /tmp/base/placechange_jax/ops/svm`` (~1 min).
 
-This VM's speed moves by ±30 % within minutes, so two ``bench_svm`` runs minutes apart do not
-compare solvers well. This script loads another version of ``placechange_jax/ops/svm.py`` (e.g.
-from ``git worktree add /tmp/base <rev>``) beside the installed one and times both, interleaved
-(which one goes first alternates), on the same data, then the peer once::
+A/B of two SVM-bank solvers and the scikit-learn peer, side by side in one process (about a
+minute at the default 256 × 2,048 with 3 repeats on a 2-core CPU, several at ``--places 1731``:
+each solver compiles, then runs 4 times, and the peer fits once). This VM's speed moves by ±30 % within minutes, so two ``bench_svm`` runs minutes
+apart do not compare solvers well. This script loads another version of the solver (the
+``placechange_jax/ops/svm`` package folder of e.g. ``git worktree add /tmp/base <rev>``, or an old
+single-file ``ops/svm.py``) beside the installed one and times both, interleaved (which one goes
+first alternates), on the same data, then the peer once::
 
-    git worktree add /tmp/base 1e3f5bc4
-    .venv/bin/python -m experiments.ab_svm --base /tmp/base/placechange_jax/ops/svm.py \\
+    git worktree add /tmp/base <rev>
+    .venv/bin/python -m experiments.tuning.ab_svm --base /tmp/base/placechange_jax/ops/svm \\
         --places 1731 --points 1000
 
 Data as in ``bench_svm`` (unit-norm SIFT-like places), C = 1 (SVMlight's default for unit vectors,
@@ -19,27 +22,43 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.bench_svm import _peer_fit, make_places
 from experiments.benchutil import time_interleaved
+from experiments.tuning.bench_svm import _peer_fit, make_places
 from placechange_jax.ops import svm as ours
 
 
 def _load(path: str):
-    spec = importlib.util.spec_from_file_location("svm_base", path)
+    """The solver at ``path`` as module ``svm_base``: a package folder or a single ``svm.py``.
+
+    A package's own modules import each other relatively, so they load as ``svm_base.*`` too;
+    what they import absolutely (``placechange_jax.ops.procs``, ``.spread``) is the installed one.
+    """
+    folder = Path(path)
+    if folder.is_dir():
+        spec = importlib.util.spec_from_file_location(
+            "svm_base", folder / "__init__.py", submodule_search_locations=[str(folder)]
+        )
+    else:
+        spec = importlib.util.spec_from_file_location("svm_base", folder)
     mod = importlib.util.module_from_spec(spec)
+    sys.modules["svm_base"] = mod  # before exec: its relative imports look it up
     spec.loader.exec_module(mod)
     return mod
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--base", required=True, help="path of the other ops/svm.py")
+    ap.add_argument(
+        "--base", required=True, help="the other ops/svm package folder (or an old ops/svm.py)"
+    )
     ap.add_argument("--places", type=int, default=256)
     ap.add_argument("--points", type=int, default=2048)
     ap.add_argument("--dim", type=int, default=128)

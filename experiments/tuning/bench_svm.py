@@ -1,14 +1,11 @@
-"""SVM-bank benchmark rows: ours (one compiled call) vs a scikit-learn ``LinearSVC`` loop.
+"""Run: ``python -m experiments.tuning.bench_svm [--quick]`` (about 2-4 minutes; --quick seconds).
 
-Ours = ``train_svm_bank_processes``: one compiled dual-CD call per slice of places, a slice per
-core, each in a worker process pinned to its core (``placechange_jax.ops.procs``), with the
-solver's defaults (16-place cache blocks; four full sweeps, then working-set phases). The
-time includes copying the inputs into the workers' shared memory. ``--threads`` times
-``train_svm_bank_threaded`` (the slices from threads of this process) instead.
-
-Run alone (about 2-4 minutes on a 2-core CPU; ``--quick`` for seconds)::
-
-    .venv/bin/python -m experiments.bench_svm [--quick]
+SVM-bank benchmark rows: ours (one compiled call) vs a scikit-learn ``LinearSVC`` loop. Ours =
+``train_svm_bank_processes``: one compiled dual-CD call per slice of places, a slice per core, each
+in a worker process pinned to its core (``placechange_jax.ops.procs``), with the solver's defaults
+(16-place cache blocks; four full sweeps, then working-set phases). The time includes copying the
+inputs into the workers' shared memory. ``--threads`` times ``train_svm_bank_threaded`` (the slices
+from threads of this process) instead.
 
 ``experiments/bench_ops.py`` imports :func:`case_svm_256` and :func:`case_svm_1731` and prints
 them in its table. Data: per place, two overlapping classes of L2-normalised non-negative 128-d

@@ -1,13 +1,15 @@
-"""Worker-pool settings for the SVM bank, side by side: polling vs blocking workers, slice counts.
+"""Run: ``python -m experiments.tuning.bench_pool`` (about 1 minute; several at ``--places 1731``).
 
-The figures quoted in ``placechange_jax/ops/procs.py`` (``SPIN_S``, ``SLICES_PER_WORKER``) come
+Worker-pool settings for the SVM bank, side by side: polling vs blocking workers, slice counts::
+
+    .venv/bin/python -m experiments.tuning.bench_pool                      # 256 x 2,048, ~1 min
+    .venv/bin/python -m experiments.tuning.bench_pool --places 1731 --points 1000 --slices 8,16
+
+The figures in ``docs/notes/worker-pool.md`` (``procs.SPIN_S``, ``procs.SLICES_PER_WORKER``) come
 from this script. Each row is one ``WorkerPool``; all pools exist at once (an idle pool's workers
 sleep) and the rows are timed in interleaved rounds, the order alternating
 (``benchutil.time_interleaved``), on the same SIFT-like places as ``bench_svm``. ``ratio`` is the
-median over rounds of a row's time over the first row's time in that round::
-
-    .venv/bin/python -m experiments.bench_pool                      # 256 x 2,048, ~1 min
-    .venv/bin/python -m experiments.bench_pool --places 1731 --points 1000 --slices 8,16
+median over rounds of a row's time over the first row's time in that round.
 
 Rows: one and two workers, blocking in ``recv`` (``spin_s=0``) and polling (the default), with
 the default slices; or, with ``--slices``, two polling workers with each of those slice counts.
@@ -21,8 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.bench_svm import make_places
 from experiments.benchutil import time_interleaved
+from experiments.tuning.bench_svm import make_places
 from placechange_jax.ops import procs
 from placechange_jax.ops.svm import DCD_BLOCK, _train_slice, slice_args, svmlight_c
 
