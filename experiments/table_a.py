@@ -1,17 +1,17 @@
-"""Table A, Table B and Fig. E of the paper on the synthetic city, beside the paper's numbers.
+"""Table A, Table B and Fig. E of the paper on synthetic cities, paired against the baseline.
 
-    python -m experiments.table_a [--size default] [--seeds 0,1,2] [--out experiments/results/table_a] [--collect DIR]
+    python -m experiments.table_a [--cities 0,1,2,3,4] [--out experiments/results/table_a] [--collect DIR]
 
-Runs one Hydra multirun over the rows (``experiment=table_a row=...``, see ``conf/row/``), then
-collects every job's ``summary.json`` into ``table_a.md`` / ``table_a.csv`` / ``table_a.json``
-and plots ``fig_e.png`` (a: mean rank vs Tn with the baseline as a line; b: Tn x Ts curves).
-About 7 min on 2 cores for 3 seeds x 11 rows once the features are cached (the first job
-computes the successive-frame matches, ~1 min, every later job reuses them; a cold cache adds the
-extraction, ~2-3 min). Every row runs with every seed: the mean rank over ~90 queries of one
-small city is heavy-tailed, so the table reports the mean and spread over seeds. ``--collect DIR`` only re-collects an existing sweep directory.
-
-What each row recomputes: features are cached (never re-extracted); places and both banks are
-retrained per row (rows differ in UPD); Tn in {10..50} is evaluated inside each job on its own
+About 25 min on 2 cores for 11 rows x 5 cities once each city's features are cached (a cold
+city adds ~2 min of generation and extraction, and its first job ~1 min of matching). Runs one
+Hydra multirun over the rows (``experiment=table_a row=...``, see ``conf/row/``; every row starts
+from ``experiment=paper``) and the cities (``dataset.city_seed``, each with its own experience
+city ``city_seed + 100``), then compares the rows through ``placechange-report`` — paired by
+query against the baseline, 95 % bootstrap CI of the mean-rank gain resampling queries within
+each city, Wilcoxon p — into ``table_a.md`` / ``table_a.csv`` / ``table_a.json`` beside the
+paper's numbers, and plots ``fig_e.png`` (a: mean rank vs Tn with the baseline as a line;
+b: Tn x Ts curves; each point the mean over every city's queries). ``--collect DIR`` only
+re-collects an existing sweep directory. Tn in {10..50} is evaluated inside each job on its own
 banks (``experiment.tn_sweep``), which is how Fig. E is drawn without retraining.
 """
 
@@ -26,6 +26,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
+from placechange_jax import report
 
 ROWS = [
     # (row config, label as in the paper, paper's mean rank, paper's # SVMs)
@@ -42,21 +44,22 @@ ROWS = [
     ("tn30_time100", "Tn=30 + time cue at Ts=100's count (extra)", None, 657),
 ]
 TNS = [10, 20, 30, 40, 50]
+PAPER_BASE = 50.15
 
 
-def run_sweep(size: str, seeds: list[int], sweep_dir: Path, extra: list[str]) -> None:
+def run_sweep(size: str, cities: list[int], sweep_dir: Path, extra: list[str]) -> None:
     rows = ",".join(r[0] for r in ROWS)
     cmd = [
         sys.executable, "-m", "placechange_jax.cli", "-m", "experiment=table_a",
-        f"row={rows}", f"seed={','.join(map(str, seeds))}", f"dataset.size={size}",
-        f"hydra.sweep.dir={sweep_dir}", *extra,
+        f"dataset.city_seed={','.join(map(str, cities))}", f"row={rows}",  # a city at a time
+        f"dataset.size={size}", f"hydra.sweep.dir={sweep_dir}", *extra,
     ]  # fmt: skip
     print(" ".join(cmd), flush=True)
     subprocess.run(cmd, check=True)
 
 
 def collect(sweep_dir: Path) -> dict[str, list[dict]]:
-    """Row -> the summaries of its jobs (one per seed)."""
+    """Row -> the summaries of its jobs (one per city)."""
     out: dict[str, list[dict]] = {}
     for summary in sorted(sweep_dir.glob("*/summary.json")):
         overrides = (summary.parent / ".hydra" / "overrides.yaml").read_text()
@@ -68,109 +71,86 @@ def collect(sweep_dir: Path) -> dict[str, list[dict]]:
     return out
 
 
-def _mean(jobs: list[dict], get) -> float:
-    return float(np.mean([get(j) for j in jobs]))
+def pooled(jobs: list[dict], get) -> float:
+    """A per-job mean pooled over every job's queries (jobs weighted by their query count)."""
+    n = np.array([j["n_queries"] for j in jobs], float)
+    return float(np.sum(n * np.array([get(j) for j in jobs])) / n.sum())
 
 
-def _std(jobs: list[dict], get) -> float:
-    return float(np.std([get(j) for j in jobs], ddof=1)) if len(jobs) > 1 else 0.0
-
-
-def write_tables(results: dict[str, list[dict]], out: Path) -> list[dict]:
-    def rank(j):
-        return j["mean_rank"]
-
-    base = _mean(results["baseline"], rank)
-    paper_base = 50.15
+def write_tables(sweep: Path, results: dict[str, list[dict]], out: Path) -> list[dict]:
+    paired = {e["row"]: e for e in report.build_report(report.find_runs([sweep]), ref="baseline")}
     table = []
     for row, label, paper, paper_svms in ROWS:
-        jobs = results[row]
+        e, jobs = paired[row], results[row]
         table.append({
-            "row": row,
-            "method": label,
-            "mean_rank": round(_mean(jobs, rank), 2),
-            "std_over_seeds": round(_std(jobs, rank), 2),
-            "per_seed": [round(j["mean_rank"], 2) for j in jobs],
-            "vs_baseline": round(base - _mean(jobs, rank), 2),
-            "median_rank": round(_mean(jobs, lambda j: j["median_rank"]), 1),
-            "misses": round(_mean(jobs, lambda j: j["misses"]), 1),
-            "recall@10": round(_mean(jobs, lambda j: j["recall@10"]), 3),
-            "n_places": jobs[0]["n_places"],
-            "Ts": jobs[0]["settings"]["upd"].get("threshold"),
+            "row": row, "method": label,
+            **{k: e.get(k) for k in (
+                "n_queries", "mean_rank", "median_rank", "misses", "recall@10", "mean_ap",
+                "mean_auroc", "gain", "ci_low", "ci_high", "win", "loss", "wilcoxon_p")},
+            "n_places": [j["n_places"] for j in jobs],
+            "n_cities": len(jobs),
             "paper_rank": paper,
-            "paper_vs_baseline": None if paper is None else round(paper_base - paper, 2),
+            "paper_gain": None if paper is None else round(1 - paper / PAPER_BASE, 4),
             "paper_svms": paper_svms,
-            "n_queries": jobs[0]["n_queries"],
-            "n_seeds": len(jobs),
         })  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "table_a.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(table[0]))
         w.writeheader()
         w.writerows(table)
-    ts_rows = [
-        ("baseline", "∞ (baseline)", 1731),
-        ("ts120", "120", 947),
-        ("ts100", "100", 657),
-        ("ts80", "80", 413),
-    ]
-    table_b = [
-        {"Ts_paper": lab, "Ts_ours": results[r][0]["settings"]["upd"].get("threshold"),
-         "n_svms": results[r][0]["n_places"], "paper_svms": p}
-        for r, lab, p in ts_rows
-    ]  # fmt: skip
+    (out / "table_a.md").write_text("\n".join(_markdown(table, results)) + "\n")
+    (out / "table_a.json").write_text(json.dumps({"table_a": table,
+        "tn_sweep": {r: [j["tn_sweep"] for j in results[r]] for r in results}}, indent=2))  # fmt: skip
+    return table
+
+
+def _pct(v) -> str:
+    return "" if v is None else f"{v:+.1%}"
+
+
+def _markdown(table: list[dict], results: dict[str, list[dict]]) -> list[str]:
     s0 = results["baseline"][0]
     lines = [
-        f"# Table A — {s0['dataset']['sequence']} ({s0['n_queries']} queries, "
-        f"{s0['dataset']['n_map_frames']} map frames, {len(results['baseline'])} seeds)",
+        f"# Table A — {len(results['baseline'])} synthetic cities "
+        f"({table[0]['n_queries']} loop-closing queries, {s0['dataset']['size']} size)",
         "",
-        "Mean rank of the first true change feature (lower is better), averaged over seeds (± the",
-        "standard deviation over seeds); in brackets the gain over the baseline (positive = better),",
-        "as in the paper. Paper: Malaga, 109 queries, one run.",
+        "Mean rank of the first true change feature (lower is better) over every city's queries;",
+        "gain = 1 − mean(row)/mean(baseline), paired by query, with its 95 % bootstrap CI",
+        "(queries resampled within each city) and the Wilcoxon signed-rank p. A row beats the",
+        "baseline only where the CI lies above 0. Paper: Malaga, 109 queries, one run.",
         "",
-        "| method | mean rank | ± seeds | (vs baseline) | median | misses | recall@10 | # places | paper rank | (paper vs baseline) | paper # SVMs |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| method | mean rank | median | misses | AP | AUROC | gain vs baseline | 95 % CI | "
+        "win / loss | Wilcoxon p | # places (per city) | paper rank | paper gain | paper # SVMs |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for t in table:
-        pvb = "—" if t["paper_vs_baseline"] is None else f"({t['paper_vs_baseline']:+.2f})"
+        ci = "" if t["ci_low"] is None else f"{t['ci_low']:+.1%} … {t['ci_high']:+.1%}"
+        wl = "" if t["win"] is None else f"{t['win']:.0%} / {t['loss']:.0%}"
+        p = "" if t["wilcoxon_p"] is None else f"{t['wilcoxon_p']:.2g}"
+        places = "–".join(str(x) for x in (min(t["n_places"]), max(t["n_places"])))
         lines.append(
-            f"| {t['method']} | {t['mean_rank']:.2f} | {t['std_over_seeds']:.2f} | ({t['vs_baseline']:+.2f}) | "
-            f"{t['median_rank']} | {t['misses']} | {t['recall@10']:.2f} | {t['n_places']} | "
-            f"{t['paper_rank'] or '—'} | {pvb} | {t['paper_svms'] or '—'} |"
+            f"| {t['method']} | {t['mean_rank']:.2f} | {t['median_rank']:.1f} | {t['misses']} | "
+            f"{t['mean_ap']:.3f} | {t['mean_auroc']:.3f} | {_pct(t['gain'])} | {ci} | {wl} | "
+            f"{p} | {places} | {t['paper_rank'] or '—'} | {_pct(t['paper_gain']) or '—'} | "
+            f"{t['paper_svms'] or '—'} |"
         )
     lines += [
         "",
-        "# Table B — number of places (SVMs) per Ts",
-        "",
-        "| Ts (paper) | Ts (ours, NBNN mean L1) | # SVMs | paper # SVMs |",
-        "|---|---|---|---|",
-    ]
-    for b in table_b:
-        ts = "—" if b["Ts_ours"] is None else f"{b['Ts_ours']:.4g}"
-        lines.append(f"| {b['Ts_paper']} | {ts} | {b['n_svms']} | {b['paper_svms']} |")
-    lines += [
-        "",
-        "# Fig. E data — mean rank vs Tn (mean over seeds)",
+        "# Fig. E data — mean rank vs Tn (pooled over the cities' queries)",
         "",
         "| row | Tn=0 | " + " | ".join(f"Tn={t}" for t in TNS) + " |",
         "|---|---|" + "---|" * len(TNS),
     ]
     for row in ("baseline", "ts80", "ts100", "ts120"):
-        jobs = results[row]
-        cells = [_mean(jobs, rank)] + [
-            _mean(jobs, lambda j, t=t: j["tn_sweep"][str(t)]["mean_rank"]) for t in TNS
-        ]
-        lines.append(f"| {row} | " + " | ".join(f"{c:.2f}" for c in cells) + " |")
-    (out / "table_a.md").write_text("\n".join(lines) + "\n")
-    (out / "table_a.json").write_text(json.dumps({"table_a": table, "table_b": table_b,
-        "tn_sweep": {r: [j["tn_sweep"] for j in results[r]] for r in results}}, indent=2))  # fmt: skip
-    return table
+        at0, sweep = _curve(results[row])
+        lines.append(f"| {row} | " + " | ".join(f"{c:.2f}" for c in [at0, *sweep]) + " |")
+    return lines
 
 
 def _curve(jobs: list[dict]) -> tuple[float, list[float]]:
-    """(mean rank at Tn=0, mean rank at each Tn of TNS), averaged over seeds."""
-    at0 = _mean(jobs, lambda j: j["mean_rank"])
-    return at0, [_mean(jobs, lambda j, t=t: j["tn_sweep"][str(t)]["mean_rank"]) for t in TNS]
+    """(mean rank at Tn=0, mean rank at each Tn of TNS), pooled over the jobs' queries."""
+    at0 = pooled(jobs, lambda j: j["mean_rank"])
+    return at0, [pooled(jobs, lambda j, t=t: j["tn_sweep"][str(t)]["mean_rank"]) for t in TNS]
 
 
 def plot_fig_e(results: dict[str, list[dict]], out: Path) -> Path:
@@ -201,17 +181,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", default="default")
     ap.add_argument("--out", type=Path, default=Path("experiments/results/table_a"))
-    ap.add_argument(
-        "--seeds", default="0,1,2", help="seeds of the sweep (training, sampling, random ref)"
-    )
+    ap.add_argument("--cities", default="0,1,2,3,4", help="dataset.city_seed values of the sweep")
     ap.add_argument("--collect", type=Path, default=None, help="only collect this sweep dir")
     ap.add_argument("overrides", nargs="*", help="extra Hydra overrides for every row")
     args = ap.parse_args()
     sweep = args.collect or (args.out / "sweep").absolute()
     if args.collect is None:
-        run_sweep(args.size, [int(x) for x in args.seeds.split(",")], sweep, args.overrides)
+        run_sweep(args.size, [int(x) for x in args.cities.split(",")], sweep, args.overrides)
     results = collect(sweep)
-    write_tables(results, args.out)
+    write_tables(sweep, results, args.out)
     plot_fig_e(results, args.out)
     print((args.out / "table_a.md").read_text())
 

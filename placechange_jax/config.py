@@ -56,7 +56,7 @@ class DatasetConfig:
     # synthetic (pcd: the size / experience_seed of its synthetic experience city)
     size: str = "default"  # tiny | default | malaga
     city_seed: int = 0  # the map's city; the visual experience uses experience_seed
-    experience_seed: int = 1
+    experience_seed: int | None = None  # None: city_seed + 100 (each city its own experience)
     # folder / malaga / pcd
     root: str | None = None
     experience: str | None = None  # folder dataset or plain folder of images

@@ -32,7 +32,7 @@ from rich.table import Table
 from placechange_jax import evaluate
 from placechange_jax.bank import ClassifierBank, save_bank, score_queries
 from placechange_jax.config import ClassifierConfig, Config, ConfigError, validate
-from placechange_jax.data import load_dataset
+from placechange_jax.data import experience_seed, load_dataset
 from placechange_jax.data.queries import Queries, select_queries
 from placechange_jax.data.sequence import Sequence
 from placechange_jax.features import (
@@ -528,6 +528,8 @@ def _dataset_summary(cfg: Config, inputs: Inputs) -> dict[str, Any]:
         "n_frames": len(seq),
         "n_map_frames": len(inputs.map_frames),
         "experience": inputs.experience.name,
+        "city_seed": cfg.dataset.city_seed if cfg.dataset.name == "synthetic" else None,
+        "experience_seed": experience_seed(cfg.dataset) if not cfg.dataset.experience else None,
     }
 
 

@@ -51,6 +51,30 @@ def test_table_a_rows_compose():
     assert list(cfg.experiment.tn_sweep) == [10, 20, 30, 40, 50]
 
 
+PAPER = {
+    "nuisance": {"enabled": True, "tn": 30.0, "drop": "percent", "matcher": "mutual",
+                 "positives": "farthest_experience", "max_negatives": 1024},
+    "classifier": {"family": "linear_svm", "loss": "hinge", "c": None, "max_points": 2048,
+                   "sampling": "seeded"},
+    "upd": {"name": "appearance", "places_per_frame": 0.038},
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("extra", [[], ["experiment=table_a", "row=tn30_ts100"]])
+def test_paper_config_pins_the_papers_settings(extra):
+    """experiment=paper (and Table A's rows, which start from it) is the paper's method, and
+    its file names every one of those keys, so moving a project default cannot move it."""
+    cfg = _compose(["experiment=paper", *extra])
+    pinned = OmegaConf.load(Path(CONF_DIR) / "experiment" / "paper.yaml")
+    for group, keys in PAPER.items():
+        for key, want in keys.items():
+            got = getattr(getattr(cfg, group), key)
+            if not (extra and group == "upd"):  # a Table A row sets its own places
+                assert got == (pytest.approx(want) if isinstance(want, float) else want), key
+            assert key in pinned[group], f"experiment/paper.yaml does not pin {group}.{key}"
+    assert cfg.dataset.experience_seed is None  # each city its own experience city (seed + 100)
+
+
 @pytest.mark.parametrize("override", ["upd.bogus=1", "nuisance.tn=abc", "dataset.n_queries=1.5"])
 def test_wrong_key_or_type_fails_at_start(override):
     with pytest.raises((ConfigCompositionException, ValidationError)):

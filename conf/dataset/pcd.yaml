@@ -9,7 +9,7 @@ crops: 10
 crop_width: 0.3
 pairs: null
 size: default
-experience_seed: 1
+experience_seed: null  # null: city_seed + 100
 min_travel_m: 400.0
 max_ref_dist_m: 10.0
 n_queries: 109

@@ -4,6 +4,10 @@
 #   python -m experiments.table_a        # runs the line above, then writes table_a.{md,csv,json} + fig_e.png
 # About 6-9 min on 2 cores with warm features (each job reloads the cached arrays, none re-extracts).
 # Every row also evaluates Tn in {10..50} on its own banks (no retraining) for Fig. E.
+# Rows start from the paper's configuration (experiment/paper.yaml), whatever the defaults are.
+defaults:
+  - paper
+  - _self_
 experiment:
   name: table_a
   figures: false

@@ -27,6 +27,7 @@ __all__ = [
     "Queries",
     "Sequence",
     "expand_path",
+    "experience_seed",
     "is_malaga",
     "load_dataset",
     "load_experience",
@@ -98,10 +99,15 @@ def load_experience(path: str | Path, *, check_images: bool = True) -> Sequence:
     )
 
 
+def experience_seed(cfg: DatasetConfig) -> int:
+    """The synthetic visual experience's city: ``experience_seed``, or ``city_seed + 100``."""
+    return cfg.city_seed + 100 if cfg.experience_seed is None else int(cfg.experience_seed)
+
+
 def _synthetic_experience(cfg: DatasetConfig, data_dir: Path, workers: int) -> Sequence:
     from placechange_jax.data.synthetic import ensure_city
 
-    root = ensure_city(data_dir, cfg.size, cfg.experience_seed, experience=True, workers=workers)
+    root = ensure_city(data_dir, cfg.size, experience_seed(cfg), experience=True, workers=workers)
     return load_folder(root)
 
 
@@ -113,7 +119,7 @@ def load_dataset(
     ``workers``: processes that render the synthetic city on first use (output is identical).
 
     * ``synthetic``: the procedural city of ``cfg.city_seed`` and, as the experience, the one of
-      ``cfg.experience_seed`` (generated on first use under ``paths.data_dir``).
+      :func:`experience_seed` (generated on first use under ``paths.data_dir``).
     * ``folder``: ``load_folder(cfg.root)``; the experience is ``cfg.experience``: a folder
       dataset, a Malaga extract or a plain folder of images (:func:`load_experience`).
     * ``malaga``: ``load_malaga(cfg.root, changes=cfg.changes, camera=cfg.camera)``; the
