@@ -1,15 +1,23 @@
-"""The classifier bank: every place's predictor stacked on a leading place axis, checkpointed.
+"""The bank a robot carries: every place's predictors, its place index and its extractor settings.
 
-Querying needs the bank alone (DESIGN.md §2): ``params`` of the family (a pytree whose leaves
-have a leading axis of size P), which places could be trained, the place table, and the
-descriptor scaling the classifiers were trained with. Saved with orbax; ``meta.json`` is
-written last, so a half-written checkpoint is recognised and refused on load.
+A :class:`ClassifierBank` stacks one family's params on a leading place axis (orbax checkpoint,
+``meta.json`` written last). A :class:`Bank` is what a run writes to ``RUN/bank/``: the anomaly
+and (optional) nuisance banks, the :class:`PlaceIndex` (each place's mean and keyframe position
+and its keyframe's LCF grid, for the pose prior and the NBNN "no GPS" fallback), and a manifest
+with the SIFT/LCF extractor identity and settings, the descriptor scaling, the config that made
+it and a format version. Nothing of the map is kept. The directory is versioned:
+``bank/versions/NNNN/`` plus a ``bank/CURRENT`` pointer replaced atomically, so an interrupted
+save never replaces the last good version. :func:`load` refuses a format, extractor or dimension
+mismatch with a :class:`BankError` that names both sides.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import datetime
 import json
 import logging
+import os
 import shutil
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -19,22 +27,49 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from placechange_jax.predictors.families import ClassifierFamily
+from placechange_jax.config import Config
+from placechange_jax.data.sequence import Sequence
+from placechange_jax.features.extract import extract_lcf
+from placechange_jax.features.lcf import frame_size, lcf_grid_shape, lcf_identity, lcf_images
+from placechange_jax.features.sift import sift_identity
+from placechange_jax.places import PlaceTable
+from placechange_jax.predictors.families import ClassifierFamily, linear_svm, mlp
 
 __all__ = [
+    "BANK_DIR_FORMAT",
+    "Bank",
     "BankError",
     "ClassifierBank",
+    "PlaceIndex",
+    "Track",
+    "append",
+    "check_extractor",
+    "concat_places",
+    "current_version",
+    "family_of",
+    "from_run",
+    "load",
     "load_bank",
+    "remove",
     "remove_places",
     "replace_places",
+    "restore",
+    "save",
     "save_bank",
     "score_queries",
+    "take",
+    "take_places",
+    "versions",
 ]
 
-BANK_FORMAT = 2
+BANK_FORMAT = 2  # one ClassifierBank checkpoint
+BANK_DIR_FORMAT = 1  # the bank/ directory: manifest, places.npz, anomaly/, nuisance/
 
 # orbax reports every save step at INFO through absl; a run directory wants warnings only.
 logging.getLogger("absl").setLevel(logging.WARNING)
+
+# ClassifierBank.meta entries that hold one value per place (sliced and joined with the places).
+_PER_PLACE_META = ("sizes", "objective")
 
 
 class BankError(RuntimeError):
@@ -44,11 +79,9 @@ class BankError(RuntimeError):
 class ClassifierBank(NamedTuple):
     family: str  # name of the classifier family, e.g. "linear_svm"
     params: Any  # pytree, every leaf (P, ...)
-    trained: (
-        np.ndarray
-    )  # (P,) bool: False where a place had one class only (defined, untrained result)
+    trained: np.ndarray  # (P,) bool: False where a place had one class only (untrained result)
     scaling: str  # descriptor scaling used for training and required at query time
-    meta: dict  # json-serialisable: place table, settings, extractor identity
+    meta: dict  # json-serialisable: settings, per-place sizes and objectives
 
     @property
     def n_places(self) -> int:
@@ -56,6 +89,64 @@ class ClassifierBank(NamedTuple):
 
     def nbytes(self) -> int:
         return int(sum(np.asarray(x).nbytes for x in jax.tree_util.tree_leaves(self.params)))
+
+
+class PlaceIndex(NamedTuple):
+    """What selects a query's place, per place (K places); frame ids are of the place's source."""
+
+    mean_xy: np.ndarray  # (K, 2) float64 mean position of the place's frames
+    keyframe_xy: np.ndarray  # (K, 2) float64 position of its keyframe
+    keyframe_grid: np.ndarray  # (K, G, C) LCF grid of its keyframe (storage dtype)
+    frames: np.ndarray  # (K, 3) int64 first, keyframe, last frame in its source sequence
+    source: np.ndarray  # (K,) int32 index into ``manifest["sources"]``
+
+    @property
+    def n_places(self) -> int:
+        return int(self.source.shape[0])
+
+    def nbytes(self) -> int:
+        return int(sum(np.asarray(x).nbytes for x in self))
+
+
+class Track(NamedTuple):
+    """The map's poses (no images, no features): the pose prior's "nearest map frame"."""
+
+    xy: np.ndarray  # (N, 2) float64 position of every map frame
+    place: np.ndarray  # (N,) int32 its place
+
+    def nbytes(self) -> int:
+        return int(self.xy.nbytes + self.place.nbytes)
+
+
+class Bank(NamedTuple):
+    """A self-contained bank: both predictors of every place, the place index, the manifest.
+
+    ``manifest`` (JSON): ``format``, ``classifier`` (family settings), ``dim``, ``scaling``,
+    ``extractor`` (``sift``/``lcf``: ``identity`` and ``config``; lcf also ``image_size``,
+    ``grid_shape``), ``nuisance`` (the query-time ``tn`` and ``drop``), ``config`` (the whole run
+    config), ``sources`` (``name`` and ``dataset`` config of each sequence places came from).
+    """
+
+    anomaly: ClassifierBank
+    nuisance: ClassifierBank | None  # None when the run had no nuisance stage
+    places: PlaceIndex
+    track: Track
+    manifest: dict
+
+    @property
+    def n_places(self) -> int:
+        return self.places.n_places
+
+    def bytes_per_place(self) -> dict[str, float]:
+        """Bytes per place of each part (params and place index; the manifest is shared)."""
+        k = max(self.n_places, 1)
+        nb = 0 if self.nuisance is None else self.nuisance.nbytes()
+        parts = {"anomaly": self.anomaly.nbytes(), "nuisance": nb,
+                 "places": self.places.nbytes() + self.track.nbytes()}  # fmt: skip
+        return {**{p: v / k for p, v in parts.items()}, "total": sum(parts.values()) / k}
+
+
+# ----------------------------------------------------------------------------- scoring
 
 
 def score_queries(
@@ -82,11 +173,29 @@ def _score(apply, params, x, place):
 _score = jax.jit(_score, static_argnums=0)
 
 
+def family_of(manifest: dict) -> ClassifierFamily:
+    """The classifier family a bank's manifest names (``classifier`` settings)."""
+    c = manifest["classifier"]
+    if c["family"] == "linear_svm":
+        return linear_svm(loss=c["loss"])
+    if c["family"] == "mlp":
+        return mlp(hidden=c["hidden"])
+    raise BankError(f"bank classifier.family={c['family']!r}: expected linear_svm | mlp")
+
+
+# ----------------------------------------------------------------------------- place edits
+
+
 def remove_places(bank: ClassifierBank, ids) -> ClassifierBank:
     """A bank without the given places (e.g. after the robot found a place changed)."""
-    keep = np.setdiff1d(np.arange(bank.n_places), np.asarray(ids))
-    params = jax.tree_util.tree_map(lambda leaf: leaf[keep], bank.params)
-    return bank._replace(params=params, trained=bank.trained[keep])
+    return take_places(bank, np.setdiff1d(np.arange(bank.n_places), np.asarray(ids)))
+
+
+def take_places(bank: ClassifierBank, ids) -> ClassifierBank:
+    """The bank of places ``ids`` (in that order)."""
+    ids = np.asarray(ids, np.int64)
+    params = jax.tree_util.tree_map(lambda leaf: np.asarray(leaf)[ids], bank.params)
+    return bank._replace(params=params, trained=bank.trained[ids], meta=_meta_take(bank, ids))
 
 
 def replace_places(bank: ClassifierBank, ids, params: Any, trained) -> ClassifierBank:
@@ -98,6 +207,132 @@ def replace_places(bank: ClassifierBank, ids, params: Any, trained) -> Classifie
     flags = bank.trained.copy()
     flags[ids] = np.asarray(trained)
     return bank._replace(params=new, trained=flags)
+
+
+def concat_places(a: ClassifierBank, b: ClassifierBank) -> ClassifierBank:
+    """``a``'s places then ``b``'s (same family and scaling; ``a``'s params stay bit-identical)."""
+    if (a.family, a.scaling) != (b.family, b.scaling):
+        raise BankError(
+            f"cannot join a {a.family}/{a.scaling} bank and a {b.family}/{b.scaling} bank"
+        )
+    params = jax.tree_util.tree_map(
+        lambda x, y: np.concatenate([np.asarray(x), np.asarray(y)]), a.params, b.params
+    )
+    meta = dict(a.meta)
+    for k in _PER_PLACE_META:
+        if k in a.meta and k in b.meta:
+            meta[k] = list(a.meta[k]) + list(b.meta[k])
+    meta["n_untrained"] = int((~a.trained).sum() + (~b.trained).sum())
+    return ClassifierBank(a.family, params, np.concatenate([a.trained, b.trained]), a.scaling, meta)
+
+
+def _meta_take(bank: ClassifierBank, ids: np.ndarray) -> dict:
+    meta = dict(bank.meta)
+    for k in _PER_PLACE_META:
+        if k in meta and len(meta[k]) == bank.n_places:
+            meta[k] = [meta[k][i] for i in ids]
+    if "n_untrained" in meta:
+        meta["n_untrained"] = int((~bank.trained[ids]).sum())
+    return meta
+
+
+def take(bank: Bank, ids) -> Bank:
+    """The bank of places ``ids`` (in that order): predictors and place index alike."""
+    ids = np.asarray(ids, np.int64)
+    if ids.size and (ids.min() < 0 or ids.max() >= bank.n_places):
+        raise BankError(f"places={ids.tolist()}: the bank has places 0..{bank.n_places - 1}")
+    nb = None if bank.nuisance is None else take_places(bank.nuisance, ids)
+    places = PlaceIndex(*(np.asarray(x)[ids] for x in bank.places))
+    new_id = np.full(bank.n_places, -1, np.int64)
+    new_id[ids] = np.arange(len(ids))
+    rows = np.flatnonzero(new_id[bank.track.place] >= 0)
+    rows = rows[np.argsort(new_id[bank.track.place[rows]], kind="stable")]  # follow ``ids``
+    track = Track(bank.track.xy[rows], new_id[bank.track.place[rows]].astype(np.int32))
+    return Bank(take_places(bank.anomaly, ids), nb, places, track, bank.manifest)
+
+
+def remove(bank: Bank, ids) -> Bank:
+    """The bank without places ``ids``; the others keep their order (and their bits)."""
+    ids = np.asarray(ids, np.int64).reshape(-1)
+    bad = ids[(ids < 0) | (ids >= bank.n_places)]
+    if bad.size:
+        raise BankError(f"places={bad.tolist()}: the bank has places 0..{bank.n_places - 1}")
+    return take(bank, np.setdiff1d(np.arange(bank.n_places), ids))
+
+
+def append(bank: Bank, new: Bank) -> Bank:
+    """``bank``'s places then ``new``'s; existing places stay bit-identical.
+
+    ``new`` must come from the same extractor, family, scaling and nuisance setting; its
+    sources are merged into ``bank``'s (a source already there keeps its index).
+    """
+    check_compatible(bank.manifest, new.manifest)
+    if (bank.nuisance is None) != (new.nuisance is None):
+        raise BankError("cannot join a bank with a nuisance predictor and one without")
+    sources = list(bank.manifest["sources"])
+    index = []
+    for s in new.manifest["sources"]:
+        if s not in sources:
+            sources.append(s)
+        index.append(sources.index(s))
+    moved = new.places._replace(source=np.asarray(index, np.int32)[new.places.source])
+    places = PlaceIndex(*(np.concatenate([a, b]) for a, b in zip(bank.places, moved, strict=True)))
+    nb = None if bank.nuisance is None else concat_places(bank.nuisance, new.nuisance)
+    track = Track(
+        np.concatenate([bank.track.xy, new.track.xy]),
+        np.concatenate([bank.track.place, new.track.place + bank.n_places]).astype(np.int32),
+    )
+    manifest = {**bank.manifest, "sources": sources}
+    return Bank(concat_places(bank.anomaly, new.anomaly), nb, places, track, manifest)
+
+
+# ----------------------------------------------------------------------------- checks
+
+
+_SAME = ("format", "dim", "scaling")
+
+
+def check_compatible(have: dict, new: dict) -> None:
+    """Two manifests describe banks that can be joined; BankError naming both sides otherwise."""
+    for key in _SAME:
+        if have.get(key) != new.get(key):
+            raise BankError(f"bank {key}: {have.get(key)!r} in the bank, {new.get(key)!r} new")
+    if have["classifier"]["family"] != new["classifier"]["family"]:
+        raise BankError(
+            f"bank classifier: {have['classifier']['family']!r} in the bank, "
+            f"{new['classifier']['family']!r} new"
+        )
+    for what in ("sift", "lcf"):
+        check_extractor(have, what, new["extractor"][what]["identity"])
+
+
+def check_extractor(manifest: dict, what: str, identity: str) -> None:
+    """The bank's ``what`` (sift | lcf) extractor is ``identity``; BankError naming both."""
+    mine = manifest["extractor"][what]["identity"]
+    if mine != identity:
+        raise BankError(
+            f"{what} extractor mismatch: the bank was made with {mine!r}, "
+            f"this one is {identity!r} (re-extract with the bank's settings or retrain the bank)"
+        )
+
+
+def _check_loaded(path: Path, bank: Bank) -> None:
+    """Dimensions agree across the parts: params, place index, manifest."""
+    m, k = bank.manifest, bank.n_places
+    for name, cb in (("anomaly", bank.anomaly), ("nuisance", bank.nuisance)):
+        if cb is not None and cb.n_places != k:
+            raise BankError(f"{path}: {name} predictors for {cb.n_places} places, index has {k}")
+    grid = bank.places.keyframe_grid
+    lcf = m["extractor"]["lcf"]
+    want = (int(np.prod(lcf["grid_shape"])), int(lcf["dim"]))
+    if tuple(grid.shape[1:]) != want:
+        raise BankError(
+            f"{path}: keyframe LCF grids are {tuple(grid.shape[1:])} (cells, dim), the manifest's "
+            f"extractor {lcf['identity']!r} gives {want}"
+        )
+
+
+# ----------------------------------------------------------------------------- one checkpoint
 
 
 def save_bank(path: str | Path, bank: ClassifierBank) -> Path:
@@ -120,9 +355,7 @@ def save_bank(path: str | Path, bank: ClassifierBank) -> Path:
         "n_places": bank.n_places,
         "meta": bank.meta,
     }
-    tmp = path / "meta.json.tmp"
-    tmp.write_text(json.dumps(meta, indent=1, default=_json_default))
-    tmp.replace(path / "meta.json")  # last: marks the checkpoint complete
+    _write_json_atomic(path / "meta.json", meta)  # last: marks the checkpoint complete
     return path
 
 
@@ -145,14 +378,137 @@ def load_bank(path: str | Path, family: ClassifierFamily, dim: int = 128) -> Cla
         raise BankError(f"{path}: {trained.shape[0]} trained flags for {meta['n_places']} places")
     if meta["family"] != family.name:
         raise BankError(f"{path}: a {meta['family']} bank, not {family.name}")
-    treedef = jax.tree_util.tree_structure(family.init(jax.random.key(0), dim))
-    leaves = [tree["leaves"][k] for k in sorted(tree["leaves"])]
+    template = family.init(jax.random.key(0), dim)
+    treedef = jax.tree_util.tree_structure(template)
+    leaves = [np.asarray(tree["leaves"][k]) for k in sorted(tree["leaves"])]
     if len(leaves) != treedef.num_leaves:
         raise BankError(
             f"{path}: {len(leaves)} arrays, the {family.name} family has {treedef.num_leaves}"
         )
+    for leaf, want in zip(leaves, jax.tree_util.tree_leaves(template), strict=True):
+        if leaf.shape[1:] != np.shape(want):
+            raise BankError(
+                f"{path}: a parameter of shape {leaf.shape[1:]} per place, the {family.name} "
+                f"family at descriptor dim {dim} has {np.shape(want)}"
+            )
     params = jax.tree_util.tree_unflatten(treedef, leaves)
     return ClassifierBank(meta["family"], params, trained, meta["scaling"], meta["meta"])
+
+
+# ----------------------------------------------------------------------------- bank/ directory
+
+
+def _version_dirs(root: Path) -> dict[int, Path]:
+    folder = root / "versions"
+    if not folder.is_dir():
+        return {}
+    return {int(p.name): p for p in folder.iterdir() if p.name.isdigit()}
+
+
+def current_version(root: str | Path) -> int:
+    """The version ``root/CURRENT`` points at; BankError when ``root`` is not a bank."""
+    root = Path(root)
+    pointer = root / "CURRENT"
+    if not pointer.is_file():
+        raise BankError(
+            f"{root}: not a bank directory (no CURRENT file; a run writes one to RUN_DIR/bank)"
+        )
+    text = pointer.read_text().strip()
+    if not text.isdigit() or int(text) not in _version_dirs(root):
+        raise BankError(f"{pointer}: points at {text!r}, which is not a saved version")
+    return int(text)
+
+
+def versions(root: str | Path) -> list[dict[str, Any]]:
+    """Every complete version: ``version``, ``op``, ``parent``, ``created``, ``n_places``,
+    ``current``; oldest first."""
+    root = Path(root)
+    cur = current_version(root)
+    out = []
+    for n, path in sorted(_version_dirs(root).items()):
+        if not (path / "manifest.json").is_file():
+            continue
+        m = json.loads((path / "manifest.json").read_text())
+        out.append({"version": n, **m.get("history", {}), "n_places": m.get("n_places"),
+                    "current": n == cur})  # fmt: skip
+    return out
+
+
+def save(root: str | Path, bank: Bank, *, op: str, parent: int | None = None) -> int:
+    """Writes ``bank`` as the next version of ``root`` and points CURRENT at it; returns it.
+
+    Everything is written to a temporary folder that is renamed into ``versions/NNNN`` only
+    when complete, and CURRENT is replaced (tmp + rename) last: an exception or a kill at any
+    point leaves CURRENT on the last good version.
+    """
+    from omegaconf import OmegaConf
+
+    root = Path(root).absolute()
+    (root / "versions").mkdir(parents=True, exist_ok=True)
+    for stale in (root / "versions").glob(".tmp-*"):  # left by an interrupted save
+        shutil.rmtree(stale, ignore_errors=True)
+    n = max(_version_dirs(root), default=0) + 1
+    tmp = root / "versions" / f".tmp-{n:04d}-{os.getpid()}"
+    tmp.mkdir()
+    save_bank(tmp / "anomaly", bank.anomaly)
+    if bank.nuisance is not None:
+        save_bank(tmp / "nuisance", bank.nuisance)
+    np.savez(tmp / "places.npz", **bank.places._asdict(),
+             **{f"track_{k}": v for k, v in bank.track._asdict().items()})  # fmt: skip
+    (tmp / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(bank.manifest["config"])))
+    history = {"op": op, "parent": parent,
+               "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}  # fmt: skip
+    manifest = {**bank.manifest, "format": BANK_DIR_FORMAT, "n_places": bank.n_places,
+                "history": history}  # fmt: skip
+    _write_json_atomic(tmp / "manifest.json", manifest)  # last inside the version
+    tmp.rename(root / "versions" / f"{n:04d}")
+    pointer = root / "CURRENT.tmp"
+    pointer.write_text(f"{n:04d}\n")
+    pointer.replace(root / "CURRENT")
+    return n
+
+
+def load(root: str | Path, version: int | None = None) -> Bank:
+    """Reads the CURRENT (or the given) version of the bank directory ``root``.
+
+    Raises:
+      BankError: naming the path when it is not a bank, a version is missing or half-written,
+        the format is another one, or the parts disagree on the number of places or dimensions.
+    """
+    root = Path(root).absolute()
+    if not root.is_dir():
+        raise BankError(f"bank={root}: no such directory")
+    n = current_version(root) if version is None else int(version)
+    path = _version_dirs(root).get(n)
+    if path is None or not (path / "manifest.json").is_file():
+        have = [v["version"] for v in versions(root)]
+        raise BankError(f"{root}: no complete version {n} (versions: {have})")
+    manifest = json.loads((path / "manifest.json").read_text())
+    if manifest.get("format") != BANK_DIR_FORMAT:
+        raise BankError(
+            f"{path}: bank format {manifest.get('format')!r}, this code reads {BANK_DIR_FORMAT}"
+        )
+    family, dim = family_of(manifest), int(manifest["dim"])
+    anomaly = load_bank(path / "anomaly", family, dim)
+    nuisance = load_bank(path / "nuisance", family, dim) if (path / "nuisance").is_dir() else None
+    with np.load(path / "places.npz") as z:
+        places = PlaceIndex(**{k: z[k] for k in PlaceIndex._fields})
+        track = Track(**{k: z[f"track_{k}"] for k in Track._fields})
+    bank = Bank(anomaly, nuisance, places, track, manifest)
+    _check_loaded(path, bank)
+    return bank
+
+
+def restore(root: str | Path, version: int) -> int:
+    """Writes version ``version`` again as a new version (history only grows); returns it."""
+    bank = load(root, version)
+    return save(root, bank, op=f"restore {int(version)}", parent=current_version(root))
+
+
+def _write_json_atomic(path: Path, obj: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=_json_default))
+    tmp.replace(path)
 
 
 def _json_default(x):
@@ -160,4 +516,73 @@ def _json_default(x):
         return x.tolist()
     if isinstance(x, np.generic):
         return x.item()
+    if isinstance(x, tuple):
+        return list(x)
     raise TypeError(f"not json-serialisable: {type(x).__name__}")
+
+
+# ----------------------------------------------------------------------------- from a run
+
+
+def from_run(
+    cfg: Config,
+    seq: Sequence,
+    map_frames: np.ndarray,
+    table: PlaceTable,
+    anomaly: ClassifierBank,
+    nuisance: ClassifierBank | None,
+) -> Bank:
+    """The self-contained bank of a trained map: predictors, place index, manifest.
+
+    Args:
+      cfg: the run's config (recorded whole; its extractor settings are the bank's).
+      seq: the map sequence; only its keyframes' images are read (their LCF grids, from the
+        feature cache when the appearance cue has it, else extracted).
+      map_frames: (M,) frames of ``seq`` that make the map (``table`` indexes them).
+      table: the places (UPD).
+      anomaly, nuisance: the trained predictors (``nuisance`` None when off).
+    """
+    frames = np.asarray(map_frames)[np.stack([table.first, table.keyframe, table.last], 1)]
+    grid, lcf_info = _keyframe_grids(cfg, seq, frames[:, 1])
+    places = PlaceIndex(
+        np.asarray(table.mean_xy, np.float64), np.asarray(seq.xy, np.float64)[frames[:, 1]],
+        grid, frames.astype(np.int64), np.zeros(table.n_places, np.int32),
+    )  # fmt: skip
+    sift_cfg = cfg.features.sift
+    manifest = {
+        "format": BANK_DIR_FORMAT,
+        "classifier": dataclasses.asdict(cfg.classifier),
+        "dim": int(jax.tree_util.tree_leaves(anomaly.params)[0].shape[-1]),
+        "scaling": cfg.classifier.scaling,
+        "extractor": {
+            "sift": {"identity": sift_identity(sift_cfg), "config": dataclasses.asdict(sift_cfg)},
+            "lcf": lcf_info,
+        },
+        "nuisance": {
+            "tn": float(cfg.nuisance.tn) if nuisance is not None else 0.0,
+            "drop": cfg.nuisance.drop,
+        },
+        "config": dataclasses.asdict(cfg),
+        "sources": [{"name": seq.name, "dataset": dataclasses.asdict(cfg.dataset)}],
+    }
+    track = Track(np.asarray(seq.xy, np.float64)[map_frames], table.place.astype(np.int32))
+    return Bank(anomaly, nuisance, places, track, manifest)
+
+
+def _keyframe_grids(cfg: Config, seq: Sequence, keyframes: np.ndarray) -> tuple[np.ndarray, dict]:
+    """(K, G, C) LCF grids of the keyframes and the LCF part of the manifest."""
+    lcf_cfg = cfg.features.lcf
+    size = frame_size(lcf_cfg, seq.path(0))  # the sequence's own rule: frame 0 sets a 0 size
+    if cfg.upd.name == "appearance":  # already in the feature cache: a load, no extraction
+        grid = np.asarray(extract_lcf(seq, cfg.features, cfg.paths.cache_dir).grid[keyframes])
+    else:
+        fixed = dataclasses.replace(lcf_cfg, image_width=size[0], image_height=size[1])
+        grid = lcf_images([seq.path(int(k)) for k in keyframes], fixed).grid
+    info = {
+        "identity": lcf_identity(lcf_cfg, size),
+        "config": dataclasses.asdict(lcf_cfg),
+        "image_size": list(size),
+        "grid_shape": list(lcf_grid_shape(lcf_cfg, size)),
+        "dim": int(grid.shape[-1]),
+    }
+    return grid, info

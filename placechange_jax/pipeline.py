@@ -4,7 +4,7 @@ dataset -> loop-closing queries -> features (cached) -> places (UPD) -> nuisance
 anomaly bank -> query stage (place selection, nuisance filter, anomaly ranking) -> reports.
 
 Each stage is a plain function over arrays; this module only wires them, times them and writes
-the run directory (``summary.json``, ``queries.csv``, ``banks/``, figures). What each setting
+the run directory (``summary.json``, ``queries.csv``, ``bank/``, figures). What each setting
 recomputes: ``dataset.*``/``features.*`` -> everything (features are cached by extractor config,
 so a rerun only reloads them); ``upd.*`` -> places and both banks; ``nuisance.tn`` -> the query
 stage only (``experiment.tn_sweep`` evaluates several Tn on one pair of banks); ``selection.*``
@@ -29,8 +29,9 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from placechange_jax import bank as bank_dir
 from placechange_jax import evaluate
-from placechange_jax.bank import ClassifierBank, save_bank, score_queries
+from placechange_jax.bank import ClassifierBank, score_queries
 from placechange_jax.config import ClassifierConfig, Config, ConfigError, validate
 from placechange_jax.data import experience_seed, load_dataset
 from placechange_jax.data.queries import Queries, select_queries
@@ -118,6 +119,8 @@ def train_sets(
         mask = mask & valid[:, None]
         # SVMlight's default C is a property of each SVM's own training set: one per place.
         c = cfg.c if cfg.c is not None else svmlight_c(x, mask, per_place=True)
+        if cfg.c_points is not None:  # (P,): the same weight per point in every place
+            c = c * cfg.c_points / np.maximum(mask.sum(axis=1), 1)
         if cfg.workers == "processes":
             train, slices = train_bank_processes, {"processes": cfg.threads or None}
         else:
@@ -471,10 +474,8 @@ def run_queries(
 def write_outputs(
     cfg: Config, out: Path, inputs: Inputs, places: Places, banks: Banks, stage: QueryStage
 ) -> list[str]:
-    """Outputs stage: both banks (with their place table), ``queries.csv`` and the figures."""
-    save_bank(out / "banks" / "anomaly", _with_places(banks.anomaly, places.table))
-    if banks.nuisance is not None:
-        save_bank(out / "banks" / "nuisance", _with_places(banks.nuisance, places.table))
+    """Outputs stage: the self-contained ``bank/`` (version 1), ``queries.csv`` and the figures."""
+    bank_dir.save(out / "bank", _with_places(cfg, inputs, places, banks), op="train")
     _write_queries_csv(out / "queries.csv", inputs.seq, stage.batch, stage.result)
     if not cfg.experiment.figures:
         return []
@@ -598,10 +599,11 @@ def run(cfg: Config) -> dict[str, Any]:
     return summary
 
 
-def _with_places(bank: ClassifierBank, table: PlaceTable) -> ClassifierBank:
-    meta = dict(bank.meta)
-    meta["places"] = {k: np.asarray(v).tolist() for k, v in table._asdict().items()}
-    return bank._replace(meta=meta)
+def _with_places(cfg: Config, inputs: Inputs, places: Places, banks: Banks) -> bank_dir.Bank:
+    """Both predictors with the place index and extractor settings: what ``bank/`` holds."""
+    return bank_dir.from_run(
+        cfg, inputs.seq, inputs.map_frames, places.table, banks.anomaly, banks.nuisance
+    )
 
 
 def _write_queries_csv(path: Path, seq: Sequence, batch: QueryBatch, result: dict) -> None:
