@@ -22,6 +22,7 @@ from omegaconf import OmegaConf
 __all__ = [
     "AnomalyConfig",
     "ClassifierConfig",
+    "ComputeConfig",
     "Config",
     "ConfigError",
     "DatasetConfig",
@@ -129,6 +130,9 @@ class ClassifierConfig:
     family: str = "linear_svm"  # linear_svm | mlp
     loss: str = "hinge"  # hinge | squared_hinge
     c: float | None = None  # None = SVMlight's default 1 / mean(x.x)
+    # C as a per-point weight: a place trained on n points gets C * c_points / n, so every
+    # place's hinge term weighs the same against its regulariser whatever its size (None: off).
+    c_points: int | None = None
     scaling: str = "l2"  # l2 | rootsift | none
     steps: int = 300
     tol: float = 1e-4
@@ -187,6 +191,19 @@ class ExperimentConfig:
 
 
 @dataclass(frozen=True)
+class ComputeConfig:
+    # The place axis of training and scoring sharded over every visible device (a 1-D mesh
+    # named `places`): auto = when more than one device is visible | on | off.
+    shard: str = "auto"
+    # jax.distributed.initialize at the start of the run (several hosts); the three settings
+    # below are passed on, null = detected from the cluster (SLURM, Open MPI).
+    distributed: bool = False
+    coordinator_address: str | None = None  # "host:port" of process 0
+    num_processes: int | None = None
+    process_id: int | None = None
+
+
+@dataclass(frozen=True)
 class Config:
     dataset: DatasetConfig = field(default_factory=DatasetConfig)
     features: FeaturesConfig = field(default_factory=FeaturesConfig)
@@ -197,6 +214,7 @@ class Config:
     selection: SelectionConfig = field(default_factory=SelectionConfig)
     paths: PathsConfig = field(default_factory=PathsConfig)
     experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
+    compute: ComputeConfig = field(default_factory=ComputeConfig)
     seed: int = 0
     output_dir: str | None = None  # filled from Hydra's runtime.output_dir by the CLI
 
@@ -211,6 +229,7 @@ _GROUPS: dict[str, type] = {
     "selection": SelectionConfig,
     "paths": PathsConfig,
     "experiment": ExperimentConfig,
+    "compute": ComputeConfig,
 }
 
 
@@ -314,6 +333,8 @@ def validate(cfg: Config) -> Config:
         _fail("classifier.threads", c.threads, "must be >= 0 (0 = one per core)")
     if c.workers not in ("threads", "processes"):
         _fail("classifier.workers", c.workers, "expected threads | processes")
+    if c.c_points is not None and c.c_points < 1:
+        _fail("classifier.c_points", c.c_points, "expected null or a number of points >= 1")
     if c.sampling not in ("seeded", "strided"):
         _fail("classifier.sampling", c.sampling, "expected seeded | strided")
     if c.place_chunk < 1 or c.max_points < 2:
@@ -331,7 +352,22 @@ def validate(cfg: Config) -> Config:
     for tn in cfg.experiment.tn_sweep:
         if not 0 <= tn < 100:
             _fail("experiment.tn_sweep", tn, "every Tn is a percentage in [0, 100)")
+    _validate_compute(cfg.compute)
     return cfg
+
+
+def _validate_compute(m: ComputeConfig) -> None:
+    """Sharding mode and the jax.distributed settings (each optional: null = auto-detected)."""
+    if m.shard not in ("auto", "on", "off"):
+        _fail("compute.shard", m.shard, "expected auto | on | off")
+    if m.num_processes is not None and m.num_processes < 1:
+        _fail("compute.num_processes", m.num_processes, "must be >= 1 (or null to detect)")
+    if m.process_id is not None and not 0 <= m.process_id < (m.num_processes or m.process_id + 1):
+        _fail("compute.process_id", m.process_id, "must lie in [0, compute.num_processes)")
+    if m.coordinator_address is not None:
+        host, _, port = m.coordinator_address.rpartition(":")
+        if not host or not port.isdigit():
+            _fail("compute.coordinator_address", m.coordinator_address, "expected host:port")
 
 
 def _validate_nuisance(n: NuisanceConfig) -> None:

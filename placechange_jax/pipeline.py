@@ -44,12 +44,17 @@ from placechange_jax.features import (
     pad_frames,
 )
 from placechange_jax.features.store import cache_key
+from placechange_jax.ops.shard import initialize_distributed, use_sharding
 from placechange_jax.ops.svm import svmlight_c
 from placechange_jax.places import PlaceTable, make_places
 from placechange_jax.predictors import sets as S
 from placechange_jax.predictors.families import ClassifierFamily, linear_svm, mlp
 from placechange_jax.predictors.scaling import scale_descriptors
-from placechange_jax.predictors.train import train_bank_processes, train_bank_threaded
+from placechange_jax.predictors.train import (
+    train_bank_processes,
+    train_bank_sharded,
+    train_bank_threaded,
+)
 from placechange_jax.provenance import provenance
 
 __all__ = [
@@ -103,11 +108,13 @@ def train_sets(
     cfg: ClassifierConfig,
     key: jax.Array,
     what: str,
+    shard: bool = False,
 ) -> ClassifierBank:
     """Trains one predictor per place of ``sets``, in equal chunks of places (bounded memory).
 
     Every chunk has the same shape (the last one is padded with empty places), so the trainer
-    compiles once whatever the number of places.
+    compiles once whatever the number of places. ``shard``: each chunk's places are spread over
+    every device (``compute.shard``) instead of threads or worker processes.
     """
     n_places = sets.rows.shape[0]
     chunk = min(cfg.place_chunk, n_places)
@@ -121,7 +128,9 @@ def train_sets(
         c = cfg.c if cfg.c is not None else svmlight_c(x, mask, per_place=True)
         if cfg.c_points is not None:  # (P,): the same weight per point in every place
             c = c * cfg.c_points / np.maximum(mask.sum(axis=1), 1)
-        if cfg.workers == "processes":
+        if shard:
+            train, slices = train_bank_sharded, {}
+        elif cfg.workers == "processes":
             train, slices = train_bank_processes, {"processes": cfg.threads or None}
         else:
             train, slices = train_bank_threaded, {"threads": cfg.threads}
@@ -415,7 +424,8 @@ def train_nuisance_bank(
         experience, max_negatives=n.max_negatives, scaling=cfg.classifier.scaling,
         seed=cfg.seed, positives=n.positives, sampling=sampling,
     )  # fmt: skip
-    bank = train_sets(family, npool, nsets, cfg.classifier, key, "nuisance")
+    shard = use_sharding(cfg.compute.shard)
+    bank = train_sets(family, npool, nsets, cfg.classifier, key, "nuisance", shard)
     map_rows = places.of_frame[np.repeat(np.arange(len(inputs.seq)), sift.counts())] >= 0
     bank.meta["matched_fraction"] = float(matched[map_rows].mean())
     return bank
@@ -437,7 +447,7 @@ def train_anomaly_bank(
         mining=cfg.anomaly.mining, max_ref_dist_m=d.max_ref_dist_m, min_travel_m=d.min_travel_m,
         scaling=ccfg.scaling, seed=cfg.anomaly.seed, sampling=ccfg.sampling,
     )  # fmt: skip
-    return train_sets(family, apool, asets, ccfg, key, "anomaly")
+    return train_sets(family, apool, asets, ccfg, key, "anomaly", use_sharding(cfg.compute.shard))
 
 
 def run_queries(
@@ -455,11 +465,12 @@ def run_queries(
     )  # fmt: skip
     batch = query_batch(inputs.seq, feats.sift, inputs.queries, np.asarray(place),
                         cfg.classifier.scaling)  # fmt: skip
-    anomaly = score_queries(family, banks.anomaly, batch.x, batch.place)
+    shard = use_sharding(cfg.compute.shard)
+    anomaly = score_queries(family, banks.anomaly, batch.x, batch.place, shard=shard)
     nuisance = (
         None
         if banks.nuisance is None
-        else score_queries(family, banks.nuisance, batch.x, batch.place)
+        else score_queries(family, banks.nuisance, batch.x, batch.place, shard=shard)
     )
     tn = cfg.nuisance.tn if cfg.nuisance.enabled else 0.0
     drop = cfg.nuisance.drop
@@ -561,6 +572,7 @@ def run(cfg: Config) -> dict[str, Any]:
     each timed under its name in ``summary["seconds"]``.
     """
     cfg = validate(cfg)
+    initialize_distributed(cfg.compute)  # before any JAX computation; no-op unless configured
     out = Path(cfg.output_dir or "outputs/run").absolute()
     out.mkdir(parents=True, exist_ok=True)
     timer = _Timer()

@@ -186,3 +186,39 @@ def test_nuisance_options_reach_the_stages(home):
     assert s["settings"]["classifier"]["sampling"] == "strided"
     assert s["n_queries"] >= 1 and 1 <= s["mean_rank"]
     assert "nuisance" in s["seconds"] and s["bank_bytes"]["nuisance"] > 0
+
+
+def test_c_points_gives_every_point_the_same_weight():
+    """classifier.c_points: a place of n points is trained with C * c_points / n — the same bank
+    as training each place alone with that C (a plain per-place reference)."""
+    import dataclasses as dc
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from placechange_jax.config import ClassifierConfig
+    from placechange_jax.ops.svm import train_svm_bank
+    from placechange_jax.pipeline import make_family, train_sets
+    from placechange_jax.predictors.sets import TrainingSets, gather
+
+    rng = np.random.default_rng(0)
+    pool = rng.integers(0, 255, (400, 128)).astype(np.uint8)
+    sizes = [40, 160]  # two places, 4x apart in size
+    rows = np.zeros((2, 160), np.int64)
+    mask = np.zeros((2, 160), bool)
+    y = np.zeros((2, 160), np.float32)
+    for p, n in enumerate(sizes):
+        rows[p, :n] = rng.choice(400, n, replace=False)
+        mask[p, :n] = True
+        y[p, :n] = np.where(np.arange(n) % 2, 1.0, -1.0)
+    sets = TrainingSets(rows, y, mask)
+    cfg = dc.replace(ClassifierConfig(), c=0.5, c_points=80, threads=1)
+    bank = train_sets(make_family(cfg), pool, sets, cfg, jax.random.key(0), "anomaly")
+    x, yy, m = gather(pool, sets, np.arange(2), cfg.scaling)
+    for p, n in enumerate(sizes):
+        ref = train_svm_bank(
+            jnp.asarray(x[p : p + 1]), jnp.asarray(yy[p : p + 1]), jnp.asarray(m[p : p + 1]),
+            jnp.asarray([0.5 * 80 / n]), tol=cfg.tol,
+        )  # fmt: skip
+        np.testing.assert_allclose(np.asarray(bank.params.w)[p], np.asarray(ref.w)[0], atol=2e-3)

@@ -2,6 +2,7 @@
 family: linear_svm
 loss: hinge
 c: null
+c_points: null  # C as a per-point weight: C * c_points / n for a place of n points
 scaling: l2
 steps: 300
 tol: 1e-4
