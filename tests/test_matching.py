@@ -428,3 +428,48 @@ def test_farthest_points_bad_input():
         farthest_points(np.zeros((3, 4)), np.zeros((3, 5)))
     with pytest.raises(ValueError, match="s_mask"):
         farthest_points(np.zeros((3, 4)), np.zeros((5, 4)), None, np.ones(4, bool))
+
+
+def _duplicated_candidates(seed: int, m: int = 2000, n: int = 600, d: int = 128):
+    """RootSIFT-like unit rows where a few far rows are copied to many later positions."""
+    rng = np.random.default_rng(seed)
+    s = np.sqrt(rng.integers(0, 60, (m, d)).astype(np.float32))
+    s /= np.linalg.norm(s, axis=1, keepdims=True)
+    q = np.sqrt(rng.integers(0, 60, (n, d)).astype(np.float32))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    far = rng.choice(m, 20, replace=False)
+    s[far] *= -3.0  # far from every query: most queries' farthest point is one of these
+    for a in far:
+        s[rng.choice(m, 15, replace=False)] = s[a]  # copies land before and after, any chunk
+    return q, s
+
+
+@pytest.mark.parametrize(  # (50, 13, 8) gave the later copy before the first-copy map
+    "q_chunk,s_chunk,refine,masked",
+    [(4096, 256, 128, False), (50, 13, 8, False), (50, 13, 8, True), (16, 7, 3, True)],
+)
+def test_farthest_points_duplicated_rows_go_to_the_first_copy(q_chunk, s_chunk, refine, masked):
+    q, s = _duplicated_candidates(seed=1)
+    sm = None
+    if masked:  # masking a first copy hands the win to the next valid copy
+        sm = np.random.default_rng(1).random(len(s)) < 0.8
+    got = np.asarray(
+        farthest_points(q, s, None, sm, q_chunk=q_chunk, s_chunk=s_chunk, refine_batch=refine)
+    )
+    want, d = _np_farthest(q, s, None, sm)  # float64 brute force: exact ties -> lowest index
+    np.testing.assert_allclose(_sq_dist(q, s, got), d.max(1), rtol=1e-6)
+    np.testing.assert_array_equal(got, want)
+
+
+def test_first_copies_matches_numpy_unique():
+    rng = np.random.default_rng(15)
+    s = rng.integers(0, 3, (300, 4)).astype(np.float32)  # many duplicated rows
+    s[5] = -0.0 * s[5]  # -0.0 and +0.0 rows are the same point
+    s[7] = 0.0
+    valid = rng.random(300) < 0.7
+    got = np.asarray(matching._first_copies(jnp.asarray(s), jnp.asarray(valid)))
+    want = np.array([np.flatnonzero((s == row).all(1) & valid)[0] for row in s[valid]])
+    np.testing.assert_array_equal(got[valid], want)  # plain loop: lowest valid equal row
+    with jax.enable_x64(True):
+        got64 = matching._first_copies(jnp.asarray(s, jnp.float64), jnp.asarray(valid))
+    np.testing.assert_array_equal(np.asarray(got64)[valid], want)

@@ -13,8 +13,10 @@ Both reduce a squared-L2 score matrix built with the matmul expansion
 Ties go to the lowest index (NumPy ``argmin``/``argmax`` semantics): within a tile the first
 extremal index is taken, across tiles only a strictly better value replaces the running best.
 uint8 SIFT descriptors are cast to float32; for them every term of the expansion is an integer
-below 2**24, so float32 distances are exact and ties are resolved exactly. Masked-out rows never
-win and never count; rows with nothing valid to match get −1.
+below 2**24, so float32 distances are exact and ties are resolved exactly. For float rows a
+matmul may round two identical rows differently, so ``farthest_points`` maps its winner to the
+first valid copy of that row (exact ties from duplicated rows, whatever the chunking). Masked-out
+rows never win and never count; rows with nothing valid to match get −1.
 """
 
 from __future__ import annotations
@@ -273,6 +275,53 @@ def _track_lengths(next_row: jax.Array, cap: int) -> jax.Array:
 # ----------------------------------------------------------------------------- farthest points
 
 
+def _mix32(h: jax.Array) -> jax.Array:
+    """MurmurHash3's 32-bit finaliser: an avalanche of every bit of ``h`` (uint32, wrapping)."""
+    h = h ^ (h >> 16)
+    h = h * jnp.uint32(0x85EBCA6B)
+    h = h ^ (h >> 13)
+    h = h * jnp.uint32(0xC2B2AE35)
+    return h ^ (h >> 16)
+
+
+def _row_hashes(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Two independent 32-bit hashes of each row's bit pattern: (M, D) float -> 2 × (M,) uint32."""
+    x = jnp.where(x == 0, jnp.zeros((), x.dtype), x)  # −0.0 and +0.0 are the same point
+    bits = jax.lax.bitcast_convert_type(x, jnp.uint32).reshape(x.shape[0], -1)  # (M, D | 2D)
+    col = jnp.arange(bits.shape[1], dtype=jnp.uint32)
+    return tuple(  # sum of per-element mixes (salted by column): order-sensitive, not linear
+        _mix32(bits ^ _mix32(col * jnp.uint32(2) + jnp.uint32(k))).sum(1, dtype=jnp.uint32)
+        for k in (1, 2)
+    )
+
+
+def _first_copies(s: jax.Array, valid: jax.Array) -> jax.Array:
+    """For each row of ``s``, the lowest index of a valid row equal to it (itself if none).
+
+    Rows are grouped by (validity, two 32-bit hashes) with one stable sort; a group's first
+    index is its lowest. The result is checked by exact row equality, so a hash collision can
+    only miss a duplicate (probability ~2**-64 per pair), never map a row to a different one.
+
+    Args:
+      s: (M, D) float rows.
+      valid: (M,) bool; a valid row's first copy is valid.
+
+    Returns:
+      (M,) int32 indices.
+    """
+    m = s.shape[0]
+    iota = jnp.arange(m, dtype=jnp.int32)
+    h1, h2 = _row_hashes(s)
+    keys = ((~valid).astype(jnp.uint32), h1, h2)
+    *sk, order = jax.lax.sort((*keys, iota), num_keys=3, is_stable=True)  # (M,) each
+    changed = (sk[0][1:] != sk[0][:-1]) | (sk[1][1:] != sk[1][:-1]) | (sk[2][1:] != sk[2][:-1])
+    new = jnp.concatenate([jnp.ones((1,), bool), changed])  # (M,) a group starts here
+    start = jax.lax.cummax(jnp.where(new, iota, 0))  # sorted position of the group's first row
+    first = jnp.zeros((m,), jnp.int32).at[order].set(order[start])
+    same = (s[first] == s).all(1)
+    return jnp.where(same, first, iota)
+
+
 def _farthest_points(
     q: jax.Array,
     s: jax.Array,
@@ -341,6 +390,8 @@ def _farthest_points(
         return jnp.where(jnp.isfinite(best), idx, -1)
 
     idx = jax.lax.map(query_chunk, q2).reshape(-1)[:n]
+    # Identical rows may round differently in different tile columns: the first copy wins.
+    idx = jnp.where(idx >= 0, _first_copies(s, s_mask)[jnp.maximum(idx, 0)], -1)
     if q_mask is not None:
         idx = jnp.where(q_mask.astype(bool), idx, -1)
     return idx.astype(jnp.int32)
