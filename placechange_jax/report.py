@@ -6,10 +6,11 @@ compares every row with a reference row on the queries both ran: the mean-rank g
 ``1 - mean(A)/mean(B)`` with a stratified 95 % bootstrap CI, the per-query win share and a
 Wilcoxon signed-rank p. Writes ``report.md``, ``report.csv`` and ``report.png``.
 
-A config's name is its ``row=`` override when it has one, else its Hydra overrides minus the
-seed-like keys (:data:`SEED_KEYS`), else (no ``.hydra/``) the run folder's name. The seed-like
-values and the dataset's sequence name form the query's *group* (its city / seed): queries are
-paired by (group, query frame) and resampled within their group.
+A config's name is its ``row=`` override (if any) followed by its other method overrides —
+every override but the group keys, ``experiment`` and ``hydra.*`` — or, with no ``.hydra/``,
+the run folder's name. The group keys (the seed-like :data:`SEED_KEYS` and any ``dataset.*``)
+and the dataset's sequence name form the query's *group* (its city / seed / split): queries
+are paired by (group, query frame) and resampled within their group.
 """
 
 from __future__ import annotations
@@ -89,20 +90,31 @@ def _split(override: str) -> tuple[str, str]:
     return key.lstrip("+~"), value
 
 
+def _is_group_key(key: str) -> bool:
+    """Keys that say *which queries* a run answered (its city, seed, dataset): they form the
+    query's group, never the row's name."""
+    return key in SEED_KEYS or key == "dataset" or key.startswith("dataset.")
+
+
+def _is_name_key(key: str) -> bool:
+    return not (_is_group_key(key) or key == "experiment" or key.startswith("hydra."))
+
+
 def config_name(overrides: list[str] | None, fallback: str) -> str:
-    """The row a run belongs to (see the module docstring)."""
+    """The row a run belongs to: its ``row=`` choice, then its other method overrides
+    (everything but the group keys, ``experiment`` and ``hydra.*``), sorted; see the module
+    docstring."""
     if overrides is None:
         return fallback
     pairs = [_split(o) for o in overrides]
-    for key, value in pairs:
-        if key == "row":
-            return value
-    kept = [f"{k}={v}" for k, v in pairs if k not in SEED_KEYS and not k.startswith("hydra.")]
-    return " ".join(kept) or "default"
+    row = [v for k, v in pairs if k == "row"]
+    kept = sorted(f"{k}={v}" for k, v in pairs if k != "row" and _is_name_key(k))
+    return " ".join(row + kept) or "default"
 
 
 def group_key(overrides: list[str] | None, summary: dict) -> str:
-    """The dataset's sequence name and the seed-like values (summary first, then overrides)."""
+    """The dataset's sequence name, the seed-like values (summary first, then overrides) and
+    any other ``dataset.*`` override."""
     given = dict(_split(o) for o in overrides or [])
     found = {
         "seed": summary.get("settings", {}).get("seed"),
@@ -114,6 +126,7 @@ def group_key(overrides: list[str] | None, summary: dict) -> str:
         value = found[key] if found[key] is not None else given.get(key)
         if value is not None:
             parts.append(f"{key}={value}")
+    parts += sorted(f"{k}={v}" for k, v in given.items() if _is_group_key(k) and k not in SEED_KEYS)
     return ",".join(parts)
 
 

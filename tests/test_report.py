@@ -147,3 +147,19 @@ def test_bad_input_is_named(tmp_path):
         report.build_report(runs, ref="nope", n_boot=10)
     with pytest.raises(report.ReportError, match="--metric"):
         report.build_report(runs, metric="f1", n_boot=10)
+
+
+def test_row_names_keep_method_overrides_and_groups_keep_the_dataset():
+    from placechange_jax.report import config_name, group_key
+
+    base = ["experiment=table_a", "row=tn30_ts100", "dataset.city_seed=3"]
+    assert config_name(base, "x") == "tn30_ts100"
+    assert config_name(
+        [*base, "nuisance.positives=unmatched", "classifier.c_points=1024"], "x"
+    ) == ("tn30_ts100 classifier.c_points=1024 nuisance.positives=unmatched")
+    assert config_name(["nuisance=off", "seed=2", "hydra.run.dir=/tmp/r"], "x") == "nuisance=off"
+    assert config_name(None, "folder") == "folder"
+    summary = {"dataset": {"sequence": "pcd-abc", "city_seed": None}, "settings": {"seed": 0}}
+    one = group_key(["dataset=pcd", "dataset.pairs=0:50", "row=baseline"], summary)
+    two = group_key(["dataset=pcd", "dataset.pairs=50:100", "row=baseline"], summary)
+    assert one != two and "dataset.pairs=0:50" in one and "row" not in one
