@@ -319,7 +319,9 @@ def query(cfg: QueryConfig) -> dict[str, Any]:
 def _register() -> None:
     from hydra.core.config_store import ConfigStore
 
-    ConfigStore.instance().store(name="query_schema", node=QueryConfig)
+    from placechange_jax.config import _schema  # writable while Hydra composes, frozen after
+
+    ConfigStore.instance().store(name="query_schema", node=_schema(QueryConfig))
 
 
 def main() -> None:

@@ -1,0 +1,20 @@
+# placechange-bank OP bank=DIR ...: info | versions | restore version=N | remove 'places=[..]' |
+# add / retrain dataset=NAME [dataset.KEY=...] (these retrain places: about a pipeline run's time).
+defaults:
+  - bank_schema
+  - paths: default
+  - dataset: null
+  - _self_
+
+op: info
+bank: ???
+places: null
+version: null
+set: null
+
+hydra:
+  output_subdir: null
+  run:
+    dir: .
+  job:
+    chdir: false

@@ -1,0 +1,241 @@
+"""``placechange-bank``: the life of a bank — inspect, grow, shrink, retrain, roll back.
+
+    placechange-bank info bank=DIR                     # places, bytes per place, versions, settings
+    placechange-bank versions bank=DIR
+    placechange-bank restore bank=DIR version=N        # N written again as the newest version
+    placechange-bank remove bank=DIR 'places=[3,4]'
+    placechange-bank add bank=DIR dataset=folder dataset.root=NEW_SEQ
+    placechange-bank retrain bank=DIR dataset=synthetic ['places=[..]'] ['set=[classifier.c=0.5]']
+
+Every operation but ``info``/``versions`` writes a new version. The bank keeps nothing of the
+map (no images, no features; only poses and keyframe LCF grids), so ``add`` and ``retrain``
+need the training data again: they run the pipeline's own stages (dataset, features, places,
+both predictors) on ``dataset=`` with the bank's recorded config (``set=`` overrides keys of
+it). ``retrain`` re-trains every place of that source in one vectorised call; with ``places``
+it keeps the others as they are. ``bank_op(cfg)`` is the plain function tests call.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+import yaml
+from omegaconf import OmegaConf
+
+from placechange_jax import bank as B
+from placechange_jax.config import (
+    Config,
+    ConfigError,
+    DatasetConfig,
+    PathsConfig,
+    replace,
+    validate,
+)
+
+__all__ = ["OPS", "BankAppConfig", "bank_op", "bank_config", "train_places"]
+
+OPS = ("info", "versions", "restore", "remove", "add", "retrain")
+
+
+@dataclass(frozen=True)
+class BankAppConfig:
+    op: str = "info"  # info | versions | restore | remove | add | retrain
+    bank: str = "???"  # the bank directory (RUN/bank)
+    dataset: DatasetConfig | None = None  # add / retrain: the training data (dataset=NAME ...)
+    places: Any = None  # remove: place ids; retrain: the places to retrain (default all)
+    version: int | None = None  # restore: the version to bring back
+    set: Any = None  # add / retrain: ["classifier.c=0.5", ...] overrides of the bank's config
+    paths: PathsConfig = field(default_factory=PathsConfig)  # data and feature cache here
+
+
+# ----------------------------------------------------------------------------- training
+
+
+def bank_config(bank: B.Bank, dataset: DatasetConfig, paths: PathsConfig, sets: Any) -> Config:
+    """The config that trains places like the bank's: its recorded config, a new dataset."""
+    base = OmegaConf.merge(OmegaConf.structured(Config), bank.manifest["config"])
+    cfg: Config = OmegaConf.to_object(base)
+    cfg = dataclasses.replace(cfg, dataset=dataset, paths=paths, output_dir=None)
+    changes = {}
+    for item in sets or ():
+        key, eq, value = str(item).partition("=")
+        if not eq:
+            raise ConfigError(f"set={item!r}: expected KEY=VALUE, e.g. classifier.c=0.5")
+        changes[key] = yaml.safe_load(value)
+    try:
+        cfg = replace(cfg, **changes)
+    except (TypeError, AttributeError) as e:
+        raise ConfigError(f"set={list(sets)}: {e}") from e
+    return validate(cfg)
+
+
+def train_places(cfg: Config) -> B.Bank:
+    """A bank of the places of ``cfg.dataset``: the pipeline's stages up to both predictors.
+
+    No loop-closing queries are needed (a new sequence need not revisit itself).
+    """
+    from placechange_jax import pipeline as P
+    from placechange_jax.data import load_dataset
+
+    family = P.make_family(cfg.classifier)
+    key = jax.random.key(cfg.seed)
+    seq, experience = load_dataset(cfg.dataset, cfg.paths, workers=cfg.features.workers or 1)
+    inputs = P.Inputs(seq, experience, None, np.flatnonzero(seq.map_mask))
+    feats = P.extract_features(cfg, inputs)
+    places = P.discover_places(cfg, inputs, feats)
+    nuisance = None
+    if P.uses_nuisance(cfg):
+        nuisance = P.train_nuisance_bank(cfg, family, inputs, feats, places,
+                                         jax.random.fold_in(key, 1))  # fmt: skip
+    anomaly = P.train_anomaly_bank(cfg, family, inputs, feats, places, jax.random.fold_in(key, 2))
+    return B.from_run(cfg, seq, inputs.map_frames, places.table, anomaly, nuisance)
+
+
+def _need_dataset(cfg: BankAppConfig) -> DatasetConfig:
+    if cfg.dataset is None:
+        raise ConfigError(
+            f"op={cfg.op} needs the training data: dataset=NAME (e.g. dataset=folder "
+            "dataset.root=DIR); the bank keeps nothing of the map but poses and keyframe grids"
+        )
+    return cfg.dataset
+
+
+def add(bank: B.Bank, new: B.Bank) -> B.Bank:
+    """Appends ``new``'s places; refuses a source the bank already holds (retrain it instead)."""
+    names = [s["name"] for s in bank.manifest["sources"]]
+    for s in new.manifest["sources"]:
+        if s["name"] in names and np.isin(names.index(s["name"]), bank.places.source).any():
+            raise B.BankError(
+                f"dataset {s['name']!r} is already in the bank: use retrain (or remove first)"
+            )
+    return B.append(bank, new)
+
+
+def retrain(bank: B.Bank, new: B.Bank, places: Any = None) -> B.Bank:
+    """``bank`` with the places of ``new``'s source replaced by ``new``'s (all, or ``places``).
+
+    The re-discovered places must be the bank's (same frames), else BankError.
+    """
+    name = new.manifest["sources"][0]["name"]
+    names = [s["name"] for s in bank.manifest["sources"]]
+    if name not in names:
+        raise B.BankError(f"dataset {name!r} is not in the bank (sources: {names}); use add")
+    ids = np.flatnonzero(bank.places.source == names.index(name))
+    if not np.array_equal(bank.places.frames[ids], new.places.frames):
+        raise B.BankError(
+            f"dataset {name!r}: place discovery now gives {new.n_places} places, the bank holds "
+            f"{len(ids)} other ones (upd settings changed?): remove them and add instead"
+        )
+    chosen = np.arange(len(ids)) if places is None else np.asarray(list(places), np.int64)
+    bad = chosen[~np.isin(chosen, np.arange(len(ids)))] if places is None else None
+    if places is not None:
+        pos = {int(p): i for i, p in enumerate(ids)}
+        bad = [int(p) for p in chosen if int(p) not in pos]
+        if bad:
+            raise ConfigError(f"places={bad}: not places of {name!r} ({ids.tolist()})")
+        chosen = np.asarray([pos[int(p)] for p in chosen], np.int64)
+    keep = np.setdiff1d(np.arange(bank.n_places), ids[chosen])
+    order = np.argsort(np.r_[keep, ids[chosen]], kind="stable")  # back to the bank's order
+    fresh = B.take(new, chosen)._replace(manifest=bank.manifest)
+    fresh = fresh._replace(places=fresh.places._replace(
+        source=np.full(len(chosen), names.index(name), np.int32)))  # fmt: skip
+    joined = B.append(B.take(bank, keep), fresh)
+    return B.take(joined, order)
+
+
+# ----------------------------------------------------------------------------- operations
+
+
+def info(root: str | Path) -> dict[str, Any]:
+    """Places, bytes per place, versions and settings of a bank directory."""
+    bank = B.load(root)
+    m = bank.manifest
+    return {
+        "bank": str(Path(root).absolute()),
+        "version": B.current_version(root),
+        "n_places": bank.n_places,
+        "places_per_source": {
+            s["name"]: int((bank.places.source == i).sum()) for i, s in enumerate(m["sources"])
+        },  # fmt: skip
+        "bytes_per_place": bank.bytes_per_place(),
+        "nuisance": m["nuisance"] if bank.nuisance is not None else None,
+        "classifier": m["classifier"],
+        "scaling": m["scaling"],
+        "extractor": {k: v["identity"] for k, v in m["extractor"].items()},
+        "versions": B.versions(root),
+    }
+
+
+def bank_op(cfg: BankAppConfig) -> dict[str, Any]:
+    """Runs one operation; returns what it did (``version`` written, ``n_places`` ...)."""
+    if cfg.op not in OPS:
+        raise ConfigError(f"op={cfg.op!r}: expected {' | '.join(OPS)}")
+    if not cfg.bank or cfg.bank == "???":
+        raise ConfigError("bank: give bank=DIR (a run's bank/ folder)")
+    root = cfg.bank
+    if cfg.op == "info":
+        return info(root)
+    if cfg.op == "versions":
+        return {"versions": B.versions(root)}
+    parent = B.current_version(root)
+    if cfg.op == "restore":
+        if cfg.version is None:
+            raise ConfigError("op=restore needs version=N (placechange-bank versions lists them)")
+        n = B.restore(root, cfg.version)
+        return {"version": n, "n_places": B.load(root).n_places}
+    bank = B.load(root)
+    if cfg.op == "remove":
+        if not cfg.places:
+            raise ConfigError("op=remove needs 'places=[..]' (the place ids to remove)")
+        new, what = B.remove(bank, list(cfg.places)), f"remove {list(cfg.places)}"
+    else:
+        trained = train_places(bank_config(bank, _need_dataset(cfg), cfg.paths, cfg.set))
+        if cfg.op == "add":
+            new, what = add(bank, trained), f"add {trained.manifest['sources'][0]['name']}"
+        else:
+            new = retrain(bank, trained, cfg.places)
+            what = f"retrain {trained.manifest['sources'][0]['name']} places={cfg.places or 'all'}"
+            new = new._replace(manifest={**new.manifest, "config": trained.manifest["config"],
+                                         "classifier": trained.manifest["classifier"]})  # fmt: skip
+    n = B.save(root, new, op=what, parent=parent)
+    return {"version": n, "n_places": new.n_places, "op": what}
+
+
+# ----------------------------------------------------------------------------- Hydra app
+
+
+def _register() -> None:
+    from hydra.core.config_store import ConfigStore
+
+    from placechange_jax.config import _schema  # writable while Hydra composes, frozen after
+
+    ConfigStore.instance().store(name="bank_schema", node=_schema(BankAppConfig))
+
+
+def main() -> None:
+    """``placechange-bank OP key=value ...`` (Hydra; config ``conf/bank.yaml``; OP = ``op=OP``)."""
+    import json
+
+    import hydra
+
+    if len(sys.argv) > 1 and sys.argv[1] in OPS:
+        sys.argv[1] = f"op={sys.argv[1]}"
+    _register()
+    conf_dir = str(Path(__file__).resolve().parent.parent / "conf")
+
+    @hydra.main(config_path=conf_dir, config_name="bank", version_base="1.3")
+    def app(dcfg) -> None:
+        result = bank_op(OmegaConf.to_object(dcfg))
+        print(json.dumps(result, indent=1, default=str))
+
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,162 @@
+"""placechange-query on the tiny city: the bank alone reproduces the pipeline's ranking."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from placechange_jax import bank as B
+from placechange_jax import pipeline as P
+from placechange_jax.config import Config, ConfigError, replace
+from placechange_jax.query import QueryConfig, query
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _cfg(root: Path, out: Path, **changes) -> Config:
+    base = {"dataset.size": "tiny", "paths.root": str(root), "paths.data_dir": str(root / "data"),
+            "paths.cache_dir": str(root / "features"), "features.workers": 1,
+            "features.progress": False, "upd.places_per_frame": 0.1,
+            "experiment.figures": False, "output_dir": str(out)}  # fmt: skip
+    return replace(Config(), **{**base, **changes})
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """The pipeline's stages on the tiny city; then the map and its features are moved away."""
+    home = tmp_path_factory.mktemp("qhome")
+    cfg = _cfg(home, home / "run")
+    family, key = P.make_family(cfg.classifier), jax.random.key(cfg.seed)
+    inputs = P.load_inputs(cfg)
+    feats = P.extract_features(cfg, inputs)
+    places = P.discover_places(cfg, inputs, feats)
+    nb = P.train_nuisance_bank(cfg, family, inputs, feats, places, jax.random.fold_in(key, 1))
+    ab = P.train_anomaly_bank(cfg, family, inputs, feats, places, jax.random.fold_in(key, 2))
+    banks = P.Banks(ab, nb)
+    stage = P.run_queries(cfg, family, inputs, feats, places, banks)
+    P.write_outputs(cfg, home / "run", inputs, places, banks, stage)
+    images = home / "images"  # the query images, copied out of the map
+    images.mkdir()
+    paths = []
+    for q in stage.batch.frames:
+        paths.append(images / f"{int(q):04d}.png")
+        shutil.copy(inputs.seq.path(int(q)), paths[-1])
+    xy_ref = np.asarray(inputs.seq.xy)[stage.batch.refs]
+    shutil.move(home / "data", home / "data-gone")
+    shutil.move(home / "features", home / "features-gone")
+    return {"home": home, "bank": home / "run" / "bank", "stage": stage, "paths": paths,
+            "xy_ref": xy_ref}  # fmt: skip
+
+
+def test_query_equals_the_pipeline_given_positions(trained, tmp_path):
+    st = trained["stage"]
+    cfg = QueryConfig(bank=str(trained["bank"]), images=[str(p) for p in trained["paths"]],
+                      positions=trained["xy_ref"].tolist(), output_dir=str(tmp_path),
+                      progress=False)  # fmt: skip
+    r = query(cfg)
+    np.testing.assert_array_equal(r["selection"].place, st.batch.place)
+    s = r["scores"]
+    for i in range(len(trained["paths"])):
+        n = int(st.batch.mask[i].sum())
+        assert int(s["mask"][i].sum()) == n
+        np.testing.assert_allclose(s["anomaly"][i, :n], np.asarray(st.anomaly)[i, :n], rtol=1e-5,
+                                   atol=1e-6)  # fmt: skip
+        np.testing.assert_allclose(s["nuisance"][i, :n], np.asarray(st.nuisance)[i, :n],
+                                   rtol=1e-5, atol=1e-6)  # fmt: skip
+        np.testing.assert_array_equal(s["keep"][i, :n], st.result["keep"][i, :n])
+        # the pipeline's rank = the first survivor inside a change, by the query's own ranks
+        inside = st.batch.inside[i, :n] & s["keep"][i, :n]
+        rank = s["rank"][i, :n][inside].min() if inside.any() else s["keep"][i].sum() + 1
+        assert rank == st.result["rank"][i]
+    with open(tmp_path / "changes.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == int(st.batch.mask.sum())
+    assert set(rows[0]) == {"image", "place", "rank", "x", "y", "size", "anomaly_score",
+                            "nuisance_score", "kept"}  # fmt: skip
+    first = [r for r in rows if r["image"] == str(trained["paths"][0])]
+    ranks = [int(r["rank"]) for r in first if r["kept"] == "1"]
+    assert ranks == list(range(1, len(ranks) + 1))
+    assert len(list(tmp_path.glob("*.png"))) == len(trained["paths"])
+
+
+def test_nbnn_fallback_finds_the_pose_priors_place(trained, tmp_path):
+    st = trained["stage"]
+    r = query(QueryConfig(bank=str(trained["bank"]), images=str(trained["home"] / "images"),
+                          output_dir=str(tmp_path), figures=False, progress=False))  # fmt: skip
+    assert r["selection"].how == "keyframe-nbnn"
+    place = r["selection"].place
+    agree = float(np.mean(place == st.batch.place))
+    # The map holds both laps, so a query's own (second-lap) place is in the bank too: a choice
+    # is "the same spot" when the chosen place has a map pose within 10 m of the reference's.
+    track = B.load(trained["bank"]).track
+    near = [np.linalg.norm(track.xy[track.place == p] - xy, axis=1).min() <= 10.0
+            for p, xy in zip(place, trained["xy_ref"], strict=True)]  # fmt: skip
+    print(f"nbnn: same place {agree:.3f}, same spot {np.mean(near):.3f}")
+    # measured on the tiny city: 5 of 13 the pose prior's place, 8 of 13 the same spot
+    assert agree >= 0.3 and np.mean(near) >= 0.5, (agree, np.mean(near))
+
+
+def test_bank_refuses_another_extractor(trained, tmp_path):
+    bank = B.load(trained["bank"])
+    m = json.loads(json.dumps(bank.manifest))
+    m["extractor"]["sift"]["config"]["contrast_threshold"] = 0.02
+    B.save(tmp_path / "bank", bank._replace(manifest=m), op="edited")
+    with pytest.raises(B.BankError, match=r"made with 'opencv-sift.*contrast=0.04.*contrast=0.02"):
+        query(QueryConfig(bank=str(tmp_path / "bank"), images=[str(trained["paths"][0])],
+                          positions=[[0.0, 0.0]], output_dir=str(tmp_path / "q")))  # fmt: skip
+
+
+def test_interrupted_save_keeps_the_last_good_version(trained, tmp_path, monkeypatch):
+    root = tmp_path / "bank"
+    shutil.copytree(trained["bank"], root)
+    bank = B.load(root)
+    real = B.save_bank
+
+    def dies(path, cb):
+        if Path(path).name == "nuisance":
+            raise KeyboardInterrupt("killed mid-write")
+        return real(path, cb)
+
+    monkeypatch.setattr(B, "save_bank", dies)
+    with pytest.raises(KeyboardInterrupt):
+        B.save(root, B.remove(bank, [0]), op="remove [0]")
+    assert B.current_version(root) == 1 and B.load(root).n_places == bank.n_places
+    monkeypatch.setattr(B, "save_bank", real)
+    assert B.save(root, B.remove(bank, [0]), op="remove [0]") == 2
+    assert not list((root / "versions").glob(".tmp-*"))
+    assert B.load(root).n_places == bank.n_places - 1
+
+
+def test_bad_input_fails_clearly(trained, tmp_path):
+    bank, img = str(trained["bank"]), str(trained["paths"][0])
+    with pytest.raises(ConfigError, match="nope.png"):
+        query(QueryConfig(bank=bank, images=[str(tmp_path / "nope.png")]))
+    broken = tmp_path / "broken.png"
+    broken.write_bytes(b"not an image")
+    with pytest.raises(ConfigError, match="broken.png"):
+        query(QueryConfig(bank=bank, images=[str(broken)], positions=[[0, 0]],
+                          output_dir=str(tmp_path)))  # fmt: skip
+    with pytest.raises(ConfigError, match="2 positions for 1 images"):
+        query(QueryConfig(bank=bank, images=[img], positions=[[0, 0], [1, 1]]))
+    with pytest.raises(B.BankError, match="not a bank directory"):
+        query(QueryConfig(bank=str(tmp_path), images=[img]))
+
+
+def test_placechange_query_command(trained, tmp_path):
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    cmd = [sys.executable, "-m", "placechange_jax.query", f"bank={trained['bank']}",
+           f"images={trained['home'] / 'images'}", "top_k=5", "progress=false",
+           f"hydra.run.dir={tmp_path}"]  # fmt: skip
+    done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    out = json.loads((tmp_path / "query.json").read_text())
+    assert len(out["images"]) == len(trained["paths"]) and (tmp_path / "changes.csv").is_file()
