@@ -17,6 +17,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from placechange_jax.config import Config, register_configs
+from placechange_jax.errors import job_boundary, script_boundary
 
 register_configs()
 
@@ -52,7 +53,8 @@ OmegaConf.register_new_resolver("placechange_groups", config_groups, replace=Tru
 
 
 @hydra.main(config_path=CONF_DIR, config_name="config", version_base="1.3")
-def main(dcfg: DictConfig) -> float | None:
+@job_boundary("placechange")
+def app(dcfg: DictConfig) -> float | None:
     from placechange_jax import pipeline  # import after Hydra has parsed argv: --help stays fast
 
     # Hydra logs at INFO; JAX's backend probing at that level is noise.
@@ -63,6 +65,9 @@ def main(dcfg: DictConfig) -> float | None:
     summary = pipeline.run(cfg)
     return summary.get("mean_rank") if summary else None
 
+
+# The console script: the project's errors end it with one line (errors.py), not a traceback.
+main = script_boundary("placechange")(app)
 
 if __name__ == "__main__":
     main()

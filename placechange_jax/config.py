@@ -19,6 +19,8 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 
+from placechange_jax.errors import PlacechangeError
+
 __all__ = [
     "AnomalyConfig",
     "ClassifierConfig",
@@ -39,7 +41,7 @@ __all__ = [
 ]
 
 
-class ConfigError(ValueError):
+class ConfigError(PlacechangeError, ValueError):
     """An out-of-range or inconsistent setting; the message names the setting."""
 
 

@@ -36,6 +36,7 @@ from placechange_jax.config import ClassifierConfig, Config, ConfigError, valida
 from placechange_jax.data import experience_seed, load_dataset
 from placechange_jax.data.queries import Queries, select_queries
 from placechange_jax.data.sequence import Sequence
+from placechange_jax.errors import PlacechangeError
 from placechange_jax.features import (
     LCFGrid,
     SiftFeatures,
@@ -69,7 +70,7 @@ __all__ = [
 console = Console(stderr=True)
 
 
-class PipelineError(RuntimeError):
+class PipelineError(PlacechangeError, RuntimeError):
     """A stage cannot go on (empty place, no queries ...); the message says which and why."""
 
 

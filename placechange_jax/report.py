@@ -26,6 +26,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from placechange_jax.errors import PlacechangeError, script_boundary
+
 __all__ = [
     "SEED_KEYS",
     "ReportError",
@@ -46,7 +48,7 @@ LOWER_IS_BETTER = {"rank": True, "ap": False, "auroc": False}
 N_BOOT = 10_000
 
 
-class ReportError(ValueError):
+class ReportError(PlacechangeError, ValueError):
     """Bad report input; the message names the folder, file, row or setting."""
 
 
@@ -451,6 +453,7 @@ def _print(table: list[dict]) -> None:
     console.print(t)
 
 
+@script_boundary("placechange-report")
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="placechange-report", description=__doc__.splitlines()[0])
     p.add_argument("dirs", nargs="+", type=Path, help="run or Hydra multirun folders")
@@ -459,11 +462,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--metric", default="rank", choices=sorted(LOWER_IS_BETTER))
     p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
     args = p.parse_args(argv)
-    try:
-        table = build_report(find_runs(args.dirs), args.ref, args.metric, seed=args.seed)
-        paths = write_report(table, args.out or args.dirs[0])
-    except ReportError as e:
-        p.exit(2, f"placechange-report: {e}\n")
+    table = build_report(find_runs(args.dirs), args.ref, args.metric, seed=args.seed)
+    paths = write_report(table, args.out or args.dirs[0])
     _print(table)
     print("wrote " + ", ".join(map(str, paths)))
     return 0

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from placechange_jax.errors import PlacechangeError
+
 __all__ = ["DatasetError"]
 
 
-class DatasetError(ValueError):
+class DatasetError(PlacechangeError, ValueError):
     """Bad dataset input; the message names the file, row, column or frame."""

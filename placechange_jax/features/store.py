@@ -45,6 +45,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from placechange_jax.data.sequence import Sequence
+from placechange_jax.errors import PlacechangeError
 
 __all__ = [
     "FORMAT_VERSION",
@@ -72,7 +73,7 @@ LCF_ARRAYS = ("grid",)
 _CHUNK_RE = re.compile(r"^chunk_(\d{6})\.npz$")
 
 
-class FeatureError(ValueError):
+class FeatureError(PlacechangeError, ValueError):
     """Feature extraction failed; the message names the file, frame or setting."""
 
 
