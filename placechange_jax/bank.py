@@ -29,6 +29,7 @@ import orbax.checkpoint as ocp
 
 from placechange_jax.config import Config
 from placechange_jax.data.sequence import Sequence
+from placechange_jax.errors import PlacechangeError
 from placechange_jax.features.extract import extract_lcf
 from placechange_jax.features.lcf import frame_size, lcf_grid_shape, lcf_identity, lcf_images
 from placechange_jax.features.sift import sift_identity
@@ -72,7 +73,7 @@ logging.getLogger("absl").setLevel(logging.WARNING)
 _PER_PLACE_META = ("sizes", "objective")
 
 
-class BankError(RuntimeError):
+class BankError(PlacechangeError, RuntimeError):
     """A missing, half-written or inconsistent checkpoint; the message names the path."""
 
 
