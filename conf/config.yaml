@@ -10,6 +10,7 @@ defaults:
   - selection: pose
   - paths: default
   - experiment: main
+  - compute: default
   - row: null
   - override hydra/help: placechange
   - _self_

@@ -33,6 +33,7 @@ from placechange_jax.errors import PlacechangeError
 from placechange_jax.features.extract import extract_lcf
 from placechange_jax.features.lcf import frame_size, lcf_grid_shape, lcf_identity, lcf_images
 from placechange_jax.features.sift import sift_identity
+from placechange_jax.ops.shard import score_sharded
 from placechange_jax.places import PlaceTable
 from placechange_jax.predictors.families import ClassifierFamily, linear_svm, mlp
 
@@ -151,7 +152,12 @@ class Bank(NamedTuple):
 
 
 def score_queries(
-    family: ClassifierFamily, bank: ClassifierBank, x: jax.Array, place: jax.Array
+    family: ClassifierFamily,
+    bank: ClassifierBank,
+    x: jax.Array,
+    place: jax.Array,
+    *,
+    shard: bool = False,
 ) -> jax.Array:
     """Scores each query's features with the predictor of its selected place.
 
@@ -160,9 +166,13 @@ def score_queries(
       bank: the bank.
       x: (Q, F, D) scaled query features.
       place: (Q,) int selected place per query.
+      shard: spread the bank's places and the queries over every device
+        (``ops.shard.score_sharded``; ``compute.shard``).
     Returns:
       (Q, F) scores, higher = positive class (nuisance / change).
     """
+    if shard:
+        return score_sharded(family.apply, bank.params, x, place)
     return _score(family.apply, bank.params, x, jnp.asarray(place))
 
 

@@ -18,7 +18,7 @@ import numpy as np
 import optax
 from jax import lax
 
-from placechange_jax.ops import procs
+from placechange_jax.ops import procs, shard
 from placechange_jax.ops.spread import (
     map_place_chunks,
     process_place_slices,
@@ -222,6 +222,36 @@ def train_bank_processes(
         processes=processes,
         multiple=DCD_BLOCK,  # whole cache blocks of the linear SVM
     )
+
+
+def train_bank_sharded(
+    family: ClassifierFamily,
+    x: jax.Array,
+    y: jax.Array,
+    mask: jax.Array | None,
+    c: jax.Array | float,
+    key: jax.Array,
+    *,
+    mesh: Any = None,
+    **kwargs: Any,
+) -> BankFit:
+    """:func:`train_bank` with the place axis sharded over ``mesh`` (default: every device;
+    ``ops.shard.shard_places``).
+
+    Each device trains its own P / devices places (padded with empty, untrained places that are
+    dropped); all share ``key`` and each place keeps its index in the bank (``place_index``), so
+    the result is one :func:`train_bank` call's. The fit comes back sharded as ``P("places")``.
+    """
+    static = (("family", family), ("kwargs", tuple(sorted(kwargs.items()))))
+    args = (*slice_args(x, y, mask, c), jnp.arange(x.shape[0]))
+    return shard.shard_places(
+        _train_family_sharded, args, x.shape[0], shared=(key,), static=static, mesh=mesh
+    )
+
+
+def _train_family_sharded(x, y, mask, c, index, key, *, family, kwargs):
+    """One device's places (inside ``shard_map``)."""
+    return train_bank(family, x, y, mask, c, key, place_index=index, **dict(kwargs))
 
 
 def _train_family_slice(x, y, mask, c, index, *, recipe, key, kwargs):

@@ -26,6 +26,7 @@ groups:
   selection: "which place's classifiers a query uses: pose prior or a random place"
   paths: "where generated data, feature caches and outputs live"
   experiment: "which experiment the run belongs to (figures, Tn sweep)"
+  compute: "devices and hosts: the place axis sharded over devices, jax.distributed"
   row: "one row of the paper's Table A (with experiment=table_a)"
 
 template: |

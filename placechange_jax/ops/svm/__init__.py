@@ -21,7 +21,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from placechange_jax.ops import procs
+from placechange_jax.ops import procs, shard
 from placechange_jax.ops.spread import _balanced_chunk as _balanced_chunk
 from placechange_jax.ops.spread import (
     default_slices,
@@ -77,6 +77,7 @@ __all__ = [
     "thread_place_slices",
     "train_svm_bank",
     "train_svm_bank_processes",
+    "train_svm_bank_sharded",
     "train_svm_bank_threaded",
 ]
 
@@ -308,3 +309,34 @@ def train_svm_bank_processes(
         slices=slices,
         multiple=int(kwargs.get("dcd_block", DCD_BLOCK)),  # whole cache blocks per slice
     )
+
+
+def train_svm_bank_sharded(
+    x: jax.Array,
+    y: jax.Array,
+    mask: jax.Array | None,
+    c: jax.Array | float,
+    key: jax.Array | None = None,
+    *,
+    mesh: Any = None,
+    **kwargs: Any,
+) -> Any:
+    """:func:`train_svm_bank` with the place axis sharded over ``mesh`` (default: every device;
+    :func:`placechange_jax.ops.shard.shard_places`).
+
+    Each device solves its own P / devices places (padded with empty, untrained places that are
+    dropped); every device uses the same ``key``, so a place gets the permutations and the
+    result it gets in one call. Returns ``SVMParams`` (and ``SVMInfo`` with ``return_info``)
+    sharded as ``P("places")``.
+    """
+    key = jax.random.PRNGKey(0) if key is None else key
+    static = (("kwargs", tuple(sorted(kwargs.items()))),)
+    return shard.shard_places(
+        _train_sharded, slice_args(x, y, mask, c), x.shape[0], shared=(key,), static=static,
+        mesh=mesh,
+    )  # fmt: skip
+
+
+def _train_sharded(x, y, mask, c, key, *, kwargs):
+    """One device's places (inside ``shard_map``)."""
+    return train_svm_bank(x, y, mask, c, key, **dict(kwargs))
