@@ -24,6 +24,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from placechange_jax.features.store import FeatureError
 from placechange_jax.ops import farthest_points, mutual_nn_batch
 from placechange_jax.ops.matching import track_lengths
 from placechange_jax.predictors.scaling import scale_descriptors
@@ -284,9 +285,9 @@ def nuisance_sets(
         ]
         return _pack_balanced(negatives, pos), descriptors
     if experience is None or len(experience) == 0:
-        raise ValueError(
-            f"nuisance positives={positives!r}: the visual experience has no SIFT features "
-            "to mine from"
+        raise FeatureError(
+            f"nuisance.positives={positives}: the visual experience has no SIFT features "
+            "to mine from (check its images, or use nuisance.positives=unmatched)"
         )
     if positives == "farthest_experience":
         all_neg = np.concatenate(negatives) if negatives else np.zeros(0, np.int64)

@@ -1,0 +1,393 @@
+"""Hostile input: every case gives a correct result or one project error naming the culprit.
+
+Generated CSVs (hypothesis) are checked against an independent oracle of what is valid; images,
+masks, boxes and degenerate sequences go through the loaders and stage functions directly; a
+few run ``pipeline.run`` on the tiny city. Nothing here may surface as a traceback from inside
+JAX or as NaN in a summary.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, event, given, settings
+from hypothesis import strategies as st
+
+from placechange_jax.config import SiftConfig, UPDConfig
+from placechange_jax.data.errors import DatasetError
+from placechange_jax.data.folder import load_folder
+from placechange_jax.data.readers import read_mask
+from placechange_jax.errors import EXIT_STATUS, script_boundary
+from placechange_jax.features.sift import sift_images
+from placechange_jax.features.store import FeatureError, SiftFeatures, empty_sift
+
+W, H = 24, 16
+SETTINGS = settings(
+    max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+
+
+def _png(path: Path, img: np.ndarray | None = None) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if img is None:
+        img = (np.random.default_rng(len(path.name)).random((H, W, 3)) * 255).astype(np.uint8)
+    assert cv2.imwrite(str(path), img)
+    return path
+
+
+# ----------------------------------------------------------------------------- sequence.csv
+
+NUMBER_CELLS = ["0", "1.5", "-2", "1e3", "nan", "NaN", "inf", "-inf", "", " ", "abc", "1,5"]
+
+
+def _is_number(cell: str) -> bool:
+    try:
+        return math.isfinite(float(cell))
+    except ValueError:
+        return False
+
+
+@st.composite
+def sequence_csvs(draw):
+    """(bytes of a sequence.csv, the oracle's verdict: None = invalid, else the rows)."""
+    required = ["image", "t", "x", "y"]
+    columns = [c for c in required if draw(st.booleans()) or draw(st.booleans())]  # ~1/4 dropped
+    columns += draw(st.lists(st.sampled_from(["split", "note", "z"]), max_size=2, unique=True))
+    columns = draw(st.permutations(columns))
+    n = draw(st.integers(0, 5))
+    rows, ok = [], all(c in columns for c in required)
+    names = draw(st.lists(st.sampled_from(["a.png", "b.png", "c.png", "", "nope.png"]),
+                          min_size=n, max_size=n))  # fmt: skip
+    for i in range(n):
+        cells = {c: draw(st.sampled_from(NUMBER_CELLS)) if draw(st.booleans()) else str(i)
+                 for c in ("t", "x", "y")}  # fmt: skip
+        cells["image"] = names[i]
+        cells["split"] = draw(st.sampled_from(["map", "query", "Map", "", "train"]))
+        cells["note"], cells["z"] = "x", "1"
+        rows.append(cells)
+    ragged = n > 0 and draw(st.integers(0, 9)) == 0  # one row with a field missing
+    bad_bytes = n > 0 and draw(st.integers(0, 9)) == 0  # a non-UTF-8 byte in a name
+    lines = [",".join(columns)] + [",".join(r[c] for c in columns) for r in rows]
+    if ragged:
+        lines[-1] = lines[-1].rsplit(",", 1)[0] if "," in lines[-1] else ""
+    data = ("\n".join(lines) + "\n").encode()
+    if bad_bytes:
+        data = data.replace(b".png", b"\xff.png", 1)
+    if ok:  # the oracle: every rule of DESIGN.md §5 / data/folder.py, written out again
+        seen = set()
+        for r in rows:
+            if not r["image"] or r["image"] in seen or r["image"] == "nope.png":
+                ok = False
+            seen.add(r["image"])
+            ok &= all(_is_number(r[c]) for c in ("t", "x", "y"))
+            if "split" in columns:
+                ok &= r["split"].lower() in ("map", "query")
+        ok &= n > 0 and not ragged and not bad_bytes
+        if ok:
+            t = [float(r["t"]) for r in rows]
+            ok = bool(np.all(np.diff(t) >= 0))
+    return data, (rows if ok else None)
+
+
+@SETTINGS
+@given(case=sequence_csvs())
+def test_generated_sequence_csv(tmp_path_factory, case):
+    data, rows = case
+    root = tmp_path_factory.mktemp("seq")
+    for name in ("a.png", "b.png", "c.png"):
+        _png(root / name)
+    (root / "sequence.csv").write_bytes(data)
+    event("invalid" if rows is None else "valid")
+    if rows is None:
+        with pytest.raises(DatasetError) as e:
+            load_folder(root)
+        assert "sequence.csv" in str(e.value) or "nope.png" in str(e.value)
+        return
+    seq = load_folder(root)
+    assert list(seq.images) == [r["image"] for r in rows]  # no frame dropped, order kept
+    np.testing.assert_array_equal(seq.t, [float(r["t"]) for r in rows])
+    np.testing.assert_array_equal(seq.xy[:, 0], [float(r["x"]) for r in rows])
+    assert np.isfinite(seq.xy).all() and np.isfinite(seq.t).all()
+
+
+# ----------------------------------------------------------------------------- changes.csv
+
+
+@st.composite
+def change_rows(draw):
+    """(changes.csv text, whether every box is valid for the W×H frames a.png / b.png)."""
+    n = draw(st.integers(0, 4))
+    lines, ok = ["image,x0,y0,x1,y1"], True
+    coord = st.one_of(st.integers(-5, W + 5).map(str), st.sampled_from(["nan", "inf", "", "q"]))
+    for _ in range(n):
+        image = draw(st.sampled_from(["a.png", "b.png", "a.png", "zzz.png"]))
+        if draw(st.integers(0, 3)) > 0:  # a box inside the frame, possibly touching its edges
+            x0, x1 = sorted(draw(st.lists(st.integers(0, W), min_size=2, max_size=2, unique=True)))
+            y0, y1 = sorted(draw(st.lists(st.integers(0, H), min_size=2, max_size=2, unique=True)))
+            x0, y0, x1, y1 = map(str, (x0, y0, x1, y1))
+        else:  # anything: swapped, empty, outside, NaN, inf, blank, text
+            x0, y0, x1, y1 = (draw(coord) for _ in range(4))
+        lines.append(",".join([image, x0, y0, x1, y1]))
+        if image == "zzz.png" or not all(_is_number(v) for v in (x0, y0, x1, y1)):
+            ok = False
+            continue
+        a, b, c, d = map(float, (x0, y0, x1, y1))
+        ok &= 0 <= a < c <= W and 0 <= b < d <= H
+    return "\n".join(lines) + "\n", ok, n
+
+
+@SETTINGS
+@given(case=change_rows())
+def test_generated_changes_csv(tmp_path_factory, case):
+    text, ok, n = case
+    root = tmp_path_factory.mktemp("chg")
+    _png(root / "a.png")
+    _png(root / "b.png")
+    (root / "sequence.csv").write_text("image,t,x,y\na.png,0,0,0\nb.png,1,1,0\n")
+    (root / "changes.csv").write_text(text)
+    event("valid" if ok else "invalid")
+    if not ok:
+        with pytest.raises(DatasetError, match=r"changes\.csv: line \d+"):
+            load_folder(root)
+        return
+    seq = load_folder(root)
+    assert len(seq.boxes) == n  # every box kept, none clipped or dropped
+    assert (seq.boxes[:, 2] > seq.boxes[:, 0]).all() if n else True
+
+
+# ----------------------------------------------------------------------------- images
+
+
+def _image_case(path: Path, kind: str) -> None:
+    if kind == "zero_bytes":
+        path.write_bytes(b"")
+    elif kind == "not_an_image":
+        path.write_bytes(b"hello, I am text" * 20)
+    elif kind == "truncated_png":
+        _png(path, (np.random.default_rng(0).random((64, 64, 3)) * 255).astype(np.uint8))
+        path.write_bytes(path.read_bytes()[:120])
+    elif kind == "one_pixel":
+        _png(path, np.full((1, 1, 3), 200, np.uint8))
+    elif kind == "gray":
+        _png(path, (np.random.default_rng(1).random((H, W)) * 255).astype(np.uint8))
+    elif kind == "sixteen_bit":
+        _png(path, (np.random.default_rng(2).random((H, W, 3)) * 65535).astype(np.uint16))
+    elif kind == "rgba":
+        _png(path, (np.random.default_rng(3).random((H, W, 4)) * 255).astype(np.uint8))
+    elif kind == "directory":
+        path.mkdir()
+
+
+UNREADABLE = ["zero_bytes", "not_an_image", "truncated_png", "directory"]
+READABLE = ["one_pixel", "gray", "sixteen_bit", "rgba"]
+
+
+@pytest.mark.parametrize("kind", UNREADABLE + READABLE)
+def test_bad_images_load_or_name_the_line(tmp_path, kind):
+    _png(tmp_path / "a.png")
+    _image_case(tmp_path / "b.png", kind)
+    (tmp_path / "sequence.csv").write_text("image,t,x,y\na.png,0,0,0\nb.png,1,1,0\n")
+    if kind in UNREADABLE:
+        with pytest.raises(DatasetError, match=r"sequence\.csv line 3: .*b\.png"):
+            load_folder(tmp_path)
+        return
+    seq = load_folder(tmp_path)
+    assert len(seq) == 2
+    feats = sift_images([tmp_path / im for im in seq.images], SiftConfig())
+    assert feats.n_frames == 2  # a frame with no features is kept, with a count of 0
+    assert feats.descriptors.dtype == np.uint8 and feats.keypoints.shape[1] == 5
+    if kind == "one_pixel":
+        assert feats.counts()[1] == 0
+
+
+@pytest.mark.parametrize("kind", UNREADABLE)
+def test_bad_images_at_extraction_name_the_frame(tmp_path, kind):
+    """Without the load-time check (``check_images=False``) extraction names the frame."""
+    _png(tmp_path / "a.png")
+    _image_case(tmp_path / "b.png", kind)
+    with pytest.raises(FeatureError, match=r"frame 1: .*b\.png"):
+        sift_images([tmp_path / "a.png", tmp_path / "b.png"], SiftConfig())
+
+
+# ----------------------------------------------------------------------------- masks
+
+
+@pytest.mark.parametrize("kind", ["wrong_size", "not_an_image", "no_such_frame", "rgba", "bool"])
+def test_bad_masks(tmp_path, kind):
+    _png(tmp_path / "a.png")
+    _png(tmp_path / "b.png")
+    (tmp_path / "sequence.csv").write_text("image,t,x,y\na.png,0,0,0\nb.png,1,1,0\n")
+    mask = tmp_path / "masks" / ("c.png.png" if kind == "no_such_frame" else "b.png.png")
+    mask.parent.mkdir()
+    if kind == "wrong_size":
+        _png(mask, np.zeros((H + 1, W, 1), np.uint8))
+    elif kind == "not_an_image":
+        mask.write_bytes(b"mask?" * 30)
+    elif kind == "rgba":
+        img = np.zeros((H, W, 4), np.uint8)
+        img[2:5, 3:7] = 255
+        _png(mask, img)
+    elif kind == "bool":
+        img = np.zeros((H, W), np.uint8)
+        img[2:5, 3:7] = 1  # "non-zero = changed", not only 255
+        _png(mask, img)
+    else:
+        _png(mask, np.zeros((H, W), np.uint8))
+    if kind in ("wrong_size", "not_an_image", "no_such_frame"):
+        with pytest.raises(DatasetError, match=r"mask"):
+            load_folder(tmp_path)
+        return
+    seq = load_folder(tmp_path)
+    m = read_mask(seq.root / seq.masks[1])
+    assert m.shape == (H, W) and m.sum() == 12  # 3 × 4 changed pixels, whatever the format
+
+
+# ----------------------------------------------------------------------------- sequences
+
+
+def _feats(counts) -> SiftFeatures:
+    counts = np.asarray(counts)
+    rng = np.random.default_rng(0)
+    n = int(counts.sum())
+    return SiftFeatures(
+        rng.integers(0, 256, (n, 128)).astype(np.uint8),
+        rng.random((n, 5)).astype(np.float32),
+        np.concatenate([[0], np.cumsum(counts)]),
+        "test",
+    )
+
+
+def test_one_frame_sequence_has_no_queries(tmp_path):
+    from placechange_jax.data.queries import select_queries
+
+    _png(tmp_path / "a.png")
+    (tmp_path / "sequence.csv").write_text("image,t,x,y\na.png,0,0,0\n")
+    (tmp_path / "changes.csv").write_text("image,x0,y0,x1,y1\na.png,1,1,5,5\n")
+    seq = load_folder(tmp_path)
+    assert len(seq) == 1
+    with pytest.raises(DatasetError, match="min_travel_m|max_ref_dist_m|loop|query"):
+        select_queries(seq)
+
+
+@pytest.mark.parametrize("upd", ["time", "baseline"])
+def test_all_frames_in_one_place(upd):
+    from placechange_jax import pipeline
+    from placechange_jax.places import make_places
+
+    cfg = UPDConfig(name=upd, num_places=1) if upd == "time" else UPDConfig(name=upd)
+    table, _ = make_places(cfg, 6, np.zeros((6, 2)))
+    if upd == "baseline":
+        assert table.n_places == 1  # 6 frames < one 10-frame chunk
+    assert (table.place == 0).all() and table.n_places == 1
+    pipeline.check_places(_feats([3, 0, 2, 0, 0, 1]), table.place.astype(np.int64), table)
+
+
+def test_a_place_with_no_features_is_named():
+    from placechange_jax import pipeline
+    from placechange_jax.places import make_places
+
+    table, _ = make_places(UPDConfig(name="time", num_places=2), 4, np.zeros((4, 2)))
+    with pytest.raises(pipeline.PipelineError, match=r"place 1 \(frames 2\.\.3"):
+        pipeline.check_places(_feats([4, 1, 0, 0]), table.place.astype(np.int64), table)
+
+
+@pytest.mark.parametrize("positives", ["farthest_experience", "random_experience", "unmatched"])
+def test_an_experience_with_no_features(positives):
+    from placechange_jax.predictors import sets as S
+
+    f = _feats([5, 4, 6, 3])
+    matched = np.arange(len(f.descriptors)) % 2 == 0
+    experience = empty_sift(5, "test").descriptors  # (0, 128): frames, but no features
+    args = (f.descriptors, f.offsets, np.array([0, 0, 1, 1]), 2, matched, experience)
+    kw = {"max_negatives": 8, "scaling": "l2", "positives": positives}
+    if positives == "unmatched":  # needs no experience
+        sets, pool = S.nuisance_sets(*args, **kw)
+        assert sets.mask.sum(1).min() > 0 and len(pool) == len(f.descriptors)
+        return
+    with pytest.raises(FeatureError, match=rf"nuisance\.positives={positives}: .*experience"):
+        S.nuisance_sets(*args, **kw)
+
+
+# ----------------------------------------------------------------------------- console scripts
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _script(name: str, module: str) -> list[str]:
+    """The installed console script, else the same entry point through this interpreter."""
+    exe = Path(sys.executable).parent / name
+    return (
+        [str(exe)] if exe.is_file() else [sys.executable, "-c", f"import {module} as m; m.main()"]
+    )
+
+
+def _run(cmd: list[str], home: Path, **env) -> subprocess.CompletedProcess:
+    base = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
+    env = {**base, "PLACECHANGE_HOME": str(home), "JAX_PLATFORMS": "cpu", **env}
+    return subprocess.run(cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=300)
+
+
+def _last_line(p: subprocess.CompletedProcess) -> str:
+    return p.stderr.strip().splitlines()[-1]
+
+
+def test_cli_bad_setting_is_one_line(tmp_path):
+    cmd = _script("placechange", "placechange_jax.cli")
+    p = _run(
+        [*cmd, "dataset.size=tiny", "nuisance.tn=100", f"hydra.run.dir={tmp_path}/r"], tmp_path
+    )
+    assert p.returncode == EXIT_STATUS, p.stderr
+    assert _last_line(p) == "placechange: error: nuisance.tn=100.0: Tn is a percentage in [0, 100)"
+    assert "Traceback" not in p.stderr
+    full = _run([*cmd, "dataset.size=tiny", "nuisance.tn=100", f"hydra.run.dir={tmp_path}/f"],
+                tmp_path, HYDRA_FULL_ERROR="1")  # fmt: skip
+    assert full.returncode != 0 and "Traceback" in full.stderr and "ConfigError" in full.stderr
+
+
+def test_cli_bad_folder_csv_is_one_line_and_multirun_goes_on(tmp_path):
+    root = tmp_path / "folder"
+    _png(root / "a.png")
+    _png(root / "b.png")
+    (root / "sequence.csv").write_text("image,t,x,y\na.png,0,0,0\nb.png,nan,1,0\n")
+    cmd = _script("placechange", "placechange_jax.cli")
+    args = ["-m", "dataset=folder", f"dataset.root={root}", "nuisance.tn=10,100",
+            f"hydra.sweep.dir={tmp_path}/sweep"]  # fmt: skip
+    p = _run([*cmd, *args], tmp_path)
+    assert p.returncode == EXIT_STATUS, p.stderr
+    lines = [ln for ln in p.stderr.splitlines() if ln.startswith("placechange: error:")]
+    assert len(lines) == 3 and "Traceback" not in p.stderr  # both jobs ran and said why
+    assert lines[0].startswith("placechange: error: job 0 (")
+    assert "sequence.csv: line 3, column 't': 'nan' is not finite" in lines[0]
+    assert lines[1].startswith("placechange: error: job 1 (") and "nuisance.tn=100" in lines[1]
+    assert _last_line(p) == "placechange: error: 2 of 2 jobs failed (job 0, job 1)"
+
+
+def test_report_missing_folder_is_one_line(tmp_path):
+    p = _run([*_script("placechange-report", "placechange_jax.report"), str(tmp_path / "no")],
+             tmp_path)  # fmt: skip
+    assert p.returncode == EXIT_STATUS and "Traceback" not in p.stderr
+    assert _last_line(p).startswith("placechange-report: error: ") and "no" in _last_line(p)
+
+
+def test_unexpected_errors_keep_their_traceback(capsys):
+    @script_boundary("prog")
+    def crash():
+        raise KeyError("a bug")
+
+    @script_boundary("prog")
+    def bad():
+        raise DatasetError("x.csv: line 2\nhas  a problem")
+
+    with pytest.raises(KeyError):
+        crash()
+    with pytest.raises(SystemExit) as e:
+        bad()
+    assert e.value.code == EXIT_STATUS
+    assert capsys.readouterr().err == "prog: error: x.csv: line 2 has a problem\n"
