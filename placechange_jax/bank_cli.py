@@ -59,7 +59,9 @@ class BankAppConfig:
 
 def bank_config(bank: B.Bank, dataset: DatasetConfig, paths: PathsConfig, sets: Any) -> Config:
     """The config that trains places like the bank's: its recorded config, a new dataset."""
-    base = OmegaConf.merge(OmegaConf.structured(Config), bank.manifest["config"])
+    from placechange_jax.config import _schema  # writable while merging, frozen after
+
+    base = OmegaConf.merge(_schema(Config), bank.manifest["config"])
     cfg: Config = OmegaConf.to_object(base)
     cfg = dataclasses.replace(cfg, dataset=dataset, paths=paths, output_dir=None)
     changes = {}
