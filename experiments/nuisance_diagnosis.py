@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from placechange_jax import evaluate
-from placechange_jax.bank import load_bank, score_queries
+from placechange_jax.bank import load, score_queries
 from placechange_jax.config import Config, replace
 from placechange_jax.data import load_dataset
 from placechange_jax.data import synthetic as syn
@@ -45,8 +45,8 @@ def main() -> None:
     seq, _ = load_dataset(cfg.dataset, cfg.paths)
     sift = extract_sift(seq, cfg.features, cfg.paths.cache_dir)
     family = make_family(cfg.classifier)
-    bank = load_bank(args.run / "banks" / "nuisance", family)
-    places = np.asarray(bank.meta["places"]["place"])
+    run_bank = load(args.run / "bank")  # the run's bank/ (its nuisance predictors, map poses)
+    bank, places = run_bank.nuisance, np.asarray(run_bank.track.place)
     plan = syn.plan_city(summary["dataset"]["size"], cfg.dataset.city_seed)
     frames = np.linspace(1, len(seq) - 2, args.frames).round().astype(int)
     # matches with both neighbours, as the pipeline computes them

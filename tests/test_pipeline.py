@@ -72,7 +72,7 @@ def test_run_writes_summary_and_queries(tiny_summary, home):
         n, kept, rank = int(r["n_features"]), int(r["n_survivors"]), int(r["rank"])
         assert kept <= n and 1 <= rank <= kept + 1
         assert (r["miss"] == "1") == (rank == kept + 1)
-    assert (out / "banks" / "anomaly" / "meta.json").is_file()
+    assert (out / "bank" / "CURRENT").is_file()  # the versioned, self-contained bank
     assert all((out / f).is_file() for f in s["figures"])
     # every stage is timed under its name, and the summary says what produced it
     assert set(s["seconds"]) == {"dataset", "features", "places", "nuisance", "anomaly", "query",
