@@ -397,15 +397,20 @@ def change_map(kp_xy, sizes, scores, keep, shape, radius_scale: float = 1.0) -> 
     lo, hi = s.min(), s.max()
     val = (s - lo) / (hi - lo) if hi > lo else np.ones_like(s)
     rad = np.maximum(radius_scale * np.asarray(sizes, np.float64)[keep] / 2.0, 0.0)
-    for (x, y), r, v in zip(xy, rad, val, strict=True):
-        c0, c1 = max(int(np.floor(x - r)), 0), min(int(np.ceil(x + r)), w - 1)
-        r0, r1 = max(int(np.floor(y - r)), 0), min(int(np.ceil(y + r)), h - 1)
-        if c0 > c1 or r0 > r1:
-            continue
-        rr, cc = np.mgrid[r0 : r1 + 1, c0 : c1 + 1]
-        disc = (cc - x) ** 2 + (rr - y) ** 2 <= max(r * r, 0.25)  # (h', w') at least the pixel
-        sub = out[r0 : r1 + 1, c0 : c1 + 1]
-        np.maximum(sub, np.where(disc, v, -1.0), out=sub)
+    # Discs grouped by their half-width k = ceil(r) + 1 around the rounded keypoint (room for
+    # any pixel within r of it): one (n, 2k+1, 2k+1) window per group, the exact disc test on it,
+    # then one unbuffered max-scatter of every covered pixel.
+    half = np.ceil(rad).astype(np.int64) + 1
+    for k in np.unique(half):
+        sel = half == k
+        d = np.arange(-k, k + 1)
+        cx = np.rint(xy[sel, 0]).astype(np.int64)[:, None, None] + d[None, None, :]
+        cy = np.rint(xy[sel, 1]).astype(np.int64)[:, None, None] + d[None, :, None]
+        r2 = np.maximum(rad[sel] ** 2, 0.25)[:, None, None]
+        inside = (cx - xy[sel, 0, None, None]) ** 2 + (cy - xy[sel, 1, None, None]) ** 2 <= r2
+        inside &= (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h)
+        v = np.broadcast_to(val[sel, None, None], inside.shape)[inside]
+        np.maximum.at(out.reshape(-1), (cy * w + cx)[inside], v.astype(np.float32))
     return out
 
 

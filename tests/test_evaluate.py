@@ -349,6 +349,35 @@ def test_change_map_hand():
     assert flat.max() == 1.0
 
 
+def _change_map_loop(kp_xy, sizes, scores, keep, shape):
+    """A plain per-feature reference: every pixel within r of each survivor, max of values."""
+    h, w = shape
+    out = np.full((h, w), -1.0, np.float32)
+    if not keep.any():
+        return out
+    s = scores[keep]
+    val = (s - s.min()) / (s.max() - s.min()) if s.max() > s.min() else np.ones_like(s)
+    rr, cc = np.mgrid[0:h, 0:w]
+    for (x, y), size, v in zip(kp_xy[keep], sizes[keep], val, strict=True):
+        r2 = max((size / 2.0) ** 2, 0.25)
+        disc = (cc - x) ** 2 + (rr - y) ** 2 <= r2
+        out[disc] = np.maximum(out[disc], v)
+    return out
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_change_map_matches_a_plain_loop(seed):
+    rng = np.random.default_rng(seed)
+    n, shape = 200, (37, 61)
+    xy = rng.uniform(-3, [64, 40], (n, 2))  # some keypoints off the image
+    xy[:10] = np.round(xy[:10]) + 0.5  # half-pixel centres: ties of the rounding
+    sizes = rng.choice([0.0, 0.7, 1.0, 2.0, 3.3, 9.0, 25.0], n)
+    scores = rng.normal(size=n).round(1)  # ties
+    keep = rng.random(n) < 0.8
+    got = evaluate.change_map(xy, sizes, scores, keep, shape)
+    np.testing.assert_allclose(got, _change_map_loop(xy, sizes, scores, keep, shape), atol=1e-6)
+
+
 def test_pixel_f1_hand_and_brute_force():
     m1 = np.array([[0.2, 1.0], [-1.0, 0.5]], np.float32)
     g1 = np.array([[0, 1], [0, 1]], bool)
