@@ -37,6 +37,7 @@ from placechange_jax.config import (
     replace,
     validate,
 )
+from placechange_jax.errors import job_boundary, script_boundary
 
 __all__ = ["OPS", "BankAppConfig", "bank_op", "bank_config", "train_places"]
 
@@ -220,8 +221,10 @@ def _register() -> None:
     ConfigStore.instance().store(name="bank_schema", node=_schema(BankAppConfig))
 
 
+@script_boundary("placechange-bank")
 def main() -> None:
-    """``placechange-bank OP key=value ...`` (Hydra; config ``conf/bank.yaml``; OP = ``op=OP``)."""
+    """``placechange-bank OP key=value ...`` (Hydra; config ``conf/bank.yaml``; OP = ``op=OP``);
+    the project's errors end it with one line (errors.py), not a traceback."""
     import json
 
     import hydra
@@ -232,6 +235,7 @@ def main() -> None:
     conf_dir = str(Path(__file__).resolve().parent.parent / "conf")
 
     @hydra.main(config_path=conf_dir, config_name="bank", version_base="1.3")
+    @job_boundary("placechange-bank")
     def app(dcfg) -> None:
         result = bank_op(OmegaConf.to_object(dcfg))
         print(json.dumps(result, indent=1, default=str))

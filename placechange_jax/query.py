@@ -31,6 +31,7 @@ from placechange_jax import bank as B
 from placechange_jax import evaluate
 from placechange_jax.config import ConfigError, LCFConfig, SiftConfig
 from placechange_jax.data.readers import IMAGE_SUFFIXES
+from placechange_jax.errors import job_boundary, script_boundary
 from placechange_jax.features import lcf as L
 from placechange_jax.features import sift as S
 from placechange_jax.features.store import FeatureError, pad_frames, sift_from_frames
@@ -324,8 +325,10 @@ def _register() -> None:
     ConfigStore.instance().store(name="query_schema", node=_schema(QueryConfig))
 
 
+@script_boundary("placechange-query")
 def main() -> None:
-    """The ``placechange-query`` console script (Hydra; config ``conf/query.yaml``)."""
+    """The ``placechange-query`` console script (Hydra; config ``conf/query.yaml``); the
+    project's errors end it with one line (errors.py), not a traceback."""
     import hydra
     from hydra.core.hydra_config import HydraConfig
     from omegaconf import OmegaConf
@@ -334,6 +337,7 @@ def main() -> None:
     conf_dir = str(Path(__file__).resolve().parent.parent / "conf")
 
     @hydra.main(config_path=conf_dir, config_name="query", version_base="1.3")
+    @job_boundary("placechange-query")
     def app(dcfg) -> None:
         cfg = dataclasses.replace(OmegaConf.to_object(dcfg),
                                   output_dir=HydraConfig.get().runtime.output_dir)  # fmt: skip
