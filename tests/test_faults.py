@@ -58,8 +58,15 @@ def hook(event, args):
     rel = os.path.relpath(path, spec["under"]).replace(str(os.getpid()), "PID")
     seen.append(f"{event} {rel}")
     if len(seen) == spec.get("k"):
-        print(f"killed at write {len(seen)}: {seen[-1]}", file=sys.stderr, flush=True)
-        os.kill(os.getpid(), signal.SIGKILL)
+        where = f"write {len(seen)}: {seen[-1]}"
+        if spec.get("after"):  # a moment later: inside the write, or wherever it has got to
+            threading.Timer(spec["after"], kill, (f"{spec['after']:.4f} s after {where}",)).start()
+        else:
+            kill(f"at {where}")
+
+def kill(where):
+    print(f"killed {where}", file=sys.stderr, flush=True)
+    os.kill(os.getpid(), signal.SIGKILL)
 
 sys.addaudithook(hook)
 from placechange_jax import bank as B
@@ -70,9 +77,6 @@ cfg = replace(Config(), **spec["cfg"])
 if spec["stage"] == "extract":
     P.extract_features(cfg, P.load_inputs(cfg))
 elif spec["stage"] == "train":
-    def kill(where):
-        print(f"killed {where}", file=sys.stderr, flush=True)
-        os.kill(os.getpid(), signal.SIGKILL)
     real_n, real_a = P.train_nuisance_bank, P.train_anomaly_bank
     def nuisance(*a, **kw):
         threading.Timer(spec["delay"], kill, (f"after {spec['delay']:.2f} s of training",)).start()
@@ -153,15 +157,18 @@ def _assert_same_arrays(a: dict, b: dict) -> None:
             assert same, (name, k)
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_killed_extraction_resumes_bit_identical(city, tmp_path, seed, monkeypatch):
-    writes = city["writes"]
-    k = int(np.random.default_rng(seed).integers(1, len(writes) + 1))
+@pytest.mark.parametrize(("seed", "later"), [(0, False), (1, False), (2, True)])
+def test_killed_extraction_resumes_bit_identical(city, tmp_path, seed, later, monkeypatch):
+    """Killed at the k-th write, or (``later``) a seeded few ms after it, mid-chunk or mid-write."""
+    writes, rng = city["writes"], np.random.default_rng(seed)
+    k = int(rng.integers(1, len(writes) + 1))
+    after = float(rng.uniform(0.0, 0.05)) if later else 0.0
     cache = tmp_path / "features"
     spec = {"stage": "extract", "cfg": _cfg(city["home"], cache, tmp_path / "out"), "k": k,
-            "under": str(cache), "record": str(tmp_path / "writes.json")}  # fmt: skip
+            "after": after, "under": str(cache), "record": str(tmp_path / "writes.json")}  # fmt: skip
     last = _killed(spec, city["home"])
-    assert last == f"killed at write {k}: {writes[k - 1]}"
+    print(last)
+    assert last.endswith(f"write {k}: {writes[k - 1]}")
     reference = _entries(city["cache"])
     left = _entries(cache)  # a complete entry after the kill is whole and equal
     _assert_same_arrays(left, {n: reference[n] for n in left})
