@@ -103,13 +103,26 @@ def position_array(positions: Any, n: int) -> np.ndarray | None:
 def extractors(bank: B.Bank) -> tuple[SiftConfig, LCFConfig, tuple[int, int]]:
     """The bank's SIFT and LCF settings, checked against what this machine extracts."""
     ex = bank.manifest["extractor"]
-    sift_cfg = SiftConfig(**ex["sift"]["config"])
+    sift_cfg = _settings(bank.manifest, "sift", SiftConfig)
     B.check_extractor(bank.manifest, "sift", S.sift_identity(sift_cfg))
     size = tuple(ex["lcf"]["image_size"])
     lcf_cfg = dataclasses.replace(
-        LCFConfig(**ex["lcf"]["config"]), image_width=size[0], image_height=size[1]
+        _settings(bank.manifest, "lcf", LCFConfig), image_width=size[0], image_height=size[1]
     )
     return sift_cfg, lcf_cfg, size
+
+
+def _settings(manifest: dict, what: str, cls: type) -> Any:
+    """The bank's ``what`` extractor settings as ``cls``; BankError on a setting unknown here."""
+    given = manifest["extractor"][what]["config"]
+    unknown = sorted(set(given) - {f.name for f in dataclasses.fields(cls)})
+    if unknown:
+        raise B.BankError(
+            f"{what} extractor mismatch: the bank was made with "
+            f"{manifest['extractor'][what]['identity']!r} and settings {unknown} this version's "
+            f"{what} extractor does not have (re-extract with its settings or retrain the bank)"
+        )
+    return cls(**given)
 
 
 def _progress(on: bool) -> Progress:

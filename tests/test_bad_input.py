@@ -8,8 +8,10 @@ JAX or as NaN in a summary.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -391,3 +393,95 @@ def test_unexpected_errors_keep_their_traceback(capsys):
         bad()
     assert e.value.code == EXIT_STATUS
     assert capsys.readouterr().err == "prog: error: x.csv: line 2 has a problem\n"
+
+
+# ----------------------------------------------------------------------------- foreign banks
+
+
+def _hand_bank(root: Path, sift: dict | None = None, lcf: dict | None = None) -> Path:
+    """A two-place bank written by hand (no training), its extractor parts overridden."""
+    import jax
+
+    from placechange_jax import bank as B
+    from placechange_jax.config import ClassifierConfig, Config, LCFConfig
+    from placechange_jax.features import lcf as L
+    from placechange_jax.features.sift import sift_identity
+    from placechange_jax.predictors.families import linear_svm
+
+    k, size, lcf_cfg = 2, (W, H), LCFConfig(grid_step=8)
+    grid_shape = L.lcf_grid_shape(lcf_cfg, size)
+    one = linear_svm().init(jax.random.key(0), 128)
+    params = jax.tree_util.tree_map(lambda x: np.stack([np.asarray(x)] * k), one)
+    cb = B.ClassifierBank("linear_svm", params, np.ones(k, bool), "l2", {})
+    places = B.PlaceIndex(np.zeros((k, 2)), np.zeros((k, 2)),
+                          np.zeros((k, int(np.prod(grid_shape)), 128), np.float16),
+                          np.zeros((k, 3), np.int64), np.zeros(k, np.int32))  # fmt: skip
+    track = B.Track(np.zeros((k, 2)), np.arange(k, dtype=np.int32))
+    sift_part = {
+        "identity": sift_identity(SiftConfig()),
+        "config": dataclasses.asdict(SiftConfig()),
+    }
+    lcf_part = {"identity": L.lcf_identity(lcf_cfg, size), "config": dataclasses.asdict(lcf_cfg),
+                "image_size": list(size), "grid_shape": list(grid_shape), "dim": 128}  # fmt: skip
+    extractor = {"sift": {**sift_part, **(sift or {})}, "lcf": {**lcf_part, **(lcf or {})}}
+    manifest = {"format": B.BANK_DIR_FORMAT, "classifier": dataclasses.asdict(ClassifierConfig()),
+                "dim": 128, "scaling": "l2", "extractor": extractor,
+                "nuisance": {"tn": 0.0, "drop": "percent"}, "config": dataclasses.asdict(Config()),
+                "sources": [{"name": "hand", "dataset": {}}]}  # fmt: skip
+    B.save(root, B.Bank(cb, None, places, track, manifest), op="by hand")
+    return root
+
+
+def test_a_bank_from_another_extractor_is_refused_naming_both(tmp_path):
+    from placechange_jax import bank as B
+    from placechange_jax.features.sift import sift_identity
+    from placechange_jax.query import QueryConfig, query
+
+    img = str(_png(tmp_path / "q.png"))
+    here = sift_identity(SiftConfig())
+    old_cv2 = here.replace(f"cv2={cv2.__version__}", "cv2=3.4.2")  # another OpenCV's SIFT
+    other = dataclasses.asdict(SiftConfig(contrast_threshold=0.02))
+    newer = {**dataclasses.asdict(SiftConfig()), "upright": True}  # a setting unknown here
+    cases = {
+        "cv2": ({"identity": old_cv2}, None, [[0.0, 0.0]]),
+        "setting": ({"config": other}, None, [[0.0, 0.0]]),  # its settings, not its identity
+        "newer": ({"config": newer}, None, [[0.0, 0.0]]),
+        "lcf": (None, {"identity": "vgg16-pool5(weights=sha256:0123abcd,size=24x16)"}, None),
+    }
+    for name, (sift, lcf, xy) in cases.items():
+        root = _hand_bank(tmp_path / name, sift, lcf)
+        B.load(root)  # a bank of its own: it loads; only a query with this machine's SIFT fails
+        with pytest.raises(B.BankError) as e:
+            query(QueryConfig(bank=str(root), images=[img], positions=xy, progress=False,
+                              output_dir=str(tmp_path / f"out-{name}")))  # fmt: skip
+        what = "lcf" if name == "lcf" else "sift"
+        mine = B.load(root).manifest["extractor"][what]["identity"]
+        msg = str(e.value)
+        assert msg.startswith(f"{what} extractor mismatch: the bank was made with {mine!r}"), msg
+        if name == "newer":  # no identity to compare with: the setting is named instead
+            assert "settings ['upright'] this version's sift extractor does not have" in msg
+            continue
+        assert "this one is '" in msg and mine not in msg.split("this one is")[1], msg
+        if name == "setting":
+            assert "contrast=0.04" in mine and "contrast=0.02" in msg.split("this one is")[1]
+    with pytest.raises(
+        B.BankError, match=rf"made with {re.escape(repr(here))}, this one is .*3\.4\.2"
+    ):
+        B.append(B.load(tmp_path / "setting"), B.load(tmp_path / "cv2"))  # joining two banks
+    p = _run([*_script("placechange-query", "placechange_jax.query"), f"bank={tmp_path / 'cv2'}",
+              f"images=[{img}]", "positions=[[0,0]]", f"hydra.run.dir={tmp_path}/cli"],
+             tmp_path)  # fmt: skip
+    assert p.returncode == EXIT_STATUS and "Traceback" not in p.stderr, p.stderr
+    assert _last_line(p).startswith("placechange-query: error: sift extractor mismatch: ")
+    assert "cv2=3.4.2" in _last_line(p) and f"cv2={cv2.__version__}" in _last_line(p)
+
+
+@pytest.mark.parametrize(
+    ("cmd", "prog"),
+    [(["placechange_jax.query", "bank=/nonexistent", "images=[x.png]"], "placechange-query"),
+     (["placechange_jax.bank_cli", "info", "bank=/nonexistent"], "placechange-bank")],
+)  # fmt: skip
+def test_bank_apps_print_one_line(tmp_path, cmd, prog):
+    p = _run([*_script(prog, cmd[0]), *cmd[1:], f"hydra.run.dir={tmp_path}/r"], tmp_path)
+    assert p.returncode == EXIT_STATUS and "Traceback" not in p.stderr, p.stderr
+    assert p.stderr.strip().splitlines() == [f"{prog}: error: bank=/nonexistent: no such directory"]
