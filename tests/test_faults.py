@@ -69,14 +69,18 @@ def kill(where):
     os.kill(os.getpid(), signal.SIGKILL)
 
 sys.addaudithook(hook)
-from placechange_jax import bank as B
-from placechange_jax import pipeline as P
 from placechange_jax.config import Config, replace
 
 cfg = replace(Config(), **spec["cfg"])
-if spec["stage"] == "extract":
-    P.extract_features(cfg, P.load_inputs(cfg))
+if spec["stage"] == "extract":  # what pipeline.extract_features does, without importing JAX
+    from placechange_jax.data import load_dataset
+    from placechange_jax.features.extract import extract_lcf, extract_sift
+    seq, experience = load_dataset(cfg.dataset, cfg.paths)
+    for s in (seq, experience):
+        extract_sift(s, cfg.features, cfg.paths.cache_dir)
+    extract_lcf(seq, cfg.features, cfg.paths.cache_dir)
 elif spec["stage"] == "train":
+    from placechange_jax import pipeline as P
     real_n, real_a = P.train_nuisance_bank, P.train_anomaly_bank
     def nuisance(*a, **kw):
         threading.Timer(spec["delay"], kill, (f"after {spec['delay']:.2f} s of training",)).start()
@@ -87,6 +91,7 @@ elif spec["stage"] == "train":
     P.train_nuisance_bank, P.train_anomaly_bank = nuisance, anomaly
     P.run(cfg)
 elif spec["stage"] == "save":
+    from placechange_jax import bank as B
     bank = B.load(spec["src"])
     if spec["remove"]:
         bank = B.remove(bank, [0])
@@ -165,7 +170,8 @@ def test_killed_extraction_resumes_bit_identical(city, tmp_path, seed, later, mo
     after = float(rng.uniform(0.0, 0.05)) if later else 0.0
     cache = tmp_path / "features"
     spec = {"stage": "extract", "cfg": _cfg(city["home"], cache, tmp_path / "out"), "k": k,
-            "after": after, "under": str(cache), "record": str(tmp_path / "writes.json")}  # fmt: skip
+            "after": after, "under": str(cache),
+            "record": str(tmp_path / "writes.json")}  # fmt: skip
     last = _killed(spec, city["home"])
     print(last)
     assert last.endswith(f"write {k}: {writes[k - 1]}")
@@ -220,7 +226,6 @@ def _manifest(bank: B.Bank) -> dict:
     }
 
 
-@pytest.mark.slow
 def test_killed_training_reruns_bit_identical(city, tmp_path):
     home, ref = city["home"], city["summary"]
     cache = tmp_path / "features"  # the features, not the match links: training writes those
@@ -242,29 +247,50 @@ def test_killed_training_reruns_bit_identical(city, tmp_path):
     _assert_same_bank(B.load(out / "bank"), B.load(Path(ref["output_dir"]) / "bank"))
 
 
-@pytest.mark.parametrize(("first", "seed"), [(True, 3), (False, 4), (False, 5)])
-def test_killed_bank_save_keeps_the_last_good_version(city, tmp_path, first, seed):
-    """A kill while writing a version: CURRENT stays on the last good one (or, on a bank's
-    first save, load is a clear BankError); the rerun writes the version an unkilled save does."""
-    home, src = city["home"], Path(city["summary"]["output_dir"]) / "bank"
+def _bank_root(src: Path, root: Path, first: bool) -> Path:
+    """Where a save goes: an empty folder (a bank's first save) or a copy of ``src`` (its next)."""
+    if not first:
+        shutil.copytree(src, root)
+    return root
+
+
+def _save_spec(city: dict, root: Path, first: bool, record: Path) -> dict:
+    src = Path(city["summary"]["output_dir"]) / "bank"
+    return {"stage": "save", "cfg": {}, "src": str(src), "remove": not first,
+            "parent": None if first else 1, "under": str(root), "root": str(root),
+            "record": str(record)}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def saved(city, tmp_path_factory):
+    """Per scenario (first save or not): an unkilled child's save (the reference) and the
+    writes it made."""
+    out, src = {}, Path(city["summary"]["output_dir"]) / "bank"
+    for first in (True, False):
+        folder = tmp_path_factory.mktemp("saved")
+        root = _bank_root(src, folder / "ref", first)
+        writes = _recorded(_save_spec(city, root, first, folder / "writes.json"), city["home"])
+        assert any("CURRENT" in w for w in writes) and any("anomaly" in w for w in writes)
+        out[first] = (root, writes)
+    return out
+
+
+@pytest.mark.parametrize(
+    ("first", "seed"), [(True, 3), (True, None), (False, 4), (False, 5), (False, None)]
+)
+def test_killed_bank_save_keeps_the_last_good_version(city, saved, tmp_path, first, seed):
+    """A kill while writing a version (at a seeded write; None: the last, CURRENT's rename):
+    CURRENT stays on the last good version (a bank's first save: load is a clear BankError);
+    the rerun writes the version an unkilled save does."""
+    src = Path(city["summary"]["output_dir"]) / "bank"
     v1 = B.load(src)
-
-    def root_for(name: str) -> Path:
-        root = tmp_path / name
-        if not first:
-            shutil.copytree(src, root)
-        return root
-
-    ref_root = root_for("ref")
-    spec = {"stage": "save", "cfg": {}, "src": str(src), "remove": not first,
-            "parent": None if first else 1, "under": str(ref_root), "root": str(ref_root),
-            "record": str(tmp_path / "ref-writes.json")}  # fmt: skip
-    writes = _recorded(spec, home)
-    assert any("CURRENT" in w for w in writes) and any("anomaly" in w for w in writes)
-    k = int(np.random.default_rng(seed).integers(1, len(writes) + 1))
-    root = root_for("killed")
-    spec |= {"under": str(root), "root": str(root), "k": k, "record": str(tmp_path / "w.json")}
-    print(_killed(spec, home))
+    ref_root, writes = saved[first]
+    k = len(writes) if seed is None else int(np.random.default_rng(seed).integers(1, len(writes)))
+    root = _bank_root(src, tmp_path / "killed", first)
+    spec = {**_save_spec(city, root, first, tmp_path / "writes.json"), "k": k}
+    last = _killed(spec, city["home"])
+    print(last)
+    assert last.endswith(f"write {k}: {writes[k - 1]}")
     if first:
         with pytest.raises(B.BankError, match="not a bank directory|points at"):
             B.load(root)
