@@ -162,11 +162,15 @@ def _assert_same_arrays(a: dict, b: dict) -> None:
             assert same, (name, k)
 
 
-@pytest.mark.parametrize(("seed", "later"), [(0, False), (1, False), (2, True)])
+@pytest.mark.parametrize(("seed", "later"), [(0, False), (1, False), (2, True), (None, False)])
 def test_killed_extraction_resumes_bit_identical(city, tmp_path, seed, later, monkeypatch):
-    """Killed at the k-th write, or (``later``) a seeded few ms after it, mid-chunk or mid-write."""
+    """Killed at the k-th write, or (``later``) a seeded few ms after it, mid-chunk or mid-write;
+    seed None: just after an entry's meta.json, before its chunks are cleared."""
     writes, rng = city["writes"], np.random.default_rng(seed)
     k = int(rng.integers(1, len(writes) + 1))
+    if seed is None:
+        meta = next(i for i, w in enumerate(writes) if "/meta.json" in w)
+        k = 1 + next(i for i in range(meta, len(writes)) if writes[i].startswith("shutil.rmtree "))
     after = float(rng.uniform(0.0, 0.05)) if later else 0.0
     cache = tmp_path / "features"
     spec = {"stage": "extract", "cfg": _cfg(city["home"], cache, tmp_path / "out"), "k": k,
@@ -193,7 +197,7 @@ def test_killed_extraction_resumes_bit_identical(city, tmp_path, seed, later, mo
     assert again.keys() == reference.keys()
     _assert_same_arrays(again, reference)
     assert not list(cache.rglob("*.tmp"))
-    assert {c.parent.name for c in cache.glob("*/chunks")} <= set(left)  # merged and cleared
+    assert not list(cache.glob("*/chunks"))  # merged and cleared, also where meta.json was in
 
 
 def _bank_arrays(bank: B.Bank) -> dict[str, np.ndarray]:

@@ -28,6 +28,7 @@ import dataclasses
 import datetime
 import multiprocessing as mp
 import os
+import shutil
 import sys
 from collections.abc import Callable
 from collections.abc import Sequence as Seq
@@ -187,6 +188,8 @@ def _extract(
     key = store.cache_key(seq, what, ext_cfg, identity)
     entry = store.entry_dir(cache_dir, what, key)
     if store.is_complete(entry):
+        if (entry / "chunks").exists():  # a run killed after meta.json, before the cleanup
+            shutil.rmtree(entry / "chunks", ignore_errors=True)
         return entry
     n = len(seq)
     if n == 0:
