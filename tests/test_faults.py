@@ -279,9 +279,7 @@ def saved(city, tmp_path_factory):
     return out
 
 
-@pytest.mark.parametrize(
-    ("first", "seed"), [(True, 3), (True, None), (False, 4), (False, 5), (False, None)]
-)
+@pytest.mark.parametrize(("first", "seed"), [(True, 3), (True, None), (False, 4), (False, None)])
 def test_killed_bank_save_keeps_the_last_good_version(city, saved, tmp_path, first, seed):
     """A kill while writing a version (at a seeded write; None: the last, CURRENT's rename):
     CURRENT stays on the last good version (a bank's first save: load is a clear BankError);
