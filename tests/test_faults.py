@@ -3,7 +3,7 @@
 A child process runs the stage on the tiny city and kills itself (``SIGKILL``, no exception,
 no cleanup) at a seeded random point: at the k-th write (a file opened for writing, a rename,
 a mkdir or a removal under the stage's folder, seen by an audit hook) or, for training, which
-writes nothing, after a seeded delay inside the measured training time. Then: whatever the
+writes little (the match links), after a seeded delay inside the measured training time. Then: whatever the
 kill left is never read as complete (a cache entry or a bank version either loads whole and
 equal to the uninterrupted one, or is not offered), the rerun resumes (extraction keeps its
 finished chunks) and its result is bit-identical to an uninterrupted run.
@@ -53,7 +53,7 @@ def hook(event, args):
     else:
         return
     path = _path(args[0])
-    if not writing or not path.startswith(spec["under"]):
+    if not writing or not (path + os.sep).startswith(spec["under"] + os.sep):
         return
     rel = os.path.relpath(path, spec["under"]).replace(str(os.getpid()), "PID")
     seen.append(f"{event} {rel}")
@@ -86,7 +86,7 @@ elif spec["stage"] == "train":
         threading.Timer(spec["delay"], kill, (f"after {spec['delay']:.2f} s of training",)).start()
         return real_n(*a, **kw)
     def anomaly(*a, **kw):
-        out = real_a(*a, **kw)
+        real_a(*a, **kw)
         kill("at the end of training (the delay outlasted it)")
     P.train_nuisance_bank, P.train_anomaly_bank = nuisance, anomaly
     P.run(cfg)
