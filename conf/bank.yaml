@@ -4,6 +4,7 @@ defaults:
   - bank_schema
   - paths: default
   - dataset: null
+  - override hydra/job_logging: stdout  # a bank op logs to the terminal only (no log file in .)
   - _self_
 
 op: info

@@ -607,7 +607,11 @@ def run(cfg: Config) -> dict[str, Any]:
         "output_dir": str(out),
         "provenance": provenance(),
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_plain))
+    # Written last and renamed into place: a run killed here leaves no half summary.json for
+    # placechange-report to trip on.
+    tmp = out / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2, default=_plain))
+    tmp.replace(out / "summary.json")
     _print_summary(summary)
     return summary
 
