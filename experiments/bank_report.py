@@ -3,15 +3,14 @@
     .venv/bin/python -m experiments.bank_report --run RUN_DIR [--skip-retrain]
     # default synthetic city (14 places, 91 queries): about 1.5 min on the shared 2-core box
 
-For a finished run (its ``bank/`` and ``queries.csv``; the map's features from the cache) it
-selects each loop-closing query's place three ways: the pose prior (the run's own ``place``
-column), the bank's keyframe NBNN fallback (``query.keyframe_places`` on the query images' LCF
-grids, extracted as ``placechange-query`` extracts them) and a seeded random place; then it
-reports place-recognition accuracy against the pose prior (also within one place of it) and the
-project's rank metric of each selection with the run's own banks. Then it times retraining every
-place of both banks in one vectorised ``pipeline.train_sets`` call against a loop of single-place
-calls of it (warm: each compiled once first), checks both give the same parameters, and reports
-bank bytes per place. Everything goes to ``RUN/bank_report.json``.
+For a finished run (``bank/``, ``queries.csv``; the map's features from the cache) each query's
+place is selected by the pose prior (the run's ``place`` column), by the bank's keyframe NBNN
+(``query.keyframe_places`` on grids extracted as ``placechange-query`` does; also without the
+place holding the query frame itself) and at random (seeded). Reported per selection: agreement
+with the pose prior (exact, within one place), the own-place share, the share with a map pose
+within ``max_ref_dist_m``, and the rank metric with the run's banks. Then retraining every place
+of both banks in one ``pipeline.train_sets`` call is timed against a loop of one-place calls
+(warm), the parameters compared, and bank bytes per place given. Output: ``RUN/bank_report.json``.
 """
 
 from __future__ import annotations
@@ -67,6 +66,19 @@ def recognition(chosen: np.ndarray, truth: np.ndarray, own: np.ndarray | None = 
     if own is not None:
         out["own_place"] = float(np.mean(chosen == np.asarray(own).reshape(-1)))
     return out
+
+
+def near(chosen: np.ndarray, qxy: np.ndarray, xy: np.ndarray, place: np.ndarray, r: float):
+    """(Q,) bool: the chosen place holds a map pose within ``r`` metres of the query's position.
+
+    Args:
+      chosen: (Q,) chosen place per query.
+      qxy: (Q, 2) query positions.
+      xy: (N, 2) map poses; place: (N,) their places.
+      r: radius in metres (the loop-closing ``max_ref_dist_m``).
+    """
+    d = np.linalg.norm(qxy[:, None, :] - xy[None, :, :], axis=-1)  # (Q, N)
+    return np.any((d <= r) & (place[None, :] == np.asarray(chosen)[:, None]), axis=1)
 
 
 def one_place(sets: TrainingSets, p: int) -> TrainingSets:
@@ -174,8 +186,15 @@ def place_recognition(run: Path) -> dict[str, Any]:
     rows, ranks = rank_rows(bank, inputs, feats, qcsv, chosen)
     if not np.array_equal(ranks["pose prior"], qcsv["rank"]):
         raise ValueError(f"{run}: pose-prior ranks differ from queries.csv (another bank?)")
+    qxy, r = inputs.seq.xy[qcsv["frame"]], cfg.dataset.max_ref_dist_m
     for name, place in chosen.items():
-        rows[name] = {**recognition(place, qcsv["place"], own[qcsv["frame"]]), **rows[name]}
+        at = near(place, qxy, bank.track.xy, bank.track.place, r)
+        rows[name] = {**recognition(place, qcsv["place"], own[qcsv["frame"]]),
+                      "near": float(at.mean()), **rows[name]}  # fmt: skip
+    # placechange-query's own pose prior (positions given: the nearest map pose) on these queries
+    query_pose = {m: recognition(Q.pose_places(bank, inputs.seq.xy[qcsv["frame"]], m).place,
+                                 qcsv["place"], own[qcsv["frame"]])
+                  for m in ("frame", "mean", "keyframe")}  # fmt: skip
     grid_check = None
     if feats.lcf is not None:  # the appearance cue's cached grids: the same extractor?
         cached = np.asarray(feats.lcf.grid)[qcsv["frame"]].astype(np.float32)
@@ -183,6 +202,7 @@ def place_recognition(run: Path) -> dict[str, Any]:
     return {"n_places": bank.n_places, "n_queries": len(qcsv["frame"]), "rows": rows,
             "chosen": {k: np.asarray(v).tolist() for k, v in chosen.items()},
             "query_extract_s": round(t_extract, 2), "grid_vs_cache_max_abs": grid_check,
+            "query_pose_modes": query_pose,
             "cfg": cfg, "inputs": inputs, "feats": feats, "bank": bank}  # fmt: skip
 
 
@@ -294,12 +314,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = ap.parse_args(argv)
     run = args.run.absolute()
     part1 = place_recognition(run)
-    keys = ["accuracy", "within_one", "own_place", "mean_rank", "median_rank", "misses",
+    keys = ["accuracy", "within_one", "own_place", "near", "mean_rank", "median_rank", "misses",
             "recall@10", "recall@100", "mean_normalized_rank"]  # fmt: skip
     print(f"{run}: {part1['n_places']} places, {part1['n_queries']} loop-closing queries")
     print(side_by_side(part1["rows"], keys))
     report = {k: part1[k] for k in ("n_places", "n_queries", "rows", "chosen", "query_extract_s",
-                                    "grid_vs_cache_max_abs")}  # fmt: skip
+                                    "grid_vs_cache_max_abs", "query_pose_modes")}  # fmt: skip
+    print(
+        f"query LCF grids extracted as placechange-query does in {part1['query_extract_s']} s; "
+        f"max |grid - cached grid| = {part1['grid_vs_cache_max_abs']}"
+    )
+    for m, r in part1["query_pose_modes"].items():
+        print(f"placechange-query pose={m} (query positions) vs the run's pose prior: {r}")
     report["bank_bytes"] = bank_bytes(run)
     print(f"bank bytes per place: {report['bank_bytes']}")
     if not args.skip_retrain:

@@ -92,3 +92,16 @@ def test_side_by_side_has_one_column_per_selection():
     assert lines[1].split() == ["accuracy", "1.000", "0.100"]
     assert lines[2].split() == ["misses", "1", "0"]
     assert lines[3].split() == ["absent", "-", "-"]
+
+
+def test_near_matches_a_plain_loop():
+    rng = np.random.default_rng(2)
+    xy, place = rng.uniform(0, 50, (40, 2)), rng.integers(0, 5, 40)
+    qxy, chosen = rng.uniform(0, 50, (12, 2)), rng.integers(0, 5, 12)
+    got = R.near(chosen, qxy, xy, place, 8.0)
+    want = [
+        any(np.hypot(*(qxy[i] - xy[j])) <= 8.0 and place[j] == chosen[i] for j in range(40))
+        for i in range(12)
+    ]
+    np.testing.assert_array_equal(got, want)
+    assert 0 < got.sum() < 12  # the case is not trivial
