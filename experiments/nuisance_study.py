@@ -41,6 +41,14 @@ STUDY = [
     ("c_points", "ts100", ["classifier.c_points=1024"]),
     ("c_points_all", "ts100", ["classifier.c_points=1024", "classifier.max_points=16384"]),
     ("strided", "tn30_ts100", ["classifier.sampling=strided"]),
+    ("mlp_places", "ts100", ["classifier.family=mlp"]),
+    ("mlp_baseline", "baseline", ["classifier.family=mlp"]),
+    ("unmatched_baseline", "tn30", ["nuisance.positives=unmatched"]),
+    (
+        "unmatched_strided",
+        "tn30_ts100",
+        ["nuisance.positives=unmatched", "classifier.sampling=strided"],
+    ),
 ]
 
 

@@ -11,3 +11,6 @@ place_chunk: 256
 threads: 0
 workers: threads  # or processes: worker processes pinned one per core (large banks)
 max_points: 2048
+# strided: evenly spaced rows in frame order beyond the caps, the same sets whatever `seed` (a
+# retrained bank gives the same answer); seeded: a sample keyed by `seed` (the paper's runs).
+sampling: strided
