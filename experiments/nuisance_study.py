@@ -24,6 +24,7 @@ from pathlib import Path
 
 from placechange_jax import report
 
+STRIDED = "classifier.sampling=strided"
 # (name, Table A row it starts from, extra overrides)
 STUDY = [
     ("baseline", "baseline", []),
@@ -44,11 +45,10 @@ STUDY = [
     ("mlp_places", "ts100", ["classifier.family=mlp"]),
     ("mlp_baseline", "baseline", ["classifier.family=mlp"]),
     ("unmatched_baseline", "tn30", ["nuisance.positives=unmatched"]),
-    (
-        "unmatched_strided",
-        "tn30_ts100",
-        ["nuisance.positives=unmatched", "classifier.sampling=strided"],
-    ),
+    ("unmatched_strided", "tn30_ts100", ["nuisance.positives=unmatched", STRIDED]),
+    ("places_only_strided", "ts100", [STRIDED]),
+    ("unmatched_baseline_strided", "tn30", ["nuisance.positives=unmatched", STRIDED]),
+    ("baseline_strided", "baseline", [STRIDED]),
 ]
 
 
