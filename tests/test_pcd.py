@@ -124,7 +124,8 @@ def test_load_dataset_pcd_uses_the_synthetic_experience(pcd, tmp_path):
     cfg = DatasetConfig(name="pcd", root=str(root), size="tiny", crops=3, pairs="0:2")
     seq, exp = load_dataset(cfg, PathsConfig(root=str(tmp_path), data_dir=str(tmp_path / "d")))
     assert len(seq) == 8 and seq.split[-1] == "query"
-    assert exp.root.name == "experience-tiny-s1" and str(root) not in str(exp.root)
+    # experience_seed null: the experience city of city_seed (0) + 100, never the PCD set
+    assert exp.root.name == "experience-tiny-s100" and str(root) not in str(exp.root)
 
 
 def test_pcd_yaml_composes():
