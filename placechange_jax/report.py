@@ -9,8 +9,9 @@ Wilcoxon signed-rank p. Writes ``report.md``, ``report.csv`` and ``report.png``.
 A config's name is its ``row=`` override (if any) followed by its other method overrides —
 every override but the group keys, ``experiment`` and ``hydra.*`` — or, with no ``.hydra/``,
 the run folder's name. The group keys (the seed-like :data:`SEED_KEYS` and any ``dataset.*``)
-and the dataset's sequence name form the query's *group* (its city / seed / split): queries
-are paired by (group, query frame) and resampled within their group.
+name the queries: the dataset's sequence name and the seed-like values form the query's
+*group* (its city / seed / split); queries are paired by (group, query frame) and resampled
+within their group.
 """
 
 from __future__ import annotations
@@ -93,8 +94,8 @@ def _split(override: str) -> tuple[str, str]:
 
 
 def _is_group_key(key: str) -> bool:
-    """Keys that say *which queries* a run answered (its city, seed, dataset): they form the
-    query's group, never the row's name."""
+    """Keys that say *which queries* a run answered (its city, seed, dataset): never part of
+    the row's name (the sequence name and the seed-like values form the query's group)."""
     return key in SEED_KEYS or key == "dataset" or key.startswith("dataset.")
 
 
@@ -115,8 +116,8 @@ def config_name(overrides: list[str] | None, fallback: str) -> str:
 
 
 def group_key(overrides: list[str] | None, summary: dict) -> str:
-    """The dataset's sequence name, the seed-like values (summary first, then overrides) and
-    any other ``dataset.*`` override."""
+    """The dataset's sequence name (it names the images, so a PCD split or another size is
+    another sequence) and the seed-like values (summary first, then overrides)."""
     given = dict(_split(o) for o in overrides or [])
     found = {
         "seed": summary.get("settings", {}).get("seed"),
@@ -128,7 +129,6 @@ def group_key(overrides: list[str] | None, summary: dict) -> str:
         value = found[key] if found[key] is not None else given.get(key)
         if value is not None:
             parts.append(f"{key}={value}")
-    parts += sorted(f"{k}={v}" for k, v in given.items() if _is_group_key(k) and k not in SEED_KEYS)
     return ",".join(parts)
 
 

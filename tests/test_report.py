@@ -159,7 +159,9 @@ def test_row_names_keep_method_overrides_and_groups_keep_the_dataset():
     ) == ("tn30_ts100 classifier.c_points=1024 nuisance.positives=unmatched")
     assert config_name(["nuisance=off", "seed=2", "hydra.run.dir=/tmp/r"], "x") == "nuisance=off"
     assert config_name(None, "folder") == "folder"
-    summary = {"dataset": {"sequence": "pcd-abc", "city_seed": None}, "settings": {"seed": 0}}
-    one = group_key(["dataset=pcd", "dataset.pairs=0:50", "row=baseline"], summary)
-    two = group_key(["dataset=pcd", "dataset.pairs=50:100", "row=baseline"], summary)
-    assert one != two and "dataset.pairs=0:50" in one and "row" not in one
+    assert config_name(["row=baseline", "dataset=pcd", "dataset.pairs=0:50"], "x") == "baseline"
+    one = {"dataset": {"sequence": "pcd-abc", "city_seed": None}, "settings": {"seed": 0}}
+    two = {"dataset": {"sequence": "pcd-def", "city_seed": None}, "settings": {"seed": 0}}
+    assert group_key(["dataset.pairs=0:50"], one) != group_key(["dataset.pairs=50:100"], two)
+    # an override that does not change the sequence (its size named or not) still pairs
+    assert group_key(["dataset.size=default"], one) == group_key([], one)
