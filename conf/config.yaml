@@ -3,7 +3,7 @@ defaults:
   - config_schema
   - dataset: synthetic
   - features: default
-  - upd: appearance
+  - upd: baseline  # chosen on the validation cities (README, "The nuisance stage")
   - nuisance: "on"
   - anomaly: other_places
   - classifier: linear_svm

@@ -27,7 +27,8 @@ def _compose(overrides: list[str]) -> Config:
 def test_defaults_compose_to_frozen_dataclasses():
     cfg = _compose([])
     assert isinstance(cfg, Config)
-    assert cfg.dataset.name == "synthetic" and cfg.upd.name == "appearance"
+    assert cfg.dataset.name == "synthetic" and cfg.upd.name == "baseline"
+    assert cfg.nuisance.positives == "unmatched" and cfg.classifier.sampling == "strided"
     assert cfg.nuisance.enabled and cfg.nuisance.tn == 30.0
     with pytest.raises(AttributeError):
         cfg.seed = 3  # frozen
@@ -115,7 +116,7 @@ def test_help_names_the_app_and_offers_no_schema():
     for group in groups:  # every group is listed with its own description line
         line = next((ln for ln in text.splitlines() if ln.startswith(f"  {group} ")), None)
         assert line is not None and len(line.split()) > 2, group
-    assert "synthetic*" in text and "appearance*" in text  # the current choices
+    assert "synthetic*" in text and "baseline*" in text  # the current choices
     assert "time*" in _cli("upd=time", "--help")
 
 
