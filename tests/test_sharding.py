@@ -105,11 +105,13 @@ def four_devices(tmp_path_factory):
     return dict(np.load(path)), json.loads(run.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow  # one subprocess on four forced CPU devices (~1 min)
 def test_four_devices_are_seen_and_auto_shards(four_devices):
     _, info = four_devices
     assert info["devices"] == 4 and info["auto"] is True
 
 
+@pytest.mark.slow  # one subprocess on four forced CPU devices (~1 min)
 @pytest.mark.parametrize("p", [32, 30])
 def test_sharded_svm_bank_equals_one_device_bank_exactly(four_devices, p):
     # Bit for bit: each device solves its 8 places as one block (one device: 16-place blocks),
@@ -122,6 +124,7 @@ def test_sharded_svm_bank_equals_one_device_bank_exactly(four_devices, p):
     assert not out[f"svm{p}_many_trained"][3] and out[f"svm{p}_many_trained"].sum() == p - 1
 
 
+@pytest.mark.slow  # one subprocess on four forced CPU devices (~1 min)
 def test_sharded_svm_bank_is_spread_over_the_devices(four_devices):
     _, info = four_devices
     assert info["svm32_devices"] == 4
@@ -136,12 +139,14 @@ def _assert_leaves_close(out, one, many, **tol):
                                    err_msg=k, **tol)  # fmt: skip
 
 
+@pytest.mark.slow  # one subprocess on four forced CPU devices (~1 min)
 def test_sharded_linear_family_bank_equals_train_bank(four_devices):
     out, info = four_devices
     _assert_leaves_close(out, "lin", "lin", rtol=1e-6, atol=1e-7)
     assert info["lin_devices"] == 4
 
 
+@pytest.mark.slow  # one subprocess on four forced CPU devices (~1 min)
 def test_sharded_mlp_bank_equals_its_slices_trained_alone(four_devices):
     # The generic optax loop is not bit-stable across batch sizes: a 32-place vmap and an 8-place
     # one round differently, and Adam on the non-smooth hinge (keeping the best step seen) can
@@ -154,6 +159,7 @@ def test_sharded_mlp_bank_equals_its_slices_trained_alone(four_devices):
     assert info["mlp_devices"] == 4
 
 
+@pytest.mark.slow  # one subprocess on four forced CPU devices (~1 min)
 def test_sharded_scores_equal_one_device_scores(four_devices):
     out, info = four_devices
     np.testing.assert_allclose(out["score_many"], out["score_one"], rtol=1e-6, atol=1e-6)
