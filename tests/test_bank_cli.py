@@ -11,6 +11,9 @@ from placechange_jax import pipeline as P
 from placechange_jax.bank_cli import BankAppConfig, bank_op
 from placechange_jax.config import Config, ConfigError, DatasetConfig, PathsConfig, replace
 
+# Whole tiny-city trainings: run by .ci/run with the slow tests.
+pytestmark = pytest.mark.slow
+
 
 def _cfg(root, out, **changes) -> Config:
     base = {"dataset.size": "tiny", "paths.root": str(root), "paths.data_dir": str(root / "data"),

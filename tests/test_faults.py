@@ -32,6 +32,9 @@ from placechange_jax.features import store
 REPO = Path(__file__).resolve().parents[1]
 VARIABLE = ("seconds", "output_dir", "provenance")  # what may differ between two equal runs
 
+# SIGKILLed subprocesses of tiny-city stages: run by .ci/run with the slow tests.
+pytestmark = pytest.mark.slow
+
 # The child: runs one stage; an audit hook counts writes under spec["under"] and SIGKILLs the
 # process at the k-th; without k it runs to the end and records the writes it saw.
 CHILD = r"""
