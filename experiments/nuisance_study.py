@@ -25,6 +25,7 @@ from pathlib import Path
 from placechange_jax import report
 
 STRIDED = "classifier.sampling=strided"
+DEFAULT = ["nuisance.positives=unmatched", STRIDED]
 # (name, Table A row it starts from, extra overrides)
 STUDY = [
     ("baseline", "baseline", []),
@@ -49,6 +50,14 @@ STUDY = [
     ("places_only_strided", "ts100", [STRIDED]),
     ("unmatched_baseline_strided", "tn30", ["nuisance.positives=unmatched", STRIDED]),
     ("baseline_strided", "baseline", [STRIDED]),
+    ("ratio", "tn30_ts100", ["nuisance.matcher=ratio"]),
+    # the options against the project's default (10-frame places, unmatched, strided; its
+    # nuisance-off twin is baseline_strided)
+    ("default_ratio", "tn30", [*DEFAULT, "nuisance.matcher=ratio"]),
+    ("default_track", "tn30", [*DEFAULT, "nuisance.matcher=track"]),
+    ("default_decision", "tn30", [*DEFAULT, "nuisance.drop=decision"]),
+    ("default_mlp", "tn30", [*DEFAULT, "classifier.family=mlp"]),
+    ("default_random_experience", "tn30", ["nuisance.positives=random_experience", STRIDED]),
 ]
 
 
