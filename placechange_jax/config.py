@@ -203,6 +203,9 @@ class ComputeConfig:
     coordinator_address: str | None = None  # "host:port" of process 0
     num_processes: int | None = None
     process_id: int | None = None
+    # Working-set bound of the chunked stages (bank training, frame matching), in bytes;
+    # null = a quarter of the memory available when the run starts (placechange_jax.budget).
+    max_bytes: int | None = None
 
 
 @dataclass(frozen=True)
@@ -362,6 +365,10 @@ def _validate_compute(m: ComputeConfig) -> None:
     """Sharding mode and the jax.distributed settings (each optional: null = auto-detected)."""
     if m.shard not in ("auto", "on", "off"):
         _fail("compute.shard", m.shard, "expected auto | on | off")
+    if m.max_bytes is not None and m.max_bytes < 1:
+        _fail(
+            "compute.max_bytes", m.max_bytes, "must be >= 1 byte (or null for 1/4 of free memory)"
+        )
     if m.num_processes is not None and m.num_processes < 1:
         _fail("compute.num_processes", m.num_processes, "must be >= 1 (or null to detect)")
     if m.process_id is not None and not 0 <= m.process_id < (m.num_processes or m.process_id + 1):

@@ -32,6 +32,7 @@ from rich.table import Table
 from placechange_jax import bank as bank_dir
 from placechange_jax import evaluate
 from placechange_jax.bank import ClassifierBank, score_queries
+from placechange_jax.budget import per_chunk
 from placechange_jax.config import ClassifierConfig, Config, ConfigError, validate
 from placechange_jax.data import experience_seed, load_dataset
 from placechange_jax.data.queries import Queries, select_queries
@@ -91,6 +92,11 @@ class _Timer:
         console.log(f"[bold]{stage}[/bold] done in {self.seconds[stage]:.1f} s")
 
 
+# Bytes per gathered descriptor entry while a chunk trains: uint8 gather + float32 scaled +
+# float32 masked copy + float32 device copy.
+_GATHER_BYTES = 13
+
+
 def make_family(cfg: ClassifierConfig) -> ClassifierFamily:
     if cfg.family == "linear_svm":
         return linear_svm(loss=cfg.loss)
@@ -110,15 +116,20 @@ def train_sets(
     key: jax.Array,
     what: str,
     shard: bool = False,
+    max_bytes: int | None = None,
 ) -> ClassifierBank:
     """Trains one predictor per place of ``sets``, in equal chunks of places (bounded memory).
 
     Every chunk has the same shape (the last one is padded with empty places), so the trainer
-    compiles once whatever the number of places. ``shard``: each chunk's places are spread over
-    every device (``compute.shard``) instead of threads or worker processes.
+    compiles once whatever the number of places. A chunk holds at most ``classifier.place_chunk``
+    places and no more than fit ``max_bytes`` (``compute.max_bytes``: the gathered uint8 rows,
+    their float32 scaling and the device copy, ~13 bytes per descriptor entry). ``shard``: each
+    chunk's places are spread over every device (``compute.shard``) instead of threads or
+    worker processes.
     """
     n_places = sets.rows.shape[0]
-    chunk = min(cfg.place_chunk, n_places)
+    place_bytes = _GATHER_BYTES * sets.rows.shape[1] * pool.shape[1]
+    chunk = min(cfg.place_chunk, n_places, per_chunk(place_bytes, max_bytes, n_places))
     fits = []
     for start in range(0, n_places, chunk):
         ids = np.arange(start, start + chunk)
@@ -193,8 +204,9 @@ def cached_matches(
     links = np.load(path) if path.is_file() else None
     if links is None or links.shape != (sift.n_features,):
         links = S.match_links(
-            sift.descriptors, sift.offsets, map_frames, ratio=ratio, symmetric=n.matcher == "ratio"
-        )
+            sift.descriptors, sift.offsets, map_frames, ratio=ratio,
+            symmetric=n.matcher == "ratio", max_bytes=cfg.compute.max_bytes,
+        )  # fmt: skip
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp")
         with open(tmp, "wb") as f:
@@ -380,10 +392,13 @@ def load_inputs(cfg: Config) -> Inputs:
 def extract_features(cfg: Config, inputs: Inputs) -> Features:
     """Features stage: SIFT of the map (and of the experience), LCF for the appearance cue."""
     cache = cfg.paths.cache_dir
-    sift = extract_sift(inputs.seq, cfg.features, cache)
+    # Memory-mapped: the uint8 rows stay on disk and every later stage reads the rows it needs.
+    sift = extract_sift(inputs.seq, cfg.features, cache, mmap_mode="r")
     # nuisance.positives=unmatched mines the place's own features: no experience to extract
     mine = uses_nuisance(cfg) and cfg.nuisance.positives != "unmatched"
-    experience = extract_sift(inputs.experience, cfg.features, cache) if mine else None
+    experience = (
+        extract_sift(inputs.experience, cfg.features, cache, mmap_mode="r") if mine else None
+    )
     lcf = extract_lcf(inputs.seq, cfg.features, cache) if cfg.upd.name == "appearance" else None
     return Features(sift, experience, lcf)
 
@@ -426,7 +441,9 @@ def train_nuisance_bank(
         seed=cfg.seed, positives=n.positives, sampling=sampling,
     )  # fmt: skip
     shard = use_sharding(cfg.compute.shard)
-    bank = train_sets(family, npool, nsets, cfg.classifier, key, "nuisance", shard)
+    bank = train_sets(
+        family, npool, nsets, cfg.classifier, key, "nuisance", shard, cfg.compute.max_bytes
+    )
     map_rows = places.of_frame[np.repeat(np.arange(len(inputs.seq)), sift.counts())] >= 0
     bank.meta["matched_fraction"] = float(matched[map_rows].mean())
     return bank
@@ -448,7 +465,8 @@ def train_anomaly_bank(
         mining=cfg.anomaly.mining, max_ref_dist_m=d.max_ref_dist_m, min_travel_m=d.min_travel_m,
         scaling=ccfg.scaling, seed=cfg.anomaly.seed, sampling=ccfg.sampling,
     )  # fmt: skip
-    return train_sets(family, apool, asets, ccfg, key, "anomaly", use_sharding(cfg.compute.shard))
+    shard = use_sharding(cfg.compute.shard)
+    return train_sets(family, apool, asets, ccfg, key, "anomaly", shard, cfg.compute.max_bytes)
 
 
 def run_queries(

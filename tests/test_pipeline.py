@@ -222,3 +222,14 @@ def test_c_points_gives_every_point_the_same_weight():
             jnp.asarray([0.5 * 80 / n]), tol=cfg.tol,
         )  # fmt: skip
         np.testing.assert_allclose(np.asarray(bank.params.w)[p], np.asarray(ref.w)[0], atol=2e-3)
+
+
+def test_features_stay_memory_mapped_uint8(tiny_summary, home):
+    """The map's descriptors are read from the cache as a uint8 memory map, never loaded whole."""
+    import numpy as np
+
+    cfg = _cfg(home, home / "run0", **{"nuisance.positives": "farthest_experience"})
+    feats = pipeline.extract_features(cfg, pipeline.load_inputs(cfg))
+    for sift in (feats.sift, feats.experience):
+        assert isinstance(sift.descriptors, np.memmap) and sift.descriptors.dtype == np.uint8
+        assert not sift.descriptors.flags.writeable

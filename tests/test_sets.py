@@ -362,3 +362,63 @@ def test_nuisance_and_sampling_settings_are_validated(key, value):
         validate(replace(Config(), **{key: value}))
     with pytest.raises(ConfigError, match="nuisance.ratio_test"):
         validate(replace(Config(), **{"nuisance.matcher": "ratio", "nuisance.ratio_test": 0.7}))
+
+
+def _anomaly_sets_scan(desc, offsets, place_of_frame, n_places, xy, travelled, *, max_points,
+                       ratio, max_ref_dist_m, min_travel_m, seed, sampling):  # fmt: skip
+    """The plain reference: every place scans every other map frame (the former O(P·N) code)."""
+    per_place = S.rows_by_place(offsets, place_of_frame, n_places)
+    map_frames = np.flatnonzero(place_of_frame >= 0)
+    n_normal = max(1, int(max_points / (1.0 + ratio)))
+    out = []
+    for p, rows in enumerate(per_place):
+        rng = np.random.default_rng([seed, 2, p])
+        if len(rows) <= n_normal:
+            normals = rows
+        elif sampling == "strided":
+            normals = rows[S.strided(len(rows), n_normal)]
+        else:
+            normals = np.sort(rng.choice(rows, size=n_normal, replace=False))
+        frames_p = np.flatnonzero(place_of_frame == p)
+        others = map_frames[place_of_frame[map_frames] != p]
+        others = others[~S.revisit_frames(frames_p, xy, travelled, others,
+                                          max_ref_dist_m=max_ref_dist_m, min_travel_m=min_travel_m)]  # fmt: skip
+        allowed = np.concatenate([np.arange(offsets[f], offsets[f + 1]) for f in others])
+        k = int(np.ceil(ratio * len(normals)))
+        if sampling == "strided":
+            pos = S.strided(len(allowed), k)
+        else:
+            pos = np.sort(rng.choice(len(allowed), size=min(k, len(allowed)), replace=False))
+        out.append((normals, allowed[pos]))
+    return out
+
+
+@pytest.mark.parametrize("sampling", ["seeded", "strided"])
+def test_anomaly_sets_equal_a_scan_of_every_other_frame(sampling):
+    """The grid lookup of revisits and the position mapping past left-out frames give exactly
+    the sets of scanning every frame, on a loop driven twice with empty frames and dense poses."""
+    rng = np.random.default_rng(11)
+    n = 120
+    counts = rng.integers(0, 30, n)
+    counts[[3, 50, 51, 90]] = 0
+    desc, offsets = _csr(list(counts), seed=12)
+    t = np.linspace(0, 2 * np.pi, n // 2, endpoint=False)
+    lap = np.stack([60 * np.cos(t), 40 * np.sin(t)], 1)
+    xy = np.concatenate([lap, lap + rng.normal(0, 2.0, lap.shape)])
+    travelled = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    place_of_frame = np.repeat(np.arange(12), 10)
+    place_of_frame[[0, 119]] = -1  # frames outside the map
+    kw = dict(max_points=64, ratio=1.0, max_ref_dist_m=8.0, min_travel_m=150.0, seed=3,
+              sampling=sampling)  # fmt: skip
+    sets, _ = S.anomaly_sets(desc, offsets, place_of_frame, 12, xy, travelled,
+                             mining="other_places", scaling="l2", **kw)  # fmt: skip
+    ref = _anomaly_sets_scan(desc, offsets, place_of_frame, 12, xy, travelled, **kw)
+    for p, (normals, anomalies) in enumerate(ref):
+        neg, pos = _split(sets, p)
+        np.testing.assert_array_equal(neg, normals)
+        np.testing.assert_array_equal(pos, anomalies)
+    # the fixture exercises the rule: second-lap frames are left out of first-lap places
+    first = np.flatnonzero(place_of_frame == 1)
+    second = np.arange(60, 119)
+    assert S.revisit_frames(first, xy, travelled, second, max_ref_dist_m=8.0,
+                            min_travel_m=150.0).any()  # fmt: skip

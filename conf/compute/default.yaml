@@ -6,3 +6,6 @@ distributed: false
 coordinator_address: null
 num_processes: null
 process_id: null
+# Working-set bound (bytes) of the chunked stages: bank training gathers places, successive-
+# frame matching pads frame pairs, in chunks that fit it. null: 1/4 of the available memory.
+max_bytes: null

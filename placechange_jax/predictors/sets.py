@@ -24,12 +24,14 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from placechange_jax.budget import per_chunk
 from placechange_jax.features.store import FeatureError
 from placechange_jax.ops import farthest_points, mutual_nn_batch
 from placechange_jax.ops.matching import track_lengths
 from placechange_jax.predictors.scaling import scale_descriptors
 
 __all__ = [
+    "RowPool",
     "TrainingSets",
     "anomaly_sets",
     "experience_rows",
@@ -123,6 +125,37 @@ def _pack(parts: list[tuple[np.ndarray, np.ndarray]], width: int) -> TrainingSet
     return TrainingSets(rows, y, mask)
 
 
+class RowPool:
+    """Two row tables read as one, without copying either: rows ``< len(first)`` are ``first``'s.
+
+    The nuisance pool is the map's descriptors (memory-mapped, up to gigabytes) followed by the
+    sampled experience; concatenating them would copy the map into memory.
+    """
+
+    def __init__(self, first: np.ndarray, second: np.ndarray) -> None:
+        if first.shape[1:] != second.shape[1:] or first.dtype != second.dtype:
+            raise ValueError(f"RowPool: tables of {first.shape}/{first.dtype} and "
+                             f"{second.shape}/{second.dtype} do not stack")  # fmt: skip
+        self.first, self.second = first, second
+        self.shape = (len(first) + len(second), *first.shape[1:])
+        self.dtype = first.dtype
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, rows) -> np.ndarray:
+        rows = np.asarray(rows)
+        out = np.empty(rows.shape + self.shape[1:], self.dtype)
+        low = rows < len(self.first)
+        out[low] = self.first[rows[low]]
+        out[~low] = self.second[rows[~low] - len(self.first)]
+        return out
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        out = np.concatenate([self.first, self.second])
+        return out if dtype is None else out.astype(dtype)
+
+
 def gather(pool: np.ndarray, sets: TrainingSets, places: np.ndarray, scaling: str) -> tuple:
     """Descriptors of some places' training points -> (x (p, N, 128) f32, y (p, N), mask (p, N))."""
     x = scale_descriptors(pool[sets.rows[places]], scaling)
@@ -190,13 +223,16 @@ def match_links(
     symmetric: bool = False,
     batch: int = 8,
     multiple: int = 512,
+    max_bytes: int | None = None,
 ) -> np.ndarray:
     """Mutual-NN match of every row in the next frame of ``frames`` -> (F,) int64 row, −1 if none.
 
     Every pair ``(frames[i], frames[i+1])`` is matched by ``mutual_nn_batch`` in batches of a
     fixed shape. Pairs are bucketed by their larger feature count rounded up to ``multiple``,
     so the kernel compiles once per bucket (a handful) and a few crowded frames do not make
-    every pair pay for their padding (the cost is quadratic in the padded size).
+    every pair pay for their padding (the cost is quadratic in the padded size). A batch holds
+    at most ``batch`` pairs and no more than fit ``max_bytes`` (``compute.max_bytes``: each
+    pair's fmax² distance matrix, three float32 copies while the kernel runs).
     """
     counts = np.diff(offsets)
     nxt = np.full(len(descriptors), -1, np.int64)
@@ -208,11 +244,12 @@ def match_links(
     kwargs = {} if ratio is None else {"ratio": ratio, "symmetric": symmetric}
     for fmax in np.unique(bucket):
         sel = np.flatnonzero(bucket == fmax)
-        for s in range(0, len(sel), batch):
-            pairs = sel[s : s + batch]
-            fa = _pad_index(a_frames[pairs], batch)
-            fb = _pad_index(b_frames[pairs], batch)
-            valid_pair = np.arange(batch) < len(pairs)
+        fit = per_chunk(12 * int(fmax) * (int(fmax) + descriptors.shape[1]), max_bytes, batch)
+        for s in range(0, len(sel), fit):
+            pairs = sel[s : s + fit]
+            fa = _pad_index(a_frames[pairs], fit)
+            fb = _pad_index(b_frames[pairs], fit)
+            valid_pair = np.arange(fit) < len(pairs)
             da, ma, ra = _padded(descriptors, offsets, fa, int(fmax), valid_pair)
             db, mb, rb = _padded(descriptors, offsets, fb, int(fmax), valid_pair)
             idx = np.asarray(mutual_nn_batch(jnp.asarray(da), jnp.asarray(db), ma, mb, **kwargs))
@@ -254,8 +291,8 @@ def nuisance_sets(
     seed: int = 0,
     positives: str = "farthest_experience",
     sampling: str = "seeded",
-) -> tuple[TrainingSets, np.ndarray]:
-    """-> (sets, pool): pool = [map descriptors; experience descriptors] (uint8, 128 columns).
+) -> tuple[TrainingSets, np.ndarray | RowPool]:
+    """-> (sets, pool): pool = [map descriptors; experience] (uint8, 128 columns; a RowPool).
 
     Negatives are up to ``max_negatives`` of the place's ``matched`` rows. Positives:
 
@@ -299,7 +336,7 @@ def nuisance_sets(
             for p, n in enumerate(negatives)
         ]
     pos = [len(descriptors) + q for q in pos]
-    return _pack_balanced(negatives, pos), np.concatenate([descriptors, experience])
+    return _pack_balanced(negatives, pos), RowPool(descriptors, np.asarray(experience))
 
 
 def _pack_balanced(negatives: list[np.ndarray], positives: list[np.ndarray]) -> TrainingSets:
@@ -357,6 +394,40 @@ def revisit_frames(
     return np.any((dist <= max_ref_dist_m) & (travel >= min_travel_m), axis=1)
 
 
+class _NearIndex:
+    """Map frames bucketed on a grid of ``radius``-sized cells: the frames near a set in O(set)."""
+
+    def __init__(self, frames: np.ndarray, xy: np.ndarray, radius: float) -> None:
+        self.frames = frames
+        self.radius = radius if np.isfinite(radius) and radius > 0 else np.inf
+        if not np.isfinite(self.radius):
+            return
+        self.key_of = self._keys(np.floor(xy[frames] / self.radius).astype(np.int64))
+        self.order = np.argsort(self.key_of, kind="stable")
+        self.sorted_keys = self.key_of[self.order]
+
+    @staticmethod
+    def _keys(cells: np.ndarray) -> np.ndarray:
+        return (
+            cells[:, 0] * 4_294_967_311 + cells[:, 1]
+        )  # a prime stride: distinct for |cell| < 2^31
+
+    def near(self, xy: np.ndarray) -> np.ndarray:
+        """Sorted positions (into ``frames``) of the frames in the 3x3 cells around ``xy``."""
+        if not np.isfinite(self.radius):
+            return np.arange(len(self.frames))
+        cells = np.floor(xy / self.radius).astype(np.int64)
+        around = (cells[:, None, :] + _NEIGHBOURS[None]).reshape(-1, 2)
+        keys = np.unique(self._keys(around))
+        lo = np.searchsorted(self.sorted_keys, keys, "left")
+        hi = np.searchsorted(self.sorted_keys, keys, "right")
+        hits = [self.order[a:b] for a, b in zip(lo, hi, strict=True) if b > a]
+        return np.sort(np.concatenate(hits)) if hits else np.zeros(0, np.int64)
+
+
+_NEIGHBOURS = np.array([(i, j) for i in (-1, 0, 1) for j in (-1, 0, 1)], np.int64)
+
+
 def anomaly_sets(
     descriptors: np.ndarray,
     offsets: np.ndarray,
@@ -382,53 +453,82 @@ def anomaly_sets(
     the farthest (L2) row of a seeded sample of ``farthest_pool`` allowed rows. With
     ``sampling="strided"`` the normals beyond the cap and both samples of allowed rows are evenly
     spaced rows instead (:func:`strided`), so the sets do not depend on ``seed``.
+
+    Linear in frames: a place's revisits are looked up on a grid of ``max_ref_dist_m`` cells and
+    its samples are drawn from positions among the allowed rows, mapped to rows past the left-out
+    frames (:class:`_AllowedRows`), so no place scans the whole map.
     """
     _check_sampling(sampling)
+    if mining not in ("other_places", "farthest"):
+        raise ValueError(f"anomaly.mining={mining!r}: expected other_places | farthest")
     counts = np.diff(offsets)
     per_place = rows_by_place(offsets, place_of_frame, n_places)
     map_frames = np.flatnonzero(place_of_frame >= 0)
+    allowed = _AllowedRows(offsets, counts, map_frames)
+    near = _NearIndex(map_frames, xy, max_ref_dist_m)
+    map_place = place_of_frame[map_frames]
+    by_place = np.argsort(map_place, kind="stable")
+    bounds = np.searchsorted(map_place[by_place], np.arange(n_places + 1))
     n_normal_max = max(1, int(max_points / (1.0 + ratio)))
     parts = []
     for p, rows in enumerate(per_place):
         rng = np.random.default_rng([seed, 2, p])
         normals = _subsample(rows, n_normal_max, rng, sampling)
-        frames_p = np.flatnonzero(place_of_frame == p)
-        others = map_frames[place_of_frame[map_frames] != p]
-        if len(others) and len(frames_p):
-            keep = ~revisit_frames(
-                frames_p, xy, travelled, others,
+        own = by_place[bounds[p] : bounds[p + 1]]  # positions of P's frames in map_frames
+        frames_p = map_frames[own]
+        cand = near.near(xy[frames_p]) if len(frames_p) else np.zeros(0, np.int64)
+        cand = cand[map_place[cand] != p]
+        if len(cand):
+            revisit = revisit_frames(
+                frames_p, xy, travelled, map_frames[cand],
                 max_ref_dist_m=max_ref_dist_m, min_travel_m=min_travel_m,
             )  # fmt: skip
-            others = others[keep]
+            cand = cand[revisit]
+        left_out = np.union1d(own, cand)
         if mining == "other_places":
             n_anom = int(np.ceil(ratio * len(normals)))
-            anomalies = _sample_rows(offsets, counts, others, n_anom, rng, sampling)
-        elif mining == "farthest":
-            cand = _sample_rows(offsets, counts, others, farthest_pool, rng, sampling)
-            anomalies = _farthest_masked(
-                descriptors, normals, cand, farthest_pool, max_points, scaling
-            )
+            anomalies = allowed.sample(left_out, n_anom, rng, sampling)
         else:
-            raise ValueError(f"anomaly.mining={mining!r}: expected other_places | farthest")
+            pool = allowed.sample(left_out, farthest_pool, rng, sampling)
+            anomalies = _farthest_masked(
+                descriptors, normals, pool, farthest_pool, max_points, scaling
+            )
         parts.append((normals, anomalies))
     width = max(1, max(len(n) + len(a) for n, a in parts))
     width = -(-width // 64) * 64
     return _pack(parts, width), descriptors
 
 
-def _sample_rows(offsets, counts, frames, k, rng, sampling="seeded") -> np.ndarray:
-    """Seeded uniform (or strided) sample without replacement of up to k rows of the frames."""
-    cum = np.cumsum(counts[frames])
-    total = int(cum[-1]) if len(cum) else 0
-    if total == 0 or k <= 0:
-        return np.zeros(0, np.int64)
-    if sampling == "strided":
-        r = strided(total, k)
-    else:
-        r = np.sort(rng.choice(total, size=min(k, total), replace=False))
-    which = np.searchsorted(cum, r, side="right")
-    before = cum[which] - counts[frames][which]
-    return offsets[frames[which]] + (r - before)
+class _AllowedRows:
+    """The rows of the map frames in frame order, less some left-out frames, sampled by position.
+
+    A sample draws positions in ``[0, allowed rows)`` — seeded or :func:`strided`, exactly as a
+    sample of the concatenated allowed frames' rows would — and maps each position past the
+    left-out frames before it, in O(sample + left-out frames) instead of O(map frames).
+    """
+
+    def __init__(self, offsets: np.ndarray, counts: np.ndarray, frames: np.ndarray) -> None:
+        self.offsets, self.frames = offsets, frames
+        self.counts = counts[frames]
+        self.end = np.cumsum(self.counts)  # position after each frame's rows
+        self.total = int(self.end[-1]) if len(self.end) else 0
+
+    def sample(self, left_out: np.ndarray, k: int, rng: np.random.Generator, sampling: str):
+        """Up to k rows of the frames not at positions ``left_out`` (sorted indices of frames)."""
+        out_counts = self.counts[left_out]
+        total = self.total - int(out_counts.sum())
+        if total <= 0 or k <= 0:
+            return np.zeros(0, np.int64)
+        if sampling == "strided":
+            r = strided(total, k)
+        else:
+            r = np.sort(rng.choice(total, size=min(k, total), replace=False))
+        # allowed position at which each left-out frame begins; positions at or past it skip it
+        before = np.concatenate([[0], np.cumsum(out_counts)])
+        starts = self.end[left_out] - out_counts - before[:-1]
+        g = r + before[np.searchsorted(starts, r, side="right")]
+        which = np.searchsorted(self.end, g, side="right")
+        return self.offsets[self.frames[which]] + (g - (self.end[which] - self.counts[which]))
 
 
 def _farthest_masked(descriptors, normals, cand, pool_size, max_points, scaling) -> np.ndarray:
