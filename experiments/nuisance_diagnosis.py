@@ -1,12 +1,14 @@
-"""Why the nuisance filter behaves as it does on the synthetic city: statistics by scene class.
+"""Why each nuisance option helps or hurts on a synthetic city: what it drops, by scene class.
 
-    python -m experiments.nuisance_diagnosis --run RUN_DIR [--root ~/.cache/placechange_jax]
+    python -m experiments.nuisance_diagnosis --run RUN_DIR [RUN_DIR ...] [--figure PNG]
 
-For the map frames of a finished default run (its cached SIFT features and its nuisance bank),
-re-renders each sampled frame's per-pixel class image and reports, per class (facade, ground,
-vegetation, parked objects): the share of SIFT keypoints, the share taking part in a mutual-NN
-match with a neighbouring frame (the nuisance negatives), and the share the nuisance predictor
-of the frame's place would drop at Tn=30. About 1 min.
+For the map frames of finished runs of one synthetic city (their cached SIFT features and their
+nuisance banks), re-renders each sampled frame's per-pixel class image and reports, per run and
+class (facade, ground, vegetation, parked objects — where the changes are): the share of SIFT
+keypoints, the share the run's matcher (``nuisance.matcher``) calls non-nuisance, and the share
+its nuisance filter drops (the run's ``nuisance.drop`` rule and Tn), applied to each frame with
+its own place's predictor. A filter that helps drops vegetation and keeps parked objects.
+``--figure`` draws the dropped shares as grouped bars. About 20 s per run.
 """
 
 from __future__ import annotations
@@ -24,40 +26,55 @@ from placechange_jax.config import Config, replace
 from placechange_jax.data import load_dataset
 from placechange_jax.data import synthetic as syn
 from placechange_jax.features import extract_sift, pad_frames
-from placechange_jax.pipeline import make_family
+from placechange_jax.pipeline import cached_matches, make_family
 from placechange_jax.predictors.scaling import scale_descriptors
-from placechange_jax.predictors.sets import matched_rows
 
 CLASSES = {"facade": [syn.LABEL_FACADE], "ground": [syn.LABEL_GROUND],
            "vegetation": [syn.LABEL_VEGETATION], "objects": None}  # fmt: skip
+NUISANCE_KEYS = ("matcher", "ratio", "min_track", "ratio_test", "drop", "tn", "positives")
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--run", type=Path, required=True)
-    ap.add_argument("--root", default=None, help="paths.root of that run")
-    ap.add_argument("--frames", type=int, default=24, help="sampled map frames")
-    args = ap.parse_args()
-    summary = json.loads((args.run / "summary.json").read_text())
-    root = args.root or str(Path(summary["dataset"]["root"]).parents[1])
-    cfg = replace(Config(), **{"paths.root": root, "paths.data_dir": f"{root}/data",
-                               "paths.cache_dir": f"{root}/features", "features.workers": 1})  # fmt: skip
+def run_config(run: Path, root: str | None) -> tuple[Config, dict]:
+    """The settings a diagnosis needs, read back from the run's ``summary.json``."""
+    summary = json.loads((run / "summary.json").read_text())
+    root = root or str(Path(summary["dataset"]["root"]).parents[1])
+    n = summary["settings"]["nuisance"]
+    d = summary["dataset"]
+    cfg = replace(Config(), **{
+        "paths.root": root, "paths.data_dir": f"{root}/data", "paths.cache_dir": f"{root}/features",
+        "features.workers": 1, "features.progress": False, "dataset.size": d["size"],
+        "dataset.city_seed": d["city_seed"],
+        **{f"nuisance.{k}": n[k] for k in NUISANCE_KEYS},
+    })  # fmt: skip
+    return cfg, summary
+
+
+def diagnose(run: Path, root: str | None, n_frames: int) -> dict[str, list[float]]:
+    """Per class: [keypoint share, matched share, dropped share] over sampled map frames."""
+    cfg, summary = run_config(run, root)
+    if summary["dataset"]["name"] != "synthetic":
+        raise SystemExit(f"{run}: a {summary['dataset']['name']} run; the diagnosis needs the "
+                         "synthetic city's per-pixel classes")  # fmt: skip
     seq, _ = load_dataset(cfg.dataset, cfg.paths)
     sift = extract_sift(seq, cfg.features, cfg.paths.cache_dir)
+    run_bank = load(run / "bank")  # the run's bank/ (its nuisance predictors, map poses)
+    if run_bank.nuisance is None:
+        raise SystemExit(f"{run}: the nuisance stage was off in this run")
     family = make_family(cfg.classifier)
-    run_bank = load(args.run / "bank")  # the run's bank/ (its nuisance predictors, map poses)
     bank, places = run_bank.nuisance, np.asarray(run_bank.track.place)
-    plan = syn.plan_city(summary["dataset"]["size"], cfg.dataset.city_seed)
-    frames = np.linspace(1, len(seq) - 2, args.frames).round().astype(int)
-    # matches with both neighbours, as the pipeline computes them
-    matched = np.zeros(sift.n_features, bool)
-    for f in frames:
-        matched |= matched_rows(sift.descriptors, sift.offsets, np.array([f - 1, f, f + 1]))
+    plan = syn.plan_city(cfg.dataset.size, cfg.dataset.city_seed)
+    matched = cached_matches(seq, sift, np.arange(len(seq)), cfg)  # the run's matcher
+    frames = np.linspace(1, len(seq) - 2, n_frames).round().astype(int)
     padded = pad_frames(sift, frames, multiple=128)
     x = jnp.asarray(scale_descriptors(padded.descriptors, bank.scaling)) * padded.mask[..., None]
     scores = score_queries(family, bank, x, places[frames])
-    keep = np.asarray(evaluate.nuisance_keep(scores, jnp.asarray(padded.mask), 30.0))
-    stats = {c: [0, 0, 0] for c in CLASSES}
+    mask = jnp.asarray(padded.mask)
+    if cfg.nuisance.drop == "decision":
+        keep = evaluate.nuisance_keep_decision(scores, mask)
+    else:
+        keep = evaluate.nuisance_keep(scores, mask, cfg.nuisance.tn)
+    keep = np.asarray(keep)
+    counts = {c: [0, 0, 0] for c in CLASSES}
     for b, f in enumerate(frames):
         _, ids = syn.render_frame(plan, int(f))
         n = int(padded.mask[b].sum())
@@ -68,15 +85,55 @@ def main() -> None:
         rows = sift.offsets[f] + np.arange(n)
         for name, labels in CLASSES.items():
             sel = cls >= syn.OBJECT_ID0 if labels is None else np.isin(cls, labels)
-            stats[name][0] += int(sel.sum())
-            stats[name][1] += int(matched[rows][sel].sum())
-            stats[name][2] += int((~keep[b, :n])[sel].sum())
-    total = sum(v[0] for v in stats.values())
-    print(f"{len(frames)} map frames of {seq.name}, nuisance bank of {args.run}\n")
-    print("| class | share of keypoints | matched (mutual NN, negatives) | dropped at Tn=30 |")
-    print("|---|---|---|---|")
-    for name, (n, m, d) in stats.items():
-        print(f"| {name} | {n / total:.1%} | {m / max(n, 1):.1%} | {d / max(n, 1):.1%} |")
+            counts[name][0] += int(sel.sum())
+            counts[name][1] += int(matched[rows][sel].sum())
+            counts[name][2] += int((~keep[b, :n])[sel].sum())
+    total = sum(v[0] for v in counts.values())
+    return {c: [n / total, m / max(n, 1), d / max(n, 1)] for c, (n, m, d) in counts.items()}
+
+
+def label_of(run: Path) -> str:
+    """A run's name: its study row (``sweep/<row>/<job>``) or its directory."""
+    return run.parent.name if run.parent.parent.name == "sweep" else run.name
+
+
+def figure(rows: dict[str, dict[str, list[float]]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 3.2))
+    width = 0.8 / len(rows)
+    for i, (label, stats) in enumerate(rows.items()):
+        xs = np.arange(len(CLASSES)) + i * width
+        ax.bar(xs, [100 * stats[c][2] for c in CLASSES], width, label=label)
+    ax.set_xticks(np.arange(len(CLASSES)) + 0.4 - width / 2, list(CLASSES))
+    ax.set_ylabel("% of the class's keypoints dropped")
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run", type=Path, nargs="+", required=True)
+    ap.add_argument("--root", default=None, help="paths.root of those runs")
+    ap.add_argument("--frames", type=int, default=24, help="sampled map frames")
+    ap.add_argument("--figure", type=Path, default=None, help="grouped bars of the dropped shares")
+    args = ap.parse_args()
+    rows = {label_of(r): diagnose(r, args.root, args.frames) for r in args.run}
+    share = next(iter(rows.values()))
+    print(f"{args.frames} map frames; keypoint share by class: "
+          + ", ".join(f"{c} {share[c][0]:.1%}" for c in CLASSES) + "\n")  # fmt: skip
+    print("| run | " + " | ".join(f"{c}: matched / dropped" for c in CLASSES) + " |")
+    print("|---" * (len(CLASSES) + 1) + "|")
+    for label, stats in rows.items():
+        cells = [f"{stats[c][1]:.0%} / {stats[c][2]:.0%}" for c in CLASSES]
+        print(f"| {label} | " + " | ".join(cells) + " |")
+    if args.figure:
+        figure(rows, args.figure)
+        print(f"\nwrote {args.figure}")
 
 
 if __name__ == "__main__":

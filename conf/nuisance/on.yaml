@@ -1,9 +1,10 @@
-# Nuisance predictor on: drop the top Tn % of a query's features by nuisance score.
-# Every default below is the paper's nuisance predictor but `positives`, chosen on the validation
-# cities (README, "The nuisance stage"); `experiment=paper` pins the paper's farthest_experience.
+# Nuisance predictor on: drop the query features its place's predictor calls nuisance.
+# Every default below is the paper's nuisance predictor but `positives` and `drop`, chosen on the
+# validation cities (README, "The nuisance stage"); `experiment=paper` pins the paper's
+# farthest_experience positives and top-Tn % rule.
 enabled: true
-tn: 30.0
-drop: percent  # percent (top Tn %) | decision (drop features with nuisance score > 0)
+tn: 30.0  # drop=percent only
+drop: decision  # decision (drop features with nuisance score > 0) | percent (the paper: top Tn %)
 matcher: mutual  # mutual (the paper) | ratio (+ Lowe's test both sides) | track (>= min_track frames)
 ratio: 0.8  # matcher=ratio
 min_track: 3  # matcher=track
