@@ -1,0 +1,292 @@
+"""Paper scale after extraction: time and peak memory of every stage at 1/8 … full Malaga size.
+
+    python -m experiments.bench_scale [--fractions 0.125,0.25,0.5,1] [--out DIR]
+
+The paper's largest map (Malaga #10) has 17,310 frames and ~26 M SIFT descriptors. Rendering and
+extracting that many frames takes hours here, so the feature arrays are synthesised from the
+default synthetic city (city 0, 360 frames, its cached real SIFT): frame j of an N-frame map
+takes ``--features-per-frame`` rows sampled from source frame ``floor(j · 360 / N)``, its pose is
+the source trajectory interpolated at that point and its change boxes are the source frame's —
+the city's own structure (two laps, loop-closing queries, revisits) at Malaga's density. The
+arrays are written as uint8 CSR files and memory-mapped, as the pipeline reads its cache.
+
+Each size runs in a fresh process through the pipeline's own stage functions with the paper's
+configuration on 10-frame places (1,731 places at full size, the heaviest bank): successive-frame
+matching, UPD (appearance cue at the paper's density, and the 10-frame baseline the banks use),
+nuisance mining (farthest point in a ``nuisance.max_experience`` sample; the default's unmatched
+positives too), both banks, the 109 queries. Printed per stage: seconds, peak RSS (mapped
+feature pages included) and peak anonymous memory; then each stage's growth exponent (least
+squares of log time on log frames). Writes ``bench_scale.json`` / ``.md`` into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+MALAGA_FRAMES = 17_310
+STAGES = ("matching", "upd_appearance", "upd_baseline", "mining_farthest", "mining_unmatched",
+          "nuisance_bank", "anomaly_sets", "anomaly_bank", "queries")  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- memory
+
+
+def _status(field: str) -> int:
+    """A ``/proc/self/status`` memory field in bytes."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) * 1024
+    return 0
+
+
+class StageMeter:
+    """Wall time, peak RSS (VmHWM, reset per stage) and sampled peak anonymous RSS of a stage."""
+
+    def __init__(self) -> None:
+        self.rows: dict[str, dict] = {}
+
+    def __call__(self, name: str, fn):
+        try:  # "5" resets the peak RSS counter (Linux >= 4.0)
+            Path("/proc/self/clear_refs").write_text("5")
+        except OSError:
+            pass
+        peak_anon, stop = [_status("RssAnon")], threading.Event()
+
+        def sample() -> None:
+            while not stop.wait(0.02):
+                peak_anon[0] = max(peak_anon[0], _status("RssAnon"))
+
+        thread = threading.Thread(target=sample, daemon=True)
+        thread.start()
+        t0 = time.perf_counter()
+        out = fn()
+        seconds = time.perf_counter() - t0
+        stop.set()
+        thread.join()
+        self.rows[name] = {
+            "seconds": round(seconds, 3),
+            "peak_rss_mib": round(_status("VmHWM") / 2**20, 1),
+            "peak_anon_mib": round(max(peak_anon[0], _status("RssAnon")) / 2**20, 1),
+        }
+        print(f"  {name:18s} {seconds:8.1f} s  {self.rows[name]['peak_rss_mib']:8.0f} MiB",
+              flush=True)  # fmt: skip
+        return out
+
+
+# ----------------------------------------------------------------------------- arrays
+
+
+def _source(root: str | None):
+    """The default city 0 (map and experience sequences), its SIFT and LCF grids."""
+    from placechange_jax.config import Config, replace
+    from placechange_jax.data import load_dataset
+    from placechange_jax.features import extract_lcf, extract_sift
+
+    cfg = Config() if root is None else replace(Config(), **{
+        "paths.root": root, "paths.data_dir": f"{root}/data", "paths.cache_dir": f"{root}/features"
+    })  # fmt: skip
+    if "${" in cfg.paths.cache_dir:  # the dataclass default is an interpolation for Hydra
+        home = str(Path.home() / ".cache" / "placechange_jax")
+        cfg = replace(cfg, **{"paths.root": home, "paths.data_dir": f"{home}/data",
+                              "paths.cache_dir": f"{home}/features"})  # fmt: skip
+    seq, exp = load_dataset(cfg.dataset, cfg.paths, workers=2)
+    sift = extract_sift(seq, cfg.features, cfg.paths.cache_dir)
+    exp_sift = extract_sift(exp, cfg.features, cfg.paths.cache_dir)
+    lcf = extract_lcf(seq, cfg.features, cfg.paths.cache_dir)
+    return cfg, seq, sift, exp_sift, lcf
+
+
+def synthesise(n_frames: int, per_frame: int, src, workdir: Path):
+    """An ``n_frames`` map resampled from the source city, written as memory-mapped arrays."""
+    from placechange_jax.data.sequence import Sequence
+    from placechange_jax.features.store import LCFGrid, SiftFeatures
+
+    _, seq, sift, _, lcf = src
+    n_src = len(seq)
+    source = np.minimum((np.arange(n_frames) * n_src) // n_frames, n_src - 1)
+    rng = np.random.default_rng(n_frames)
+    f = n_frames * per_frame
+    desc = np.lib.format.open_memmap(workdir / "descriptors.npy", "w+", np.uint8, (f, 128))
+    kp = np.lib.format.open_memmap(workdir / "keypoints.npy", "w+", np.float32, (f, 5))
+    counts = sift.counts()
+    block = 512
+    for s in range(0, n_frames, block):
+        fr = source[s : s + block]
+        pick = rng.integers(0, np.maximum(counts[fr], 1)[:, None], (len(fr), per_frame))
+        rows = (sift.offsets[fr][:, None] + pick).reshape(-1)
+        lo, hi = s * per_frame, (s + len(fr)) * per_frame
+        desc[lo:hi] = sift.descriptors[rows]
+        kp[lo:hi] = sift.keypoints[rows]
+    desc.flush(), kp.flush()
+    offsets = np.arange(n_frames + 1, dtype=np.int64) * per_frame
+    del desc, kp
+    big = SiftFeatures(
+        np.load(workdir / "descriptors.npy", mmap_mode="r"),
+        np.load(workdir / "keypoints.npy", mmap_mode="r"), offsets, sift.extractor,
+    )  # fmt: skip
+    at = np.arange(n_frames) * (n_src - 1) / max(n_frames - 1, 1)
+    xy = np.stack([np.interp(at, np.arange(n_src), seq.xy[:, k]) for k in range(2)], 1)
+    # change boxes: every frame those of its source frame
+    hits = [np.flatnonzero(seq.box_frame == s) for s in source]
+    box_frame = np.concatenate([np.full(len(h), j) for j, h in enumerate(hits)]).astype(np.int64)
+    boxes = seq.boxes[np.concatenate(hits).astype(np.int64)]
+    big_seq = Sequence(
+        root=seq.root, images=tuple(seq.images[s] for s in source), t=np.arange(n_frames, dtype=float),
+        xy=xy, box_frame=box_frame, boxes=boxes, name=f"scale-{n_frames}",
+    )  # fmt: skip
+    grid = np.lib.format.open_memmap(
+        workdir / "grid.npy", "w+", lcf.grid.dtype, (n_frames, *lcf.grid.shape[1:])
+    )
+    for s in range(0, n_frames, block):
+        grid[s : s + block] = np.asarray(lcf.grid)[source[s : s + block]]
+    grid.flush()
+    del grid
+    big_lcf = LCFGrid(np.load(workdir / "grid.npy", mmap_mode="r"), lcf.grid_shape, lcf.extractor)
+    return big_seq, big, big_lcf
+
+
+# ----------------------------------------------------------------------------- one size
+
+
+def run_one(fraction: float, per_frame: int, root: str | None) -> dict:
+    import jax
+
+    from placechange_jax import pipeline as P
+    from placechange_jax.config import replace
+    from placechange_jax.data.queries import select_queries
+    from placechange_jax.places import make_places
+    from placechange_jax.predictors import sets as S
+
+    src = _source(root)
+    n = round(MALAGA_FRAMES * fraction)
+    meter = StageMeter()
+    with tempfile.TemporaryDirectory(prefix="bench_scale_") as tmp:
+        work = Path(tmp)
+        t0 = time.perf_counter()
+        seq, sift, lcf = synthesise(n, per_frame, src, work)
+        synth_s = time.perf_counter() - t0
+        print(f"{n} frames, {sift.n_features:,} descriptors ({synth_s:.0f} s to synthesise)",
+              flush=True)  # fmt: skip
+        base = src[0]
+        cfg = replace(base, **{
+            "paths.cache_dir": str(work / "cache"), "upd.name": "appearance",
+            "upd.places_per_frame": 0.038, "nuisance.positives": "farthest_experience",
+            "classifier.sampling": "seeded", "experiment.figures": False,
+        })  # fmt: skip
+        map_frames = np.arange(n)
+        queries = select_queries(seq, n_queries=109, seed=0)
+        inputs = P.Inputs(seq, seq, queries, map_frames)
+        feats = P.Features(sift, src[3], lcf)
+        key = jax.random.key(0)
+        family = P.make_family(cfg.classifier)
+
+        matched = meter("matching", lambda: P.cached_matches(seq, sift, map_frames, cfg))
+        upd = meter("upd_appearance", lambda: make_places(cfg.upd, n, seq.xy, lcf.grid))
+        base_upd = replace(cfg.upd, name="baseline", chunk=10)
+        table, info = meter("upd_baseline", lambda: make_places(base_upd, n, seq.xy))
+        of_frame = table.place.astype(np.int64)
+        places = P.Places(table, info, of_frame)
+        n_ = cfg.nuisance
+        exp_rows = S.experience_rows(len(src[3].descriptors), n_.max_experience, seed=0)
+        experience = np.asarray(src[3].descriptors[exp_rows])
+        common = dict(max_negatives=n_.max_negatives, scaling=cfg.classifier.scaling, seed=0)
+        nsets, npool = meter("mining_farthest", lambda: S.nuisance_sets(
+            sift.descriptors, sift.offsets, of_frame, table.n_places, matched, experience,
+            positives="farthest_experience", **common))  # fmt: skip
+        meter("mining_unmatched", lambda: S.nuisance_sets(
+            sift.descriptors, sift.offsets, of_frame, table.n_places, matched, None,
+            positives="unmatched", **common))  # fmt: skip
+        nbank = meter("nuisance_bank", lambda: P.train_sets(
+            family, npool, nsets, cfg.classifier, jax.random.fold_in(key, 1), "nuisance"))  # fmt: skip
+        d, c = cfg.dataset, cfg.classifier
+        asets, apool = meter("anomaly_sets", lambda: S.anomaly_sets(
+            sift.descriptors, sift.offsets, of_frame, table.n_places, seq.xy, seq.travelled,
+            max_points=c.max_points, ratio=cfg.anomaly.ratio, mining=cfg.anomaly.mining,
+            max_ref_dist_m=d.max_ref_dist_m, min_travel_m=d.min_travel_m, scaling=c.scaling,
+            seed=0, sampling=c.sampling))  # fmt: skip
+        abank = meter("anomaly_bank", lambda: P.train_sets(
+            family, apool, asets, c, jax.random.fold_in(key, 2), "anomaly"))  # fmt: skip
+        stage = meter("queries", lambda: P.run_queries(
+            cfg, family, inputs, feats, places, P.Banks(abank, nbank)))  # fmt: skip
+        return {
+            "fraction": fraction, "frames": n, "descriptors": int(sift.n_features),
+            "per_frame": per_frame, "places": int(table.n_places),
+            "appearance_places": int(upd[0].n_places), "queries": len(queries.frames),
+            "experience": len(experience), "synthesise_s": round(synth_s, 1),
+            "mean_rank": float(stage.result["metrics"]["mean_rank"]), "stages": meter.rows,
+        }  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- table
+
+
+def exponents(results: list[dict]) -> dict[str, float]:
+    """Per stage, the slope of log(seconds) on log(frames) (least squares)."""
+    frames = np.log([r["frames"] for r in results])
+    out = {}
+    for s in STAGES:
+        t = np.log([max(r["stages"][s]["seconds"], 1e-3) for r in results])
+        out[s] = float(np.polyfit(frames, t, 1)[0]) if len(results) > 1 else float("nan")
+    return out
+
+
+def markdown(results: list[dict], slopes: dict[str, float]) -> str:
+    head = "| stage | " + " | ".join(f"{r['frames']:,} frames" for r in results) + " | exponent |"
+    lines = [head, "|---" * (len(results) + 2) + "|"]
+    for s in STAGES:
+        cells = [f"{r['stages'][s]['seconds']:.1f} s / {r['stages'][s]['peak_rss_mib'] / 1024:.2f} GiB"
+                 for r in results]  # fmt: skip
+        lines.append(f"| {s} | " + " | ".join(cells) + f" | {slopes[s]:.2f} |")
+    total = [sum(v["seconds"] for v in r["stages"].values()) for r in results]
+    peak = [max(v["peak_rss_mib"] for v in r["stages"].values()) / 1024 for r in results]
+    lines.append("| **all stages** | " + " | ".join(
+        f"**{t / 60:.1f} min / {p:.2f} GiB**" for t, p in zip(total, peak, strict=True)) + " | |")  # fmt: skip
+    lines.append("")
+    lines.append("Seconds / peak RSS (VmHWM, mapped feature pages included). Descriptors: "
+                 + ", ".join(f"{r['descriptors']:,}" for r in results)
+                 + f"; places {', '.join(str(r['places']) for r in results)}.")  # fmt: skip
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--fractions", default="0.125,0.25,0.5,1")
+    ap.add_argument("--features-per-frame", type=int, default=1500)
+    ap.add_argument("--root", default=None, help="paths.root holding the default city's cache")
+    ap.add_argument("--out", type=Path, default=Path("experiments/results"))
+    ap.add_argument("--one", type=float, default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.one is not None:  # child: one size, its JSON on the last line
+        print(json.dumps(run_one(args.one, args.features_per_frame, args.root)))
+        return
+    results = []
+    for f in map(float, args.fractions.split(",")):
+        cmd = [sys.executable, "-m", "experiments.bench_scale", "--one", str(f),
+               "--features-per-frame", str(args.features_per_frame)]  # fmt: skip
+        if args.root:
+            cmd += ["--root", args.root]
+        proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, check=True)
+        print(proc.stdout.rsplit("\n", 2)[0], flush=True)
+        results.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    slopes = exponents(results)
+    table = markdown(results, slopes)
+    print(table)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "bench_scale.json").write_text(
+        json.dumps({"results": results, "exponents": slopes}, indent=1)
+    )
+    (args.out / "bench_scale.md").write_text(table + "\n")
+
+
+if __name__ == "__main__":
+    main()
