@@ -258,6 +258,60 @@ def markdown(results: list[dict], slopes: dict[str, float]) -> str:
     return "\n".join(lines)
 
 
+def cost_model(r: dict, *, max_negatives: int = 1024, max_points: int = 2048,
+               place_chunk: int = 256, lcf_cells: int = 300, lcf_dim: int = 128) -> dict:  # fmt: skip
+    """FLOPs and bytes of each stage for one size (``r``, a row of the results), DESIGN.md §3.
+
+    N frames, f features per frame (padded to the matcher's 512-multiple bucket), D = 128,
+    E experience rows searched, P places, m negatives and n training points per place, Q queries.
+    """
+    n_frames, f, p, q, e = r["frames"], r["per_frame"], r["places"], r["queries"], r["experience"]
+    d = 128
+    fb = -(-f // 512) * 512
+    feats = n_frames * f
+    return {
+        # one distance matmul per successive pair (the argmins are O(f²) more)
+        "matching": {"flops": 2 * d * fb * fb * (n_frames - 1), "bytes": feats * d},
+        # one L1 NBNN image-to-class distance (sub, abs, add per cell pair and channel) per frame
+        "upd_appearance": {
+            "flops": 3 * lcf_cells**2 * lcf_dim * n_frames,
+            "bytes": n_frames * lcf_cells * lcf_dim * 2,
+        },  # fmt: skip
+        "mining_farthest": {"flops": 2 * d * p * max_negatives * e, "bytes": p * max_negatives * d},
+        # the dual coordinate solver: two D-dot products per point per sweep (sweeps measured)
+        "nuisance_bank": {
+            "flops_per_sweep": 4 * d * p * 2 * max_negatives,
+            "bytes": 13 * min(place_chunk, p) * 2 * max_negatives * d,
+        },  # fmt: skip
+        "anomaly_bank": {
+            "flops_per_sweep": 4 * d * p * max_points,
+            "bytes": 13 * min(place_chunk, p) * max_points * d,
+        },  # fmt: skip
+        "queries": {"flops": 2 * 2 * d * q * f, "bytes": q * f * d},
+        # resident: mapped descriptors + keypoints, successor links, one place chunk
+        "resident_bytes": feats * (d + 20) + feats * 8 + 13 * min(place_chunk, p) * max_points * d,
+    }
+
+
+def model_table(results: list[dict], gflops: float) -> str:
+    """Predicted seconds (FLOPs at the measured matmul rate) against measured, per size."""
+    lines = ["| stage | " + " | ".join(f"{r['frames']:,}: model / measured" for r in results)
+             + " |", "|---" * (len(results) + 1) + "|"]  # fmt: skip
+    for s in ("matching", "upd_appearance", "mining_farthest", "queries"):
+        cells = []
+        for r in results:
+            m = cost_model(r)[s]
+            cells.append(f"{m['flops'] / 1e9:,.0f} GFLOP → {m['flops'] / gflops / 1e9:.1f} s / "
+                         f"{r['stages'][s]['seconds']:.1f} s")  # fmt: skip
+        lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    cells = [f"{cost_model(r)['resident_bytes'] / 2**30:.2f} GiB / "
+             f"{max(v['peak_rss_mib'] for v in r['stages'].values()) / 1024:.2f} GiB"
+             for r in results]  # fmt: skip
+    lines.append("| peak memory | " + " | ".join(cells) + " |")
+    lines.append(f"\nModel seconds = FLOPs / {gflops:.0f} GFLOP/s (float32 matmul measured now).")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fractions", default="0.125,0.25,0.5,1")
@@ -265,7 +319,15 @@ def main() -> None:
     ap.add_argument("--root", default=None, help="paths.root holding the default city's cache")
     ap.add_argument("--out", type=Path, default=Path("experiments/results"))
     ap.add_argument("--one", type=float, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--model", type=Path, default=None,
+                    help="bench_scale.json: print the cost model against its measurements")  # fmt: skip
     args = ap.parse_args()
+    if args.model is not None:
+        from experiments.benchutil import matmul_gflops
+
+        results = json.loads(args.model.read_text())["results"]
+        print(model_table(results, matmul_gflops()))
+        return
     if args.one is not None:  # child: one size, its JSON on the last line
         print(json.dumps(run_one(args.one, args.features_per_frame, args.root)))
         return
