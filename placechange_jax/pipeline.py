@@ -593,7 +593,10 @@ def run(cfg: Config) -> dict[str, Any]:
     cfg = validate(cfg)
     initialize_distributed(cfg.compute)  # before any JAX computation; no-op unless configured
     out = Path(cfg.output_dir or "outputs/run").absolute()
-    out.mkdir(parents=True, exist_ok=True)
+    # Every process of a multi-host run computes the whole run; only process 0 writes it.
+    writer = jax.process_index() == 0
+    if writer:
+        out.mkdir(parents=True, exist_ok=True)
     timer = _Timer()
     key = jax.random.key(cfg.seed)
     family = make_family(cfg.classifier)
@@ -616,7 +619,7 @@ def run(cfg: Config) -> dict[str, Any]:
     with timer("query"):
         stage = run_queries(cfg, family, inputs, feats, places, banks)
     with timer("outputs"):
-        figures = write_outputs(cfg, out, inputs, places, banks, stage)
+        figures = write_outputs(cfg, out, inputs, places, banks, stage) if writer else []
 
     summary = {
         **summarize(cfg, inputs, feats, places, banks, stage),
@@ -627,10 +630,11 @@ def run(cfg: Config) -> dict[str, Any]:
     }
     # Written last and renamed into place: a run killed here leaves no half summary.json for
     # placechange-report to trip on.
-    tmp = out / "summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2, default=_plain))
-    tmp.replace(out / "summary.json")
-    _print_summary(summary)
+    if writer:
+        tmp = out / "summary.json.tmp"
+        tmp.write_text(json.dumps(summary, indent=2, default=_plain))
+        tmp.replace(out / "summary.json")
+        _print_summary(summary)
     return summary
 
 

@@ -233,3 +233,12 @@ def test_features_stay_memory_mapped_uint8(tiny_summary, home):
     for sift in (feats.sift, feats.experience):
         assert isinstance(sift.descriptors, np.memmap) and sift.descriptors.dtype == np.uint8
         assert not sift.descriptors.flags.writeable
+
+
+def test_only_process_zero_writes_the_run_dir(tiny_summary, home, monkeypatch):
+    """A multi-host run computes on every process; process 1 returns the summary, writes nothing."""
+    out = home / "process1"
+    monkeypatch.setattr(pipeline.jax, "process_index", lambda: 1)
+    summary = pipeline.run(_cfg(home, out, **{"experiment.tn_sweep": (10.0, 50.0)}))
+    assert summary["mean_rank"] == pytest.approx(tiny_summary["mean_rank"])
+    assert not out.exists()
