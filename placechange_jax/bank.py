@@ -66,6 +66,7 @@ __all__ = [
 
 BANK_FORMAT = 2  # one ClassifierBank checkpoint
 BANK_DIR_FORMAT = 1  # the bank/ directory: manifest, places.npz, anomaly/, nuisance/
+SIFT_DIM = 128  # OpenCV SIFT descriptors: the dimension of banks written before meta["dim"]
 
 # orbax reports every save step at INFO through absl; a run directory wants warnings only.
 logging.getLogger("absl").setLevel(logging.WARNING)
@@ -563,7 +564,9 @@ def from_run(
     manifest = {
         "format": BANK_DIR_FORMAT,
         "classifier": dataclasses.asdict(cfg.classifier),
-        "dim": int(jax.tree_util.tree_leaves(anomaly.params)[0].shape[-1]),
+        # the descriptor dimension the predictors were trained on (not a params leaf's shape:
+        # an MLP's first leaf is a bias of the hidden width)
+        "dim": int(anomaly.meta.get("dim", SIFT_DIM)),
         "scaling": cfg.classifier.scaling,
         "extractor": {
             "sift": {"identity": sift_identity(sift_cfg), "config": dataclasses.asdict(sift_cfg)},

@@ -160,6 +160,7 @@ def train_sets(
     objective = np.concatenate([np.asarray(f.objective) for f in fits])
     meta = {
         "what": what,
+        "dim": int(pool.shape[1]),
         "sizes": sets.sizes.tolist(),
         "objective": objective.tolist(),
         "n_untrained": int((~trained).sum()),

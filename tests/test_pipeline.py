@@ -162,6 +162,12 @@ def test_mlp_family_runs_end_to_end(home):
     )  # fmt: skip
     assert s["settings"]["classifier"]["family"] == "mlp"
     assert 1 <= s["mean_rank"] and s["n_queries"] >= 1
+    # its bank reads back (the manifest's dim is the descriptors', not the hidden width)
+    from placechange_jax.bank import load
+
+    bank = load(home / "mlp" / "bank")
+    assert bank.manifest["dim"] == 128 and bank.anomaly.family == "mlp"
+    assert bank.nuisance is not None and bank.anomaly.trained.shape == (s["n_places"],)
 
 
 def test_worker_processes_train_the_same_banks(tiny_summary, home):
