@@ -58,6 +58,11 @@ STUDY = [
     ("default_decision", "tn30", [*DEFAULT, "nuisance.drop=decision"]),
     ("default_mlp", "tn30", [*DEFAULT, "classifier.family=mlp"]),
     ("default_random_experience", "tn30", ["nuisance.positives=random_experience", STRIDED]),
+    (
+        "default_ratio_decision",
+        "tn30",
+        [*DEFAULT, "nuisance.matcher=ratio", "nuisance.drop=decision"],
+    ),
 ]
 
 
