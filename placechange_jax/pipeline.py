@@ -445,7 +445,7 @@ def train_nuisance_bank(
     bank = train_sets(
         family, npool, nsets, cfg.classifier, key, "nuisance", shard, cfg.compute.max_bytes
     )
-    map_rows = places.of_frame[np.repeat(np.arange(len(inputs.seq)), sift.counts())] >= 0
+    map_rows = np.repeat(places.of_frame >= 0, sift.counts())  # (F,) bool: 1 byte per row
     bank.meta["matched_fraction"] = float(matched[map_rows].mean())
     return bank
 

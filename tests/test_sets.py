@@ -422,3 +422,20 @@ def test_anomaly_sets_equal_a_scan_of_every_other_frame(sampling):
     second = np.arange(60, 119)
     assert S.revisit_frames(first, xy, travelled, second, max_ref_dist_m=8.0,
                             min_travel_m=150.0).any()  # fmt: skip
+
+
+def test_rows_by_place_equals_a_scan_of_every_row():
+    """Built from frame ranges (no per-row sort), the rows equal ``flatnonzero(place_of_row == p)``
+    for any assignment of frames to places, empty frames and frames outside the map included."""
+    rng = np.random.default_rng(7)
+    for _ in range(50):
+        n = int(rng.integers(1, 40))
+        counts = rng.integers(0, 6, n)
+        offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        n_places = int(rng.integers(1, 6))
+        place_of_frame = rng.integers(-1, n_places, n)
+        place_of_row = np.repeat(place_of_frame, counts)
+        got = S.rows_by_place(offsets, place_of_frame, n_places)
+        assert len(got) == n_places
+        for p in range(n_places):
+            np.testing.assert_array_equal(got[p], np.flatnonzero(place_of_row == p))

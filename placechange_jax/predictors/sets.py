@@ -57,19 +57,27 @@ class TrainingSets(NamedTuple):
         return self.mask.sum(1)
 
 
-def _frame_of_row(offsets: np.ndarray) -> np.ndarray:
-    counts = np.diff(offsets)
-    return np.repeat(np.arange(len(counts)), counts)
-
-
 def rows_by_place(
     offsets: np.ndarray, place_of_frame: np.ndarray, n_places: int
 ) -> list[np.ndarray]:
-    """Feature rows of each place. ``place_of_frame`` (N,) holds -1 for frames outside the map."""
-    place_of_row = place_of_frame[_frame_of_row(offsets)]
-    order = np.argsort(place_of_row, kind="stable")
-    bounds = np.searchsorted(place_of_row[order], np.arange(n_places + 1))
-    return [order[bounds[p] : bounds[p + 1]] for p in range(n_places)]
+    """Feature rows of each place. ``place_of_frame`` (N,) holds -1 for frames outside the map.
+
+    Each place's rows in ascending order, built from its frames' CSR ranges: O(frames + rows),
+    with no feature-sized temporaries (a 26 M-row map would need three 200 MB index arrays).
+    """
+    counts = np.diff(offsets)
+    frames = np.flatnonzero(place_of_frame >= 0)
+    order = frames[np.argsort(place_of_frame[frames], kind="stable")]
+    bounds = np.searchsorted(place_of_frame[order], np.arange(n_places + 1))
+    out = []
+    for p in range(n_places):
+        fr = order[bounds[p] : bounds[p + 1]]
+        n = counts[fr]
+        total = int(n.sum())
+        # row k of the place = offsets[frame] + (k - rows of the place's earlier frames)
+        shift = np.repeat(offsets[fr] - (np.cumsum(n) - n), n)
+        out.append(shift + np.arange(total, dtype=np.int64))
+    return out
 
 
 SAMPLINGS = ("seeded", "strided")
