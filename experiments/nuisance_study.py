@@ -2,8 +2,8 @@
 
     python -m experiments.nuisance_study --cities 100,101,102,103,104 --out /tmp/study_val
     python -m experiments.nuisance_study --cities 0,1,2,3,4 --out /tmp/study_test
-    python -m experiments.nuisance_study --out /tmp/study_tsunami -- dataset=pcd \\
-        dataset.root=PATH 'dataset.pairs=0:50'
+    python -m experiments.nuisance_study --cities 0 --out /tmp/study_tsunami -- dataset=pcd \\
+        dataset.root=PATH 'dataset.pairs=0:50,50:100'
 
 About 1 min per study row and city on 2 cores with warm features (each row is one Hydra
 multirun over the cities; the first job of a city computes its successive-frame matches).
@@ -58,6 +58,7 @@ STUDY = [
     ("default_decision", "tn30", [*DEFAULT, "nuisance.drop=decision"]),
     ("default_mlp", "tn30", [*DEFAULT, "classifier.family=mlp"]),
     ("default_random_experience", "tn30", ["nuisance.positives=random_experience", STRIDED]),
+    ("mlp_off", "baseline", [STRIDED, "classifier.family=mlp"]),
     (
         "default_ratio_decision",
         "tn30",
@@ -84,6 +85,10 @@ def main() -> None:
     ap.add_argument("--collect", action="store_true", help="only report what --out holds")
     ap.add_argument("overrides", nargs="*", help="extra Hydra overrides for every row")
     args = ap.parse_args()
+    other = [o for o in args.overrides if o.startswith("dataset=") and o != "dataset=synthetic"]
+    if other and "," in args.cities:
+        # city_seed only picks the synthetic experience there: several would repeat each query
+        ap.error(f"{other[0]}: pass one --cities value (its experience city), not {args.cities}")
     out = args.out.absolute()
     only = None if args.only is None else set(args.only.split(","))
     if not args.collect:
