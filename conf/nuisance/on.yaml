@@ -1,11 +1,11 @@
 # Nuisance predictor on: drop the query features its place's predictor calls nuisance.
-# Every default below is the paper's nuisance predictor but `positives` and `drop`, chosen on the
-# validation cities (README, "The nuisance stage"); `experiment=paper` pins the paper's
-# farthest_experience positives and top-Tn % rule.
+# Every default below is the paper's nuisance predictor but `positives`, `matcher` and `drop`,
+# chosen on the validation cities (README, "The nuisance stage"); `experiment=paper` pins the
+# paper's farthest_experience positives, mutual-NN matcher and top-Tn % rule.
 enabled: true
 tn: 30.0  # drop=percent only
 drop: decision  # decision (drop features with nuisance score > 0) | percent (the paper: top Tn %)
-matcher: mutual  # mutual (the paper) | ratio (+ Lowe's test both sides) | track (>= min_track frames)
+matcher: ratio  # ratio (mutual NN + Lowe's test both sides) | mutual (the paper) | track (>= min_track frames)
 ratio: 0.8  # matcher=ratio
 min_track: 3  # matcher=track
 ratio_test: null  # mutual/track: optional Lowe ratio on the a->b side only
