@@ -288,8 +288,13 @@ def cost_model(r: dict, *, max_negatives: int = 1024, max_points: int = 2048,
             "bytes": 13 * min(place_chunk, p) * max_points * d,
         },  # fmt: skip
         "queries": {"flops": 2 * 2 * d * q * f, "bytes": q * f * d},
-        # resident: mapped descriptors + keypoints, successor links, one place chunk
-        "resident_bytes": feats * (d + 20) + feats * 8 + 13 * min(place_chunk, p) * max_points * d,
+        # resident: mapped descriptors + keypoints + LCF grids, successor links, one place
+        # chunk, ~0.5 GiB of JAX/XLA runtime
+        "resident_bytes": feats * (d + 20)
+        + feats * 8
+        + n_frames * lcf_cells * lcf_dim * 2
+        + 13 * min(place_chunk, p) * max_points * d
+        + 2**29,
     }
 
 
