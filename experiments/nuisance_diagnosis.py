@@ -121,8 +121,12 @@ def main() -> None:
     ap.add_argument("--root", default=None, help="paths.root of those runs")
     ap.add_argument("--frames", type=int, default=24, help="sampled map frames")
     ap.add_argument("--figure", type=Path, default=None, help="grouped bars of the dropped shares")
+    ap.add_argument("--labels", default=None, help="comma-separated names of the runs")
     args = ap.parse_args()
-    rows = {label_of(r): diagnose(r, args.root, args.frames) for r in args.run}
+    labels = args.labels.split(",") if args.labels else [label_of(r) for r in args.run]
+    if len(labels) != len(args.run):
+        ap.error(f"--labels: {len(labels)} names for {len(args.run)} runs")
+    rows = {k: diagnose(r, args.root, args.frames) for k, r in zip(labels, args.run, strict=True)}
     share = next(iter(rows.values()))
     print(f"{args.frames} map frames; keypoint share by class: "
           + ", ".join(f"{c} {share[c][0]:.1%}" for c in CLASSES) + "\n")  # fmt: skip
