@@ -162,7 +162,7 @@ def rank_rows(bank: B.Bank, inputs: P.Inputs, feats: P.Features, qcsv: dict, cho
         b = batch._replace(place=np.asarray(place))
         anomaly = B.score_queries(family, bank.anomaly, b.x, b.place)
         nuisance = None if bank.nuisance is None else B.score_queries(
-            family, bank.nuisance, b.x, b.place)  # fmt: skip
+            B.family_of(bank.manifest, "nuisance"), bank.nuisance, b.x, b.place)  # fmt: skip
         res = P.evaluate_queries(b, anomaly, nuisance, tn, drop)
         rows[name], ranks[name] = res["metrics"], np.asarray(res["rank"])
     return rows, ranks

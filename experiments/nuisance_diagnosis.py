@@ -21,12 +21,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from placechange_jax import evaluate
-from placechange_jax.bank import load, score_queries
+from placechange_jax.bank import family_of, load, score_queries
 from placechange_jax.config import Config, replace
 from placechange_jax.data import load_dataset
 from placechange_jax.data import synthetic as syn
 from placechange_jax.features import extract_sift, pad_frames
-from placechange_jax.pipeline import cached_matches, make_family
+from placechange_jax.pipeline import cached_matches
 from placechange_jax.predictors.scaling import scale_descriptors
 
 CLASSES = {"facade": [syn.LABEL_FACADE], "ground": [syn.LABEL_GROUND],
@@ -60,7 +60,7 @@ def diagnose(run: Path, root: str | None, n_frames: int) -> dict[str, list[float
     run_bank = load(run / "bank")  # the run's bank/ (its nuisance predictors, map poses)
     if run_bank.nuisance is None:
         raise SystemExit(f"{run}: the nuisance stage was off in this run")
-    family = make_family(cfg.classifier)
+    family = family_of(run_bank.manifest, "nuisance")
     bank, places = run_bank.nuisance, np.asarray(run_bank.track.place)
     plan = syn.plan_city(cfg.dataset.size, cfg.dataset.city_seed)
     matched = cached_matches(seq, sift, np.arange(len(seq)), cfg)  # the run's matcher

@@ -185,14 +185,21 @@ def _score(apply, params, x, place):
 _score = jax.jit(_score, static_argnums=0)
 
 
-def family_of(manifest: dict) -> ClassifierFamily:
-    """The classifier family a bank's manifest names (``classifier`` settings)."""
+def family_of(manifest: dict, which: str = "anomaly") -> ClassifierFamily:
+    """The classifier family of a bank's ``which`` predictor (``anomaly`` | ``nuisance``).
+
+    The ``classifier`` settings give it; the nuisance predictor's family may differ
+    (``nuisance.family``, recorded in the manifest's ``nuisance`` entry).
+    """
     c = manifest["classifier"]
-    if c["family"] == "linear_svm":
+    name = c["family"]
+    if which == "nuisance":
+        name = manifest.get("nuisance", {}).get("family") or name
+    if name == "linear_svm":
         return linear_svm(loss=c["loss"])
-    if c["family"] == "mlp":
+    if name == "mlp":
         return mlp(hidden=c["hidden"])
-    raise BankError(f"bank classifier.family={c['family']!r}: expected linear_svm | mlp")
+    raise BankError(f"bank {which} family={name!r}: expected linear_svm | mlp")
 
 
 # ----------------------------------------------------------------------------- place edits
@@ -309,11 +316,10 @@ def check_compatible(have: dict, new: dict) -> None:
     for key in _SAME:
         if have.get(key) != new.get(key):
             raise BankError(f"bank {key}: {have.get(key)!r} in the bank, {new.get(key)!r} new")
-    if have["classifier"]["family"] != new["classifier"]["family"]:
-        raise BankError(
-            f"bank classifier: {have['classifier']['family']!r} in the bank, "
-            f"{new['classifier']['family']!r} new"
-        )
+    for which in ("anomaly", "nuisance"):
+        a, b = family_of(have, which).name, family_of(new, which).name
+        if a != b:
+            raise BankError(f"bank {which} family: {a!r} in the bank, {b!r} new")
     for what in ("sift", "lcf"):
         check_extractor(have, what, new["extractor"][what]["identity"])
 
@@ -502,7 +508,9 @@ def load(root: str | Path, version: int | None = None) -> Bank:
         )
     family, dim = family_of(manifest), int(manifest["dim"])
     anomaly = load_bank(path / "anomaly", family, dim)
-    nuisance = load_bank(path / "nuisance", family, dim) if (path / "nuisance").is_dir() else None
+    nuisance = None
+    if (path / "nuisance").is_dir():
+        nuisance = load_bank(path / "nuisance", family_of(manifest, "nuisance"), dim)
     with np.load(path / "places.npz") as z:
         places = PlaceIndex(**{k: z[k] for k in PlaceIndex._fields})
         track = Track(**{k: z[f"track_{k}"] for k in Track._fields})
@@ -575,6 +583,7 @@ def from_run(
         "nuisance": {
             "tn": float(cfg.nuisance.tn) if nuisance is not None else 0.0,
             "drop": cfg.nuisance.drop,
+            "family": cfg.nuisance.family or cfg.classifier.family,
         },
         "config": dataclasses.asdict(cfg),
         "sources": [{"name": seq.name, "dataset": dataclasses.asdict(cfg.dataset)}],

@@ -87,6 +87,7 @@ def train_places(cfg: Config) -> B.Bank:
     from placechange_jax.data import load_dataset
 
     family = P.make_family(cfg.classifier)
+    nuisance_family = P.make_family(cfg.classifier, cfg.nuisance.family)
     key = jax.random.key(cfg.seed)
     seq, experience = load_dataset(cfg.dataset, cfg.paths, workers=cfg.features.workers or 1)
     inputs = P.Inputs(seq, experience, None, np.flatnonzero(seq.map_mask))
@@ -94,7 +95,7 @@ def train_places(cfg: Config) -> B.Bank:
     places = P.discover_places(cfg, inputs, feats)
     nuisance = None
     if P.uses_nuisance(cfg):
-        nuisance = P.train_nuisance_bank(cfg, family, inputs, feats, places,
+        nuisance = P.train_nuisance_bank(cfg, nuisance_family, inputs, feats, places,
                                          jax.random.fold_in(key, 1))  # fmt: skip
     anomaly = P.train_anomaly_bank(cfg, family, inputs, feats, places, jax.random.fold_in(key, 2))
     return B.from_run(cfg, seq, inputs.map_frames, places.table, anomaly, nuisance)

@@ -168,6 +168,9 @@ class NuisanceConfig:
     # paper) | unmatched = the place's own features matched in neither neighbour frame |
     # random_experience = a uniform sample of the experience, as many as the negatives.
     positives: str = "farthest_experience"
+    # The nuisance predictor's classifier family (linear_svm | mlp); null = classifier.family.
+    # Every other training setting comes from `classifier`.
+    family: str | None = None
     max_experience: int = 20_000  # features of the visual experience searched (sampled)
     max_negatives: int = 1024  # per place: matched features kept as negatives (sampled)
 
@@ -326,6 +329,8 @@ def validate(cfg: Config) -> Config:
     _validate_nuisance(n)
     if c.family not in ("linear_svm", "mlp"):
         _fail("classifier.family", c.family, "expected linear_svm | mlp")
+    if cfg.nuisance.family not in (None, "linear_svm", "mlp"):
+        _fail("nuisance.family", cfg.nuisance.family, "expected linear_svm | mlp (or null)")
     if c.loss not in ("hinge", "squared_hinge"):
         _fail("classifier.loss", c.loss, "expected hinge | squared_hinge")
     if c.c is not None and not c.c > 0:

@@ -97,7 +97,10 @@ class _Timer:
 _GATHER_BYTES = 13
 
 
-def make_family(cfg: ClassifierConfig) -> ClassifierFamily:
+def make_family(cfg: ClassifierConfig, family: str | None = None) -> ClassifierFamily:
+    """The classifier family ``cfg`` names (or ``family``, e.g. ``nuisance.family``)."""
+    family = family or cfg.family
+    cfg = dataclasses.replace(cfg, family=family)
     if cfg.family == "linear_svm":
         return linear_svm(loss=cfg.loss)
     if cfg.family == "mlp":
@@ -477,8 +480,12 @@ def run_queries(
     feats: Features,
     places: Places,
     banks: Banks,
+    nuisance_family: ClassifierFamily | None = None,
 ) -> QueryStage:
-    """Query stage: select each query's place, score its features, filter at Tn and rank."""
+    """Query stage: select each query's place, score its features, filter at Tn and rank.
+
+    ``nuisance_family`` scores the nuisance bank (``nuisance.family``; default ``family``).
+    """
     place = evaluate.select_places(
         inputs.queries.refs, places.of_frame, places.table.n_places, cfg.selection.name,
         cfg.selection.seed,
@@ -490,7 +497,9 @@ def run_queries(
     nuisance = (
         None
         if banks.nuisance is None
-        else score_queries(family, banks.nuisance, batch.x, batch.place, shard=shard)
+        else score_queries(
+            nuisance_family or family, banks.nuisance, batch.x, batch.place, shard=shard
+        )
     )
     tn = cfg.nuisance.tn if cfg.nuisance.enabled else 0.0
     drop = cfg.nuisance.drop
@@ -601,6 +610,7 @@ def run(cfg: Config) -> dict[str, Any]:
     timer = _Timer()
     key = jax.random.key(cfg.seed)
     family = make_family(cfg.classifier)
+    nuisance_family = make_family(cfg.classifier, cfg.nuisance.family)
 
     with timer("dataset"):
         inputs = load_inputs(cfg)
@@ -612,13 +622,13 @@ def run(cfg: Config) -> dict[str, Any]:
     if uses_nuisance(cfg):
         with timer("nuisance"):
             nuisance = train_nuisance_bank(
-                cfg, family, inputs, feats, places, jax.random.fold_in(key, 1)
+                cfg, nuisance_family, inputs, feats, places, jax.random.fold_in(key, 1)
             )
     with timer("anomaly"):
         anomaly = train_anomaly_bank(cfg, family, inputs, feats, places, jax.random.fold_in(key, 2))
     banks = Banks(anomaly, nuisance)
     with timer("query"):
-        stage = run_queries(cfg, family, inputs, feats, places, banks)
+        stage = run_queries(cfg, family, inputs, feats, places, banks, nuisance_family)
     with timer("outputs"):
         figures = write_outputs(cfg, out, inputs, places, banks, stage) if writer else []
 

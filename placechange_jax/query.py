@@ -216,7 +216,7 @@ def score(bank: B.Bank, feats, place: np.ndarray, tn: float, drop: str) -> dict[
     ``keep``, ``rank`` (1-based among survivors by anomaly score, 0 where dropped or padding),
     ``mask``, ``xy``, ``size``.
     """
-    family = B.family_of(bank.manifest)
+    family, nfamily = B.family_of(bank.manifest), B.family_of(bank.manifest, "nuisance")
     padded = pad_frames(feats, np.arange(feats.n_frames), multiple=128)
     x = jnp.asarray(scale_descriptors(padded.descriptors, bank.manifest["scaling"]))
     x = x * padded.mask[..., None]
@@ -225,9 +225,9 @@ def score(bank: B.Bank, feats, place: np.ndarray, tn: float, drop: str) -> dict[
     if bank.nuisance is None or tn == 0 and drop == "percent":
         keep, nuisance = padded.mask, np.full(anomaly.shape, np.nan, np.float32)
         if bank.nuisance is not None:
-            nuisance = np.asarray(B.score_queries(family, bank.nuisance, x, place))
+            nuisance = np.asarray(B.score_queries(nfamily, bank.nuisance, x, place))
     else:
-        nuisance = np.asarray(B.score_queries(family, bank.nuisance, x, place))
+        nuisance = np.asarray(B.score_queries(nfamily, bank.nuisance, x, place))
         if drop == "decision":
             keep = np.asarray(evaluate.nuisance_keep_decision(jnp.asarray(nuisance), mask))
         elif drop == "percent":

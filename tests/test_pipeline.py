@@ -248,3 +248,34 @@ def test_only_process_zero_writes_the_run_dir(tiny_summary, home, monkeypatch):
     summary = pipeline.run(_cfg(home, out, **{"experiment.tn_sweep": (10.0, 50.0)}))
     assert summary["mean_rank"] == pytest.approx(tiny_summary["mean_rank"])
     assert not out.exists()
+
+
+def test_nuisance_family_differs_from_the_anomaly_family(home):
+    """nuisance.family=mlp trains an MLP nuisance bank beside a linear anomaly bank; the bank
+    records both, reads back, and placechange-query's scoring gives the run's survivors."""
+    import numpy as np
+
+    from placechange_jax import bank as B
+    from placechange_jax.data import load_dataset
+    from placechange_jax.features import extract_sift
+    from placechange_jax.features.store import sift_from_frames
+    from placechange_jax.query import score
+
+    cfg = _cfg(home, home / "nmlp", **{"nuisance.family": "mlp", "classifier.hidden": 8,
+                                       "classifier.steps": 30, "experiment.figures": False})  # fmt: skip
+    s = pipeline.run(cfg)
+    assert s["settings"]["nuisance"]["family"] == "mlp"
+    bank = B.load(home / "nmlp" / "bank")
+    assert (bank.anomaly.family, bank.nuisance.family) == ("linear_svm", "mlp")
+    assert B.family_of(bank.manifest, "nuisance").name == "mlp"
+    # scoring the run's queries from the bank alone reproduces the run's survivor counts
+    rows = list(csv.DictReader(open(home / "nmlp" / "queries.csv")))
+    seq, _ = load_dataset(cfg.dataset, cfg.paths)
+    frames = [int(r["frame"]) for r in rows]
+    feats = extract_sift(seq, cfg.features, cfg.paths.cache_dir)
+    sub = sift_from_frames([feats.frame(f) for f in frames], feats.extractor)
+    out = score(bank, sub, np.array([int(r["place"]) for r in rows]), cfg.nuisance.tn,
+                cfg.nuisance.drop)  # fmt: skip
+    assert out["keep"].sum(1).tolist() == [int(r["n_survivors"]) for r in rows]
+    with pytest.raises(ConfigError, match="nuisance.family"):
+        pipeline.run(replace(cfg, **{"nuisance.family": "forest"}))

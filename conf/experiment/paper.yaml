@@ -19,6 +19,7 @@ nuisance:
   matcher: mutual
   ratio_test: null
   positives: farthest_experience
+  family: null  # = classifier.family
   max_experience: 20000
   max_negatives: 1024
 classifier:

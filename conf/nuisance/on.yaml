@@ -10,5 +10,6 @@ ratio: 0.8  # matcher=ratio
 min_track: 3  # matcher=track
 ratio_test: null  # mutual/track: optional Lowe ratio on the a->b side only
 positives: unmatched  # unmatched (map features matched in neither neighbour frame) | farthest_experience (the paper) | random_experience
+family: null  # the nuisance predictor's family (linear_svm | mlp); null = classifier.family
 max_experience: 20000
 max_negatives: 1024
