@@ -26,6 +26,7 @@ from placechange_jax import report
 
 STRIDED = "classifier.sampling=strided"
 DEFAULT = ["nuisance.positives=unmatched", STRIDED]
+DEFAULT_RD = [*DEFAULT, "nuisance.matcher=ratio", "nuisance.drop=decision"]
 # (name, Table A row it starts from, extra overrides)
 STUDY = [
     ("baseline", "baseline", []),
@@ -59,6 +60,13 @@ STUDY = [
     ("default_mlp", "tn30", [*DEFAULT, "classifier.family=mlp"]),
     ("default_random_experience", "tn30", ["nuisance.positives=random_experience", STRIDED]),
     ("mlp_off", "baseline", [STRIDED, "classifier.family=mlp"]),
+    # an MLP for one predictor of the default (ratio matcher, decision rule), the other linear
+    ("default_mlp_nuisance", "tn30", [*DEFAULT_RD, "nuisance.family=mlp"]),
+    (
+        "default_mlp_anomaly",
+        "tn30",
+        [*DEFAULT_RD, "classifier.family=mlp", "nuisance.family=linear_svm"],
+    ),
     (
         "default_ratio_decision",
         "tn30",
