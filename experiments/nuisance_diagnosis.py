@@ -103,14 +103,15 @@ def figure(rows: dict[str, dict[str, list[float]]], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(8, 3.2))
+    fig, ax = plt.subplots(figsize=(11, 3.4))
     width = 0.8 / len(rows)
     for i, (label, stats) in enumerate(rows.items()):
         xs = np.arange(len(CLASSES)) + i * width
         ax.bar(xs, [100 * stats[c][2] for c in CLASSES], width, label=label)
     ax.set_xticks(np.arange(len(CLASSES)) + 0.4 - width / 2, list(CLASSES))
     ax.set_ylabel("% of the class's keypoints dropped")
-    ax.legend(fontsize=7, ncol=2)
+    ax.set_ylim(0, 100)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 
