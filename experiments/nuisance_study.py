@@ -79,7 +79,9 @@ def run_row(name: str, row: str, extra: list[str], cities: str, out: Path, commo
     cmd = [
         sys.executable, "-m", "placechange_jax.cli", "-m", "experiment=table_a",
         f"dataset.city_seed={cities}", f"row={row}", *extra, *common,
-        f"hydra.sweep.dir={out / 'sweep' / name}",
+        # one folder per row and city set: a later run of the row on other cities adds jobs
+        # instead of renumbering them over the first run's
+        f"hydra.sweep.dir={out / 'sweep' / name / ('cities-' + cities.replace(',', '_'))}",
     ]  # fmt: skip
     print(" ".join(cmd), flush=True)
     subprocess.run(cmd, check=True)
