@@ -60,6 +60,11 @@ STUDY = [
     ("default_mlp", "tn30", [*DEFAULT, "classifier.family=mlp"]),
     ("default_random_experience", "tn30", ["nuisance.positives=random_experience", STRIDED]),
     ("mlp_off", "baseline", [STRIDED, "classifier.family=mlp"]),
+    # both predictors' regularisation on the default: SVMlight's C (1 for L2-normalised SIFT)
+    # divided and multiplied by 10, and C as a per-point weight
+    ("default_c0.1", "tn30", [*DEFAULT_RD, "classifier.c=0.1"]),
+    ("default_c10", "tn30", [*DEFAULT_RD, "classifier.c=10"]),
+    ("default_c_points", "tn30", [*DEFAULT_RD, "classifier.c_points=1024"]),
     # an MLP for one predictor of the default (ratio matcher, decision rule), the other linear
     ("default_mlp_nuisance", "tn30", [*DEFAULT_RD, "nuisance.family=mlp"]),
     (
