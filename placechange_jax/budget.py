@@ -2,9 +2,10 @@
 
 ``compute.max_bytes`` bounds the working set of the stages that gather training sets or pad
 frames (bank training, successive-frame matching). ``None`` (the default) takes a quarter of the
-memory the system reports available when the run starts, so a run on a 24 GiB machine and one on
-a laptop each get a chunk size that fits. A chunk never holds fewer than one place or pair, so a
-tiny budget makes a run slow, never wrong: chunking does not change any place's result.
+memory the system reports available when each stage starts, so a run on a 24 GiB machine and one
+on a laptop each get a chunk size that fits. A chunk never holds fewer than one place or pair, so
+a tiny budget makes a run slow, never wrong: matching and the linear SVM bank are bit-identical
+however they are chunked.
 """
 
 from __future__ import annotations

@@ -133,6 +133,9 @@ def train_sets(
     n_places = sets.rows.shape[0]
     place_bytes = _GATHER_BYTES * sets.rows.shape[1] * pool.shape[1]
     chunk = min(cfg.place_chunk, n_places, per_chunk(place_bytes, max_bytes, n_places))
+    # One key for every chunk and each place keyed by its index in the bank: a place's result
+    # does not depend on how the bank is chunked (the dual solver's sweeps follow the key alone).
+    chunk_key = jax.random.fold_in(key, 0)
     fits = []
     for start in range(0, n_places, chunk):
         ids = np.arange(start, start + chunk)
@@ -151,7 +154,7 @@ def train_sets(
             train, slices = train_bank_threaded, {"threads": cfg.threads}
         fit = train(
             family, jnp.asarray(x), jnp.asarray(y), jnp.asarray(mask), c,
-            jax.random.fold_in(key, start), **slices,
+            chunk_key, **slices, first_place=start,
             steps=cfg.steps, tol=cfg.tol, learning_rate=cfg.learning_rate, place_chunk=chunk,
         )  # fmt: skip
         n = int(valid.sum())

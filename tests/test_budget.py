@@ -39,6 +39,10 @@ def test_match_links_in_budgeted_batches_equal_full_batches():
 
 
 def test_train_sets_in_one_place_chunks_equal_one_chunk():
+    """Every chunk shares the key and the dual solver's sweeps follow the key alone, so the
+    linear SVM bank is bit-identical however compute.max_bytes chunks it (the MLP's places are
+    keyed by their index in the bank too, but Adam's best-iterate pick can flip on the last
+    bits of a differently shaped compile, as for threads and processes)."""
     rng = np.random.default_rng(0)
     pool = rng.integers(0, 255, (600, 128)).astype(np.uint8)
     p, n = 5, 128
@@ -50,10 +54,8 @@ def test_train_sets_in_one_place_chunks_equal_one_chunk():
     family, key = make_family(cfg), jax.random.key(0)
     whole = train_sets(family, pool, sets, cfg, key, "anomaly")
     tiny = train_sets(family, pool, sets, cfg, key, "anomaly", max_bytes=1)
-    # The dual solver's sweep order is keyed per chunk, so its path differs; the optimum (unique:
-    # the primal is strictly convex) does not: same objective to the solver's tolerance.
-    np.testing.assert_allclose(tiny.meta["objective"], whole.meta["objective"], rtol=1e-3)
-    np.testing.assert_allclose(tiny.params.w, whole.params.w, atol=2e-2)
+    np.testing.assert_array_equal(tiny.params.w, whole.params.w)
+    np.testing.assert_array_equal(tiny.params.b, whole.params.b)
     assert tiny.meta["sizes"] == whole.meta["sizes"]
 
 

@@ -416,9 +416,8 @@ class _NearIndex:
 
     @staticmethod
     def _keys(cells: np.ndarray) -> np.ndarray:
-        return (
-            cells[:, 0] * 4_294_967_311 + cells[:, 1]
-        )  # a prime stride: distinct for |cell| < 2^31
+        # a prime stride above 2^32: distinct keys for |cell| < 2^31
+        return cells[:, 0] * 4_294_967_311 + cells[:, 1]
 
     def near(self, xy: np.ndarray) -> np.ndarray:
         """Sorted positions (into ``frames``) of the frames in the 3x3 cells around ``xy``."""

@@ -162,6 +162,7 @@ def train_bank_threaded(
     key: jax.Array,
     *,
     threads: int | None = None,
+    first_place: int = 0,
     **kwargs: Any,
 ) -> BankFit:
     """:func:`train_bank` over ``threads`` slices of the place axis at once (default:
@@ -169,15 +170,16 @@ def train_bank_threaded(
 
     Each slice is one compiled call dispatched from its own thread (see
     ``ops.spread.thread_place_slices``); all slices share ``key`` and each place keeps its index
-    in the bank (``place_index``), so the result is one :func:`train_bank` call's (up to the
-    last bits of the compiled code). Host-level: inside ``jit`` or ``vmap`` (a C sweep) call
+    in the bank (``place_index``, counted from ``first_place``: a caller training a bank in
+    chunks passes each chunk's first place), so the result is one :func:`train_bank` call's (up
+    to the last bits of the compiled code). Host-level: inside ``jit`` or ``vmap`` (a C sweep) call
     :func:`train_bank` itself.
     """
 
     def fn(xs, ys, ms, cs, index):
         return train_bank(family, xs, ys, ms, cs, key, place_index=index, **kwargs)
 
-    args = (*slice_args(x, y, mask, c), jnp.arange(x.shape[0]))
+    args = (*slice_args(x, y, mask, c), first_place + jnp.arange(x.shape[0]))
     return thread_place_slices(fn, args, x.shape[0], threads)
 
 
@@ -190,6 +192,7 @@ def train_bank_processes(
     key: jax.Array,
     *,
     processes: int | None = None,
+    first_place: int = 0,
     **kwargs: Any,
 ) -> BankFit:
     """:func:`train_bank` on slices of the place axis spread over worker processes pinned one
@@ -212,7 +215,7 @@ def train_bank_processes(
         )
     return process_place_slices(
         _train_family_slice,
-        (*slice_args(x, y, mask, c), np.arange(x.shape[0], dtype=np.int32)),
+        (*slice_args(x, y, mask, c), first_place + np.arange(x.shape[0], dtype=np.int32)),
         x.shape[0],
         {
             "recipe": family.recipe,
@@ -233,6 +236,7 @@ def train_bank_sharded(
     key: jax.Array,
     *,
     mesh: Any = None,
+    first_place: int = 0,
     **kwargs: Any,
 ) -> BankFit:
     """:func:`train_bank` with the place axis sharded over ``mesh`` (default: every device;
@@ -243,7 +247,7 @@ def train_bank_sharded(
     the result is one :func:`train_bank` call's. The fit comes back sharded as ``P("places")``.
     """
     static = (("family", family), ("kwargs", tuple(sorted(kwargs.items()))))
-    args = (*slice_args(x, y, mask, c), jnp.arange(x.shape[0]))
+    args = (*slice_args(x, y, mask, c), first_place + jnp.arange(x.shape[0]))
     return shard.shard_places(
         _train_family_sharded, args, x.shape[0], shared=(key,), static=static, mesh=mesh
     )
