@@ -67,17 +67,23 @@ def rows_by_place(
     """
     counts = np.diff(offsets)
     frames = np.flatnonzero(place_of_frame >= 0)
-    order = frames[np.argsort(place_of_frame[frames], kind="stable")]
-    bounds = np.searchsorted(place_of_frame[order], np.arange(n_places + 1))
+    by_place, bounds = _group_by_place(place_of_frame[frames], n_places)
     out = []
     for p in range(n_places):
-        fr = order[bounds[p] : bounds[p + 1]]
+        fr = frames[by_place[bounds[p] : bounds[p + 1]]]
         n = counts[fr]
         total = int(n.sum())
         # row k of the place = offsets[frame] + (k - rows of the place's earlier frames)
         shift = np.repeat(offsets[fr] - (np.cumsum(n) - n), n)
         out.append(shift + np.arange(total, dtype=np.int64))
     return out
+
+
+def _group_by_place(place: np.ndarray, n_places: int) -> tuple[np.ndarray, np.ndarray]:
+    """Positions grouped by ``place`` (stable) and each place's bounds: place p owns
+    ``order[bounds[p]:bounds[p + 1]]``."""
+    order = np.argsort(place, kind="stable")
+    return order, np.searchsorted(place[order], np.arange(n_places + 1))
 
 
 SAMPLINGS = ("seeded", "strided")
@@ -474,8 +480,7 @@ def anomaly_sets(
     allowed = _AllowedRows(offsets, counts, map_frames)
     near = _NearIndex(map_frames, xy, max_ref_dist_m)
     map_place = place_of_frame[map_frames]
-    by_place = np.argsort(map_place, kind="stable")
-    bounds = np.searchsorted(map_place[by_place], np.arange(n_places + 1))
+    by_place, bounds = _group_by_place(map_place, n_places)
     n_normal_max = max(1, int(max_points / (1.0 + ratio)))
     parts = []
     for p, rows in enumerate(per_place):
