@@ -19,6 +19,8 @@ import dataclasses
 import hashlib
 import json
 import os
+import resource
+import sys
 import time
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -79,9 +81,25 @@ def with_output_dir(cfg: Config, output_dir: str | Path) -> Config:
     return dataclasses.replace(cfg, output_dir=str(output_dir))
 
 
+def _peak_rss_mib() -> dict[str, float]:
+    """High-water resident set so far (MiB): this process, and its largest finished child."""
+    unit = 1 if sys.platform == "darwin" else 1024  # ru_maxrss: bytes on macOS, KiB elsewhere
+    return {
+        who: round(resource.getrusage(res).ru_maxrss * unit / 2**20, 1)
+        for who, res in (("self", resource.RUSAGE_SELF), ("children", resource.RUSAGE_CHILDREN))
+    }
+
+
 class _Timer:
+    """Wall seconds per stage, and the peak RSS reached by the end of each stage.
+
+    The peak is a high-water mark (it never falls), so a stage's own peak is its value when it
+    rose over the stage before; ``children`` covers extraction workers and generator processes.
+    """
+
     def __init__(self) -> None:
         self.seconds: dict[str, float] = {}
+        self.peak_rss_mib: dict[str, dict[str, float]] = {}
 
     @contextlib.contextmanager
     def __call__(self, stage: str):
@@ -89,6 +107,7 @@ class _Timer:
         t0 = time.perf_counter()
         yield
         self.seconds[stage] = round(time.perf_counter() - t0, 3)
+        self.peak_rss_mib[stage] = _peak_rss_mib()
         console.log(f"[bold]{stage}[/bold] done in {self.seconds[stage]:.1f} s")
 
 
@@ -601,7 +620,8 @@ def run(cfg: Config) -> dict[str, Any]:
     """Runs the whole pipeline for one configuration; returns (and writes) the summary.
 
     Stages: dataset -> features -> places -> nuisance bank -> anomaly bank -> query -> outputs,
-    each timed under its name in ``summary["seconds"]``.
+    each timed under its name in ``summary["seconds"]``, with the peak RSS reached by its end
+    in ``summary["peak_rss_mib"]``.
     """
     cfg = validate(cfg)
     initialize_distributed(cfg.compute)  # before any JAX computation; no-op unless configured
@@ -638,6 +658,7 @@ def run(cfg: Config) -> dict[str, Any]:
     summary = {
         **summarize(cfg, inputs, feats, places, banks, stage),
         "seconds": timer.seconds,
+        "peak_rss_mib": timer.peak_rss_mib,
         "figures": figures,
         "output_dir": str(out),
         "provenance": provenance(),
@@ -713,6 +734,7 @@ def _print_summary(s: dict) -> None:
         ("misses", str(s["misses"])),
         ("recall@1/10/100", f"{s['recall@1']:.2f} / {s['recall@10']:.2f} / {s['recall@100']:.2f}"),
         ("seconds", ", ".join(f"{k} {v:.1f}" for k, v in s["seconds"].items())),
+        ("peak RSS", f"{max(v['self'] for v in s['peak_rss_mib'].values()) / 1024:.2f} GiB"),
         ("output", s["output_dir"]),
     ]
     for k, v in rows:

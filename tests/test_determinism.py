@@ -18,7 +18,12 @@ from placechange_jax import bank as B
 from placechange_jax import pipeline
 from placechange_jax.config import Config, replace
 
-VARIABLE = ("seconds", "output_dir", "provenance")  # what may differ between two equal runs
+VARIABLE = (
+    "seconds",
+    "peak_rss_mib",
+    "output_dir",
+    "provenance",
+)  # what may differ between two equal runs
 
 
 def _cfg(root: Path, run: str) -> Config:

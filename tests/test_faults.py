@@ -30,7 +30,12 @@ from placechange_jax.features import extract as X
 from placechange_jax.features import store
 
 REPO = Path(__file__).resolve().parents[1]
-VARIABLE = ("seconds", "output_dir", "provenance")  # what may differ between two equal runs
+VARIABLE = (
+    "seconds",
+    "peak_rss_mib",
+    "output_dir",
+    "provenance",
+)  # what may differ between two equal runs
 
 # SIGKILLed subprocesses of tiny-city stages: run by .ci/run with the slow tests.
 pytestmark = pytest.mark.slow

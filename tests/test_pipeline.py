@@ -77,6 +77,9 @@ def test_run_writes_summary_and_queries(tiny_summary, home):
     # every stage is timed under its name, and the summary says what produced it
     assert set(s["seconds"]) == {"dataset", "features", "places", "nuisance", "anomaly", "query",
                                  "outputs"}  # fmt: skip
+    # ... with the peak RSS reached by the end of each stage: a high-water mark, never falling
+    peaks = [s["peak_rss_mib"][k]["self"] for k in s["seconds"]]
+    assert set(s["peak_rss_mib"]) == set(s["seconds"]) and peaks == sorted(peaks) and peaks[0] > 0
     prov = on_disk["provenance"]
     assert prov["versions"]["jax"] and prov["devices"][0]["count"] >= 1
     assert prov["cpu"]["cores"] >= 1 and "commit" in prov["git"]
