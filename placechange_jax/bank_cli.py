@@ -89,7 +89,10 @@ def train_places(cfg: Config) -> B.Bank:
     family = P.make_family(cfg.classifier)
     nuisance_family = P.make_family(cfg.classifier, cfg.nuisance.family)
     key = jax.random.key(cfg.seed)
-    seq, experience = load_dataset(cfg.dataset, cfg.paths, workers=cfg.features.workers or 1)
+    seq, experience = load_dataset(
+        cfg.dataset, cfg.paths, workers=cfg.features.workers or 1,
+        experience=P.uses_experience(cfg),
+    )  # fmt: skip
     inputs = P.Inputs(seq, experience, None, np.flatnonzero(seq.map_mask))
     feats = P.extract_features(cfg, inputs)
     places = P.discover_places(cfg, inputs, feats)

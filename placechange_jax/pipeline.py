@@ -359,7 +359,7 @@ class Inputs(NamedTuple):
     """The dataset stage's output."""
 
     seq: Sequence  # the map sequence (and its query frames)
-    experience: Sequence  # the visual experience (another sequence than the map)
+    experience: Sequence | None  # the visual experience (another sequence); None if unused
     queries: Queries  # the evaluated loop-closing queries and their reference frames
     map_frames: np.ndarray  # (M,) frames of ``seq`` that make the map
 
@@ -403,10 +403,18 @@ def uses_nuisance(cfg: Config) -> bool:
     return cfg.nuisance.enabled and (cfg.nuisance.tn > 0 or any(cfg.experiment.tn_sweep))
 
 
+def uses_experience(cfg: Config) -> bool:
+    """Whether the run reads the visual experience: the nuisance stage's positives come from it
+    (``nuisance.positives=unmatched`` mines the place's own features instead)."""
+    return uses_nuisance(cfg) and cfg.nuisance.positives != "unmatched"
+
+
 def load_inputs(cfg: Config) -> Inputs:
-    """Dataset stage: the sequence, its visual experience and the loop-closing queries."""
+    """Dataset stage: the sequence, its visual experience (where used), the loop-closing queries."""
     workers = cfg.features.workers or os.cpu_count() or 1
-    seq, experience = load_dataset(cfg.dataset, cfg.paths, workers=workers)
+    seq, experience = load_dataset(
+        cfg.dataset, cfg.paths, workers=workers, experience=uses_experience(cfg)
+    )
     d = cfg.dataset
     queries = select_queries(
         seq, min_travel_m=d.min_travel_m, max_ref_dist_m=d.max_ref_dist_m,
@@ -420,10 +428,10 @@ def extract_features(cfg: Config, inputs: Inputs) -> Features:
     cache = cfg.paths.cache_dir
     # Memory-mapped: the uint8 rows stay on disk and every later stage reads the rows it needs.
     sift = extract_sift(inputs.seq, cfg.features, cache, mmap_mode="r")
-    # nuisance.positives=unmatched mines the place's own features: no experience to extract
-    mine = uses_nuisance(cfg) and cfg.nuisance.positives != "unmatched"
     experience = (
-        extract_sift(inputs.experience, cfg.features, cache, mmap_mode="r") if mine else None
+        extract_sift(inputs.experience, cfg.features, cache, mmap_mode="r")
+        if inputs.experience is not None
+        else None
     )
     lcf = extract_lcf(inputs.seq, cfg.features, cache) if cfg.upd.name == "appearance" else None
     return Features(sift, experience, lcf)
@@ -590,9 +598,13 @@ def _dataset_summary(cfg: Config, inputs: Inputs) -> dict[str, Any]:
         "root": str(seq.root),
         "n_frames": len(seq),
         "n_map_frames": len(inputs.map_frames),
-        "experience": inputs.experience.name,
+        "experience": None if inputs.experience is None else inputs.experience.name,
         "city_seed": cfg.dataset.city_seed if cfg.dataset.name == "synthetic" else None,
-        "experience_seed": experience_seed(cfg.dataset) if not cfg.dataset.experience else None,
+        "experience_seed": (
+            experience_seed(cfg.dataset)
+            if inputs.experience is not None and not cfg.dataset.experience
+            else None
+        ),
     }
 
 

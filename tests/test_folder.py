@@ -310,6 +310,11 @@ def test_load_dataset_folder_branch(tmp_path, monkeypatch):
 
     with pytest.raises(DatasetError, match="dataset.experience"):
         load_dataset(DatasetConfig(name="folder", root=str(tmp_path / "map")), PathsConfig())
+    # a run that never reads the experience (unmatched positives) needs none
+    seq3, none = load_dataset(
+        DatasetConfig(name="folder", root=str(tmp_path / "map")), PathsConfig(), experience=False
+    )
+    assert none is None and seq3.images == seq.images
     with pytest.raises(DatasetError, match="dataset.root"):
         load_dataset(DatasetConfig(name="folder", experience=str(tmp_path)), PathsConfig())
     monkeypatch.delenv("PCJ_UNSET_VAR", raising=False)

@@ -276,6 +276,10 @@ def test_experience_and_dispatcher(tmp_path):
     np.testing.assert_allclose(exp2.xy, [(0, 0), (10, 0), (20, 5)], atol=1e-6)
     with pytest.raises(DatasetError, match="dataset.experience"):
         load_dataset(DatasetConfig(name="malaga", root=str(ext_a)), PathsConfig())
+    seq3, none = load_dataset(
+        DatasetConfig(name="malaga", root=str(ext_a)), PathsConfig(), experience=False
+    )
+    assert none is None and len(seq3) == len(seq)
 
 
 def test_camera_right_reads_the_right_images(extract, tmp_path):

@@ -233,6 +233,25 @@ def test_c_points_gives_every_point_the_same_weight():
         np.testing.assert_allclose(np.asarray(bank.params.w)[p], np.asarray(ref.w)[0], atol=2e-3)
 
 
+def test_an_unread_experience_is_neither_generated_nor_loaded(tiny_summary, home, monkeypatch):
+    """Unmatched positives (the default) never read the experience: no 8,655-frame city to render."""
+    import placechange_jax.data as data
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the experience city was asked for")
+
+    monkeypatch.setattr(data, "_synthetic_experience", refuse)
+    cfg = _cfg(home, home / "run0", **{"nuisance.positives": "unmatched"})
+    inputs = pipeline.load_inputs(cfg)
+    assert inputs.experience is None and pipeline.extract_features(cfg, inputs).experience is None
+    summary = pipeline._dataset_summary(cfg, inputs)
+    assert summary["experience"] is None and summary["experience_seed"] is None
+    with pytest.raises(AssertionError, match="asked for"):  # ... but farthest positives need it
+        pipeline.load_inputs(
+            _cfg(home, home / "run0", **{"nuisance.positives": "farthest_experience"})
+        )
+
+
 def test_features_stay_memory_mapped_uint8(tiny_summary, home):
     """The map's descriptors are read from the cache as a uint8 memory map, never loaded whole."""
     import numpy as np

@@ -1,5 +1,5 @@
 # A Malaga Urban Dataset extract as published: dataset.root=.../malaga-urban-dataset-extract-10
-# dataset.experience=<another extract or folder>  dataset.changes=<changes.csv, default ROOT/changes.csv>
+# dataset.experience=<another extract or folder, where nuisance.positives reads it>  dataset.changes=<changes.csv, default ROOT/changes.csv>
 name: malaga
 root: ???
 experience: null

@@ -112,11 +112,13 @@ def _synthetic_experience(cfg: DatasetConfig, data_dir: Path, workers: int) -> S
 
 
 def load_dataset(
-    cfg: DatasetConfig, paths: PathsConfig, *, workers: int = 1
-) -> tuple[Sequence, Sequence]:
-    """-> (map sequence, visual experience sequence).
+    cfg: DatasetConfig, paths: PathsConfig, *, workers: int = 1, experience: bool = True
+) -> tuple[Sequence, Sequence | None]:
+    """-> (map sequence, visual experience sequence, or None where ``experience`` is False).
 
     ``workers``: processes that render the synthetic city on first use (output is identical).
+    ``experience=False`` (a run that never reads the experience, e.g. unmatched positives)
+    neither loads nor generates it, and ``dataset.experience`` is not required.
 
     * ``synthetic``: the procedural city of ``cfg.city_seed`` and, as the experience, the one of
       :func:`experience_seed` (generated on first use under ``paths.data_dir``).
@@ -133,7 +135,7 @@ def load_dataset(
 
         data_dir = expand_path(_resolved(paths).data_dir)
         city = load_folder(ensure_city(data_dir, cfg.size, cfg.city_seed, workers=workers))
-        return city, _synthetic_experience(cfg, data_dir, workers)
+        return city, _synthetic_experience(cfg, data_dir, workers) if experience else None
     if cfg.name == "pcd":
         from placechange_jax.data.pcd import load_pcd, parse_pairs
 
@@ -143,6 +145,8 @@ def load_dataset(
             root, data_dir, crops=cfg.crops, crop_width=cfg.crop_width,
             pairs=parse_pairs(cfg.pairs),
         )  # fmt: skip
+        if not experience:
+            return seq, None
         if not cfg.experience:
             return seq, _synthetic_experience(cfg, data_dir, workers)
         return seq, load_experience(expand_path(cfg.experience))
@@ -155,6 +159,8 @@ def load_dataset(
         seq = load_malaga(root, changes=changes, camera=cfg.camera)
     else:
         raise DatasetError(f"dataset.name={cfg.name!r}: expected synthetic | folder | malaga | pcd")
+    if not experience:
+        return seq, None
     exp_path = _required(
         cfg.experience,
         "dataset.experience",
