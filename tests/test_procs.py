@@ -147,16 +147,27 @@ def voluntary_switches(a):
     return np.full(a.shape[0], resource.getrusage(resource.RUSAGE_SELF).ru_nvcsw)
 
 
-def test_workers_poll_between_slices_and_block_after_the_call():
+def test_workers_poll_between_slices_and_block_after_the_call(monkeypatch):
     polling, blocking = procs.WorkerPool(1), procs.WorkerPool(1, spin_s=0.0)
+    send = procs.WorkerPool._send
+
+    def slow_send(self, w, msg):
+        # The parent takes 5 ms to hand out each slice, so a worker waits for every one
+        # whatever else runs on the cores (on a loaded machine the parent can otherwise preempt
+        # the worker it wakes and send before that worker reaches recv).
+        if isinstance(msg, tuple):
+            time.sleep(0.005)
+        send(self, w, msg)
+
+    monkeypatch.setattr(procs.WorkerPool, "_send", slow_send)
     try:
         spread = {}
         for name, pool in [("polling", polling), ("blocking", blocking)]:
             pool.map_slices(voluntary_switches, (np.zeros(8),), 8, slices=8)  # imported, warm
             counts = pool.map_slices(voluntary_switches, (np.zeros(8),), 8, slices=8)
             spread[name] = counts.max() - counts.min()
-        # Polling, the worker does not sleep between its 8 slices; blocking in recv adds at
-        # least one switch per slice.
+        # Polling (SPIN_S = 0.2 s), the worker spins through the 5 ms waits without sleeping;
+        # blocking in recv adds at least one voluntary switch per slice.
         assert spread["polling"] <= 2 and spread["blocking"] >= 7, spread
         # After the call a polling worker blocks at once (_REST), instead of polling on.
         deadline = time.monotonic() + procs.SPIN_S / 2
