@@ -434,7 +434,20 @@ def extract_features(cfg: Config, inputs: Inputs) -> Features:
         else None
     )
     lcf = extract_lcf(inputs.seq, cfg.features, cache) if cfg.upd.name == "appearance" else None
+    empty = _frames_without_features(inputs.seq, sift)
+    if empty["n"]:
+        console.log(
+            f"{empty['n']} of {len(inputs.seq)} frames have no SIFT features (kept, with none): "
+            + ", ".join(empty["images"])
+            + (" …" if empty["n"] > len(empty["images"]) else "")
+        )
     return Features(sift, experience, lcf)
+
+
+def _frames_without_features(seq: Sequence, sift: SiftFeatures, show: int = 10) -> dict[str, Any]:
+    """Frames whose image gave no SIFT feature: kept in the map, counted in ``summary.json``."""
+    frames = np.flatnonzero(np.diff(np.asarray(sift.offsets)) == 0)
+    return {"n": int(len(frames)), "images": [str(seq.images[i]) for i in frames[:show]]}
 
 
 def discover_places(cfg: Config, inputs: Inputs, feats: Features) -> Places:
@@ -575,6 +588,7 @@ def summarize(
             "lcf": None if feats.lcf is None else feats.lcf.extractor,
         },
         "n_places": int(places.table.n_places),
+        "frames_without_features": _frames_without_features(inputs.seq, feats.sift),
         **stage.result["metrics"],
         "tn_sweep": stage.sweep,
         "bank_bytes": {

@@ -22,6 +22,7 @@ import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
+from placechange_jax import pipeline
 from placechange_jax.config import SiftConfig, UPDConfig
 from placechange_jax.data.errors import DatasetError
 from placechange_jax.data.folder import load_folder
@@ -207,6 +208,10 @@ def test_bad_images_load_or_name_the_line(tmp_path, kind):
     assert feats.descriptors.dtype == np.uint8 and feats.keypoints.shape[1] == 5
     if kind == "one_pixel":
         assert feats.counts()[1] == 0
+        # ... and counted by name in summary.json, not dropped silently.
+        empty = [im for im, c in zip(seq.images, feats.counts(), strict=True) if c == 0]
+        assert "b.png" in empty
+        assert pipeline._frames_without_features(seq, feats) == {"n": len(empty), "images": empty}
 
 
 @pytest.mark.parametrize("kind", UNREADABLE)
@@ -280,7 +285,6 @@ def test_one_frame_sequence_has_no_queries(tmp_path):
 
 @pytest.mark.parametrize("upd", ["time", "baseline"])
 def test_all_frames_in_one_place(upd):
-    from placechange_jax import pipeline
     from placechange_jax.places import make_places
 
     cfg = UPDConfig(name=upd, num_places=1) if upd == "time" else UPDConfig(name=upd)
@@ -292,7 +296,6 @@ def test_all_frames_in_one_place(upd):
 
 
 def test_a_place_with_no_features_is_named():
-    from placechange_jax import pipeline
     from placechange_jax.places import make_places
 
     table, _ = make_places(UPDConfig(name="time", num_places=2), 4, np.zeros((4, 2)))
