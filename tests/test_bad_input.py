@@ -61,22 +61,29 @@ def _is_number(cell: str) -> bool:
 def sequence_csvs(draw):
     """(bytes of a sequence.csv, the oracle's verdict: None = invalid, else the rows)."""
     required = ["image", "t", "x", "y"]
-    columns = [c for c in required if draw(st.booleans()) or draw(st.booleans())]  # ~1/4 dropped
+    # Half the cases are well-formed in unusual shapes (columns reordered, extra columns, split
+    # in another case), so the "correct result" branch is exercised as often as the error one.
+    clean = draw(st.booleans())
+    columns = [c for c in required if clean or draw(st.booleans()) or draw(st.booleans())]
     columns += draw(st.lists(st.sampled_from(["split", "note", "z"]), max_size=2, unique=True))
     columns = draw(st.permutations(columns))
-    n = draw(st.integers(0, 5))
+    n = draw(st.integers(0, 3 if clean else 5))
     rows, ok = [], all(c in columns for c in required)
-    names = draw(st.lists(st.sampled_from(["a.png", "b.png", "c.png", "", "nope.png"]),
-                          min_size=n, max_size=n))  # fmt: skip
+    if clean:
+        names = list(draw(st.permutations(["a.png", "b.png", "c.png"])))[:n]
+    else:
+        names = draw(st.lists(st.sampled_from(["a.png", "b.png", "c.png", "", "nope.png"]),
+                              min_size=n, max_size=n))  # fmt: skip
     for i in range(n):
-        cells = {c: draw(st.sampled_from(NUMBER_CELLS)) if draw(st.booleans()) else str(i)
-                 for c in ("t", "x", "y")}  # fmt: skip
+        cells = {c: draw(st.sampled_from(NUMBER_CELLS)) if not clean and draw(st.booleans())
+                 else str(i) for c in ("t", "x", "y")}  # fmt: skip
         cells["image"] = names[i]
-        cells["split"] = draw(st.sampled_from(["map", "query", "Map", "", "train"]))
+        splits = ["map", "query", "Map"] + ([] if clean else ["", "train"])
+        cells["split"] = draw(st.sampled_from(splits))
         cells["note"], cells["z"] = "x", "1"
         rows.append(cells)
-    ragged = n > 0 and draw(st.integers(0, 9)) == 0  # one row with a field missing
-    bad_bytes = n > 0 and draw(st.integers(0, 9)) == 0  # a non-UTF-8 byte in a name
+    ragged = not clean and n > 0 and draw(st.integers(0, 9)) == 0  # a row with a field missing
+    bad_bytes = not clean and n > 0 and draw(st.integers(0, 9)) == 0  # a non-UTF-8 byte
     lines = [",".join(columns)] + [",".join(r[c] for c in columns) for r in rows]
     if ragged:
         lines[-1] = lines[-1].rsplit(",", 1)[0] if "," in lines[-1] else ""
