@@ -9,7 +9,7 @@ place is selected by the pose prior (the run's ``place`` column), by the bank's 
 place holding the query frame itself) and at random (seeded). Reported per selection: agreement
 with the pose prior (exact, within one place), the own-place share, the share with a map pose
 within ``max_ref_dist_m``, and the rank metric with the run's banks. Then retraining every place
-of both banks in one ``pipeline.train_sets`` call is timed against a loop of one-place calls
+of both banks in one ``train.train_sets`` call is timed against a loop of one-place calls
 (warm), the parameters compared, and bank bytes per place given. Output: ``RUN/bank_report.json``.
 """
 
@@ -211,7 +211,7 @@ def place_recognition(run: Path) -> dict[str, Any]:
 
 @contextlib.contextmanager
 def recording_train_sets():
-    """``pipeline.train_sets`` records its arguments while the stage functions call it."""
+    """``train.train_sets`` records its arguments while the stage functions call it."""
     calls, real = [], P.train_sets
 
     def record(*args, **kwargs):

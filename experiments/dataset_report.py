@@ -24,7 +24,7 @@ from placechange_jax.config import Config, replace
 from placechange_jax.data import load_dataset
 from placechange_jax.data.queries import select_queries
 from placechange_jax.features import extract_lcf, extract_sift
-from placechange_jax.figures import draw_boxes
+from placechange_jax.outputs.figures import draw_boxes
 
 FIGURES = Path(__file__).parent / "figures"
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from placechange_jax import evaluate
+from placechange_jax import evaluation
 from placechange_jax.bank import family_of, load, score_queries
 from placechange_jax.config import Config, replace
 from placechange_jax.data import load_dataset
@@ -70,9 +70,9 @@ def diagnose(run: Path, root: str | None, n_frames: int) -> dict[str, list[float
     scores = score_queries(family, bank, x, places[frames])
     mask = jnp.asarray(padded.mask)
     if cfg.nuisance.drop == "decision":
-        keep = evaluate.nuisance_keep_decision(scores, mask)
+        keep = evaluation.nuisance_keep_decision(scores, mask)
     else:
-        keep = evaluate.nuisance_keep(scores, mask, cfg.nuisance.tn)
+        keep = evaluation.nuisance_keep(scores, mask, cfg.nuisance.tn)
     keep = np.asarray(keep)
     counts = {c: [0, 0, 0] for c in CLASSES}
     for b, f in enumerate(frames):

@@ -82,7 +82,7 @@ STUDY = [
 
 def run_row(name: str, row: str, extra: list[str], cities: str, out: Path, common: list[str]):
     cmd = [
-        sys.executable, "-m", "placechange_jax.cli", "-m", "experiment=table_a",
+        sys.executable, "-m", "placechange_jax.apps.main", "-m", "experiment=table_a",
         f"dataset.city_seed={cities}", f"row={row}", *extra, *common,
         # one folder per row and city set: a later run of the row on other cities adds jobs
         # instead of renumbering them over the first run's

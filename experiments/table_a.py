@@ -50,7 +50,7 @@ PAPER_BASE = 50.15
 def run_sweep(size: str, cities: list[int], sweep_dir: Path, extra: list[str]) -> None:
     rows = ",".join(r[0] for r in ROWS)
     cmd = [
-        sys.executable, "-m", "placechange_jax.cli", "-m", "experiment=table_a",
+        sys.executable, "-m", "placechange_jax.apps.main", "-m", "experiment=table_a",
         f"dataset.city_seed={','.join(map(str, cities))}", f"row={rows}",  # a city at a time
         f"dataset.size={size}", f"hydra.sweep.dir={sweep_dir}", *extra,
     ]  # fmt: skip

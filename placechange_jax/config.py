@@ -207,7 +207,7 @@ class ComputeConfig:
     num_processes: int | None = None
     process_id: int | None = None
     # Working-set bound of the chunked stages (bank training, frame matching), in bytes;
-    # null = a quarter of the memory available when the run starts (placechange_jax.budget).
+    # null = a quarter of the memory available when the run starts (placechange_jax.runtime.budget).
     max_bytes: int | None = None
 
 

@@ -14,10 +14,8 @@ stage only (``experiment.tn_sweep`` evaluates several Tn on one pair of banks); 
 from __future__ import annotations
 
 import contextlib
-import csv
 import dataclasses
 import hashlib
-import json
 import os
 import resource
 import sys
@@ -26,49 +24,37 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from rich.console import Console
-from rich.table import Table
 
 from placechange_jax import bank as bank_dir
-from placechange_jax import evaluate
+from placechange_jax import evaluation
 from placechange_jax.bank import ClassifierBank, score_queries
-from placechange_jax.budget import per_chunk
 from placechange_jax.config import ClassifierConfig, Config, ConfigError, validate
 from placechange_jax.data import experience_seed, load_dataset
 from placechange_jax.data.queries import Queries, select_queries
 from placechange_jax.data.sequence import Sequence
 from placechange_jax.errors import PlacechangeError
+from placechange_jax.evaluation import QueryBatch, evaluate_queries, query_batch
 from placechange_jax.features import (
     LCFGrid,
     SiftFeatures,
     extract_lcf,
     extract_sift,
-    pad_frames,
 )
 from placechange_jax.features.store import cache_key
-from placechange_jax.ops.shard import initialize_distributed, use_sharding
-from placechange_jax.ops.svm import svmlight_c
+from placechange_jax.outputs.provenance import provenance
+from placechange_jax.outputs.writers import print_summary, write_queries_csv
 from placechange_jax.places import PlaceTable, make_places
 from placechange_jax.predictors import sets as S
-from placechange_jax.predictors.families import ClassifierFamily, linear_svm, mlp
-from placechange_jax.predictors.scaling import scale_descriptors
+from placechange_jax.predictors.families import ClassifierFamily, family_from
 from placechange_jax.predictors.train import (
-    train_bank_processes,
-    train_bank_sharded,
-    train_bank_threaded,
+    train_sets,
 )
-from placechange_jax.provenance import provenance
+from placechange_jax.runtime.files import atomic_write, write_json
+from placechange_jax.runtime.shard import initialize_distributed, use_sharding
 
-__all__ = [
-    "PipelineError",
-    "QueryBatch",
-    "evaluate_queries",
-    "make_family",
-    "run",
-    "with_output_dir",
-]
+__all__ = ["PipelineError", "make_family", "run", "with_output_dir"]
 
 console = Console(stderr=True)
 
@@ -111,86 +97,16 @@ class _Timer:
         console.log(f"[bold]{stage}[/bold] done in {self.seconds[stage]:.1f} s")
 
 
-# Bytes per gathered descriptor entry while a chunk trains: uint8 gather + float32 scaled +
-# float32 masked copy + float32 device copy.
-_GATHER_BYTES = 13
-
-
 def make_family(cfg: ClassifierConfig, family: str | None = None) -> ClassifierFamily:
     """The classifier family ``cfg`` names (or ``family``, e.g. ``nuisance.family``)."""
-    family = family or cfg.family
-    cfg = dataclasses.replace(cfg, family=family)
-    if cfg.family == "linear_svm":
-        return linear_svm(loss=cfg.loss)
-    if cfg.family == "mlp":
-        return mlp(hidden=cfg.hidden)
-    raise ConfigError(f"classifier.family={cfg.family!r}: expected linear_svm | mlp")
+    name = family or cfg.family
+    try:
+        return family_from(name, loss=cfg.loss, hidden=cfg.hidden)
+    except ValueError as err:
+        raise ConfigError(f"classifier.{err}") from err
 
 
-# ----------------------------------------------------------------------------- banks
-
-
-def train_sets(
-    family: ClassifierFamily,
-    pool: np.ndarray,
-    sets: S.TrainingSets,
-    cfg: ClassifierConfig,
-    key: jax.Array,
-    what: str,
-    shard: bool = False,
-    max_bytes: int | None = None,
-) -> ClassifierBank:
-    """Trains one predictor per place of ``sets``, in equal chunks of places (bounded memory).
-
-    Every chunk has the same shape (the last one is padded with empty places), so the trainer
-    compiles once whatever the number of places. A chunk holds at most ``classifier.place_chunk``
-    places and no more than fit ``max_bytes`` (``compute.max_bytes``: the gathered uint8 rows,
-    their float32 scaling and the device copy, ~13 bytes per descriptor entry). ``shard``: each
-    chunk's places are spread over every device (``compute.shard``) instead of threads or
-    worker processes.
-    """
-    n_places = sets.rows.shape[0]
-    place_bytes = _GATHER_BYTES * sets.rows.shape[1] * pool.shape[1]
-    chunk = min(cfg.place_chunk, n_places, per_chunk(place_bytes, max_bytes, n_places))
-    # One key for every chunk and each place keyed by its index in the bank: a place's result
-    # does not depend on how the bank is chunked (the dual solver's sweeps follow the key alone).
-    chunk_key = jax.random.fold_in(key, 0)
-    fits = []
-    for start in range(0, n_places, chunk):
-        ids = np.arange(start, start + chunk)
-        valid = ids < n_places
-        x, y, mask = S.gather(pool, sets, np.minimum(ids, n_places - 1), cfg.scaling)
-        mask = mask & valid[:, None]
-        # SVMlight's default C is a property of each SVM's own training set: one per place.
-        c = cfg.c if cfg.c is not None else svmlight_c(x, mask, per_place=True)
-        if cfg.c_points is not None:  # (P,): the same weight per point in every place
-            c = c * cfg.c_points / np.maximum(mask.sum(axis=1), 1)
-        if shard:
-            train, slices = train_bank_sharded, {}
-        elif cfg.workers == "processes":
-            train, slices = train_bank_processes, {"processes": cfg.threads or None}
-        else:
-            train, slices = train_bank_threaded, {"threads": cfg.threads}
-        fit = train(
-            family, jnp.asarray(x), jnp.asarray(y), jnp.asarray(mask), c,
-            chunk_key, **slices, first_place=start,
-            steps=cfg.steps, tol=cfg.tol, learning_rate=cfg.learning_rate, place_chunk=chunk,
-        )  # fmt: skip
-        n = int(valid.sum())
-        fits.append(jax.tree_util.tree_map(lambda leaf, n=n: np.asarray(leaf)[:n], fit))
-    params = jax.tree_util.tree_map(
-        lambda *leaves: np.concatenate(leaves), *[f.params for f in fits]
-    )
-    trained = np.concatenate([np.asarray(f.trained) for f in fits])
-    objective = np.concatenate([np.asarray(f.objective) for f in fits])
-    meta = {
-        "what": what,
-        "dim": int(pool.shape[1]),
-        "sizes": sets.sizes.tolist(),
-        "objective": objective.tolist(),
-        "n_untrained": int((~trained).sum()),
-    }
-    return ClassifierBank(family.name, params, trained, cfg.scaling, meta)
+# ----------------------------------------------------------------------------- stages
 
 
 def check_places(sift: SiftFeatures, place_of_frame: np.ndarray, table: PlaceTable) -> None:
@@ -234,122 +150,8 @@ def cached_matches(
             symmetric=n.matcher == "ratio", max_bytes=cfg.compute.max_bytes,
         )  # fmt: skip
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "wb") as f:
-            np.save(f, links)
-        tmp.replace(path)  # a reader never sees half a file
+        atomic_write(path, lambda f: np.save(f, links))  # a reader never sees half a file
     return S.matched_from_links(links, n.matcher, n.min_track)
-
-
-# ----------------------------------------------------------------------------- queries
-
-
-class QueryBatch(NamedTuple):
-    frames: np.ndarray  # (Q,) query frames
-    refs: np.ndarray  # (Q,) reference frames
-    place: np.ndarray  # (Q,) selected place
-    x: jax.Array  # (Q, F, D) scaled descriptors
-    mask: np.ndarray  # (Q, F)
-    xy: np.ndarray  # (Q, F, 2) keypoint positions
-    boxes: np.ndarray  # (Q, B, 4)
-    box_mask: np.ndarray  # (Q, B)
-    inside: np.ndarray | None = None  # (Q, F) bool keypoint inside a change (mask, else boxes)
-    sizes: np.ndarray | None = None  # (Q, F) keypoint sizes (diameters) in pixels
-    gt_masks: tuple[np.ndarray | None, ...] = ()  # (Q,) of (H, W) bool change masks or None
-
-
-def query_batch(
-    seq: Sequence, sift: SiftFeatures, queries: Queries, place: np.ndarray, scaling: str
-) -> QueryBatch:
-    """Pads the queries' features and computes their ground truth ``inside`` on the host.
-
-    A query whose frame has a change mask (``seq.mask_of``) takes "inside a change" from the mask
-    pixel under each keypoint (:func:`evaluate.inside_mask`); the others from the change boxes.
-    """
-    padded = pad_frames(sift, queries.frames, multiple=128)
-    x = jnp.asarray(scale_descriptors(padded.descriptors, scaling)) * padded.mask[..., None]
-    per = [seq.boxes_of(int(q)) for q in queries.frames]
-    bmax = max(1, max(len(b) for b in per))
-    boxes = np.zeros((len(per), bmax, 4), np.float32)
-    box_mask = np.zeros((len(per), bmax), bool)
-    for i, b in enumerate(per):
-        boxes[i, : len(b)], box_mask[i, : len(b)] = b, True
-    xy = padded.keypoints[..., :2]
-    inside = np.asarray(evaluate.inside_boxes(xy, boxes, box_mask)) & padded.mask  # (Q, F)
-    mask_of = getattr(seq, "mask_of", None)
-    gt_masks = tuple(None if mask_of is None else mask_of(int(q)) for q in queries.frames)
-    for i, m in enumerate(gt_masks):
-        if m is not None:
-            inside[i] = evaluate.inside_mask(xy[i], padded.mask[i], m)
-    return QueryBatch(
-        queries.frames, queries.refs, place, x, padded.mask, xy, boxes, box_mask,
-        inside, padded.keypoints[..., 2], gt_masks,
-    )  # fmt: skip
-
-
-def _keep(batch: QueryBatch, nuisance: jax.Array | None, tn: float, drop: str) -> jax.Array:
-    """(Q, F) survivors of the nuisance filter (``nuisance.drop``: percent | decision)."""
-    mask = jnp.asarray(batch.mask)
-    if nuisance is None:
-        return mask
-    if drop == "decision":
-        return evaluate.nuisance_keep_decision(nuisance, mask)
-    if drop != "percent":
-        raise ConfigError(f"nuisance.drop={drop!r}: expected percent | decision")
-    return mask if tn == 0 else evaluate.nuisance_keep(nuisance, mask, tn)
-
-
-def _pixel_scores(batch: QueryBatch, anomaly: np.ndarray, keep: np.ndarray) -> dict[str, Any]:
-    """Pixel F1 of the dense change maps over the queries with a change mask."""
-    with_mask = [i for i, m in enumerate(batch.gt_masks) if m is not None]
-    query_f1 = np.full(len(batch.frames), np.nan)
-    if not with_mask:
-        return {"metrics": {}, "query_f1": query_f1}
-    maps = [
-        evaluate.change_map(batch.xy[i], batch.sizes[i], anomaly[i], keep[i],
-                            batch.gt_masks[i].shape)
-        for i in with_mask
-    ]  # fmt: skip
-    f1 = evaluate.pixel_f1(maps, [batch.gt_masks[i] for i in with_mask])
-    query_f1[with_mask] = f1["query_f1"]
-    finite = query_f1[np.isfinite(query_f1)]
-    metrics = {
-        "pixel_f1": f1["pixel_f1"],
-        "pixel_f1_threshold": f1["threshold"],
-        "mean_query_pixel_f1": float(finite.mean()) if finite.size else None,
-        "n_masked_queries": len(with_mask),
-    }
-    return {"metrics": metrics, "query_f1": query_f1}
-
-
-def evaluate_queries(
-    batch: QueryBatch,
-    anomaly: jax.Array,
-    nuisance: jax.Array | None,
-    tn: float,
-    drop: str = "percent",
-) -> dict[str, Any]:
-    """Nuisance filter (``drop``: top ``tn`` % | decision) then anomaly ranking.
-
-    Returns per-query arrays (``keep``, ``rank``, ``miss``, ``n_kept``, ``ap``, ``auroc``,
-    ``pixel_f1``) and ``metrics``: :func:`evaluate.rank_metrics`, :func:`evaluate.anomaly_metrics`
-    and, where queries have change masks, the pooled pixel F1 of their dense change maps.
-    """
-    keep = _keep(batch, nuisance, tn, drop)
-    inside = batch.inside
-    if inside is None:  # a batch made without ground truth ``inside``: the box rule
-        inside = evaluate.inside_boxes(batch.xy, batch.boxes, batch.box_mask)
-    rank, miss, n_kept = map(np.asarray, evaluate.ranks_from_inside(anomaly, keep, inside))
-    ap, auroc = map(np.asarray, evaluate.ap_auroc(anomaly, keep, batch.mask, inside))
-    keep = np.asarray(keep)
-    pixel = _pixel_scores(batch, np.asarray(anomaly), keep)
-    metrics = {
-        **evaluate.rank_metrics(rank, miss, n_kept),
-        **evaluate.anomaly_metrics(ap, auroc),
-        **pixel["metrics"],
-    }
-    return {"keep": keep, "rank": rank, "miss": miss, "n_kept": n_kept, "ap": ap,
-            "auroc": auroc, "pixel_f1": pixel["query_f1"], "metrics": metrics}  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- stages
@@ -529,7 +331,7 @@ def run_queries(
 
     ``nuisance_family`` scores the nuisance bank (``nuisance.family``; default ``family``).
     """
-    place = evaluate.select_places(
+    place = evaluation.select_places(
         inputs.queries.refs, places.of_frame, places.table.n_places, cfg.selection.name,
         cfg.selection.seed,
     )  # fmt: skip
@@ -559,7 +361,7 @@ def write_outputs(
 ) -> list[str]:
     """Outputs stage: the self-contained ``bank/`` (version 1), ``queries.csv`` and the figures."""
     bank_dir.save(out / "bank", _with_places(cfg, inputs, places, banks), op="train")
-    _write_queries_csv(out / "queries.csv", inputs.seq, stage.batch, stage.result)
+    write_queries_csv(out / "queries.csv", inputs.seq.images, stage.batch, stage.result)
     if not cfg.experiment.figures:
         return []
     from placechange_jax import figures as F
@@ -692,10 +494,8 @@ def run(cfg: Config) -> dict[str, Any]:
     # Written last and renamed into place: a run killed here leaves no half summary.json for
     # placechange-report to trip on.
     if writer:
-        tmp = out / "summary.json.tmp"
-        tmp.write_text(json.dumps(summary, indent=2, default=_plain))
-        tmp.replace(out / "summary.json")
-        _print_summary(summary)
+        write_json(out / "summary.json", summary)
+        print_summary(summary)
     return summary
 
 
@@ -704,65 +504,3 @@ def _with_places(cfg: Config, inputs: Inputs, places: Places, banks: Banks) -> b
     return bank_dir.from_run(
         cfg, inputs.seq, inputs.map_frames, places.table, banks.anomaly, banks.nuisance
     )
-
-
-def _write_queries_csv(path: Path, seq: Sequence, batch: QueryBatch, result: dict) -> None:
-    """One row per query; ``ap`` / ``auroc`` / ``pixel_f1`` are empty where undefined."""
-    nq = len(batch.frames)
-    ap = result.get("ap", np.full(nq, np.nan))
-    auroc = result.get("auroc", np.full(nq, np.nan))
-    pf1 = result.get("pixel_f1", np.full(nq, np.nan))
-
-    def num(v) -> str:
-        return f"{float(v):.6g}" if np.isfinite(v) else ""
-
-    with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["frame", "image", "reference", "place", "n_features", "n_survivors", "rank",
-                    "miss", "ap", "auroc", "pixel_f1"])  # fmt: skip
-        for i, q in enumerate(batch.frames):
-            w.writerow([
-                int(q), seq.images[int(q)], int(batch.refs[i]), int(batch.place[i]),
-                int(batch.mask[i].sum()), int(result["n_kept"][i]), int(result["rank"][i]),
-                int(result["miss"][i]), num(ap[i]), num(auroc[i]), num(pf1[i]),
-            ])  # fmt: skip
-
-
-def _plain(x):
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    return str(x)
-
-
-def _ts(threshold: float | None) -> str:
-    return "" if threshold is None else f", Ts={threshold:.4g}"
-
-
-def _print_summary(s: dict) -> None:
-    t = Table(title=f"placechange — {s['dataset']['sequence']}", show_header=False)
-    t.add_column("key", style="bold")
-    t.add_column("value")
-    upd = s["settings"]["upd"]
-    rows = [
-        ("places (UPD)", f"{s['n_places']} ({upd.get('upd')}" + _ts(upd.get("threshold")) + ")"),
-        (
-            "nuisance",
-            f"Tn={s['settings']['nuisance']['tn']:g} %"
-            if s["settings"]["nuisance"]["enabled"]
-            else "off",
-        ),
-        ("selection", s["settings"]["selection"]["name"]),
-        ("queries", str(s["n_queries"])),
-        ("mean rank", f"{s['mean_rank']:.2f}"),
-        ("median rank", f"{s['median_rank']:.1f}"),
-        ("misses", str(s["misses"])),
-        ("recall@1/10/100", f"{s['recall@1']:.2f} / {s['recall@10']:.2f} / {s['recall@100']:.2f}"),
-        ("seconds", ", ".join(f"{k} {v:.1f}" for k, v in s["seconds"].items())),
-        ("peak RSS", f"{max(v['self'] for v in s['peak_rss_mib'].values()) / 1024:.2f} GiB"),
-        ("output", s["output_dir"]),
-    ]
-    for k, v in rows:
-        t.add_row(k, v)
-    console.print(t)

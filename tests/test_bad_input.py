@@ -351,7 +351,7 @@ def _last_line(p: subprocess.CompletedProcess) -> str:
 
 
 def test_cli_bad_setting_is_one_line(tmp_path):
-    cmd = _script("placechange", "placechange_jax.cli")
+    cmd = _script("placechange", "placechange_jax.apps.main")
     p = _run(
         [*cmd, "dataset.size=tiny", "nuisance.tn=100", f"hydra.run.dir={tmp_path}/r"], tmp_path
     )
@@ -368,7 +368,7 @@ def test_cli_bad_folder_csv_is_one_line_and_multirun_goes_on(tmp_path):
     _png(root / "a.png")
     _png(root / "b.png")
     (root / "sequence.csv").write_text("image,t,x,y\na.png,0,0,0\nb.png,nan,1,0\n")
-    cmd = _script("placechange", "placechange_jax.cli")
+    cmd = _script("placechange", "placechange_jax.apps.main")
     args = ["-m", "dataset=folder", f"dataset.root={root}", "nuisance.tn=10,100",
             f"hydra.sweep.dir={tmp_path}/sweep"]  # fmt: skip
     p = _run([*cmd, *args], tmp_path)
@@ -382,7 +382,7 @@ def test_cli_bad_folder_csv_is_one_line_and_multirun_goes_on(tmp_path):
 
 
 def test_report_missing_folder_is_one_line(tmp_path):
-    p = _run([*_script("placechange-report", "placechange_jax.report"), str(tmp_path / "no")],
+    p = _run([*_script("placechange-report", "placechange_jax.apps.report"), str(tmp_path / "no")],
              tmp_path)  # fmt: skip
     assert p.returncode == EXIT_STATUS and "Traceback" not in p.stderr
     assert _last_line(p).startswith("placechange-report: error: ") and "no" in _last_line(p)
@@ -444,8 +444,8 @@ def _hand_bank(root: Path, sift: dict | None = None, lcf: dict | None = None) ->
 
 def test_a_bank_from_another_extractor_is_refused_naming_both(tmp_path):
     from placechange_jax import bank as B
+    from placechange_jax.apps.query import QueryConfig, query
     from placechange_jax.features.sift import sift_identity
-    from placechange_jax.query import QueryConfig, query
 
     img = str(_png(tmp_path / "q.png"))
     here = sift_identity(SiftConfig())
@@ -478,7 +478,7 @@ def test_a_bank_from_another_extractor_is_refused_naming_both(tmp_path):
         B.BankError, match=rf"made with {re.escape(repr(here))}, this one is .*3\.4\.2"
     ):
         B.append(B.load(tmp_path / "setting"), B.load(tmp_path / "cv2"))  # joining two banks
-    p = _run([*_script("placechange-query", "placechange_jax.query"), f"bank={tmp_path / 'cv2'}",
+    p = _run([*_script("placechange-query", "placechange_jax.apps.query"), f"bank={tmp_path / 'cv2'}",
               f"images=[{img}]", "positions=[[0,0]]", f"hydra.run.dir={tmp_path}/cli"],
              tmp_path)  # fmt: skip
     assert p.returncode == EXIT_STATUS and "Traceback" not in p.stderr, p.stderr
@@ -488,8 +488,8 @@ def test_a_bank_from_another_extractor_is_refused_naming_both(tmp_path):
 
 @pytest.mark.parametrize(
     ("cmd", "prog"),
-    [(["placechange_jax.query", "bank=/nonexistent", "images=[x.png]"], "placechange-query"),
-     (["placechange_jax.bank_cli", "info", "bank=/nonexistent"], "placechange-bank")],
+    [(["placechange_jax.apps.query", "bank=/nonexistent", "images=[x.png]"], "placechange-query"),
+     (["placechange_jax.apps.bank", "info", "bank=/nonexistent"], "placechange-bank")],
 )  # fmt: skip
 def test_bank_apps_print_one_line(tmp_path, cmd, prog):
     p = _run([*_script(prog, cmd[0]), *cmd[1:], f"hydra.run.dir={tmp_path}/r"], tmp_path)

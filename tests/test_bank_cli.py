@@ -8,7 +8,7 @@ import pytest
 
 from placechange_jax import bank as B
 from placechange_jax import pipeline as P
-from placechange_jax.bank_cli import BankAppConfig, bank_op
+from placechange_jax.apps.bank import BankAppConfig, bank_op
 from placechange_jax.config import Config, ConfigError, DatasetConfig, PathsConfig, replace
 
 # Whole tiny-city trainings: run by .ci/run with the slow tests.

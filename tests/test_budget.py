@@ -10,8 +10,9 @@ import pytest
 
 from placechange_jax import budget
 from placechange_jax.config import ClassifierConfig, Config, ConfigError, replace, validate
-from placechange_jax.pipeline import make_family, train_sets
+from placechange_jax.pipeline import make_family
 from placechange_jax.predictors import sets as S
+from placechange_jax.predictors.train import train_sets
 
 
 def _csr(counts, seed=0):

@@ -12,7 +12,7 @@ from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 from omegaconf.errors import ValidationError
 
-from placechange_jax.cli import CONF_DIR, config_groups
+from placechange_jax.apps.main import CONF_DIR, config_groups
 from placechange_jax.config import Config, ConfigError, register_configs, replace, validate
 
 register_configs()
@@ -102,7 +102,7 @@ def test_out_of_range_settings_are_named(changes, setting):
 
 
 def _cli(*args: str) -> str:
-    cmd = [sys.executable, "-m", "placechange_jax.cli", *args]
+    cmd = [sys.executable, "-m", "placechange_jax.apps.main", *args]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=True,
                           cwd=Path(CONF_DIR).parent)  # fmt: skip
     return done.stdout

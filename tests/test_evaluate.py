@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from placechange_jax import evaluate
+from placechange_jax import evaluation
 from placechange_jax.config import ConfigError
 
 # ------------------------------------------------------------------------------------ nuisance
@@ -29,24 +29,24 @@ def _keep_reference(scores: np.ndarray, valid: np.ndarray, tn: float) -> np.ndar
 
 def test_nuisance_keep_hand():
     scores = np.array([0.1, 0.9, 0.5, 0.9, 0.2, 0.3, 0.8, 5.0, 5.0])  # last two are padding
-    keep = np.asarray(evaluate.nuisance_keep(scores, 7, 30.0))  # drop ceil(2.1) = 3
+    keep = np.asarray(evaluation.nuisance_keep(scores, 7, 30.0))  # drop ceil(2.1) = 3
     np.testing.assert_array_equal(keep, [1, 0, 1, 0, 1, 1, 0, 0, 0])
-    np.testing.assert_array_equal(evaluate.nuisance_keep(scores, 7, 0.0), [1] * 7 + [0] * 2)
+    np.testing.assert_array_equal(evaluation.nuisance_keep(scores, 7, 0.0), [1] * 7 + [0] * 2)
     ties = np.ones(4)
-    np.testing.assert_array_equal(evaluate.nuisance_keep(ties, 4, 50.0), [1, 1, 0, 0])
+    np.testing.assert_array_equal(evaluation.nuisance_keep(ties, 4, 50.0), [1, 1, 0, 0])
     # ceil(tn/100 * n) without float noise: 0.3 * 10 = 3.0000000000000004 must drop 3, not 4.
-    assert int(np.asarray(evaluate.nuisance_keep(np.arange(10.0), 10, 30.0)).sum()) == 7
-    assert int(np.asarray(evaluate.nuisance_keep(np.arange(10.0), 10, 10.0)).sum()) == 9
-    assert int(np.asarray(evaluate.nuisance_keep(np.arange(10.0), 10, 99.0)).sum()) == 0
-    assert int(np.asarray(evaluate.nuisance_keep(np.arange(10.0), 0, 30.0)).sum()) == 0
-    assert evaluate.n_drop(7, 30.0) == 3 and evaluate.n_drop(10, 30.0) == 3
+    assert int(np.asarray(evaluation.nuisance_keep(np.arange(10.0), 10, 30.0)).sum()) == 7
+    assert int(np.asarray(evaluation.nuisance_keep(np.arange(10.0), 10, 10.0)).sum()) == 9
+    assert int(np.asarray(evaluation.nuisance_keep(np.arange(10.0), 10, 99.0)).sum()) == 0
+    assert int(np.asarray(evaluation.nuisance_keep(np.arange(10.0), 0, 30.0)).sum()) == 0
+    assert evaluation.n_drop(7, 30.0) == 3 and evaluation.n_drop(10, 30.0) == 3
 
 
 def test_nuisance_drop_count_exact_for_integer_tn():
     counts = np.arange(61)
     scores = np.zeros((61, 60))  # counts 0..60; F = 60 (count 60 = all)
     for tn in range(100):
-        kept = np.asarray(evaluate.nuisance_keep(scores, counts, float(tn))).sum(1)
+        kept = np.asarray(evaluation.nuisance_keep(scores, counts, float(tn))).sum(1)
         n_drop = -(-tn * counts // 100)  # exact integer ceil(tn * n / 100)
         np.testing.assert_array_equal(kept, counts - n_drop, err_msg=f"tn={tn}")
 
@@ -61,27 +61,27 @@ def test_nuisance_keep_batched_vs_reference(tn):
     counts[1] = f
     valid = np.arange(f)[None] < counts[:, None]
     want = _keep_reference(scores, valid, tn)
-    np.testing.assert_array_equal(evaluate.nuisance_keep(scores, counts, tn), want)
-    np.testing.assert_array_equal(evaluate.nuisance_keep(scores, valid, tn), want)
+    np.testing.assert_array_equal(evaluation.nuisance_keep(scores, counts, tn), want)
+    np.testing.assert_array_equal(evaluation.nuisance_keep(scores, valid, tn), want)
     # a scattered (non-leading) mask
     mask = rng.random((q, f)) > 0.4
     np.testing.assert_array_equal(
-        evaluate.nuisance_keep(scores, mask, tn), _keep_reference(scores, mask, tn)
+        evaluation.nuisance_keep(scores, mask, tn), _keep_reference(scores, mask, tn)
     )
     # jit with a traced Tn (a sweep value) gives the same
-    jitted = jax.jit(evaluate.nuisance_keep)(jnp.asarray(scores), jnp.asarray(mask), tn)
+    jitted = jax.jit(evaluation.nuisance_keep)(jnp.asarray(scores), jnp.asarray(mask), tn)
     np.testing.assert_array_equal(jitted, _keep_reference(scores, mask, tn))
 
 
 def test_nuisance_keep_bad_input():
     with pytest.raises(ConfigError, match="nuisance.tn"):
-        evaluate.nuisance_keep(np.zeros(3), 3, 100.0)
+        evaluation.nuisance_keep(np.zeros(3), 3, 100.0)
     with pytest.raises(ConfigError, match="nuisance.tn"):
-        evaluate.nuisance_keep(np.zeros(3), 3, -1.0)
+        evaluation.nuisance_keep(np.zeros(3), 3, -1.0)
     with pytest.raises(ValueError, match="mask"):
-        evaluate.nuisance_keep(np.zeros((2, 3)), np.ones((2, 4), bool), 10.0)
+        evaluation.nuisance_keep(np.zeros((2, 3)), np.ones((2, 4), bool), 10.0)
     with pytest.raises(ValueError, match="n_valid"):
-        evaluate.nuisance_keep(np.zeros((2, 3)), np.array([1, 2, 3]), 10.0)
+        evaluation.nuisance_keep(np.zeros((2, 3)), np.array([1, 2, 3]), 10.0)
 
 
 # ------------------------------------------------------------------------------------ rank metric
@@ -135,13 +135,13 @@ def test_query_ranks_hand():
     # q5: ties: features 1 and 3 share the top score, 3 is inside (top-left corner) -> rank 2.
     scores[5] = [0.0, 1.0, 0.5, 1.0, 0.2]
     xy[5, 3] = [100, 100]
-    rank, miss, n_kept = evaluate.query_ranks(scores, keep, xy, boxes, box_mask)
+    rank, miss, n_kept = evaluation.query_ranks(scores, keep, xy, boxes, box_mask)
     np.testing.assert_array_equal(rank, [2, 6, 1, 3, 6, 2])
     np.testing.assert_array_equal(miss, [0, 1, 1, 1, 1, 0])
     np.testing.assert_array_equal(n_kept, [5, 5, 0, 2, 5, 5])
     assert rank.dtype == jnp.int32
     xy[5, 1] = [100, 110]  # the lower-index tie is inside too -> rank 1
-    rank, _, _ = evaluate.query_ranks(scores, keep, xy, boxes, box_mask)
+    rank, _, _ = evaluation.query_ranks(scores, keep, xy, boxes, box_mask)
     assert int(rank[5]) == 1
 
 
@@ -157,7 +157,7 @@ def test_query_ranks_vs_loop_random():
     hi = lo + rng.integers(0, 12, size=(q, b, 2))
     boxes = np.concatenate([lo, hi], -1).astype(np.float64)[..., [0, 1, 2, 3]]
     box_mask = np.arange(b)[None] < rng.integers(0, b + 1, size=q)[:, None]
-    got = evaluate.query_ranks(scores, keep, xy, boxes, box_mask)
+    got = evaluation.query_ranks(scores, keep, xy, boxes, box_mask)
     want = _rank_reference(scores, keep, xy, boxes, box_mask)
     for g, w in zip(got, want, strict=True):
         np.testing.assert_array_equal(g, w)
@@ -166,15 +166,15 @@ def test_query_ranks_vs_loop_random():
 
 def test_query_ranks_bad_shapes():
     with pytest.raises(ValueError, match="kp_xy"):
-        evaluate.query_ranks(np.zeros((2, 3)), np.ones((2, 3), bool), np.zeros((2, 3)),
+        evaluation.query_ranks(np.zeros((2, 3)), np.ones((2, 3), bool), np.zeros((2, 3)),
                              np.zeros((2, 1, 4)), np.ones((2, 1), bool))  # fmt: skip
     with pytest.raises(ValueError, match="box_mask"):
-        evaluate.query_ranks(np.zeros((2, 3)), np.ones((2, 3), bool), np.zeros((2, 3, 2)),
+        evaluation.query_ranks(np.zeros((2, 3)), np.ones((2, 3), bool), np.zeros((2, 3, 2)),
                              np.zeros((2, 1, 4)), np.ones((2, 2), bool))  # fmt: skip
 
 
 def test_rank_metrics_hand():
-    m = evaluate.rank_metrics([1, 5, 11, 3], [False, False, True, False], [9, 9, 10, 2])
+    m = evaluation.rank_metrics([1, 5, 11, 3], [False, False, True, False], [9, 9, 10, 2])
     assert m == {
         "n_queries": 4,
         "mean_rank": 5.0,
@@ -188,7 +188,7 @@ def test_rank_metrics_hand():
     json.dumps(m)
     assert all(type(v) in (int, float) for v in m.values())
     with pytest.raises(ValueError, match="no queries"):
-        evaluate.rank_metrics([], [], [])
+        evaluation.rank_metrics([], [], [])
 
 
 # ------------------------------------------------------------------------------- place selection
@@ -196,24 +196,26 @@ def test_rank_metrics_hand():
 
 def test_select_places_pose():
     place = np.array([0, 0, 1, 1, 2])
-    np.testing.assert_array_equal(evaluate.select_places([4, 0, 2], place, 3, "pose", 0), [2, 0, 1])
+    np.testing.assert_array_equal(
+        evaluation.select_places([4, 0, 2], place, 3, "pose", 0), [2, 0, 1]
+    )
     with pytest.raises(IndexError, match="ref_frames"):
-        evaluate.select_places([5], place, 3, "pose", 0)
+        evaluation.select_places([5], place, 3, "pose", 0)
     with pytest.raises(ConfigError, match="selection.name"):
-        evaluate.select_places([0], place, 3, "nearest", 0)
+        evaluation.select_places([0], place, 3, "nearest", 0)
 
 
 def test_select_places_random():
     refs = np.zeros(200, np.int64)
     place = np.zeros(10, np.int64)
-    a = evaluate.select_places(refs, place, 7, "random", 3)
-    b = evaluate.select_places(refs, place, 7, "random", 3)
-    c = evaluate.select_places(refs, place, 7, "random", 4)
+    a = evaluation.select_places(refs, place, 7, "random", 3)
+    b = evaluation.select_places(refs, place, 7, "random", 3)
+    c = evaluation.select_places(refs, place, 7, "random", 4)
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
     assert a.shape == (200,) and a.min() >= 0 and a.max() < 7
     assert len(np.unique(a)) == 7  # uniform over all places (200 draws)
-    assert evaluate.select_places([], place, 7, "random", 0).shape == (0,)
+    assert evaluation.select_places([], place, 7, "random", 0).shape == (0,)
 
 
 # ------------------------------------------------------------------ ground truth as "inside"
@@ -235,14 +237,14 @@ def test_ranks_from_inside_boxes_equal_query_ranks():
     valid = np.arange(f)[None] < rng.integers(0, f + 1, size=q)[:, None]
     keep = valid & (rng.random((q, f)) > 0.3)
     xy, boxes, box_mask = _random_boxes(rng, q, f, b)
-    inside = np.asarray(evaluate.inside_boxes(xy, boxes, box_mask))
-    want = evaluate.query_ranks(scores, keep, xy, boxes, box_mask)
-    for g, w in zip(evaluate.ranks_from_inside(scores, keep, inside), want, strict=True):
+    inside = np.asarray(evaluation.inside_boxes(xy, boxes, box_mask))
+    want = evaluation.query_ranks(scores, keep, xy, boxes, box_mask)
+    for g, w in zip(evaluation.ranks_from_inside(scores, keep, inside), want, strict=True):
         np.testing.assert_array_equal(g, w)
     loop = _rank_reference(scores, keep, xy, boxes, box_mask)
     np.testing.assert_array_equal(want[0], loop[0])
     with pytest.raises(ValueError, match="inside"):
-        evaluate.ranks_from_inside(scores, keep, inside[:, :-1])
+        evaluation.ranks_from_inside(scores, keep, inside[:, :-1])
 
 
 def test_inside_mask_rounds_and_clips():
@@ -253,9 +255,9 @@ def test_inside_mask_rounds_and_clips():
     valid = np.array([1, 1, 1, 1, 1, 0], bool)
     # rint: (2.4,0.6)->(2,1) in; (1.6,1.4)->(2,1) in; (2.5,1)->(2,1) (half to even) in;
     # (99,99) clips to (5,3) in; (-5,-5) clips to (0,0) out; the last is padding.
-    np.testing.assert_array_equal(evaluate.inside_mask(xy, valid, mask), [1, 1, 1, 1, 0, 0])
+    np.testing.assert_array_equal(evaluation.inside_mask(xy, valid, mask), [1, 1, 1, 1, 0, 0])
     with pytest.raises(ValueError, match="mask"):
-        evaluate.inside_mask(xy, valid, np.zeros((2, 3, 4)))
+        evaluation.inside_mask(xy, valid, np.zeros((2, 3, 4)))
 
 
 # ---------------------------------------------------------------------------- AP and AUROC
@@ -284,13 +286,13 @@ def test_ap_auroc_vs_sklearn_with_ties_and_padding():
     inside[0] = False  # no positive
     inside[1] = valid[1]  # no negative
     valid[2], keep[2] = True, True
-    ap, auroc = evaluate.ap_auroc(scores, keep, valid, inside)
+    ap, auroc = evaluation.ap_auroc(scores, keep, valid, inside)
     want_ap, want_auroc = _ap_auroc_sklearn(scores, keep, valid, inside)
     np.testing.assert_allclose(ap, want_ap, rtol=1e-5, equal_nan=True)
     np.testing.assert_allclose(auroc, want_auroc, rtol=1e-5, equal_nan=True)
     assert np.isnan(ap[0]) and np.isnan(auroc[1]) and np.isfinite(want_ap).sum() > 30
     # keep outside valid (padding marked kept by mistake) is ignored
-    ap2, _ = evaluate.ap_auroc(scores, keep | ~valid, valid, inside)
+    ap2, _ = evaluation.ap_auroc(scores, keep | ~valid, valid, inside)
     np.testing.assert_allclose(ap2, want_ap, rtol=1e-5, equal_nan=True)
 
 
@@ -300,17 +302,17 @@ def test_ap_auroc_hand():
     keep = np.array([[1, 1, 1, 0, 0]], bool)
     valid = np.array([[1, 1, 1, 1, 0]], bool)
     inside = np.array([[1, 0, 1, 1, 1]], bool)
-    ap, auroc = evaluate.ap_auroc(scores, keep, valid, inside)
+    ap, auroc = evaluation.ap_auroc(scores, keep, valid, inside)
     # AP: 1/3 * (1/1 + 2/3 + 3/4); AUROC: the one negative ties one positive, is above one.
     assert float(ap[0]) == pytest.approx((1 + 2 / 3 + 3 / 4) / 3, rel=1e-6)
     assert float(auroc[0]) == pytest.approx((1 + 0.5 + 0) / 3, rel=1e-6)
 
 
 def test_anomaly_metrics_excludes_undefined():
-    m = evaluate.anomaly_metrics([0.5, np.nan, 1.0, 0.2], [0.7, np.nan, np.nan, 0.3])
+    m = evaluation.anomaly_metrics([0.5, np.nan, 1.0, 0.2], [0.7, np.nan, np.nan, 0.3])
     assert m == {"mean_ap": pytest.approx(1.7 / 3), "mean_auroc": pytest.approx(0.5),
                  "n_no_positive": 1, "n_no_negative": 1}  # fmt: skip
-    none = evaluate.anomaly_metrics([np.nan], [np.nan])
+    none = evaluation.anomaly_metrics([np.nan], [np.nan])
     assert none["mean_ap"] is None and none["mean_auroc"] is None
     json.dumps(none, allow_nan=False)
 
@@ -318,11 +320,11 @@ def test_anomaly_metrics_excludes_undefined():
 def test_nuisance_keep_decision():
     scores = np.array([[0.5, -0.1, 0.0, 2.0], [-1.0, 1e-6, -3.0, 4.0]])
     mask = np.array([[1, 1, 1, 0], [1, 1, 1, 1]], bool)
-    keep = evaluate.nuisance_keep_decision(scores, mask)
+    keep = evaluation.nuisance_keep_decision(scores, mask)
     np.testing.assert_array_equal(keep, [[0, 1, 1, 0], [1, 0, 1, 0]])
     np.testing.assert_array_equal(keep, mask & ~(scores > 0))
     with pytest.raises(ValueError, match="mask"):
-        evaluate.nuisance_keep_decision(scores, mask[:, :2])
+        evaluation.nuisance_keep_decision(scores, mask[:, :2])
 
 
 # ------------------------------------------------------------------ dense change map, pixel F1
@@ -333,7 +335,7 @@ def test_change_map_hand():
     sizes = np.array([2.0, 2.0, 4.0, 2.0])  # radii 1, 1, 2, 1
     scores = np.array([1.0, 3.0, 2.0, 100.0])  # -> 0, 1, 0.5 over survivors; last is dropped
     keep = np.array([1, 1, 1, 0], bool)
-    got = evaluate.change_map(xy, sizes, scores, keep, (5, 5))
+    got = evaluation.change_map(xy, sizes, scores, keep, (5, 5))
     n = -1.0  # no survivor
     want = np.array([
         [n, 0.0, n, 1.0, n],
@@ -343,9 +345,9 @@ def test_change_map_hand():
         [0.5, 0.5, 0.5, n, n],
     ])  # fmt: skip
     np.testing.assert_array_equal(got, want)
-    assert (evaluate.change_map(xy, sizes, scores, np.zeros(4, bool), (5, 5)) == -1).all()
+    assert (evaluation.change_map(xy, sizes, scores, np.zeros(4, bool), (5, 5)) == -1).all()
     # all survivors with equal scores -> 1
-    flat = evaluate.change_map(xy[:1], sizes[:1], scores[:1], keep[:1], (3, 3))
+    flat = evaluation.change_map(xy[:1], sizes[:1], scores[:1], keep[:1], (3, 3))
     assert flat.max() == 1.0
 
 
@@ -374,7 +376,7 @@ def test_change_map_matches_a_plain_loop(seed):
     sizes = rng.choice([0.0, 0.7, 1.0, 2.0, 3.3, 9.0, 25.0], n)
     scores = rng.normal(size=n).round(1)  # ties
     keep = rng.random(n) < 0.8
-    got = evaluate.change_map(xy, sizes, scores, keep, shape)
+    got = evaluation.change_map(xy, sizes, scores, keep, shape)
     np.testing.assert_allclose(got, _change_map_loop(xy, sizes, scores, keep, shape), atol=1e-6)
 
 
@@ -383,14 +385,14 @@ def test_pixel_f1_hand_and_brute_force():
     g1 = np.array([[0, 1], [0, 1]], bool)
     m2 = np.array([[0.5, -1.0, 0.0]], np.float32)
     g2 = np.array([[1, 0, 0]], bool)
-    out = evaluate.pixel_f1([m1, m2], [g1, g2])
+    out = evaluation.pixel_f1([m1, m2], [g1, g2])
     # pooled: t=0.5 predicts 3 pixels, all changed, of 3 changed -> F1 1.
     assert out["threshold"] == 0.5 and out["pixel_f1"] == pytest.approx(1.0)
     np.testing.assert_allclose(out["query_f1"], [1.0, 1.0])
     rng = np.random.default_rng(3)
     maps = [np.round(rng.random((4, 5)), 1) - 0.2 for _ in range(3)]
     masks = [rng.random((4, 5)) > 0.6 for _ in range(3)]
-    out = evaluate.pixel_f1(maps, masks)
+    out = evaluation.pixel_f1(maps, masks)
     best = -1.0
     allm, allg = (
         np.concatenate([m.ravel() for m in maps]),
@@ -401,7 +403,7 @@ def test_pixel_f1_hand_and_brute_force():
         best = max(best, 2 * (p & allg).sum() / (p.sum() + allg.sum()))
     assert out["pixel_f1"] == pytest.approx(best)
     with pytest.raises(ValueError, match="query 0"):
-        evaluate.pixel_f1([m1], [g2])
+        evaluation.pixel_f1([m1], [g2])
 
 
 # ------------------------------------------------------------ the query stage on a stub sequence
@@ -425,8 +427,8 @@ class _StubSequence:
 
 def _stub_batch(rng):
     from placechange_jax.data.queries import Queries
+    from placechange_jax.evaluation import query_batch
     from placechange_jax.features import SiftFeatures
-    from placechange_jax.pipeline import query_batch
 
     counts = np.array([5, 6, 7])
     n = counts.sum()
@@ -455,7 +457,7 @@ def test_query_batch_inside_from_mask_or_boxes():
 
 
 def test_evaluate_queries_metrics_and_drop():
-    from placechange_jax.pipeline import evaluate_queries
+    from placechange_jax.evaluation import evaluate_queries
 
     rng = np.random.default_rng(5)
     batch, _ = _stub_batch(rng)
@@ -463,10 +465,10 @@ def test_evaluate_queries_metrics_and_drop():
     anomaly = jnp.asarray(rng.normal(size=(q, f)), jnp.float32)
     nuisance = jnp.asarray(rng.normal(size=(q, f)), jnp.float32)
     res = evaluate_queries(batch, anomaly, nuisance, 30.0)
-    np.testing.assert_array_equal(res["keep"], evaluate.nuisance_keep(nuisance, batch.mask, 30.0))
-    want = evaluate.ranks_from_inside(anomaly, res["keep"], batch.inside)
+    np.testing.assert_array_equal(res["keep"], evaluation.nuisance_keep(nuisance, batch.mask, 30.0))
+    want = evaluation.ranks_from_inside(anomaly, res["keep"], batch.inside)
     np.testing.assert_array_equal(res["rank"], want[0])
-    ap, auroc = evaluate.ap_auroc(anomaly, res["keep"], batch.mask, batch.inside)
+    ap, auroc = evaluation.ap_auroc(anomaly, res["keep"], batch.mask, batch.inside)
     np.testing.assert_allclose(res["ap"], ap)
     m = res["metrics"]
     assert {"mean_rank", "mean_ap", "mean_auroc", "n_no_positive", "pixel_f1"} <= set(m)

@@ -8,7 +8,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from placechange_jax.cli import CONF_DIR
+from placechange_jax.apps.main import CONF_DIR
 from placechange_jax.config import ConfigError, DatasetConfig, PathsConfig, register_configs
 from placechange_jax.data import load_dataset
 from placechange_jax.data.errors import DatasetError

@@ -119,7 +119,7 @@ def _env(home: Path) -> dict:
 
 def test_placechange_command(home, tmp_path):
     run_dir = tmp_path / "cli"
-    cmd = [sys.executable, "-m", "placechange_jax.cli", "dataset.size=tiny", "upd=time", "upd.num_places=3",
+    cmd = [sys.executable, "-m", "placechange_jax.apps.main", "dataset.size=tiny", "upd=time", "upd.num_places=3",
            "nuisance=off", "features.workers=1", "features.progress=false", "experiment.figures=false",
            f"hydra.run.dir={run_dir}"]  # fmt: skip
     subprocess.run(cmd, check=True, env=_env(home), cwd=REPO, timeout=600)
@@ -130,7 +130,7 @@ def test_placechange_command(home, tmp_path):
 
 def test_multirun_smoke(home, tmp_path):
     sweep = tmp_path / "sweep"
-    cmd = [sys.executable, "-m", "placechange_jax.cli", "-m", "dataset.size=tiny", "upd=baseline",
+    cmd = [sys.executable, "-m", "placechange_jax.apps.main", "-m", "dataset.size=tiny", "upd=baseline",
            "selection=pose,random", "nuisance=off", "features.workers=1", "features.progress=false",
            "experiment.figures=false", f"hydra.sweep.dir={sweep}"]  # fmt: skip
     subprocess.run(cmd, check=True, env=_env(home), cwd=REPO, timeout=600)
@@ -209,8 +209,9 @@ def test_c_points_gives_every_point_the_same_weight():
 
     from placechange_jax.config import ClassifierConfig
     from placechange_jax.ops.svm import train_svm_bank
-    from placechange_jax.pipeline import make_family, train_sets
+    from placechange_jax.pipeline import make_family
     from placechange_jax.predictors.sets import TrainingSets, gather
+    from placechange_jax.predictors.train import train_sets
 
     rng = np.random.default_rng(0)
     pool = rng.integers(0, 255, (400, 128)).astype(np.uint8)
@@ -279,10 +280,10 @@ def test_nuisance_family_differs_from_the_anomaly_family(home):
     import numpy as np
 
     from placechange_jax import bank as B
+    from placechange_jax.apps.query import score
     from placechange_jax.data import load_dataset
     from placechange_jax.features import extract_sift
     from placechange_jax.features.store import sift_from_frames
-    from placechange_jax.query import score
 
     cfg = _cfg(home, home / "nmlp", **{"nuisance.family": "mlp", "classifier.hidden": 8,
                                        "classifier.steps": 30, "experiment.figures": False})  # fmt: skip

@@ -13,7 +13,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from placechange_jax.ops import procs, svm
+from placechange_jax.ops import svm
+from placechange_jax.runtime import procs
+from placechange_jax.runtime.spread import process_place_slices, slice_args
 
 pytestmark = pytest.mark.skipif(
     not hasattr(os, "sched_setaffinity"), reason="worker pinning needs Linux sched_setaffinity"
@@ -103,7 +105,7 @@ def test_dead_worker_is_reported_and_the_pool_replaced():
 _KILLED_PARENT = """
 import os, signal, sys
 import numpy as np
-from placechange_jax.ops import procs
+from placechange_jax.runtime import procs
 sys.path.insert(0, sys.argv[1])
 from test_procs import fails_on_negative
 pool = procs.pool(2)
@@ -221,14 +223,21 @@ def _places(seed, p=37, n=40, d=6):
     return x, y, mask
 
 
+def _svm_slice(x, y, mask, c, *, key, **kwargs):
+    """One slice of an SVM bank in a worker process (module-level: the worker imports it)."""
+    return svm.train_svm_bank(x, y, mask, c, key, **kwargs)
+
+
 def test_process_bank_equals_one_call():
     x, y, mask = _places(3)
     c = np.linspace(0.5, 2.0, x.shape[0]).astype(np.float32)  # per-place C travels with its slice
     key = jax.random.PRNGKey(7)
     one, info1 = svm.train_svm_bank(x, y, mask, c, key, dcd_block=4, return_info=True)
-    got, info = svm.train_svm_bank_processes(
-        x, y, mask, c, jax.random.key(7), processes=2, dcd_block=4, return_info=True
-    )  # slices of whole 4-place blocks: 8 of them, the last overlapping; a typed key works too
+    got, info = process_place_slices(
+        _svm_slice, slice_args(x, y, mask, c), x.shape[0],
+        {"key": procs.portable_key(jax.random.key(7)), "dcd_block": 4, "return_info": True},
+        processes=2, multiple=4,
+    )  # fmt: skip  # slices of whole 4-place blocks: 8 of them, the last overlapping
     np.testing.assert_allclose(np.asarray(got.w), np.asarray(one.w), rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(np.asarray(got.b), np.asarray(one.b), rtol=1e-6, atol=1e-7)
     np.testing.assert_array_equal(np.asarray(got.trained), np.asarray(one.trained))
@@ -241,7 +250,10 @@ def test_process_bank_follows_float64():
     x, y, mask = _places(4, p=9)
     with jax.enable_x64(True):
         one = svm.train_svm_bank(x, y, mask, 1.0, dtype=jnp.float64)
-        got = svm.train_svm_bank_processes(x, y, mask, 1.0, processes=2, dtype=jnp.float64)
+        got = process_place_slices(
+            _svm_slice, slice_args(x, y, mask, 1.0), x.shape[0],
+            {"key": procs.portable_key(jax.random.PRNGKey(0)), "dtype": jnp.float64}, processes=2,
+        )  # fmt: skip
         assert got.w.dtype == jnp.float64
         np.testing.assert_allclose(np.asarray(got.w), np.asarray(one.w), rtol=1e-10, atol=1e-12)
 

@@ -16,8 +16,8 @@ import pytest
 
 from placechange_jax import bank as B
 from placechange_jax import pipeline as P
+from placechange_jax.apps.query import QueryConfig, query
 from placechange_jax.config import Config, ConfigError, replace
-from placechange_jax.query import QueryConfig, query
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -153,7 +153,7 @@ def test_bad_input_fails_clearly(trained, tmp_path):
 
 def test_placechange_query_command(trained, tmp_path):
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-    cmd = [sys.executable, "-m", "placechange_jax.query", f"bank={trained['bank']}",
+    cmd = [sys.executable, "-m", "placechange_jax.apps.query", f"bank={trained['bank']}",
            f"images={trained['home'] / 'images'}", "top_k=5", "progress=false",
            f"hydra.run.dir={tmp_path}"]  # fmt: skip
     done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)

@@ -150,7 +150,7 @@ def test_bad_input_is_named(tmp_path):
 
 
 def test_row_names_keep_method_overrides_and_groups_keep_the_dataset():
-    from placechange_jax.report import config_name, group_key
+    from placechange_jax.apps.report import config_name, group_key
 
     base = ["experiment=table_a", "row=tn30_ts100", "dataset.city_seed=3"]
     assert config_name(base, "x") == "tn30_ts100"

@@ -21,11 +21,12 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from placechange_jax import pipeline
-from placechange_jax.cli import CONF_DIR
+from placechange_jax.apps.main import CONF_DIR
 from placechange_jax.config import ComputeConfig, Config, ConfigError, register_configs, validate
-from placechange_jax.ops import shard, svm
+from placechange_jax.ops import svm
 from placechange_jax.predictors import families
 from placechange_jax.predictors.train import train_bank, train_bank_sharded
+from placechange_jax.runtime import shard
 
 register_configs()
 
@@ -33,10 +34,12 @@ FOUR_DEVICES = textwrap.dedent(
     """
     import json, sys
     import jax, numpy as np
-    from placechange_jax.bank import _score
-    from placechange_jax.ops import shard, svm
+    from placechange_jax.bank.model import _score
+    from placechange_jax.ops import svm
+from placechange_jax.runtime import shard
     from placechange_jax.predictors import families
     from placechange_jax.predictors.train import train_bank, train_bank_sharded
+    from placechange_jax.runtime.spread import slice_args
 
     def problem(p, n=300, d=16, seed=0):
         rng = np.random.default_rng(seed)
@@ -50,7 +53,7 @@ FOUR_DEVICES = textwrap.dedent(
     for p in (32, 30):  # 30: padded to 32 with empty places, dropped after
         x, y, mask = problem(p)
         one = svm.train_svm_bank(x, y, mask, 1.0)
-        many = svm.train_svm_bank_sharded(x, y, mask, 1.0)
+        many = shard.shard_places(svm.train_svm_bank, slice_args(x, y, mask, 1.0), p)
         for k in ("w", "b", "trained"):
             out[f"svm{p}_one_{k}"] = np.asarray(getattr(one, k))
             out[f"svm{p}_many_{k}"] = np.asarray(getattr(many, k))

@@ -12,6 +12,7 @@ import pytest
 from sklearn.svm import LinearSVC
 
 from placechange_jax.ops import svm
+from placechange_jax.runtime import spread
 
 TIGHT = dict(tol=1e-5, gap_tol=1e-6, max_epochs=3000)
 
@@ -220,7 +221,7 @@ def test_bad_shapes_raise():
 
 
 def test_threaded_bank_equals_one_call():
-    from placechange_jax.ops.svm import train_svm_bank_threaded
+    from placechange_jax.runtime.spread import slice_args, thread_place_slices
 
     rng = np.random.default_rng(11)
     p, n, d = 5, 40, 6  # 5 places over 2 threads: slices of 3, the second aligned to the end
@@ -228,21 +229,21 @@ def test_threaded_bank_equals_one_call():
     y = np.where(x[..., 0] + 0.3 * rng.standard_normal((p, n)) > 0, 1.0, -1.0).astype(np.float32)
     mask = rng.random((p, n)) < 0.9
     one = svm.train_svm_bank(x, y, mask, 1.0)
-    two = train_svm_bank_threaded(x, y, mask, 1.0, threads=2)
+    two = thread_place_slices(svm.train_svm_bank, slice_args(x, y, mask, 1.0), p, threads=2)
     np.testing.assert_allclose(np.asarray(two.w), np.asarray(one.w), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(two.b), np.asarray(one.b), rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize("cores, places, slices", [(2, 1, 1), (2, 5, 2), (2, 1731, 2), (8, 5, 5)])
 def test_default_slices(monkeypatch, cores, places, slices):
-    monkeypatch.setattr(svm.os, "cpu_count", lambda: cores)
-    assert svm.default_slices(places) == slices
+    monkeypatch.setattr(spread.os, "cpu_count", lambda: cores)
+    assert spread.default_slices(places) == slices
 
 
 def test_thread_place_slices_default_covers_every_place(monkeypatch):
-    monkeypatch.setattr(svm.os, "cpu_count", lambda: 4)
+    monkeypatch.setattr(spread.os, "cpu_count", lambda: 4)
     p = 600  # default_slices: 4 slices of 150
-    seen = svm.thread_place_slices(
+    seen = spread.thread_place_slices(
         lambda a: (a * 2, jnp.full(a.shape, a.shape[0])), (jnp.arange(p),), p
     )
     np.testing.assert_array_equal(np.asarray(seen[0]), 2 * np.arange(p))

@@ -21,6 +21,7 @@ then the median and quartiles of the per-repeat time ratio ours/base: the steadi
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import sys
 import time
@@ -33,13 +34,14 @@ import numpy as np
 from experiments.benchutil import time_interleaved
 from experiments.tuning.bench_svm import _peer_fit, make_places
 from placechange_jax.ops import svm as ours
+from placechange_jax.runtime.spread import slice_args, thread_place_slices
 
 
 def _load(path: str):
     """The solver at ``path`` as module ``svm_base``: a package folder or a single ``svm.py``.
 
     A package's own modules import each other relatively, so they load as ``svm_base.*`` too;
-    what they import absolutely (``placechange_jax.ops.procs``, ``.spread``) is the installed one.
+    what they import absolutely (``placechange_jax.runtime.procs``, ``.spread``) is the installed one.
     """
     folder = Path(path)
     if folder.is_dir():
@@ -64,7 +66,10 @@ def main() -> None:
     ap.add_argument("--dim", type=int, default=128)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument(
-        "--threads", type=int, default=None, help="place slices (default: ops.svm.default_slices)"
+        "--threads",
+        type=int,
+        default=None,
+        help="place slices (default: runtime.spread.default_slices)",
     )
     ap.add_argument("--no-peer", action="store_true")
     args = ap.parse_args()
@@ -75,9 +80,12 @@ def main() -> None:
     solvers = {"base": _load(args.base), "ours": ours}
     fits = {
         k: (
-            lambda m=m: m.train_svm_bank_threaded(
-                x, y, mask, 1.0, threads=args.threads, return_info=True
-            )
+            lambda m=m: thread_place_slices(
+                functools.partial(m.train_svm_bank, return_info=True),
+                slice_args(x, y, mask, 1.0),
+                p,
+                args.threads,
+            )  # fmt: skip
         )
         for k, m in solvers.items()
     }

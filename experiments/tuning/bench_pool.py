@@ -25,8 +25,8 @@ import numpy as np
 
 from experiments.benchutil import time_interleaved
 from experiments.tuning.bench_svm import make_places
-from placechange_jax.ops import procs
 from placechange_jax.ops.svm import DCD_BLOCK, _train_slice, slice_args, svmlight_c
+from placechange_jax.runtime import procs
 
 
 def main(argv: list[str] | None = None) -> None:

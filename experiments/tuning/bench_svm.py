@@ -2,7 +2,7 @@
 
 SVM-bank benchmark rows: ours (one compiled call) vs a scikit-learn ``LinearSVC`` loop. Ours =
 ``train_svm_bank_processes``: one compiled dual-CD call per slice of places, a slice per core, each
-in a worker process pinned to its core (``placechange_jax.ops.procs``), with the solver's defaults
+in a worker process pinned to its core (``placechange_jax.runtime.procs``), with the solver's defaults
 (16-place cache blocks; four full sweeps, then working-set phases). The time includes copying the
 inputs into the workers' shared memory. ``--threads`` times ``train_svm_bank_threaded`` (the slices
 from threads of this process) instead.
@@ -34,17 +34,41 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.benchutil import matmul_gflops, peak_rss_mb, time_interleaved
-from placechange_jax.ops import procs
 from placechange_jax.ops.svm import (
+    DCD_BLOCK,
     SVMParams,
-    default_slices,
     svm_objective,
     svm_scores,
     svmlight_c,
     train_svm_bank,
-    train_svm_bank_processes,
-    train_svm_bank_threaded,
 )
+from placechange_jax.runtime import procs
+from placechange_jax.runtime.spread import (
+    default_slices,
+    process_place_slices,
+    slice_args,
+    thread_place_slices,
+)
+
+
+def _svm_slice(x, y, mask, c, *, key, **kwargs):
+    """One slice of the SVM bank, in a thread or in a worker process (module-level)."""
+    return train_svm_bank(x, y, mask, c, key, **kwargs)
+
+
+def train_svm_bank_threaded(x, y, mask, c, **kwargs):
+    """The SVM bank over one thread per core (``runtime.spread.thread_place_slices``)."""
+    fn = functools.partial(_svm_slice, key=jax.random.PRNGKey(0), **kwargs)
+    return thread_place_slices(fn, slice_args(x, y, mask, c), x.shape[0])
+
+
+def train_svm_bank_processes(x, y, mask, c, **kwargs):
+    """The SVM bank over the pinned worker processes (``runtime.spread.process_place_slices``)."""
+    kw = {"key": procs.portable_key(jax.random.PRNGKey(0)), **kwargs}
+    return process_place_slices(
+        _svm_slice, slice_args(x, y, mask, c), x.shape[0], kw, multiple=DCD_BLOCK
+    )
+
 
 SEP = 0.15  # class separation: smaller = more overlap
 

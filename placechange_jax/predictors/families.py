@@ -136,3 +136,39 @@ def mlp(hidden: int = 64, loss: str = "hinge") -> ClassifierFamily:
         None,
         (f"{__name__}:mlp", (("hidden", hidden), ("loss", loss))),
     )
+
+
+FAMILIES = ("linear_svm", "mlp")
+
+
+def family_from(name: str, *, loss: str = "hinge", hidden: int = 64) -> ClassifierFamily:
+    """The family called ``name`` with the ``classifier`` settings that shape it.
+
+    The one name -> factory registry: the pipeline (``classifier.family``, ``nuisance.family``)
+    and a loaded bank (its manifest) both build their families here, so a setting such as
+    ``classifier.loss`` reaches every family that has it.
+
+    Raises:
+      ValueError: an unknown family name (callers re-raise it naming their setting).
+    """
+    if name == "linear_svm":
+        return linear_svm(loss=loss)
+    if name == "mlp":
+        return mlp(hidden=hidden, loss=loss)
+    raise ValueError(f"family={name!r}: expected {' | '.join(FAMILIES)}")
+
+
+def score_selected(apply: Callable, params: Any, x: jax.Array, place: jax.Array) -> jax.Array:
+    """Each query's features scored by the classifier of its selected place (traceable).
+
+    Args:
+      apply: the family's ``apply(params, x (F, D)) -> (F,)``.
+      params: params stacked on a leading (P,) place axis.
+      x: (Q, F, D) scaled query features.
+      place: (Q,) int selected place per query.
+
+    Returns:
+      (Q, F) scores, higher = positive class.
+    """
+    chosen = jax.tree.map(lambda leaf: leaf[place], params)  # (Q, ...) each query's place
+    return jax.vmap(apply)(chosen, x)  # (Q, F)

@@ -24,11 +24,11 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from placechange_jax.budget import per_chunk
 from placechange_jax.features.store import FeatureError
 from placechange_jax.ops import farthest_points, mutual_nn_batch
 from placechange_jax.ops.matching import track_lengths
 from placechange_jax.predictors.scaling import scale_descriptors
+from placechange_jax.runtime.budget import per_chunk
 
 __all__ = [
     "RowPool",

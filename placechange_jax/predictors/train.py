@@ -2,7 +2,7 @@
 
 ``train_bank`` does not know which family it trains. It ``vmap``s a per-place optax loop
 (``lax.scan`` over ``steps``) of ``family.loss`` over the places of a chunk and ``lax.map``s over
-chunks of ``place_chunk`` places (:func:`placechange_jax.ops.spread.map_place_chunks`), so memory
+chunks of ``place_chunk`` places (:func:`placechange_jax.ops.chunks.map_place_chunks`), so memory
 stays bounded. A family with an exact batched solver (``family.fit``, e.g. the linear SVM's dual
 coordinate descent) is trained by it when ``solver="auto"``.
 """
@@ -18,17 +18,37 @@ import numpy as np
 import optax
 from jax import lax
 
-from placechange_jax.ops import procs, shard
-from placechange_jax.ops.spread import (
-    map_place_chunks,
-    process_place_slices,
-    slice_args,
-    thread_place_slices,
-)
-from placechange_jax.ops.svm import DCD_BLOCK
+from placechange_jax.ops.chunks import map_place_chunks
+from placechange_jax.ops.svm import DCD_BLOCK, svmlight_c
 from placechange_jax.predictors.families import ClassifierFamily
+from placechange_jax.predictors.sets import TrainingSets, gather
+from placechange_jax.runtime import procs, shard
+from placechange_jax.runtime.budget import per_chunk
+from placechange_jax.runtime.spread import process_place_slices, slice_args, thread_place_slices
 
 SOLVERS = ("auto", "optax")
+
+
+# Bytes per gathered descriptor entry while a chunk trains: uint8 gather + float32 scaled +
+# float32 masked copy + float32 device copy.
+_GATHER_BYTES = 13
+
+
+class ClassifierBank(NamedTuple):
+    """One predictor of every place: a family's params stacked on a leading place axis."""
+
+    family: str  # name of the classifier family, e.g. "linear_svm"
+    params: Any  # pytree, every leaf (P, ...)
+    trained: np.ndarray  # (P,) bool: False where a place had one class only (untrained result)
+    scaling: str  # descriptor scaling used for training and required at query time
+    meta: dict  # json-serialisable: settings, per-place sizes and objectives
+
+    @property
+    def n_places(self) -> int:
+        return int(self.trained.shape[0])
+
+    def nbytes(self) -> int:
+        return int(sum(np.asarray(x).nbytes for x in jax.tree_util.tree_leaves(self.params)))
 
 
 class BankFit(NamedTuple):
@@ -166,10 +186,10 @@ def train_bank_threaded(
     **kwargs: Any,
 ) -> BankFit:
     """:func:`train_bank` over ``threads`` slices of the place axis at once (default:
-    ``ops.spread.default_slices``).
+    ``runtime.spread.default_slices``).
 
     Each slice is one compiled call dispatched from its own thread (see
-    ``ops.spread.thread_place_slices``); all slices share ``key`` and each place keeps its index
+    ``runtime.spread.thread_place_slices``); all slices share ``key`` and each place keeps its index
     in the bank (``place_index``, counted from ``first_place``: a caller training a bank in
     chunks passes each chunk's first place), so the result is one :func:`train_bank` call's (up
     to the last bits of the compiled code). Host-level: inside ``jit`` or ``vmap`` (a C sweep) call
@@ -196,7 +216,7 @@ def train_bank_processes(
     **kwargs: Any,
 ) -> BankFit:
     """:func:`train_bank` on slices of the place axis spread over worker processes pinned one
-    per core (default one per usable core; ``ops.spread.process_place_slices``).
+    per core (default one per usable core; ``runtime.spread.process_place_slices``).
 
     Faster than :func:`train_bank_threaded` for large banks (one XLA computation per core
     instead of two sharing a thread pool) once the workers have started and compiled (seconds,
@@ -240,7 +260,7 @@ def train_bank_sharded(
     **kwargs: Any,
 ) -> BankFit:
     """:func:`train_bank` with the place axis sharded over ``mesh`` (default: every device;
-    ``ops.shard.shard_places``).
+    ``runtime.shard.shard_places``).
 
     Each device trains its own P / devices places (padded with empty, untrained places that are
     dropped); all share ``key`` and each place keeps its index in the bank (``place_index``), so
@@ -278,3 +298,69 @@ def score_bank(family: ClassifierFamily, params: Any, x: jax.Array) -> jax.Array
     x = jnp.asarray(x)
     in_x = 0 if x.ndim == 3 else None
     return jax.vmap(family.apply, in_axes=(0, in_x))(params, x)
+
+
+# ----------------------------------------------------------------------------- place sets
+
+
+def train_sets(
+    family: ClassifierFamily,
+    pool: np.ndarray,
+    sets: TrainingSets,
+    cfg: Any,
+    key: jax.Array,
+    what: str,
+    shard: bool = False,
+    max_bytes: int | None = None,
+) -> ClassifierBank:
+    """Trains one predictor per place of ``sets``, in equal chunks of places (bounded memory).
+
+    Every chunk has the same shape (the last one is padded with empty places), so the trainer
+    compiles once whatever the number of places. A chunk holds at most ``classifier.place_chunk``
+    places and no more than fit ``max_bytes`` (``compute.max_bytes``: the gathered uint8 rows,
+    their float32 scaling and the device copy, ~13 bytes per descriptor entry). ``shard``: each
+    chunk's places are spread over every device (``compute.shard``) instead of threads or
+    worker processes.
+    """
+    n_places = sets.rows.shape[0]
+    place_bytes = _GATHER_BYTES * sets.rows.shape[1] * pool.shape[1]
+    chunk = min(cfg.place_chunk, n_places, per_chunk(place_bytes, max_bytes, n_places))
+    # One key for every chunk and each place keyed by its index in the bank: a place's result
+    # does not depend on how the bank is chunked (the dual solver's sweeps follow the key alone).
+    chunk_key = jax.random.fold_in(key, 0)
+    fits = []
+    for start in range(0, n_places, chunk):
+        ids = np.arange(start, start + chunk)
+        valid = ids < n_places
+        x, y, mask = gather(pool, sets, np.minimum(ids, n_places - 1), cfg.scaling)
+        mask = mask & valid[:, None]
+        # SVMlight's default C is a property of each SVM's own training set: one per place.
+        c = cfg.c if cfg.c is not None else svmlight_c(x, mask, per_place=True)
+        if cfg.c_points is not None:  # (P,): the same weight per point in every place
+            c = c * cfg.c_points / np.maximum(mask.sum(axis=1), 1)
+        if shard:
+            train, slices = train_bank_sharded, {}
+        elif cfg.workers == "processes":
+            train, slices = train_bank_processes, {"processes": cfg.threads or None}
+        else:
+            train, slices = train_bank_threaded, {"threads": cfg.threads}
+        fit = train(
+            family, jnp.asarray(x), jnp.asarray(y), jnp.asarray(mask), c,
+            chunk_key, **slices, first_place=start,
+            steps=cfg.steps, tol=cfg.tol, learning_rate=cfg.learning_rate, place_chunk=chunk,
+        )  # fmt: skip
+        n = int(valid.sum())
+        fits.append(jax.tree_util.tree_map(lambda leaf, n=n: np.asarray(leaf)[:n], fit))
+    params = jax.tree_util.tree_map(
+        lambda *leaves: np.concatenate(leaves), *[f.params for f in fits]
+    )
+    trained = np.concatenate([np.asarray(f.trained) for f in fits])
+    objective = np.concatenate([np.asarray(f.objective) for f in fits])
+    meta = {
+        "what": what,
+        "dim": int(pool.shape[1]),
+        "sizes": sets.sizes.tolist(),
+        "objective": objective.tolist(),
+        "n_untrained": int((~trained).sum()),
+    }
+    return ClassifierBank(family.name, params, trained, cfg.scaling, meta)

@@ -6,8 +6,8 @@ the same function as scikit-learn's ``LinearSVC``, so the two compare directly).
 duality-gap certificate (:mod:`.dcd`, its XLA:CPU building blocks in :mod:`.primitives`), and
 ``"optax"``, primal L-BFGS (:mod:`.lbfgs`). Memory stays bounded: places go a block or a chunk
 at a time through ``lax.map``, the last one aligned to the end, so ``x`` is never padded or
-copied whole. :func:`train_svm_bank_threaded` / :func:`train_svm_bank_processes` spread a bank
-over the cores (:mod:`placechange_jax.ops.spread`). What was tuned, measured and dropped:
+copied whole. Host-level spreading over threads, processes and devices is
+:mod:`placechange_jax.predictors.train`'s (with the ``linear_svm`` family). What was tuned, measured and dropped:
 ``docs/notes/svm-solver.md``.
 """
 
@@ -15,21 +15,13 @@ from __future__ import annotations
 
 import functools
 import math
-import os  # noqa: F401 - tests patch svm.os.cpu_count (the default slice count)
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
-from placechange_jax.ops import procs, shard
-from placechange_jax.ops.spread import _balanced_chunk as _balanced_chunk
-from placechange_jax.ops.spread import (
-    default_slices,
-    map_place_chunks,
-    process_place_slices,
-    slice_args,
-    thread_place_slices,
-)
+from placechange_jax.ops.chunks import _balanced_chunk as _balanced_chunk
+from placechange_jax.ops.chunks import map_place_chunks
 
 from .dcd import DCD_BLOCK, dcd_bank
 from .dcd import _dcd_chunk as _dcd_chunk
@@ -67,18 +59,12 @@ __all__ = [
     "SOLVERS",
     "SVMInfo",
     "SVMParams",
-    "default_slices",
     "map_place_chunks",
-    "slice_args",
     "svm_objective",
     "svm_scores",
     "svm_scores_matrix",
     "svmlight_c",
-    "thread_place_slices",
     "train_svm_bank",
-    "train_svm_bank_processes",
-    "train_svm_bank_sharded",
-    "train_svm_bank_threaded",
 ]
 
 
@@ -246,97 +232,3 @@ def _untrainable_as_labels(w, b, y, mask, dtype) -> SVMParams:
     label = jnp.where(pos, 1.0, jnp.where(neg, -1.0, 0.0))
     b = jnp.where(trained, b, label).astype(dtype)
     return SVMParams(w, b, trained)
-
-
-def train_svm_bank_threaded(
-    x: jax.Array,
-    y: jax.Array,
-    mask: jax.Array | None,
-    c: jax.Array | float,
-    key: jax.Array | None = None,
-    *,
-    threads: int | None = None,
-    **kwargs: Any,
-) -> Any:
-    """:func:`train_svm_bank` over ``threads`` slices of places in parallel (default:
-    :func:`default_slices`; :func:`placechange_jax.ops.spread.thread_place_slices`).
-
-    Places are independent and every slice uses the same ``key`` (the same per-epoch
-    permutation), so the result equals one :func:`train_svm_bank` call.
-    """
-    args = slice_args(x, y, mask, c)
-    fn = functools.partial(_train_slice, key=key, kwargs=tuple(sorted(kwargs.items())))
-    return thread_place_slices(fn, args, x.shape[0], threads)
-
-
-def _train_slice(x, y, mask, c, *, key, kwargs):
-    """One slice of places (in this process or in a worker process)."""
-    return train_svm_bank(x, y, mask, c, key, **dict(kwargs))
-
-
-def train_svm_bank_processes(
-    x: jax.Array,
-    y: jax.Array,
-    mask: jax.Array | None,
-    c: jax.Array | float,
-    key: jax.Array | None = None,
-    *,
-    processes: int | None = None,
-    slices: int | None = None,
-    **kwargs: Any,
-) -> Any:
-    """:func:`train_svm_bank` on slices of places spread over worker processes, one pinned to
-    each core (``processes``, default one per usable core;
-    :func:`placechange_jax.ops.spread.process_place_slices`).
-
-    The fastest way to train a large bank on a multi-core CPU: each worker process runs one
-    XLA computation on its own core, where :func:`train_svm_bank_threaded`'s computations share
-    one process's thread pool and keep trading its threads (``docs/notes/worker-pool.md`` has
-    the timings). The places are cut into ``slices`` (default ``procs.SLICES_PER_WORKER`` per
-    worker) of whole ``dcd_block`` blocks, and a worker that finishes a slice takes the next, so
-    a core slowed by other load does not hold the others up. The workers start on the first
-    call and compile on the first call of each shape (seconds): use it for large or repeated
-    banks. Same result as one :func:`train_svm_bank` call (the same ``key`` for every slice);
-    arrays come back on the default device.
-    """
-    key = jax.random.PRNGKey(0) if key is None else key
-    return process_place_slices(
-        _train_slice,
-        slice_args(x, jnp.asarray(y), mask, c),
-        x.shape[0],
-        {"key": procs.portable_key(key), "kwargs": tuple(sorted(kwargs.items()))},
-        processes=processes,
-        slices=slices,
-        multiple=int(kwargs.get("dcd_block", DCD_BLOCK)),  # whole cache blocks per slice
-    )
-
-
-def train_svm_bank_sharded(
-    x: jax.Array,
-    y: jax.Array,
-    mask: jax.Array | None,
-    c: jax.Array | float,
-    key: jax.Array | None = None,
-    *,
-    mesh: Any = None,
-    **kwargs: Any,
-) -> Any:
-    """:func:`train_svm_bank` with the place axis sharded over ``mesh`` (default: every device;
-    :func:`placechange_jax.ops.shard.shard_places`).
-
-    Each device solves its own P / devices places (padded with empty, untrained places that are
-    dropped); every device uses the same ``key``, so a place gets the permutations and the
-    result it gets in one call. Returns ``SVMParams`` (and ``SVMInfo`` with ``return_info``)
-    sharded as ``P("places")``.
-    """
-    key = jax.random.PRNGKey(0) if key is None else key
-    static = (("kwargs", tuple(sorted(kwargs.items()))),)
-    return shard.shard_places(
-        _train_sharded, slice_args(x, y, mask, c), x.shape[0], shared=(key,), static=static,
-        mesh=mesh,
-    )  # fmt: skip
-
-
-def _train_sharded(x, y, mask, c, key, *, kwargs):
-    """One device's places (inside ``shard_map``)."""
-    return train_svm_bank(x, y, mask, c, key, **dict(kwargs))

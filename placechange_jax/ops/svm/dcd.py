@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from placechange_jax.ops.spread import map_place_chunks
+from placechange_jax.ops.chunks import map_place_chunks
 
 from .objective import SVMInfo, _loss_terms
 from .primitives import _compact_below, _lane_sum, _smallest, _sweep_order, _uniform

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import optax
 from jax import lax
 
-from placechange_jax.ops.spread import map_place_chunks
+from placechange_jax.ops.chunks import map_place_chunks
 
 from .objective import SVMInfo, _loss_terms
 

@@ -28,15 +28,14 @@ import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from placechange_jax import bank as B
-from placechange_jax import evaluate
+from placechange_jax.apps.hydra_app import hydra_main, register_schema
 from placechange_jax.config import ConfigError, LCFConfig, SiftConfig
 from placechange_jax.data.readers import IMAGE_SUFFIXES
-from placechange_jax.errors import job_boundary, script_boundary
+from placechange_jax.evaluation import nuisance_filter, query_descriptors, survivor_order
 from placechange_jax.features import lcf as L
 from placechange_jax.features import sift as S
-from placechange_jax.features.store import FeatureError, pad_frames, sift_from_frames
+from placechange_jax.features.store import FeatureError, sift_from_frames
 from placechange_jax.ops.nbnn import nbnn_distances
-from placechange_jax.predictors.scaling import scale_descriptors
 
 __all__ = ["QueryConfig", "Selection", "keyframe_places", "pose_places", "query"]
 
@@ -217,25 +216,15 @@ def score(bank: B.Bank, feats, place: np.ndarray, tn: float, drop: str) -> dict[
     ``mask``, ``xy``, ``size``.
     """
     family, nfamily = B.family_of(bank.manifest), B.family_of(bank.manifest, "nuisance")
-    padded = pad_frames(feats, np.arange(feats.n_frames), multiple=128)
-    x = jnp.asarray(scale_descriptors(padded.descriptors, bank.manifest["scaling"]))
-    x = x * padded.mask[..., None]
+    x, padded = query_descriptors(feats, np.arange(feats.n_frames), bank.manifest["scaling"])
     anomaly = np.asarray(B.score_queries(family, bank.anomaly, x, place))
-    mask = jnp.asarray(padded.mask)
-    if bank.nuisance is None or tn == 0 and drop == "percent":
-        keep, nuisance = padded.mask, np.full(anomaly.shape, np.nan, np.float32)
-        if bank.nuisance is not None:
-            nuisance = np.asarray(B.score_queries(nfamily, bank.nuisance, x, place))
-    else:
+    nuisance = None
+    if bank.nuisance is not None:
         nuisance = np.asarray(B.score_queries(nfamily, bank.nuisance, x, place))
-        if drop == "decision":
-            keep = np.asarray(evaluate.nuisance_keep_decision(jnp.asarray(nuisance), mask))
-        elif drop == "percent":
-            keep = np.asarray(evaluate.nuisance_keep(jnp.asarray(nuisance), mask, tn))
-        else:
-            raise ConfigError(f"drop={drop!r}: expected percent | decision")
-    masked = np.where(keep, anomaly, -np.inf)
-    order = np.argsort(-masked, axis=1, kind="stable")  # (Q, F) survivors first, best first
+    keep = np.asarray(nuisance_filter(nuisance, padded.mask, tn, drop))
+    if nuisance is None:
+        nuisance = np.full(anomaly.shape, np.nan, np.float32)
+    order = survivor_order(anomaly, keep)  # (Q, F) survivors first, best first
     rank = np.zeros(anomaly.shape, np.int64)
     np.put_along_axis(rank, order, np.arange(1, anomaly.shape[1] + 1)[None], axis=1)
     rank = np.where(keep, rank, 0)
@@ -330,36 +319,23 @@ def query(cfg: QueryConfig) -> dict[str, Any]:
 # ----------------------------------------------------------------------------- Hydra app
 
 
-def _register() -> None:
-    from hydra.core.config_store import ConfigStore
-
-    from placechange_jax.config import _schema  # writable while Hydra composes, frozen after
-
-    ConfigStore.instance().store(name="query_schema", node=_schema(QueryConfig))
-
-
-@script_boundary("placechange-query")
-def main() -> None:
-    """The ``placechange-query`` console script (Hydra; config ``conf/query.yaml``); the
-    project's errors end it with one line (errors.py), not a traceback."""
-    import hydra
+def _job(dcfg) -> None:
     from hydra.core.hydra_config import HydraConfig
     from omegaconf import OmegaConf
 
-    _register()
-    conf_dir = str(Path(__file__).resolve().parent.parent / "conf")
+    cfg = dataclasses.replace(OmegaConf.to_object(dcfg),
+                              output_dir=HydraConfig.get().runtime.output_dir)  # fmt: skip
+    result = query(cfg)
+    for r in result["images"]:
+        print(f"{r['image']}: place {r['place']} ({r['how']}), "
+              f"{r['n_kept']}/{r['n_features']} features kept")  # fmt: skip
 
-    @hydra.main(config_path=conf_dir, config_name="query", version_base="1.3")
-    @job_boundary("placechange-query")
-    def app(dcfg) -> None:
-        cfg = dataclasses.replace(OmegaConf.to_object(dcfg),
-                                  output_dir=HydraConfig.get().runtime.output_dir)  # fmt: skip
-        result = query(cfg)
-        for r in result["images"]:
-            print(f"{r['image']}: place {r['place']} ({r['how']}), "
-                  f"{r['n_kept']}/{r['n_features']} features kept")  # fmt: skip
 
-    app()
+def main() -> None:
+    """The ``placechange-query`` console script (Hydra; config ``conf/query.yaml``); the
+    project's errors end it with one line (errors.py), not a traceback."""
+    register_schema("query_schema", QueryConfig)
+    hydra_main("placechange-query", "query", _job)()
 
 
 if __name__ == "__main__":

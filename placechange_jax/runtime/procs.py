@@ -8,7 +8,7 @@ shared memory (``/dev/shm``) and hands slices of their leading axis to the worke
 to whichever answers first. During a call the workers poll for their next slice (a halted vCPU on
 a VM comes back slow); between calls they sleep. Results equal one in-process call on all items
 when the function treats items independently. Host-level: not traceable. Why and how much, with
-the commands that measure it: ``docs/notes/worker-pool.md``; :mod:`placechange_jax.ops.spread`
+the commands that measure it: ``docs/notes/worker-pool.md``; :mod:`placechange_jax.runtime.spread`
 cuts banks over this pool.
 """
 
@@ -34,12 +34,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from placechange_jax.errors import PlacechangeError
+from placechange_jax.ops.chunks import end_aligned_starts, owner_offsets
+
 _WORKER = (
     "import os, sys\n"
     "fd, core, arena, spin = int(sys.argv[1]), sys.argv[2], sys.argv[3], float(sys.argv[4])\n"
     "if core != '-':\n"
     "    os.sched_setaffinity(0, {int(core)})  # before JAX starts: a one-thread XLA pool\n"
-    "from placechange_jax.ops.procs import _serve\n"
+    "from placechange_jax.runtime.procs import _serve\n"
     "_serve(fd, arena, spin)\n"
 )
 
@@ -72,7 +75,7 @@ def usable_cores() -> list[int]:
     return list(range(os.cpu_count() or 1))
 
 
-class WorkerError(RuntimeError):
+class WorkerError(PlacechangeError, RuntimeError):
     """A worker process failed a call (its traceback is in the message) or died."""
 
 
@@ -216,7 +219,7 @@ class WorkerPool:
         size = -(-n_items // m)
         size = min(n_items, -(-size // multiple) * multiple)
         m = -(-n_items // size)
-        starts = [min(j * size, n_items - size) for j in range(m)]
+        starts = end_aligned_starts(n_items, size, m)
         config = {"jax_enable_x64": _x64_enabled()}
         arrays = [np.asarray(a) for a in args]  # zero-copy views of CPU jax arrays
 
@@ -283,8 +286,7 @@ class WorkerPool:
                 f"{target} failed in a worker process on items {start}..{start + size - 1} "
                 f"of {n_items}:\n{tb}"
             )
-        owner = np.minimum(np.arange(n_items) // size, m - 1)
-        off = np.arange(n_items) - np.asarray(starts)[owner]
+        owner, off = owner_offsets(n_items, size, starts)
         return jax.tree.map(lambda *leaves: np.stack(leaves)[owner, off], *results)
 
     def _tell(self, note: str) -> None:

@@ -8,8 +8,7 @@ as ``NamedSharding(mesh, P("places"))`` and runs the one-device kernel on every 
 under ``jax.shard_map``; :func:`score_sharded` scores queries with a bank spread the same way.
 With ``jax.distributed`` (:func:`initialize_distributed`) the mesh spans every process's devices
 and each process gets the whole result back. ``compute.shard`` picks it (:func:`use_sharding`);
-the SVM bank (``ops.svm.train_svm_bank_sharded``), the family banks
-(``predictors.train.train_bank_sharded``) and ``bank.score_queries`` use it. How to run on many
+the banks (``predictors.train.train_bank_sharded``) and ``bank.score_queries`` use it. How to run on many
 devices and hosts: ``docs/scaling.md``.
 """
 
@@ -25,6 +24,9 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
+
+from placechange_jax.errors import PlacechangeError
+from placechange_jax.predictors.families import score_selected
 
 AXIS = "places"
 SHARD_MODES = ("auto", "on", "off")
@@ -42,7 +44,7 @@ __all__ = [
 ]
 
 
-class DistributedError(RuntimeError):
+class DistributedError(PlacechangeError, RuntimeError):
     """``jax.distributed`` could not start; the message names the ``compute.*`` settings."""
 
 
@@ -149,10 +151,7 @@ def shard_places(
     return _to_caller(out, n_places)
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _score(apply, params, x, place):
-    chosen = jax.tree.map(lambda leaf: leaf[place], params)  # (Q, ...) each query's place
-    return jax.vmap(apply)(chosen, x)  # (Q, F)
+_score = jax.jit(score_selected, static_argnums=0)
 
 
 def score_sharded(

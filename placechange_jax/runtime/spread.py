@@ -1,13 +1,12 @@
-"""How a bank's places are cut: chunks inside one compiled call, slices over cores outside it.
+"""How a bank's places are spread over the cores: slices outside one compiled call.
 
-Places are independent, so a bank of P places can be cut anywhere along its leading axis:
+Places are independent, so a bank of P places can be cut anywhere along its leading axis
+(inside one call: :func:`placechange_jax.ops.chunks.map_place_chunks`):
 
-* :func:`map_place_chunks` (traceable): ``lax.map`` over chunks of at most ``place_chunk``
-  places, so one call's memory stays bounded;
 * :func:`thread_place_slices` (host-level): one compiled call per slice, each dispatched from its
   own Python thread;
 * :func:`process_place_slices` (host-level): slices spread over worker processes pinned one per
-  core (:mod:`placechange_jax.ops.procs`), the fastest on a multi-core CPU.
+  core (:mod:`placechange_jax.runtime.procs`), the fastest on a multi-core CPU.
 
 Every cut has one size, the last piece aligned to the end (overlapping its neighbour) instead of
 padding P, so each function compiles once and the inputs are never copied whole. The SVM bank
@@ -24,62 +23,9 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-from jax import lax
 
-from placechange_jax.ops import procs
-
-
-def _balanced_chunk(n_places: int, place_chunk: int, multiple: int = 1) -> int:
-    """Chunk size for ``n_places``: at most ``place_chunk``, as even as the chunk count allows.
-
-    ``ceil(P / ceil(P / place_chunk))``, rounded up to a multiple of ``multiple`` when that stays
-    within ``place_chunk`` (so chunks split into whole inner blocks). With P = 866 and
-    ``place_chunk`` 256 this gives four chunks of 224 instead of four of 256 whose last one
-    repeats 158 places.
-    """
-    chunk = max(1, min(int(place_chunk), n_places))
-    even = -(-n_places // -(-n_places // chunk))
-    rounded = -(-even // multiple) * multiple
-    return min(n_places, rounded if rounded <= chunk else even)
-
-
-def map_place_chunks(
-    fn: Callable[..., Any], args: tuple, n_places: int, place_chunk: int, multiple: int = 1
-) -> Any:
-    """Applies ``fn`` to chunks of at most ``place_chunk`` places with ``lax.map``; bounded memory.
-
-    Chunks are as even as their count allows (:func:`_balanced_chunk`), and their starts are
-    ``min(k·chunk, P − chunk)``: the last chunk is aligned to the end (overlapping its neighbour
-    by less than one chunk's rounding) instead of padding ``P``, so the inputs are never copied
-    whole. Each place's output is gathered from the chunk that owns it. ``fn`` must treat places
-    independently (a place's result may not depend on the other places in its chunk).
-
-    Args:
-      fn: ``fn(start, *chunk_args) -> pytree`` with a leading (chunk,) axis on every leaf;
-        ``start`` is the (traced) index of the chunk's first place.
-      args: pytree of arrays with a leading (P,) axis.
-      n_places: P.
-      place_chunk: most places per chunk (clipped to P).
-      multiple: round the chunk size up to a multiple of this when it stays <= place_chunk.
-
-    Returns:
-      ``fn``'s pytree with a leading (P,) axis.
-    """
-    chunk = _balanced_chunk(n_places, place_chunk, multiple)
-    n_chunks = -(-n_places // chunk)
-    starts = jnp.minimum(jnp.arange(n_chunks) * chunk, n_places - chunk)  # (K,)
-    if n_chunks == 1:
-        return fn(jnp.int32(0), *args)
-
-    def one(start):
-        sl = jax.tree.map(lambda a: lax.dynamic_slice_in_dim(a, start, chunk, axis=0), args)
-        return fn(start, *sl)
-
-    outs = lax.map(one, starts)  # leaves (K, chunk, ...)
-    p = jnp.arange(n_places)
-    k = jnp.minimum(p // chunk, n_chunks - 1)  # owning chunk of each place
-    off = p - starts[k]
-    return jax.tree.map(lambda o: o[k, off], outs)
+from placechange_jax.ops.chunks import end_aligned_starts, owner_offsets
+from placechange_jax.runtime import procs
 
 
 def default_slices(n_places: int) -> int:
@@ -117,7 +63,7 @@ def thread_place_slices(
     if k == 1:
         return fn(*args)
     size = -(-n_places // k)
-    starts = [min(i * size, n_places - size) for i in range(k)]
+    starts = end_aligned_starts(n_places, size, k)
 
     def one(start):
         sl = jax.tree.map(lambda a: a[start : start + size], args)
@@ -125,9 +71,7 @@ def thread_place_slices(
 
     with concurrent.futures.ThreadPoolExecutor(k) as pool:
         outs = list(pool.map(one, starts))
-    p = jnp.arange(n_places)
-    owner = jnp.minimum(p // size, k - 1)
-    off = p - jnp.asarray(starts)[owner]
+    owner, off = owner_offsets(n_places, size, starts)
     stacked = jax.tree.map(lambda *leaves: jnp.stack(leaves), *outs)  # (k, size, ...)
     return jax.tree.map(lambda o: o[owner, off], stacked)
 
@@ -144,11 +88,11 @@ def process_place_slices(
 ) -> Any:
     """``fn(*slice_args, **kwargs)`` on slices of the place axis over pinned worker processes.
 
-    The process-wide :func:`placechange_jax.ops.procs.pool` of ``processes`` workers (default one
+    The process-wide :func:`placechange_jax.runtime.procs.pool` of ``processes`` workers (default one
     per usable core) runs the slices (``slices``, default ``procs.SLICES_PER_WORKER`` per worker,
     each a multiple of ``multiple`` places where P allows); a worker that finishes a slice takes
     the next. ``fn`` must be a module-level function and ``kwargs`` must pickle (a PRNG key as
-    :func:`placechange_jax.ops.procs.portable_key`). Host-level: not traceable.
+    :func:`placechange_jax.runtime.procs.portable_key`). Host-level: not traceable.
 
     Returns:
       ``fn``'s pytree with a leading (P,) axis, as arrays on the default device.

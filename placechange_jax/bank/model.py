@@ -1,31 +1,24 @@
 """The bank a robot carries: every place's predictors, its place index and its extractor settings.
 
-A :class:`ClassifierBank` stacks one family's params on a leading place axis (orbax checkpoint,
-``meta.json`` written last). A :class:`Bank` is what a run writes to ``RUN/bank/``: the anomaly
-and (optional) nuisance banks, the :class:`PlaceIndex` (each place's mean and keyframe position
-and its keyframe's LCF grid, for the pose prior and the NBNN "no GPS" fallback), and a manifest
-with the SIFT/LCF extractor identity and settings, the descriptor scaling, the config that made
-it and a format version. Nothing of the map is kept. The directory is versioned:
-``bank/versions/NNNN/`` plus a ``bank/CURRENT`` pointer replaced atomically, so an interrupted
-save never replaces the last good version. :func:`load` refuses a format, extractor or dimension
-mismatch with a :class:`BankError` that names both sides.
+A :class:`ClassifierBank` stacks one family's params on a leading place axis. A :class:`Bank` is
+what a run writes to ``RUN/bank/``: the anomaly and (optional) nuisance banks, the
+:class:`PlaceIndex` (each place's mean and keyframe position and its keyframe's LCF grid, for the
+pose prior and the NBNN "no GPS" fallback), the map's poses (:class:`Track`) and a manifest with
+the SIFT/LCF extractor identity and settings, the descriptor scaling and the config that made it.
+Nothing of the map's images or features is kept. This module is the model: scoring, place edits
+(take, remove, append), compatibility checks and :func:`from_run`; :mod:`.store` reads and writes
+it as versions on disk.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import datetime
-import json
-import logging
-import os
-import shutil
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import orbax.checkpoint as ocp
 
 from placechange_jax.config import Config
 from placechange_jax.data.sequence import Sequence
@@ -33,43 +26,13 @@ from placechange_jax.errors import PlacechangeError
 from placechange_jax.features.extract import extract_lcf
 from placechange_jax.features.lcf import frame_size, lcf_grid_shape, lcf_identity, lcf_images
 from placechange_jax.features.sift import sift_identity
-from placechange_jax.ops.shard import score_sharded
 from placechange_jax.places import PlaceTable
-from placechange_jax.predictors.families import ClassifierFamily, linear_svm, mlp
+from placechange_jax.predictors.families import ClassifierFamily, family_from, score_selected
+from placechange_jax.predictors.train import ClassifierBank
+from placechange_jax.runtime.shard import score_sharded
 
-__all__ = [
-    "BANK_DIR_FORMAT",
-    "Bank",
-    "BankError",
-    "ClassifierBank",
-    "PlaceIndex",
-    "Track",
-    "append",
-    "check_extractor",
-    "concat_places",
-    "current_version",
-    "family_of",
-    "from_run",
-    "load",
-    "load_bank",
-    "remove",
-    "remove_places",
-    "replace_places",
-    "restore",
-    "save",
-    "save_bank",
-    "score_queries",
-    "take",
-    "take_places",
-    "versions",
-]
-
-BANK_FORMAT = 2  # one ClassifierBank checkpoint
 BANK_DIR_FORMAT = 1  # the bank/ directory: manifest, places.npz, anomaly/, nuisance/
 SIFT_DIM = 128  # OpenCV SIFT descriptors: the dimension of banks written before meta["dim"]
-
-# orbax reports every save step at INFO through absl; a run directory wants warnings only.
-logging.getLogger("absl").setLevel(logging.WARNING)
 
 # ClassifierBank.meta entries that hold one value per place (sliced and joined with the places).
 _PER_PLACE_META = ("sizes", "objective")
@@ -77,21 +40,6 @@ _PER_PLACE_META = ("sizes", "objective")
 
 class BankError(PlacechangeError, RuntimeError):
     """A missing, half-written or inconsistent checkpoint; the message names the path."""
-
-
-class ClassifierBank(NamedTuple):
-    family: str  # name of the classifier family, e.g. "linear_svm"
-    params: Any  # pytree, every leaf (P, ...)
-    trained: np.ndarray  # (P,) bool: False where a place had one class only (untrained result)
-    scaling: str  # descriptor scaling used for training and required at query time
-    meta: dict  # json-serialisable: settings, per-place sizes and objectives
-
-    @property
-    def n_places(self) -> int:
-        return int(self.trained.shape[0])
-
-    def nbytes(self) -> int:
-        return int(sum(np.asarray(x).nbytes for x in jax.tree_util.tree_leaves(self.params)))
 
 
 class PlaceIndex(NamedTuple):
@@ -177,12 +125,7 @@ def score_queries(
     return _score(family.apply, bank.params, x, jnp.asarray(place))
 
 
-def _score(apply, params, x, place):
-    chosen = jax.tree_util.tree_map(lambda leaf: leaf[place], params)  # (Q, ...)
-    return jax.vmap(apply)(chosen, x)
-
-
-_score = jax.jit(_score, static_argnums=0)
+_score = jax.jit(score_selected, static_argnums=0)
 
 
 def family_of(manifest: dict, which: str = "anomaly") -> ClassifierFamily:
@@ -195,11 +138,10 @@ def family_of(manifest: dict, which: str = "anomaly") -> ClassifierFamily:
     name = c["family"]
     if which == "nuisance":
         name = manifest.get("nuisance", {}).get("family") or name
-    if name == "linear_svm":
-        return linear_svm(loss=c["loss"])
-    if name == "mlp":
-        return mlp(hidden=c["hidden"])
-    raise BankError(f"bank {which} family={name!r}: expected linear_svm | mlp")
+    try:
+        return family_from(name, loss=c["loss"], hidden=c["hidden"])
+    except ValueError as err:
+        raise BankError(f"bank {which} {err}") from err
 
 
 # ----------------------------------------------------------------------------- place edits
@@ -348,197 +290,6 @@ def _check_loaded(path: Path, bank: Bank) -> None:
             f"{path}: keyframe LCF grids are {tuple(grid.shape[1:])} (cells, dim), the manifest's "
             f"extractor {lcf['identity']!r} gives {want}"
         )
-
-
-# ----------------------------------------------------------------------------- one checkpoint
-
-
-def save_bank(path: str | Path, bank: ClassifierBank) -> Path:
-    """Writes the bank to ``path`` (a directory, replaced if it exists)."""
-    path = Path(path).absolute()
-    if path.exists():
-        shutil.rmtree(path)
-    path.mkdir(parents=True)
-    # The family's pytree (a NamedTuple, a flax dict ...) is stored as its flat leaves; load_bank
-    # rebuilds it from the family's own structure, so any family round-trips.
-    leaves = jax.tree_util.tree_leaves(bank.params)
-    tree = {"leaves": {f"{i:03d}": np.asarray(x) for i, x in enumerate(leaves)},
-            "trained": np.asarray(bank.trained)}  # fmt: skip
-    with ocp.StandardCheckpointer() as ckpt:
-        ckpt.save(path / "arrays", tree)
-    meta = {
-        "format": BANK_FORMAT,
-        "family": bank.family,
-        "scaling": bank.scaling,
-        "n_places": bank.n_places,
-        "meta": bank.meta,
-    }
-    _write_json_atomic(path / "meta.json", meta)  # last: marks the checkpoint complete
-    return path
-
-
-def load_bank(path: str | Path, family: ClassifierFamily, dim: int = 128) -> ClassifierBank:
-    """Reads a bank written by :func:`save_bank`; ``family`` (and the feature ``dim``) give the
-    structure of its params."""
-    path = Path(path).absolute()
-    if not (path / "meta.json").is_file():
-        raise BankError(
-            f"{path}: no meta.json — not a classifier bank, or a half-written checkpoint "
-            "(the run that wrote it was interrupted); retrain to rebuild it"
-        )
-    meta = json.loads((path / "meta.json").read_text())
-    if meta.get("format") != BANK_FORMAT:
-        raise BankError(f"{path}: bank format {meta.get('format')} != {BANK_FORMAT}")
-    with ocp.StandardCheckpointer() as ckpt:
-        tree = ckpt.restore(path / "arrays")
-    trained = np.asarray(tree["trained"])
-    if trained.shape != (meta["n_places"],):
-        raise BankError(f"{path}: {trained.shape[0]} trained flags for {meta['n_places']} places")
-    if meta["family"] != family.name:
-        raise BankError(f"{path}: a {meta['family']} bank, not {family.name}")
-    template = family.init(jax.random.key(0), dim)
-    treedef = jax.tree_util.tree_structure(template)
-    leaves = [np.asarray(tree["leaves"][k]) for k in sorted(tree["leaves"])]
-    if len(leaves) != treedef.num_leaves:
-        raise BankError(
-            f"{path}: {len(leaves)} arrays, the {family.name} family has {treedef.num_leaves}"
-        )
-    for leaf, want in zip(leaves, jax.tree_util.tree_leaves(template), strict=True):
-        if leaf.shape[1:] != np.shape(want):
-            raise BankError(
-                f"{path}: a parameter of shape {leaf.shape[1:]} per place, the {family.name} "
-                f"family at descriptor dim {dim} has {np.shape(want)}"
-            )
-    params = jax.tree_util.tree_unflatten(treedef, leaves)
-    return ClassifierBank(meta["family"], params, trained, meta["scaling"], meta["meta"])
-
-
-# ----------------------------------------------------------------------------- bank/ directory
-
-
-def _version_dirs(root: Path) -> dict[int, Path]:
-    folder = root / "versions"
-    if not folder.is_dir():
-        return {}
-    return {int(p.name): p for p in folder.iterdir() if p.name.isdigit()}
-
-
-def current_version(root: str | Path) -> int:
-    """The version ``root/CURRENT`` points at; BankError when ``root`` is not a bank."""
-    root = Path(root)
-    pointer = root / "CURRENT"
-    if not pointer.is_file():
-        raise BankError(
-            f"{root}: not a bank directory (no CURRENT file; a run writes one to RUN_DIR/bank)"
-        )
-    text = pointer.read_text().strip()
-    if not text.isdigit() or int(text) not in _version_dirs(root):
-        raise BankError(f"{pointer}: points at {text!r}, which is not a saved version")
-    return int(text)
-
-
-def versions(root: str | Path) -> list[dict[str, Any]]:
-    """Every complete version: ``version``, ``op``, ``parent``, ``created``, ``n_places``,
-    ``current``; oldest first."""
-    root = Path(root)
-    cur = current_version(root)
-    out = []
-    for n, path in sorted(_version_dirs(root).items()):
-        if not (path / "manifest.json").is_file():
-            continue
-        m = json.loads((path / "manifest.json").read_text())
-        out.append({"version": n, **m.get("history", {}), "n_places": m.get("n_places"),
-                    "current": n == cur})  # fmt: skip
-    return out
-
-
-def save(root: str | Path, bank: Bank, *, op: str, parent: int | None = None) -> int:
-    """Writes ``bank`` as the next version of ``root`` and points CURRENT at it; returns it.
-
-    Everything is written to a temporary folder that is renamed into ``versions/NNNN`` only
-    when complete, and CURRENT is replaced (tmp + rename) last: an exception or a kill at any
-    point leaves CURRENT on the last good version.
-    """
-    from omegaconf import OmegaConf
-
-    root = Path(root).absolute()
-    (root / "versions").mkdir(parents=True, exist_ok=True)
-    for stale in (root / "versions").glob(".tmp-*"):  # left by an interrupted save
-        shutil.rmtree(stale, ignore_errors=True)
-    n = max(_version_dirs(root), default=0) + 1
-    tmp = root / "versions" / f".tmp-{n:04d}-{os.getpid()}"
-    tmp.mkdir()
-    save_bank(tmp / "anomaly", bank.anomaly)
-    if bank.nuisance is not None:
-        save_bank(tmp / "nuisance", bank.nuisance)
-    np.savez(tmp / "places.npz", **bank.places._asdict(),
-             **{f"track_{k}": v for k, v in bank.track._asdict().items()})  # fmt: skip
-    (tmp / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(bank.manifest["config"])))
-    history = {"op": op, "parent": parent,
-               "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}  # fmt: skip
-    manifest = {**bank.manifest, "format": BANK_DIR_FORMAT, "n_places": bank.n_places,
-                "history": history}  # fmt: skip
-    _write_json_atomic(tmp / "manifest.json", manifest)  # last inside the version
-    tmp.rename(root / "versions" / f"{n:04d}")
-    pointer = root / "CURRENT.tmp"
-    pointer.write_text(f"{n:04d}\n")
-    pointer.replace(root / "CURRENT")
-    return n
-
-
-def load(root: str | Path, version: int | None = None) -> Bank:
-    """Reads the CURRENT (or the given) version of the bank directory ``root``.
-
-    Raises:
-      BankError: naming the path when it is not a bank, a version is missing or half-written,
-        the format is another one, or the parts disagree on the number of places or dimensions.
-    """
-    root = Path(root).absolute()
-    if not root.is_dir():
-        raise BankError(f"bank={root}: no such directory")
-    n = current_version(root) if version is None else int(version)
-    path = _version_dirs(root).get(n)
-    if path is None or not (path / "manifest.json").is_file():
-        have = [v["version"] for v in versions(root)]
-        raise BankError(f"{root}: no complete version {n} (versions: {have})")
-    manifest = json.loads((path / "manifest.json").read_text())
-    if manifest.get("format") != BANK_DIR_FORMAT:
-        raise BankError(
-            f"{path}: bank format {manifest.get('format')!r}, this code reads {BANK_DIR_FORMAT}"
-        )
-    family, dim = family_of(manifest), int(manifest["dim"])
-    anomaly = load_bank(path / "anomaly", family, dim)
-    nuisance = None
-    if (path / "nuisance").is_dir():
-        nuisance = load_bank(path / "nuisance", family_of(manifest, "nuisance"), dim)
-    with np.load(path / "places.npz") as z:
-        places = PlaceIndex(**{k: z[k] for k in PlaceIndex._fields})
-        track = Track(**{k: z[f"track_{k}"] for k in Track._fields})
-    bank = Bank(anomaly, nuisance, places, track, manifest)
-    _check_loaded(path, bank)
-    return bank
-
-
-def restore(root: str | Path, version: int) -> int:
-    """Writes version ``version`` again as a new version (history only grows); returns it."""
-    bank = load(root, version)
-    return save(root, bank, op=f"restore {int(version)}", parent=current_version(root))
-
-
-def _write_json_atomic(path: Path, obj: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1, default=_json_default))
-    tmp.replace(path)
-
-
-def _json_default(x):
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, tuple):
-        return list(x)
-    raise TypeError(f"not json-serialisable: {type(x).__name__}")
 
 
 # ----------------------------------------------------------------------------- from a run

@@ -18,6 +18,7 @@ it keeps the others as they are. ``bank_op(cfg)`` is the plain function tests ca
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +30,7 @@ import yaml
 from omegaconf import OmegaConf
 
 from placechange_jax import bank as B
+from placechange_jax.apps.hydra_app import hydra_main, register_schema, schema
 from placechange_jax.config import (
     Config,
     ConfigError,
@@ -37,7 +39,6 @@ from placechange_jax.config import (
     replace,
     validate,
 )
-from placechange_jax.errors import job_boundary, script_boundary
 
 __all__ = ["OPS", "BankAppConfig", "bank_op", "bank_config", "train_places"]
 
@@ -60,9 +61,7 @@ class BankAppConfig:
 
 def bank_config(bank: B.Bank, dataset: DatasetConfig, paths: PathsConfig, sets: Any) -> Config:
     """The config that trains places like the bank's: its recorded config, a new dataset."""
-    from placechange_jax.config import _schema  # writable while merging, frozen after
-
-    base = OmegaConf.merge(_schema(Config), bank.manifest["config"])
+    base = OmegaConf.merge(schema(Config), bank.manifest["config"])
     cfg: Config = OmegaConf.to_object(base)
     cfg = dataclasses.replace(cfg, dataset=dataset, paths=paths, output_dir=None)
     changes = {}
@@ -217,34 +216,18 @@ def bank_op(cfg: BankAppConfig) -> dict[str, Any]:
 # ----------------------------------------------------------------------------- Hydra app
 
 
-def _register() -> None:
-    from hydra.core.config_store import ConfigStore
-
-    from placechange_jax.config import _schema  # writable while Hydra composes, frozen after
-
-    ConfigStore.instance().store(name="bank_schema", node=_schema(BankAppConfig))
+def _job(dcfg) -> None:
+    result = bank_op(OmegaConf.to_object(dcfg))
+    print(json.dumps(result, indent=1, default=str))
 
 
-@script_boundary("placechange-bank")
 def main() -> None:
     """``placechange-bank OP key=value ...`` (Hydra; config ``conf/bank.yaml``; OP = ``op=OP``);
     the project's errors end it with one line (errors.py), not a traceback."""
-    import json
-
-    import hydra
-
     if len(sys.argv) > 1 and sys.argv[1] in OPS:
         sys.argv[1] = f"op={sys.argv[1]}"
-    _register()
-    conf_dir = str(Path(__file__).resolve().parent.parent / "conf")
-
-    @hydra.main(config_path=conf_dir, config_name="bank", version_base="1.3")
-    @job_boundary("placechange-bank")
-    def app(dcfg) -> None:
-        result = bank_op(OmegaConf.to_object(dcfg))
-        print(json.dumps(result, indent=1, default=str))
-
-    app()
+    register_schema("bank_schema", BankAppConfig)
+    hydra_main("placechange-bank", "bank", _job)()
 
 
 if __name__ == "__main__":

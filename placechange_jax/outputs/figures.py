@@ -12,7 +12,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from placechange_jax import evaluate
+from placechange_jax import evaluation
+from placechange_jax.evaluation import survivor_order
 
 __all__ = ["draw_boxes", "fig_a", "fig_c", "fig_d", "run_figures"]
 
@@ -64,7 +65,7 @@ def fig_c(img, xy, mask, nuisance, tns=(10, 30, 50)) -> np.ndarray:
     """Rows: Tn; left kept (non-nuisance) keypoints, right filtered (nuisance) ones."""
     rows = []
     for tn in tns:
-        keep = np.asarray(evaluate.nuisance_keep(nuisance[None], mask[None], float(tn)))[0]
+        keep = np.asarray(evaluation.nuisance_keep(nuisance[None], mask[None], float(tn)))[0]
         kept = _label(
             _points(img, xy[keep & mask], GREEN), f"Tn={tn}: kept {int((keep & mask).sum())}"
         )
@@ -75,9 +76,7 @@ def fig_c(img, xy, mask, nuisance, tns=(10, 30, 50)) -> np.ndarray:
 
 def fig_d(img, xy, keep, anomaly, boxes, top: int = 100) -> np.ndarray:
     """Ground-truth boxes (yellow) and the top-``top`` surviving change features (red)."""
-    order = np.argsort(-np.where(keep, anomaly, -np.inf), kind="stable")[
-        : min(top, int(keep.sum()))
-    ]
+    order = survivor_order(anomaly, keep)[: min(top, int(keep.sum()))]
     out = draw_boxes(_points(img, xy[order], RED, r=4), boxes)
     return _label(out, f"top-{len(order)} change features, {len(boxes)} true change box(es)")
 

@@ -12,17 +12,13 @@ import textwrap
 from collections.abc import Mapping
 from pathlib import Path
 
-import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
+from placechange_jax.apps.hydra_app import CONF_DIR, hydra_main
 from placechange_jax.config import Config, register_configs
-from placechange_jax.errors import job_boundary, script_boundary
 
 register_configs()
-
-# The config tree lives at the repository top (`conf/`); the project installs in editable mode.
-CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
 
 
 def config_groups(
@@ -52,9 +48,7 @@ def config_groups(
 OmegaConf.register_new_resolver("placechange_groups", config_groups, replace=True)
 
 
-@hydra.main(config_path=CONF_DIR, config_name="config", version_base="1.3")
-@job_boundary("placechange")
-def app(dcfg: DictConfig) -> float | None:
+def run_job(dcfg: DictConfig) -> float | None:
     from placechange_jax import pipeline  # import after Hydra has parsed argv: --help stays fast
 
     # Hydra logs at INFO; JAX's backend probing at that level is noise.
@@ -67,7 +61,7 @@ def app(dcfg: DictConfig) -> float | None:
 
 
 # The console script: the project's errors end it with one line (errors.py), not a traceback.
-main = script_boundary("placechange")(app)
+main = hydra_main("placechange", "config", run_job)
 
 if __name__ == "__main__":
     main()

@@ -1,0 +1,164 @@
+"""The query batch and its evaluation: padded query features, ground truth, filter, metrics.
+
+:func:`query_batch` pads a run's queries and computes on the host which keypoints lie inside a
+change (a mask where the frame has one, else its boxes). :func:`nuisance_filter` is the one
+query-time nuisance filter (the run's query stage and ``placechange-query`` share it), and
+:func:`evaluate_queries` ranks the survivors and summarises ranks, AP / AUROC and pixel F1 with
+the rules of :mod:`.metrics` (``docs/design.md`` §3).
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from placechange_jax.config import ConfigError
+from placechange_jax.data.queries import Queries
+from placechange_jax.data.sequence import Sequence
+from placechange_jax.evaluation import metrics
+from placechange_jax.features import SiftFeatures, pad_frames
+from placechange_jax.predictors.scaling import scale_descriptors
+
+__all__ = [
+    "QueryBatch",
+    "evaluate_queries",
+    "nuisance_filter",
+    "query_batch",
+    "query_descriptors",
+    "survivor_order",
+]
+
+
+class QueryBatch(NamedTuple):
+    frames: np.ndarray  # (Q,) query frames
+    refs: np.ndarray  # (Q,) reference frames
+    place: np.ndarray  # (Q,) selected place
+    x: jax.Array  # (Q, F, D) scaled descriptors
+    mask: np.ndarray  # (Q, F)
+    xy: np.ndarray  # (Q, F, 2) keypoint positions
+    boxes: np.ndarray  # (Q, B, 4)
+    box_mask: np.ndarray  # (Q, B)
+    inside: np.ndarray | None = None  # (Q, F) bool keypoint inside a change (mask, else boxes)
+    sizes: np.ndarray | None = None  # (Q, F) keypoint sizes (diameters) in pixels
+    gt_masks: tuple[np.ndarray | None, ...] = ()  # (Q,) of (H, W) bool change masks or None
+
+
+def query_batch(
+    seq: Sequence, sift: SiftFeatures, queries: Queries, place: np.ndarray, scaling: str
+) -> QueryBatch:
+    """Pads the queries' features and computes their ground truth ``inside`` on the host.
+
+    A query whose frame has a change mask (``seq.mask_of``) takes "inside a change" from the mask
+    pixel under each keypoint (:func:`metrics.inside_mask`); the others from the change boxes.
+    """
+    x, padded = query_descriptors(sift, queries.frames, scaling)
+    per = [seq.boxes_of(int(q)) for q in queries.frames]
+    bmax = max(1, max(len(b) for b in per))
+    boxes = np.zeros((len(per), bmax, 4), np.float32)
+    box_mask = np.zeros((len(per), bmax), bool)
+    for i, b in enumerate(per):
+        boxes[i, : len(b)], box_mask[i, : len(b)] = b, True
+    xy = padded.keypoints[..., :2]
+    inside = np.asarray(metrics.inside_boxes(xy, boxes, box_mask)) & padded.mask  # (Q, F)
+    mask_of = getattr(seq, "mask_of", None)
+    gt_masks = tuple(None if mask_of is None else mask_of(int(q)) for q in queries.frames)
+    for i, m in enumerate(gt_masks):
+        if m is not None:
+            inside[i] = metrics.inside_mask(xy[i], padded.mask[i], m)
+    return QueryBatch(
+        queries.frames, queries.refs, place, x, padded.mask, xy, boxes, box_mask,
+        inside, padded.keypoints[..., 2], gt_masks,
+    )  # fmt: skip
+
+
+def nuisance_filter(nuisance: jax.Array | None, mask, tn: float, drop: str) -> jax.Array:
+    """(Q, F) survivors of the nuisance filter (``nuisance.drop``: percent | decision).
+
+    The one query-time filter: the pipeline's query stage and ``placechange-query`` both call
+    it. ``nuisance`` None (no nuisance predictor) keeps every valid feature, as does ``tn = 0``
+    under the percent rule.
+    """
+    mask = jnp.asarray(mask)
+    if nuisance is None:
+        return mask
+    if drop == "decision":
+        return metrics.nuisance_keep_decision(nuisance, mask)
+    if drop != "percent":
+        raise ConfigError(f"nuisance.drop={drop!r}: expected percent | decision")
+    return mask if tn == 0 else metrics.nuisance_keep(nuisance, mask, tn)
+
+
+def query_descriptors(sift: SiftFeatures, frames: np.ndarray, scaling: str):
+    """The frames' features padded to a multiple of 128 and scaled as the banks were trained.
+
+    Returns:
+      ``x`` (Q, F, D) float32 scaled descriptors (0 where padded) and the padded frames
+      (:func:`placechange_jax.features.pad_frames`: descriptors, keypoints, mask).
+    """
+    padded = pad_frames(sift, frames, multiple=128)
+    x = jnp.asarray(scale_descriptors(padded.descriptors, scaling)) * padded.mask[..., None]
+    return x, padded
+
+
+def survivor_order(anomaly: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """Feature indices along the last axis, survivors first, best anomaly score first.
+
+    Ties keep the lower feature index first (a stable sort), as the rank metric orders them.
+    """
+    return np.argsort(-np.where(keep, anomaly, -np.inf), axis=-1, kind="stable")
+
+
+def _pixel_scores(batch: QueryBatch, anomaly: np.ndarray, keep: np.ndarray) -> dict[str, Any]:
+    """Pixel F1 of the dense change maps over the queries with a change mask."""
+    with_mask = [i for i, m in enumerate(batch.gt_masks) if m is not None]
+    query_f1 = np.full(len(batch.frames), np.nan)
+    if not with_mask:
+        return {"metrics": {}, "query_f1": query_f1}
+    maps = [
+        metrics.change_map(batch.xy[i], batch.sizes[i], anomaly[i], keep[i],
+                            batch.gt_masks[i].shape)
+        for i in with_mask
+    ]  # fmt: skip
+    f1 = metrics.pixel_f1(maps, [batch.gt_masks[i] for i in with_mask])
+    query_f1[with_mask] = f1["query_f1"]
+    finite = query_f1[np.isfinite(query_f1)]
+    pooled = {
+        "pixel_f1": f1["pixel_f1"],
+        "pixel_f1_threshold": f1["threshold"],
+        "mean_query_pixel_f1": float(finite.mean()) if finite.size else None,
+        "n_masked_queries": len(with_mask),
+    }
+    return {"metrics": pooled, "query_f1": query_f1}
+
+
+def evaluate_queries(
+    batch: QueryBatch,
+    anomaly: jax.Array,
+    nuisance: jax.Array | None,
+    tn: float,
+    drop: str = "percent",
+) -> dict[str, Any]:
+    """Nuisance filter (``drop``: top ``tn`` % | decision) then anomaly ranking.
+
+    Returns per-query arrays (``keep``, ``rank``, ``miss``, ``n_kept``, ``ap``, ``auroc``,
+    ``pixel_f1``) and ``metrics``: :func:`metrics.rank_metrics`, :func:`metrics.anomaly_metrics`
+    and, where queries have change masks, the pooled pixel F1 of their dense change maps.
+    """
+    keep = nuisance_filter(nuisance, batch.mask, tn, drop)
+    inside = batch.inside
+    if inside is None:  # a batch made without ground truth ``inside``: the box rule
+        inside = metrics.inside_boxes(batch.xy, batch.boxes, batch.box_mask)
+    rank, miss, n_kept = map(np.asarray, metrics.ranks_from_inside(anomaly, keep, inside))
+    ap, auroc = map(np.asarray, metrics.ap_auroc(anomaly, keep, batch.mask, inside))
+    keep = np.asarray(keep)
+    pixel = _pixel_scores(batch, np.asarray(anomaly), keep)
+    summary = {
+        **metrics.rank_metrics(rank, miss, n_kept),
+        **metrics.anomaly_metrics(ap, auroc),
+        **pixel["metrics"],
+    }
+    return {"keep": keep, "rank": rank, "miss": miss, "n_kept": n_kept, "ap": ap,
+            "auroc": auroc, "pixel_f1": pixel["query_f1"], "metrics": summary}  # fmt: skip
