@@ -29,9 +29,10 @@ import numpy as np
 from omegaconf import OmegaConf
 
 from placechange_jax import bank as B
-from placechange_jax import bank_cli, evaluate
+from placechange_jax import evaluation
 from placechange_jax import pipeline as P
-from placechange_jax import query as Q
+from placechange_jax.apps import bank as bank_cli
+from placechange_jax.apps import query as Q
 from placechange_jax.config import Config, _schema, validate
 from placechange_jax.data.queries import Queries
 from placechange_jax.predictors.sets import TrainingSets
@@ -145,7 +146,7 @@ def selections(bank: B.Bank, cfg: Config, qcsv: dict, grids: np.ndarray, own: np
                           np.setdiff1d(np.arange(bank.n_places), [own[i]])).place[0]
         for i in range(len(grids))
     ])  # fmt: skip
-    rand = evaluate.select_places(qcsv["reference"], bank.track.place, bank.n_places, "random",
+    rand = evaluation.select_places(qcsv["reference"], bank.track.place, bank.n_places, "random",
                                   cfg.selection.seed)  # fmt: skip
     return {"pose prior": qcsv["place"], "keyframe NBNN": nbnn, "NBNN not own": others,
             "random ref": rand}  # fmt: skip

@@ -22,7 +22,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from placechange_jax import report
+from placechange_jax.apps import report
 
 STRIDED = "classifier.sampling=strided"
 DEFAULT = ["nuisance.positives=unmatched", STRIDED]

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from placechange_jax import report
+from placechange_jax.apps import report
 
 ROWS = [
     # (row config, label as in the paper, paper's mean rank, paper's # SVMs)

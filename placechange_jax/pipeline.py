@@ -364,7 +364,7 @@ def write_outputs(
     write_queries_csv(out / "queries.csv", inputs.seq.images, stage.batch, stage.result)
     if not cfg.experiment.figures:
         return []
-    from placechange_jax import figures as F
+    from placechange_jax.outputs import figures as F
 
     figures = F.run_figures(
         out, inputs.seq, places.table, stage.batch, stage.anomaly, stage.nuisance, stage.result

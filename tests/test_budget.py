@@ -8,11 +8,11 @@ import jax
 import numpy as np
 import pytest
 
-from placechange_jax import budget
 from placechange_jax.config import ClassifierConfig, Config, ConfigError, replace, validate
 from placechange_jax.pipeline import make_family
 from placechange_jax.predictors import sets as S
 from placechange_jax.predictors.train import train_sets
+from placechange_jax.runtime import budget
 
 
 def _csr(counts, seed=0):

@@ -12,7 +12,7 @@ from importlib import metadata
 import numpy as np
 import pytest
 
-from placechange_jax import provenance as P
+from placechange_jax.outputs import provenance as P
 
 needs_git = pytest.mark.skipif(shutil.which("git") is None, reason="git is not installed")
 

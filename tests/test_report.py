@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from placechange_jax import report
+from placechange_jax.apps import report
 
 HEADER = ["frame", "image", "reference", "place", "n_features", "n_survivors", "rank", "miss",
           "ap", "auroc", "pixel_f1"]  # fmt: skip
