@@ -260,7 +260,7 @@ def markdown(results: list[dict], slopes: dict[str, float]) -> str:
 
 def cost_model(r: dict, *, max_negatives: int = 1024, max_points: int = 2048,
                place_chunk: int = 256, lcf_cells: int = 300, lcf_dim: int = 128) -> dict:  # fmt: skip
-    """FLOPs and bytes of each stage for one size (``r``, a row of the results), DESIGN.md §3.
+    """FLOPs and bytes of each stage for one size (``r``, a row of the results), docs/design.md §3.
 
     N frames, f features per frame (padded to the matcher's 512-multiple bucket), D = 128,
     E experience rows searched, P places, m negatives and n training points per place, Q queries.

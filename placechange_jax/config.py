@@ -69,7 +69,7 @@ class DatasetConfig:
     crops: int = 10
     crop_width: float = 0.3
     pairs: str | None = None  # pcd: "start:stop" or "0,3,7" (pair indices); None = all
-    # loop-closing queries (DESIGN.md §3)
+    # loop-closing queries (docs/design.md §3)
     min_travel_m: float = 400.0
     max_ref_dist_m: float = 10.0
     n_queries: int = 109

@@ -1,4 +1,4 @@
-"""``run(cfg)``: the change-detection pipeline composed from its stages (DESIGN.md §2).
+"""``run(cfg)``: the change-detection pipeline composed from its stages (docs/design.md §2).
 
 dataset -> loop-closing queries -> features (cached) -> places (UPD) -> nuisance bank ->
 anomaly bank -> query stage (place selection, nuisance filter, anomaly ranking) -> reports.

@@ -1,4 +1,4 @@
-"""Unsupervised place discovery (UPD, DESIGN.md §3): baseline, time cue and appearance cue.
+"""Unsupervised place discovery (UPD, docs/design.md §3): baseline, time cue and appearance cue.
 
 A *place* is a contiguous run of map frames. Every cue returns ``labels``: an (N,) int32 place id
 per frame, ``0..K-1``, non-decreasing and contiguous; :func:`place_table` turns labels into a

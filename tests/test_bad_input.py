@@ -90,7 +90,7 @@ def sequence_csvs(draw):
     data = ("\n".join(lines) + "\n").encode()
     if bad_bytes:
         data = data.replace(b".png", b"\xff.png", 1)
-    if ok:  # the oracle: every rule of DESIGN.md §5 / data/folder.py, written out again
+    if ok:  # the oracle: every rule of docs/design.md §5 / data/folder.py, written out again
         seen = set()
         for r in rows:
             if not r["image"] or r["image"] in seen or r["image"] == "nope.png":

@@ -1,4 +1,4 @@
-# Any dataset in the folder layout (DESIGN.md §5): dataset.root=PATH dataset.experience=PATH
+# Any dataset in the folder layout (docs/design.md §5): dataset.root=PATH dataset.experience=PATH
 # (the experience is read only where nuisance.positives takes positives from it)
 name: folder
 root: ???

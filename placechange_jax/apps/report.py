@@ -1,4 +1,4 @@
-"""``placechange-report DIR...``: paired comparisons of runs (DESIGN.md §3 "Comparisons").
+"""``placechange-report DIR...``: paired comparisons of runs (docs/design.md §3 "Comparisons").
 
 Reads every run below the given folders (a ``summary.json`` beside a ``queries.csv``: single
 runs, Hydra runs and multiruns alike), pools each distinct config's runs into one row, and

@@ -1,7 +1,7 @@
 """Sequences on disk: the synthetic city, the folder format, PCD, Malaga; loop-closing queries.
 
 :func:`load_dataset` is the one dispatcher the pipeline uses: it turns a ``DatasetConfig`` into
-the map sequence and the visual experience sequence (DESIGN.md §3, nuisance pseudo-positives);
+the map sequence and the visual experience sequence (docs/design.md §3, nuisance pseudo-positives);
 :func:`load_experience` is the one that tells a folder dataset, a Malaga extract and a folder of
 plain images apart. The loaders themselves never call each other.
 """

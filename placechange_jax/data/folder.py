@@ -1,4 +1,4 @@
-"""The folder dataset format (DESIGN.md §5), the one layout every loader converts to.
+"""The folder dataset format (docs/design.md §5), the one layout every loader converts to.
 
 ::
 
@@ -54,7 +54,7 @@ def _sequence_csv(root: Path) -> Path:
     if not seq_csv.is_file():
         raise DatasetError(
             f"{seq_csv} not found: a folder dataset needs sequence.csv with columns "
-            "image,t,x,y[,split] (DESIGN.md §5)"
+            "image,t,x,y[,split] (docs/design.md §5)"
         )
     return seq_csv
 

@@ -1,4 +1,4 @@
-"""The Malaga Urban Dataset extracts as published (DESIGN.md §5), with user-made change boxes.
+"""The Malaga Urban Dataset extracts as published (docs/design.md §5), with user-made change boxes.
 
 Layout of one extract (from the dataset's README_extracts and MRPT's ``rawlog-edit``, which wrote
 the GPS file)::

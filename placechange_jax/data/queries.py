@@ -1,4 +1,4 @@
-"""Loop-closing queries and their reference map frames (DESIGN.md §3).
+"""Loop-closing queries and their reference map frames (docs/design.md §3).
 
 For a frame ``q`` the candidate references are the map frames ``r`` with
 ``d_q - d_r >= min_travel_m`` (``d`` = travelled distance): the robot has driven at least that far
@@ -86,7 +86,7 @@ def _nearest_candidate(
 def loop_closing_refs(
     xy, min_travel_m: float, max_ref_dist_m: float, map_mask=None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Loop-closing reference of every frame (DESIGN.md §3).
+    """Loop-closing reference of every frame (docs/design.md §3).
 
     Args:
       xy: (N, 2) positions in metres, in time order.

@@ -312,7 +312,7 @@ def find_masks(
     images: tuple[str, ...] | list[str],
     size_of: Callable[[int], tuple[int, int] | None],
 ) -> tuple[str | None, ...] | None:
-    """The change mask of every frame, found under ``ROOT/masks/`` (DESIGN.md §5).
+    """The change mask of every frame, found under ``ROOT/masks/`` (docs/design.md §5).
 
     Args:
       root: the dataset root.

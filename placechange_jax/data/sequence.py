@@ -17,7 +17,7 @@ __all__ = ["DatasetError", "Sequence", "travelled_distance", "write_folder"]
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Sequence:
-    """Frames ``i = 0..N-1`` in time order (DESIGN.md §3).
+    """Frames ``i = 0..N-1`` in time order (docs/design.md §3).
 
     Attributes:
       root: folder the image names are relative to.
@@ -100,7 +100,7 @@ def travelled_distance(xy: np.ndarray) -> np.ndarray:
 
 
 def write_folder(seq: Sequence, root: Path | None = None) -> Path:
-    """Writes ``sequence.csv`` (and ``changes.csv`` when there are boxes) in DESIGN.md §5 layout.
+    """Writes ``sequence.csv`` (and ``changes.csv`` when there are boxes) in docs/design.md §5 layout.
 
     Images are not copied: ``seq.images`` must already lie under ``root`` (default ``seq.root``).
     Change masks are copied to ``root/masks/<image>.png`` when they lie elsewhere. Each file is

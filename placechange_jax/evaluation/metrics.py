@@ -1,4 +1,4 @@
-"""Evaluation (DESIGN.md §3): place selection, nuisance filter, rank / AP / AUROC, pixel F1.
+"""Evaluation (docs/design.md §3): place selection, nuisance filter, rank / AP / AUROC, pixel F1.
 
 Queries are batched: ``Q`` queries padded to ``F`` features and ``B`` change boxes, with masks.
 Ground truth reaches the metrics as ``inside (Q, F) bool`` ("keypoint inside a change"), made

@@ -1,4 +1,4 @@
-"""OpenCV SIFT, one frame at a time (DESIGN.md §3 "SIFT features").
+"""OpenCV SIFT, one frame at a time (docs/design.md §3 "SIFT features").
 
 The grayscale image is resized by ``SiftConfig.image_scale`` (``INTER_AREA`` when shrinking,
 ``INTER_LINEAR`` when enlarging), detected with

@@ -1,4 +1,4 @@
-"""Pure jitted kernels over padded arrays with masks (DESIGN.md §3).
+"""Pure jitted kernels over padded arrays with masks (docs/design.md §3).
 
 NBNN image-to-class distances, mutual-NN matching, farthest-point mining and the hinge-loss SVM
 bank. Every kernel is compiled once per shape; masked-out rows never win and never count.

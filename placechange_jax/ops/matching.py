@@ -1,4 +1,4 @@
-"""Mutual-NN matching and farthest-point mining (DESIGN.md §3), as blocked matmul kernels.
+"""Mutual-NN matching and farthest-point mining (docs/design.md §3), as blocked matmul kernels.
 
 Both reduce a squared-L2 score matrix built with the matmul expansion
 ``|a − b|² = |a|² − 2 a·b + |b|²`` without ever materialising it whole:

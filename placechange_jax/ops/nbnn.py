@@ -1,4 +1,4 @@
-"""NBNN image-to-class distance (DESIGN.md §3): ``D(j -> k) = Σ_{a ∈ j} min_{b ∈ k} |a − b|_1``.
+"""NBNN image-to-class distance (docs/design.md §3): ``D(j -> k) = Σ_{a ∈ j} min_{b ∈ k} |a − b|_1``.
 
 There is no matmul trick for L1, so the kernel is a blocked brute force whose inner loop is
 shaped for XLA's CPU backend:

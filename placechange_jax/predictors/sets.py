@@ -1,4 +1,4 @@
-"""Training sets of the place-specific predictors (DESIGN.md §3), as row indices into a pool.
+"""Training sets of the place-specific predictors (docs/design.md §3), as row indices into a pool.
 
 A training set of P places is three padded arrays: ``rows (P, N)`` indexes a descriptor pool
 (the map's SIFT rows, followed by mined rows of another table), ``y (P, N)`` in {-1, +1} and

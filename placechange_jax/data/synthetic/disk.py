@@ -1,7 +1,7 @@
 """The synthetic city on disk: resumable, parallel generation into the folder format.
 
 ``ensure_city`` writes ``ROOT/sequence.csv`` (no split column: both laps are the map),
-``ROOT/changes.csv`` and ``ROOT/images/NNNNNN.{png,jpg}`` (DESIGN.md §5) once, chunk by chunk,
+``ROOT/changes.csv`` and ``ROOT/images/NNNNNN.{png,jpg}`` (docs/design.md §5) once, chunk by chunk,
 and a ``COMPLETE.json`` marker last.
 """
 
@@ -85,7 +85,7 @@ def ensure_city(
     experience: bool = False,
     workers: int = 1,
 ) -> Path:
-    """Generates (once) the city in the DESIGN.md §5 folder format and returns its root.
+    """Generates (once) the city in the docs/design.md §5 folder format and returns its root.
 
     The root is ``data_dir/city-{size}-s{seed}`` (``experience-...`` for the visual experience:
     one lap, no changes; use a different seed than the map's). Idempotent: when the marker

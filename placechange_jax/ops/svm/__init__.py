@@ -1,4 +1,4 @@
-"""Hinge-loss linear SVM banks: every place's SVM trained in one compiled call (DESIGN.md §3).
+"""Hinge-loss linear SVM banks: every place's SVM trained in one compiled call (docs/design.md §3).
 
 Each place minimises liblinear's primal ``½ (‖w‖² + (b/s)²) + c_p Σ hinge`` (:mod:`.objective`;
 the same function as scikit-learn's ``LinearSVC``, so the two compare directly). Two solvers:

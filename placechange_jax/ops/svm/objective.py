@@ -112,7 +112,7 @@ def svm_objective(
     liblinear learns the intercept as the weight of an appended constant feature ``s`` (so
     ``b = s · w_b`` is regularised). To compare with a fitted ``LinearSVC``, evaluate this
     function on ``SVMParams(clf.coef_[0], clf.intercept_[0])``. ``regularize_bias=False`` gives
-    the textbook ``½‖w‖² + c Σ hinge`` (the form in DESIGN.md §3; it differs by ``½ (b/s)²``).
+    the textbook ``½‖w‖² + c Σ hinge`` (the form in docs/design.md §3; it differs by ``½ (b/s)²``).
     ``loss="squared_hinge"`` squares each hinge term (liblinear's L2-loss SVM).
 
     Args:
