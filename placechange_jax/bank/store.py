@@ -40,6 +40,18 @@ BANK_FORMAT = 2  # one ClassifierBank checkpoint
 logging.getLogger("absl").setLevel(logging.WARNING)
 
 
+def _checkpointer() -> ocp.StandardCheckpointer:
+    """An orbax checkpointer for this process alone: under ``jax.distributed`` only process 0
+    writes the bank, and orbax's default (every process joins each save's barriers) would wait
+    for the others forever."""
+    me = jax.process_index()
+    return ocp.StandardCheckpointer(
+        multiprocessing_options=ocp.options.MultiprocessingOptions(
+            primary_host=me, active_processes={me}
+        )
+    )
+
+
 def save_bank(path: str | Path, bank: ClassifierBank) -> Path:
     """Writes the bank to ``path`` (a directory, replaced if it exists)."""
     path = Path(path).absolute()
@@ -51,7 +63,7 @@ def save_bank(path: str | Path, bank: ClassifierBank) -> Path:
     leaves = jax.tree_util.tree_leaves(bank.params)
     tree = {"leaves": {f"{i:03d}": np.asarray(x) for i, x in enumerate(leaves)},
             "trained": np.asarray(bank.trained)}  # fmt: skip
-    with ocp.StandardCheckpointer() as ckpt:
+    with _checkpointer() as ckpt:
         ckpt.save(path / "arrays", tree)
     meta = {
         "format": BANK_FORMAT,
@@ -76,7 +88,7 @@ def load_bank(path: str | Path, family: ClassifierFamily, dim: int = 128) -> Cla
     meta = json.loads((path / "meta.json").read_text())
     if meta.get("format") != BANK_FORMAT:
         raise BankError(f"{path}: bank format {meta.get('format')} != {BANK_FORMAT}")
-    with ocp.StandardCheckpointer() as ckpt:
+    with _checkpointer() as ckpt:
         tree = ckpt.restore(path / "arrays")
     trained = np.asarray(tree["trained"])
     if trained.shape != (meta["n_places"],):
