@@ -157,6 +157,8 @@ class NuisanceConfig:
     tn: float = 30.0  # percent of query features dropped as nuisance, in [0, 100)
     # Query-time rule: percent = drop the top Tn % (the paper) | decision = drop score > 0.
     drop: str = "percent"
+    # decision only: never drop more than this share of a query's features (1 = no cap).
+    max_drop: float = 1.0
     # Non-nuisance (matched) features: mutual = mutual NN of successive frames (the paper) |
     # ratio = mutual NN + Lowe's test on both sides at `ratio` | track = on a chain of mutual
     # matches spanning >= `min_track` successive frames.
@@ -177,9 +179,16 @@ class NuisanceConfig:
 
 @dataclass(frozen=True)
 class AnomalyConfig:
-    mining: str = "other_places"  # other_places | farthest
-    ratio: float = 1.0  # anomalies per normal
+    # What scores a query feature's change: svm = each place's anomaly predictor (the paper) |
+    # memory = the distance to the place's own features (no training; docs/design.md §7) |
+    # fused = the two standardised per query and summed.
+    scorer: str = "svm"
+    mining: str = "other_places"  # svm: other_places | farthest
+    ratio: float = 1.0  # svm: anomalies per normal
     seed: int = 0
+    coreset: float = 1.0  # memory: share of a place's features kept (k-centre); 1 = all
+    k: int = 1  # memory: nearest memory rows averaged
+    scope: str = "place"  # memory: place | neighbours (with the places before and after it)
 
 
 @dataclass(frozen=True)
@@ -193,6 +202,8 @@ class ExperimentConfig:
     name: str = "main"
     figures: bool = True
     tn_sweep: tuple[float, ...] = ()  # extra Tn values evaluated on the trained banks (no retrain)
+    # extra nuisance.max_drop values (drop=decision) evaluated on the trained banks
+    max_drop_sweep: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -355,6 +366,14 @@ def validate(cfg: Config) -> Config:
         )
     if a.mining not in ("other_places", "farthest"):
         _fail("anomaly.mining", a.mining, "expected other_places | farthest")
+    if a.scorer not in ("svm", "memory", "fused"):
+        _fail("anomaly.scorer", a.scorer, "expected svm | memory | fused")
+    if not 0 < a.coreset <= 1:
+        _fail("anomaly.coreset", a.coreset, "a share of each place's features, in (0, 1]")
+    if a.k < 1:
+        _fail("anomaly.k", a.k, "must be >= 1")
+    if a.scope not in ("place", "neighbours"):
+        _fail("anomaly.scope", a.scope, "expected place | neighbours")
     if not a.ratio > 0:
         _fail("anomaly.ratio", a.ratio, "must be > 0")
     if s.name not in ("pose", "random"):
@@ -362,6 +381,9 @@ def validate(cfg: Config) -> Config:
     for tn in cfg.experiment.tn_sweep:
         if not 0 <= tn < 100:
             _fail("experiment.tn_sweep", tn, "every Tn is a percentage in [0, 100)")
+    for share in cfg.experiment.max_drop_sweep:
+        if not 0 < share <= 1:
+            _fail("experiment.max_drop_sweep", share, "every share lies in (0, 1]")
     _validate_compute(cfg.compute)
     return cfg
 
@@ -390,6 +412,8 @@ def _validate_nuisance(n: NuisanceConfig) -> None:
         _fail("nuisance.drop", n.drop, "expected percent | decision")
     if n.matcher not in ("mutual", "ratio", "track"):
         _fail("nuisance.matcher", n.matcher, "expected mutual | ratio | track")
+    if not 0 < n.max_drop <= 1:
+        _fail("nuisance.max_drop", n.max_drop, "a share of a query's features, in (0, 1]")
     if not 0 < n.ratio <= 1:
         _fail("nuisance.ratio", n.ratio, "Lowe's ratio must lie in (0, 1]")
     if n.min_track < 2:

@@ -48,6 +48,8 @@ from placechange_jax.outputs.writers import print_summary, write_queries_csv
 from placechange_jax.places import PlaceTable, make_places
 from placechange_jax.predictors import sets as S
 from placechange_jax.predictors.families import ClassifierFamily, family_from
+from placechange_jax.predictors.memory import PlaceMemory, build_memory
+from placechange_jax.predictors.scoring import Scorer, anomaly_scores
 from placechange_jax.predictors.train import (
     train_sets,
 )
@@ -183,10 +185,11 @@ class Places(NamedTuple):
 
 
 class Banks(NamedTuple):
-    """The two predictors of every place."""
+    """What scores every place's query features: its predictors and its memory."""
 
-    anomaly: ClassifierBank
+    anomaly: ClassifierBank | None  # None under the memory scorer alone
     nuisance: ClassifierBank | None  # None when the nuisance stage is off
+    memory: PlaceMemory | None = None  # anomaly.scorer=memory | fused
 
 
 class QueryStage(NamedTuple):
@@ -198,11 +201,15 @@ class QueryStage(NamedTuple):
     tn: float  # the Tn the run reports (0 when the nuisance stage is off)
     result: dict[str, Any]  # ``evaluate_queries`` at ``tn``
     sweep: dict[str, dict[str, Any]]  # metrics at every ``experiment.tn_sweep`` value
+    # metrics at every ``experiment.max_drop_sweep`` value (the decision rule's cap)
+    max_drop_sweep: dict[str, dict[str, Any]] = {}
 
 
 def uses_nuisance(cfg: Config) -> bool:
-    """Whether the run trains a nuisance bank (on, and some Tn > 0 is evaluated)."""
-    return cfg.nuisance.enabled and (cfg.nuisance.tn > 0 or any(cfg.experiment.tn_sweep))
+    """Whether the run trains a nuisance bank: on, and a rule that can drop runs (the decision
+    rule, or some Tn > 0)."""
+    n = cfg.nuisance
+    return n.enabled and (n.drop == "decision" or n.tn > 0 or any(cfg.experiment.tn_sweep))
 
 
 def uses_experience(cfg: Config) -> bool:
@@ -318,6 +325,16 @@ def train_anomaly_bank(
     return train_sets(family, apool, asets, ccfg, key, "anomaly", shard, cfg.compute.max_bytes)
 
 
+def build_place_memory(cfg: Config, feats: Features, places: Places) -> PlaceMemory:
+    """Memory stage: every place's own features, or their k-centre coreset (``anomaly.coreset``)."""
+    sift = feats.sift
+    return build_memory(
+        sift.descriptors, sift.offsets, places.of_frame, places.table.n_places,
+        coreset=cfg.anomaly.coreset, scaling=cfg.classifier.scaling,
+        max_bytes=cfg.compute.max_bytes,
+    )  # fmt: skip
+
+
 def run_queries(
     cfg: Config,
     family: ClassifierFamily,
@@ -338,7 +355,10 @@ def run_queries(
     batch = query_batch(inputs.seq, feats.sift, inputs.queries, np.asarray(place),
                         cfg.classifier.scaling)  # fmt: skip
     shard = use_sharding(cfg.compute.shard)
-    anomaly = score_queries(family, banks.anomaly, batch.x, batch.place, shard=shard)
+    anomaly = anomaly_scores(
+        Scorer.of(cfg.anomaly), batch.x, batch.mask, batch.place, family=family,
+        bank=banks.anomaly, memory=banks.memory, scaling=cfg.classifier.scaling, shard=shard,
+    )  # fmt: skip
     nuisance = (
         None
         if banks.nuisance is None
@@ -347,13 +367,17 @@ def run_queries(
         )
     )
     tn = cfg.nuisance.tn if cfg.nuisance.enabled else 0.0
-    drop = cfg.nuisance.drop
-    result = evaluate_queries(batch, anomaly, nuisance, tn, drop)
+    n = cfg.nuisance
+    result = evaluate_queries(batch, anomaly, nuisance, tn, n.drop, n.max_drop)
     sweep = {
-        f"{t:g}": evaluate_queries(batch, anomaly, nuisance, t, drop)["metrics"]
+        f"{t:g}": evaluate_queries(batch, anomaly, nuisance, t, n.drop, n.max_drop)["metrics"]
         for t in cfg.experiment.tn_sweep
     }
-    return QueryStage(batch, anomaly, nuisance, tn, result, sweep)
+    shares = {
+        f"{s:g}": evaluate_queries(batch, anomaly, nuisance, tn, n.drop, s)["metrics"]
+        for s in cfg.experiment.max_drop_sweep
+    }
+    return QueryStage(batch, anomaly, nuisance, tn, result, sweep, shares)
 
 
 def write_outputs(
@@ -393,12 +417,14 @@ def summarize(
         "frames_without_features": _frames_without_features(inputs.seq, feats.sift),
         **stage.result["metrics"],
         "tn_sweep": stage.sweep,
+        "max_drop_sweep": stage.max_drop_sweep,
         "bank_bytes": {
-            "anomaly": banks.anomaly.nbytes(),
+            "anomaly": 0 if banks.anomaly is None else banks.anomaly.nbytes(),
             "nuisance": 0 if nb is None else nb.nbytes(),
+            "memory": 0 if banks.memory is None else banks.memory.nbytes(),
         },
         "untrained_places": {
-            "anomaly": banks.anomaly.meta["n_untrained"],
+            "anomaly": 0 if banks.anomaly is None else banks.anomaly.meta["n_untrained"],
             "nuisance": 0 if nb is None else nb.meta["n_untrained"],
         },
         "nuisance_matched_fraction": None if nb is None else nb.meta["matched_fraction"],
@@ -475,9 +501,16 @@ def run(cfg: Config) -> dict[str, Any]:
             nuisance = train_nuisance_bank(
                 cfg, nuisance_family, inputs, feats, places, jax.random.fold_in(key, 1)
             )
-    with timer("anomaly"):
-        anomaly = train_anomaly_bank(cfg, family, inputs, feats, places, jax.random.fold_in(key, 2))
-    banks = Banks(anomaly, nuisance)
+    scorer = Scorer.of(cfg.anomaly)
+    anomaly = memory = None
+    if scorer.uses_predictor:
+        with timer("anomaly"):
+            key_a = jax.random.fold_in(key, 2)
+            anomaly = train_anomaly_bank(cfg, family, inputs, feats, places, key_a)
+    if scorer.uses_memory:
+        with timer("memory"):
+            memory = build_place_memory(cfg, feats, places)
+    banks = Banks(anomaly, nuisance, memory)
     with timer("query"):
         stage = run_queries(cfg, family, inputs, feats, places, banks, nuisance_family)
     with timer("outputs"):
@@ -502,5 +535,11 @@ def run(cfg: Config) -> dict[str, Any]:
 def _with_places(cfg: Config, inputs: Inputs, places: Places, banks: Banks) -> bank_dir.Bank:
     """Both predictors with the place index and extractor settings: what ``bank/`` holds."""
     return bank_dir.from_run(
-        cfg, inputs.seq, inputs.map_frames, places.table, banks.anomaly, banks.nuisance
+        cfg,
+        inputs.seq,
+        inputs.map_frames,
+        places.table,
+        banks.anomaly,
+        banks.nuisance,
+        banks.memory,
     )

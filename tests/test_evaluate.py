@@ -87,8 +87,9 @@ def test_nuisance_keep_bad_input():
 # ------------------------------------------------------------------------------------ rank metric
 
 
-def _rank_reference(scores, keep, xy, boxes, box_mask):
-    """Plain loop: sort survivors (score desc, index asc), first keypoint inside a valid box."""
+def _rank_reference(scores, keep, xy, boxes, box_mask, valid):
+    """Plain loop: sort survivors (score desc, index asc), first keypoint inside a valid box; a
+    miss ranks every valid feature of the query + 1, the dropped ones included."""
     ranks, misses, kept = [], [], []
     for q in range(scores.shape[0]):
         idx = np.flatnonzero(keep[q])
@@ -104,7 +105,7 @@ def _rank_reference(scores, keep, xy, boxes, box_mask):
             ):
                 rank = pos + 1
                 break
-        ranks.append(len(idx) + 1 if rank is None else rank)
+        ranks.append(int(valid[q].sum()) + 1 if rank is None else rank)
         misses.append(rank is None)
         kept.append(len(idx))
     return np.array(ranks), np.array(misses), np.array(kept)
@@ -122,11 +123,13 @@ def test_query_ranks_hand():
     # q0: feature 2 sits on the right/bottom edge of box 0; order 0, 2, 1, 4, 3 -> rank 2.
     scores[0] = [0.9, 0.5, 0.7, 0.1, 0.3]
     xy[0, 2] = [30, 40]
-    # q1: nothing inside a box -> miss, rank n_kept + 1 = 6.
+    valid = np.ones((6, f), bool)
+    # q1: nothing inside a box -> miss, rank n_features + 1 = 6.
     scores[1] = [0.1, 0.2, 0.3, 0.4, 0.5]
     # q2: a query with zero features -> miss, rank 1, n_kept 0.
-    keep[2] = False
-    # q3: the features inside boxes were all filtered; one of two survivors -> miss, rank 3.
+    keep[2] = valid[2] = False
+    # q3: the features inside boxes were all filtered; two survivors -> a miss costs all 5 + 1,
+    # not the survivors + 1: dropping features never makes a miss cheaper.
     xy[3, :3] = [[10, 20], [105, 105], [12, 25]]
     keep[3, :3] = False
     # q4: the only box holding a feature is padding (box_mask False) -> miss.
@@ -135,13 +138,13 @@ def test_query_ranks_hand():
     # q5: ties: features 1 and 3 share the top score, 3 is inside (top-left corner) -> rank 2.
     scores[5] = [0.0, 1.0, 0.5, 1.0, 0.2]
     xy[5, 3] = [100, 100]
-    rank, miss, n_kept = evaluation.query_ranks(scores, keep, xy, boxes, box_mask)
-    np.testing.assert_array_equal(rank, [2, 6, 1, 3, 6, 2])
+    rank, miss, n_kept = evaluation.query_ranks(scores, keep, xy, boxes, box_mask, valid)
+    np.testing.assert_array_equal(rank, [2, 6, 1, 6, 6, 2])
     np.testing.assert_array_equal(miss, [0, 1, 1, 1, 1, 0])
     np.testing.assert_array_equal(n_kept, [5, 5, 0, 2, 5, 5])
     assert rank.dtype == jnp.int32
     xy[5, 1] = [100, 110]  # the lower-index tie is inside too -> rank 1
-    rank, _, _ = evaluation.query_ranks(scores, keep, xy, boxes, box_mask)
+    rank, _, _ = evaluation.query_ranks(scores, keep, xy, boxes, box_mask, valid)
     assert int(rank[5]) == 1
 
 
@@ -157,8 +160,8 @@ def test_query_ranks_vs_loop_random():
     hi = lo + rng.integers(0, 12, size=(q, b, 2))
     boxes = np.concatenate([lo, hi], -1).astype(np.float64)[..., [0, 1, 2, 3]]
     box_mask = np.arange(b)[None] < rng.integers(0, b + 1, size=q)[:, None]
-    got = evaluation.query_ranks(scores, keep, xy, boxes, box_mask)
-    want = _rank_reference(scores, keep, xy, boxes, box_mask)
+    got = evaluation.query_ranks(scores, keep, xy, boxes, box_mask, valid)
+    want = _rank_reference(scores, keep, xy, boxes, box_mask, valid)
     for g, w in zip(got, want, strict=True):
         np.testing.assert_array_equal(g, w)
     assert want[1].any() and (~want[1]).any() and (want[0] > 1).any()  # a mixed case
@@ -167,10 +170,10 @@ def test_query_ranks_vs_loop_random():
 def test_query_ranks_bad_shapes():
     with pytest.raises(ValueError, match="kp_xy"):
         evaluation.query_ranks(np.zeros((2, 3)), np.ones((2, 3), bool), np.zeros((2, 3)),
-                             np.zeros((2, 1, 4)), np.ones((2, 1), bool))  # fmt: skip
+                               np.zeros((2, 1, 4)), np.ones((2, 1), bool), np.ones((2, 3), bool))  # fmt: skip
     with pytest.raises(ValueError, match="box_mask"):
         evaluation.query_ranks(np.zeros((2, 3)), np.ones((2, 3), bool), np.zeros((2, 3, 2)),
-                             np.zeros((2, 1, 4)), np.ones((2, 2), bool))  # fmt: skip
+                               np.zeros((2, 1, 4)), np.ones((2, 2), bool), np.ones((2, 3), bool))  # fmt: skip
 
 
 def test_rank_metrics_hand():
@@ -189,6 +192,10 @@ def test_rank_metrics_hand():
     assert all(type(v) in (int, float) for v in m.values())
     with pytest.raises(ValueError, match="no queries"):
         evaluation.rank_metrics([], [], [])
+    # with survivors: their mean share and the queries that kept none
+    m = evaluation.rank_metrics([1, 5, 11], [False, False, True], [9, 9, 10], [9, 3, 0])
+    assert m["mean_survivor_share"] == pytest.approx((1 + 1 / 3 + 0) / 3)
+    assert m["no_survivors"] == 1
 
 
 # ------------------------------------------------------------------------------- place selection
@@ -238,13 +245,16 @@ def test_ranks_from_inside_boxes_equal_query_ranks():
     keep = valid & (rng.random((q, f)) > 0.3)
     xy, boxes, box_mask = _random_boxes(rng, q, f, b)
     inside = np.asarray(evaluation.inside_boxes(xy, boxes, box_mask))
-    want = evaluation.query_ranks(scores, keep, xy, boxes, box_mask)
-    for g, w in zip(evaluation.ranks_from_inside(scores, keep, inside), want, strict=True):
+    want = evaluation.query_ranks(scores, keep, xy, boxes, box_mask, valid)
+    got = evaluation.ranks_from_inside(scores, keep, inside, valid)
+    for g, w in zip(got, want, strict=True):
         np.testing.assert_array_equal(g, w)
-    loop = _rank_reference(scores, keep, xy, boxes, box_mask)
+    loop = _rank_reference(scores, keep, xy, boxes, box_mask, valid)
     np.testing.assert_array_equal(want[0], loop[0])
     with pytest.raises(ValueError, match="inside"):
-        evaluation.ranks_from_inside(scores, keep, inside[:, :-1])
+        evaluation.ranks_from_inside(scores, keep, inside[:, :-1], valid)
+    with pytest.raises(ValueError, match="valid"):
+        evaluation.ranks_from_inside(scores, keep, inside, valid[:, :-1])
 
 
 def test_inside_mask_rounds_and_clips():
@@ -325,6 +335,41 @@ def test_nuisance_keep_decision():
     np.testing.assert_array_equal(keep, mask & ~(scores > 0))
     with pytest.raises(ValueError, match="mask"):
         evaluation.nuisance_keep_decision(scores, mask[:, :2])
+
+
+def _decision_reference(scores, mask, max_drop):
+    """Plain loop: drop score > 0, at most floor(max_drop * n) of them, highest score first
+    (ties: the higher index goes first, the lower one is kept)."""
+    keep = mask.copy()
+    for q in range(scores.shape[0]):
+        valid = np.flatnonzero(mask[q])
+        cap = int(np.floor(max_drop * len(valid) + 1e-6))
+        hits = [i for i in valid if scores[q, i] > 0]
+        for i in sorted(hits, key=lambda i, q=q: (-scores[q, i], -i))[:cap]:
+            keep[q, i] = False
+    return keep
+
+
+@pytest.mark.parametrize("max_drop", [1.0, 0.5, 0.3, 0.05])
+def test_nuisance_keep_decision_cap_vs_loop(max_drop):
+    rng = np.random.default_rng(3)
+    q, f = 12, 37
+    scores = np.round(rng.normal(0.4, 1.0, size=(q, f)), 1)  # ties, most positive
+    mask = np.arange(f)[None] < rng.integers(0, f + 1, size=q)[:, None]
+    got = np.asarray(evaluation.nuisance_keep_decision(scores, mask, max_drop))
+    np.testing.assert_array_equal(got, _decision_reference(scores, mask, max_drop))
+    dropped = (mask & ~got).sum(1)
+    assert (dropped <= np.floor(max_drop * mask.sum(1) + 1e-6)).all()
+    if max_drop < 1:  # the cap bites somewhere: without it more would go
+        assert (dropped < (mask & (scores > 0)).sum(1)).any()
+    np.testing.assert_array_equal(  # one query (F,) gives the batch's row
+        np.asarray(evaluation.nuisance_keep_decision(scores[1], mask[1], max_drop)), got[1]
+    )
+
+
+def test_nuisance_keep_decision_cap_is_checked():
+    with pytest.raises(ConfigError, match="nuisance.max_drop"):
+        evaluation.nuisance_keep_decision(np.zeros((1, 3)), np.ones((1, 3), bool), 0.0)
 
 
 # ------------------------------------------------------------------ dense change map, pixel F1
@@ -466,7 +511,7 @@ def test_evaluate_queries_metrics_and_drop():
     nuisance = jnp.asarray(rng.normal(size=(q, f)), jnp.float32)
     res = evaluate_queries(batch, anomaly, nuisance, 30.0)
     np.testing.assert_array_equal(res["keep"], evaluation.nuisance_keep(nuisance, batch.mask, 30.0))
-    want = evaluation.ranks_from_inside(anomaly, res["keep"], batch.inside)
+    want = evaluation.ranks_from_inside(anomaly, res["keep"], batch.inside, batch.mask)
     np.testing.assert_array_equal(res["rank"], want[0])
     ap, auroc = evaluation.ap_auroc(anomaly, res["keep"], batch.mask, batch.inside)
     np.testing.assert_allclose(res["ap"], ap)

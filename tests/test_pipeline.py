@@ -71,8 +71,11 @@ def test_run_writes_summary_and_queries(tiny_summary, home):
     assert len(rows) == s["n_queries"]
     for r in rows:
         n, kept, rank = int(r["n_features"]), int(r["n_survivors"]), int(r["rank"])
-        assert kept <= n and 1 <= rank <= kept + 1
-        assert (r["miss"] == "1") == (rank == kept + 1)
+        miss = r["miss"] == "1"
+        assert kept <= n and 1 <= rank and (rank == n + 1 if miss else rank <= kept)
+    # the method still finds changes: features survive the filter and some query ranks a hit
+    assert s["mean_survivor_share"] > 0.3 and s["no_survivors"] == 0
+    assert s["misses"] < s["n_queries"] and sum(r["miss"] == "0" for r in rows) >= 1
     assert (out / "bank" / "CURRENT").is_file()  # the versioned, self-contained bank
     assert all((out / f).is_file() for f in s["figures"])
     # every stage is timed under its name, and the summary says what produced it

@@ -44,6 +44,13 @@ def trained(tmp_path_factory):
     banks = P.Banks(ab, nb)
     stage = P.run_queries(cfg, family, inputs, feats, places, banks)
     P.write_outputs(cfg, home / "run", inputs, places, banks, stage)
+    # ... and a memory bank (a k-centre coreset of half of each place's features, 3 neighbours,
+    # the places around it), whose queries must read nothing of the map either
+    mcfg = replace(cfg, **{"anomaly.scorer": "memory", "anomaly.coreset": 0.5, "anomaly.k": 3,
+                           "anomaly.scope": "neighbours", "output_dir": str(home / "mrun")})  # fmt: skip
+    mbanks = P.Banks(None, nb, P.build_place_memory(mcfg, feats, places))
+    mstage = P.run_queries(mcfg, family, inputs, feats, places, mbanks)
+    P.write_outputs(mcfg, home / "mrun", inputs, places, mbanks, mstage)
     images = home / "images"  # the query images, copied out of the map
     images.mkdir()
     paths = []
@@ -54,12 +61,14 @@ def trained(tmp_path_factory):
     shutil.move(home / "data", home / "data-gone")
     shutil.move(home / "features", home / "features-gone")
     return {"home": home, "bank": home / "run" / "bank", "stage": stage, "paths": paths,
-            "xy_ref": xy_ref}  # fmt: skip
+            "xy_ref": xy_ref, "memory_bank": home / "mrun" / "bank", "memory_stage": mstage}  # fmt: skip
 
 
-def test_query_equals_the_pipeline_given_positions(trained, tmp_path):
-    st = trained["stage"]
-    cfg = QueryConfig(bank=str(trained["bank"]), images=[str(p) for p in trained["paths"]],
+@pytest.mark.parametrize("which", ["svm", "memory"])
+def test_query_equals_the_pipeline_given_positions(trained, tmp_path, which):
+    st = trained["stage" if which == "svm" else "memory_stage"]
+    bank = trained["bank" if which == "svm" else "memory_bank"]
+    cfg = QueryConfig(bank=str(bank), images=[str(p) for p in trained["paths"]],
                       positions=trained["xy_ref"].tolist(), output_dir=str(tmp_path),
                       progress=False)  # fmt: skip
     r = query(cfg)
@@ -73,10 +82,16 @@ def test_query_equals_the_pipeline_given_positions(trained, tmp_path):
         np.testing.assert_allclose(s["nuisance"][i, :n], np.asarray(st.nuisance)[i, :n],
                                    rtol=1e-5, atol=1e-6)  # fmt: skip
         np.testing.assert_array_equal(s["keep"][i, :n], st.result["keep"][i, :n])
-        # the pipeline's rank = the first survivor inside a change, by the query's own ranks
+        # the pipeline's rank = the first survivor inside a change, by the query's own ranks; a
+        # miss ranks every feature + 1
         inside = st.batch.inside[i, :n] & s["keep"][i, :n]
-        rank = s["rank"][i, :n][inside].min() if inside.any() else s["keep"][i].sum() + 1
+        rank = s["rank"][i, :n][inside].min() if inside.any() else n + 1
         assert rank == st.result["rank"][i]
+    if which == "memory":  # a real memory: fewer rows than the map, every place has some
+        mem = B.load(bank).memory
+        assert B.load(bank).anomaly is None and mem.n_places == B.load(bank).n_places
+        assert 0 < mem.sizes().min() and mem.rows.dtype == np.uint8
+        return
     with open(tmp_path / "changes.csv") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == int(st.batch.mask.sum())
@@ -126,11 +141,11 @@ def test_interrupted_save_keeps_the_last_good_version(trained, tmp_path, monkeyp
             raise KeyboardInterrupt("killed mid-write")
         return real(path, cb)
 
-    monkeypatch.setattr(B, "save_bank", dies)
+    monkeypatch.setattr(B.store, "save_bank", dies)  # the store's own writer of each predictor
     with pytest.raises(KeyboardInterrupt):
         B.save(root, B.remove(bank, [0]), op="remove [0]")
     assert B.current_version(root) == 1 and B.load(root).n_places == bank.n_places
-    monkeypatch.setattr(B, "save_bank", real)
+    monkeypatch.setattr(B.store, "save_bank", real)
     assert B.save(root, B.remove(bank, [0]), op="remove [0]") == 2
     assert not list((root / "versions").glob(".tmp-*"))
     assert B.load(root).n_places == bank.n_places - 1

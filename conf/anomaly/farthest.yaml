@@ -1,4 +1,5 @@
 # Anomalies = for each normal feature, the farthest feature of the rest of the map (L2).
+scorer: svm
 mining: farthest
 ratio: 1.0
 seed: ${seed}

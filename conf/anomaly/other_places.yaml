@@ -1,4 +1,5 @@
 # Anomalies = a seeded sample of the other places' features (revisits of the place left out).
+scorer: svm
 mining: other_places
 ratio: 1.0
 seed: ${seed}

@@ -171,6 +171,8 @@ def info(root: str | Path) -> dict[str, Any]:
         },  # fmt: skip
         "bytes_per_place": bank.bytes_per_place(),
         "nuisance": m["nuisance"] if bank.nuisance is not None else None,
+        "anomaly": B.scorer_entry(m),
+        "memory_rows_per_place": None if bank.memory is None else float(bank.memory.sizes().mean()),
         "classifier": m["classifier"],
         "scaling": m["scaling"],
         "extractor": {k: v["identity"] for k, v in m["extractor"].items()},

@@ -17,6 +17,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import logging
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +37,9 @@ from placechange_jax.features import lcf as L
 from placechange_jax.features import sift as S
 from placechange_jax.features.store import FeatureError, sift_from_frames
 from placechange_jax.ops.nbnn import nbnn_distances
+from placechange_jax.predictors.scoring import Scorer, anomaly_scores
+
+log = logging.getLogger("placechange-query")
 
 __all__ = ["QueryConfig", "Selection", "keyframe_places", "pose_places", "query"]
 
@@ -50,6 +54,7 @@ class QueryConfig:
     top_k: int = 100  # changes drawn per image
     tn: float | None = None  # nuisance Tn override (default: the bank's)
     drop: str | None = None  # nuisance drop rule override: percent | decision
+    max_drop: float | None = None  # decision rule's cap override (default: the bank's)
     figures: bool = True
     progress: bool = True
     output_dir: str | None = None  # Hydra's runtime.output_dir
@@ -208,7 +213,9 @@ def keyframe_places(
 # ----------------------------------------------------------------------------- scoring
 
 
-def score(bank: B.Bank, feats, place: np.ndarray, tn: float, drop: str) -> dict[str, np.ndarray]:
+def score(
+    bank: B.Bank, feats, place: np.ndarray, tn: float, drop: str, max_drop: float = 1.0
+) -> dict[str, np.ndarray]:
     """Anomaly and nuisance scores of every feature and the nuisance filter's survivors.
 
     Returns (Q, F) arrays ``anomaly``, ``nuisance`` (NaN without a nuisance predictor),
@@ -217,11 +224,15 @@ def score(bank: B.Bank, feats, place: np.ndarray, tn: float, drop: str) -> dict[
     """
     family, nfamily = B.family_of(bank.manifest), B.family_of(bank.manifest, "nuisance")
     x, padded = query_descriptors(feats, np.arange(feats.n_frames), bank.manifest["scaling"])
-    anomaly = np.asarray(B.score_queries(family, bank.anomaly, x, place))
+    anomaly = np.asarray(anomaly_scores(
+        Scorer.of(B.scorer_entry(bank.manifest)), x, padded.mask, place, family=family,
+        bank=bank.anomaly, memory=bank.memory, scaling=bank.manifest["scaling"],
+        source=bank.places.source,
+    ))  # fmt: skip
     nuisance = None
     if bank.nuisance is not None:
         nuisance = np.asarray(B.score_queries(nfamily, bank.nuisance, x, place))
-    keep = np.asarray(nuisance_filter(nuisance, padded.mask, tn, drop))
+    keep = np.asarray(nuisance_filter(nuisance, padded.mask, tn, drop, max_drop))
     if nuisance is None:
         nuisance = np.full(anomaly.shape, np.nan, np.float32)
     order = survivor_order(anomaly, keep)  # (Q, F) survivors first, best first
@@ -289,6 +300,12 @@ def query(cfg: QueryConfig) -> dict[str, Any]:
     if not 0 <= tn < 100:
         raise ConfigError(f"tn={tn}: Tn is a percentage in [0, 100)")
     drop = cfg.drop or bank.manifest["nuisance"]["drop"]
+    # banks written before the cap existed drop without one
+    max_drop = (
+        bank.manifest["nuisance"].get("max_drop", 1.0) if cfg.max_drop is None else cfg.max_drop
+    )
+    if not 0 < float(max_drop) <= 1:
+        raise ConfigError(f"max_drop={max_drop}: a share of the features in (0, 1]")
     feats, grids = extract(paths, sift_cfg, None if xy is not None else lcf_cfg, size,
                            cfg.progress)  # fmt: skip
     if xy is not None:
@@ -296,7 +313,7 @@ def query(cfg: QueryConfig) -> dict[str, Any]:
     else:
         normalized = bool(bank.manifest["config"]["upd"]["normalized"])
         sel = keyframe_places(bank, grids, normalized, cfg.places)
-    s = score(bank, feats, sel.place, tn, drop)
+    s = score(bank, feats, sel.place, tn, drop, float(max_drop))
     out = Path(cfg.output_dir or "outputs/query").absolute()
     out.mkdir(parents=True, exist_ok=True)
     write_changes(out / "changes.csv", paths, sel, s)
@@ -310,8 +327,14 @@ def query(cfg: QueryConfig) -> dict[str, Any]:
         rows.append({"image": str(p), "place": int(sel.place[i]), "how": sel.how,
                      "distance": float(sel.distance[i]), "n_features": int(s["mask"][i].sum()),
                      "n_kept": int(s["keep"][i].sum()), "png": png})  # fmt: skip
+    empty = [r["image"] for r in rows if r["n_features"] and not r["n_kept"]]
+    if empty:
+        log.warning(
+            "%d of %d images keep no feature after the nuisance filter (drop=%s): %s",
+            len(empty), len(rows), drop, ", ".join(empty[:5]) + (" …" if len(empty) > 5 else ""),
+        )  # fmt: skip
     result = {"bank": str(Path(cfg.bank).absolute()), "version": B.current_version(cfg.bank),
-              "tn": tn, "drop": drop, "images": rows}  # fmt: skip
+              "tn": tn, "drop": drop, "max_drop": float(max_drop), "images": rows}  # fmt: skip
     (out / "query.json").write_text(json.dumps(result, indent=1))
     return {**result, "scores": s, "selection": sel}
 

@@ -17,7 +17,7 @@ from placechange_jax.bank.model import (
     remove,
     remove_places,
     replace_places,
-    score_queries,
+    scorer_entry,
     take,
     take_places,
 )
@@ -31,6 +31,7 @@ from placechange_jax.bank.store import (
     save_bank,
     versions,
 )
+from placechange_jax.predictors.scoring import score_queries
 
 __all__ = [
     "BANK_DIR_FORMAT",
@@ -57,6 +58,7 @@ __all__ = [
     "save",
     "save_bank",
     "score_queries",
+    "scorer_entry",
     "take",
     "take_places",
     "versions",

@@ -27,9 +27,9 @@ from placechange_jax.features.extract import extract_lcf
 from placechange_jax.features.lcf import frame_size, lcf_grid_shape, lcf_identity, lcf_images
 from placechange_jax.features.sift import sift_identity
 from placechange_jax.places import PlaceTable
-from placechange_jax.predictors.families import ClassifierFamily, family_from, score_selected
+from placechange_jax.predictors.families import ClassifierFamily, family_from
+from placechange_jax.predictors.memory import PlaceMemory
 from placechange_jax.predictors.train import ClassifierBank
-from placechange_jax.runtime.shard import score_sharded
 
 BANK_DIR_FORMAT = 1  # the bank/ directory: manifest, places.npz, anomaly/, nuisance/
 SIFT_DIM = 128  # OpenCV SIFT descriptors: the dimension of banks written before meta["dim"]
@@ -74,15 +74,17 @@ class Bank(NamedTuple):
 
     ``manifest`` (JSON): ``format``, ``classifier`` (family settings), ``dim``, ``scaling``,
     ``extractor`` (``sift``/``lcf``: ``identity`` and ``config``; lcf also ``image_size``,
-    ``grid_shape``), ``nuisance`` (the query-time ``tn`` and ``drop``), ``config`` (the whole run
+    ``grid_shape``), ``nuisance`` (the query-time ``tn``, ``drop`` and ``max_drop``), ``anomaly``
+    (the change scorer: ``scorer``, ``k``, ``scope``, ``coreset``), ``config`` (the whole run
     config), ``sources`` (``name`` and ``dataset`` config of each sequence places came from).
     """
 
-    anomaly: ClassifierBank
+    anomaly: ClassifierBank | None  # None when the change scorer is the memory alone
     nuisance: ClassifierBank | None  # None when the run had no nuisance stage
     places: PlaceIndex
     track: Track
     manifest: dict
+    memory: PlaceMemory | None = None  # every place's memory (anomaly.scorer=memory | fused)
 
     @property
     def n_places(self) -> int:
@@ -91,8 +93,9 @@ class Bank(NamedTuple):
     def bytes_per_place(self) -> dict[str, float]:
         """Bytes per place of each part (params and place index; the manifest is shared)."""
         k = max(self.n_places, 1)
-        nb = 0 if self.nuisance is None else self.nuisance.nbytes()
-        parts = {"anomaly": self.anomaly.nbytes(), "nuisance": nb,
+        size = lambda part: 0 if part is None else part.nbytes()
+        parts = {"anomaly": size(self.anomaly), "nuisance": size(self.nuisance),
+                 "memory": size(self.memory),
                  "places": self.places.nbytes() + self.track.nbytes()}  # fmt: skip
         return {**{p: v / k for p, v in parts.items()}, "total": sum(parts.values()) / k}
 
@@ -100,32 +103,11 @@ class Bank(NamedTuple):
 # ----------------------------------------------------------------------------- scoring
 
 
-def score_queries(
-    family: ClassifierFamily,
-    bank: ClassifierBank,
-    x: jax.Array,
-    place: jax.Array,
-    *,
-    shard: bool = False,
-) -> jax.Array:
-    """Scores each query's features with the predictor of its selected place.
-
-    Args:
-      family: the family the bank was trained with (its ``apply``).
-      bank: the bank.
-      x: (Q, F, D) scaled query features.
-      place: (Q,) int selected place per query.
-      shard: spread the bank's places and the queries over every device
-        (``ops.shard.score_sharded``; ``compute.shard``).
-    Returns:
-      (Q, F) scores, higher = positive class (nuisance / change).
-    """
-    if shard:
-        return score_sharded(family.apply, bank.params, x, place)
-    return _score(family.apply, bank.params, x, jnp.asarray(place))
-
-
-_score = jax.jit(score_selected, static_argnums=0)
+def scorer_entry(manifest: dict) -> dict:
+    """The bank's change scorer (``anomaly.scorer``, ``k``, ``scope``, ``coreset``); banks written
+    before the memory existed score with the anomaly predictor."""
+    return {"scorer": "svm", "k": 1, "scope": "place", "coreset": 1.0,
+            **manifest.get("anomaly", {})}  # fmt: skip
 
 
 def family_of(manifest: dict, which: str = "anomaly") -> ClassifierFamily:
@@ -209,7 +191,9 @@ def take(bank: Bank, ids) -> Bank:
     rows = np.flatnonzero(new_id[bank.track.place] >= 0)
     rows = rows[np.argsort(new_id[bank.track.place[rows]], kind="stable")]  # follow ``ids``
     track = Track(bank.track.xy[rows], new_id[bank.track.place[rows]].astype(np.int32))
-    return Bank(take_places(bank.anomaly, ids), nb, places, track, bank.manifest)
+    anomaly = None if bank.anomaly is None else take_places(bank.anomaly, ids)
+    memory = None if bank.memory is None else bank.memory.take(ids)
+    return Bank(anomaly, nb, places, track, bank.manifest, memory)
 
 
 def remove(bank: Bank, ids) -> Bank:
@@ -230,6 +214,9 @@ def append(bank: Bank, new: Bank) -> Bank:
     check_compatible(bank.manifest, new.manifest)
     if (bank.nuisance is None) != (new.nuisance is None):
         raise BankError("cannot join a bank with a nuisance predictor and one without")
+    mine, theirs = scorer_entry(bank.manifest), scorer_entry(new.manifest)
+    if mine != theirs:
+        raise BankError(f"bank change scorer: {mine} in the bank, {theirs} new")
     sources = list(bank.manifest["sources"])
     index = []
     for s in new.manifest["sources"]:
@@ -244,7 +231,9 @@ def append(bank: Bank, new: Bank) -> Bank:
         np.concatenate([bank.track.place, new.track.place + bank.n_places]).astype(np.int32),
     )
     manifest = {**bank.manifest, "sources": sources}
-    return Bank(concat_places(bank.anomaly, new.anomaly), nb, places, track, manifest)
+    anomaly = None if bank.anomaly is None else concat_places(bank.anomaly, new.anomaly)
+    memory = None if bank.memory is None else bank.memory.concat(new.memory)
+    return Bank(anomaly, nb, places, track, manifest, memory)
 
 
 # ----------------------------------------------------------------------------- checks
@@ -279,6 +268,10 @@ def check_extractor(manifest: dict, what: str, identity: str) -> None:
 def _check_loaded(path: Path, bank: Bank) -> None:
     """Dimensions agree across the parts: params, place index, manifest."""
     m, k = bank.manifest, bank.n_places
+    if bank.memory is not None and bank.memory.n_places != k:
+        raise BankError(f"{path}: a memory of {bank.memory.n_places} places, index has {k}")
+    if bank.anomaly is None and bank.memory is None:
+        raise BankError(f"{path}: neither an anomaly predictor nor a place memory")
     for name, cb in (("anomaly", bank.anomaly), ("nuisance", bank.nuisance)):
         if cb is not None and cb.n_places != k:
             raise BankError(f"{path}: {name} predictors for {cb.n_places} places, index has {k}")
@@ -300,8 +293,9 @@ def from_run(
     seq: Sequence,
     map_frames: np.ndarray,
     table: PlaceTable,
-    anomaly: ClassifierBank,
+    anomaly: ClassifierBank | None,
     nuisance: ClassifierBank | None,
+    memory: PlaceMemory | None = None,
 ) -> Bank:
     """The self-contained bank of a trained map: predictors, place index, manifest.
 
@@ -311,7 +305,9 @@ def from_run(
         feature cache when the appearance cue has it, else extracted).
       map_frames: (M,) frames of ``seq`` that make the map (``table`` indexes them).
       table: the places (UPD).
-      anomaly, nuisance: the trained predictors (``nuisance`` None when off).
+      anomaly, nuisance: the trained predictors (``nuisance`` None when off, ``anomaly`` None
+        under the memory scorer).
+      memory: every place's memory (``anomaly.scorer=memory | fused``).
     """
     frames = np.asarray(map_frames)[np.stack([table.first, table.keyframe, table.last], 1)]
     grid, lcf_info = _keyframe_grids(cfg, seq, frames[:, 1])
@@ -319,13 +315,13 @@ def from_run(
         np.asarray(table.mean_xy, np.float64), np.asarray(seq.xy, np.float64)[frames[:, 1]],
         grid, frames.astype(np.int64), np.zeros(table.n_places, np.int32),
     )  # fmt: skip
-    sift_cfg = cfg.features.sift
+    sift_cfg, a = cfg.features.sift, cfg.anomaly
     manifest = {
         "format": BANK_DIR_FORMAT,
         "classifier": dataclasses.asdict(cfg.classifier),
         # the descriptor dimension the predictors were trained on (not a params leaf's shape:
         # an MLP's first leaf is a bias of the hidden width)
-        "dim": int(anomaly.meta.get("dim", SIFT_DIM)),
+        "dim": SIFT_DIM if anomaly is None else int(anomaly.meta.get("dim", SIFT_DIM)),
         "scaling": cfg.classifier.scaling,
         "extractor": {
             "sift": {"identity": sift_identity(sift_cfg), "config": dataclasses.asdict(sift_cfg)},
@@ -334,13 +330,15 @@ def from_run(
         "nuisance": {
             "tn": float(cfg.nuisance.tn) if nuisance is not None else 0.0,
             "drop": cfg.nuisance.drop,
+            "max_drop": float(cfg.nuisance.max_drop),
             "family": cfg.nuisance.family or cfg.classifier.family,
         },
+        "anomaly": {"scorer": a.scorer, "k": a.k, "scope": a.scope, "coreset": a.coreset},
         "config": dataclasses.asdict(cfg),
         "sources": [{"name": seq.name, "dataset": dataclasses.asdict(cfg.dataset)}],
     }
     track = Track(np.asarray(seq.xy, np.float64)[map_frames], table.place.astype(np.int32))
-    return Bank(anomaly, nuisance, places, track, manifest)
+    return Bank(anomaly, nuisance, places, track, manifest, memory)
 
 
 def _keyframe_grids(cfg: Config, seq: Sequence, keyframes: np.ndarray) -> tuple[np.ndarray, dict]:

@@ -33,6 +33,7 @@ from placechange_jax.bank.model import (
     family_of,
 )
 from placechange_jax.predictors.families import ClassifierFamily
+from placechange_jax.predictors.memory import PlaceMemory
 
 BANK_FORMAT = 2  # one ClassifierBank checkpoint
 
@@ -155,7 +156,10 @@ def save(root: str | Path, bank: Bank, *, op: str, parent: int | None = None) ->
     n = max(_version_dirs(root), default=0) + 1
     tmp = root / "versions" / f".tmp-{n:04d}-{os.getpid()}"
     tmp.mkdir()
-    save_bank(tmp / "anomaly", bank.anomaly)
+    if bank.anomaly is not None:
+        save_bank(tmp / "anomaly", bank.anomaly)
+    if bank.memory is not None:  # uint8 rows as extracted: 1 byte per descriptor entry
+        np.savez(tmp / "memory.npz", rows=bank.memory.rows, offsets=bank.memory.offsets)
     if bank.nuisance is not None:
         save_bank(tmp / "nuisance", bank.nuisance)
     np.savez(tmp / "places.npz", **bank.places._asdict(),
@@ -194,14 +198,18 @@ def load(root: str | Path, version: int | None = None) -> Bank:
             f"{path}: bank format {manifest.get('format')!r}, this code reads {BANK_DIR_FORMAT}"
         )
     family, dim = family_of(manifest), int(manifest["dim"])
-    anomaly = load_bank(path / "anomaly", family, dim)
+    anomaly = load_bank(path / "anomaly", family, dim) if (path / "anomaly").is_dir() else None
+    memory = None
+    if (path / "memory.npz").is_file():
+        with np.load(path / "memory.npz") as z:
+            memory = PlaceMemory(z["rows"], z["offsets"])
     nuisance = None
     if (path / "nuisance").is_dir():
         nuisance = load_bank(path / "nuisance", family_of(manifest, "nuisance"), dim)
     with np.load(path / "places.npz") as z:
         places = PlaceIndex(**{k: z[k] for k in PlaceIndex._fields})
         track = Track(**{k: z[f"track_{k}"] for k in Track._fields})
-    bank = Bank(anomaly, nuisance, places, track, manifest)
+    bank = Bank(anomaly, nuisance, places, track, manifest, memory)
     _check_loaded(path, bank)
     return bank
 

@@ -9,7 +9,8 @@ Tie-breaking (both documented here and used identically by the tests' references
 * :func:`nuisance_keep` drops features in the order *score descending, then higher feature index
   first*, i.e. among equal nuisance scores the **lower index is kept**.
 * :func:`query_ranks` / :func:`ranks_from_inside` order surviving features by *anomaly score
-  descending, then lower feature index first*. NaN scores are not supported.
+  descending, then lower feature index first*; a miss ranks the query's number of valid
+  features + 1, whatever the filter dropped. NaN scores are not supported.
 * :func:`ap_auroc` averages ties (scikit-learn's ``average_precision_score`` / ``roc_auc_score``);
   features dropped by the nuisance filter score ``-inf``, so they tie with each other, last.
 """
@@ -102,24 +103,42 @@ def nuisance_keep(scores, n_valid_or_mask, tn: float) -> jax.Array:
     return keep[0] if single else keep
 
 
-@jax.jit
-def _keep_decision(scores, valid):
-    return valid & ~(scores > 0)
+def _keep_decision_one(scores, valid, max_drop):
+    """One query: drop score > 0, at most ``floor(max_drop * n)`` of its ``n`` valid features.
+
+    Beyond the cap the highest-scoring are dropped, in the percent rule's order (score
+    descending, higher index first), so among equal scores the lower index is kept.
+    """
+    f = scores.shape[0]
+    idx = jnp.arange(f)
+    cap = jnp.floor(max_drop * valid.sum().astype(jnp.float32) + 1e-6).astype(jnp.int32)
+    order = jnp.lexsort((-idx, -scores, ~valid))  # drop order (as _keep_one)
+    pos = jnp.zeros(f, jnp.int32).at[order].set(jnp.arange(f, dtype=jnp.int32))
+    return valid & ~((scores > 0) & (pos < cap))
 
 
-def nuisance_keep_decision(scores, mask) -> jax.Array:
+_keep_decision = jax.jit(jax.vmap(_keep_decision_one, in_axes=(0, 0, None)))
+
+
+def nuisance_keep_decision(scores, mask, max_drop: float = 1.0) -> jax.Array:
     """``nuisance.drop=decision``: drops the features the predictor itself calls nuisance.
 
     A feature is dropped when its nuisance score is ``> 0`` (the SVM's decision), so a place with
-    few nuisances loses few features; padded features (``mask`` False) are never kept.
+    few nuisances loses few features — but never more than ``max_drop`` (``nuisance.max_drop``)
+    of a query's valid features: past that share the highest-scoring go first (ties: the lower
+    index is kept), so a predictor that calls everything nuisance cannot empty a query
+    (``docs/design.md`` §3.17). Padded features (``mask`` False) are never kept.
 
     Args:
       scores: (F,) or (Q, F) nuisance scores (higher = more nuisance).
       mask: bool with the shape of ``scores``, True for real features.
+      max_drop: the largest share of a query's features dropped, in (0, 1]; 1 = no cap.
 
     Returns:
       bool keep mask with the shape of ``scores``.
     """
+    if isinstance(max_drop, int | float | np.number) and not 0 < float(max_drop) <= 1:
+        raise ConfigError(f"nuisance.max_drop={max_drop!r}: a share of the features in (0, 1]")
     scores = jnp.asarray(scores, jnp.float32)
     mask = jnp.asarray(mask)
     if mask.dtype != jnp.bool_ or mask.shape != scores.shape:
@@ -127,7 +146,10 @@ def nuisance_keep_decision(scores, mask) -> jax.Array:
             f"mask: expected a bool mask of shape {scores.shape} like scores, "
             f"got {mask.dtype} {mask.shape}"
         )
-    return _keep_decision(scores, mask)
+    single = scores.ndim == 1
+    s2, m2 = (scores[None], mask[None]) if single else (scores, mask)
+    keep = _keep_decision(s2, m2, jnp.asarray(max_drop, jnp.float32))
+    return keep[0] if single else keep
 
 
 # ----------------------------------------------------------------------------------------------
@@ -142,8 +164,8 @@ def _inside_one(xy, boxes, box_mask):
     return inside.any(-1)
 
 
-def _rank_one(scores, keep, inside):
-    """One query. (F,), (F,) bool, (F,) bool -> rank, miss, n_kept."""
+def _rank_one(scores, keep, inside, valid):
+    """One query. (F,), (F,) bool, (F,) bool, (F,) bool -> rank, miss, n_kept."""
     f = scores.shape[0]
     idx = jnp.arange(f)
     hit = keep & inside  # (F,) surviving features inside a change
@@ -154,7 +176,10 @@ def _rank_one(scores, keep, inside):
     # Its 1-based position among the survivors = 1 + survivors ordered before it.
     before = keep & ((scores > s_hit) | ((scores == s_hit) & (idx < h)))
     miss = ~hit.any()
-    rank = jnp.where(miss, n_kept + 1, before.sum().astype(jnp.int32) + 1)
+    # A miss costs every feature of the query plus one, whatever the filter dropped: a filter
+    # that drops more can never make a miss cheaper (docs/design.md §3.18).
+    n_features = (valid | keep).sum().astype(jnp.int32)
+    rank = jnp.where(miss, n_features + 1, before.sum().astype(jnp.int32) + 1)
     return rank.astype(jnp.int32), miss, n_kept
 
 
@@ -206,13 +231,14 @@ def inside_mask(kp_xy: np.ndarray, valid: np.ndarray, mask: np.ndarray) -> np.nd
     return mask_hits(mask != 0, xy) & np.asarray(valid, bool)
 
 
-def ranks_from_inside(anomaly_scores, keep, inside):
+def ranks_from_inside(anomaly_scores, keep, inside, valid):
     """Rank of the first surviving feature inside a change (see :func:`query_ranks`).
 
     Args:
       anomaly_scores: (Q, F) scores (higher = more likely a change).
       keep: (Q, F) bool surviving features (False for padding).
       inside: (Q, F) bool keypoint inside a change.
+      valid: (Q, F) bool real (not padded) features: a miss ranks their count + 1.
 
     Returns:
       ``rank`` (Q,) int32, ``miss`` (Q,) bool, ``n_kept`` (Q,) int32.
@@ -220,18 +246,20 @@ def ranks_from_inside(anomaly_scores, keep, inside):
     scores = jnp.asarray(anomaly_scores, jnp.float32)
     if scores.ndim != 2:
         raise ValueError(f"anomaly_scores: expected (Q, F), got shape {scores.shape}")
-    keep, inside = jnp.asarray(keep, bool), jnp.asarray(inside, bool)
-    _check_shapes({"keep": (keep, scores.shape), "inside": (inside, scores.shape)})
-    return _ranks_batched(scores, keep, inside)
+    keep, inside, valid = (jnp.asarray(a, bool) for a in (keep, inside, valid))
+    _check_shapes({"keep": (keep, scores.shape), "inside": (inside, scores.shape),
+                   "valid": (valid, scores.shape)})  # fmt: skip
+    return _ranks_batched(scores, keep, inside, valid)
 
 
-def query_ranks(anomaly_scores, keep, kp_xy, boxes, box_mask):
+def query_ranks(anomaly_scores, keep, kp_xy, boxes, box_mask, valid):
     """Rank of the first change feature of each query.
 
     Surviving features (``keep``) are sorted by anomaly score descending (ties: lower feature index
     first); the rank is the 1-based position of the first feature whose keypoint lies in any
     valid box (inclusive: ``x0 <= x <= x1`` and ``y0 <= y <= y1``). Without such a feature the
-    rank is ``n_kept + 1`` and the query is a miss. Computed in O(F * B) per query (no sort).
+    query is a miss and ranks ``n_features + 1`` — all its valid features, the dropped ones
+    included. Computed in O(F * B) per query (no sort).
 
     Args:
       anomaly_scores: (Q, F) scores (higher = more likely a change).
@@ -239,6 +267,7 @@ def query_ranks(anomaly_scores, keep, kp_xy, boxes, box_mask):
       kp_xy: (Q, F, 2) keypoint ``x, y`` in pixels.
       boxes: (Q, B, 4) change boxes ``x0, y0, x1, y1``.
       box_mask: (Q, B) bool valid boxes.
+      valid: (Q, F) bool real (not padded) features.
 
     Returns:
       ``rank`` (Q,) int32, ``miss`` (Q,) bool, ``n_kept`` (Q,) int32.
@@ -248,21 +277,23 @@ def query_ranks(anomaly_scores, keep, kp_xy, boxes, box_mask):
         raise ValueError(f"anomaly_scores: expected (Q, F), got shape {scores.shape}")
     kp_xy = jnp.asarray(kp_xy, jnp.float32)
     _check_shapes({"kp_xy": (kp_xy, (*scores.shape, 2))})
-    return ranks_from_inside(scores, keep, inside_boxes(kp_xy, boxes, box_mask))
+    return ranks_from_inside(scores, keep, inside_boxes(kp_xy, boxes, box_mask), valid)
 
 
-def rank_metrics(rank, miss, n_kept) -> dict:
+def rank_metrics(rank, miss, n_features, n_kept=None) -> dict:
     """Summary of per-query ranks; plain Python numbers (JSON-ready).
 
-    ``mean_normalized_rank`` is the mean of ``rank / (n_kept + 1)``: in ``(0, 1]``, 1 for a miss.
-    ``recall@k`` is the fraction of queries with ``rank <= k`` that are not misses.
+    ``mean_normalized_rank`` is the mean of ``rank / (n_features + 1)``: in ``(0, 1]``, 1 for a
+    miss. ``recall@k`` is the fraction of queries with ``rank <= k`` that are not misses. With
+    ``n_kept`` (survivors per query) also ``mean_survivor_share`` (the mean of
+    ``n_kept / n_features``) and ``no_survivors`` (queries whose filter kept nothing).
     """
     rank = np.asarray(rank, np.float64).reshape(-1)
     miss = np.asarray(miss, bool).reshape(-1)
-    n_kept = np.asarray(n_kept, np.float64).reshape(-1)
-    if not rank.shape == miss.shape == n_kept.shape:
+    n_features = np.asarray(n_features, np.float64).reshape(-1)
+    if not rank.shape == miss.shape == n_features.shape:
         raise ValueError(
-            f"rank/miss/n_kept: shapes differ {rank.shape} {miss.shape} {n_kept.shape}"
+            f"rank/miss/n_features: shapes differ {rank.shape} {miss.shape} {n_features.shape}"
         )
     if rank.size == 0:
         raise ValueError("rank_metrics: no queries to summarise (0 ranks given)")
@@ -272,10 +303,15 @@ def rank_metrics(rank, miss, n_kept) -> dict:
         "mean_rank": float(rank.mean()),
         "median_rank": float(np.median(rank)),
         "misses": int(miss.sum()),
-        "mean_normalized_rank": float(np.mean(rank / (n_kept + 1.0))),
+        "mean_normalized_rank": float(np.mean(rank / (n_features + 1.0))),
     }
     for k in (1, 10, 100):
         out[f"recall@{k}"] = float(np.mean(found & (rank <= k)))
+    if n_kept is not None:
+        n_kept = np.asarray(n_kept, np.float64).reshape(-1)
+        share = np.divide(n_kept, n_features, out=np.zeros_like(n_kept), where=n_features > 0)
+        out["mean_survivor_share"] = float(share.mean())
+        out["no_survivors"] = int((n_kept == 0).sum())
     return out
 
 

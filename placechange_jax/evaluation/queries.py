@@ -74,18 +74,20 @@ def query_batch(
     )  # fmt: skip
 
 
-def nuisance_filter(nuisance: jax.Array | None, mask, tn: float, drop: str) -> jax.Array:
+def nuisance_filter(
+    nuisance: jax.Array | None, mask, tn: float, drop: str, max_drop: float = 1.0
+) -> jax.Array:
     """(Q, F) survivors of the nuisance filter (``nuisance.drop``: percent | decision).
 
     The one query-time filter: the pipeline's query stage and ``placechange-query`` both call
     it. ``nuisance`` None (no nuisance predictor) keeps every valid feature, as does ``tn = 0``
-    under the percent rule.
+    under the percent rule; ``max_drop`` caps the decision rule (``nuisance.max_drop``).
     """
     mask = jnp.asarray(mask)
     if nuisance is None:
         return mask
     if drop == "decision":
-        return metrics.nuisance_keep_decision(nuisance, mask)
+        return metrics.nuisance_keep_decision(nuisance, mask, max_drop)
     if drop != "percent":
         raise ConfigError(f"nuisance.drop={drop!r}: expected percent | decision")
     return mask if tn == 0 else metrics.nuisance_keep(nuisance, mask, tn)
@@ -140,23 +142,25 @@ def evaluate_queries(
     nuisance: jax.Array | None,
     tn: float,
     drop: str = "percent",
+    max_drop: float = 1.0,
 ) -> dict[str, Any]:
-    """Nuisance filter (``drop``: top ``tn`` % | decision) then anomaly ranking.
+    """Nuisance filter (``drop``: top ``tn`` % | decision capped at ``max_drop``) then ranking.
 
     Returns per-query arrays (``keep``, ``rank``, ``miss``, ``n_kept``, ``ap``, ``auroc``,
     ``pixel_f1``) and ``metrics``: :func:`metrics.rank_metrics`, :func:`metrics.anomaly_metrics`
     and, where queries have change masks, the pooled pixel F1 of their dense change maps.
     """
-    keep = nuisance_filter(nuisance, batch.mask, tn, drop)
+    keep = nuisance_filter(nuisance, batch.mask, tn, drop, max_drop)
     inside = batch.inside
     if inside is None:  # a batch made without ground truth ``inside``: the box rule
         inside = metrics.inside_boxes(batch.xy, batch.boxes, batch.box_mask)
-    rank, miss, n_kept = map(np.asarray, metrics.ranks_from_inside(anomaly, keep, inside))
+    ranks = metrics.ranks_from_inside(anomaly, keep, inside, batch.mask)
+    rank, miss, n_kept = map(np.asarray, ranks)
     ap, auroc = map(np.asarray, metrics.ap_auroc(anomaly, keep, batch.mask, inside))
     keep = np.asarray(keep)
     pixel = _pixel_scores(batch, np.asarray(anomaly), keep)
     summary = {
-        **metrics.rank_metrics(rank, miss, n_kept),
+        **metrics.rank_metrics(rank, miss, np.asarray(batch.mask).sum(1), n_kept),
         **metrics.anomaly_metrics(ap, auroc),
         **pixel["metrics"],
     }

@@ -72,7 +72,8 @@ def map_place_chunks(
     """
     chunk = _balanced_chunk(n_places, place_chunk, multiple)
     n_chunks = -(-n_places // chunk)
-    starts = jnp.asarray(end_aligned_starts(n_places, chunk, n_chunks))  # (K,)
+    first = end_aligned_starts(n_places, chunk, n_chunks)
+    starts = jnp.asarray(first)  # (K,)
     if n_chunks == 1:
         return fn(jnp.int32(0), *args)
 
@@ -81,5 +82,5 @@ def map_place_chunks(
         return fn(start, *sl)
 
     outs = lax.map(one, starts)  # leaves (K, chunk, ...)
-    owner, off = owner_offsets(n_places, chunk, starts)
+    owner, off = owner_offsets(n_places, chunk, first)
     return jax.tree.map(lambda o: o[owner, off], outs)

@@ -46,6 +46,14 @@ def _ts(threshold: float | None) -> str:
     return "" if threshold is None else f", Ts={threshold:.4g}"
 
 
+def _survivors(s: dict) -> str:
+    """The share of query features the nuisance filter kept, and how many queries kept none."""
+    share = s.get("mean_survivor_share")
+    if share is None:
+        return "all"
+    return f"{100 * share:.1f} % of features kept; {s.get('no_survivors', 0)} queries kept none"
+
+
 def print_summary(s: dict) -> None:
     t = Table(title=f"placechange — {s['dataset']['sequence']}", show_header=False)
     t.add_column("key", style="bold")
@@ -61,7 +69,11 @@ def print_summary(s: dict) -> None:
         ),
         ("selection", s["settings"]["selection"]["name"]),
         ("queries", str(s["n_queries"])),
-        ("mean rank", f"{s['mean_rank']:.2f}"),
+        (
+            "mean rank",
+            f"{s['mean_rank']:.2f} ({s['misses']} misses; a miss ranks all features + 1)",
+        ),
+        ("survivors", _survivors(s)),
         ("median rank", f"{s['median_rank']:.1f}"),
         ("misses", str(s["misses"])),
         ("recall@1/10/100", f"{s['recall@1']:.2f} / {s['recall@10']:.2f} / {s['recall@100']:.2f}"),

@@ -1,0 +1,10 @@
+# The place memory and the anomaly predictor together: each query's two scores standardised
+# over its features and summed (docs/design.md §7).
+#   placechange anomaly=fused
+scorer: fused
+coreset: 1.0
+k: 1
+scope: place
+mining: other_places
+ratio: 1.0
+seed: ${seed}

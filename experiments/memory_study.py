@@ -1,0 +1,168 @@
+"""The place memory of issue 23 against the SVM, each option on the same queries, city by city.
+
+    python -m experiments.memory_study --cities 100,101,102,103,104 --out /tmp/mem_val
+    python -m experiments.memory_study --cities 0,1,2,3,4 --out /tmp/mem_test
+    python -m experiments.memory_study --cities 0 --out /tmp/mem_tsu_val -- dataset=pcd \\
+        dataset.root=PATH dataset.pairs=0:50
+    placechange-report /tmp/mem_val --ref 'anomaly=memory nuisance=off' [--metric ap]
+
+One pass per city through the pipeline's own stage functions (``pipeline.load_inputs`` …
+``run_queries``' scorers and ``evaluation.evaluate_queries``), so a variant that only changes the
+query stage (the change scorer's k and scope, the nuisance rule, Tn, the decision rule's cap)
+reuses the city's features, places and banks instead of retraining them as a Hydra multirun
+would. Each variant is written as a run directory ``OUT/<variant>/<city>/`` holding
+``summary.json``, ``queries.csv`` and ``.hydra/overrides.yaml`` (its overrides against the
+project's defaults), which ``placechange-report`` pairs like any Hydra run. About 3-5 min per
+default city on 2 cores with warm features (the memory's k-NN search is most of it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from placechange_jax import pipeline as P
+from placechange_jax.apps.hydra_app import CONF_DIR
+from placechange_jax.config import Config, register_configs
+from placechange_jax.evaluation import evaluate_queries, query_batch, select_places
+from placechange_jax.outputs.writers import write_queries_csv
+from placechange_jax.predictors.scoring import Scorer, anomaly_scores
+
+# The memory's options (one anomaly-score computation each) and, for each, the nuisance rules
+# evaluated on it: (overrides naming the scorer, [nuisance overrides ...]).
+RULES = {
+    "off": ["nuisance=off"],
+    "default": [],
+    "cap0.3": ["nuisance.max_drop=0.3"],
+    "cap0.5": ["nuisance.max_drop=0.5"],
+    "cap0.7": ["nuisance.max_drop=0.7"],
+    "tn10": ["nuisance.drop=percent", "nuisance.tn=10"],
+    "tn30": ["nuisance.drop=percent", "nuisance.tn=30"],
+    "tn50": ["nuisance.drop=percent", "nuisance.tn=50"],
+}
+SCORERS = {
+    "memory": (["anomaly=memory"], list(RULES)),
+    "memory_k3": (["anomaly=memory", "anomaly.k=3"], ["off", "default", "cap0.5"]),
+    "memory_nb": (["anomaly=memory", "anomaly.scope=neighbours"], ["off", "default", "cap0.5"]),
+    "memory_c25": (["anomaly=memory", "anomaly.coreset=0.25"], ["off", "default", "cap0.5"]),
+    "memory_c10": (["anomaly=memory", "anomaly.coreset=0.1"], ["off", "default", "cap0.5"]),
+    "fused": (["anomaly=fused"], ["off", "default", "cap0.5"]),
+    "svm": ([], ["off", "default", "cap0.5"]),
+}
+PAPER_BASELINE = ["experiment=paper", "row=baseline"]  # Table A's baseline (its own banks)
+
+
+def _compose(overrides: list[str]) -> Config:
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        dcfg = compose(config_name="config", overrides=overrides)
+    cfg = OmegaConf.to_object(dcfg)
+    return dataclasses.replace(cfg, output_dir=None)
+
+
+def _write(out: Path, overrides: list[str], cfg: Config, inputs, stage_batch, result) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / ".hydra").mkdir(exist_ok=True)
+    (out / ".hydra" / "overrides.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(overrides)))
+    summary = {
+        "dataset": {"name": cfg.dataset.name, "sequence": inputs.seq.name,
+                    "city_seed": cfg.dataset.city_seed if cfg.dataset.name == "synthetic" else None},
+        "settings": {"seed": cfg.seed, "anomaly": dataclasses.asdict(cfg.anomaly),
+                     "nuisance": dataclasses.asdict(cfg.nuisance)},
+        **result["metrics"],
+    }  # fmt: skip
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    write_queries_csv(out / "queries.csv", inputs.seq.images, stage_batch, result)
+
+
+def _banks(cfg: Config, inputs, feats, places, key, nuisance=True):
+    family = P.make_family(cfg.classifier)
+    nb = None
+    if nuisance and P.uses_nuisance(cfg):
+        nfam = P.make_family(cfg.classifier, cfg.nuisance.family)
+        nb = P.train_nuisance_bank(cfg, nfam, inputs, feats, places, jax.random.fold_in(key, 1))
+    return family, nb
+
+
+def study_city(city: int, extra: list[str], out: Path, only: set[str] | None) -> None:
+    base = [f"dataset.city_seed={city}", *extra]
+    cfg = _compose(base)
+    key = jax.random.key(cfg.seed)
+    inputs = P.load_inputs(cfg)
+    feats = P.extract_features(cfg, inputs)
+    places = P.discover_places(cfg, inputs, feats)
+    family, nb = _banks(cfg, inputs, feats, places, key)
+    place = select_places(inputs.queries.refs, places.of_frame, places.table.n_places,
+                          cfg.selection.name, cfg.selection.seed)  # fmt: skip
+    batch = query_batch(inputs.seq, feats.sift, inputs.queries, np.asarray(place),
+                        cfg.classifier.scaling)  # fmt: skip
+    nuisance = P.score_queries(P.make_family(cfg.classifier, cfg.nuisance.family), nb, batch.x,
+                               batch.place)  # fmt: skip
+    svm = memories = None
+    tag = f"{inputs.seq.name}-{city}"
+    for name, (scorer_over, rules) in SCORERS.items():
+        if only and name not in only:
+            continue
+        scfg = _compose([*base, *scorer_over])
+        scorer = Scorer.of(scfg.anomaly)
+        if scorer.uses_predictor and svm is None:
+            svm = P.train_anomaly_bank(
+                scfg, family, inputs, feats, places, jax.random.fold_in(key, 2)
+            )
+        memories = P.build_place_memory(scfg, feats, places) if scorer.uses_memory else None
+        anomaly = anomaly_scores(scorer, batch.x, batch.mask, batch.place, family=family, bank=svm,
+                                 memory=memories, scaling=scfg.classifier.scaling)  # fmt: skip
+        for rule in rules:
+            overrides = [*scorer_over, *RULES[rule]]
+            rcfg = _compose([*base, *overrides])
+            n = rcfg.nuisance
+            filt = nuisance if n.enabled else None
+            result = evaluate_queries(batch, anomaly, filt, n.tn if n.enabled else 0.0, n.drop,
+                                      n.max_drop)  # fmt: skip
+            label = "_".join([name, rule])
+            _write(out / label / tag, [*overrides, *base], rcfg, inputs, batch, result)
+            m = result["metrics"]
+            print(f"{tag} {label:24s} rank {m['mean_rank']:7.1f} AP {m.get('mean_ap') or 0:.3f} "
+                  f"AUROC {m.get('mean_auroc') or 0:.3f} r@1 {m['recall@1']:.2f} "
+                  f"kept {m['mean_survivor_share']:.2f}", flush=True)  # fmt: skip
+    if not only or "paper_baseline" in only:  # the paper's Table A baseline: its own SVM bank
+        pcfg = _compose([*base, *PAPER_BASELINE])
+        pinputs = P.Inputs(inputs.seq, None, inputs.queries, inputs.map_frames)
+        pplaces = P.discover_places(pcfg, pinputs, feats)
+        pfam = P.make_family(pcfg.classifier)
+        pbank = P.train_anomaly_bank(
+            pcfg, pfam, pinputs, feats, pplaces, jax.random.fold_in(key, 2)
+        )
+        pplace = select_places(inputs.queries.refs, pplaces.of_frame, pplaces.table.n_places,
+                               pcfg.selection.name, pcfg.selection.seed)  # fmt: skip
+        pbatch = query_batch(inputs.seq, feats.sift, inputs.queries, np.asarray(pplace),
+                             pcfg.classifier.scaling)  # fmt: skip
+        anomaly = P.score_queries(pfam, pbank, pbatch.x, pbatch.place)
+        result = evaluate_queries(pbatch, anomaly, None, 0.0)
+        _write(out / "paper_baseline" / tag, [*PAPER_BASELINE, *base], pcfg, inputs, pbatch, result)
+        m = result["metrics"]
+        print(f"{tag} {'paper_baseline':24s} rank {m['mean_rank']:7.1f} AP "
+              f"{m.get('mean_ap') or 0:.3f} AUROC {m.get('mean_auroc') or 0:.3f}", flush=True)  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cities", default="100,101,102,103,104")
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--only", default=None, help="scorers to run (comma-separated names)")
+    ap.add_argument("extra", nargs="*", help="overrides for every run (after --)")
+    args = ap.parse_args(argv)
+    register_configs()
+    only = set(args.only.split(",")) if args.only else None
+    for city in (int(c) for c in args.cities.split(",")):
+        study_city(city, args.extra, args.out, only)
+
+
+if __name__ == "__main__":
+    main()
