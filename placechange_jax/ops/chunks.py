@@ -72,7 +72,8 @@ def map_place_chunks(
     """
     chunk = _balanced_chunk(n_places, place_chunk, multiple)
     n_chunks = -(-n_places // chunk)
-    first = end_aligned_starts(n_places, chunk, n_chunks)  # host ints: owner_offsets is NumPy
+    first = end_aligned_starts(n_places, chunk, n_chunks)
+    starts = jnp.asarray(first)  # (K,)
     if n_chunks == 1:
         return fn(jnp.int32(0), *args)
 
@@ -80,6 +81,6 @@ def map_place_chunks(
         sl = jax.tree.map(lambda a: lax.dynamic_slice_in_dim(a, start, chunk, axis=0), args)
         return fn(start, *sl)
 
-    outs = lax.map(one, jnp.asarray(first))  # leaves (K, chunk, ...)
+    outs = lax.map(one, starts)  # leaves (K, chunk, ...)
     owner, off = owner_offsets(n_places, chunk, first)
     return jax.tree.map(lambda o: o[owner, off], outs)
