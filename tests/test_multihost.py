@@ -22,6 +22,7 @@ import os
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import jax
@@ -84,12 +85,20 @@ def _run_pair(tmp: Path, env: dict[str, str]) -> list[Path]:
                 procs.append(
                     subprocess.Popen(cmd, cwd=tmp, env=env, stdout=log, stderr=subprocess.STDOUT)
                 )
+        # Both watched together: one that fails ends the test at once (the other, waiting in a
+        # collective or at the shutdown barrier, is killed below), none outlives the deadline.
+        deadline = time.monotonic() + RUN_TIMEOUT_S
+        while any(p.poll() is None for p in procs):
+            for i, p in enumerate(procs):
+                if p.poll() not in (None, 0):
+                    pytest.fail(f"process {i} exited {p.returncode}:\n{_tail(logs[i])}")
+            if time.monotonic() > deadline:
+                pytest.fail(
+                    f"still running after {RUN_TIMEOUT_S} s:\n{_tail(logs[0])}\n{_tail(logs[1])}"
+                )
+            time.sleep(1)
         for i, p in enumerate(procs):
-            try:
-                rc = p.wait(timeout=RUN_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                pytest.fail(f"process {i} still running after {RUN_TIMEOUT_S} s:\n{_tail(logs[i])}")
-            assert rc == 0, f"process {i} exited {rc}:\n{_tail(logs[i])}"
+            assert p.returncode == 0, f"process {i} exited {p.returncode}:\n{_tail(logs[i])}"
     finally:
         for p in procs:
             if p.poll() is None:
