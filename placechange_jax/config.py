@@ -141,9 +141,7 @@ class ClassifierConfig:
     hidden: int = 64  # mlp only
     learning_rate: float = 1e-2  # mlp only
     place_chunk: int = 256  # places trained per compiled call (bounded memory)
-    threads: int = 0  # slices of places trained at once (threads or processes); 0 = one per core
-    workers: str = "threads"  # threads | processes (worker processes pinned one per core:
-    # faster for large banks once started; they start and compile in seconds)
+    threads: int = 0  # slices of places trained at once, one thread each; 0 = one per core
     max_points: int = 2048  # per-place cap on training points (subsample beyond it)
     # How both predictors' sets are subsampled beyond their caps (max_points, anomaly.ratio,
     # nuisance.max_negatives / max_experience): seeded = keyed by `seed` (the paper's runs) |
@@ -352,8 +350,6 @@ def validate(cfg: Config) -> Config:
         _fail("classifier.steps", c.steps, "must be >= 1")
     if c.threads < 0:
         _fail("classifier.threads", c.threads, "must be >= 0 (0 = one per core)")
-    if c.workers not in ("threads", "processes"):
-        _fail("classifier.workers", c.workers, "expected threads | processes")
     if c.c_points is not None and c.c_points < 1:
         _fail("classifier.c_points", c.c_points, "expected null or a number of points >= 1")
     if c.sampling not in ("seeded", "strided"):

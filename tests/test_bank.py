@@ -83,3 +83,21 @@ def test_remove_and_replace_places():
     upd = replace_places(bank, [4], new, [True])
     assert upd.trained.all() and float(np.asarray(upd.params.b)[4]) == 1.0
     np.testing.assert_array_equal(np.asarray(upd.params.w)[:4], bank.params.w[:4])
+
+
+def test_a_bank_recorded_with_classifier_workers_still_retrains(tmp_path):
+    # Banks trained while the worker-process pool existed record `classifier.workers`; the
+    # option is gone, and `placechange-bank add/retrain` must still read their config.
+    import dataclasses
+    import json
+    import types
+
+    from placechange_jax.apps.bank import bank_config
+    from placechange_jax.config import Config, DatasetConfig, PathsConfig
+
+    recorded = json.loads(json.dumps(dataclasses.asdict(Config())))
+    recorded["classifier"]["workers"] = "processes"
+    old = types.SimpleNamespace(manifest={"config": recorded})
+    paths = PathsConfig(root=str(tmp_path), data_dir=str(tmp_path), cache_dir=str(tmp_path))
+    cfg = bank_config(old, DatasetConfig(), paths, None)
+    assert cfg.classifier == Config().classifier

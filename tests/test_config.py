@@ -91,7 +91,6 @@ def test_wrong_key_or_type_fails_at_start(override):
         ({"upd.num_places": 0}, "upd.num_places"),
         ({"dataset.name": "folder"}, "dataset.root"),
         ({"classifier.c": -1.0}, "classifier.c"),
-        ({"classifier.workers": "gpu"}, "classifier.workers"),
         ({"selection.name": "gps"}, "selection.name"),
         ({"experiment.tn_sweep": (10.0, 120.0)}, "experiment.tn_sweep"),
     ],

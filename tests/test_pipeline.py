@@ -177,17 +177,6 @@ def test_mlp_family_runs_end_to_end(home):
     assert bank.nuisance is not None and bank.anomaly.trained.shape == (s["n_places"],)
 
 
-def test_worker_processes_train_the_same_banks(tiny_summary, home):
-    s = pipeline.run(
-        _cfg(home, home / "procs", **{"classifier.workers": "processes",
-                                      "experiment.tn_sweep": (10.0, 50.0)})
-    )  # fmt: skip
-    assert s["settings"]["classifier"]["workers"] == "processes"
-    # Same solver, same data: the ranks agree up to a rare flip from last-bit differences.
-    assert s["mean_rank"] == pytest.approx(tiny_summary["mean_rank"], abs=0.05)
-    assert s["n_queries"] == tiny_summary["n_queries"]
-
-
 def test_nuisance_options_reach_the_stages(home):
     s = pipeline.run(
         _cfg(home, home / "options", **{"nuisance.positives": "unmatched",

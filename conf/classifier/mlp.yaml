@@ -8,8 +8,7 @@ steps: 300
 hidden: 64
 learning_rate: 1e-2
 place_chunk: 256
-threads: 0
-workers: threads  # or processes: worker processes pinned one per core (large banks)
+threads: 0  # slices of places trained at once, one thread each (0 = one per core)
 max_points: 2048
 # strided: evenly spaced rows in frame order beyond the caps, the same sets whatever `seed` (a
 # retrained bank gives the same answer); seeded: a sample keyed by `seed` (the paper's runs).

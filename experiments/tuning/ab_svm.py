@@ -41,7 +41,7 @@ def _load(path: str):
     """The solver at ``path`` as module ``svm_base``: a package folder or a single ``svm.py``.
 
     A package's own modules import each other relatively, so they load as ``svm_base.*`` too;
-    what they import absolutely (``placechange_jax.runtime.procs``, ``.spread``) is the installed one.
+    what they import absolutely (``placechange_jax.runtime.spread``) is the installed one.
     """
     folder = Path(path)
     if folder.is_dir():

@@ -1,11 +1,11 @@
 """Run: ``python -m experiments.tuning.bench_svm [--quick]`` (about 2-4 minutes; --quick seconds).
 
 SVM-bank benchmark rows: ours (one compiled call) vs a scikit-learn ``LinearSVC`` loop. Ours =
-``train_svm_bank_processes``: one compiled dual-CD call per slice of places, a slice per core, each
-in a worker process pinned to its core (``placechange_jax.runtime.procs``), with the solver's defaults
-(16-place cache blocks; four full sweeps, then working-set phases). The time includes copying the
-inputs into the workers' shared memory. ``--threads`` times ``train_svm_bank_threaded`` (the slices
-from threads of this process) instead.
+``train_svm_bank_threaded``: one compiled dual-CD call per slice of places, a slice per core,
+each dispatched from its own thread (``placechange_jax.runtime.spread``), with the solver's
+defaults (16-place cache blocks; four full sweeps, then working-set phases). (Until issue 22 the
+rows were timed in a pool of worker processes pinned one per core, since removed:
+``docs/notes/worker-pool.md``.)
 
 ``experiments/bench_ops.py`` imports :func:`case_svm_256` and :func:`case_svm_1731` and prints
 them in its table. Data: per place, two overlapping classes of L2-normalised non-negative 128-d
@@ -35,24 +35,17 @@ import numpy as np
 
 from experiments.benchutil import matmul_gflops, peak_rss_mb, time_interleaved
 from placechange_jax.ops.svm import (
-    DCD_BLOCK,
     SVMParams,
     svm_objective,
     svm_scores,
     svmlight_c,
     train_svm_bank,
 )
-from placechange_jax.runtime import procs
-from placechange_jax.runtime.spread import (
-    default_slices,
-    process_place_slices,
-    slice_args,
-    thread_place_slices,
-)
+from placechange_jax.runtime.spread import default_slices, slice_args, thread_place_slices
 
 
 def _svm_slice(x, y, mask, c, *, key, **kwargs):
-    """One slice of the SVM bank, in a thread or in a worker process (module-level)."""
+    """One slice of the SVM bank, in its thread."""
     return train_svm_bank(x, y, mask, c, key, **kwargs)
 
 
@@ -60,14 +53,6 @@ def train_svm_bank_threaded(x, y, mask, c, **kwargs):
     """The SVM bank over one thread per core (``runtime.spread.thread_place_slices``)."""
     fn = functools.partial(_svm_slice, key=jax.random.PRNGKey(0), **kwargs)
     return thread_place_slices(fn, slice_args(x, y, mask, c), x.shape[0])
-
-
-def train_svm_bank_processes(x, y, mask, c, **kwargs):
-    """The SVM bank over the pinned worker processes (``runtime.spread.process_place_slices``)."""
-    kw = {"key": procs.portable_key(jax.random.PRNGKey(0)), **kwargs}
-    return process_place_slices(
-        _svm_slice, slice_args(x, y, mask, c), x.shape[0], kw, multiple=DCD_BLOCK
-    )
 
 
 SEP = 0.15  # class separation: smaller = more overlap
@@ -98,11 +83,6 @@ def _solver_defaults() -> str:
     return ", ".join(f"{k}={params[k].default}" for k in names)
 
 
-def _workers_peak_mb() -> str:
-    """Peak resident memory (VmHWM) of each SVM worker process, in MiB."""
-    return " + ".join(f"{m:.0f}" for m in procs.pool().peak_rss_mb())
-
-
 def _peer_fit(xn: np.ndarray, yn: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray]:
     """The peer: one scikit-learn LinearSVC per place. Returns w (P, D), b (P,)."""
     from sklearn.svm import LinearSVC
@@ -117,12 +97,11 @@ def _peer_fit(xn: np.ndarray, yn: np.ndarray, c: float) -> tuple[np.ndarray, np.
     return w, b
 
 
-def _case(name: str, p: int, n: int, d: int, *, repeats: int, threads: bool = False) -> dict:
+def _case(name: str, p: int, n: int, d: int, *, repeats: int) -> dict:
     x, y = make_places(jax.random.PRNGKey(0), p, n, d)
     mask = jnp.ones((p, n), bool)
     c = svmlight_c(x, mask)
-    train = train_svm_bank_threaded if threads else train_svm_bank_processes
-    fit = lambda: train(x, y, mask, c, return_info=True)
+    fit = lambda: train_svm_bank_threaded(x, y, mask, c, return_info=True)
     xn, yn = np.asarray(x), np.asarray(y)  # zero-copy views of the CPU buffers
     cf = float(c)
     times, results = time_interleaved(
@@ -156,48 +135,39 @@ def _case(name: str, p: int, n: int, d: int, *, repeats: int, threads: bool = Fa
         "floor_s": floor_s,
         "notes": (
             f"P={p} N={n} D={d} C={cf:.3g} solver defaults ({_solver_defaults()}), "
-            + (
-                f"places in {default_slices(p)} slices from threads of this process; "
-                if threads
-                else f"places in slices of whole 16-place blocks ({procs.SLICES_PER_WORKER} per worker) "
-                f"handed to "
-                f"{len(procs.usable_cores())} worker processes pinned one per core as they "
-                f"free up, input copy included; "
-            )
-            + f"ours and peer timed in the same process on the same data and C; objective ours/peer "
+            f"places in {default_slices(p)} slices from threads of this process; "
+            f"ours and peer timed in the same process on the same data and C; objective ours/peer "
             f"max {ratio.max():.4f} mean {ratio.mean():.4f}; sign agreement min {same.min():.4f}; "
             f"dcd epochs median {np.median(epochs):.0f} max {epochs.max()}; "
             f"floor = one dual-CD pass (4PN(D+1) flops); {repeats} rounds, ours and peer interleaved "
             f"(order alternating), speedup per round median {np.median(per_round):.2f} "
             f"(min {per_round.min():.2f}, max {per_round.max():.2f}); "
             f"peak RSS so far {peak_rss_mb():.0f} MiB in this process"
-            + ("" if threads else f", {_workers_peak_mb()} MiB in the workers")
         ),
     }
 
 
-def case_svm_256(quick: bool = False, threads: bool = False) -> dict:
+def case_svm_256(quick: bool = False) -> dict:
     """256 places x 2,048 points x 128 (quick: 32 x 512 x 128)."""
     if quick:
-        return _case("svm_bank_32x512x128", 32, 512, 128, repeats=5, threads=threads)
-    return _case("svm_bank_256x2048x128", 256, 2048, 128, repeats=5, threads=threads)
+        return _case("svm_bank_32x512x128", 32, 512, 128, repeats=5)
+    return _case("svm_bank_256x2048x128", 256, 2048, 128, repeats=5)
 
 
-def case_svm_1731(quick: bool = False, threads: bool = False) -> dict:
+def case_svm_1731(quick: bool = False) -> dict:
     """1,731 places x 1,000 points x 128, in 16-place blocks (quick: 173 x 200 x 128)."""
     if quick:
-        return _case("svm_bank_173x200x128", 173, 200, 128, repeats=5, threads=threads)
-    return _case("svm_bank_1731x1000x128", 1731, 1000, 128, repeats=5, threads=threads)
+        return _case("svm_bank_173x200x128", 173, 200, 128, repeats=5)
+    return _case("svm_bank_1731x1000x128", 1731, 1000, 128, repeats=5)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small sizes (seconds)")
     ap.add_argument("--only", choices=["256", "1731"], default=None)
-    ap.add_argument("--threads", action="store_true", help="time train_svm_bank_threaded")
     args = ap.parse_args()
     cases = {"256": case_svm_256, "1731": case_svm_1731}
-    rows = [f(args.quick, args.threads) for k, f in cases.items() if args.only in (None, k)]
+    rows = [f(args.quick) for k, f in cases.items() if args.only in (None, k)]
     for r in rows:
         print(json.dumps(r))
 

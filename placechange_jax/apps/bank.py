@@ -44,6 +44,10 @@ __all__ = ["OPS", "BankAppConfig", "bank_op", "bank_config", "train_places"]
 
 OPS = ("info", "versions", "restore", "remove", "add", "retrain")
 
+# Settings an older bank's recorded config may still hold, dropped before it is read: the
+# worker-process pool and its `classifier.workers` option are gone (docs/notes/worker-pool.md).
+RETIRED_KEYS = (("classifier", "workers"),)
+
 
 @dataclass(frozen=True)
 class BankAppConfig:
@@ -61,7 +65,11 @@ class BankAppConfig:
 
 def bank_config(bank: B.Bank, dataset: DatasetConfig, paths: PathsConfig, sets: Any) -> Config:
     """The config that trains places like the bank's: its recorded config, a new dataset."""
-    base = OmegaConf.merge(schema(Config), bank.manifest["config"])
+    recorded = dict(bank.manifest["config"])
+    for group, key in RETIRED_KEYS:
+        if isinstance(recorded.get(group), dict) and key in recorded[group]:
+            recorded[group] = {k: v for k, v in recorded[group].items() if k != key}
+    base = OmegaConf.merge(schema(Config), recorded)
     cfg: Config = OmegaConf.to_object(base)
     cfg = dataclasses.replace(cfg, dataset=dataset, paths=paths, output_dir=None)
     changes = {}

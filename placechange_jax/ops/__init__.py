@@ -2,8 +2,8 @@
 
 NBNN image-to-class distances, mutual-NN matching, farthest-point mining and the hinge-loss SVM
 bank. Every kernel is compiled once per shape; masked-out rows never win and never count.
-``spread`` cuts a bank's places into chunks (in one call) or slices over threads and the pinned
-worker processes of ``procs`` (host-level).
+``chunks`` cuts a bank's places into chunks inside one call; host-level slicing over threads and
+devices is ``placechange_jax.runtime``'s.
 """
 
 from .matching import farthest_points, mutual_nn, mutual_nn_batch, sq_l2_distances

@@ -4,7 +4,7 @@ Places are independent, so a bank of P places can be cut anywhere along its lead
 :func:`map_place_chunks` (traceable) ``lax.map``s over chunks of at most ``place_chunk`` places;
 every chunk has one size, the last one aligned to the end (overlapping its neighbour) instead of
 padding P, so the function compiles once and the inputs are never copied whole. Host-level
-slicing over threads, processes and devices is :mod:`placechange_jax.runtime`'s.
+slicing over threads and devices is :mod:`placechange_jax.runtime`'s.
 """
 
 from __future__ import annotations

@@ -33,9 +33,6 @@ class ClassifierFamily(NamedTuple):
       loss: ``loss(params, x (N, D), y (N,), mask (N,), c) -> ()`` objective to minimise.
       fit: optional exact bank solver ``fit(x (P, N, D), y, mask, c (P,), key, *, tol,
         place_chunk) -> (params stacked on P, trained (P,))``; ``None`` = generic optax loop.
-      recipe: how to build the family again elsewhere, ``("module:factory", ((arg, value),
-        ...))``, so worker processes can (``predictors.train.train_bank_processes``); ``None``
-        for a family built by hand (threads only).
     """
 
     name: str
@@ -43,7 +40,6 @@ class ClassifierFamily(NamedTuple):
     apply: Callable[[Any, jax.Array], jax.Array]
     loss: Callable[..., jax.Array]
     fit: Callable[..., tuple[Any, jax.Array]] | None = None
-    recipe: tuple[str, tuple[tuple[str, Any], ...]] | None = None
 
 
 def _hinge_terms(scores: jax.Array, y: jax.Array, mask: jax.Array, loss: str) -> jax.Array:
@@ -90,8 +86,7 @@ def linear_svm(loss: str = "hinge", intercept_scaling: float = 1.0) -> Classifie
         )
         return svm.SVMParams(p.w, p.b), p.trained
 
-    recipe = (f"{__name__}:linear_svm", (("loss", loss), ("intercept_scaling", intercept_scaling)))
-    return ClassifierFamily("linear_svm", init, apply, objective, fit, recipe)
+    return ClassifierFamily("linear_svm", init, apply, objective, fit)
 
 
 class _MLP(nn.Module):
@@ -128,14 +123,7 @@ def mlp(hidden: int = 64, loss: str = "hinge") -> ClassifierFamily:
         )
         return 0.5 * decay + c * _hinge_terms(apply(params, x), y, mask, loss)
 
-    return ClassifierFamily(
-        "mlp",
-        init,
-        apply,
-        objective,
-        None,
-        (f"{__name__}:mlp", (("hidden", hidden), ("loss", loss))),
-    )
+    return ClassifierFamily("mlp", init, apply, objective)
 
 
 FAMILIES = ("linear_svm", "mlp")

@@ -19,12 +19,12 @@ import optax
 from jax import lax
 
 from placechange_jax.ops.chunks import map_place_chunks
-from placechange_jax.ops.svm import DCD_BLOCK, svmlight_c
+from placechange_jax.ops.svm import svmlight_c
 from placechange_jax.predictors.families import ClassifierFamily
 from placechange_jax.predictors.sets import TrainingSets, gather
-from placechange_jax.runtime import procs, shard
+from placechange_jax.runtime import shard
 from placechange_jax.runtime.budget import per_chunk
-from placechange_jax.runtime.spread import process_place_slices, slice_args, thread_place_slices
+from placechange_jax.runtime.spread import slice_args, thread_place_slices
 
 SOLVERS = ("auto", "optax")
 
@@ -203,50 +203,6 @@ def train_bank_threaded(
     return thread_place_slices(fn, args, x.shape[0], threads)
 
 
-def train_bank_processes(
-    family: ClassifierFamily,
-    x: jax.Array,
-    y: jax.Array,
-    mask: jax.Array | None,
-    c: jax.Array | float,
-    key: jax.Array,
-    *,
-    processes: int | None = None,
-    first_place: int = 0,
-    **kwargs: Any,
-) -> BankFit:
-    """:func:`train_bank` on slices of the place axis spread over worker processes pinned one
-    per core (default one per usable core; ``runtime.spread.process_place_slices``).
-
-    Faster than :func:`train_bank_threaded` for large banks (one XLA computation per core
-    instead of two sharing a thread pool) once the workers have started and compiled (seconds,
-    once per shape). Each worker rebuilds the family from ``family.recipe``; slices are whole
-    16-place blocks (the linear SVM's cache blocks). All slices share ``key`` and each place
-    keeps its index in the bank (``place_index``), so every family gives one
-    :func:`train_bank` call's result (up to the last bits of the compiled code).
-
-    Raises:
-      ValueError: the family has no recipe (built by hand): use :func:`train_bank_threaded`.
-    """
-    if family.recipe is None:
-        raise ValueError(
-            f"train_bank_processes: family {family.name!r} has no recipe, so worker processes "
-            "cannot build it; use train_bank_threaded"
-        )
-    return process_place_slices(
-        _train_family_slice,
-        (*slice_args(x, y, mask, c), first_place + np.arange(x.shape[0], dtype=np.int32)),
-        x.shape[0],
-        {
-            "recipe": family.recipe,
-            "key": procs.portable_key(key),
-            "kwargs": tuple(sorted(kwargs.items())),
-        },
-        processes=processes,
-        multiple=DCD_BLOCK,  # whole cache blocks of the linear SVM
-    )
-
-
 def train_bank_sharded(
     family: ClassifierFamily,
     x: jax.Array,
@@ -275,12 +231,6 @@ def train_bank_sharded(
 
 def _train_family_sharded(x, y, mask, c, index, key, *, family, kwargs):
     """One device's places (inside ``shard_map``)."""
-    return train_bank(family, x, y, mask, c, key, place_index=index, **dict(kwargs))
-
-
-def _train_family_slice(x, y, mask, c, index, *, recipe, key, kwargs):
-    """One slice in a worker process: the family rebuilt from its recipe, then trained."""
-    family = procs.resolve(recipe[0])(**dict(recipe[1]))
     return train_bank(family, x, y, mask, c, key, place_index=index, **dict(kwargs))
 
 
@@ -319,8 +269,7 @@ def train_sets(
     compiles once whatever the number of places. A chunk holds at most ``classifier.place_chunk``
     places and no more than fit ``max_bytes`` (``compute.max_bytes``: the gathered uint8 rows,
     their float32 scaling and the device copy, ~13 bytes per descriptor entry). ``shard``: each
-    chunk's places are spread over every device (``compute.shard``) instead of threads or
-    worker processes.
+    chunk's places are spread over every device (``compute.shard``) instead of threads.
     """
     n_places = sets.rows.shape[0]
     place_bytes = _GATHER_BYTES * sets.rows.shape[1] * pool.shape[1]
@@ -340,8 +289,6 @@ def train_sets(
             c = c * cfg.c_points / np.maximum(mask.sum(axis=1), 1)
         if shard:
             train, slices = train_bank_sharded, {}
-        elif cfg.workers == "processes":
-            train, slices = train_bank_processes, {"processes": cfg.threads or None}
         else:
             train, slices = train_bank_threaded, {"threads": cfg.threads}
         fit = train(

@@ -1,17 +1,15 @@
 """How a bank's places are spread over the cores: slices outside one compiled call.
 
 Places are independent, so a bank of P places can be cut anywhere along its leading axis
-(inside one call: :func:`placechange_jax.ops.chunks.map_place_chunks`):
-
-* :func:`thread_place_slices` (host-level): one compiled call per slice, each dispatched from its
-  own Python thread;
-* :func:`process_place_slices` (host-level): slices spread over worker processes pinned one per
-  core (:mod:`placechange_jax.runtime.procs`), the fastest on a multi-core CPU.
+(inside one call: :func:`placechange_jax.ops.chunks.map_place_chunks`); here
+:func:`thread_place_slices` (host-level) runs one compiled call per slice, each dispatched from
+its own Python thread.
 
 Every cut has one size, the last piece aligned to the end (overlapping its neighbour) instead of
 padding P, so each function compiles once and the inputs are never copied whole. The SVM bank
 (:mod:`placechange_jax.ops.svm`) and the family banks (:mod:`placechange_jax.predictors.train`)
-use these alike. ``docs/notes/worker-pool.md`` has the measurements behind the defaults.
+use it alike. ``docs/notes/worker-pool.md`` has the measurements behind the defaults (and
+why the worker-process pool that once sat beside the threads was removed).
 """
 
 from __future__ import annotations
@@ -25,7 +23,6 @@ import jax
 import jax.numpy as jnp
 
 from placechange_jax.ops.chunks import end_aligned_starts, owner_offsets
-from placechange_jax.runtime import procs
 
 
 def default_slices(n_places: int) -> int:
@@ -74,33 +71,6 @@ def thread_place_slices(
     owner, off = owner_offsets(n_places, size, starts)
     stacked = jax.tree.map(lambda *leaves: jnp.stack(leaves), *outs)  # (k, size, ...)
     return jax.tree.map(lambda o: o[owner, off], stacked)
-
-
-def process_place_slices(
-    fn: Callable[..., Any],
-    args: tuple,
-    n_places: int,
-    kwargs: dict[str, Any],
-    *,
-    processes: int | None = None,
-    slices: int | None = None,
-    multiple: int = 1,
-) -> Any:
-    """``fn(*slice_args, **kwargs)`` on slices of the place axis over pinned worker processes.
-
-    The process-wide :func:`placechange_jax.runtime.procs.pool` of ``processes`` workers (default one
-    per usable core) runs the slices (``slices``, default ``procs.SLICES_PER_WORKER`` per worker,
-    each a multiple of ``multiple`` places where P allows); a worker that finishes a slice takes
-    the next. ``fn`` must be a module-level function and ``kwargs`` must pickle (a PRNG key as
-    :func:`placechange_jax.runtime.procs.portable_key`). Host-level: not traceable.
-
-    Returns:
-      ``fn``'s pytree with a leading (P,) axis, as arrays on the default device.
-    """
-    out = procs.pool(processes).map_slices(
-        fn, args, n_places, kwargs, slices=slices, multiple=multiple
-    )
-    return jax.tree.map(jnp.asarray, out)
 
 
 def slice_args(x, y, mask, c) -> tuple:

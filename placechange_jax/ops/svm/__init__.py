@@ -6,7 +6,7 @@ the same function as scikit-learn's ``LinearSVC``, so the two compare directly).
 duality-gap certificate (:mod:`.dcd`, its XLA:CPU building blocks in :mod:`.primitives`), and
 ``"optax"``, primal L-BFGS (:mod:`.lbfgs`). Memory stays bounded: places go a block or a chunk
 at a time through ``lax.map``, the last one aligned to the end, so ``x`` is never padded or
-copied whole. Host-level spreading over threads, processes and devices is
+copied whole. Host-level spreading over threads and devices is
 :mod:`placechange_jax.predictors.train`'s (with the ``linear_svm`` family). What was tuned, measured and dropped:
 ``docs/notes/svm-solver.md``.
 """
