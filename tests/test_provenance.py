@@ -8,6 +8,7 @@ import platform
 import shutil
 import subprocess
 from importlib import metadata
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -83,7 +84,10 @@ def test_provenance_is_json_and_names_this_checkout():
     assert set(p) >= {"git", "versions", "devices", "cpu"}
     assert p["cpu"]["cores"] == os.cpu_count()
     git = p["git"]
-    if git["commit"] is not None:  # the tests normally run from the checkout itself
+    checkout = (Path(__file__).resolve().parents[1] / ".git").exists()  # a worktree: a file
+    if checkout:  # the tests normally run from the checkout itself: it must be named
+        assert git["commit"] is not None, git
+    if git["commit"] is not None:
         assert len(git["commit"]) == 40 and isinstance(git["dirty"], bool)
     else:
         assert "error" in git

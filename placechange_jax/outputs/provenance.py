@@ -18,7 +18,7 @@ from typing import Any
 
 __all__ = ["cpu_model", "devices", "git_state", "provenance", "versions"]
 
-PACKAGE_DIR = Path(__file__).resolve().parent
+PACKAGE_DIR = Path(__file__).resolve().parents[1]  # placechange_jax/, which holds __init__.py
 
 _LIBRARIES = ("jax", "jaxlib", "numpy", "flax", "optax")
 
