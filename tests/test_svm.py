@@ -432,6 +432,10 @@ def test_place_chunks_are_balanced_and_cover_every_place(p, chunk, multiple, siz
         lambda start, a: a * 2 + start * 0, (jnp.arange(p, dtype=jnp.float32),), p, chunk, multiple
     )
     np.testing.assert_array_equal(np.asarray(out), 2 * np.arange(p))
+    # inside jit too, as every bank trainer calls it (the chunk starts must stay host values)
+    jitted = jax.jit(lambda a: svm.map_place_chunks(lambda s, b: b * 2, (a,), p, chunk, multiple))
+    np.testing.assert_array_equal(np.asarray(jitted(jnp.arange(p, dtype=jnp.float32))),
+                                  2 * np.arange(p))  # fmt: skip
 
 
 def test_working_set_converges_when_free_points_outnumber_it():

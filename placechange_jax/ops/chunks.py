@@ -72,7 +72,7 @@ def map_place_chunks(
     """
     chunk = _balanced_chunk(n_places, place_chunk, multiple)
     n_chunks = -(-n_places // chunk)
-    starts = jnp.asarray(end_aligned_starts(n_places, chunk, n_chunks))  # (K,)
+    starts = end_aligned_starts(n_places, chunk, n_chunks)  # K host ints: jit-safe below
     if n_chunks == 1:
         return fn(jnp.int32(0), *args)
 
@@ -80,6 +80,6 @@ def map_place_chunks(
         sl = jax.tree.map(lambda a: lax.dynamic_slice_in_dim(a, start, chunk, axis=0), args)
         return fn(start, *sl)
 
-    outs = lax.map(one, starts)  # leaves (K, chunk, ...)
+    outs = lax.map(one, jnp.asarray(starts, jnp.int32))  # leaves (K, chunk, ...)
     owner, off = owner_offsets(n_places, chunk, starts)
     return jax.tree.map(lambda o: o[owner, off], outs)
