@@ -52,6 +52,7 @@ from placechange_jax.predictors.train import (
     train_sets,
 )
 from placechange_jax.runtime.files import atomic_write, write_json
+from placechange_jax.runtime.progress import track
 from placechange_jax.runtime.shard import initialize_distributed, use_sharding
 
 __all__ = ["PipelineError", "make_family", "run", "with_output_dir"]
@@ -348,11 +349,9 @@ def run_queries(
     )
     tn = cfg.nuisance.tn if cfg.nuisance.enabled else 0.0
     drop = cfg.nuisance.drop
-    result = evaluate_queries(batch, anomaly, nuisance, tn, drop)
-    sweep = {
-        f"{t:g}": evaluate_queries(batch, anomaly, nuisance, t, drop)["metrics"]
-        for t in cfg.experiment.tn_sweep
-    }
+    tns = track([tn, *cfg.experiment.tn_sweep], f"{len(batch.frames)} queries at each Tn")
+    result, *swept = [evaluate_queries(batch, anomaly, nuisance, t, drop) for t in tns]
+    sweep = {f"{t:g}": r["metrics"] for t, r in zip(cfg.experiment.tn_sweep, swept, strict=True)}
     return QueryStage(batch, anomaly, nuisance, tn, result, sweep)
 
 

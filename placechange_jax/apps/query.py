@@ -17,7 +17,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -25,7 +24,6 @@ from typing import Any, NamedTuple
 import cv2
 import jax.numpy as jnp
 import numpy as np
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from placechange_jax import bank as B
 from placechange_jax.apps.hydra_app import hydra_main, register_schema
@@ -36,6 +34,7 @@ from placechange_jax.features import lcf as L
 from placechange_jax.features import sift as S
 from placechange_jax.features.store import FeatureError, sift_from_frames
 from placechange_jax.ops.nbnn import nbnn_distances
+from placechange_jax.runtime.progress import progress_bar
 
 __all__ = ["QueryConfig", "Selection", "keyframe_places", "pose_places", "query"]
 
@@ -124,17 +123,12 @@ def _settings(manifest: dict, what: str, cls: type) -> Any:
     return cls(**given)
 
 
-def _progress(on: bool) -> Progress:
-    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                    TimeElapsedColumn(), disable=not on or not sys.stderr.isatty())  # fmt: skip
-
-
 def extract(paths: list[Path], sift_cfg: SiftConfig, lcf_cfg: LCFConfig | None, size, progress):
     """SIFT of every image (and its LCF grid when ``lcf_cfg``); ConfigError naming a bad file."""
     detector, dense = S.make_detector(sift_cfg), cv2.SIFT_create()
     per_frame, grids = [], []
-    with _progress(progress and len(paths) > 1) as bar:
-        task = bar.add_task("query images", total=len(paths))
+    with progress_bar("query images", len(paths), unit="images",
+                      enabled=progress and len(paths) > 1) as advance:  # fmt: skip
         for i, p in enumerate(paths):
             try:
                 per_frame.append(S.sift_image(p, i, sift_cfg, detector))
@@ -144,7 +138,7 @@ def extract(paths: list[Path], sift_cfg: SiftConfig, lcf_cfg: LCFConfig | None, 
                     grids.append(L.lcf_chunk([p], i, lcf_cfg, size)["grid"][0])
             except FeatureError as e:
                 raise ConfigError(f"images[{i}]={p}: {e}") from e
-            bar.advance(task)
+            advance()
     grid = None if lcf_cfg is None else np.stack(grids).astype(L.storage_dtype(lcf_cfg))
     return sift_from_frames(per_frame, S.sift_identity(sift_cfg)), grid
 

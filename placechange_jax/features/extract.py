@@ -29,7 +29,6 @@ import datetime
 import multiprocessing as mp
 import os
 import shutil
-import sys
 from collections.abc import Callable
 from collections.abc import Sequence as Seq
 from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
@@ -37,21 +36,12 @@ from pathlib import Path
 from typing import Any
 
 import cv2
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    ProgressColumn,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
-from rich.text import Text
 
 from placechange_jax.config import FeaturesConfig, SiftConfig
 from placechange_jax.data.sequence import Sequence
 from placechange_jax.features import lcf, sift, store
 from placechange_jax.features.store import FeatureError, LCFGrid, SiftFeatures
+from placechange_jax.runtime.progress import progress_bar
 
 __all__ = ["extract_lcf", "extract_lcf_images", "extract_sift", "extract_sift_images"]
 
@@ -144,26 +134,6 @@ def _n_workers(cfg: FeaturesConfig, what: str, ext_cfg: Any, n_pending: int) -> 
     return max(1, min(workers, n_pending))
 
 
-class _RateColumn(ProgressColumn):
-    """Frames per second."""
-
-    def render(self, task: Any) -> Text:
-        speed = task.finished_speed or task.speed
-        return Text("-- frames/s" if speed is None else f"{speed:.1f} frames/s")
-
-
-def _progress(cfg: FeaturesConfig) -> Progress:
-    return Progress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        _RateColumn(),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-        disable=not cfg.progress or not sys.stdout.isatty(),
-    )
-
-
 def _extract(
     seq: Sequence,
     what: str,
@@ -219,9 +189,9 @@ def _extract(
         ]
         done = n - sum(len(t[3]) for t in tasks)
         workers = _n_workers(cfg, what, ext_cfg, len(tasks))
-        with _progress(cfg) as bar:
-            task = bar.add_task(f"{what} {seq.name}", total=n, completed=done)
-            _run_tasks(tasks, workers, lambda k: bar.advance(task, k))
+        with progress_bar(f"{what} {seq.name}", n, completed=done, unit="frames",
+                          enabled=cfg.progress) as advance:  # fmt: skip
+            _run_tasks(tasks, workers, advance)
         merge = store.merge_sift_chunks if what == "sift" else store.merge_lcf_chunks
         n_rows = merge(entry, len(ranges))
         meta = {

@@ -29,6 +29,7 @@ from placechange_jax.ops import farthest_points, mutual_nn_batch
 from placechange_jax.ops.matching import track_lengths
 from placechange_jax.predictors.scaling import scale_descriptors
 from placechange_jax.runtime.budget import per_chunk
+from placechange_jax.runtime.progress import progress_bar, track
 
 __all__ = [
     "RowPool",
@@ -256,19 +257,23 @@ def match_links(
     size = np.maximum(np.maximum(counts[a_frames], counts[b_frames]), 1)
     bucket = -(-size // multiple) * multiple
     kwargs = {} if ratio is None else {"ratio": ratio, "symmetric": symmetric}
-    for fmax in np.unique(bucket):
-        sel = np.flatnonzero(bucket == fmax)
-        fit = per_chunk(12 * int(fmax) * (int(fmax) + descriptors.shape[1]), max_bytes, batch)
-        for s in range(0, len(sel), fit):
-            pairs = sel[s : s + fit]
-            fa = _pad_index(a_frames[pairs], fit)
-            fb = _pad_index(b_frames[pairs], fit)
-            valid_pair = np.arange(fit) < len(pairs)
-            da, ma, ra = _padded(descriptors, offsets, fa, int(fmax), valid_pair)
-            db, mb, rb = _padded(descriptors, offsets, fb, int(fmax), valid_pair)
-            idx = np.asarray(mutual_nn_batch(jnp.asarray(da), jnp.asarray(db), ma, mb, **kwargs))
-            hit = idx >= 0  # (batch, fmax) a-side matches
-            nxt[ra[hit]] = np.take_along_axis(rb, np.maximum(idx, 0), 1)[hit]
+    with progress_bar("matching successive frames", len(a_frames), unit="pairs") as advance:
+        for fmax in np.unique(bucket):
+            sel = np.flatnonzero(bucket == fmax)
+            fit = per_chunk(12 * int(fmax) * (int(fmax) + descriptors.shape[1]), max_bytes, batch)
+            for s in range(0, len(sel), fit):
+                pairs = sel[s : s + fit]
+                fa = _pad_index(a_frames[pairs], fit)
+                fb = _pad_index(b_frames[pairs], fit)
+                valid_pair = np.arange(fit) < len(pairs)
+                da, ma, ra = _padded(descriptors, offsets, fa, int(fmax), valid_pair)
+                db, mb, rb = _padded(descriptors, offsets, fb, int(fmax), valid_pair)
+                idx = np.asarray(
+                    mutual_nn_batch(jnp.asarray(da), jnp.asarray(db), ma, mb, **kwargs)
+                )
+                hit = idx >= 0  # (batch, fmax) a-side matches
+                nxt[ra[hit]] = np.take_along_axis(rb, np.maximum(idx, 0), 1)[hit]
+                advance(len(pairs))
     return nxt
 
 
@@ -377,7 +382,7 @@ def _farthest(queries: np.ndarray, pool: np.ndarray, scaling: str, chunk: int = 
     s = jnp.asarray(scale_descriptors(pool, scaling))
     out = np.zeros(len(queries), np.int64)
     chunk = min(chunk, max(len(queries), 1))
-    for i in range(0, len(queries), chunk):
+    for i in track(range(0, len(queries), chunk), f"farthest experience rows ({chunk:,} a step)"):
         q = scale_descriptors(queries[i : i + chunk], scaling)
         n = len(q)
         q = np.pad(q, ((0, chunk - n), (0, 0)))
@@ -483,7 +488,7 @@ def anomaly_sets(
     by_place, bounds = _group_by_place(map_place, n_places)
     n_normal_max = max(1, int(max_points / (1.0 + ratio)))
     parts = []
-    for p, rows in enumerate(per_place):
+    for p, rows in track(enumerate(per_place), f"anomaly sets ({mining})", total=n_places):
         rng = np.random.default_rng([seed, 2, p])
         normals = _subsample(rows, n_normal_max, rng, sampling)
         own = by_place[bounds[p] : bounds[p + 1]]  # positions of P's frames in map_frames

@@ -24,6 +24,7 @@ from placechange_jax.predictors.families import ClassifierFamily
 from placechange_jax.predictors.sets import TrainingSets, gather
 from placechange_jax.runtime import procs, shard
 from placechange_jax.runtime.budget import per_chunk
+from placechange_jax.runtime.progress import track
 from placechange_jax.runtime.spread import process_place_slices, slice_args, thread_place_slices
 
 SOLVERS = ("auto", "optax")
@@ -329,7 +330,7 @@ def train_sets(
     # does not depend on how the bank is chunked (the dual solver's sweeps follow the key alone).
     chunk_key = jax.random.fold_in(key, 0)
     fits = []
-    for start in range(0, n_places, chunk):
+    for start in track(range(0, n_places, chunk), f"{what} bank: chunks of {chunk} places"):
         ids = np.arange(start, start + chunk)
         valid = ids < n_places
         x, y, mask = gather(pool, sets, np.minimum(ids, n_places - 1), cfg.scaling)
