@@ -27,15 +27,21 @@ def _read(path: Path) -> np.ndarray:
     return img
 
 
-def _label(img: np.ndarray, text: str) -> np.ndarray:
+def _label(img: np.ndarray, text: str, scale: float | None = None) -> np.ndarray:
+    """``text`` in white over a darkened band at the top left of a copy of ``img``.
+
+    One pass of the text: the black outline drawn under it before (the same text at thickness
+    3) is wider than the text itself in OpenCV 5, whose glyph advance grows with the
+    thickness, so every title was drawn twice, offset (Fig. D on the default city).
+    """
     out = img.copy()
-    scale = max(0.4, img.shape[1] / 900)
-    cv2.putText(
-        out, text, (6, int(22 * scale)), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA
-    )
-    cv2.putText(
-        out, text, (6, int(22 * scale)), cv2.FONT_HERSHEY_SIMPLEX, scale, WHITE, 1, cv2.LINE_AA
-    )
+    scale = max(0.4, img.shape[1] / 900) if scale is None else scale
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    (tw, th), base = cv2.getTextSize(text, font, scale, 1)
+    x, y = 6, int(22 * scale)
+    band = out[max(0, y - th - 4) : y + base + 3, max(0, x - 4) : x + tw + 4]
+    band[:] = (band * 0.35).astype(out.dtype)
+    cv2.putText(out, text, (x, y), font, scale, WHITE, 1, cv2.LINE_AA)
     return out
 
 
