@@ -371,6 +371,17 @@ def write_outputs(
     return [str(Path(f).relative_to(out)) for f in figures]
 
 
+def write_page(
+    out: Path, summary: dict[str, Any], inputs: Inputs, places: Places, stage: QueryStage
+) -> str:
+    """Page stage: ``report.html`` over the summary, the figures and every query (read only)."""
+    from placechange_jax.outputs.page import write_run_page
+
+    page = write_run_page(out, summary, inputs.seq, places.of_frame, stage.batch, stage.anomaly,
+                          stage.result)  # fmt: skip
+    return str(page.relative_to(out))
+
+
 def summarize(
     cfg: Config,
     inputs: Inputs,
@@ -446,7 +457,8 @@ def _settings_summary(cfg: Config, places: Places, tn: float) -> dict[str, Any]:
 def run(cfg: Config) -> dict[str, Any]:
     """Runs the whole pipeline for one configuration; returns (and writes) the summary.
 
-    Stages: dataset -> features -> places -> nuisance bank -> anomaly bank -> query -> outputs,
+    Stages: dataset -> features -> places -> nuisance bank -> anomaly bank -> query -> outputs
+    (-> page: ``report.html``, with ``experiment.figures``),
     each timed under its name in ``summary["seconds"]``, with the peak RSS reached by its end
     in ``summary["peak_rss_mib"]``.
     """
@@ -490,6 +502,9 @@ def run(cfg: Config) -> dict[str, Any]:
         "output_dir": str(out),
         "provenance": provenance(),
     }
+    if writer and cfg.experiment.figures:  # after the summary it shows; timed as its own stage
+        with timer("page"):
+            summary["page"] = write_page(out, summary, inputs, places, stage)
     # Written last and renamed into place: a run killed here leaves no half summary.json for
     # placechange-report to trip on.
     if writer:

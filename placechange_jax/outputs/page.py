@@ -1,0 +1,547 @@
+"""HTML pages a person opens in a browser: the run's ``report.html``, the sweep's, the query's.
+
+* :func:`write_run_page` — ``RUN/report.html``: the summary (metrics, settings, seconds and peak
+  RSS per stage, provenance), Figs. A / C / D and the Tn sweep, then one row per query, worst
+  rank first, with its thumbnail (top-k surviving features coloured by anomaly score, the
+  dropped ones marked apart, the ground truth) and its reference map frame. The thumbnails are
+  JPEG files under ``RUN/page/`` drawn with OpenCV.
+* :func:`write_table_page` — a plain sortable table with links and images (``placechange-report
+  --html``'s ``report.html``, ``placechange-query``'s ``index.html``).
+
+The pages are static files: no CDN, no framework, they work opened from the file system. A
+table is sorted by clicking its headers, or from the address (``report.html?sort=ap``, with
+``&order=asc|desc``), by the few lines of :data:`SORT_JS`. A page only reads what the run
+computed: the scores come in as a (Q, F) array, whatever scorer made them.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from placechange_jax.evaluation import survivor_order
+from placechange_jax.outputs.figures import _read
+from placechange_jax.runtime.progress import track
+
+__all__ = [
+    "SORT_JS",
+    "draw_query",
+    "query_order",
+    "tn_sweep_figure",
+    "write_run_page",
+    "write_table_page",
+]
+
+PAGE_DIR = "page"  # the run page's images, under the run dir
+THUMB_WIDTH = 320  # pixels of a thumbnail's width (smaller images keep theirs)
+GT = (60, 230, 60)  # BGR: ground truth (boxes, mask outline)
+DROPPED = (255, 190, 90)  # BGR: features the nuisance filter dropped
+HIT = (255, 255, 255)  # BGR: the first surviving feature inside a change (it gives the rank)
+# Red (highest anomaly score) .. yellow (the k-th): OpenCV's autumn map, reversed.
+_HEAT = cv2.applyColorMap(np.arange(256, dtype=np.uint8)[:, None], cv2.COLORMAP_AUTUMN)[::-1, 0]
+_HEAT = _HEAT.astype(np.int64)  # (256, 3) BGR, index 255 = red
+
+# Plain JavaScript: sorts ``table.sortable``'s rows by the ``data-KEY`` of its rows when a header
+# ``th[data-key=KEY]`` is clicked, or once from ``?sort=KEY&order=asc|desc``. Undefined values
+# (NaN) go last; ties keep the page's order (``data-order``). The first direction of a header is
+# its ``data-worst``: "high" sorts descending (worst rank first), anything else ascending.
+SORT_JS = """
+(function () {
+  "use strict";
+  var table = document.querySelector("table.sortable");
+  if (!table) return;
+  var body = table.tBodies[0];
+  var heads = Array.prototype.slice.call(table.querySelectorAll("th[data-key]"));
+  function value(row, key) {
+    var v = parseFloat(row.getAttribute("data-" + key));
+    return isNaN(v) ? null : v;
+  }
+  function worst(head) { return head.getAttribute("data-worst") === "high" ? -1 : 1; }
+  function sortBy(key, dir) {
+    var rows = Array.prototype.slice.call(body.rows);
+    rows.sort(function (a, b) {
+      var x = value(a, key), y = value(b, key);
+      if (x !== y) {
+        if (x === null) return 1;
+        if (y === null) return -1;
+        return dir * (x - y);
+      }
+      return value(a, "order") - value(b, "order");
+    });
+    rows.forEach(function (r) { body.appendChild(r); });
+    heads.forEach(function (h) {
+      if (h.getAttribute("data-key") === key) {
+        h.setAttribute("aria-sort", dir > 0 ? "ascending" : "descending");
+      } else {
+        h.removeAttribute("aria-sort");
+      }
+    });
+    table.setAttribute("data-sorted", key + " " + (dir > 0 ? "asc" : "desc"));
+  }
+  heads.forEach(function (h) {
+    h.addEventListener("click", function () {
+      var now = h.getAttribute("aria-sort");
+      sortBy(h.getAttribute("data-key"), now ? (now === "ascending" ? -1 : 1) : worst(h));
+    });
+  });
+  var query = new URLSearchParams(window.location.search);
+  var key = query.get("sort"), order = query.get("order");
+  var head = heads.filter(function (h) { return h.getAttribute("data-key") === key; })[0];
+  if (head) sortBy(key, order === "asc" ? 1 : order === "desc" ? -1 : worst(head));
+})();
+"""
+
+CSS = """
+body { font: 14px/1.4 system-ui, sans-serif; margin: 1.5em; color: #222; background: #fff; }
+h1 { font-size: 1.4em; margin: 0 0 .2em; } h2 { font-size: 1.15em; margin: 1.4em 0 .4em; }
+table { border-collapse: collapse; } td, th { padding: 3px 8px; border-bottom: 1px solid #ddd;
+  text-align: left; vertical-align: top; }
+th { background: #f3f3f3; position: sticky; top: 0; }
+th[data-key] { cursor: pointer; user-select: none; }
+th[data-key]::after { content: " \\2195"; color: #999; }
+th[aria-sort=ascending]::after { content: " \\2191"; color: #222; }
+th[aria-sort=descending]::after { content: " \\2193"; color: #222; }
+td.num { text-align: right; font-variant-numeric: tabular-nums; }
+td.img { padding: 2px; } td.img img { display: block; }
+.grid { display: flex; flex-wrap: wrap; gap: 0 2em; align-items: flex-start; }
+.grid h2 { margin-top: .6em; }
+details { margin: .8em 0; } summary { cursor: pointer; font-weight: 600; }
+.figs figure { display: table; margin-bottom: .8em; }
+.figs figcaption { display: table-caption; caption-side: bottom; }
+.figs img { max-height: 150px; max-width: 480px; }
+.kv td:first-child { font-weight: 600; white-space: nowrap; }
+figure { margin: 0; } figcaption { color: #555; font-size: .9em; max-width: 60em; }
+figure img { max-width: 100%; border: 1px solid #ccc; }
+.miss { color: #b00; font-weight: 600; } .small { color: #666; font-size: .85em; }
+.key span { display: inline-block; width: .9em; height: .9em; vertical-align: middle;
+  margin: 0 .3em 0 1em; border: 1px solid #888; }
+"""
+
+
+# ----------------------------------------------------------------------------- HTML pieces
+
+
+def _e(x: Any) -> str:
+    return html.escape(str(x), quote=True)
+
+
+def _num(v: Any, fmt: str = ".3f") -> str:
+    """A number for a cell; an em dash where undefined (None / NaN)."""
+    if v is None or (isinstance(v, float | np.floating) and not math.isfinite(v)):
+        return "—"
+    if isinstance(v, bool | np.bool_):
+        return str(bool(v))
+    if isinstance(v, int | np.integer):
+        return f"{int(v):,}"
+    return format(float(v), fmt)
+
+
+def _attr(v: Any) -> str:
+    """A row's sort value: the number, or ``nan`` (sorted last)."""
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return "nan"
+    if not math.isfinite(f):
+        return "nan"
+    return str(int(f)) if f.is_integer() and abs(f) < 2**53 else repr(f)
+
+
+def _kv_table(pairs: Sequence[tuple[str, Any]]) -> str:
+    rows = "".join(f"<tr><td>{_e(k)}</td><td>{v}</td></tr>" for k, v in pairs)
+    return f'<table class="kv">{rows}</table>'
+
+
+def _page(title: str, body: str) -> str:
+    return (
+        '<!DOCTYPE html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n'
+        f"<title>{_e(title)}</title>\n<style>{CSS}</style>\n</head>\n<body>\n{body}\n"
+        f"<script>{SORT_JS}</script>\n</body>\n</html>\n"
+    )
+
+
+def _img(src: str, alt: str, size: tuple[int, int] | None = None) -> str:
+    wh = "" if size is None else f' width="{size[0]}" height="{size[1]}"'
+    return f'<img src="{_e(src)}" alt="{_e(alt)}"{wh}>'
+
+
+def write_table_page(
+    path: Path,
+    title: str,
+    columns: Sequence[tuple[str, str | None, str]],
+    rows: Sequence[Mapping[str, Any]],
+    *,
+    intro: str = "",
+    after: str = "",
+) -> Path:
+    """A page with one sortable table; returns ``path``.
+
+    Args:
+      path: the HTML file to write.
+      title: the page's title and heading.
+      columns: (header, sort key or None, worst: "high" | "low") per column.
+      rows: per row ``cells`` (in column order: the cell's HTML, or (CSS class, HTML), e.g.
+        ``("num", "12")`` right-aligned) and ``sort`` (key -> number, the row's ``data-KEY``).
+      intro: HTML between the heading and the table; ``after``: HTML after it.
+    """
+    heads = "".join(
+        f'<th data-key="{_e(k)}" data-worst="{_e(w)}">{_e(h)}</th>' if k else f"<th>{_e(h)}</th>"
+        for h, k, w in columns
+    )
+    body_rows = []
+    for i, r in enumerate(rows):
+        data = " ".join(f'data-{_e(k)}="{_attr(v)}"' for k, v in r.get("sort", {}).items())
+        cells = "".join(
+            f'<td class="{c[0]}">{c[1]}</td>' if isinstance(c, tuple) else f"<td>{c}</td>"
+            for c in r["cells"]
+        )
+        body_rows.append(f'<tr data-order="{i}" {data}>{cells}</tr>')
+    table = (
+        f'<table class="sortable" id="rows"><thead><tr>{heads}</tr></thead>\n<tbody>\n'
+        + "\n".join(body_rows)
+        + "\n</tbody></table>"
+    )
+    text = _page(title, f"<h1>{_e(title)}</h1>\n{intro}\n{table}\n{after}")
+    path = Path(path)
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+# ----------------------------------------------------------------------------- thumbnails
+
+
+def _thumb(img: np.ndarray, width: int) -> tuple[np.ndarray, float]:
+    """``img`` at ``width`` pixels (never enlarged) and the scale applied."""
+    s = min(1.0, width / img.shape[1])
+    size = (width, max(1, round(img.shape[0] * s)))
+    return cv2.resize(img, size, interpolation=cv2.INTER_AREA), s
+
+
+def draw_query(
+    img: np.ndarray,
+    xy: np.ndarray,
+    mask: np.ndarray,
+    keep: np.ndarray,
+    anomaly: np.ndarray,
+    inside: np.ndarray | None,
+    boxes: np.ndarray,
+    gt_mask: np.ndarray | None,
+    *,
+    top_k: int = 100,
+    width: int = THUMB_WIDTH,
+) -> np.ndarray:
+    """A query's thumbnail: ground truth, dropped features, top-k survivors coloured by score.
+
+    Args:
+      img: (H, W, 3) the query image.
+      xy: (F, 2) keypoints; mask / keep / inside: (F,) valid, surviving the nuisance filter,
+        inside a change (None: unknown); anomaly: (F,) scores.
+      boxes: (B, 4) true change boxes; gt_mask: (H, W) change mask (its outline is drawn
+        instead of the boxes) or None.
+      top_k: survivors drawn, coloured by their order of anomaly score (red the highest,
+        yellow the k-th); width: the thumbnail's width in pixels.
+    """
+    out, s = _thumb(img, width)
+    pts = np.rint(np.asarray(xy, np.float64) * s).astype(np.int64).tolist()  # (F,) [x, y]
+    marks = out.copy()  # the dropped features, blended in at 60 %: apart, not in the way
+    for j in np.flatnonzero(mask & ~keep):
+        cv2.drawMarker(marks, pts[j], DROPPED, cv2.MARKER_TILTED_CROSS, 4, 1)
+    out = cv2.addWeighted(marks, 0.6, out, 0.4, 0)
+    if gt_mask is not None:
+        small = cv2.resize(gt_mask.astype(np.uint8), out.shape[1::-1], cv2.INTER_NEAREST)
+        contours, _ = cv2.findContours(small, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        cv2.drawContours(out, contours, -1, GT, 2, cv2.LINE_AA)
+    else:
+        for x0, y0, x1, y1 in np.rint(np.asarray(boxes) * s).astype(np.int64).tolist():
+            cv2.rectangle(out, (x0, y0), (x1, y1), GT, 2)
+    ranked = survivor_order(anomaly, keep)[: int(keep.sum())]  # survivors, best first
+    top = ranked[:top_k]
+    heat = 255 - np.arange(len(top)) * 255 // max(len(top) - 1, 1)  # 255 = the highest score
+    for j, h in zip(top[::-1].tolist(), heat[::-1].tolist(), strict=True):  # the best on top
+        cv2.circle(out, pts[j], 3, _HEAT[h].tolist(), 2, cv2.LINE_AA)
+    if inside is not None:  # the first survivor inside a change: the one that gives the rank
+        hit = ranked[np.asarray(inside)[ranked]]
+        if len(hit):
+            cv2.circle(out, pts[int(hit[0])], 7, HIT, 2, cv2.LINE_AA)
+    return out
+
+
+def query_order(result: Mapping[str, Any]) -> np.ndarray:
+    """Queries worst first: misses first, then by rank descending, then by index."""
+    rank = np.asarray(result["rank"])
+    miss = np.asarray(result["miss"]).astype(bool)
+    return np.lexsort((np.arange(len(rank)), -rank, -miss.astype(np.int64)))
+
+
+def _rank_key(rank: Any, miss: Any) -> float:
+    """A row's rank sort value: a miss sorts after every hit, whatever its rank."""
+    return float(rank) + (1e9 if bool(miss) else 0.0)
+
+
+def tn_sweep_figure(summary: Mapping[str, Any], path: Path) -> Path | None:
+    """Mean rank against Tn over ``summary["tn_sweep"]`` (and the run's own Tn); None if empty."""
+    sweep = summary.get("tn_sweep") or {}
+    points = {float(t): m["mean_rank"] for t, m in sweep.items() if m.get("mean_rank") is not None}
+    nuis = summary.get("settings", {}).get("nuisance", {})
+    percent = nuis.get("drop", "percent") == "percent"
+    if percent and nuis.get("enabled") and summary.get("mean_rank") is not None:
+        points.setdefault(float(nuis.get("tn", 0.0)), summary["mean_rank"])
+    if not sweep:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tn = sorted(points)
+    fig, ax = plt.subplots(figsize=(4.2, 2.8))
+    ax.plot(tn, [points[t] for t in tn], "o-")
+    ax.set_xlabel("Tn (%)")
+    ax.set_ylabel("mean rank (lower is better)")
+    if not percent:
+        ax.set_title("drop=decision: Tn plays no part", fontsize=9)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return Path(path)
+
+
+# ----------------------------------------------------------------------------- the run page
+
+
+METRICS = (
+    ("n_queries", "queries", "d"), ("mean_rank", "mean rank (lower is better)", ".2f"),
+    ("median_rank", "median rank", ".1f"), ("misses", "misses", "d"),
+    ("mean_normalized_rank", "mean normalized rank", ".3f"), ("recall@1", "recall@1", ".3f"),
+    ("recall@10", "recall@10", ".3f"), ("recall@100", "recall@100", ".3f"),
+    ("mean_ap", "mean AP", ".3f"), ("mean_auroc", "mean AUROC", ".3f"),
+    ("pixel_f1", "pixel F1", ".3f"), ("mean_query_pixel_f1", "mean query pixel F1", ".3f"),
+    ("n_masked_queries", "queries with a mask", "d"),
+)  # fmt: skip
+
+FIGURES = {
+    "fig_a_place.png": "Fig. A — frames of one discovered place.",
+    "fig_c_nuisance.png": "Fig. C — the best-ranked query's features kept (left) and dropped "
+    "as nuisance (right) at Tn = 10 / 30 / 50 %.",
+    "fig_d_changes.png": "Fig. D — the best-ranked query's top-100 change features (red) and "
+    "its true change boxes (yellow).",
+}
+
+
+def _metrics_html(summary: Mapping[str, Any]) -> str:
+    pairs = [(label, _num(summary[k], f)) for k, label, f in METRICS if k in summary]
+    return _kv_table(pairs)
+
+
+def _settings_html(summary: Mapping[str, Any]) -> str:
+    def flat(v: Any) -> str:
+        if isinstance(v, Mapping):
+            return ", ".join(f"{k}={json.dumps(x)}" for k, x in v.items())
+        return json.dumps(v)
+
+    d = summary.get("dataset", {})
+    dataset = ", ".join(f"{k}={json.dumps(v)}" for k, v in d.items() if v is not None)
+    pairs = [("dataset", _e(dataset)), ("places", _e(summary.get("n_places")))]
+    pairs += [(k, _e(flat(v))) for k, v in summary.get("settings", {}).items()]
+    ex = summary.get("extractor", {})
+    pairs += [(f"extractor {k}", _e(v)) for k, v in ex.items() if v]
+    empty = summary.get("frames_without_features") or {}
+    if empty.get("n"):
+        pairs.append(("frames without features", _e(f"{empty['n']}: {', '.join(empty['images'])}")))
+    return _kv_table(pairs)
+
+
+def _settings_line(summary: Mapping[str, Any]) -> str:
+    """The settings a reader asks for first, on one line."""
+    s = summary.get("settings", {})
+    n = s.get("nuisance", {})
+    nuis = "off" if not n.get("enabled") else (
+        f"drop={n.get('drop')}" + (f" Tn={n.get('tn'):g}" if n.get("drop") == "percent" else "")
+        + f" positives={n.get('positives')} matcher={n.get('matcher')}"
+    )  # fmt: skip
+    c = s.get("classifier", {})
+    return (
+        f"{summary.get('n_places')} places ({s.get('upd', {}).get('upd')}), nuisance {nuis}, "
+        f"anomaly {s.get('anomaly', {}).get('mining')}, {c.get('family')} "
+        f"(scaling {c.get('scaling')}), selection {s.get('selection', {}).get('name')}, "
+        f"seed {s.get('seed')}"
+    )
+
+
+def _provenance_line(summary: Mapping[str, Any]) -> str:
+    git = summary.get("provenance", {}).get("git", {})
+    commit = git.get("commit")
+    if not commit:
+        return "commit unknown"
+    return f"commit {commit[:10]}" + (" (uncommitted changes)" if git.get("dirty") else "")
+
+
+def _stages_html(summary: Mapping[str, Any]) -> str:
+    seconds = summary.get("seconds", {})
+    rss = summary.get("peak_rss_mib", {})
+    rows = "".join(
+        f"<tr><td>{_e(k)}</td><td class='num'>{v:.1f}</td>"
+        f"<td class='num'>{rss.get(k, {}).get('self', float('nan')):,.0f}</td>"
+        f"<td class='num'>{rss.get(k, {}).get('children', float('nan')):,.0f}</td></tr>"
+        for k, v in seconds.items()
+    )
+    total = sum(seconds.values())
+    banks = summary.get("bank_bytes", {})
+    bank = ", ".join(f"{k} {v / 1024:,.1f} KiB" for k, v in banks.items())
+    return (
+        "<table><thead><tr><th>stage</th><th>seconds</th><th>peak RSS MiB (self)</th>"
+        f"<th>(children)</th></tr></thead><tbody>{rows}"
+        f"<tr><td><b>total</b></td><td class='num'><b>{total:.1f}</b></td><td></td><td></td></tr>"
+        f"</tbody></table><p class='small'>bank bytes: {_e(bank)}; this page is written after "
+        "these stages (its own seconds are the <code>page</code> entry of summary.json)</p>"
+    )
+
+
+def _provenance_html(summary: Mapping[str, Any]) -> str:
+    p = summary.get("provenance", {})
+    git = p.get("git", {})
+    commit = git.get("commit")
+    state = (
+        f"{commit}{' (uncommitted changes)' if git.get('dirty') else ''}"
+        if commit
+        else f"unknown: {git.get('error', '')}"
+    )
+    versions = ", ".join(f"{k} {v}" for k, v in p.get("versions", {}).items())
+    devices = ", ".join(
+        f"{d.get('count')} × {d.get('kind')}" for d in p.get("devices") or [] if isinstance(d, dict)
+    )
+    cpu = p.get("cpu") or {}
+    pairs = [("git commit", _e(state)), ("versions", _e(versions)), ("devices", _e(devices)),
+             ("cpu", _e(f"{cpu.get('model')}, {cpu.get('cores')} cores"))]  # fmt: skip
+    return _kv_table(pairs)
+
+
+def _figures_html(out: Path, summary: Mapping[str, Any], sweep: Path | None) -> str:
+    shown = [(n, FIGURES.get(n, n)) for n in summary.get("figures", []) if (out / n).is_file()]
+    if sweep is not None:
+        shown.append((str(sweep.relative_to(out)), "The Tn sweep (experiment.tn_sweep) on the "
+                      "same banks: mean rank against Tn."))  # fmt: skip
+    figs = [
+        f'<figure><a href="{_e(n)}">{_img(n, n)}</a><figcaption>{_e(c)}</figcaption></figure>'
+        for n, c in shown
+    ]
+    return '<div class="grid figs">' + "".join(figs) + "</div>" if figs else "<p>none</p>"
+
+
+def write_run_page(
+    out: Path,
+    summary: Mapping[str, Any],
+    seq: Any,
+    place_of_frame: np.ndarray,
+    batch: Any,
+    anomaly: Any,
+    result: Mapping[str, Any],
+    *,
+    top_k: int = 100,
+) -> Path:
+    """Writes ``out/report.html`` and its images under ``out/page/``; returns the page's path.
+
+    Args:
+      out: the run directory (the figures named in ``summary["figures"]`` are embedded).
+      summary: the run's summary (``summary.json``'s content so far).
+      seq: the sequence (``path(frame)`` of every frame).
+      place_of_frame: (N,) place of every frame (-1 outside the map).
+      batch: the query batch (``evaluation.QueryBatch``: frames, refs, place, mask, xy, boxes,
+        inside, gt_masks).
+      anomaly: (Q, F) anomaly scores, any scorer's.
+      result: ``evaluation.evaluate_queries`` at the run's Tn (keep, rank, miss, n_kept, ap,
+        auroc, pixel_f1).
+      top_k: survivors drawn per query.
+    """
+    out = Path(out)
+    (out / PAGE_DIR).mkdir(parents=True, exist_ok=True)
+    anomaly = np.asarray(anomaly)
+    keep, mask = np.asarray(result["keep"]), np.asarray(batch.mask)
+    rank, miss = np.asarray(result["rank"]), np.asarray(result["miss"]).astype(bool)
+    n_q = len(batch.frames)
+    nan = np.full(n_q, np.nan)
+    ap, auroc = np.asarray(result.get("ap", nan)), np.asarray(result.get("auroc", nan))
+    pf1 = np.asarray(result.get("pixel_f1", nan))
+    with_masks = any(m is not None for m in batch.gt_masks)
+    refs_done: dict[int, tuple[str, tuple[int, int]]] = {}
+    rows = []
+    order = query_order(result)
+    for q in track(order, "report.html: queries", total=n_q):
+        frame, ref, place = int(batch.frames[q]), int(batch.refs[q]), int(batch.place[q])
+        inside = None if batch.inside is None else np.asarray(batch.inside[q])
+        gt_mask = batch.gt_masks[q] if batch.gt_masks else None
+        boxes = np.asarray(batch.boxes[q])[np.asarray(batch.box_mask[q])]
+        thumb = draw_query(_read(seq.path(frame)), np.asarray(batch.xy[q]), mask[q], keep[q],
+                           anomaly[q], inside, boxes, gt_mask, top_k=top_k)  # fmt: skip
+        q_src = f"{PAGE_DIR}/q_{frame:04d}.jpg"
+        cv2.imwrite(str(out / q_src), thumb, [cv2.IMWRITE_JPEG_QUALITY, 85])
+        if ref not in refs_done:
+            r_img, _ = _thumb(_read(seq.path(ref)), THUMB_WIDTH)
+            r_src = f"{PAGE_DIR}/r_{ref:04d}.jpg"
+            cv2.imwrite(str(out / r_src), r_img, [cv2.IMWRITE_JPEG_QUALITY, 85])
+            refs_done[ref] = (r_src, (r_img.shape[1], r_img.shape[0]))
+        r_src, r_size = refs_done[ref]
+        ref_place = int(place_of_frame[ref]) if 0 <= ref < len(place_of_frame) else -1
+        n_feat, n_kept = int(mask[q].sum()), int(result["n_kept"][q])
+        rank_cell = (
+            f'<span class="miss">miss</span> ({int(rank[q])})' if miss[q] else f"{int(rank[q])}"
+        )
+        ref_note = f"ref frame {ref}, place {ref_place}"
+        if ref_place != place:
+            ref_note += f"; scored by place {place}"
+        cells = [
+            f"{frame}<br><span class='small'>{_e(Path(str(seq.images[frame])).name)}</span>",
+            ("img", f'<a href="{q_src}">{_img(q_src, f"query {frame}", thumb.shape[1::-1])}</a>'),
+            ("img", f'<a href="{r_src}">{_img(r_src, f"reference {ref}", r_size)}</a>'
+                    f"<span class='small'>{_e(ref_note)}</span>"),
+            ("num", str(place)),
+            ("num", rank_cell),
+            ("num", _num(ap[q])),
+            ("num", _num(auroc[q])),
+            ("num", f"{n_kept:,} / {n_feat:,}"),
+        ] + ([("num", _num(pf1[q]))] if with_masks else [])  # fmt: skip
+        sort = {"frame": frame, "place": place, "rank": _rank_key(rank[q], miss[q]),
+                "ap": ap[q], "auroc": auroc[q], "survivors": n_kept}  # fmt: skip
+        rows.append({"cells": cells, "sort": sort})
+    sweep = tn_sweep_figure(summary, out / PAGE_DIR / "tn_sweep.png")
+    columns = [
+        ("query frame", "frame", "low"), ("query: top-k survivors, dropped, truth", None, ""),
+        ("reference map frame", None, ""), ("place", "place", "low"),
+        ("rank", "rank", "high"), ("AP", "ap", "low"), ("AUROC", "auroc", "low"),
+        ("survivors / features", "survivors", "low"),
+    ] + ([("pixel F1", None, "")] if with_masks else [])  # fmt: skip
+    d = summary.get("dataset", {})
+    legend = (
+        '<p class="key">'
+        f'<span style="background:#ff0000"></span>top-{top_k} survivors by anomaly score, '
+        'red = the highest … <span style="background:#ffff00"></span>the k-th'
+        '<span style="background:#ffffff;border-radius:50%"></span>the first surviving '
+        "feature inside a change (it gives the rank)"
+        f'<span style="background:#5abeff"></span>dropped by the nuisance filter'
+        f'<span style="background:#3ce63c"></span>ground truth (boxes, or the mask\'s outline)'
+        "</p><p class='small'>Rows: worst rank first (a miss before every hit). Click a header "
+        "to sort, or open <code>report.html?sort=ap</code> (rank, ap, auroc, place, frame, "
+        "survivors; <code>&amp;order=asc|desc</code>).</p>"
+    )
+    intro = (
+        f"<p class='small'>{_e(d.get('name', ''))} · {_e(summary.get('output_dir', ''))}</p>"
+        '<div class="grid">'
+        f"<div><h2>Metrics</h2>{_metrics_html(summary)}</div>"
+        f"<div><h2>Seconds and peak RSS per stage</h2>{_stages_html(summary)}</div></div>"
+        f"<details><summary>Settings: {_e(_settings_line(summary))}</summary>"
+        f"{_settings_html(summary)}</details>"
+        f"<details><summary>Provenance: {_e(_provenance_line(summary))}</summary>"
+        f"{_provenance_html(summary)}</details>"
+        f"<h2>Figures</h2>{_figures_html(out, summary, sweep)}"
+        f"<h2>Queries ({n_q})</h2>{legend}"
+    )
+    title = f"placechange — {d.get('sequence', '')}"
+    return write_table_page(out / "report.html", title, columns, rows, intro=intro)
