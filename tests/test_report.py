@@ -165,3 +165,56 @@ def test_row_names_keep_method_overrides_and_groups_keep_the_dataset():
     assert group_key(["dataset.pairs=0:50"], one) != group_key(["dataset.pairs=50:100"], two)
     # an override that does not change the sequence (its size named or not) still pairs
     assert group_key(["dataset.size=default"], one) == group_key([], one)
+
+
+def test_settings_that_do_not_change_results_stay_out_of_row_names(tmp_path):
+    # two tiny-city runs made as a new user would, with paths.root=DIR: rows are the methods
+    a = _write_run(tmp_path / "a", {1: 3, 2: 5}, overrides=["dataset.size=tiny", "paths.root=/x"])
+    b = _write_run(tmp_path / "b", {1: 4, 2: 2}, overrides=[
+        "dataset.size=tiny", "nuisance=off", "paths.root=/x", "paths.cache_dir=/y",
+        "compute.max_bytes=1000000", "compute=default", "experiment.figures=false",
+        "hydra.job.chdir=true", "features.workers=1"])  # fmt: skip
+    assert sorted(r.row for r in report.find_runs([a, b])) == ["default", "nuisance=off"]
+    assert report.config_name(["experiment.tn_sweep=[10]", "compute.shard=true"], "x") == (
+        "experiment.tn_sweep=[10]"
+    )
+
+
+def _drawn_outside(fig) -> list[str]:
+    """The axis labels and tick labels of a matplotlib figure drawn (partly) outside it."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    canvas = FigureCanvasAgg(fig)  # the report closed it
+    canvas.draw()
+    renderer = canvas.get_renderer()
+    w, h = canvas.get_width_height()
+    texts = []
+    for ax in fig.axes:
+        texts += [ax.xaxis.label, ax.yaxis.label, ax.title]
+        for axis in (ax.xaxis, ax.yaxis):  # the ticks drawn: those inside the view
+            lo, hi = sorted(axis.get_view_interval())
+            texts += [t.label1 for t in axis.get_major_ticks() if lo <= t.get_loc() <= hi]
+    out = []
+    for t in texts:
+        if t.get_text() and t.get_visible():
+            box = t.get_window_extent(renderer)
+            if box.x0 < -1 or box.y0 < -1 or box.x1 > w + 1 or box.y1 > h + 1:
+                out.append(t.get_text())
+    return out
+
+
+def test_report_png_keeps_every_label_inside(tmp_path, monkeypatch):
+    import matplotlib.figure
+
+    figs = []
+    save = matplotlib.figure.Figure.savefig
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig",
+                        lambda self, *a, **k: (figs.append(self), save(self, *a, **k))[1])  # fmt: skip
+    long = "nuisance=off classifier.c_points=1024 nuisance.positives=random_experience"
+    _write_run(tmp_path / "a", {1: 3, 2: 5, 3: 9}, overrides=["row=baseline"])
+    _write_run(tmp_path / "b", {1: 4, 2: 2, 3: 1}, overrides=long.split())
+    assert report.main([str(tmp_path)]) == 0
+    assert figs and (tmp_path / "report.png").is_file()
+    assert _drawn_outside(figs[-1]) == []  # was: "mean rank (95 % bootstrap CI; lower is bette"
+    labels = [ax.get_xlabel() for ax in figs[-1].axes]
+    assert len(labels) == 2 and "gain" in labels[1]  # the forest plot of gains beside the ranks

@@ -4,11 +4,13 @@ Reads every run below the given folders (a ``summary.json`` beside a ``queries.c
 runs, Hydra runs and multiruns alike), pools each distinct config's runs into one row, and
 compares every row with a reference row on the queries both ran: the mean-rank gain
 ``1 - mean(A)/mean(B)`` with a stratified 95 % bootstrap CI, the per-query win share and a
-Wilcoxon signed-rank p. Writes ``report.md``, ``report.csv`` and ``report.png``.
+Wilcoxon signed-rank p. Writes ``report.md``, ``report.csv`` and ``report.png`` (each row's mean
+rank and its gain, with CIs).
 
 A config's name is its ``row=`` override (if any) followed by its other method overrides —
-every override but the group keys, ``experiment`` and ``hydra.*`` — or, with no ``.hydra/``,
-the run folder's name. The group keys (the seed-like :data:`SEED_KEYS` and any ``dataset.*``)
+every override but the group keys, ``experiment`` and the settings that do not change results
+(:func:`_is_result_neutral`: ``paths.*``, ``hydra.*``, ``compute.*``, ``experiment.figures``,
+``features.workers`` / ``progress``) — or, with no ``.hydra/``, the run folder's name. The group keys (the seed-like :data:`SEED_KEYS` and any ``dataset.*``)
 name the queries: the dataset's sequence name and the seed-like values form the query's
 *group* (its city / seed / split); queries are paired by (group, query frame) and resampled
 within their group.
@@ -99,14 +101,26 @@ def _is_group_key(key: str) -> bool:
     return key in SEED_KEYS or key == "dataset" or key.startswith("dataset.")
 
 
+# Settings that never change a run's results: where files go, how it is computed (threads,
+# devices, memory budget: banks bit-identical), whether figures and pages are drawn.
+RESULT_NEUTRAL_PREFIXES = ("paths.", "hydra.", "compute.")
+RESULT_NEUTRAL_KEYS = ("paths", "compute", "experiment.figures", "features.workers",
+                       "features.progress")  # fmt: skip
+
+
+def _is_result_neutral(key: str) -> bool:
+    """Keys that change where or how a run is computed, never what it finds."""
+    return key.startswith(RESULT_NEUTRAL_PREFIXES) or key in RESULT_NEUTRAL_KEYS
+
+
 def _is_name_key(key: str) -> bool:
-    return not (_is_group_key(key) or key == "experiment" or key.startswith("hydra."))
+    return not (_is_group_key(key) or key == "experiment" or _is_result_neutral(key))
 
 
 def config_name(overrides: list[str] | None, fallback: str) -> str:
     """The row a run belongs to: its ``row=`` choice, then its other method overrides
-    (everything but the group keys, ``experiment`` and ``hydra.*``), sorted; see the module
-    docstring."""
+    (everything but the group keys, ``experiment`` and the result-neutral settings), sorted;
+    see the module docstring."""
     if overrides is None:
         return fallback
     pairs = [_split(o) for o in overrides]
@@ -404,7 +418,12 @@ def markdown(table: list[dict]) -> str:
     return "\n".join([head, rule, *body, "", note, ""])
 
 
-def _figure(table: list[dict], path: Path) -> None:
+def forest_figure(table: list[dict]):
+    """The report's forest plot: each row's mean rank with its 95 % CI and, beside it, its gain
+    against the reference with the paired 95 % CI (a matplotlib Figure).
+
+    The figure is as wide as its longest row name needs, and every label fits inside it.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -414,15 +433,30 @@ def _figure(table: list[dict], path: Path) -> None:
     mean = np.array([e["mean_rank"] for e in table])
     lo = mean - np.array([e["mean_rank_ci_low"] for e in table])
     hi = np.array([e["mean_rank_ci_high"] for e in table]) - mean
-    fig, ax = plt.subplots(figsize=(6, 0.4 * len(table) + 1.2))
+    gains = [i for i, e in enumerate(table) if e.get("gain") is not None]
+    panels = 2 if gains else 1
+    label_in = 0.3 + 0.085 * max(len(n) for n in names)  # tick labels at 10 pt: ~0.08 in a char
+    fig, axes = plt.subplots(1, panels, sharey=True, squeeze=False,
+                             figsize=(label_in + 3.4 * panels + 0.4, 0.4 * len(table) + 1.5))  # fmt: skip
     y = np.arange(len(table))[::-1]
+    ax = axes[0, 0]
     ax.errorbar(mean, y, xerr=[lo, hi], fmt="o", capsize=3)
     ax.axvline(mean[0], color="grey", ls="--", lw=0.8)
     ax.set_yticks(y, names)
-    ax.set_xlabel("mean rank (95 % bootstrap CI; lower is better)")
+    ax.set_xlabel("mean rank, 95 % bootstrap CI\n(lower is better)")
+    if gains:
+        ref, metric = table[0]["ref"], table[0]["metric"]
+        g = np.array([table[i]["gain"] for i in gains]) * 100
+        glo = g - np.array([table[i]["ci_low"] for i in gains], float) * 100
+        ghi = np.array([table[i]["ci_high"] for i in gains], float) * 100 - g
+        ax = axes[0, 1]
+        ax.errorbar(g, y[gains], xerr=[np.nan_to_num(glo), np.nan_to_num(ghi)], fmt="o",
+                    capsize=3, color="C1")  # fmt: skip
+        ax.axvline(0, color="grey", ls="--", lw=0.8)
+        what = {"rank": "mean rank", "ap": "mean AP", "auroc": "mean AUROC"}.get(metric, metric)
+        ax.set_xlabel(f"gain in {what} vs {ref} (%), paired 95 % CI\n(above 0: better)")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    return fig
 
 
 def write_report(table: list[dict], out: Path) -> list[Path]:
@@ -435,7 +469,11 @@ def write_report(table: list[dict], out: Path) -> list[Path]:
         w = csv.DictWriter(f, fieldnames=keys)
         w.writeheader()
         w.writerows([{k: ("" if e.get(k) is None else e.get(k)) for k in keys} for e in table])
-    _figure(table, paths[2])
+    fig = forest_figure(table)
+    fig.savefig(paths[2], dpi=120)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
     return paths
 
 
