@@ -218,3 +218,21 @@ def test_report_png_keeps_every_label_inside(tmp_path, monkeypatch):
     assert _drawn_outside(figs[-1]) == []  # was: "mean rank (95 % bootstrap CI; lower is bette"
     labels = [ax.get_xlabel() for ax in figs[-1].axes]
     assert len(labels) == 2 and "gain" in labels[1]  # the forest plot of gains beside the ranks
+
+
+def test_html_report_links_each_row_to_its_runs_pages(tmp_path, capsys):
+    from test_page import parse_page
+
+    sweep = tmp_path / "sweep"
+    for job, (row, seed) in enumerate([(r, s) for r in ("baseline", "tn30") for s in (0, 1)]):
+        d = _write_run(sweep / str(job), {1: 3 + job, 2: 5, 3: 7 - job}, seed=seed,
+                       overrides=[f"row={row}", f"seed={seed}"])  # fmt: skip
+        if job != 3:  # a run without a page links its summary.json
+            (d / "report.html").write_text("<html></html>")
+    assert report.main([str(sweep), "--html", "--out", str(tmp_path / "out")]) == 0
+    assert "report.html" in capsys.readouterr().out
+    p = parse_page(tmp_path / "out" / "report.html")  # every link resolves
+    assert [r["data-order"] for r in p.rows] == ["0", "1"]
+    links = [r for r in p.refs if r.endswith(("report.html", "summary.json"))]
+    assert len(links) == 4 and sum(r.endswith("summary.json") for r in links) == 1
+    assert "report.png" in p.refs and {h["data-key"] for h in p.heads} >= {"mean_rank", "gain"}

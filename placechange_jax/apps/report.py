@@ -5,7 +5,8 @@ runs, Hydra runs and multiruns alike), pools each distinct config's runs into on
 compares every row with a reference row on the queries both ran: the mean-rank gain
 ``1 - mean(A)/mean(B)`` with a stratified 95 % bootstrap CI, the per-query win share and a
 Wilcoxon signed-rank p. Writes ``report.md``, ``report.csv`` and ``report.png`` (each row's mean
-rank and its gain, with CIs).
+rank and its gain, with CIs), and with ``--html`` a ``report.html`` whose rows link to their
+runs' pages.
 
 A config's name is its ``row=`` override (if any) followed by its other method overrides —
 every override but the group keys, ``experiment`` and the settings that do not change results
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import html
 import json
 import math
 import re
@@ -477,6 +479,42 @@ def write_report(table: list[dict], out: Path) -> list[Path]:
     return paths
 
 
+def write_html(table: list[dict], runs: Sequence[RunDir], out: Path) -> Path:
+    """``report.html`` in ``out``: the table and ``report.png``; each row links to the pages
+    (``report.html``, else ``summary.json``) of the runs pooled into it."""
+    import os
+
+    from placechange_jax.outputs.page import write_table_page
+
+    sortable = {"n_queries": "low", "mean_rank": "high", "median_rank": "high", "misses": "high",
+                "recall@1": "low", "recall@10": "low", "recall@100": "low", "mean_ap": "low",
+                "mean_auroc": "low", "pixel_f1": "low", "gain": "low", "wilcoxon_p": "high"}  # fmt: skip
+    columns = [(h, k if k in sortable else None, sortable.get(k, "")) for k, h in COLUMNS]
+    columns.append(("runs", None, ""))
+    rows = []
+    for e in table:
+        links = []
+        for i, r in enumerate(x for x in runs if x.row == e["row"]):
+            target = r.path / "report.html"
+            target = target if target.is_file() else r.path / "summary.json"
+            href = Path(os.path.relpath(target, out.resolve())).as_posix()
+            links.append(f'<a href="{html.escape(href)}" title="{html.escape(str(r.path))}">'
+                         f"{i + 1}</a>")  # fmt: skip
+        cells = [html.escape(_cell(e, k)) if k == "row" else ("num", html.escape(_cell(e, k)))
+                 for k, _ in COLUMNS]  # fmt: skip
+        rows.append({"cells": [*cells, " ".join(links)],
+                     "sort": {k: e.get(k) for k in sortable}})  # fmt: skip
+    ref, metric = table[0]["ref"], table[0]["metric"]
+    intro = (
+        f"<p>Paired against <b>{html.escape(ref)}</b> on {html.escape(metric)} over the queries "
+        "both rows ran (group, frame); gain CI: stratified bootstrap within each city/seed, "
+        f"{N_BOOT:,} resamples. Click a header to sort; a row's runs link to their pages.</p>"
+        '<p><a href="report.png"><img src="report.png" alt="forest plot" '
+        'style="max-width:100%"></a></p>'
+    )
+    return write_table_page(out / "report.html", "placechange report", columns, rows, intro=intro)
+
+
 def _print(table: list[dict]) -> None:
     from rich.console import Console
     from rich.table import Table
@@ -499,9 +537,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=None, help="output folder (default: first DIR)")
     p.add_argument("--metric", default="rank", choices=sorted(LOWER_IS_BETTER))
     p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    p.add_argument("--html", action="store_true",
+                   help="also write report.html: the table, the plot, links to each run's page")  # fmt: skip
     args = p.parse_args(argv)
-    table = build_report(find_runs(args.dirs), args.ref, args.metric, seed=args.seed)
+    runs = find_runs(args.dirs)
+    table = build_report(runs, args.ref, args.metric, seed=args.seed)
     paths = write_report(table, args.out or args.dirs[0])
+    if args.html:
+        paths.append(write_html(table, runs, args.out or args.dirs[0]))
     _print(table)
     print("wrote " + ", ".join(map(str, paths)))
     return 0
