@@ -160,3 +160,11 @@ def test_placechange_query_command(trained, tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     out = json.loads((tmp_path / "query.json").read_text())
     assert len(out["images"]) == len(trained["paths"]) and (tmp_path / "changes.csv").is_file()
+    from test_page import parse_page
+
+    page = parse_page(tmp_path / "index.html")  # over the PNGs: every one it names exists
+    assert len(page.rows) == len(out["images"])
+    assert sorted(r for r in page.refs if r.endswith(".png")) == sorted(
+        2 * [r["png"] for r in out["images"]]  # the image and its link
+    )
+    assert [int(r["data-place"]) for r in page.rows] == [r["place"] for r in out["images"]]

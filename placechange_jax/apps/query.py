@@ -8,8 +8,9 @@ extractor settings; its place is the pose prior's (``pose``: the place of the ne
 the nearest place mean or the nearest keyframe) where a position is given, else the keyframe
 whose LCF grid is nearest by NBNN (the "no GPS" case). The nuisance filter (the bank's Tn and
 drop rule unless overridden) drops features, the anomaly score ranks the rest. The run dir gets
-``changes.csv`` (one row per feature), ``query.json`` (one entry per image) and one PNG per
-image with its top-k changes drawn. ``query(cfg)`` is the plain function tests call.
+``changes.csv`` (one row per feature), ``query.json`` (one entry per image), one PNG per
+image with its top-k changes drawn and ``index.html`` over them (place, top changes).
+``query(cfg)`` is the plain function tests call.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from placechange_jax.features import lcf as L
 from placechange_jax.features import sift as S
 from placechange_jax.features.store import FeatureError, sift_from_frames
 from placechange_jax.ops.nbnn import nbnn_distances
+from placechange_jax.outputs.page import write_query_index
 from placechange_jax.runtime.progress import progress_bar
 
 __all__ = ["QueryConfig", "Selection", "keyframe_places", "pose_places", "query"]
@@ -307,6 +309,8 @@ def query(cfg: QueryConfig) -> dict[str, Any]:
     result = {"bank": str(Path(cfg.bank).absolute()), "version": B.current_version(cfg.bank),
               "tn": tn, "drop": drop, "images": rows}  # fmt: skip
     (out / "query.json").write_text(json.dumps(result, indent=1))
+    if cfg.figures:  # index.html over the PNGs
+        write_query_index(out / "index.html", result, s)
     return {**result, "scores": s, "selection": sel}
 
 

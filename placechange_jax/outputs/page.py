@@ -35,6 +35,7 @@ __all__ = [
     "draw_query",
     "query_order",
     "tn_sweep_figure",
+    "write_query_index",
     "write_run_page",
     "write_table_page",
 ]
@@ -545,3 +546,55 @@ def write_run_page(
     )
     title = f"placechange — {d.get('sequence', '')}"
     return write_table_page(out / "report.html", title, columns, rows, intro=intro)
+
+
+# ----------------------------------------------------------------------------- the query page
+
+
+def write_query_index(
+    path: Path, result: Mapping[str, Any], scores: Mapping[str, np.ndarray], top: int = 5
+) -> Path:
+    """``placechange-query``'s ``index.html``: one row per image, its PNG, place, top changes.
+
+    Args:
+      path: the HTML file (beside the PNGs it shows).
+      result: the query's ``query.json`` content (``images``: image, place, how, distance,
+        n_features, n_kept, png per image; ``bank``, ``version``, ``tn``, ``drop``).
+      scores: (Q, F) ``rank`` (1-based among survivors, 0 where dropped), ``xy`` (Q, F, 2) and
+        ``anomaly``.
+      top: changes listed per image.
+    """
+    rows = []
+    for i, r in enumerate(result["images"]):
+        rank = np.asarray(scores["rank"][i])
+        best = np.flatnonzero((rank > 0) & (rank <= top))
+        best = best[np.argsort(rank[best])]
+        changes = (
+            "<br>".join(
+                f"{int(rank[j])}: ({scores['xy'][i, j, 0]:.0f}, {scores['xy'][i, j, 1]:.0f}) "
+                f"score {scores['anomaly'][i, j]:.3g}"
+                for j in best
+            )
+            or "<span class='miss'>no feature kept</span>"
+        )
+        png = r.get("png")
+        cells = [
+            f"{i}<br><span class='small'>{_e(r['image'])}</span>",
+            ("img", f'<a href="{_e(png)}">{_img(png, Path(r["image"]).name)}</a>' if png else "—"),
+            ("num", str(r["place"])),
+            f"{_e(r['how'])}<br><span class='small'>distance {r['distance']:.3g}</span>",
+            ("num", f"{r['n_kept']:,} / {r['n_features']:,}"),
+            changes,
+        ]
+        rows.append({"cells": cells, "sort": {"image": i, "place": r["place"],
+                                              "kept": r["n_kept"]}})  # fmt: skip
+    columns = [("image", "image", "low"), ("top changes drawn", None, ""),
+               ("place", "place", "low"), ("selected by", None, ""),
+               ("kept / features", "kept", "low"), (f"top {top} changes: rank (x, y)", None, "")]  # fmt: skip
+    intro = (
+        f"<p class='small'>bank {_e(result.get('bank', ''))} (version "
+        f"{_e(result.get('version', ''))}), nuisance Tn={_e(result.get('tn'))} "
+        f"drop={_e(result.get('drop'))}; every feature in changes.csv, every image in "
+        "query.json.</p>"
+    )
+    return write_table_page(path, "placechange-query", columns, rows, intro=intro)
