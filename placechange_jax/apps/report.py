@@ -430,6 +430,7 @@ def forest_figure(table: list[dict]):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     names = [e["row"] for e in table]
     mean = np.array([e["mean_rank"] for e in table])
@@ -457,6 +458,8 @@ def forest_figure(table: list[dict]):
         ax.axvline(0, color="grey", ls="--", lw=0.8)
         what = {"rank": "mean rank", "ap": "mean AP", "auroc": "mean AUROC"}.get(metric, metric)
         ax.set_xlabel(f"gain in {what} vs {ref} (%), paired 95 % CI\n(above 0: better)")
+    for a in axes[0]:
+        a.xaxis.set_major_locator(MaxNLocator(5))  # tick labels never run into each other
     fig.tight_layout()
     return fig
 
@@ -494,12 +497,12 @@ def write_html(table: list[dict], runs: Sequence[RunDir], out: Path) -> Path:
     rows = []
     for e in table:
         links = []
-        for i, r in enumerate(x for x in runs if x.row == e["row"]):
+        for r in (x for x in runs if x.row == e["row"]):
             target = r.path / "report.html"
             target = target if target.is_file() else r.path / "summary.json"
             href = Path(os.path.relpath(target, out.resolve())).as_posix()
             links.append(f'<a href="{html.escape(href)}" title="{html.escape(str(r.path))}">'
-                         f"{i + 1}</a>")  # fmt: skip
+                         f"{html.escape(r.path.name)}</a>")  # fmt: skip
         cells = [html.escape(_cell(e, k)) if k == "row" else ("num", html.escape(_cell(e, k)))
                  for k, _ in COLUMNS]  # fmt: skip
         rows.append({"cells": [*cells, " ".join(links)],

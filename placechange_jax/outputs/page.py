@@ -109,7 +109,7 @@ th[data-key] { cursor: pointer; user-select: none; }
 th[data-key]::after { content: " \\2195"; color: #999; }
 th[aria-sort=ascending]::after { content: " \\2191"; color: #222; }
 th[aria-sort=descending]::after { content: " \\2193"; color: #222; }
-td.num { text-align: right; font-variant-numeric: tabular-nums; }
+td.num { text-align: right; font-variant-numeric: tabular-nums; white-space: nowrap; }
 td.img { padding: 2px; } td.img img { display: block; }
 .grid { display: flex; flex-wrap: wrap; gap: 0 2em; align-items: flex-start; }
 .grid h2 { margin-top: .6em; }
