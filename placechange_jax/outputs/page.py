@@ -110,7 +110,8 @@ th[data-key]::after { content: " \\2195"; color: #999; }
 th[aria-sort=ascending]::after { content: " \\2191"; color: #222; }
 th[aria-sort=descending]::after { content: " \\2193"; color: #222; }
 td.num { text-align: right; font-variant-numeric: tabular-nums; white-space: nowrap; }
-td.img { padding: 2px; } td.img img { display: block; }
+td.img { padding: 2px; } td.img img { display: block; max-width: 480px; height: auto; }
+td.nowrap { white-space: nowrap; }
 .grid { display: flex; flex-wrap: wrap; gap: 0 2em; align-items: flex-start; }
 .grid h2 { margin-top: .6em; }
 details { margin: .8em 0; } summary { cursor: pointer; font-weight: 600; }
@@ -572,7 +573,7 @@ def write_query_index(
         changes = (
             "<br>".join(
                 f"{int(rank[j])}: ({scores['xy'][i, j, 0]:.0f}, {scores['xy'][i, j, 1]:.0f}) "
-                f"score {scores['anomaly'][i, j]:.3g}"
+                f"{scores['anomaly'][i, j]:.3g}"
                 for j in best
             )
             or "<span class='miss'>no feature kept</span>"
@@ -584,13 +585,13 @@ def write_query_index(
             ("num", str(r["place"])),
             f"{_e(r['how'])}<br><span class='small'>distance {r['distance']:.3g}</span>",
             ("num", f"{r['n_kept']:,} / {r['n_features']:,}"),
-            changes,
+            ("nowrap", changes),
         ]
         rows.append({"cells": cells, "sort": {"image": i, "place": r["place"],
                                               "kept": r["n_kept"]}})  # fmt: skip
     columns = [("image", "image", "low"), ("top changes drawn", None, ""),
                ("place", "place", "low"), ("selected by", None, ""),
-               ("kept / features", "kept", "low"), (f"top {top} changes: rank (x, y)", None, "")]  # fmt: skip
+               ("kept / features", "kept", "low"), (f"top {top} changes: rank (x, y) score", None, "")]  # fmt: skip
     intro = (
         f"<p class='small'>bank {_e(result.get('bank', ''))} (version "
         f"{_e(result.get('version', ''))}), nuisance Tn={_e(result.get('tn'))} "
