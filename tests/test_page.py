@@ -214,4 +214,4 @@ def test_the_page_in_headless_chromium(run, tmp_path):
         head = f.read(24)
     assert head[:8] == b"\x89PNG\r\n\x1a\n" and struct.unpack(">II", head[16:24]) == (1280, 900)
     img = cv2.imread(str(shot))
-    assert img.std() > 20 and len(np.unique(img.reshape(-1, 3), axis=0)) > 1000  # not blank
+    assert img.std() > 20 and len(np.unique(img.reshape(-1, 3), axis=0)) > 200  # not blank

@@ -113,7 +113,7 @@ td.num { text-align: right; font-variant-numeric: tabular-nums; white-space: now
 td.img { padding: 2px; } td.img img { display: block; max-width: 480px; height: auto; }
 td.nowrap { white-space: nowrap; }
 .grid { display: flex; flex-wrap: wrap; gap: 0 2em; align-items: flex-start; }
-.grid h2 { margin-top: .6em; }
+.grid h2 { margin-top: .6em; } .grid p.small { max-width: 34em; }
 details { margin: .8em 0; } summary { cursor: pointer; font-weight: 600; }
 .figs figure { display: table; margin-bottom: .8em; }
 .figs figcaption { display: table-caption; caption-side: bottom; }
@@ -324,6 +324,8 @@ METRICS = (
     ("median_rank", "median rank", ".1f"), ("misses", "misses", "d"),
     ("mean_normalized_rank", "mean normalized rank", ".3f"), ("recall@1", "recall@1", ".3f"),
     ("recall@10", "recall@10", ".3f"), ("recall@100", "recall@100", ".3f"),
+    ("mean_survivor_share", "mean survivor share", ".3f"),
+    ("no_survivors", "queries with no survivor", "d"),
     ("mean_ap", "mean AP", ".3f"), ("mean_auroc", "mean AUROC", ".3f"),
     ("pixel_f1", "pixel F1", ".3f"), ("mean_query_pixel_f1", "mean query pixel F1", ".3f"),
     ("n_masked_queries", "queries with a mask", "d"),
@@ -365,15 +367,24 @@ def _settings_line(summary: Mapping[str, Any]) -> str:
     """The settings a reader asks for first, on one line."""
     s = summary.get("settings", {})
     n = s.get("nuisance", {})
-    nuis = "off" if not n.get("enabled") else (
-        f"drop={n.get('drop')}" + (f" Tn={n.get('tn'):g}" if n.get("drop") == "percent" else "")
-        + f" positives={n.get('positives')} matcher={n.get('matcher')}"
-    )  # fmt: skip
-    c = s.get("classifier", {})
+    drop = n.get("drop")
+    rule = f" Tn={n.get('tn'):g}" if drop == "percent" else (
+        f" max_drop={n['max_drop']:g}" if n.get("max_drop") is not None else "")  # fmt: skip
+    nuis = (
+        "off"
+        if not n.get("enabled")
+        else (f"drop={drop}{rule} positives={n.get('positives')} matcher={n.get('matcher')}")
+    )
+    a, c = s.get("anomaly", {}), s.get("classifier", {})
+    scorer = a.get("scorer", "svm")
+    anomaly = (
+        f"memory (coreset {a.get('coreset')}, k {a.get('k')}, {a.get('scope')})"
+        if scorer == "memory"
+        else f"{scorer} {a.get('mining')}, {c.get('family')} (scaling {c.get('scaling')})"
+    )
     return (
         f"{summary.get('n_places')} places ({s.get('upd', {}).get('upd')}), nuisance {nuis}, "
-        f"anomaly {s.get('anomaly', {}).get('mining')}, {c.get('family')} "
-        f"(scaling {c.get('scaling')}), selection {s.get('selection', {}).get('name')}, "
+        f"anomaly {anomaly}, selection {s.get('selection', {}).get('name')}, "
         f"seed {s.get('seed')}"
     )
 

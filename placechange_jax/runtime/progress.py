@@ -68,7 +68,7 @@ def progress_bar(
                           MofNCompleteColumn()]  # fmt: skip
     columns += [_RateColumn(unit)] if unit else []
     columns += [TimeElapsedColumn(), TimeRemainingColumn()]
-    bar = Progress(*columns, console=console, disable=not shown(enabled), transient=False)
+    bar = Progress(*columns, console=console, disable=not shown(enabled) or total <= 0)
     try:
         bar.start()
     except LiveError:  # another bar is live (a nested stage): this one stays quiet
