@@ -80,7 +80,8 @@ def test_run_writes_summary_and_queries(tiny_summary, home):
     assert all((out / f).is_file() for f in s["figures"])
     # every stage is timed under its name, and the summary says what produced it
     assert set(s["seconds"]) == {"dataset", "features", "places", "nuisance", "anomaly", "query",
-                                 "outputs"}  # fmt: skip
+                                 "outputs", "page"}  # fmt: skip
+    assert s["page"] == "report.html" and (out / "report.html").is_file()
     # ... with the peak RSS reached by the end of each stage: a high-water mark, never falling
     peaks = [s["peak_rss_mib"][k]["self"] for k in s["seconds"]]
     assert set(s["peak_rss_mib"]) == set(s["seconds"]) and peaks == sorted(peaks) and peaks[0] > 0
