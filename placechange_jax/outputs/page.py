@@ -408,7 +408,7 @@ def _stages_html(summary: Mapping[str, Any]) -> str:
     )
     total = sum(seconds.values())
     banks = summary.get("bank_bytes", {})
-    bank = ", ".join(f"{k} {v / 1024:,.1f} KiB" for k, v in banks.items())
+    bank = ", ".join(f"{k} {v / 1024:,.1f} KiB" for k, v in banks.items() if v)
     return (
         "<table><thead><tr><th>stage</th><th>seconds</th><th>peak RSS MiB (self)</th>"
         f"<th>(children)</th></tr></thead><tbody>{rows}"
