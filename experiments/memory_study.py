@@ -33,7 +33,7 @@ from placechange_jax.apps.hydra_app import CONF_DIR
 from placechange_jax.config import Config, register_configs
 from placechange_jax.evaluation import evaluate_queries, query_batch, select_places
 from placechange_jax.outputs.writers import write_queries_csv
-from placechange_jax.predictors.scoring import Scorer, anomaly_scores
+from placechange_jax.predictors.scoring import Scorer, anomaly_scores, standardise
 
 # The memory's options (one anomaly-score computation each) and, for each, the nuisance rules
 # evaluated on it: (overrides naming the scorer, [nuisance overrides ...]).
@@ -47,14 +47,14 @@ RULES = {
     "tn30": ["nuisance.drop=percent", "nuisance.tn=30"],
     "tn50": ["nuisance.drop=percent", "nuisance.tn=50"],
 }
-SCORERS = {
+SCORERS = {  # in the order they run: the cheapest and most telling first
     "memory": (["anomaly=memory"], list(RULES)),
+    "svm": ([], ["off", "default", "cap0.5"]),
+    "fused": (["anomaly=fused"], ["off", "default", "cap0.5"]),
     "memory_k3": (["anomaly=memory", "anomaly.k=3"], ["off", "default", "cap0.5"]),
+    "memory_c10": (["anomaly=memory", "anomaly.coreset=0.1"], ["off", "default", "cap0.5"]),
     "memory_nb": (["anomaly=memory", "anomaly.scope=neighbours"], ["off", "default", "cap0.5"]),
     "memory_c25": (["anomaly=memory", "anomaly.coreset=0.25"], ["off", "default", "cap0.5"]),
-    "memory_c10": (["anomaly=memory", "anomaly.coreset=0.1"], ["off", "default", "cap0.5"]),
-    "fused": (["anomaly=fused"], ["off", "default", "cap0.5"]),
-    "svm": ([], ["off", "default", "cap0.5"]),
 }
 PAPER_BASELINE = ["experiment=paper", "row=baseline"]  # Table A's baseline (its own banks)
 
@@ -104,20 +104,32 @@ def study_city(city: int, extra: list[str], out: Path, only: set[str] | None) ->
                         cfg.classifier.scaling)  # fmt: skip
     nuisance = P.score_queries(P.make_family(cfg.classifier, cfg.nuisance.family), nb, batch.x,
                                batch.place)  # fmt: skip
-    svm = memories = None
+    svm, memories, scored = None, {}, {}
     tag = f"{inputs.seq.name}-{city}"
     for name, (scorer_over, rules) in SCORERS.items():
         if only and name not in only:
             continue
         scfg = _compose([*base, *scorer_over])
-        scorer = Scorer.of(scfg.anomaly)
+        scorer, a = Scorer.of(scfg.anomaly), scfg.anomaly
         if scorer.uses_predictor and svm is None:
             svm = P.train_anomaly_bank(
                 scfg, family, inputs, feats, places, jax.random.fold_in(key, 2)
             )
-        memories = P.build_place_memory(scfg, feats, places) if scorer.uses_memory else None
-        anomaly = anomaly_scores(scorer, batch.x, batch.mask, batch.place, family=family, bank=svm,
-                                 memory=memories, scaling=scfg.classifier.scaling)  # fmt: skip
+            scored["svm"] = anomaly_scores(Scorer("svm"), batch.x, batch.mask, batch.place,
+                                           family=family, bank=svm)  # fmt: skip
+        if scorer.uses_memory and a.coreset not in memories:
+            memories[a.coreset] = P.build_place_memory(scfg, feats, places)
+        mkey = (a.coreset, a.k, a.scope)
+        if scorer.uses_memory and mkey not in scored:
+            scored[mkey] = anomaly_scores(Scorer("memory", a.k, a.scope), batch.x, batch.mask,
+                                          batch.place, memory=memories[a.coreset],
+                                          scaling=scfg.classifier.scaling)  # fmt: skip
+        if scorer.name == "svm":
+            anomaly = scored["svm"]
+        elif scorer.name == "memory":
+            anomaly = scored[mkey]
+        else:
+            anomaly = standardise(scored["svm"], batch.mask) + standardise(scored[mkey], batch.mask)
         for rule in rules:
             overrides = [*scorer_over, *RULES[rule]]
             rcfg = _compose([*base, *overrides])

@@ -10,6 +10,7 @@ from placechange_jax.predictors.memory import (
     build_memory,
     coreset_size,
     memory_scores,
+    projection,
 )
 from placechange_jax.predictors.scaling import scale_descriptors
 from placechange_jax.predictors.scoring import Scorer, anomaly_scores, standardise
@@ -60,7 +61,7 @@ def test_coreset_is_greedy_k_centre_per_place(coreset):
         rows = _place_rows(offsets, place, p)
         m = coreset_size(len(rows), coreset)
         assert mem.sizes()[p] == m == max(1, int(np.ceil(coreset * len(rows))))
-        x = scale_descriptors(desc[rows], "l2").astype(np.float64)
+        x = (scale_descriptors(desc[rows], "l2") @ projection(desc.shape[1])).astype(np.float64)
         want = desc[rows[_kcenter_loop(x, m)]]
         np.testing.assert_array_equal(mem.rows[mem.offsets[p] : mem.offsets[p + 1]], want)
 

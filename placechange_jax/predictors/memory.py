@@ -29,6 +29,9 @@ __all__ = ["SCOPES", "PlaceMemory", "build_memory", "coreset_size", "memory_scor
 
 SCOPES = ("place", "neighbours")
 _ROW_MULTIPLE = 256  # padded sizes (memory rows per place or query) round up to this: few shapes
+# k-centre selection runs on a fixed random projection of the scaled rows to this many dimensions
+# (PatchCore's speed-up: the greedy loop is memory-bound, 4x less to read per step at 128 -> 32).
+PROJECTION_DIM = 32
 
 
 class PlaceMemory(NamedTuple):
@@ -88,8 +91,8 @@ def build_memory(
     """Every place's memory from its map frames' SIFT rows (CSR ``descriptors``/``offsets``).
 
     With ``coreset < 1`` each place keeps :func:`coreset_size` rows chosen by greedy k-centre
-    selection on the scaled rows (first centre its first row; then the row farthest from the
-    chosen ones; ties to the lower index), in their frame order. Places go through the kernel in
+    selection on the scaled rows seen through :func:`projection` (first centre its first row;
+    then the row farthest from the chosen ones; ties to the lower index), in their frame order. Places go through the kernel in
     chunks of one padded shape (one compile), as many per chunk as ``max_bytes`` allows.
     """
     per_place = rows_by_place(np.asarray(offsets), np.asarray(place_of_frame), n_places)
@@ -101,12 +104,19 @@ def build_memory(
     return PlaceMemory(out.astype(np.uint8), np.concatenate([[0], np.cumsum(sizes)]))
 
 
+def projection(dim: int, out: int = PROJECTION_DIM) -> np.ndarray:
+    """The fixed (dim, out) Gaussian projection the coreset selection works in (seed 0)."""
+    rng = np.random.default_rng(0)
+    return (rng.standard_normal((dim, out)) / np.sqrt(out)).astype(np.float32)
+
+
 def _coresets(descriptors, per_place, coreset, scaling, max_bytes) -> list[np.ndarray]:
     """Each place's k-centre rows (sorted), in padded chunks of places through the kernel."""
     n_max = _round_up(max(len(r) for r in per_place))
     counts = np.array([coreset_size(len(r), coreset) for r in per_place], np.int32)
     n_select = _round_up(int(counts.max()), 64)
-    dim = descriptors.shape[1]
+    proj = projection(descriptors.shape[1])
+    dim = proj.shape[1]
     # per place: float32 rows + the kernel's distances; at least one place per chunk
     chunk = min(len(per_place), 64, per_chunk(n_max * (4 * dim + 16), max_bytes, len(per_place)))
     out = []
@@ -115,7 +125,7 @@ def _coresets(descriptors, per_place, coreset, scaling, max_bytes) -> list[np.nd
         x = np.zeros((chunk, n_max, dim), np.float32)
         mask = np.zeros((chunk, n_max), bool)
         for i, r in enumerate(group):
-            x[i, : len(r)] = scale_descriptors(descriptors[r], scaling)
+            x[i, : len(r)] = scale_descriptors(descriptors[r], scaling) @ proj
             mask[i, : len(r)] = True
         want = np.zeros(chunk, np.int32)
         want[: len(group)] = counts[start : start + len(group)]
