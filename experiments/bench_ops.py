@@ -1,10 +1,10 @@
 """Kernel benchmarks: our jitted kernels vs their peers, side by side in one process (issue 3).
 
-Run from the repository root (full size: about 12-15 minutes on a quiet 2-core CPU, most of it
+Run from the repository root (full size: about 15-18 minutes on a quiet 2-core CPU, most of it
 the peers and the 2.6-TFLOP farthest-point case; ``--quick``: about a minute)::
 
-    .venv/bin/python -m experiments.bench_ops [--quick] [--cases nbnn,mnn,far,svm256,svm1731]
-        [--out bench_ops.json]
+    .venv/bin/python -m experiments.bench_ops [--quick]
+        [--cases nbnn,mnn,memory,far,svm256,svm1731] [--out bench_ops.json]
 
 Cases (peer, target speedup = peer_s / ours_s):
 
@@ -15,6 +15,10 @@ Cases (peer, target speedup = peer_s / ours_s):
 * ``far``: farthest points, 50,000×128 queries against 200,000×128 points, vs faiss-cpu
   ``IndexFlatIP`` on the augmented vectors ``[s, |s|²]`` / ``[−2q, 1]`` (2 threads, target ≥ 1×)
   and vs a blocked NumPy brute force (second row).
+* ``memory``: place-memory k-NN (k = 1), 109 query images × 3,000 SIFT-like features (padded to
+  3,072) × 128, each against its own place's memory of 14,000 rows (30 places, queries
+  round-robin; unit-L2 float32), ``knn_distances`` vs faiss-cpu ``IndexFlatL2`` built per place
+  and searched with that place's queries (2 threads, target ≥ 1×).
 * ``svm256`` / ``svm1731``: the SVM-bank rows from :mod:`experiments.tuning.bench_svm` (another module;
   skipped with a message if it cannot be imported).
 
@@ -27,8 +31,10 @@ case's FLOPs divided by the measured float32 matmul rate (``benchutil.matmul_gfl
 NBNN, which has no matmul, the FLOPs are 3 per (query cell, key cell, channel): sub, abs, add.
 ``agree``/``max_rel_err``: NBNN distances within 1e-5 relative; mutual NN identical match sets
 (``max_rel_err`` = fraction of pairs whose sets differ); farthest points: the chosen points'
-distances within 1e-5 relative. Peak RSS (``resource``) is printed after every case; the
-largest case (farthest points) runs last by default.
+distances within 1e-5 relative; place memory: the nearest squared distances within 1e-5 of
+faiss's (both are float32 expansions, ~1e-4 relative at near-neighbour distances). Peak RSS
+(``resource``) is printed after every case; the largest case (farthest points) runs last by
+default.
 """
 
 from __future__ import annotations
@@ -48,9 +54,14 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from experiments.benchutil import matmul_gflops, peak_rss_mb, time_median  # noqa: E402
-from placechange_jax.ops import farthest_points, mutual_nn_batch, nbnn_distances  # noqa: E402
+from placechange_jax.ops import (  # noqa: E402
+    farthest_points,
+    knn_distances,
+    mutual_nn_batch,
+    nbnn_distances,
+)
 
-ALL_CASES = ("nbnn", "mnn", "svm256", "svm1731", "far")
+ALL_CASES = ("nbnn", "mnn", "memory", "svm256", "svm1731", "far")
 REPEATS = 5
 
 
@@ -255,6 +266,117 @@ def case_far(quick: bool, gflops: float) -> list[dict]:
     return rows
 
 
+# ----------------------------------------------------------------------------- place memory
+
+
+def _unit_rows(x: np.ndarray) -> np.ndarray:
+    """uint8 descriptors -> float32 scaled to unit L2 along the last axis."""
+    x = x.astype(np.float32)
+    return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
+
+
+def _memory_data(places: int, m: int, n_q: int, f: int, f_pad: int, rng: np.random.Generator):
+    """Place memories, queries near their place's memory, and each query's row list.
+
+    Memories are successive ``_sift_like_frames`` (noisy permutations, 20 % fresh rows), so the
+    places differ. Query ``i`` belongs to place ``i % places``: ``f`` of that memory's rows,
+    re-noised the same way (±8 per entry, 20 % fresh), padded to ``f_pad``.
+
+    Returns:
+      ``(memory (places·m, 128), q (n_q, f_pad, 128), q_mask (n_q, f_pad), rows (n_q, m),
+      place (n_q,))``, float32 unit-L2 rows.
+    """
+    mem_u8 = _sift_like_frames(places, m, rng)  # (P, m, 128) uint8
+    place = np.arange(n_q) % places
+    q = np.zeros((n_q, f_pad, 128), np.float32)
+    for i, p in enumerate(place):
+        x = mem_u8[p][rng.choice(m, f, replace=False)].astype(np.int64)
+        x += rng.integers(-8, 9, x.shape)
+        fresh = rng.random(f) < 0.2
+        x[fresh] = rng.integers(0, 120, (int(fresh.sum()), 128))
+        q[i, :f] = _unit_rows(np.clip(x, 0, 255).astype(np.uint8))
+    q_mask = np.zeros((n_q, f_pad), bool)
+    q_mask[:, :f] = True
+    rows = (place[:, None] * m + np.arange(m)[None, :]).astype(np.int32)
+    return _unit_rows(mem_u8.reshape(-1, 128)), q, q_mask, rows, place
+
+
+def _faiss_memory(memory: np.ndarray, per_place: list, m: int) -> list[np.ndarray]:
+    """faiss exact k = 1 per place: an ``IndexFlatL2`` of its rows, searched with its queries."""
+    import faiss
+
+    out = []
+    for p, qp in enumerate(per_place):
+        index = faiss.IndexFlatL2(memory.shape[1])
+        index.add(memory[p * m : (p + 1) * m])
+        d2, _ = index.search(qp, 1)
+        out.append(np.sqrt(np.maximum(d2[:, 0], 0.0)))
+    return out
+
+
+def case_memory(quick: bool, gflops: float) -> list[dict]:
+    """109 queries × 3,000 (padded 3,072) × 128 vs 30 memories of 14,000 (quick: 12 × 1,000
+    (1,024) vs 4 memories of 3,000), k = 1."""
+    import faiss
+
+    faiss.omp_set_num_threads(2)
+    places, m, n_q, f, f_pad = (4, 3000, 12, 1000, 1024) if quick else (30, 14_000, 109, 3000, 3072)
+    rng = np.random.default_rng(3)
+    memory, q, q_mask, rows, place = _memory_data(places, m, n_q, f, f_pad, rng)
+    args = tuple(map(jnp.asarray, (q, q_mask, memory, rows, np.ones(rows.shape, bool))))
+    ours = lambda: knn_distances(*args, k=1)
+    ours_s = time_median(ours, repeats=REPEATS)
+    got = np.asarray(ours())
+    flops = 2.0 * n_q * f * m * 128
+
+    # The peer gets each place's valid query features laid out contiguously, outside the clock.
+    sel = [np.flatnonzero(place == p) for p in range(places)]
+    per_place = [np.ascontiguousarray(q[s_, :f].reshape(-1, 128)) for s_ in sel]
+    faiss_s = time_median(lambda: _faiss_memory(memory, per_place, m), repeats=REPEATS)
+    want = np.zeros((n_q, f), np.float64)
+    for s_, d in zip(sel, _faiss_memory(memory, per_place, m), strict=True):
+        want[s_] = d.reshape(len(s_), f)
+    have = got[:, :f].astype(np.float64)
+    rel = np.abs(have - want) / want
+    # Both sides' distances against float64 exact ones on a sample of 2 queries' features.
+    exact = np.stack([np.sqrt(_min_sq_dists(q[i, :f], memory[rows[i]])) for i in range(2)])
+    err_ours, err_faiss = (np.abs(x[:2] - exact) / exact for x in (have, want))
+    d2_gap = np.abs(have**2 - want**2).max()
+    notes = (
+        f"{n_q} queries x {f} valid (padded {f_pad}) x 128 unit-L2 float32, {places} places x "
+        f"{m} rows; ours also scores the {f_pad - f} padded rows; faiss builds each index inside "
+        f"the clock; agree: squared distances within 1e-5 of faiss's (max gap {d2_gap:.1e}); "
+        f"max rel err vs float64 on 2 queries: ours {err_ours.max():.1e}, faiss "
+        f"{err_faiss.max():.1e} (the float32 expansion at near-neighbour distances); padded "
+        f"features 0: {bool((got[:, f:] == 0).all())}; peak RSS so far {peak_rss_mb():.0f} MiB"
+    )
+    return [
+        _row(
+            f"memory_knn1_{n_q}x{f}x{m}x128",
+            ours_s,
+            "faiss-cpu IndexFlatL2 per place, k=1, 2 threads",
+            faiss_s,
+            d2_gap < 1e-5,
+            rel.max(),
+            flops,
+            gflops,
+            notes,
+        )
+    ]
+
+
+def _min_sq_dists(q: np.ndarray, s: np.ndarray, block: int = 512) -> np.ndarray:
+    """float64 exact ``min_s |q − s|²`` per query row, ``block`` rows at a time."""
+    q64, s64 = q.astype(np.float64), s.astype(np.float64)
+    ns = (s64 * s64).sum(1)
+    out = np.empty(len(q))
+    for i in range(0, len(q), block):
+        qb = q64[i : i + block]
+        d = (qb * qb).sum(1)[:, None] - 2.0 * qb @ s64.T + ns[None, :]
+        out[i : i + block] = np.maximum(d.min(1), 0.0)
+    return out
+
+
 # ----------------------------------------------------------------------------- SVM (bench_svm)
 
 
@@ -283,6 +405,7 @@ CASES = {
     "nbnn": case_nbnn,
     "mnn": case_mnn,
     "far": case_far,
+    "memory": case_memory,
     "svm256": _svm_case("svm256"),
     "svm1731": _svm_case("svm1731"),
 }

@@ -1,12 +1,13 @@
 """Pure jitted kernels over padded arrays with masks (docs/design.md §3).
 
-NBNN image-to-class distances, mutual-NN matching, farthest-point mining and the hinge-loss SVM
-bank. Every kernel is compiled once per shape; masked-out rows never win and never count.
-``spread`` cuts a bank's places into chunks (in one call) or slices over threads and the pinned
-worker processes of ``procs`` (host-level).
+NBNN image-to-class distances, mutual-NN matching, farthest-point mining, place-memory k-NN
+distances and k-centre coresets, and the hinge-loss SVM bank. Every kernel is compiled once per
+shape; masked-out rows never win and never count. :mod:`.chunks` cuts a bank's places into
+chunks inside one call; spreading them over threads, processes or devices is ``runtime/``'s.
 """
 
 from .matching import farthest_points, mutual_nn, mutual_nn_batch, sq_l2_distances
+from .memory import kcenter, kcenter_batch, knn_distances
 from .nbnn import nbnn_distance, nbnn_distances, nbnn_min_distances
 from .svm import SVMParams, svm_objective, svm_scores, svm_scores_matrix, train_svm_bank
 
@@ -17,6 +18,9 @@ __all__ = [
     "mutual_nn",
     "mutual_nn_batch",
     "farthest_points",
+    "knn_distances",
+    "kcenter",
+    "kcenter_batch",
     "sq_l2_distances",
     "SVMParams",
     "train_svm_bank",

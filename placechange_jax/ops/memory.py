@@ -62,7 +62,7 @@ def _merge_top_k(best: jax.Array, s: jax.Array, k: int) -> jax.Array:
     Returns:
       (F, k) the new running smallest, ascending.
     """
-    if s.shape[1] > k:  # the chunk's own top-k first: top_k over c + k columns costs the same
+    if s.shape[1] > k:  # the chunk's own top-k first, so the merge below only sees 2k columns
         s = -jax.lax.top_k(-s, k)[0]  # (F, k)
     merged = jnp.concatenate([best, s], axis=1)  # (F, 2k)
     return -jax.lax.top_k(-merged, k)[0]
