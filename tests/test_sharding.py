@@ -26,7 +26,7 @@ from placechange_jax.config import ComputeConfig, Config, ConfigError, register_
 from placechange_jax.ops import svm
 from placechange_jax.predictors import families
 from placechange_jax.predictors.train import train_bank, train_bank_sharded
-from placechange_jax.runtime import shard
+    from placechange_jax.runtime import shard
 
 register_configs()
 
@@ -36,7 +36,7 @@ FOUR_DEVICES = textwrap.dedent(
     import jax, numpy as np
     from placechange_jax.predictors.scoring import _score
     from placechange_jax.ops import svm
-from placechange_jax.runtime import shard
+    from placechange_jax.runtime import shard
     from placechange_jax.predictors import families
     from placechange_jax.predictors.train import train_bank, train_bank_sharded
     from placechange_jax.runtime.spread import slice_args
