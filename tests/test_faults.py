@@ -312,5 +312,5 @@ def test_killed_bank_save_keeps_the_last_good_version(city, saved, tmp_path, fir
 
     new = v1 if first else B.remove(B.load(root), [0])
     n = B.save(root, new, op="fault test", parent=None if first else 1)
-    assert B.current_version(root) == n and not list((root / "versions").glob(".tmp-*"))
+    assert B.current_version(root) == n and not list((root / "versions").glob("*.tmp"))
     _assert_same_bank(B.load(root), B.load(ref_root))

@@ -81,7 +81,7 @@ def test_cache_is_reused_and_keyed_by_settings(pcd, tmp_path):
     assert len(a) == N * 11  # default: 10 crops + the query
     c = load_pcd(root, tmp_path / "data", crops=3)
     assert c.root != a.root and len(c) == N * 4
-    assert not list((tmp_path / "data").glob("*.tmp-*"))  # nothing half-written is left
+    assert not list((tmp_path / "data").glob("*.tmp"))  # nothing half-written is left
 
 
 def test_pairs_subset_keeps_positions(pcd, tmp_path):

@@ -132,7 +132,7 @@ def test_interrupted_save_keeps_the_last_good_version(trained, tmp_path, monkeyp
     assert B.current_version(root) == 1 and B.load(root).n_places == bank.n_places
     monkeypatch.setattr(B, "save_bank", real)
     assert B.save(root, B.remove(bank, [0]), op="remove [0]") == 2
-    assert not list((root / "versions").glob(".tmp-*"))
+    assert not list((root / "versions").glob("*.tmp"))
     assert B.load(root).n_places == bank.n_places - 1
 
 

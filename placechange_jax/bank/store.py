@@ -13,7 +13,6 @@ from __future__ import annotations
 import datetime
 import json
 import logging
-import os
 import shutil
 from pathlib import Path
 from typing import Any
@@ -33,6 +32,7 @@ from placechange_jax.bank.model import (
     family_of,
 )
 from placechange_jax.predictors.families import ClassifierFamily
+from placechange_jax.runtime.files import atomic_dir, atomic_write, write_json
 
 BANK_FORMAT = 2  # one ClassifierBank checkpoint
 
@@ -60,7 +60,7 @@ def save_bank(path: str | Path, bank: ClassifierBank) -> Path:
         "n_places": bank.n_places,
         "meta": bank.meta,
     }
-    _write_json_atomic(path / "meta.json", meta)  # last: marks the checkpoint complete
+    write_json(path / "meta.json", meta, indent=1)  # last: marks the checkpoint complete
     return path
 
 
@@ -150,26 +150,23 @@ def save(root: str | Path, bank: Bank, *, op: str, parent: int | None = None) ->
 
     root = Path(root).absolute()
     (root / "versions").mkdir(parents=True, exist_ok=True)
-    for stale in (root / "versions").glob(".tmp-*"):  # left by an interrupted save
+    for stale in (root / "versions").glob("*.tmp"):  # left by an interrupted save
         shutil.rmtree(stale, ignore_errors=True)
     n = max(_version_dirs(root), default=0) + 1
-    tmp = root / "versions" / f".tmp-{n:04d}-{os.getpid()}"
-    tmp.mkdir()
-    save_bank(tmp / "anomaly", bank.anomaly)
-    if bank.nuisance is not None:
-        save_bank(tmp / "nuisance", bank.nuisance)
-    np.savez(tmp / "places.npz", **bank.places._asdict(),
-             **{f"track_{k}": v for k, v in bank.track._asdict().items()})  # fmt: skip
-    (tmp / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(bank.manifest["config"])))
-    history = {"op": op, "parent": parent,
-               "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}  # fmt: skip
-    manifest = {**bank.manifest, "format": BANK_DIR_FORMAT, "n_places": bank.n_places,
-                "history": history}  # fmt: skip
-    _write_json_atomic(tmp / "manifest.json", manifest)  # last inside the version
-    tmp.rename(root / "versions" / f"{n:04d}")
-    pointer = root / "CURRENT.tmp"
-    pointer.write_text(f"{n:04d}\n")
-    pointer.replace(root / "CURRENT")
+    with atomic_dir(root / "versions" / f"{n:04d}") as tmp:
+        save_bank(tmp / "anomaly", bank.anomaly)
+        if bank.nuisance is not None:
+            save_bank(tmp / "nuisance", bank.nuisance)
+        np.savez(tmp / "places.npz", **bank.places._asdict(),
+                 **{f"track_{k}": v for k, v in bank.track._asdict().items()})  # fmt: skip
+        config = OmegaConf.to_yaml(OmegaConf.create(bank.manifest["config"]))
+        (tmp / "config.yaml").write_text(config)
+        history = {"op": op, "parent": parent,
+                   "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}  # fmt: skip
+        manifest = {**bank.manifest, "format": BANK_DIR_FORMAT, "n_places": bank.n_places,
+                    "history": history}  # fmt: skip
+        write_json(tmp / "manifest.json", manifest, indent=1)  # last inside the version
+    atomic_write(root / "CURRENT", lambda f: f.write(f"{n:04d}\n".encode()))
     return n
 
 
@@ -210,19 +207,3 @@ def restore(root: str | Path, version: int) -> int:
     """Writes version ``version`` again as a new version (history only grows); returns it."""
     bank = load(root, version)
     return save(root, bank, op=f"restore {int(version)}", parent=current_version(root))
-
-
-def _write_json_atomic(path: Path, obj: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1, default=_json_default))
-    tmp.replace(path)
-
-
-def _json_default(x):
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, tuple):
-        return list(x)
-    raise TypeError(f"not json-serialisable: {type(x).__name__}")

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
 import shutil
 from collections.abc import Sequence as Seq
@@ -30,6 +29,7 @@ from placechange_jax.data.errors import DatasetError
 from placechange_jax.data.folder import load_folder
 from placechange_jax.data.readers import IMAGE_SUFFIXES, image_size, mask_name
 from placechange_jax.data.sequence import Sequence, write_folder
+from placechange_jax.runtime.files import atomic_dir, write_json
 
 __all__ = ["PAIR_SPACING_M", "crop_starts", "load_pcd", "parse_pairs", "pcd_pairs"]
 
@@ -186,10 +186,7 @@ def _write_pair(out: Path, k: int, files: tuple[Path, Path, Path], crops: int, c
 
 def _build(out: Path, pairs, chosen: list[int], crops: int, crop_width: float, meta: dict):
     """Writes the whole folder dataset into a fresh temporary folder, then renames it to ``out``."""
-    tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    try:
+    with atomic_dir(out, replace=True) as tmp:  # replaces a build of other settings or files
         rows = []
         for k in chosen:
             rows += _write_pair(tmp, k, pairs[k], crops, crop_width)
@@ -201,11 +198,7 @@ def _build(out: Path, pairs, chosen: list[int], crops: int, crop_width: float, m
             split=np.array([r[3] for r in rows]),
         )
         write_folder(seq)
-        (tmp / "COMPLETE.json").write_text(json.dumps(meta, sort_keys=True, indent=1))
-        shutil.rmtree(out, ignore_errors=True)
-        os.replace(tmp, out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        write_json(tmp / "COMPLETE.json", meta, indent=1, sort_keys=True)
 
 
 def load_pcd(

@@ -11,6 +11,7 @@ import numpy as np
 
 from placechange_jax.data.errors import DatasetError
 from placechange_jax.data.readers import mask_name, read_mask
+from placechange_jax.runtime.files import atomic_path, atomic_write
 
 __all__ = ["DatasetError", "Sequence", "travelled_distance", "write_folder"]
 
@@ -134,15 +135,14 @@ def _write_masks(seq: Sequence, root: Path) -> None:
             continue
         src, dst = Path(seq.root) / mask, root / mask_name(image)
         dst.parent.mkdir(parents=True, exist_ok=True)
-        tmp = dst.with_name(dst.name + ".tmp")
-        shutil.copyfile(src, tmp)
-        tmp.replace(dst)
+        with atomic_path(dst) as tmp:
+            shutil.copyfile(src, tmp)
 
 
 def _write_csv(path: Path, header: list[str], rows: list[list[str]]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
+    def write(f) -> None:
         w = csv.writer(f)
         w.writerow(header)
         w.writerows(rows)
-    tmp.replace(path)
+
+    atomic_write(path, write, text=True)

@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 import cv2
+import numpy as np
 from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
@@ -52,6 +53,7 @@ from placechange_jax.config import FeaturesConfig, SiftConfig
 from placechange_jax.data.sequence import Sequence
 from placechange_jax.features import lcf, sift, store
 from placechange_jax.features.store import FeatureError, LCFGrid, SiftFeatures
+from placechange_jax.runtime.files import atomic_write
 
 __all__ = ["extract_lcf", "extract_lcf_images", "extract_sift", "extract_sift_images"]
 
@@ -129,7 +131,7 @@ def _array_names(what: str) -> tuple[list[str], str]:
 def _run_chunk(what: str, ext_cfg: Any, args: tuple, paths: Seq[str], start: int, out: str) -> int:
     """Computes one chunk and writes it atomically to ``out``; returns its frame count."""
     arrays = _chunk_fn(what)(paths, start, ext_cfg, *args)
-    store.save_npz_atomic(Path(out), arrays)
+    atomic_write(Path(out), lambda f: np.savez(f, **arrays), fsync=True)  # a resumed run trusts it
     return len(paths)
 
 

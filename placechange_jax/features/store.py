@@ -20,10 +20,10 @@ Cache entry layout (``cache_dir/<what>-<key>/``)::
     meta.json                                    written LAST: its presence marks a complete entry
     chunks/layout.json chunks/chunk_000012.npz  only while extracting (deleted after the merge)
 
-Every file is written to a temporary name and ``os.replace``d, so a reader (or a resumed run)
-never sees half a file. A lock file (``.lock``, ``fcntl.flock``) serialises processes that
-extract the same entry at once (e.g. parallel Hydra multirun jobs): the second one waits and then
-finds the finished entry.
+Every file is written to a temporary name and renamed (:mod:`placechange_jax.runtime.files`),
+so a reader (or a resumed run) never sees half a file. A lock file (``.lock``, ``fcntl.flock``)
+serialises processes that extract the same entry at once (e.g. parallel Hydra multirun jobs):
+the second one waits and then finds the finished entry.
 """
 
 from __future__ import annotations
@@ -33,7 +33,6 @@ import dataclasses
 import fcntl
 import hashlib
 import json
-import os
 import re
 import shutil
 import zipfile
@@ -46,6 +45,7 @@ import numpy as np
 
 from placechange_jax.data.sequence import Sequence
 from placechange_jax.errors import PlacechangeError
+from placechange_jax.runtime.files import atomic_path, atomic_write, write_json
 
 __all__ = [
     "FORMAT_VERSION",
@@ -312,36 +312,6 @@ def locked(entry: Path) -> Iterator[None]:
 
 
 # ----------------------------------------------------------------------------------------------
-# Atomic writes.
-
-
-def _tmp_name(path: Path) -> Path:
-    return path.with_name(f"{path.name}.{os.getpid()}.tmp")
-
-
-def save_npz_atomic(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
-    """``np.savez`` to a temporary name, fsync, then ``os.replace`` onto ``path``."""
-    tmp = _tmp_name(path)
-    try:
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def write_json_atomic(path: Path, obj: Any) -> None:
-    tmp = _tmp_name(path)
-    try:
-        tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=str))
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-# ----------------------------------------------------------------------------------------------
 # Chunks: resumable extraction.
 
 
@@ -405,7 +375,7 @@ def prepare_chunks(
     if old != layout:
         shutil.rmtree(chunks)
         chunks.mkdir(parents=True)
-        write_json_atomic(layout_path, layout)
+        write_json(layout_path, layout, sort_keys=True)
     for tmp in chunks.glob("*.tmp"):
         tmp.unlink(missing_ok=True)
     pending = []
@@ -427,8 +397,7 @@ def _concat_chunks_into(out: Path, files: Seq[Path], name: str) -> int:
     headers = [_npz_header(f, name) for f in files]
     rows = sum(shape[0] for shape, _ in headers)
     (shape0, dtype) = headers[0]
-    tmp = _tmp_name(out)
-    try:
+    with atomic_path(out) as tmp:
         arr = np.lib.format.open_memmap(tmp, mode="w+", dtype=dtype, shape=(rows, *shape0[1:]))
         at = 0
         for f in files:
@@ -438,9 +407,6 @@ def _concat_chunks_into(out: Path, files: Seq[Path], name: str) -> int:
             at += len(part)
         arr.flush()
         del arr
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
     return rows
 
 
@@ -452,7 +418,7 @@ def merge_sift_chunks(entry: Path, n_chunks: int) -> int:
         with np.load(f) as z:
             counts.append(z["counts"])
     offsets = np.concatenate([[0], np.cumsum(np.concatenate(counts))]).astype(np.int64)
-    _save_npy_atomic(Path(entry) / "offsets.npy", offsets)
+    atomic_write(Path(entry) / "offsets.npy", lambda f: np.save(f, offsets))
     n_desc = _concat_chunks_into(Path(entry) / "descriptors.npy", files, "descriptors")
     n_kp = _concat_chunks_into(Path(entry) / "keypoints.npy", files, "keypoints")
     if not n_desc == n_kp == offsets[-1]:
@@ -466,19 +432,9 @@ def merge_lcf_chunks(entry: Path, n_chunks: int) -> int:
     return _concat_chunks_into(Path(entry) / "grid.npy", files, "grid")
 
 
-def _save_npy_atomic(path: Path, arr: np.ndarray) -> None:
-    tmp = _tmp_name(path)
-    try:
-        with open(tmp, "wb") as f:
-            np.save(f, arr)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def finish_entry(entry: Path, meta: Mapping[str, Any]) -> None:
     """Writes meta.json (last: it marks the entry complete), then deletes the chunks."""
-    write_json_atomic(Path(entry) / "meta.json", dict(meta))
+    write_json(Path(entry) / "meta.json", dict(meta), sort_keys=True)
     shutil.rmtree(Path(entry) / "chunks", ignore_errors=True)
 
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import multiprocessing
-import os
 import shutil
 from pathlib import Path
 
@@ -21,6 +20,7 @@ from placechange_jax.data.errors import DatasetError
 from placechange_jax.data.sequence import Sequence, write_folder
 from placechange_jax.data.synthetic.plan import GENERATOR_VERSION, SIZES, plan_city
 from placechange_jax.data.synthetic.render import change_boxes, render_frame
+from placechange_jax.runtime.files import atomic_path, write_json
 
 # --------------------------------------------------------------------------- on disk
 
@@ -42,9 +42,7 @@ def _meta(size: str, seed: int, experience: bool) -> dict:
 
 
 def _write_json(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, sort_keys=True, indent=1))
-    os.replace(tmp, path)
+    write_json(path, obj, indent=1, sort_keys=True)
 
 
 def _read_json(path: Path):
@@ -68,10 +66,9 @@ def _render_chunk(job: tuple[str, int, bool, str, int]) -> tuple[int, list]:
     for i in range(k * prm.chunk, min((k + 1) * prm.chunk, len(plan))):
         img, ids = render_frame(plan, i)
         path = root / names[i]
-        tmp = path.with_name(path.stem + ".tmp" + prm.ext)
-        if not cv2.imwrite(str(tmp), img, params):
-            raise DatasetError(f"could not write frame {i} to {tmp}")
-        os.replace(tmp, path)
+        with atomic_path(path, keep_suffix=True) as tmp:  # cv2 picks the format by suffix
+            if not cv2.imwrite(str(tmp), img, params):
+                raise DatasetError(f"could not write frame {i} to {tmp}")
         rows += [[i, *map(float, b)] for b in change_boxes(plan, i, ids)]
     _write_json(root / ".progress" / f"chunk_{k:05d}.json", rows)
     return k, rows
