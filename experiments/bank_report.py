@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import csv
 import json
 import os
 import time
@@ -35,6 +34,7 @@ from placechange_jax.apps import bank as bank_cli
 from placechange_jax.apps import query as Q
 from placechange_jax.config import Config, _schema, validate
 from placechange_jax.data.queries import Queries
+from placechange_jax.outputs import writers
 from placechange_jax.predictors.sets import TrainingSets
 
 # ----------------------------------------------------------------------------- pure helpers
@@ -42,14 +42,11 @@ from placechange_jax.predictors.sets import TrainingSets
 
 def read_queries_csv(path: Path) -> dict[str, np.ndarray]:
     """A run's ``queries.csv`` -> ``frame``, ``reference``, ``place``, ``rank`` (Q,) int64, ``image``."""
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
+    ints = ("frame", "reference", "place", "rank")
+    q = writers.read_queries_csv(path, required=ints)
+    if not len(q["frame"]):
         raise ValueError(f"{path}: no queries")
-    out = {k: np.asarray([int(r[k]) for r in rows], np.int64)
-           for k in ("frame", "reference", "place", "rank")}  # fmt: skip
-    out["image"] = np.asarray([r["image"] for r in rows])
-    return out
+    return {**{k: q[k].astype(np.int64) for k in ints}, "image": q["image"]}
 
 
 def recognition(chosen: np.ndarray, truth: np.ndarray, own: np.ndarray | None = None) -> dict:

@@ -11,9 +11,7 @@ import numpy as np
 import pytest
 
 from placechange_jax.apps import report
-
-HEADER = ["frame", "image", "reference", "place", "n_features", "n_survivors", "rank", "miss",
-          "ap", "auroc", "pixel_f1"]  # fmt: skip
+from placechange_jax.outputs.writers import QUERY_COLUMNS
 
 
 def _write_run(d: Path, ranks: dict[int, int], *, seed=0, city="city-0", overrides=None,
@@ -23,11 +21,13 @@ def _write_run(d: Path, ranks: dict[int, int], *, seed=0, city="city-0", overrid
     summary = {"dataset": {"sequence": city}, "settings": {"seed": seed}, "pixel_f1": pixel_f1}
     (d / "summary.json").write_text(json.dumps(summary))
     with open(d / "queries.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(HEADER)
+        w = csv.DictWriter(f, fieldnames=QUERY_COLUMNS)  # the columns the pipeline writes
+        w.writeheader()
         for i, (frame, rank) in enumerate(ranks.items()):
             a = "" if ap is None else ap[i]
-            w.writerow([frame, f"{frame}.png", 0, 0, 50, 40, rank, int(rank == 41), a, "", ""])
+            w.writerow({"frame": frame, "image": f"{frame}.png", "reference": 0, "place": 0,
+                        "n_features": 50, "n_survivors": 40, "rank": rank,
+                        "miss": int(rank == 41), "ap": a, "auroc": "", "pixel_f1": ""})  # fmt: skip
     if overrides is not None:
         (d / ".hydra").mkdir()
         (d / ".hydra" / "overrides.yaml").write_text("".join(f"- {o}\n" for o in overrides))

@@ -28,6 +28,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from placechange_jax.errors import PlacechangeError, script_boundary
+from placechange_jax.outputs.writers import QueriesCsvError, read_queries_csv
 
 __all__ = [
     "SEED_KEYS",
@@ -132,35 +133,13 @@ def group_key(overrides: list[str] | None, summary: dict) -> str:
     return ",".join(parts)
 
 
-def _float(path: Path, line: int, col: str, text: str) -> float:
-    if text.strip() == "":
-        return math.nan
-    try:
-        return float(text)
-    except ValueError:
-        raise ReportError(
-            f"{path}: line {line}: column {col!r} is not a number: {text!r}"
-        ) from None
-
-
 def read_queries(path: Path) -> dict[str, np.ndarray]:
-    """``queries.csv`` -> column arrays; ``ap``/``auroc``/``pixel_f1`` NaN where empty/absent."""
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-        header = rows[0].keys() if rows else []
-    missing = [c for c in ("frame", "rank", "miss") if c not in header]
-    if rows and missing:
-        raise ReportError(f"{path}: missing column(s) {missing}")
-    out = {}
-    for col in ("frame", "rank", "miss", "n_survivors", "ap", "auroc", "pixel_f1"):
-        out[col] = np.array(
-            [_float(path, i + 2, col, r[col]) if col in r else math.nan for i, r in enumerate(rows)]
-        )
-    for col in ("frame", "rank", "miss"):
-        if np.isnan(out[col]).any():
-            i = int(np.flatnonzero(np.isnan(out[col]))[0])
-            raise ReportError(f"{path}: line {i + 2}: column {col!r} is empty")
-    return out
+    """``queries.csv`` -> column arrays (:func:`~placechange_jax.outputs.writers.read_queries_csv`);
+    ``ap``/``auroc``/``pixel_f1`` NaN where empty/absent; ``frame``/``rank``/``miss`` required."""
+    try:
+        return read_queries_csv(path, required=("frame", "rank", "miss"))
+    except QueriesCsvError as e:
+        raise ReportError(str(e)) from None
 
 
 def _natural(path: Path) -> list:

@@ -1,24 +1,41 @@
 """What a run writes besides the bank and the figures: ``queries.csv`` and the console summary.
 
 :data:`QUERY_COLUMNS` is the one list of ``queries.csv``'s columns: the pipeline writes them
-here, ``placechange-report`` and the experiments read them by these names.
+here (:func:`write_queries_csv`), ``placechange-report`` and the experiments read them back by
+these names (:func:`read_queries_csv`).
 """
 
 from __future__ import annotations
 
 import csv
+import math
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-__all__ = ["QUERY_COLUMNS", "print_summary", "write_queries_csv"]
+from placechange_jax.errors import PlacechangeError
+
+__all__ = [
+    "QUERY_COLUMNS",
+    "QueriesCsvError",
+    "print_summary",
+    "read_queries_csv",
+    "write_queries_csv",
+]
 
 QUERY_COLUMNS = ("frame", "image", "reference", "place", "n_features", "n_survivors", "rank",
                  "miss", "ap", "auroc", "pixel_f1")  # fmt: skip
 
+TEXT_COLUMNS = ("image",)  # every other column of QUERY_COLUMNS holds a number
+
 console = Console(stderr=True)
+
+
+class QueriesCsvError(PlacechangeError, ValueError):
+    """A ``queries.csv`` that cannot be read; the message names the file, line and column."""
 
 
 def write_queries_csv(path: Path, images, batch, result: dict) -> None:
@@ -40,6 +57,53 @@ def write_queries_csv(path: Path, images, batch, result: dict) -> None:
                 int(batch.mask[i].sum()), int(result["n_kept"][i]), int(result["rank"][i]),
                 int(result["miss"][i]), num(ap[i]), num(auroc[i]), num(pf1[i]),
             ])  # fmt: skip
+
+
+def read_queries_csv(path: Path, required: Sequence[str] = ()) -> dict[str, np.ndarray]:
+    """``queries.csv`` -> one (Q,) array per column of :data:`QUERY_COLUMNS` the file holds.
+
+    ``image`` is text; every other column float64, NaN where a cell is empty (``ap`` / ``auroc``
+    / ``pixel_f1`` where undefined) or the column absent (a file written before it existed).
+
+    Args:
+      path: the file.
+      required: columns that must be present and filled on every line (names of QUERY_COLUMNS).
+
+    Raises:
+      QueriesCsvError: a required column missing or empty, a number column that is not a number.
+    """
+    unknown = [c for c in required if c not in QUERY_COLUMNS]
+    if unknown:
+        raise ValueError(f"not columns of queries.csv: {unknown} (QUERY_COLUMNS)")
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    header = rows[0].keys() if rows else []
+    missing = [c for c in required if c not in header]
+    if rows and missing:
+        raise QueriesCsvError(f"{path}: missing column(s) {missing}")
+    out = {}
+    for col in QUERY_COLUMNS:
+        if col in TEXT_COLUMNS:
+            out[col] = np.asarray([r.get(col, "") for r in rows], str)
+            continue
+        out[col] = np.array([_number(path, i + 2, col, r.get(col)) for i, r in enumerate(rows)],
+                            np.float64)  # fmt: skip
+    for col in required:
+        if col not in TEXT_COLUMNS and np.isnan(out[col]).any():
+            i = int(np.flatnonzero(np.isnan(out[col]))[0])
+            raise QueriesCsvError(f"{path}: line {i + 2}: column {col!r} is empty")
+    return out
+
+
+def _number(path: Path, line: int, col: str, text: str | None) -> float:
+    if text is None or text.strip() == "":
+        return math.nan
+    try:
+        return float(text)
+    except ValueError:
+        raise QueriesCsvError(
+            f"{path}: line {line}: column {col!r} is not a number: {text!r}"
+        ) from None
 
 
 def _ts(threshold: float | None) -> str:
