@@ -16,7 +16,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import hashlib
-import os
 import resource
 import sys
 import time
@@ -41,6 +40,7 @@ from placechange_jax.features import (
     SiftFeatures,
     extract_lcf,
     extract_sift,
+    n_workers,
 )
 from placechange_jax.features.store import cache_key
 from placechange_jax.outputs.provenance import provenance
@@ -213,9 +213,8 @@ def uses_experience(cfg: Config) -> bool:
 
 def load_inputs(cfg: Config) -> Inputs:
     """Dataset stage: the sequence, its visual experience (where used), the loop-closing queries."""
-    workers = cfg.features.workers or os.cpu_count() or 1
     seq, experience = load_dataset(
-        cfg.dataset, cfg.paths, workers=workers, experience=uses_experience(cfg)
+        cfg.dataset, cfg.paths, workers=n_workers(cfg.features), experience=uses_experience(cfg)
     )
     d = cfg.dataset
     queries = select_queries(

@@ -303,3 +303,34 @@ def test_nuisance_family_differs_from_the_anomaly_family(home):
     assert out["keep"].sum(1).tolist() == [int(r["n_survivors"]) for r in rows]
     with pytest.raises(ConfigError, match="nuisance.family"):
         pipeline.run(replace(cfg, **{"nuisance.family": "forest"}))
+
+
+def test_features_workers_zero_is_every_core_in_every_app(tmp_path, monkeypatch):
+    """features.workers=0 is one rule (features.n_workers): every core for the processes that
+    render and extract, in `placechange` and in `placechange-bank add/retrain` alike (the bank
+    app read it as one worker)."""
+    import placechange_jax.data as data
+    from placechange_jax.apps.bank import train_places
+
+    class Stop(Exception):
+        pass
+
+    seen = []
+
+    def load_dataset(dcfg, paths, *, workers=1, experience=True):
+        seen.append(workers)
+        raise Stop
+
+    monkeypatch.setattr(data, "load_dataset", load_dataset)
+    monkeypatch.setattr(pipeline, "load_dataset", load_dataset)
+    monkeypatch.setattr(os, "cpu_count", lambda: 7)
+    cfg = _cfg(tmp_path, tmp_path / "out", **{"features.workers": 0})
+    for stage in (pipeline.load_inputs, train_places):
+        with pytest.raises(Stop):
+            stage(cfg)
+    assert seen == [7, 7]
+    seen.clear()
+    for stage in (pipeline.load_inputs, train_places):
+        with pytest.raises(Stop):
+            stage(replace(cfg, **{"features.workers": 3}))
+    assert seen == [3, 3]

@@ -84,12 +84,13 @@ def train_places(cfg: Config) -> B.Bank:
     """
     from placechange_jax import pipeline as P
     from placechange_jax.data import load_dataset
+    from placechange_jax.features import n_workers
 
     family = P.make_family(cfg.classifier)
     nuisance_family = P.make_family(cfg.classifier, cfg.nuisance.family)
     key = jax.random.key(cfg.seed)
     seq, experience = load_dataset(
-        cfg.dataset, cfg.paths, workers=cfg.features.workers or 1,
+        cfg.dataset, cfg.paths, workers=n_workers(cfg.features),
         experience=P.uses_experience(cfg),
     )  # fmt: skip
     inputs = P.Inputs(seq, experience, None, np.flatnonzero(seq.map_mask))

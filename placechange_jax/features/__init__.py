@@ -9,6 +9,7 @@ from placechange_jax.features.extract import (
     extract_lcf_images,
     extract_sift,
     extract_sift_images,
+    n_workers,
 )
 from placechange_jax.features.lcf import (
     dense_grid_keypoints,
@@ -55,6 +56,7 @@ __all__ = [
     "lcf_identity",
     "load_lcf",
     "load_sift",
+    "n_workers",
     "pad_frames",
     "read_meta",
     "sift_identity",

@@ -55,7 +55,13 @@ from placechange_jax.features import lcf, sift, store
 from placechange_jax.features.store import FeatureError, LCFGrid, SiftFeatures
 from placechange_jax.runtime.files import atomic_write
 
-__all__ = ["extract_lcf", "extract_lcf_images", "extract_sift", "extract_sift_images"]
+__all__ = [
+    "extract_lcf",
+    "extract_lcf_images",
+    "extract_sift",
+    "extract_sift_images",
+    "n_workers",
+]
 
 
 def extract_sift(
@@ -139,11 +145,16 @@ def _init_worker() -> None:
     cv2.setNumThreads(1)
 
 
+def n_workers(cfg: FeaturesConfig) -> int:
+    """``features.workers`` as a number of processes (extraction, rendering a synthetic city):
+    0 = one per core. The one reading of the setting, for every stage and app that starts them."""
+    return cfg.workers if cfg.workers > 0 else (os.cpu_count() or 1)
+
+
 def _n_workers(cfg: FeaturesConfig, what: str, ext_cfg: Any, n_pending: int) -> int:
     if what == "lcf" and ext_cfg.extractor == "vgg16":
         return 1
-    workers = cfg.workers if cfg.workers > 0 else (os.cpu_count() or 1)
-    return max(1, min(workers, n_pending))
+    return max(1, min(n_workers(cfg), n_pending))
 
 
 class _RateColumn(ProgressColumn):
