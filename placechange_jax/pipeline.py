@@ -54,7 +54,14 @@ from placechange_jax.predictors.train import (
 from placechange_jax.runtime.files import atomic_write, write_json
 from placechange_jax.runtime.shard import initialize_distributed, use_sharding
 
-__all__ = ["PipelineError", "make_family", "run", "with_output_dir"]
+__all__ = [
+    "PipelineError",
+    "make_family",
+    "run",
+    "train_stages",
+    "with_output_dir",
+    "with_places",
+]
 
 console = Console(stderr=True)
 
@@ -162,7 +169,7 @@ class Inputs(NamedTuple):
 
     seq: Sequence  # the map sequence (and its query frames)
     experience: Sequence | None  # the visual experience (another sequence); None if unused
-    queries: Queries  # the evaluated loop-closing queries and their reference frames
+    queries: Queries | None  # the loop-closing queries and their reference frames (None: not asked)
     map_frames: np.ndarray  # (M,) frames of ``seq`` that make the map
 
 
@@ -211,17 +218,23 @@ def uses_experience(cfg: Config) -> bool:
     return uses_nuisance(cfg) and cfg.nuisance.positives != "unmatched"
 
 
-def load_inputs(cfg: Config) -> Inputs:
-    """Dataset stage: the sequence, its visual experience (where used), the loop-closing queries."""
+def load_inputs(cfg: Config, *, queries: bool = True) -> Inputs:
+    """Dataset stage: the sequence, its visual experience (where used), the loop-closing queries.
+
+    ``queries=False``: none are selected (``Inputs.queries`` is None): a sequence that only adds
+    places to a bank (``placechange-bank add``) need not revisit itself.
+    """
     seq, experience = load_dataset(
         cfg.dataset, cfg.paths, workers=n_workers(cfg.features), experience=uses_experience(cfg)
     )
     d = cfg.dataset
-    queries = select_queries(
-        seq, min_travel_m=d.min_travel_m, max_ref_dist_m=d.max_ref_dist_m,
-        n_queries=d.n_queries, seed=d.query_seed,
-    )  # fmt: skip
-    return Inputs(seq, experience, queries, np.flatnonzero(seq.map_mask))
+    chosen = None
+    if queries:
+        chosen = select_queries(
+            seq, min_travel_m=d.min_travel_m, max_ref_dist_m=d.max_ref_dist_m,
+            n_queries=d.n_queries, seed=d.query_seed,
+        )  # fmt: skip
+    return Inputs(seq, experience, chosen, np.flatnonzero(seq.map_mask))
 
 
 def extract_features(cfg: Config, inputs: Inputs) -> Features:
@@ -359,7 +372,7 @@ def write_outputs(
     cfg: Config, out: Path, inputs: Inputs, places: Places, banks: Banks, stage: QueryStage
 ) -> list[str]:
     """Outputs stage: the self-contained ``bank/`` (version 1), ``queries.csv`` and the figures."""
-    bank_dir.save(out / "bank", _with_places(cfg, inputs, places, banks), op="train")
+    bank_dir.save(out / "bank", with_places(cfg, inputs, places, banks), op="train")
     write_queries_csv(out / "queries.csv", inputs.seq.images, stage.batch, stage.result)
     if not cfg.experiment.figures:
         return []
@@ -440,6 +453,36 @@ def _settings_summary(cfg: Config, places: Places, tn: float) -> dict[str, Any]:
     }
 
 
+def train_stages(
+    cfg: Config, timer: _Timer | None = None, *, queries: bool = True
+) -> tuple[Inputs, Features, Places, Banks]:
+    """The training stages in order: dataset -> features -> places -> nuisance bank -> anomaly
+    bank, each timed under its name by ``timer``.
+
+    What ``run`` does before its query stage, and what ``placechange-bank add`` / ``retrain``
+    do on a new sequence (``queries=False``: no loop-closing queries are selected).
+    """
+    timer = timer or _Timer()
+    key = jax.random.key(cfg.seed)
+    family = make_family(cfg.classifier)
+    nuisance_family = make_family(cfg.classifier, cfg.nuisance.family)
+    with timer("dataset"):
+        inputs = load_inputs(cfg, queries=queries)
+    with timer("features"):
+        feats = extract_features(cfg, inputs)
+    with timer("places"):
+        places = discover_places(cfg, inputs, feats)
+    nuisance = None
+    if uses_nuisance(cfg):
+        with timer("nuisance"):
+            nuisance = train_nuisance_bank(
+                cfg, nuisance_family, inputs, feats, places, jax.random.fold_in(key, 1)
+            )
+    with timer("anomaly"):
+        anomaly = train_anomaly_bank(cfg, family, inputs, feats, places, jax.random.fold_in(key, 2))
+    return inputs, feats, places, Banks(anomaly, nuisance)
+
+
 # ----------------------------------------------------------------------------- run
 
 
@@ -458,25 +501,9 @@ def run(cfg: Config) -> dict[str, Any]:
     if writer:
         out.mkdir(parents=True, exist_ok=True)
     timer = _Timer()
-    key = jax.random.key(cfg.seed)
+    inputs, feats, places, banks = train_stages(cfg, timer)
     family = make_family(cfg.classifier)
     nuisance_family = make_family(cfg.classifier, cfg.nuisance.family)
-
-    with timer("dataset"):
-        inputs = load_inputs(cfg)
-    with timer("features"):
-        feats = extract_features(cfg, inputs)
-    with timer("places"):
-        places = discover_places(cfg, inputs, feats)
-    nuisance = None
-    if uses_nuisance(cfg):
-        with timer("nuisance"):
-            nuisance = train_nuisance_bank(
-                cfg, nuisance_family, inputs, feats, places, jax.random.fold_in(key, 1)
-            )
-    with timer("anomaly"):
-        anomaly = train_anomaly_bank(cfg, family, inputs, feats, places, jax.random.fold_in(key, 2))
-    banks = Banks(anomaly, nuisance)
     with timer("query"):
         stage = run_queries(cfg, family, inputs, feats, places, banks, nuisance_family)
     with timer("outputs"):
@@ -498,7 +525,7 @@ def run(cfg: Config) -> dict[str, Any]:
     return summary
 
 
-def _with_places(cfg: Config, inputs: Inputs, places: Places, banks: Banks) -> bank_dir.Bank:
+def with_places(cfg: Config, inputs: Inputs, places: Places, banks: Banks) -> bank_dir.Bank:
     """Both predictors with the place index and extractor settings: what ``bank/`` holds."""
     return bank_dir.from_run(
         cfg, inputs.seq, inputs.map_frames, places.table, banks.anomaly, banks.nuisance

@@ -10,13 +10,13 @@ import subprocess
 import sys
 from pathlib import Path
 
-import jax
 import numpy as np
 import pytest
 
 from placechange_jax import bank as B
 from placechange_jax import pipeline as P
 from placechange_jax.apps.query import QueryConfig, query
+from placechange_jax.bank import store
 from placechange_jax.config import Config, ConfigError, replace
 
 REPO = Path(__file__).resolve().parents[1]
@@ -35,14 +35,8 @@ def trained(tmp_path_factory):
     """The pipeline's stages on the tiny city; then the map and its features are moved away."""
     home = tmp_path_factory.mktemp("qhome")
     cfg = _cfg(home, home / "run")
-    family, key = P.make_family(cfg.classifier), jax.random.key(cfg.seed)
-    inputs = P.load_inputs(cfg)
-    feats = P.extract_features(cfg, inputs)
-    places = P.discover_places(cfg, inputs, feats)
-    nb = P.train_nuisance_bank(cfg, family, inputs, feats, places, jax.random.fold_in(key, 1))
-    ab = P.train_anomaly_bank(cfg, family, inputs, feats, places, jax.random.fold_in(key, 2))
-    banks = P.Banks(ab, nb)
-    stage = P.run_queries(cfg, family, inputs, feats, places, banks)
+    inputs, feats, places, banks = P.train_stages(cfg)
+    stage = P.run_queries(cfg, P.make_family(cfg.classifier), inputs, feats, places, banks)
     P.write_outputs(cfg, home / "run", inputs, places, banks, stage)
     images = home / "images"  # the query images, copied out of the map
     images.mkdir()
@@ -126,11 +120,12 @@ def test_interrupted_save_keeps_the_last_good_version(trained, tmp_path, monkeyp
             raise KeyboardInterrupt("killed mid-write")
         return real(path, cb)
 
-    monkeypatch.setattr(B, "save_bank", dies)
+    monkeypatch.setattr(store, "save_bank", dies)  # what B.save calls
     with pytest.raises(KeyboardInterrupt):
         B.save(root, B.remove(bank, [0]), op="remove [0]")
     assert B.current_version(root) == 1 and B.load(root).n_places == bank.n_places
-    monkeypatch.setattr(B, "save_bank", real)
+    assert [v["version"] for v in B.versions(root)] == [1]  # no half version is offered
+    monkeypatch.setattr(store, "save_bank", real)
     assert B.save(root, B.remove(bank, [0]), op="remove [0]") == 2
     assert not list((root / "versions").glob("*.tmp"))
     assert B.load(root).n_places == bank.n_places - 1

@@ -24,7 +24,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import jax
 import numpy as np
 import yaml
 from omegaconf import OmegaConf
@@ -78,30 +77,15 @@ def bank_config(bank: B.Bank, dataset: DatasetConfig, paths: PathsConfig, sets: 
 
 
 def train_places(cfg: Config) -> B.Bank:
-    """A bank of the places of ``cfg.dataset``: the pipeline's stages up to both predictors.
+    """A bank of the places of ``cfg.dataset``: the pipeline's own training stages
+    (``pipeline.train_stages``: dataset, features, places, both predictors).
 
     No loop-closing queries are needed (a new sequence need not revisit itself).
     """
     from placechange_jax import pipeline as P
-    from placechange_jax.data import load_dataset
-    from placechange_jax.features import n_workers
 
-    family = P.make_family(cfg.classifier)
-    nuisance_family = P.make_family(cfg.classifier, cfg.nuisance.family)
-    key = jax.random.key(cfg.seed)
-    seq, experience = load_dataset(
-        cfg.dataset, cfg.paths, workers=n_workers(cfg.features),
-        experience=P.uses_experience(cfg),
-    )  # fmt: skip
-    inputs = P.Inputs(seq, experience, None, np.flatnonzero(seq.map_mask))
-    feats = P.extract_features(cfg, inputs)
-    places = P.discover_places(cfg, inputs, feats)
-    nuisance = None
-    if P.uses_nuisance(cfg):
-        nuisance = P.train_nuisance_bank(cfg, nuisance_family, inputs, feats, places,
-                                         jax.random.fold_in(key, 1))  # fmt: skip
-    anomaly = P.train_anomaly_bank(cfg, family, inputs, feats, places, jax.random.fold_in(key, 2))
-    return B.from_run(cfg, seq, inputs.map_frames, places.table, anomaly, nuisance)
+    inputs, _, places, banks = P.train_stages(cfg, queries=False)
+    return P.with_places(cfg, inputs, places, banks)
 
 
 def _need_dataset(cfg: BankAppConfig) -> DatasetConfig:
