@@ -6,8 +6,11 @@ import numpy as np
 import pytest
 
 from placechange_jax.bank import (
+    Bank,
     BankError,
     ClassifierBank,
+    PlaceIndex,
+    Track,
     load_bank,
     remove_places,
     replace_places,
@@ -83,3 +86,38 @@ def test_remove_and_replace_places():
     upd = replace_places(bank, [4], new, [True])
     assert upd.trained.all() and float(np.asarray(upd.params.b)[4]) == 1.0
     np.testing.assert_array_equal(np.asarray(upd.params.w)[:4], bank.params.w[:4])
+
+
+def _carried(k: int, seed: int, name: str = "city") -> Bank:
+    """A carried bank of ``k`` places of source ``name`` (no training: seeded parameters)."""
+    rng = np.random.default_rng(seed)
+    params = SVMParams(rng.standard_normal((k, D)).astype(np.float32),
+                       rng.standard_normal(k).astype(np.float32))  # fmt: skip
+    anomaly = ClassifierBank("linear_svm", params, np.ones(k, bool), "l2", {})
+    first = np.arange(k, dtype=np.int64) * 10
+    places = PlaceIndex(rng.standard_normal((k, 2)), rng.standard_normal((k, 2)),
+                        np.zeros((k, 4, 3), np.float16), np.stack([first, first + 5, first + 9], 1),
+                        np.zeros(k, np.int32))  # fmt: skip
+    track = Track(rng.standard_normal((3 * k, 2)), np.repeat(np.arange(k), 3).astype(np.int32))
+    manifest = {"format": 1, "dim": D, "scaling": "l2", "sources": [{"name": name}],
+                "classifier": {"family": "linear_svm", "loss": "hinge", "hidden": 64},
+                "nuisance": {"family": "linear_svm"},
+                "extractor": {"sift": {"identity": "s"}, "lcf": {"identity": "l"}}}  # fmt: skip
+    return Bank(anomaly, None, places, track, manifest)
+
+
+def test_retrain_takes_each_named_place_once():
+    """placechange-bank retrain places=[1,1,2]: places 1 and 2 replaced, the bank as large as
+    before (a place named twice was joined twice: one place more)."""
+    from placechange_jax.apps.bank import retrain
+    from placechange_jax.config import ConfigError
+
+    bank, new = _carried(4, 0), _carried(4, 1)
+    out = retrain(bank, new, places=[1, 1, 2])
+    assert out.n_places == 4 and len(out.track.place) == 12
+    w, old, fresh = (np.asarray(b.anomaly.params.w) for b in (out, bank, new))
+    np.testing.assert_array_equal(w[[0, 3]], old[[0, 3]])
+    np.testing.assert_array_equal(w[[1, 2]], fresh[[1, 2]])
+    np.testing.assert_array_equal(np.asarray(retrain(bank, new).anomaly.params.w), fresh)
+    with pytest.raises(ConfigError, match=r"places=\[7\]: not places of 'city'"):
+        retrain(bank, new, places=[1, 7])

@@ -123,14 +123,16 @@ def retrain(bank: B.Bank, new: B.Bank, places: Any = None) -> B.Bank:
             f"dataset {name!r}: place discovery now gives {new.n_places} places, the bank holds "
             f"{len(ids)} other ones (upd settings changed?): remove them and add instead"
         )
-    chosen = np.arange(len(ids)) if places is None else np.asarray(list(places), np.int64)
-    bad = chosen[~np.isin(chosen, np.arange(len(ids)))] if places is None else None
-    if places is not None:
-        pos = {int(p): i for i, p in enumerate(ids)}
-        bad = [int(p) for p in chosen if int(p) not in pos]
+    if places is None:
+        chosen = np.arange(len(ids))  # positions in the source's places
+    else:
+        pos = {int(p): i for i, p in enumerate(ids)}  # bank place id -> position
+        wanted = [int(p) for p in places]
+        bad = [p for p in wanted if p not in pos]
         if bad:
             raise ConfigError(f"places={bad}: not places of {name!r} ({ids.tolist()})")
-        chosen = np.asarray([pos[int(p)] for p in chosen], np.int64)
+        # a place named twice is retrained once (not joined twice, one place more)
+        chosen = np.unique(np.asarray([pos[p] for p in wanted], np.int64))
     keep = np.setdiff1d(np.arange(bank.n_places), ids[chosen])
     order = np.argsort(np.r_[keep, ids[chosen]], kind="stable")  # back to the bank's order
     fresh = B.take(new, chosen)._replace(manifest=bank.manifest)
