@@ -181,3 +181,32 @@ def test_mlp_bank_does_not_depend_on_its_slicing():
     first = lambda f, p: np.asarray(jax.tree.leaves(f.params)[0])[p]
     np.testing.assert_allclose(first(alone, 0), first(one, 3), rtol=1e-5, atol=1e-6)
     assert not np.allclose(first(moved, 0), first(alone, 0))
+
+
+def test_squared_hinge_reaches_the_mlp():
+    """classifier.loss=squared_hinge with family=mlp: the pipeline's family and a bank's manifest
+    (bank.family_of) give the squared-hinge MLP, and it trains another bank than hinge (the loss
+    was silently dropped: both built mlp(hidden) with the default hinge)."""
+    import dataclasses
+
+    from placechange_jax.bank import family_of
+    from placechange_jax.config import ClassifierConfig
+    from placechange_jax.pipeline import make_family
+    from placechange_jax.predictors.sets import TrainingSets
+
+    rng = np.random.default_rng(0)
+    pool = rng.integers(0, 255, (300, 16)).astype(np.uint8)
+    rows = np.stack([rng.choice(300, 64, replace=False) for _ in range(2)])
+    y = np.where(rng.random((2, 64)) < 0.5, 1.0, -1.0).astype(np.float32)
+    sets = TrainingSets(rows, y, np.ones((2, 64), bool))
+    banks = {}
+    for loss in ("hinge", "squared_hinge"):
+        cfg = ClassifierConfig(family="mlp", loss=loss, hidden=8, steps=40, threads=1)
+        fam = make_family(cfg)
+        assert dict(fam.recipe[1])["loss"] == loss  # what worker processes rebuild, too
+        manifest = {"classifier": dataclasses.asdict(cfg), "nuisance": {"family": None}}
+        for which in ("anomaly", "nuisance"):
+            assert family_of(manifest, which) == fam  # the bank reads back the family it ran
+        banks[loss] = train.train_sets(fam, pool, sets, cfg, jax.random.key(0), "anomaly")
+    leaves = [jax.tree_util.tree_leaves(b.params) for b in banks.values()]
+    assert any(not np.allclose(a, b) for a, b in zip(*leaves, strict=True))
