@@ -12,6 +12,7 @@ import dataclasses
 import math
 import os
 import re
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -340,10 +341,10 @@ def _script(name: str, module: str) -> list[str]:
     )
 
 
-def _run(cmd: list[str], home: Path, **env) -> subprocess.CompletedProcess:
+def _run(cmd: list[str], home: Path, *, timeout: int = 300, **env) -> subprocess.CompletedProcess:
     base = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
     env = {**base, "PLACECHANGE_HOME": str(home), "JAX_PLATFORMS": "cpu", **env}
-    return subprocess.run(cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=300)
+    return subprocess.run(cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=timeout)
 
 
 def _last_line(p: subprocess.CompletedProcess) -> str:
@@ -379,6 +380,38 @@ def test_cli_bad_folder_csv_is_one_line_and_multirun_goes_on(tmp_path):
     assert "sequence.csv: line 3, column 't': 'nan' is not finite" in lines[0]
     assert lines[1].startswith("placechange: error: job 1 (") and "nuisance.tn=100" in lines[1]
     assert _last_line(p) == "placechange: error: 2 of 2 jobs failed (job 0, job 1)"
+
+
+@pytest.mark.parametrize("case", ["port taken", "no address, no cluster"])
+def test_a_coordinator_that_cannot_start_is_one_line(tmp_path, case):
+    """compute.distributed=true whose coordinator cannot start: its port is taken (refused
+    before JAX tries, whose service can crash the process then), or no address is given and no
+    cluster is detected. One line, exit 2, no traceback, and never a wait for the other process:
+    DistributedError, like the worker pool's WorkerError, is a PlacechangeError (they were
+    RuntimeErrors: a traceback)."""
+    from placechange_jax.errors import PlacechangeError
+    from placechange_jax.runtime.procs import WorkerError
+    from placechange_jax.runtime.shard import DistributedError
+
+    assert issubclass(DistributedError, PlacechangeError)
+    assert issubclass(WorkerError, PlacechangeError)
+    cmd = [*_script("placechange", "placechange_jax.apps.main"), "dataset.size=tiny",
+           "compute.distributed=true", "compute.num_processes=2", "compute.process_id=0",
+           f"hydra.run.dir={tmp_path}/r"]  # fmt: skip
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen(1)
+        address = f"127.0.0.1:{taken.getsockname()[1]}"
+        if case == "port taken":
+            cmd.append(f"compute.coordinator_address={address}")
+        p = _run(cmd, tmp_path, timeout=120)
+    assert p.returncode == EXIT_STATUS and "Traceback" not in p.stderr, p.stderr
+    line = _last_line(p)
+    assert line.startswith("placechange: error: compute.distributed=true: "), line
+    if case == "port taken":
+        assert f"port {address.rpartition(':')[2]}" in line and "in use" in line, line
+    else:
+        assert "compute.coordinator_address=None" in line and "coordinator_address" in line
 
 
 def test_report_missing_folder_is_one_line(tmp_path):

@@ -15,6 +15,8 @@ devices and hosts: ``docs/scaling.md``.
 from __future__ import annotations
 
 import functools
+import os
+import socket
 from collections.abc import Callable
 from typing import Any
 
@@ -197,11 +199,31 @@ def initialize_distributed(compute: Any) -> bool:
         "num_processes": compute.num_processes,
         "process_id": compute.process_id,
     }
+    given = ", ".join(f"compute.{k}={v!r}" for k, v in settings.items())
+    if compute.process_id == 0 and compute.coordinator_address:
+        _check_coordinator_port(compute.coordinator_address, given)
     try:
         jax.distributed.initialize(**settings)
     except (RuntimeError, ValueError) as err:
-        given = ", ".join(f"compute.{k}={v!r}" for k, v in settings.items())
         raise DistributedError(
             f"compute.distributed=true: jax.distributed.initialize failed ({given}): {err}"
         ) from err
     return True
+
+
+def _check_coordinator_port(address: str, given: str) -> None:
+    """Process 0 serves the coordinator on every interface at ``address``'s port: refuse a port
+    that is taken before JAX tries (its service then fails, and at times crashes the process)."""
+    if os.environ.get("JAX_COORDINATOR_BIND_ADDRESS"):
+        return  # JAX binds there instead
+    port = int(address.rpartition(":")[2])
+    dual = socket.has_dualstack_ipv6()
+    try:
+        family = socket.AF_INET6 if dual else socket.AF_INET
+        socket.create_server(("", port), family=family, dualstack_ipv6=dual).close()
+    except (OSError, OverflowError) as err:  # taken, not allowed, or no such port
+        why = getattr(err, "strerror", None) or err
+        raise DistributedError(
+            f"compute.distributed=true: process 0 cannot serve the coordinator on port {port} "
+            f"({given}): {why}; pick a free port or stop what holds it"
+        ) from err
