@@ -334,3 +334,26 @@ def test_features_workers_zero_is_every_core_in_every_app(tmp_path, monkeypatch)
         with pytest.raises(Stop):
             stage(replace(cfg, **{"features.workers": 3}))
     assert seen == [3, 3]
+
+
+@pytest.mark.parametrize(
+    ("nuisance", "trained", "shown"),
+    [({"enabled": True, "drop": "decision", "tn": 30.0}, True, "decision (score > 0)"),
+     ({"enabled": True, "drop": "percent", "tn": 30.0}, True, "top 30 %"),
+     ({"enabled": True, "drop": "percent", "tn": 0.0}, False, "off"),  # no bank trained
+     ({"enabled": False, "drop": "decision", "tn": 0.0}, False, "off")],
+)  # fmt: skip
+def test_console_summary_names_the_nuisance_rule_that_ran(capsys, nuisance, trained, shown):
+    """The console table says which filter the queries went through: under drop=decision Tn
+    plays no part (it printed 'Tn=30 %' for every rule)."""
+    from placechange_jax.outputs.writers import print_summary
+
+    s = {"dataset": {"sequence": "city"}, "n_places": 6, "n_queries": 3, "mean_rank": 2.0,
+         "settings": {"upd": {"upd": "baseline"}, "nuisance": nuisance,
+                      "selection": {"name": "pose"}},
+         "median_rank": 2.0, "misses": 0, "recall@1": 0.5, "recall@10": 1.0, "recall@100": 1.0,
+         "seconds": {"dataset": 1.0}, "peak_rss_mib": {"dataset": {"self": 100.0}},
+         "output_dir": "/x", "nuisance_matched_fraction": 0.5 if trained else None}  # fmt: skip
+    print_summary(s)
+    line = next(ln for ln in capsys.readouterr().err.splitlines() if "nuisance" in ln)
+    assert shown in line and "Tn" not in line, line

@@ -21,6 +21,7 @@ from placechange_jax.errors import PlacechangeError
 __all__ = [
     "QUERY_COLUMNS",
     "QueriesCsvError",
+    "nuisance_rule",
     "print_summary",
     "read_queries_csv",
     "write_queries_csv",
@@ -110,6 +111,17 @@ def _ts(threshold: float | None) -> str:
     return "" if threshold is None else f", Ts={threshold:.4g}"
 
 
+def nuisance_rule(s: dict) -> str:
+    """The nuisance filter a run's queries went through, from its summary: ``off`` (the stage
+    off, or no nuisance bank trained), ``decision (score > 0)`` or ``top Tn %``."""
+    n = s["settings"]["nuisance"]
+    if not n["enabled"] or s.get("nuisance_matched_fraction") is None:
+        return "off"
+    if n["drop"] == "decision":
+        return "decision (score > 0)"  # Tn plays no part
+    return f"top {n['tn']:g} %"
+
+
 def print_summary(s: dict) -> None:
     t = Table(title=f"placechange — {s['dataset']['sequence']}", show_header=False)
     t.add_column("key", style="bold")
@@ -117,12 +129,7 @@ def print_summary(s: dict) -> None:
     upd = s["settings"]["upd"]
     rows = [
         ("places (UPD)", f"{s['n_places']} ({upd.get('upd')}" + _ts(upd.get("threshold")) + ")"),
-        (
-            "nuisance",
-            f"Tn={s['settings']['nuisance']['tn']:g} %"
-            if s["settings"]["nuisance"]["enabled"]
-            else "off",
-        ),
+        ("nuisance", nuisance_rule(s)),
         ("selection", s["settings"]["selection"]["name"]),
         ("queries", str(s["n_queries"])),
         ("mean rank", f"{s['mean_rank']:.2f}"),
