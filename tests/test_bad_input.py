@@ -528,3 +528,108 @@ def test_bank_apps_print_one_line(tmp_path, cmd, prog):
     p = _run([*_script(prog, cmd[0]), *cmd[1:], f"hydra.run.dir={tmp_path}/r"], tmp_path)
     assert p.returncode == EXIT_STATUS and "Traceback" not in p.stderr, p.stderr
     assert p.stderr.strip().splitlines() == [f"{prog}: error: bank=/nonexistent: no such directory"]
+
+
+# ----------------------------------------------------------------------------- damaged banks
+
+
+def _cut(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def _corrupt(path: Path) -> None:
+    """Bytes inside the checkpoint's data file overwritten (its b-tree node no longer decodes)."""
+    data = next(p for p in sorted((path / "d").iterdir()) if p.is_file())
+    b = bytearray(data.read_bytes())
+    b[len(b) // 2 : len(b) // 2 + 8] = b"\xff" * 8
+    data.write_bytes(bytes(b))
+
+
+DAMAGE = {  # case: (the file of the current version, what is done to it)
+    "truncated manifest": ("manifest.json", _cut),
+    "empty place index": ("places.npz", lambda p: p.write_bytes(b"")),
+    "truncated place index": ("places.npz", _cut),
+    "corrupted checkpoint": ("anomaly/arrays", _corrupt),
+    "truncated checkpoint meta": ("anomaly/meta.json", _cut),
+}
+THROUGH_THE_APPS = ("truncated manifest", "empty place index", "corrupted checkpoint")
+
+
+@pytest.fixture(scope="module")
+def two_versions(tmp_path_factory) -> Path:
+    """A hand-made bank with versions 1 and 2 (current)."""
+    from placechange_jax import bank as B
+
+    root = _hand_bank(tmp_path_factory.mktemp("damaged") / "bank")
+    B.save(root, B.load(root), op="again", parent=1)
+    return root
+
+
+def _damaged(two_versions: Path, tmp_path: Path, case: str) -> tuple[Path, Path]:
+    import shutil
+
+    root = tmp_path / "bank"
+    shutil.copytree(two_versions, root)
+    name, damage = DAMAGE[case]
+    damage(root / "versions" / "0002" / name)
+    return root, root / "versions" / "0002" / name
+
+
+def _says_damaged(line: str, file: Path, root: Path) -> None:
+    assert f"{file}: damaged (" in line, line
+    assert f"version 2 of the bank {root} cannot be read" in line, line
+    assert f"placechange-bank versions bank={root}" in line and "restore" in line, line
+
+
+@pytest.mark.parametrize("case", sorted(DAMAGE))
+def test_a_damaged_bank_is_one_bank_error(two_versions, tmp_path, case):
+    """Every read of a damaged file of the current version: one BankDamaged (a BankError) that
+    names the file and the version and how to go back; the versions stay listed (a damaged
+    manifest says so) and an earlier one is restored, whatever is damaged."""
+    from placechange_jax import bank as B
+
+    root, file = _damaged(two_versions, tmp_path, case)
+    with pytest.raises(B.BankError) as e:
+        B.load(root)
+    assert isinstance(e.value, B.BankDamaged) and "\n" not in str(e.value)
+    _says_damaged(str(e.value), file, root)
+    listed = B.versions(root)
+    assert [v["version"] for v in listed] == [1, 2] and listed[1]["current"]
+    assert ("damaged" in listed[1]) == (case == "truncated manifest")
+    assert B.restore(root, 1) == 3 and B.load(root).n_places == B.load(root, 1).n_places
+
+
+@pytest.mark.parametrize("case", THROUGH_THE_APPS)
+def test_a_damaged_bank_is_one_line_in_the_apps(two_versions, tmp_path, case):
+    root, file = _damaged(two_versions, tmp_path, case)
+    img = _png(tmp_path / "q.png")
+    runs = {
+        "placechange-bank": [*_script("placechange-bank", "placechange_jax.apps.bank"), "info",
+                             f"bank={root}"],
+        "placechange-query": [*_script("placechange-query", "placechange_jax.apps.query"),
+                              f"bank={root}", f"images=[{img}]", "positions=[[0,0]]"],
+    }  # fmt: skip
+    for prog, cmd in runs.items():
+        p = _run([*cmd, f"hydra.run.dir={tmp_path}/{prog}"], tmp_path)
+        assert p.returncode == EXIT_STATUS and "Traceback" not in p.stderr, p.stderr
+        lines = [ln for ln in p.stderr.splitlines() if ln.startswith(f"{prog}: error: ")]
+        assert len(lines) == 1 and lines[0] == _last_line(p), p.stderr
+        _says_damaged(lines[0], file, root)
+
+
+def test_versions_and_restore_work_on_a_damaged_current_version(two_versions, tmp_path):
+    import json
+
+    root, _ = _damaged(two_versions, tmp_path, "truncated manifest")
+    bank = _script("placechange-bank", "placechange_jax.apps.bank")
+    p = _run([*bank, "versions", f"bank={root}", f"hydra.run.dir={tmp_path}/v"], tmp_path)
+    assert p.returncode == 0, p.stderr
+    listed = json.loads(p.stdout)["versions"]
+    assert [v["version"] for v in listed] == [1, 2] and "damaged" in listed[1]
+    p = _run([*bank, "restore", f"bank={root}", "version=1", f"hydra.run.dir={tmp_path}/r"],
+             tmp_path)  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["version"] == 3
+    from placechange_jax import bank as B
+
+    assert B.current_version(root) == 3 and B.load(root).n_places == B.load(root, 1).n_places

@@ -176,12 +176,12 @@ def bank_op(cfg: BankAppConfig) -> dict[str, Any]:
         return info(root)
     if cfg.op == "versions":
         return {"versions": B.versions(root)}
-    parent = B.current_version(root)
-    if cfg.op == "restore":
+    if cfg.op == "restore":  # works when the current version (or CURRENT) is damaged
         if cfg.version is None:
             raise ConfigError("op=restore needs version=N (placechange-bank versions lists them)")
         n = B.restore(root, cfg.version)
         return {"version": n, "n_places": B.load(root).n_places}
+    parent = B.current_version(root)
     bank = B.load(root)
     if cfg.op == "remove":
         if not cfg.places:

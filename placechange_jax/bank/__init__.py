@@ -23,6 +23,7 @@ from placechange_jax.bank.model import (
 )
 from placechange_jax.bank.store import (
     BANK_FORMAT,
+    BankDamaged,
     current_version,
     load,
     load_bank,
@@ -37,6 +38,7 @@ __all__ = [
     "BANK_FORMAT",
     "SIFT_DIM",
     "Bank",
+    "BankDamaged",
     "BankError",
     "ClassifierBank",
     "PlaceIndex",

@@ -5,15 +5,21 @@ flat leaves, ``meta.json`` written last). A ``bank/`` directory holds ``versions
 predictors, ``places.npz``, ``config.yaml``, ``manifest.json`` written last) and a ``CURRENT``
 pointer replaced atomically, so an interrupted save never replaces the last good version.
 :func:`load` refuses a format, extractor or dimension mismatch with a :class:`BankError` that
-names both sides.
+names both sides. A file that cannot be read as written (a truncated ``manifest.json``, an
+emptied ``places.npz``, corrupted checkpoint bytes) is a :class:`BankDamaged` naming the file and
+the version, and how to go back to an earlier one (``placechange-bank versions`` / ``restore``,
+which keep working when the current version is damaged).
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import json
 import logging
 import shutil
+import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -73,19 +79,25 @@ def load_bank(path: str | Path, family: ClassifierFamily, dim: int = 128) -> Cla
             f"{path}: no meta.json — not a classifier bank, or a half-written checkpoint "
             "(the run that wrote it was interrupted); retrain to rebuild it"
         )
-    meta = json.loads((path / "meta.json").read_text())
-    if meta.get("format") != BANK_FORMAT:
-        raise BankError(f"{path}: bank format {meta.get('format')} != {BANK_FORMAT}")
-    with ocp.StandardCheckpointer() as ckpt:
-        tree = ckpt.restore(path / "arrays")
-    trained = np.asarray(tree["trained"])
-    if trained.shape != (meta["n_places"],):
-        raise BankError(f"{path}: {trained.shape[0]} trained flags for {meta['n_places']} places")
-    if meta["family"] != family.name:
-        raise BankError(f"{path}: a {meta['family']} bank, not {family.name}")
+    with _reading(path / "meta.json"):
+        meta = json.loads((path / "meta.json").read_text())
+        fmt = meta.get("format")
+    if fmt != BANK_FORMAT:
+        raise BankError(f"{path}: bank format {fmt} != {BANK_FORMAT}")
+    with _reading(path / "meta.json"):
+        n_places, name, scaling, extra = (
+            meta[k] for k in ("n_places", "family", "scaling", "meta")
+        )
+    with _reading(path / "arrays"):
+        tree = _restore(path / "arrays")
+        trained = np.asarray(tree["trained"])
+        leaves = [np.asarray(tree["leaves"][k]) for k in sorted(tree["leaves"])]
+    if trained.shape != (n_places,):
+        raise BankError(f"{path}: {trained.shape[0]} trained flags for {n_places} places")
+    if name != family.name:
+        raise BankError(f"{path}: a {name} bank, not {family.name}")
     template = family.init(jax.random.key(0), dim)
     treedef = jax.tree_util.tree_structure(template)
-    leaves = [np.asarray(tree["leaves"][k]) for k in sorted(tree["leaves"])]
     if len(leaves) != treedef.num_leaves:
         raise BankError(
             f"{path}: {len(leaves)} arrays, the {family.name} family has {treedef.num_leaves}"
@@ -97,7 +109,68 @@ def load_bank(path: str | Path, family: ClassifierFamily, dim: int = 128) -> Cla
                 f"family at descriptor dim {dim} has {np.shape(want)}"
             )
     params = jax.tree_util.tree_unflatten(treedef, leaves)
-    return ClassifierBank(meta["family"], params, trained, meta["scaling"], meta["meta"])
+    return ClassifierBank(name, params, trained, scaling, extra)
+
+
+def _restore(arrays: Path) -> Any:
+    """The orbax checkpoint at ``arrays``."""
+    try:
+        with ocp.StandardCheckpointer() as ckpt:
+            return ckpt.restore(arrays)
+    except Exception:
+        _quiet_late_reads()
+        raise
+
+
+def _quiet_late_reads() -> None:
+    """After a failed restore, orbax's other reads of it are still in flight: each completes
+    later into its closed event loop, and Python reports every one as an unraisable
+    ``RuntimeError: Event loop is closed`` (a traceback on stderr after the one-line error).
+    From then on those reports, and only those, are dropped."""
+    previous = sys.unraisablehook
+    if getattr(previous, "quiets_late_reads", False):
+        return
+
+    def hook(unraisable) -> None:
+        late = unraisable.object is None and isinstance(unraisable.exc_value, RuntimeError)
+        if late and str(unraisable.exc_value) == "Event loop is closed":
+            return
+        previous(unraisable)
+
+    hook.quiets_late_reads = True
+    sys.unraisablehook = hook
+
+
+# ----------------------------------------------------------------------------- damaged files
+
+
+class BankDamaged(BankError):
+    """A bank file that cannot be read as written (truncated, emptied, its bytes corrupted)."""
+
+
+def _why(err: BaseException) -> str:
+    """``err`` in one short line (tensorstore appends its whole spec: cut)."""
+    text = " ".join(str(err).split(" [tensorstore_spec=")[0].split())
+    text = text if len(text) <= 200 else text[:197] + "..."
+    return f"{type(err).__name__}: {text}" if text else type(err).__name__
+
+
+@contextlib.contextmanager
+def _reading(file: Path) -> Iterator[None]:
+    """Reads of ``file``: any error but the store's own BankError means the file is damaged."""
+    try:
+        yield
+    except BankError:
+        raise
+    except Exception as err:  # JSON, npz, orbax / tensorstore: each fails in its own way
+        raise BankDamaged(f"{file}: damaged ({_why(err)})") from err
+
+
+def _go_back(root: Path) -> str:
+    return (
+        f"`placechange-bank versions bank={root}` lists its versions and `placechange-bank "
+        f"restore bank={root} version=N` makes an earlier one current"
+    )
 
 
 # ----------------------------------------------------------------------------- bank/ directory
@@ -118,24 +191,43 @@ def current_version(root: str | Path) -> int:
         raise BankError(
             f"{root}: not a bank directory (no CURRENT file; a run writes one to RUN_DIR/bank)"
         )
-    text = pointer.read_text().strip()
+    text = pointer.read_text(errors="replace").strip()
     if not text.isdigit() or int(text) not in _version_dirs(root):
-        raise BankError(f"{pointer}: points at {text!r}, which is not a saved version")
+        raise BankError(
+            f"{pointer}: points at {text[:40]!r}, which is not a saved version; {_go_back(root)}"
+        )
     return int(text)
+
+
+def _current_or_none(root: Path) -> int | None:
+    """:func:`current_version`, or None when CURRENT is damaged but versions are there."""
+    try:
+        return current_version(root)
+    except BankError:
+        if not _version_dirs(Path(root)):
+            raise
+        return None
 
 
 def versions(root: str | Path) -> list[dict[str, Any]]:
     """Every complete version: ``version``, ``op``, ``parent``, ``created``, ``n_places``,
-    ``current``; oldest first."""
+    ``current``; oldest first. A version whose manifest is damaged is listed with ``damaged``
+    (the reason) instead; with CURRENT damaged no version is ``current``."""
     root = Path(root)
-    cur = current_version(root)
+    cur = _current_or_none(root)
     out = []
     for n, path in sorted(_version_dirs(root).items()):
-        if not (path / "manifest.json").is_file():
+        file = path / "manifest.json"
+        if not file.is_file():
             continue
-        m = json.loads((path / "manifest.json").read_text())
-        out.append({"version": n, **m.get("history", {}), "n_places": m.get("n_places"),
-                    "current": n == cur})  # fmt: skip
+        try:
+            with _reading(file):
+                m = json.loads(file.read_text())
+                entry = {"version": n, **m.get("history", {}), "n_places": m.get("n_places"),
+                         "current": n == cur}  # fmt: skip
+        except BankDamaged as e:
+            entry = {"version": n, "damaged": str(e), "current": n == cur}
+        out.append(entry)
     return out
 
 
@@ -185,25 +277,39 @@ def load(root: str | Path, version: int | None = None) -> Bank:
     if path is None or not (path / "manifest.json").is_file():
         have = [v["version"] for v in versions(root)]
         raise BankError(f"{root}: no complete version {n} (versions: {have})")
-    manifest = json.loads((path / "manifest.json").read_text())
-    if manifest.get("format") != BANK_DIR_FORMAT:
-        raise BankError(
-            f"{path}: bank format {manifest.get('format')!r}, this code reads {BANK_DIR_FORMAT}"
-        )
-    family, dim = family_of(manifest), int(manifest["dim"])
+    try:
+        return _load_version(path)
+    except BankDamaged as e:
+        msg = f"{e}: version {n} of the bank {root} cannot be read; {_go_back(root)}"
+        raise BankDamaged(msg) from e.__cause__
+
+
+def _load_version(path: Path) -> Bank:
+    """The bank of one version folder; BankDamaged names the file that cannot be read."""
+    file = path / "manifest.json"
+    with _reading(file):
+        manifest = json.loads(file.read_text())
+        fmt = manifest.get("format")
+    if fmt != BANK_DIR_FORMAT:
+        raise BankError(f"{path}: bank format {fmt!r}, this code reads {BANK_DIR_FORMAT}")
+    with _reading(file):
+        family, dim = family_of(manifest), int(manifest["dim"])
     anomaly = load_bank(path / "anomaly", family, dim)
     nuisance = None
     if (path / "nuisance").is_dir():
-        nuisance = load_bank(path / "nuisance", family_of(manifest, "nuisance"), dim)
-    with np.load(path / "places.npz") as z:
+        with _reading(file):
+            nuisance_family = family_of(manifest, "nuisance")
+        nuisance = load_bank(path / "nuisance", nuisance_family, dim)
+    with _reading(path / "places.npz"), np.load(path / "places.npz") as z:
         places = PlaceIndex(**{k: z[k] for k in PlaceIndex._fields})
         track = Track(**{k: z[f"track_{k}"] for k in Track._fields})
     bank = Bank(anomaly, nuisance, places, track, manifest)
-    _check_loaded(path, bank)
+    with _reading(file):
+        _check_loaded(path, bank)
     return bank
 
 
 def restore(root: str | Path, version: int) -> int:
     """Writes version ``version`` again as a new version (history only grows); returns it."""
     bank = load(root, version)
-    return save(root, bank, op=f"restore {int(version)}", parent=current_version(root))
+    return save(root, bank, op=f"restore {int(version)}", parent=_current_or_none(Path(root)))
