@@ -38,6 +38,7 @@ from placechange_jax.bank.model import (
     family_of,
 )
 from placechange_jax.predictors.families import ClassifierFamily
+from placechange_jax.predictors.memory import PlaceMemory
 from placechange_jax.runtime.files import atomic_dir, atomic_write, write_json
 
 BANK_FORMAT = 2  # one ClassifierBank checkpoint
@@ -246,7 +247,10 @@ def save(root: str | Path, bank: Bank, *, op: str, parent: int | None = None) ->
         shutil.rmtree(stale, ignore_errors=True)
     n = max(_version_dirs(root), default=0) + 1
     with atomic_dir(root / "versions" / f"{n:04d}") as tmp:
-        save_bank(tmp / "anomaly", bank.anomaly)
+        if bank.anomaly is not None:
+            save_bank(tmp / "anomaly", bank.anomaly)
+        if bank.memory is not None:  # uint8 rows as extracted: 1 byte per descriptor entry
+            np.savez(tmp / "memory.npz", rows=bank.memory.rows, offsets=bank.memory.offsets)
         if bank.nuisance is not None:
             save_bank(tmp / "nuisance", bank.nuisance)
         np.savez(tmp / "places.npz", **bank.places._asdict(),
@@ -294,7 +298,11 @@ def _load_version(path: Path) -> Bank:
         raise BankError(f"{path}: bank format {fmt!r}, this code reads {BANK_DIR_FORMAT}")
     with _reading(file):
         family, dim = family_of(manifest), int(manifest["dim"])
-    anomaly = load_bank(path / "anomaly", family, dim)
+    anomaly = load_bank(path / "anomaly", family, dim) if (path / "anomaly").is_dir() else None
+    memory = None
+    if (path / "memory.npz").is_file():
+        with _reading(path / "memory.npz"), np.load(path / "memory.npz") as z:
+            memory = PlaceMemory(z["rows"], z["offsets"])
     nuisance = None
     if (path / "nuisance").is_dir():
         with _reading(file):
@@ -303,7 +311,7 @@ def _load_version(path: Path) -> Bank:
     with _reading(path / "places.npz"), np.load(path / "places.npz") as z:
         places = PlaceIndex(**{k: z[k] for k in PlaceIndex._fields})
         track = Track(**{k: z[f"track_{k}"] for k in Track._fields})
-    bank = Bank(anomaly, nuisance, places, track, manifest)
+    bank = Bank(anomaly, nuisance, places, track, manifest, memory)
     with _reading(file):
         _check_loaded(path, bank)
     return bank

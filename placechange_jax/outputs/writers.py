@@ -113,13 +113,22 @@ def _ts(threshold: float | None) -> str:
 
 def nuisance_rule(s: dict) -> str:
     """The nuisance filter a run's queries went through, from its summary: ``off`` (the stage
-    off, or no nuisance bank trained), ``decision (score > 0)`` or ``top Tn %``."""
+    off, or no nuisance bank trained), ``decision (score > 0[, at most X %])`` or ``top Tn %``."""
     n = s["settings"]["nuisance"]
     if not n["enabled"] or s.get("nuisance_matched_fraction") is None:
         return "off"
-    if n["drop"] == "decision":
-        return "decision (score > 0)"  # Tn plays no part
+    if n["drop"] == "decision":  # Tn plays no part
+        cap = n.get("max_drop", 1.0)
+        return "decision (score > 0" + ("" if cap >= 1 else f", at most {100 * cap:g} %") + ")"
     return f"top {n['tn']:g} %"
+
+
+def _survivors(s: dict) -> str:
+    """The share of query features the nuisance filter kept, and how many queries kept none."""
+    share = s.get("mean_survivor_share")
+    if share is None:
+        return "all"
+    return f"{100 * share:.1f} % of features kept; {s.get('no_survivors', 0)} queries kept none"
 
 
 def print_summary(s: dict) -> None:
@@ -132,7 +141,11 @@ def print_summary(s: dict) -> None:
         ("nuisance", nuisance_rule(s)),
         ("selection", s["settings"]["selection"]["name"]),
         ("queries", str(s["n_queries"])),
-        ("mean rank", f"{s['mean_rank']:.2f}"),
+        (
+            "mean rank",
+            f"{s['mean_rank']:.2f} ({s['misses']} misses; a miss ranks all features + 1)",
+        ),
+        ("survivors", _survivors(s)),
         ("median rank", f"{s['median_rank']:.1f}"),
         ("misses", str(s["misses"])),
         ("recall@1/10/100", f"{s['recall@1']:.2f} / {s['recall@10']:.2f} / {s['recall@100']:.2f}"),
