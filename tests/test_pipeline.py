@@ -342,6 +342,8 @@ def test_features_workers_zero_is_every_core_in_every_app(tmp_path, monkeypatch)
 @pytest.mark.parametrize(
     ("nuisance", "trained", "shown"),
     [({"enabled": True, "drop": "decision", "tn": 30.0}, True, "decision (score > 0)"),
+     ({"enabled": True, "drop": "decision", "tn": 30.0, "max_drop": 0.2}, True,
+      "decision (score > 0, at most 20 %)"),
      ({"enabled": True, "drop": "percent", "tn": 30.0}, True, "top 30 %"),
      ({"enabled": True, "drop": "percent", "tn": 0.0}, False, "off"),  # no bank trained
      ({"enabled": False, "drop": "decision", "tn": 0.0}, False, "off")],
