@@ -88,17 +88,14 @@ class StageMeter:
 
 def _source(root: str | None):
     """The default city 0 (map and experience sequences), its SIFT and LCF grids."""
-    from placechange_jax.config import Config, replace
+    from placechange_jax.apps.hydra_app import paper_config
     from placechange_jax.data import load_dataset
     from placechange_jax.features import extract_lcf, extract_sift
 
-    cfg = Config() if root is None else replace(Config(), **{
+    # The paper's configuration (experiment=paper), its paths resolved as `placechange` would.
+    cfg = paper_config() if root is None else paper_config(**{
         "paths.root": root, "paths.data_dir": f"{root}/data", "paths.cache_dir": f"{root}/features"
     })  # fmt: skip
-    if "${" in cfg.paths.cache_dir:  # the dataclass default is an interpolation for Hydra
-        home = str(Path.home() / ".cache" / "placechange_jax")
-        cfg = replace(cfg, **{"paths.root": home, "paths.data_dir": f"{home}/data",
-                              "paths.cache_dir": f"{home}/features"})  # fmt: skip
     seq, exp = load_dataset(cfg.dataset, cfg.paths, workers=2)
     sift = extract_sift(seq, cfg.features, cfg.paths.cache_dir)
     exp_sift = extract_sift(exp, cfg.features, cfg.paths.cache_dir)
@@ -178,11 +175,7 @@ def run_one(fraction: float, per_frame: int, root: str | None) -> dict:
         print(f"{n} frames, {sift.n_features:,} descriptors ({synth_s:.0f} s to synthesise)",
               flush=True)  # fmt: skip
         base = src[0]
-        cfg = replace(base, **{
-            "paths.cache_dir": str(work / "cache"), "upd.name": "appearance",
-            "upd.places_per_frame": 0.038, "nuisance.positives": "farthest_experience",
-            "classifier.sampling": "seeded", "experiment.figures": False,
-        })  # fmt: skip
+        cfg = replace(base, **{"paths.cache_dir": str(work / "cache"), "experiment.figures": False})
         map_frames = np.arange(n)
         queries = select_queries(seq, n_queries=109, seed=0)
         inputs = P.Inputs(seq, seq, queries, map_frames)

@@ -2,12 +2,18 @@
 
 Each group under ``conf/`` (``dataset/``, ``features/``, ``upd/`` ...) is validated against one
 frozen dataclass here, registered in Hydra's ``ConfigStore``; a wrong key or type fails at start
-with Hydra's own message. ``cli.main`` converts the composed config to a :class:`Config` with
+with Hydra's own message. ``apps.main`` converts the composed config to a :class:`Config` with
 ``OmegaConf.to_object`` at the boundary, and everything downstream reads these plain frozen
 dataclasses (never a ``DictConfig``). Derived values live in locals, never written back.
 
 Range checks that a type cannot express (``Tn`` in [0, 100), ``Ts`` > 0 ...) are done by
 :func:`validate`, which names the offending setting.
+
+The dataclass defaults are what ``conf/config.yaml`` composes (``tests/test_config.py`` holds
+them equal): the validated defaults — 10-frame places, the nuisance stage on unmatched
+positives, the ratio matcher and the decision rule, strided sets. ``conf/experiment/paper.yaml``
+is the one place that pins the paper's settings (appearance places, farthest-experience
+positives, mutual matcher, top Tn %, seeded sets); ``apps.hydra_app.paper_config`` composes it.
 """
 
 from __future__ import annotations
@@ -115,7 +121,7 @@ class FeaturesConfig:
 
 @dataclass(frozen=True)
 class UPDConfig:
-    name: str = "appearance"  # baseline | time | appearance
+    name: str = "baseline"  # baseline | time | appearance (the paper: experiment=paper)
     chunk: int = 10  # baseline: frames per place
     num_places: int | None = None  # time cue: K
     threshold: float | None = None  # appearance cue: Ts
@@ -148,7 +154,7 @@ class ClassifierConfig:
     # How both predictors' sets are subsampled beyond their caps (max_points, anomaly.ratio,
     # nuisance.max_negatives / max_experience): seeded = keyed by `seed` (the paper's runs) |
     # strided = evenly spaced rows in frame order, the same sets whatever the seed.
-    sampling: str = "seeded"
+    sampling: str = "strided"
 
 
 @dataclass(frozen=True)
@@ -156,20 +162,20 @@ class NuisanceConfig:
     enabled: bool = True
     tn: float = 30.0  # percent of query features dropped as nuisance, in [0, 100)
     # Query-time rule: percent = drop the top Tn % (the paper) | decision = drop score > 0.
-    drop: str = "percent"
+    drop: str = "decision"
     # decision only: never drop more than this share of a query's features (1 = no cap).
     max_drop: float = 1.0
     # Non-nuisance (matched) features: mutual = mutual NN of successive frames (the paper) |
     # ratio = mutual NN + Lowe's test on both sides at `ratio` | track = on a chain of mutual
     # matches spanning >= `min_track` successive frames.
-    matcher: str = "mutual"
+    matcher: str = "ratio"
     ratio: float = 0.8  # matcher=ratio: nearest / second-nearest L2 distance must be below it
     min_track: int = 3  # matcher=track: frames a chain of matches must span
     ratio_test: float | None = None  # mutual/track: optional Lowe ratio, a->b side only
     # Pseudo-positives: farthest_experience = farthest experience feature of each negative (the
     # paper) | unmatched = the place's own features matched in neither neighbour frame |
     # random_experience = a uniform sample of the experience, as many as the negatives.
-    positives: str = "farthest_experience"
+    positives: str = "unmatched"
     # The nuisance predictor's classifier family (linear_svm | mlp); null = classifier.family.
     # Every other training setting comes from `classifier`.
     family: str | None = None

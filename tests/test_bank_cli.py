@@ -9,7 +9,8 @@ import pytest
 from placechange_jax import bank as B
 from placechange_jax import pipeline as P
 from placechange_jax.apps.bank import BankAppConfig, bank_op
-from placechange_jax.config import Config, ConfigError, DatasetConfig, PathsConfig, replace
+from placechange_jax.apps.hydra_app import paper_config
+from placechange_jax.config import Config, ConfigError, DatasetConfig, PathsConfig
 
 # Whole tiny-city trainings: run by .ci/run with the slow tests.
 pytestmark = pytest.mark.slow
@@ -20,7 +21,7 @@ def _cfg(root, out, **changes) -> Config:
             "paths.cache_dir": str(root / "features"), "features.workers": 1,
             "features.progress": False, "upd.places_per_frame": 0.1, "nuisance.enabled": False,
             "experiment.figures": False, "output_dir": str(out)}  # fmt: skip
-    return replace(Config(), **{**base, **changes})
+    return paper_config(**{**base, **changes})  # appearance places, as the bank was built
 
 
 def _same(a: B.Bank, b: B.Bank) -> None:

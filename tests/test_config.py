@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 from pathlib import Path
@@ -34,6 +35,32 @@ def test_defaults_compose_to_frozen_dataclasses():
         cfg.seed = 3  # frozen
 
 
+def _flat(x, prefix: str = "") -> dict:
+    """A config as YAML holds it, flat: ``{"nuisance.drop": "decision", ...}`` (tuples as lists)."""
+    if dataclasses.is_dataclass(x):
+        x = {f.name: getattr(x, f.name) for f in dataclasses.fields(x)}
+    if isinstance(x, dict):
+        return {k: v for key, sub in x.items() for k, v in _flat(sub, f"{prefix}{key}.").items()}
+    return {prefix[:-1]: list(x) if isinstance(x, tuple | list) else x}
+
+
+def test_the_dataclasses_default_to_what_conf_composes():
+    """Config() is what `placechange` runs (one source of defaults): every setting of the
+    composed default config equals the dataclass default, but two handled here: ``paths`` are
+    Hydra interpolations (`${oc.env:PLACECHANGE_HOME,...}`, resolved when composed) and
+    ``output_dir`` is filled from Hydra's run dir by the console script (None in both)."""
+    composed, default = _compose([]), Config()
+    assert composed.output_dir is None and default.output_dir is None
+    raw = OmegaConf.to_container(OmegaConf.load(Path(CONF_DIR) / "paths" / "default.yaml"))
+    assert dataclasses.asdict(default.paths) == raw  # the same interpolations ...
+    assert composed.paths == OmegaConf.to_object(OmegaConf.structured(default.paths))  # resolved
+    conf, dataclass = _flat(composed), _flat(default)
+    assert conf.keys() == dataclass.keys()
+    differ = {key: (conf[key], dataclass[key]) for key in conf
+              if conf[key] != dataclass[key] and not key.startswith("paths.")}  # fmt: skip
+    assert not differ, f"conf vs dataclass default: {differ}"
+
+
 def test_normative_overrides():
     cfg = _compose([
         "dataset.size=tiny", "upd=time", "upd.num_places=7", "nuisance=off", "anomaly.mining=farthest",
@@ -58,6 +85,7 @@ PAPER = {
     "classifier": {"family": "linear_svm", "loss": "hinge", "c": None, "max_points": 2048,
                    "sampling": "seeded"},
     "upd": {"name": "appearance", "places_per_frame": 0.038},
+    "anomaly": {"scorer": "svm", "mining": "other_places"},
 }  # fmt: skip
 
 

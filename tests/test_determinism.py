@@ -16,7 +16,8 @@ import pytest
 
 from placechange_jax import bank as B
 from placechange_jax import pipeline
-from placechange_jax.config import Config, replace
+from placechange_jax.apps.hydra_app import paper_config
+from placechange_jax.config import Config
 
 VARIABLE = (
     "seconds",
@@ -27,8 +28,7 @@ VARIABLE = (
 
 
 def _cfg(root: Path, run: str) -> Config:
-    return replace(
-        Config(),
+    return paper_config(  # the paper's configuration: every stage, LCF and experience included
         **{
             "dataset.size": "tiny",
             "paths.root": str(root),

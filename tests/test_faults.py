@@ -25,7 +25,7 @@ import pytest
 
 from placechange_jax import bank as B
 from placechange_jax import pipeline as P
-from placechange_jax.config import Config, replace
+from placechange_jax.apps.hydra_app import paper_config
 from placechange_jax.features import extract as X
 from placechange_jax.features import store
 
@@ -77,9 +77,9 @@ def kill(where):
     os.kill(os.getpid(), signal.SIGKILL)
 
 sys.addaudithook(hook)
-from placechange_jax.config import Config, replace
+from placechange_jax.apps.hydra_app import paper_config
 
-cfg = replace(Config(), **spec["cfg"])
+cfg = paper_config(**spec["cfg"])  # the paper's: LCF and the experience are extracted too
 if spec["stage"] == "extract":  # what pipeline.extract_features does, without importing JAX
     from placechange_jax.data import load_dataset
     from placechange_jax.features.extract import extract_lcf, extract_sift
@@ -146,9 +146,9 @@ def city(tmp_path_factory):
     cache = home / "features"
     spec = {"stage": "extract", "cfg": _cfg(home, cache, home / "ref"), "under": str(cache),
             "record": str(home / "extract-writes.json")}  # fmt: skip
-    inputs = P.load_inputs(replace(Config(), **spec["cfg"]))  # generates the city once
+    inputs = P.load_inputs(paper_config(**spec["cfg"]))  # generates the city once
     writes = _recorded(spec, home)
-    summary = P.run(replace(Config(), **spec["cfg"]))
+    summary = P.run(paper_config(**spec["cfg"]))
     return {"home": home, "cache": cache, "writes": writes, "summary": summary,
             "inputs": inputs}  # fmt: skip
 
@@ -196,7 +196,7 @@ def test_killed_extraction_resumes_bit_identical(city, tmp_path, seed, later, mo
     computed = []
     real = X._run_chunk
     monkeypatch.setattr(X, "_run_chunk", lambda *t: computed.append(t[-1]) or real(*t))
-    P.extract_features(replace(Config(), **spec["cfg"]), city["inputs"])
+    P.extract_features(paper_config(**spec["cfg"]), city["inputs"])
     computed = {Path(c).relative_to(cache).as_posix() for c in computed}
     todo = sum(-(-store.read_meta(city["cache"] / e)["n_frames"] // 8)
                for e in reference if e not in left)  # fmt: skip
@@ -253,7 +253,7 @@ def test_killed_training_reruns_bit_identical(city, tmp_path):
     for links in cache.glob("links-*.npy"):  # written before the kill: whole, as unkilled
         assert np.load(links).tobytes() == np.load(city["cache"] / links.name).tobytes()
 
-    summary = P.run(replace(Config(), **spec["cfg"]))
+    summary = P.run(paper_config(**spec["cfg"]))
     a, b = ({k: v for k, v in s.items() if k not in VARIABLE} for s in (summary, ref))
     assert json.dumps(a, sort_keys=True, default=str) == json.dumps(b, sort_keys=True, default=str)
     _assert_same_bank(B.load(out / "bank"), B.load(Path(ref["output_dir"]) / "bank"))

@@ -12,12 +12,15 @@ from pathlib import Path
 import pytest
 
 from placechange_jax import pipeline
+from placechange_jax.apps.hydra_app import paper_config
 from placechange_jax.config import Config, ConfigError, replace
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _cfg(root: Path, out: Path, **changes) -> Config:
+    """The paper's configuration on the tiny city (appearance places, LCF grids, experience
+    positives, top Tn %: the most stages), with ``changes``."""
     base = {
         "dataset.size": "tiny",
         "paths.root": str(root),
@@ -28,7 +31,7 @@ def _cfg(root: Path, out: Path, **changes) -> Config:
         "upd.places_per_frame": 0.1,  # ~6 places on the 60-frame city
         "output_dir": str(out),
     }
-    return replace(Config(), **{**base, **changes})
+    return paper_config(**{**base, **changes})
 
 
 @pytest.fixture(scope="module")

@@ -237,38 +237,44 @@ def test_make_places_dispatch(lcf, dmat):
     t, _ = places.make_places(UPDConfig(name="time", places_per_frame=0.1), N, xy)
     assert t.n_places == 4
     ts = _safe_thresholds(dmat, 3)[1]
-    t, info = places.make_places(UPDConfig(threshold=ts, band=5), N, xy, lcf)
+    t, info = places.make_places(UPDConfig(name="appearance", threshold=ts, band=5), N, xy, lcf)
     want = _reference_labels(dmat, ts)
     np.testing.assert_array_equal(t.place, want)
     np.testing.assert_array_equal(t.keyframe, t.first)
     assert info["nbnn"] == "mean" and info["threshold"] == ts and info["n_places"] == want[-1] + 1
     assert 0 < info["n_nbnn_calls"] <= info["n_places"] + math.ceil(N / 5)
     target = int(want[-1]) + 1
-    t, info = places.make_places(UPDConfig(target_places=target, normalized=False), N, xy, lcf)
+    t, info = places.make_places(
+        UPDConfig(name="appearance", target_places=target, normalized=False), N, xy, lcf
+    )
     assert t.n_places == target and info["nbnn"] == "sum"
-    t, info = places.make_places(UPDConfig(places_per_frame=target / N), N, xy, lcf)
+    t, info = places.make_places(
+        UPDConfig(name="appearance", places_per_frame=target / N), N, xy, lcf
+    )
     assert t.n_places == target and info["target_places"] == target
     # the most specific setting wins: a threshold overrides the group's default density
-    t, info = places.make_places(UPDConfig(threshold=ts, places_per_frame=0.5), N, xy, lcf)
+    t, info = places.make_places(
+        UPDConfig(name="appearance", threshold=ts, places_per_frame=0.5), N, xy, lcf
+    )
     np.testing.assert_array_equal(t.place, want)
 
 
 def test_make_places_errors(lcf):
     xy = np.zeros((N, 2))
     with pytest.raises(ConfigError, match=r"upd\.threshold.*upd\.target_places"):
-        places.make_places(UPDConfig(places_per_frame=None), N, xy, lcf)
+        places.make_places(UPDConfig(name="appearance", places_per_frame=None), N, xy, lcf)
     with pytest.raises(ConfigError, match="upd.num_places"):
         places.make_places(UPDConfig(name="time", places_per_frame=None), N, xy)
     with pytest.raises(ConfigError, match=r"upd\.num_places=41.*n=40"):
         places.make_places(UPDConfig(name="time", num_places=41), N, xy)
     with pytest.raises(ConfigError, match="upd.threshold"):
-        places.make_places(UPDConfig(threshold=-2.0), N, xy, lcf)
+        places.make_places(UPDConfig(name="appearance", threshold=-2.0), N, xy, lcf)
     with pytest.raises(ConfigError, match="lcf"):
-        places.make_places(UPDConfig(threshold=1.0), N, xy)
+        places.make_places(UPDConfig(name="appearance", threshold=1.0), N, xy)
     with pytest.raises(ValueError, match=r"lcf: has 39 frames.*n_map=40"):
-        places.make_places(UPDConfig(threshold=1.0), N, xy, lcf[:-1])
+        places.make_places(UPDConfig(name="appearance", threshold=1.0), N, xy, lcf[:-1])
     with pytest.raises(ValueError, match="lcf"):
-        places.make_places(UPDConfig(threshold=1.0), N, xy, lcf[..., 0])
+        places.make_places(UPDConfig(name="appearance", threshold=1.0), N, xy, lcf[..., 0])
     with pytest.raises(ValueError, match="xy"):
         places.make_places(UPDConfig(name="baseline"), N, xy[:3])
     with pytest.raises(ConfigError, match="upd.name"):

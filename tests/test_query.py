@@ -15,6 +15,7 @@ import pytest
 
 from placechange_jax import bank as B
 from placechange_jax import pipeline as P
+from placechange_jax.apps.hydra_app import paper_config
 from placechange_jax.apps.query import QueryConfig, query
 from placechange_jax.config import Config, ConfigError, replace
 
@@ -26,7 +27,7 @@ def _cfg(root: Path, out: Path, **changes) -> Config:
             "paths.cache_dir": str(root / "features"), "features.workers": 1,
             "features.progress": False, "upd.places_per_frame": 0.1,
             "experiment.figures": False, "output_dir": str(out)}  # fmt: skip
-    return replace(Config(), **{**base, **changes})
+    return paper_config(**{**base, **changes})  # appearance places: keyframe grids from LCF
 
 
 @pytest.fixture(scope="module")

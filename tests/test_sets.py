@@ -353,11 +353,11 @@ def test_strided_anomaly_sets_do_not_depend_on_the_seed(mining):
     ],
 )
 def test_nuisance_and_sampling_settings_are_validated(key, value):
-    defaults = validate(Config())
+    defaults = validate(Config())  # the validated defaults (experiment=paper pins the paper's)
     assert (defaults.nuisance.positives, defaults.nuisance.matcher, defaults.nuisance.drop) == (
-        "farthest_experience", "mutual", "percent",
+        "unmatched", "ratio", "decision",
     )  # fmt: skip
-    assert defaults.classifier.sampling == "seeded"
+    assert defaults.classifier.sampling == "strided"
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         validate(replace(Config(), **{key: value}))
     with pytest.raises(ConfigError, match="nuisance.ratio_test"):

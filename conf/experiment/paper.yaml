@@ -6,7 +6,7 @@
 #   placechange experiment=paper                      # ~2 min on 2 cores with warm features
 #   placechange -m experiment=paper dataset.city_seed=0,1,2,3,4
 upd: {name: appearance, threshold: null, target_places: null, places_per_frame: 0.038, normalized: true}
-anomaly: {mining: other_places, ratio: 1.0}
+anomaly: {scorer: svm, mining: other_places, ratio: 1.0}
 selection: {name: pose}
 experiment:
   name: paper

@@ -8,13 +8,13 @@ composes from :data:`CONF_DIR`, stores its typed schema in Hydra's ``ConfigStore
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 from placechange_jax.errors import job_boundary, script_boundary
 
-__all__ = ["CONF_DIR", "hydra_main", "register_schema", "schema"]
+__all__ = ["CONF_DIR", "compose_config", "hydra_main", "paper_config", "register_schema", "schema"]
 
 # The config tree lives at the repository top (`conf/`); the project installs in editable mode.
 CONF_DIR = str(Path(__file__).resolve().parents[2] / "conf")
@@ -33,6 +33,35 @@ def register_schema(name: str, node: type) -> None:
     from hydra.core.config_store import ConfigStore
 
     ConfigStore.instance().store(name=name, node=schema(node))
+
+
+def compose_config(overrides: Sequence[str] = (), config_name: str = "config") -> Any:
+    """``conf/<config_name>.yaml`` composed with ``overrides``, as ``placechange OVERRIDES``
+    would run it (a frozen :class:`~placechange_jax.config.Config`; ``output_dir`` None).
+
+    For tests and experiments that want a configuration by its overrides; not inside a running
+    Hydra app (Hydra is initialised there already).
+    """
+    import dataclasses
+
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from placechange_jax.config import register_configs
+
+    register_configs()
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        dcfg = compose(config_name=config_name, overrides=list(overrides))
+    cfg = OmegaConf.to_object(dcfg)
+    return dataclasses.replace(cfg, output_dir=None) if config_name == "config" else cfg
+
+
+def paper_config(**changes: Any) -> Any:
+    """The paper's configuration (``experiment=paper``, composed from ``conf/``: the one place
+    that pins it), then ``changes`` as dotted keys (``config.replace``)."""
+    from placechange_jax.config import replace
+
+    return replace(compose_config(["experiment=paper"]), **changes)
 
 
 def hydra_main(prog: str, config_name: str, job: Callable[[Any], Any]) -> Callable[[], Any]:
