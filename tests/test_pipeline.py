@@ -8,7 +8,9 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import NamedTuple
 
+import numpy as np
 import pytest
 
 from placechange_jax import pipeline
@@ -191,17 +193,140 @@ def test_worker_processes_train_the_same_banks(tiny_summary, home):
     assert s["n_queries"] == tiny_summary["n_queries"]
 
 
-def test_nuisance_options_reach_the_stages(home):
-    s = pipeline.run(
-        _cfg(home, home / "options", **{"nuisance.positives": "unmatched",
-                                        "nuisance.drop": "decision", "classifier.sampling": "strided",
-                                        "experiment.figures": False})
-    )  # fmt: skip
-    n = s["settings"]["nuisance"]
-    assert (n["positives"], n["drop"], n["enabled"]) == ("unmatched", "decision", True)
-    assert s["settings"]["classifier"]["sampling"] == "strided"
-    assert s["n_queries"] >= 1 and 1 <= s["mean_rank"]
-    assert "nuisance" in s["seconds"] and s["bank_bytes"]["nuisance"] > 0
+# ----------------------------------------------------------------------------- each option
+# changes what it should: the trained banks and the survivors, not the summary's copy of it
+
+
+class _Stages(NamedTuple):
+    cfg: Config  # the defaults (Config(): what `placechange` runs) on the tiny city
+    inputs: pipeline.Inputs  # with the visual experience, for the options that read it
+    feats: pipeline.Features
+    places: pipeline.Places
+    banks: pipeline.Banks  # both banks under the defaults
+
+
+def _train(stages: _Stages, what: str, **changes):
+    """One bank trained by the pipeline's own stage under ``changes`` (same key each time)."""
+    import jax
+
+    cfg = replace(stages.cfg, **changes)
+    args = (stages.inputs, stages.feats, stages.places, jax.random.key(7))
+    if what == "nuisance":
+        family = pipeline.make_family(cfg.classifier, cfg.nuisance.family)
+        return pipeline.train_nuisance_bank(cfg, family, *args)
+    return pipeline.train_anomaly_bank(cfg, pipeline.make_family(cfg.classifier), *args)
+
+
+def _params(bank):
+    import jax
+    import numpy as np
+
+    return np.concatenate([np.asarray(x).ravel() for x in jax.tree_util.tree_leaves(bank.params)])
+
+
+@pytest.fixture(scope="module")
+def stages(home) -> _Stages:
+    cfg = replace(Config(), **{
+        "dataset.size": "tiny", "paths.root": str(home), "paths.data_dir": str(home / "data"),
+        "paths.cache_dir": str(home / "features"), "features.workers": 1,
+        "features.progress": False, "experiment.figures": False,
+        "output_dir": str(home / "defaults")})  # fmt: skip
+    assert (cfg.upd.name, cfg.nuisance.positives, cfg.nuisance.drop) == (
+        "baseline", "unmatched", "decision")  # fmt: skip
+    with_experience = replace(cfg, **{"nuisance.positives": "farthest_experience"})
+    inputs = pipeline.load_inputs(with_experience)
+    feats = pipeline.extract_features(with_experience, inputs)
+    places = pipeline.discover_places(cfg, inputs, feats)
+    staged = _Stages(cfg, inputs, feats, places, None)
+    banks = pipeline.Banks(_train(staged, "anomaly"), _train(staged, "nuisance"))
+    return staged._replace(banks=banks)
+
+
+@pytest.mark.parametrize(
+    "change",
+    [{"nuisance.positives": "farthest_experience"}, {"nuisance.positives": "random_experience"},
+     {"nuisance.matcher": "mutual"}, {"nuisance.matcher": "track"},
+     {"nuisance.max_negatives": 16}, {"nuisance.family": "mlp", "classifier.steps": 20}],
+)  # fmt: skip
+def test_each_nuisance_option_changes_the_nuisance_bank(stages, change):
+    """Every nuisance-training option trains another nuisance bank than the default's; a
+    matcher also matches other rows and fewer negatives make smaller sets."""
+    base, other = stages.banks.nuisance, _train(stages, "nuisance", **change)
+    if "nuisance.family" in change:
+        assert (base.family, other.family) == ("linear_svm", "mlp")
+        return
+    assert not np.array_equal(_params(other), _params(base)), change
+    if "nuisance.matcher" in change:
+        assert other.meta["matched_fraction"] != base.meta["matched_fraction"]
+    if "nuisance.max_negatives" in change:
+        assert max(other.meta["sizes"]) < max(base.meta["sizes"])
+
+
+@pytest.mark.parametrize(
+    "change",
+    [{"anomaly.mining": "farthest"}, {"anomaly.ratio": 0.5}, {"classifier.c": 10.0},
+     {"classifier.loss": "squared_hinge"}, {"classifier.scaling": "rootsift"},
+     {"classifier.max_points": 64}],
+)  # fmt: skip
+def test_each_anomaly_and_classifier_option_changes_the_anomaly_bank(stages, change):
+    base, other = stages.banks.anomaly, _train(stages, "anomaly", **change)
+    assert not np.array_equal(_params(other), _params(base)), change
+    if "classifier.max_points" in change or "anomaly.ratio" in change:
+        assert sum(other.meta["sizes"]) < sum(base.meta["sizes"])
+
+
+def test_sampling_seeded_follows_the_seed_and_strided_does_not(stages):
+    """Beyond the caps, classifier.sampling=seeded draws another set per anomaly.seed, while
+    strided takes the same rows whatever the seed (a retrained bank gives the same answer)."""
+    capped = {"classifier.max_points": 64}
+    seeded = [
+        _params(
+            _train(
+                stages, "anomaly", **capped, **{"classifier.sampling": "seeded", "anomaly.seed": k}
+            )
+        )
+        for k in (0, 1)
+    ]
+    strided = [
+        _params(
+            _train(
+                stages, "anomaly", **capped, **{"classifier.sampling": "strided", "anomaly.seed": k}
+            )
+        )
+        for k in (0, 1)
+    ]
+    assert not np.array_equal(*seeded)
+    assert strided[0].tobytes() == strided[1].tobytes()
+
+
+def _survivors(stages, banks=None, **changes):
+    cfg = replace(stages.cfg, **changes)
+    family = pipeline.make_family(cfg.classifier)
+    stage = pipeline.run_queries(cfg, family, stages.inputs, stages.feats, stages.places,
+                                 banks or stages.banks)  # fmt: skip
+    return np.asarray(stage.batch.mask).sum(1), np.asarray(stage.result["n_kept"]), stage
+
+
+def test_each_query_option_changes_the_survivors(stages):
+    """The query stage's options on one pair of banks: the nuisance rule, Tn, the decision
+    rule's cap and the stage off change which features survive; the selection the place."""
+    n, decision, _ = _survivors(stages)
+    assert (decision <= n).all()
+    _, tn10, _ = _survivors(stages, **{"nuisance.drop": "percent", "nuisance.tn": 10.0})
+    _, tn50, _ = _survivors(stages, **{"nuisance.drop": "percent", "nuisance.tn": 50.0})
+    assert (tn10 >= tn50).all() and tn10.sum() > tn50.sum()
+    assert (np.abs(tn10 - 0.9 * n) <= 1).all() and (np.abs(tn50 - 0.5 * n) <= 1).all()
+    assert not np.array_equal(decision, tn10) or not np.array_equal(decision, tn50)
+    _, capped, _ = _survivors(stages, **{"nuisance.max_drop": 0.1})
+    assert (capped >= decision).all() and (capped >= np.floor(0.9 * n)).all()
+    # the stage off: no nuisance bank is trained (pipeline.uses_nuisance), nothing is dropped
+    assert not pipeline.uses_nuisance(replace(stages.cfg, **{"nuisance.enabled": False}))
+    _, off, _ = _survivors(stages, stages.banks._replace(nuisance=None),
+                           **{"nuisance.enabled": False})  # fmt: skip
+    np.testing.assert_array_equal(off, n)
+    pose = _survivors(stages)[2].batch.place
+    random = _survivors(stages, **{"selection.name": "random", "selection.seed": 3})[2].batch.place
+    assert not np.array_equal(np.asarray(pose), np.asarray(random))
 
 
 def test_c_points_gives_every_point_the_same_weight():
