@@ -1,4 +1,5 @@
-"""The package's shape (issue 13): no import cycle, no function over 120 lines, short module docs.
+"""The package's shape (issues 13, 22): no import cycle, no function over 120 lines, short module
+docs, ``ops/`` kernels only (no host execution), no citation of a design file users do not have.
 
 Read from the source with ``ast`` (nothing is imported), so a failure names the file and line.
 """
@@ -8,9 +9,14 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-PACKAGE = Path(__file__).resolve().parents[1] / "placechange_jax"
+REPO = Path(__file__).resolve().parents[1]
+PACKAGE = REPO / "placechange_jax"
 MAX_FUNCTION_LINES = 120
 MAX_DOCSTRING_LINES = 30
+# Host execution: threads, processes, hosts (jax.distributed) and the package's room for them.
+HOST_MODULES = ("threading", "_thread", "concurrent", "multiprocessing", "subprocess",
+                "jax.distributed", "jax.experimental.multihost_utils", "placechange_jax.runtime")  # fmt: skip
+OLD_DESIGN = "DESIGN" + ".md"  # spelt apart, so this file does not name it
 
 
 def _modules(package: Path = PACKAGE) -> dict[str, Path]:
@@ -111,6 +117,59 @@ def long_docstrings(package: Path = PACKAGE, limit: int = MAX_DOCSTRING_LINES) -
     return found
 
 
+def host_execution(package: Path, under: str) -> list[str]:
+    """``file:line name`` for every import of a host-execution module in ``package/under``
+    (module level or inside a function), and every ``jax.distributed`` used without one."""
+    root = package.name
+    found = []
+    for path in sorted((package / under).rglob("*.py")):
+        name = ".".join(path.relative_to(package.parent).with_suffix("").parts)
+        is_package = path.name == "__init__.py"
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = _resolve(name, is_package, node)
+                names = [base, *(f"{base}.{a.name}" for a in node.names)]
+            elif isinstance(node, ast.Attribute) and node.attr == "distributed":
+                names = ["jax.distributed"] if getattr(node.value, "id", "") == "jax" else []
+            else:
+                continue
+            names = [f"placechange_jax{n[len(root):]}" if n.split(".")[0] == root else n
+                     for n in names]  # fmt: skip
+            hits = sorted(
+                {n for n in names for h in HOST_MODULES if n == h or n.startswith(h + ".")}
+            )
+            rel = path.relative_to(package.parent)
+            found += [f"{rel}:{node.lineno} {h}" for h in hits[:1]]
+    return found
+
+
+def files_naming(text: str, root: Path = REPO, skip: tuple[str, ...] = ("docs",)) -> list[str]:
+    """``path:line`` of every tracked-looking text file under ``root`` (source, config, docs
+    outside ``skip``) whose text contains ``text``."""
+    found = []
+    for path in sorted(root.rglob("*")):
+        rel = path.relative_to(root)
+        if (
+            not path.is_file()
+            or rel.parts[0] in skip
+            or any(
+                part.startswith(".") or part in ("__pycache__", "outputs", "multirun")
+                for part in rel.parts
+            )
+        ):
+            continue
+        if path.suffix not in (".py", ".yaml", ".yml", ".toml", ".md", ".cfg", ".txt", ""):
+            continue
+        try:
+            lines = path.read_text().splitlines()
+        except (UnicodeDecodeError, OSError):
+            continue
+        found += [f"{rel}:{i}" for i, line in enumerate(lines, 1) if text in line]
+    return found
+
+
 # ----------------------------------------------------------------------------- the checks
 
 
@@ -129,6 +188,22 @@ def test_no_function_over_120_lines():
 def test_module_docstrings_are_short():
     found = long_docstrings()
     assert not found, f"module docstrings over {MAX_DOCSTRING_LINES} lines:\n" + "\n".join(found)
+
+
+def test_ops_holds_kernels_only():
+    """``ops/`` imports no host execution (threads, processes, jax.distributed, the runtime room):
+    a kernel is a pure function that runtime/ and predictors/ spread over threads or hosts."""
+    found = host_execution(PACKAGE, "ops")
+    assert not found, "host execution in ops/:\n" + "\n".join(found)
+
+
+def test_nothing_outside_docs_names_the_old_design_file():
+    """The normative definitions are docs/design.md, inside the project: no module, config or
+    message cites a design file users do not have."""
+    found = files_naming(OLD_DESIGN)
+    assert not found, f"{OLD_DESIGN} cited outside docs/ (cite docs/design.md):\n" + "\n".join(
+        found
+    )
 
 
 # ----------------------------------------------------------------------------- the checkers
@@ -171,3 +246,24 @@ def test_long_functions_and_docstrings_are_found(tmp_path):
     })  # fmt: skip
     assert long_functions(pkg) == ["pkg/m.py:3 big (121 lines)"]
     assert long_docstrings(pkg) == ["pkg/__init__.py (31 lines)"]
+
+
+def test_host_execution_and_citations_are_found(tmp_path):
+    pkg = _write(tmp_path, {
+        "pkg/__init__.py": "",
+        "pkg/ops/__init__.py": "",
+        "pkg/ops/k.py": "import jax\ndef f():\n    from concurrent.futures import ThreadPoolExecutor\n",
+        "pkg/ops/d.py": "import jax\ndef g():\n    jax.distributed.initialize()\n",
+        "pkg/ops/r.py": "from ..runtime import spread\n",
+        "pkg/ops/pure.py": "import jax.numpy as jnp\nfrom jax import lax\n",
+        "pkg/runtime/__init__.py": "",
+        "pkg/runtime/spread.py": "import threading\n",
+        "docs/x.md": f"see {OLD_DESIGN}\n",
+        "conf/a.yaml": f"# {OLD_DESIGN} section 5\n",
+    })  # fmt: skip
+    assert host_execution(pkg, "ops") == [
+        "pkg/ops/d.py:3 jax.distributed",
+        "pkg/ops/k.py:3 concurrent.futures",
+        "pkg/ops/r.py:1 placechange_jax.runtime",
+    ]  # fmt: skip
+    assert files_naming(OLD_DESIGN, tmp_path) == ["conf/a.yaml:1"]
