@@ -1,0 +1,49 @@
+"""The method works on a synthetic city, not only its invariants: the pose prior beats random
+place selection and the default's change ranking beats chance.
+
+The default city 0 (360 frames) under the defaults, through the pipeline's own stages; both
+selections score the same banks. Cold (city generated, SIFT extracted) a few minutes on 2
+cores; with ``PLACECHANGE_HOME`` set its cache is used (about 20 s warm).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from placechange_jax import pipeline as P
+from placechange_jax.config import Config, replace
+
+# Measured on city 0 (2-core VM): pose prior mean rank 55.05 over 91 queries, random selection
+# 83.88 / 96.96 / 94.57 (seeds 0-2, mean 91.80); mean AUROC 0.578 (random 0.513-0.538).
+RANDOM_SEEDS = (0, 1, 2)
+POSE_OVER_RANDOM = 0.8  # the pose prior's mean rank below 80 % of random selection's (0.60 now)
+CHANCE_AUROC = 0.52  # above chance (0.5) by a margin; 0.578 now
+
+
+@pytest.mark.slow
+def test_the_pose_prior_beats_random_places_and_the_ranking_beats_chance(tmp_path_factory):
+    home = os.environ.get("PLACECHANGE_HOME")
+    home = Path(home) if home else tmp_path_factory.mktemp("city")
+    cfg = replace(Config(), **{
+        "dataset.size": "default", "paths.root": str(home), "paths.data_dir": str(home / "data"),
+        "paths.cache_dir": str(home / "features"), "features.progress": False,
+        "experiment.figures": False})  # fmt: skip
+    inputs, feats, places, banks = P.train_stages(cfg)
+    family = P.make_family(cfg.classifier)
+
+    def metrics(**changes) -> dict:
+        c = replace(cfg, **changes)
+        return P.run_queries(c, family, inputs, feats, places, banks).result["metrics"]
+
+    pose = metrics()
+    random = [metrics(**{"selection.name": "random", "selection.seed": s})["mean_rank"]
+              for s in RANDOM_SEEDS]  # fmt: skip
+    print(f"pose prior: mean rank {pose['mean_rank']:.2f} over {pose['n_queries']} queries, "
+          f"AUROC {pose['mean_auroc']:.4f}; random selection: {np.round(random, 2).tolist()}")  # fmt: skip
+    assert pose["n_queries"] >= 50
+    assert pose["mean_rank"] < POSE_OVER_RANDOM * np.mean(random), (pose["mean_rank"], random)
+    assert pose["mean_auroc"] > CHANCE_AUROC, pose["mean_auroc"]
