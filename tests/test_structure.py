@@ -7,6 +7,7 @@ Read from the source with ``ast`` (nothing is imported), so a failure names the 
 from __future__ import annotations
 
 import ast
+from collections.abc import Iterator
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -52,22 +53,27 @@ def import_graph(package: Path = PACKAGE) -> dict[str, set[str]]:
     graph: dict[str, set[str]] = {}
     for name, path in modules.items():
         edges: set[str] = set()
-        is_package = path.name == "__init__.py"
-        for node in ast.walk(ast.parse(path.read_text(), str(path))):
-            if isinstance(node, ast.Import):
-                targets = [alias.name for alias in node.names]
-            elif isinstance(node, ast.ImportFrom):
-                base = _resolve(name, is_package, node)
-                targets = [
-                    f"{base}.{a.name}" if f"{base}.{a.name}" in modules else base
-                    for a in node.names
-                ]
-            else:
-                continue
+        for node, targets in _imports(name, path):
+            if isinstance(node, ast.ImportFrom):
+                base, *named = targets
+                targets = [t if t in modules else base for t in named]
             edges |= {t for t in targets if t in modules and t.split(".")[0] == root}
         edges.discard(name)
         graph[name] = edges
     return graph
+
+
+def _imports(name: str, path: Path) -> Iterator[tuple[ast.AST, list[str]]]:
+    """``(node, modules)`` for every import of module ``name`` (its source ``path``), at module
+    level or inside functions: ``import a.b`` names ``a.b``; ``from m import x`` names ``m`` and
+    ``m.x`` (relative imports resolved)."""
+    is_package = path.name == "__init__.py"
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            yield node, [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = _resolve(name, is_package, node)
+            yield node, [base, *(f"{base}.{alias.name}" for alias in node.names)]
 
 
 def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
@@ -120,29 +126,24 @@ def long_docstrings(package: Path = PACKAGE, limit: int = MAX_DOCSTRING_LINES) -
 def host_execution(package: Path, under: str) -> list[str]:
     """``file:line name`` for every import of a host-execution module in ``package/under``
     (module level or inside a function), and every ``jax.distributed`` used without one."""
-    root = package.name
+    root, inside = package.name, f"{package.name}.{under.replace('/', '.')}"
     found = []
-    for path in sorted((package / under).rglob("*.py")):
-        name = ".".join(path.relative_to(package.parent).with_suffix("").parts)
-        is_package = path.name == "__init__.py"
-        for node in ast.walk(ast.parse(path.read_text(), str(path))):
-            if isinstance(node, ast.Import):
-                names = [a.name for a in node.names]
-            elif isinstance(node, ast.ImportFrom):
-                base = _resolve(name, is_package, node)
-                names = [base, *(f"{base}.{a.name}" for a in node.names)]
-            elif isinstance(node, ast.Attribute) and node.attr == "distributed":
-                names = ["jax.distributed"] if getattr(node.value, "id", "") == "jax" else []
-            else:
-                continue
+    for name, path in _modules(package).items():
+        if not (name == inside or name.startswith(inside + ".")):
+            continue
+        uses = [(node, names) for node, names in _imports(name, path)]
+        uses += [(node, ["jax.distributed"]) for node in ast.walk(ast.parse(path.read_text()))
+                 if isinstance(node, ast.Attribute) and node.attr == "distributed"
+                 and getattr(node.value, "id", "") == "jax"]  # fmt: skip
+        for node, names in uses:
             names = [f"placechange_jax{n[len(root):]}" if n.split(".")[0] == root else n
                      for n in names]  # fmt: skip
             hits = sorted(
-                {n for n in names for h in HOST_MODULES if n == h or n.startswith(h + ".")}
+                {n for n in names for h in HOST_MODULES if n == h or n.startswith(f"{h}.")}
             )
             rel = path.relative_to(package.parent)
             found += [f"{rel}:{node.lineno} {h}" for h in hits[:1]]
-    return found
+    return sorted(found)
 
 
 def files_naming(text: str, root: Path = REPO, skip: tuple[str, ...] = ("docs",)) -> list[str]:
