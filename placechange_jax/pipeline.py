@@ -16,7 +16,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import hashlib
-import os
 import resource
 import sys
 import time
@@ -41,6 +40,7 @@ from placechange_jax.features import (
     SiftFeatures,
     extract_lcf,
     extract_sift,
+    n_workers,
 )
 from placechange_jax.features.store import cache_key
 from placechange_jax.outputs.provenance import provenance
@@ -57,7 +57,14 @@ from placechange_jax.runtime.files import atomic_write, write_json
 from placechange_jax.runtime.progress import track
 from placechange_jax.runtime.shard import initialize_distributed, use_sharding
 
-__all__ = ["PipelineError", "make_family", "run", "with_output_dir"]
+__all__ = [
+    "PipelineError",
+    "make_family",
+    "run",
+    "train_stages",
+    "with_output_dir",
+    "with_places",
+]
 
 console = Console(stderr=True)
 
@@ -165,7 +172,7 @@ class Inputs(NamedTuple):
 
     seq: Sequence  # the map sequence (and its query frames)
     experience: Sequence | None  # the visual experience (another sequence); None if unused
-    queries: Queries  # the evaluated loop-closing queries and their reference frames
+    queries: Queries | None  # the loop-closing queries and their reference frames (None: not asked)
     map_frames: np.ndarray  # (M,) frames of ``seq`` that make the map
 
 
@@ -219,18 +226,23 @@ def uses_experience(cfg: Config) -> bool:
     return uses_nuisance(cfg) and cfg.nuisance.positives != "unmatched"
 
 
-def load_inputs(cfg: Config) -> Inputs:
-    """Dataset stage: the sequence, its visual experience (where used), the loop-closing queries."""
-    workers = cfg.features.workers or os.cpu_count() or 1
+def load_inputs(cfg: Config, *, queries: bool = True) -> Inputs:
+    """Dataset stage: the sequence, its visual experience (where used), the loop-closing queries.
+
+    ``queries=False``: none are selected (``Inputs.queries`` is None): a sequence that only adds
+    places to a bank (``placechange-bank add``) need not revisit itself.
+    """
     seq, experience = load_dataset(
-        cfg.dataset, cfg.paths, workers=workers, experience=uses_experience(cfg)
+        cfg.dataset, cfg.paths, workers=n_workers(cfg.features), experience=uses_experience(cfg)
     )
     d = cfg.dataset
-    queries = select_queries(
-        seq, min_travel_m=d.min_travel_m, max_ref_dist_m=d.max_ref_dist_m,
-        n_queries=d.n_queries, seed=d.query_seed,
-    )  # fmt: skip
-    return Inputs(seq, experience, queries, np.flatnonzero(seq.map_mask))
+    chosen = None
+    if queries:
+        chosen = select_queries(
+            seq, min_travel_m=d.min_travel_m, max_ref_dist_m=d.max_ref_dist_m,
+            n_queries=d.n_queries, seed=d.query_seed,
+        )  # fmt: skip
+    return Inputs(seq, experience, chosen, np.flatnonzero(seq.map_mask))
 
 
 def extract_features(cfg: Config, inputs: Inputs) -> Features:
@@ -385,7 +397,7 @@ def write_outputs(
     cfg: Config, out: Path, inputs: Inputs, places: Places, banks: Banks, stage: QueryStage
 ) -> list[str]:
     """Outputs stage: the self-contained ``bank/`` (version 1), ``queries.csv`` and the figures."""
-    bank_dir.save(out / "bank", _with_places(cfg, inputs, places, banks), op="train")
+    bank_dir.save(out / "bank", with_places(cfg, inputs, places, banks), op="train")
     write_queries_csv(out / "queries.csv", inputs.seq.images, stage.batch, stage.result)
     if not cfg.experiment.figures:
         return []
@@ -479,31 +491,21 @@ def _settings_summary(cfg: Config, places: Places, tn: float) -> dict[str, Any]:
     }
 
 
-# ----------------------------------------------------------------------------- run
+def train_stages(
+    cfg: Config, timer: _Timer | None = None, *, queries: bool = True
+) -> tuple[Inputs, Features, Places, Banks]:
+    """The training stages in order: dataset -> features -> places -> nuisance bank -> anomaly
+    bank and / or place memory (``anomaly.scorer``), each timed under its name by ``timer``.
 
-
-def run(cfg: Config) -> dict[str, Any]:
-    """Runs the whole pipeline for one configuration; returns (and writes) the summary.
-
-    Stages: dataset -> features -> places -> nuisance bank -> anomaly bank -> query -> outputs
-    (-> page: ``report.html``, with ``experiment.figures``),
-    each timed under its name in ``summary["seconds"]``, with the peak RSS reached by its end
-    in ``summary["peak_rss_mib"]``.
+    What ``run`` does before its query stage, and what ``placechange-bank add`` / ``retrain``
+    do on a new sequence (``queries=False``: no loop-closing queries are selected).
     """
-    cfg = validate(cfg)
-    initialize_distributed(cfg.compute)  # before any JAX computation; no-op unless configured
-    out = Path(cfg.output_dir or "outputs/run").absolute()
-    # Every process of a multi-host run computes the whole run; only process 0 writes it.
-    writer = jax.process_index() == 0
-    if writer:
-        out.mkdir(parents=True, exist_ok=True)
-    timer = _Timer()
+    timer = timer or _Timer()
     key = jax.random.key(cfg.seed)
     family = make_family(cfg.classifier)
     nuisance_family = make_family(cfg.classifier, cfg.nuisance.family)
-
     with timer("dataset"):
-        inputs = load_inputs(cfg)
+        inputs = load_inputs(cfg, queries=queries)
     with timer("features"):
         feats = extract_features(cfg, inputs)
     with timer("places"):
@@ -523,7 +525,31 @@ def run(cfg: Config) -> dict[str, Any]:
     if scorer.uses_memory:
         with timer("memory"):
             memory = build_place_memory(cfg, feats, places)
-    banks = Banks(anomaly, nuisance, memory)
+    return inputs, feats, places, Banks(anomaly, nuisance, memory)
+
+
+# ----------------------------------------------------------------------------- run
+
+
+def run(cfg: Config) -> dict[str, Any]:
+    """Runs the whole pipeline for one configuration; returns (and writes) the summary.
+
+    Stages: dataset -> features -> places -> nuisance bank -> anomaly bank / place memory ->
+    query -> outputs (-> page: ``report.html``, with ``experiment.figures``), each timed under its
+    name in ``summary["seconds"]``, with the peak RSS reached by its end in
+    ``summary["peak_rss_mib"]``.
+    """
+    cfg = validate(cfg)
+    initialize_distributed(cfg.compute)  # before any JAX computation; no-op unless configured
+    out = Path(cfg.output_dir or "outputs/run").absolute()
+    # Every process of a multi-host run computes the whole run; only process 0 writes it.
+    writer = jax.process_index() == 0
+    if writer:
+        out.mkdir(parents=True, exist_ok=True)
+    timer = _Timer()
+    inputs, feats, places, banks = train_stages(cfg, timer)
+    family = make_family(cfg.classifier)
+    nuisance_family = make_family(cfg.classifier, cfg.nuisance.family)
     with timer("query"):
         stage = run_queries(cfg, family, inputs, feats, places, banks, nuisance_family)
     with timer("outputs"):
@@ -548,7 +574,7 @@ def run(cfg: Config) -> dict[str, Any]:
     return summary
 
 
-def _with_places(cfg: Config, inputs: Inputs, places: Places, banks: Banks) -> bank_dir.Bank:
+def with_places(cfg: Config, inputs: Inputs, places: Places, banks: Banks) -> bank_dir.Bank:
     """Both predictors with the place index and extractor settings: what ``bank/`` holds."""
     return bank_dir.from_run(
         cfg,

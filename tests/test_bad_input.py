@@ -12,6 +12,7 @@ import dataclasses
 import math
 import os
 import re
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -340,10 +341,10 @@ def _script(name: str, module: str) -> list[str]:
     )
 
 
-def _run(cmd: list[str], home: Path, **env) -> subprocess.CompletedProcess:
+def _run(cmd: list[str], home: Path, *, timeout: int = 300, **env) -> subprocess.CompletedProcess:
     base = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
     env = {**base, "PLACECHANGE_HOME": str(home), "JAX_PLATFORMS": "cpu", **env}
-    return subprocess.run(cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=300)
+    return subprocess.run(cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=timeout)
 
 
 def _last_line(p: subprocess.CompletedProcess) -> str:
@@ -379,6 +380,35 @@ def test_cli_bad_folder_csv_is_one_line_and_multirun_goes_on(tmp_path):
     assert "sequence.csv: line 3, column 't': 'nan' is not finite" in lines[0]
     assert lines[1].startswith("placechange: error: job 1 (") and "nuisance.tn=100" in lines[1]
     assert _last_line(p) == "placechange: error: 2 of 2 jobs failed (job 0, job 1)"
+
+
+@pytest.mark.parametrize("case", ["port taken", "no address, no cluster"])
+def test_a_coordinator_that_cannot_start_is_one_line(tmp_path, case):
+    """compute.distributed=true whose coordinator cannot start: its port is taken (refused
+    before JAX tries, whose service can crash the process then), or no address is given and no
+    cluster is detected. One line, exit 2, no traceback, and never a wait for the other process:
+    DistributedError is a PlacechangeError (it was a RuntimeError: a traceback)."""
+    from placechange_jax.errors import PlacechangeError
+    from placechange_jax.runtime.shard import DistributedError
+
+    assert issubclass(DistributedError, PlacechangeError)
+    cmd = [*_script("placechange", "placechange_jax.apps.main"), "dataset.size=tiny",
+           "compute.distributed=true", "compute.num_processes=2", "compute.process_id=0",
+           f"hydra.run.dir={tmp_path}/r"]  # fmt: skip
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen(1)
+        address = f"127.0.0.1:{taken.getsockname()[1]}"
+        if case == "port taken":
+            cmd.append(f"compute.coordinator_address={address}")
+        p = _run(cmd, tmp_path, timeout=120)
+    assert p.returncode == EXIT_STATUS and "Traceback" not in p.stderr, p.stderr
+    line = _last_line(p)
+    assert line.startswith("placechange: error: compute.distributed=true: "), line
+    if case == "port taken":
+        assert f"port {address.rpartition(':')[2]}" in line and "in use" in line, line
+    else:
+        assert "compute.coordinator_address=None" in line and "coordinator_address" in line
 
 
 def test_report_missing_folder_is_one_line(tmp_path):
@@ -495,3 +525,108 @@ def test_bank_apps_print_one_line(tmp_path, cmd, prog):
     p = _run([*_script(prog, cmd[0]), *cmd[1:], f"hydra.run.dir={tmp_path}/r"], tmp_path)
     assert p.returncode == EXIT_STATUS and "Traceback" not in p.stderr, p.stderr
     assert p.stderr.strip().splitlines() == [f"{prog}: error: bank=/nonexistent: no such directory"]
+
+
+# ----------------------------------------------------------------------------- damaged banks
+
+
+def _cut(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def _corrupt(path: Path) -> None:
+    """Bytes inside the checkpoint's data file overwritten (its b-tree node no longer decodes)."""
+    data = next(p for p in sorted((path / "d").iterdir()) if p.is_file())
+    b = bytearray(data.read_bytes())
+    b[len(b) // 2 : len(b) // 2 + 8] = b"\xff" * 8
+    data.write_bytes(bytes(b))
+
+
+DAMAGE = {  # case: (the file of the current version, what is done to it)
+    "truncated manifest": ("manifest.json", _cut),
+    "empty place index": ("places.npz", lambda p: p.write_bytes(b"")),
+    "truncated place index": ("places.npz", _cut),
+    "corrupted checkpoint": ("anomaly/arrays", _corrupt),
+    "truncated checkpoint meta": ("anomaly/meta.json", _cut),
+}
+THROUGH_THE_APPS = ("truncated manifest", "empty place index", "corrupted checkpoint")
+
+
+@pytest.fixture(scope="module")
+def two_versions(tmp_path_factory) -> Path:
+    """A hand-made bank with versions 1 and 2 (current)."""
+    from placechange_jax import bank as B
+
+    root = _hand_bank(tmp_path_factory.mktemp("damaged") / "bank")
+    B.save(root, B.load(root), op="again", parent=1)
+    return root
+
+
+def _damaged(two_versions: Path, tmp_path: Path, case: str) -> tuple[Path, Path]:
+    import shutil
+
+    root = tmp_path / "bank"
+    shutil.copytree(two_versions, root)
+    name, damage = DAMAGE[case]
+    damage(root / "versions" / "0002" / name)
+    return root, root / "versions" / "0002" / name
+
+
+def _says_damaged(line: str, file: Path, root: Path) -> None:
+    assert f"{file}: damaged (" in line, line
+    assert f"version 2 of the bank {root} cannot be read" in line, line
+    assert f"placechange-bank versions bank={root}" in line and "restore" in line, line
+
+
+@pytest.mark.parametrize("case", sorted(DAMAGE))
+def test_a_damaged_bank_is_one_bank_error(two_versions, tmp_path, case):
+    """Every read of a damaged file of the current version: one BankDamaged (a BankError) that
+    names the file and the version and how to go back; the versions stay listed (a damaged
+    manifest says so) and an earlier one is restored, whatever is damaged."""
+    from placechange_jax import bank as B
+
+    root, file = _damaged(two_versions, tmp_path, case)
+    with pytest.raises(B.BankError) as e:
+        B.load(root)
+    assert isinstance(e.value, B.BankDamaged) and "\n" not in str(e.value)
+    _says_damaged(str(e.value), file, root)
+    listed = B.versions(root)
+    assert [v["version"] for v in listed] == [1, 2] and listed[1]["current"]
+    assert ("damaged" in listed[1]) == (case == "truncated manifest")
+    assert B.restore(root, 1) == 3 and B.load(root).n_places == B.load(root, 1).n_places
+
+
+@pytest.mark.parametrize("case", THROUGH_THE_APPS)
+def test_a_damaged_bank_is_one_line_in_the_apps(two_versions, tmp_path, case):
+    root, file = _damaged(two_versions, tmp_path, case)
+    img = _png(tmp_path / "q.png")
+    runs = {
+        "placechange-bank": [*_script("placechange-bank", "placechange_jax.apps.bank"), "info",
+                             f"bank={root}"],
+        "placechange-query": [*_script("placechange-query", "placechange_jax.apps.query"),
+                              f"bank={root}", f"images=[{img}]", "positions=[[0,0]]"],
+    }  # fmt: skip
+    for prog, cmd in runs.items():
+        p = _run([*cmd, f"hydra.run.dir={tmp_path}/{prog}"], tmp_path)
+        assert p.returncode == EXIT_STATUS and "Traceback" not in p.stderr, p.stderr
+        lines = [ln for ln in p.stderr.splitlines() if ln.startswith(f"{prog}: error: ")]
+        assert len(lines) == 1 and lines[0] == _last_line(p), p.stderr
+        _says_damaged(lines[0], file, root)
+
+
+def test_versions_and_restore_work_on_a_damaged_current_version(two_versions, tmp_path):
+    import json
+
+    root, _ = _damaged(two_versions, tmp_path, "truncated manifest")
+    bank = _script("placechange-bank", "placechange_jax.apps.bank")
+    p = _run([*bank, "versions", f"bank={root}", f"hydra.run.dir={tmp_path}/v"], tmp_path)
+    assert p.returncode == 0, p.stderr
+    listed = json.loads(p.stdout)["versions"]
+    assert [v["version"] for v in listed] == [1, 2] and "damaged" in listed[1]
+    p = _run([*bank, "restore", f"bank={root}", "version=1", f"hydra.run.dir={tmp_path}/r"],
+             tmp_path)  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["version"] == 3
+    from placechange_jax import bank as B
+
+    assert B.current_version(root) == 3 and B.load(root).n_places == B.load(root, 1).n_places

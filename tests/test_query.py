@@ -10,12 +10,12 @@ import subprocess
 import sys
 from pathlib import Path
 
-import jax
 import numpy as np
 import pytest
 
 from placechange_jax import bank as B
 from placechange_jax import pipeline as P
+from placechange_jax.apps.hydra_app import paper_config
 from placechange_jax.apps.query import QueryConfig, query
 from placechange_jax.config import Config, ConfigError, replace
 
@@ -27,7 +27,7 @@ def _cfg(root: Path, out: Path, **changes) -> Config:
             "paths.cache_dir": str(root / "features"), "features.workers": 1,
             "features.progress": False, "upd.places_per_frame": 0.1,
             "experiment.figures": False, "output_dir": str(out)}  # fmt: skip
-    return replace(Config(), **{**base, **changes})
+    return paper_config(**{**base, **changes})  # appearance places: keyframe grids from LCF
 
 
 @pytest.fixture(scope="module")
@@ -35,20 +35,15 @@ def trained(tmp_path_factory):
     """The pipeline's stages on the tiny city; then the map and its features are moved away."""
     home = tmp_path_factory.mktemp("qhome")
     cfg = _cfg(home, home / "run")
-    family, key = P.make_family(cfg.classifier), jax.random.key(cfg.seed)
-    inputs = P.load_inputs(cfg)
-    feats = P.extract_features(cfg, inputs)
-    places = P.discover_places(cfg, inputs, feats)
-    nb = P.train_nuisance_bank(cfg, family, inputs, feats, places, jax.random.fold_in(key, 1))
-    ab = P.train_anomaly_bank(cfg, family, inputs, feats, places, jax.random.fold_in(key, 2))
-    banks = P.Banks(ab, nb)
+    inputs, feats, places, banks = P.train_stages(cfg)
+    family = P.make_family(cfg.classifier)
     stage = P.run_queries(cfg, family, inputs, feats, places, banks)
     P.write_outputs(cfg, home / "run", inputs, places, banks, stage)
     # ... and a memory bank (a k-centre coreset of half of each place's features, 3 neighbours,
     # the places around it), whose queries must read nothing of the map either
     mcfg = replace(cfg, **{"anomaly.scorer": "memory", "anomaly.coreset": 0.5, "anomaly.k": 3,
                            "anomaly.scope": "neighbours", "output_dir": str(home / "mrun")})  # fmt: skip
-    mbanks = P.Banks(None, nb, P.build_place_memory(mcfg, feats, places))
+    mbanks = P.Banks(None, banks.nuisance, P.build_place_memory(mcfg, feats, places))
     mstage = P.run_queries(mcfg, family, inputs, feats, places, mbanks)
     P.write_outputs(mcfg, home / "mrun", inputs, places, mbanks, mstage)
     images = home / "images"  # the query images, copied out of the map
@@ -145,9 +140,10 @@ def test_interrupted_save_keeps_the_last_good_version(trained, tmp_path, monkeyp
     with pytest.raises(KeyboardInterrupt):
         B.save(root, B.remove(bank, [0]), op="remove [0]")
     assert B.current_version(root) == 1 and B.load(root).n_places == bank.n_places
+    assert [v["version"] for v in B.versions(root)] == [1]  # no half version is offered
     monkeypatch.setattr(B.store, "save_bank", real)
     assert B.save(root, B.remove(bank, [0]), op="remove [0]") == 2
-    assert not list((root / "versions").glob(".tmp-*"))
+    assert not list((root / "versions").glob("*.tmp"))
     assert B.load(root).n_places == bank.n_places - 1
 
 

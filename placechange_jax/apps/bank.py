@@ -24,7 +24,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import jax
 import numpy as np
 import yaml
 from omegaconf import OmegaConf
@@ -86,29 +85,15 @@ def bank_config(bank: B.Bank, dataset: DatasetConfig, paths: PathsConfig, sets: 
 
 
 def train_places(cfg: Config) -> B.Bank:
-    """A bank of the places of ``cfg.dataset``: the pipeline's stages up to both predictors.
+    """A bank of the places of ``cfg.dataset``: the pipeline's own training stages
+    (``pipeline.train_stages``: dataset, features, places, both predictors).
 
     No loop-closing queries are needed (a new sequence need not revisit itself).
     """
     from placechange_jax import pipeline as P
-    from placechange_jax.data import load_dataset
 
-    family = P.make_family(cfg.classifier)
-    nuisance_family = P.make_family(cfg.classifier, cfg.nuisance.family)
-    key = jax.random.key(cfg.seed)
-    seq, experience = load_dataset(
-        cfg.dataset, cfg.paths, workers=cfg.features.workers or 1,
-        experience=P.uses_experience(cfg),
-    )  # fmt: skip
-    inputs = P.Inputs(seq, experience, None, np.flatnonzero(seq.map_mask))
-    feats = P.extract_features(cfg, inputs)
-    places = P.discover_places(cfg, inputs, feats)
-    nuisance = None
-    if P.uses_nuisance(cfg):
-        nuisance = P.train_nuisance_bank(cfg, nuisance_family, inputs, feats, places,
-                                         jax.random.fold_in(key, 1))  # fmt: skip
-    anomaly = P.train_anomaly_bank(cfg, family, inputs, feats, places, jax.random.fold_in(key, 2))
-    return B.from_run(cfg, seq, inputs.map_frames, places.table, anomaly, nuisance)
+    inputs, _, places, banks = P.train_stages(cfg, queries=False)
+    return P.with_places(cfg, inputs, places, banks)
 
 
 def _need_dataset(cfg: BankAppConfig) -> DatasetConfig:
@@ -146,14 +131,16 @@ def retrain(bank: B.Bank, new: B.Bank, places: Any = None) -> B.Bank:
             f"dataset {name!r}: place discovery now gives {new.n_places} places, the bank holds "
             f"{len(ids)} other ones (upd settings changed?): remove them and add instead"
         )
-    chosen = np.arange(len(ids)) if places is None else np.asarray(list(places), np.int64)
-    bad = chosen[~np.isin(chosen, np.arange(len(ids)))] if places is None else None
-    if places is not None:
-        pos = {int(p): i for i, p in enumerate(ids)}
-        bad = [int(p) for p in chosen if int(p) not in pos]
+    if places is None:
+        chosen = np.arange(len(ids))  # positions in the source's places
+    else:
+        pos = {int(p): i for i, p in enumerate(ids)}  # bank place id -> position
+        wanted = [int(p) for p in places]
+        bad = [p for p in wanted if p not in pos]
         if bad:
             raise ConfigError(f"places={bad}: not places of {name!r} ({ids.tolist()})")
-        chosen = np.asarray([pos[int(p)] for p in chosen], np.int64)
+        # a place named twice is retrained once (not joined twice, one place more)
+        chosen = np.unique(np.asarray([pos[p] for p in wanted], np.int64))
     keep = np.setdiff1d(np.arange(bank.n_places), ids[chosen])
     order = np.argsort(np.r_[keep, ids[chosen]], kind="stable")  # back to the bank's order
     fresh = B.take(new, chosen)._replace(manifest=bank.manifest)
@@ -199,12 +186,12 @@ def bank_op(cfg: BankAppConfig) -> dict[str, Any]:
         return info(root)
     if cfg.op == "versions":
         return {"versions": B.versions(root)}
-    parent = B.current_version(root)
-    if cfg.op == "restore":
+    if cfg.op == "restore":  # works when the current version (or CURRENT) is damaged
         if cfg.version is None:
             raise ConfigError("op=restore needs version=N (placechange-bank versions lists them)")
         n = B.restore(root, cfg.version)
         return {"version": n, "n_places": B.load(root).n_places}
+    parent = B.current_version(root)
     bank = B.load(root)
     if cfg.op == "remove":
         if not cfg.places:

@@ -36,14 +36,22 @@ from pathlib import Path
 from typing import Any
 
 import cv2
+import numpy as np
 
 from placechange_jax.config import FeaturesConfig, SiftConfig
 from placechange_jax.data.sequence import Sequence
 from placechange_jax.features import lcf, sift, store
 from placechange_jax.features.store import FeatureError, LCFGrid, SiftFeatures
+from placechange_jax.runtime.files import atomic_write
 from placechange_jax.runtime.progress import progress_bar
 
-__all__ = ["extract_lcf", "extract_lcf_images", "extract_sift", "extract_sift_images"]
+__all__ = [
+    "extract_lcf",
+    "extract_lcf_images",
+    "extract_sift",
+    "extract_sift_images",
+    "n_workers",
+]
 
 
 def extract_sift(
@@ -119,7 +127,7 @@ def _array_names(what: str) -> tuple[list[str], str]:
 def _run_chunk(what: str, ext_cfg: Any, args: tuple, paths: Seq[str], start: int, out: str) -> int:
     """Computes one chunk and writes it atomically to ``out``; returns its frame count."""
     arrays = _chunk_fn(what)(paths, start, ext_cfg, *args)
-    store.save_npz_atomic(Path(out), arrays)
+    atomic_write(Path(out), lambda f: np.savez(f, **arrays), fsync=True)  # a resumed run trusts it
     return len(paths)
 
 
@@ -127,11 +135,16 @@ def _init_worker() -> None:
     cv2.setNumThreads(1)
 
 
+def n_workers(cfg: FeaturesConfig) -> int:
+    """``features.workers`` as a number of processes (extraction, rendering a synthetic city):
+    0 = one per core. The one reading of the setting, for every stage and app that starts them."""
+    return cfg.workers if cfg.workers > 0 else (os.cpu_count() or 1)
+
+
 def _n_workers(cfg: FeaturesConfig, what: str, ext_cfg: Any, n_pending: int) -> int:
     if what == "lcf" and ext_cfg.extractor == "vgg16":
         return 1
-    workers = cfg.workers if cfg.workers > 0 else (os.cpu_count() or 1)
-    return max(1, min(workers, n_pending))
+    return max(1, min(n_workers(cfg), n_pending))
 
 
 def _extract(

@@ -1,24 +1,42 @@
 """What a run writes besides the bank and the figures: ``queries.csv`` and the console summary.
 
 :data:`QUERY_COLUMNS` is the one list of ``queries.csv``'s columns: the pipeline writes them
-here, ``placechange-report`` and the experiments read them by these names.
+here (:func:`write_queries_csv`), ``placechange-report`` and the experiments read them back by
+these names (:func:`read_queries_csv`).
 """
 
 from __future__ import annotations
 
 import csv
+import math
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-__all__ = ["QUERY_COLUMNS", "print_summary", "write_queries_csv"]
+from placechange_jax.errors import PlacechangeError
+
+__all__ = [
+    "QUERY_COLUMNS",
+    "QueriesCsvError",
+    "nuisance_rule",
+    "print_summary",
+    "read_queries_csv",
+    "write_queries_csv",
+]
 
 QUERY_COLUMNS = ("frame", "image", "reference", "place", "n_features", "n_survivors", "rank",
                  "miss", "ap", "auroc", "pixel_f1")  # fmt: skip
 
+TEXT_COLUMNS = ("image",)  # every other column of QUERY_COLUMNS holds a number
+
 console = Console(stderr=True)
+
+
+class QueriesCsvError(PlacechangeError, ValueError):
+    """A ``queries.csv`` that cannot be read; the message names the file, line and column."""
 
 
 def write_queries_csv(path: Path, images, batch, result: dict) -> None:
@@ -42,8 +60,67 @@ def write_queries_csv(path: Path, images, batch, result: dict) -> None:
             ])  # fmt: skip
 
 
+def read_queries_csv(path: Path, required: Sequence[str] = ()) -> dict[str, np.ndarray]:
+    """``queries.csv`` -> one (Q,) array per column of :data:`QUERY_COLUMNS` the file holds.
+
+    ``image`` is text; every other column float64, NaN where a cell is empty (``ap`` / ``auroc``
+    / ``pixel_f1`` where undefined) or the column absent (a file written before it existed).
+
+    Args:
+      path: the file.
+      required: columns that must be present and filled on every line (names of QUERY_COLUMNS).
+
+    Raises:
+      QueriesCsvError: a required column missing or empty, a number column that is not a number.
+    """
+    unknown = [c for c in required if c not in QUERY_COLUMNS]
+    if unknown:
+        raise ValueError(f"not columns of queries.csv: {unknown} (QUERY_COLUMNS)")
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    header = rows[0].keys() if rows else []
+    missing = [c for c in required if c not in header]
+    if rows and missing:
+        raise QueriesCsvError(f"{path}: missing column(s) {missing}")
+    out = {}
+    for col in QUERY_COLUMNS:
+        if col in TEXT_COLUMNS:
+            out[col] = np.asarray([r.get(col, "") for r in rows], str)
+            continue
+        out[col] = np.array([_number(path, i + 2, col, r.get(col)) for i, r in enumerate(rows)],
+                            np.float64)  # fmt: skip
+    for col in required:
+        if col not in TEXT_COLUMNS and np.isnan(out[col]).any():
+            i = int(np.flatnonzero(np.isnan(out[col]))[0])
+            raise QueriesCsvError(f"{path}: line {i + 2}: column {col!r} is empty")
+    return out
+
+
+def _number(path: Path, line: int, col: str, text: str | None) -> float:
+    if text is None or text.strip() == "":
+        return math.nan
+    try:
+        return float(text)
+    except ValueError:
+        raise QueriesCsvError(
+            f"{path}: line {line}: column {col!r} is not a number: {text!r}"
+        ) from None
+
+
 def _ts(threshold: float | None) -> str:
     return "" if threshold is None else f", Ts={threshold:.4g}"
+
+
+def nuisance_rule(s: dict) -> str:
+    """The nuisance filter a run's queries went through, from its summary: ``off`` (the stage
+    off, or no nuisance bank trained), ``decision (score > 0[, at most X %])`` or ``top Tn %``."""
+    n = s["settings"]["nuisance"]
+    if not n["enabled"] or s.get("nuisance_matched_fraction") is None:
+        return "off"
+    if n["drop"] == "decision":  # Tn plays no part
+        cap = n.get("max_drop", 1.0)
+        return "decision (score > 0" + ("" if cap >= 1 else f", at most {100 * cap:g} %") + ")"
+    return f"top {n['tn']:g} %"
 
 
 def _survivors(s: dict) -> str:
@@ -61,12 +138,7 @@ def print_summary(s: dict) -> None:
     upd = s["settings"]["upd"]
     rows = [
         ("places (UPD)", f"{s['n_places']} ({upd.get('upd')}" + _ts(upd.get("threshold")) + ")"),
-        (
-            "nuisance",
-            f"Tn={s['settings']['nuisance']['tn']:g} %"
-            if s["settings"]["nuisance"]["enabled"]
-            else "off",
-        ),
+        ("nuisance", nuisance_rule(s)),
         ("selection", s["settings"]["selection"]["name"]),
         ("queries", str(s["n_queries"])),
         (
