@@ -5,7 +5,7 @@ defaults:
   - features: default
   - upd: baseline  # chosen on the validation cities (README, "The nuisance stage")
   - nuisance: "on"
-  - anomaly: other_places
+  - anomaly: memory  # chosen on the validation cities and TSUNAMI 0-49 (README, "The place memory")
   - classifier: linear_svm
   - selection: pose
   - paths: default

@@ -161,8 +161,9 @@ class NuisanceConfig:
     tn: float = 30.0  # percent of query features dropped as nuisance, in [0, 100)
     # Query-time rule: percent = drop the top Tn % (the paper) | decision = drop score > 0.
     drop: str = "decision"
-    # decision only: never drop more than this share of a query's features (1 = no cap).
-    max_drop: float = 1.0
+    # decision only: never drop more than this share of a query's features (1 = no cap; 0.7 was
+    # chosen on the validation cities, README "The place memory").
+    max_drop: float = 0.7
     # Non-nuisance (matched) features: mutual = mutual NN of successive frames (the paper) |
     # ratio = mutual NN + Lowe's test on both sides at `ratio` | track = on a chain of mutual
     # matches spanning >= `min_track` successive frames.
@@ -186,7 +187,7 @@ class AnomalyConfig:
     # What scores a query feature's change: svm = each place's anomaly predictor (the paper) |
     # memory = the distance to the place's own features (no training; docs/design.md §7) |
     # fused = the two standardised per query and summed.
-    scorer: str = "svm"
+    scorer: str = "memory"
     mining: str = "other_places"  # svm: other_places | farthest
     ratio: float = 1.0  # svm: anomalies per normal
     seed: int = 0

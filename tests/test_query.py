@@ -34,7 +34,7 @@ def _cfg(root: Path, out: Path, **changes) -> Config:
 def trained(tmp_path_factory):
     """The pipeline's stages on the tiny city; then the map and its features are moved away."""
     home = tmp_path_factory.mktemp("qhome")
-    cfg = _cfg(home, home / "run")
+    cfg = _cfg(home, home / "run", **{"anomaly.scorer": "svm"})  # the anomaly predictor
     inputs, feats, places, banks = P.train_stages(cfg)
     family = P.make_family(cfg.classifier)
     stage = P.run_queries(cfg, family, inputs, feats, places, banks)

@@ -5,6 +5,7 @@
 enabled: true
 tn: 30.0  # drop=percent only
 drop: decision  # decision (drop features with nuisance score > 0) | percent (the paper: top Tn %)
+max_drop: 0.7  # decision: never drop more than 70 % of a query's features (chosen on validation)
 matcher: ratio  # ratio (mutual NN + Lowe's test both sides) | mutual (the paper) | track (>= min_track frames)
 ratio: 0.8  # matcher=ratio
 min_track: 3  # matcher=track
