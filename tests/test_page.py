@@ -187,8 +187,8 @@ def _console_errors(stderr: str) -> list[str]:
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(_chromium() is None, reason="chromium is not installed (.ci/run installs it)")
 def test_the_page_in_headless_chromium(run, tmp_path):
+    assert _chromium(), "chromium is not installed: apt-get install -y chromium (.ci/run does)"
     url = (run["dir"] / "report.html").resolve().as_uri()
     done = _browser(url + "?sort=ap", tmp_path, "--dump-dom")
     assert done.returncode == 0, done.stderr[-2000:]
