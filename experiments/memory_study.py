@@ -49,7 +49,7 @@ RULES = {
 }
 SCORERS = {  # in the order they run: the cheapest and most telling first
     "memory": (["anomaly=memory"], list(RULES)),
-    "svm": ([], ["off", "default", "cap0.5"]),
+    "svm": (["anomaly=other_places"], ["off", "default", "cap0.5"]),
     "fused": (["anomaly=fused"], ["off", "default", "cap0.5"]),
     "memory_k3": (["anomaly=memory", "anomaly.k=3"], ["off", "default", "cap0.5"]),
     "memory_c10": (["anomaly=memory", "anomaly.coreset=0.1"], ["off", "default", "cap0.5"]),
