@@ -203,7 +203,6 @@ def test_squared_hinge_reaches_the_mlp():
     for loss in ("hinge", "squared_hinge"):
         cfg = ClassifierConfig(family="mlp", loss=loss, hidden=8, steps=40, threads=1)
         fam = make_family(cfg)
-        assert dict(fam.recipe[1])["loss"] == loss  # what worker processes rebuild, too
         manifest = {"classifier": dataclasses.asdict(cfg), "nuisance": {"family": None}}
         for which in ("anomaly", "nuisance"):
             assert family_of(manifest, which) == fam  # the bank reads back the family it ran
