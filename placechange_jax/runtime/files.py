@@ -46,9 +46,10 @@ def atomic_path(path: str | Path, *, keep_suffix: bool = False) -> Iterator[Path
     tmp = tmp_name(path, keep_suffix=keep_suffix)
     try:
         yield tmp
-        os.replace(tmp, path)
-    finally:
+        os.replace(tmp, path)  # the last write: nothing is touched after it
+    except BaseException:
         tmp.unlink(missing_ok=True)
+        raise
 
 
 def atomic_write(
@@ -92,9 +93,10 @@ def atomic_dir(path: str | Path, *, replace: bool = False) -> Iterator[Path]:
         yield tmp
         if replace:
             shutil.rmtree(path, ignore_errors=True)
-        os.rename(tmp, path)
-    finally:
+        os.rename(tmp, path)  # the last write: nothing is touched after it
+    except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 def json_default(x: Any) -> Any:
