@@ -147,9 +147,7 @@ class ClassifierConfig:
     hidden: int = 64  # mlp only
     learning_rate: float = 1e-2  # mlp only
     place_chunk: int = 256  # places trained per compiled call (bounded memory)
-    threads: int = 0  # slices of places trained at once (threads or processes); 0 = one per core
-    workers: str = "threads"  # threads | processes (worker processes pinned one per core:
-    # faster for large banks once started; they start and compile in seconds)
+    threads: int = 0  # slices of places trained at once, one thread each; 0 = one per core
     max_points: int = 2048  # per-place cap on training points (subsample beyond it)
     # How both predictors' sets are subsampled beyond their caps (max_points, anomaly.ratio,
     # nuisance.max_negatives / max_experience): seeded = keyed by `seed` (the paper's runs) |
@@ -163,8 +161,9 @@ class NuisanceConfig:
     tn: float = 30.0  # percent of query features dropped as nuisance, in [0, 100)
     # Query-time rule: percent = drop the top Tn % (the paper) | decision = drop score > 0.
     drop: str = "decision"
-    # decision only: never drop more than this share of a query's features (1 = no cap).
-    max_drop: float = 1.0
+    # decision only: never drop more than this share of a query's features (1 = no cap; 0.7 was
+    # chosen on the validation cities, README "The place memory").
+    max_drop: float = 0.7
     # Non-nuisance (matched) features: mutual = mutual NN of successive frames (the paper) |
     # ratio = mutual NN + Lowe's test on both sides at `ratio` | track = on a chain of mutual
     # matches spanning >= `min_track` successive frames.
@@ -188,7 +187,7 @@ class AnomalyConfig:
     # What scores a query feature's change: svm = each place's anomaly predictor (the paper) |
     # memory = the distance to the place's own features (no training; docs/design.md §7) |
     # fused = the two standardised per query and summed.
-    scorer: str = "svm"
+    scorer: str = "memory"
     mining: str = "other_places"  # svm: other_places | farthest
     ratio: float = 1.0  # svm: anomalies per normal
     seed: int = 0
@@ -358,8 +357,6 @@ def validate(cfg: Config) -> Config:
         _fail("classifier.steps", c.steps, "must be >= 1")
     if c.threads < 0:
         _fail("classifier.threads", c.threads, "must be >= 0 (0 = one per core)")
-    if c.workers not in ("threads", "processes"):
-        _fail("classifier.workers", c.workers, "expected threads | processes")
     if c.c_points is not None and c.c_points < 1:
         _fail("classifier.c_points", c.c_points, "expected null or a number of points >= 1")
     if c.sampling not in ("seeded", "strided"):

@@ -54,6 +54,7 @@ from placechange_jax.predictors.train import (
     train_sets,
 )
 from placechange_jax.runtime.files import atomic_write, write_json
+from placechange_jax.runtime.progress import track
 from placechange_jax.runtime.shard import initialize_distributed, use_sharding
 
 __all__ = [
@@ -383,11 +384,11 @@ def run_queries(
     result = evaluate_queries(batch, anomaly, nuisance, tn, n.drop, n.max_drop)
     sweep = {
         f"{t:g}": evaluate_queries(batch, anomaly, nuisance, t, n.drop, n.max_drop)["metrics"]
-        for t in cfg.experiment.tn_sweep
+        for t in track(cfg.experiment.tn_sweep, f"{len(batch.frames)} queries at each Tn")
     }
     shares = {
         f"{s:g}": evaluate_queries(batch, anomaly, nuisance, tn, n.drop, s)["metrics"]
-        for s in cfg.experiment.max_drop_sweep
+        for s in track(cfg.experiment.max_drop_sweep, "queries at each max_drop")
     }
     return QueryStage(batch, anomaly, nuisance, tn, result, sweep, shares)
 
@@ -406,6 +407,17 @@ def write_outputs(
         out, inputs.seq, places.table, stage.batch, stage.anomaly, stage.nuisance, stage.result
     )
     return [str(Path(f).relative_to(out)) for f in figures]
+
+
+def write_page(
+    out: Path, summary: dict[str, Any], inputs: Inputs, places: Places, stage: QueryStage
+) -> str:
+    """Page stage: ``report.html`` over the summary, the figures and every query (read only)."""
+    from placechange_jax.outputs.page import write_run_page
+
+    page = write_run_page(out, summary, inputs.seq, places.of_frame, stage.batch, stage.anomaly,
+                          stage.result)  # fmt: skip
+    return str(page.relative_to(out))
 
 
 def summarize(
@@ -522,9 +534,10 @@ def train_stages(
 def run(cfg: Config) -> dict[str, Any]:
     """Runs the whole pipeline for one configuration; returns (and writes) the summary.
 
-    Stages: dataset -> features -> places -> nuisance bank -> anomaly bank -> query -> outputs,
-    each timed under its name in ``summary["seconds"]``, with the peak RSS reached by its end
-    in ``summary["peak_rss_mib"]``.
+    Stages: dataset -> features -> places -> nuisance bank -> anomaly bank / place memory ->
+    query -> outputs (-> page: ``report.html``, with ``experiment.figures``), each timed under its
+    name in ``summary["seconds"]``, with the peak RSS reached by its end in
+    ``summary["peak_rss_mib"]``.
     """
     cfg = validate(cfg)
     initialize_distributed(cfg.compute)  # before any JAX computation; no-op unless configured
@@ -550,6 +563,9 @@ def run(cfg: Config) -> dict[str, Any]:
         "output_dir": str(out),
         "provenance": provenance(),
     }
+    if writer and cfg.experiment.figures:  # after the summary it shows; timed as its own stage
+        with timer("page"):
+            summary["page"] = write_page(out, summary, inputs, places, stage)
     # Written last and renamed into place: a run killed here leaves no half summary.json for
     # placechange-report to trip on.
     if writer:

@@ -387,14 +387,11 @@ def test_a_coordinator_that_cannot_start_is_one_line(tmp_path, case):
     """compute.distributed=true whose coordinator cannot start: its port is taken (refused
     before JAX tries, whose service can crash the process then), or no address is given and no
     cluster is detected. One line, exit 2, no traceback, and never a wait for the other process:
-    DistributedError, like the worker pool's WorkerError, is a PlacechangeError (they were
-    RuntimeErrors: a traceback)."""
+    DistributedError is a PlacechangeError (it was a RuntimeError: a traceback)."""
     from placechange_jax.errors import PlacechangeError
-    from placechange_jax.runtime.procs import WorkerError
     from placechange_jax.runtime.shard import DistributedError
 
     assert issubclass(DistributedError, PlacechangeError)
-    assert issubclass(WorkerError, PlacechangeError)
     cmd = [*_script("placechange", "placechange_jax.apps.main"), "dataset.size=tiny",
            "compute.distributed=true", "compute.num_processes=2", "compute.process_id=0",
            f"hydra.run.dir={tmp_path}/r"]  # fmt: skip

@@ -85,7 +85,8 @@ def test_run_writes_summary_and_queries(tiny_summary, home):
     assert all((out / f).is_file() for f in s["figures"])
     # every stage is timed under its name, and the summary says what produced it
     assert set(s["seconds"]) == {"dataset", "features", "places", "nuisance", "anomaly", "query",
-                                 "outputs"}  # fmt: skip
+                                 "outputs", "page"}  # fmt: skip
+    assert s["page"] == "report.html" and (out / "report.html").is_file()
     # ... with the peak RSS reached by the end of each stage: a high-water mark, never falling
     peaks = [s["peak_rss_mib"][k]["self"] for k in s["seconds"]]
     assert set(s["peak_rss_mib"]) == set(s["seconds"]) and peaks == sorted(peaks) and peaks[0] > 0
@@ -182,17 +183,6 @@ def test_mlp_family_runs_end_to_end(home):
     assert bank.nuisance is not None and bank.anomaly.trained.shape == (s["n_places"],)
 
 
-def test_worker_processes_train_the_same_banks(tiny_summary, home):
-    s = pipeline.run(
-        _cfg(home, home / "procs", **{"classifier.workers": "processes",
-                                      "experiment.tn_sweep": (10.0, 50.0)})
-    )  # fmt: skip
-    assert s["settings"]["classifier"]["workers"] == "processes"
-    # Same solver, same data: the ranks agree up to a rare flip from last-bit differences.
-    assert s["mean_rank"] == pytest.approx(tiny_summary["mean_rank"], abs=0.05)
-    assert s["n_queries"] == tiny_summary["n_queries"]
-
-
 # ----------------------------------------------------------------------------- each option
 # changes what it should: the trained banks and the survivors, not the summary's copy of it
 
@@ -238,7 +228,8 @@ def stages(home) -> _Stages:
     feats = pipeline.extract_features(with_experience, inputs)
     places = pipeline.discover_places(cfg, inputs, feats)
     staged = _Stages(cfg, inputs, feats, places, None)
-    banks = pipeline.Banks(_train(staged, "anomaly"), _train(staged, "nuisance"))
+    memory = pipeline.build_place_memory(cfg, feats, places)
+    banks = pipeline.Banks(_train(staged, "anomaly"), _train(staged, "nuisance"), memory)
     return staged._replace(banks=banks)
 
 

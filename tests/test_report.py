@@ -165,3 +165,74 @@ def test_row_names_keep_method_overrides_and_groups_keep_the_dataset():
     assert group_key(["dataset.pairs=0:50"], one) != group_key(["dataset.pairs=50:100"], two)
     # an override that does not change the sequence (its size named or not) still pairs
     assert group_key(["dataset.size=default"], one) == group_key([], one)
+
+
+def test_settings_that_do_not_change_results_stay_out_of_row_names(tmp_path):
+    # two tiny-city runs made as a new user would, with paths.root=DIR: rows are the methods
+    a = _write_run(tmp_path / "a", {1: 3, 2: 5}, overrides=["dataset.size=tiny", "paths.root=/x"])
+    b = _write_run(tmp_path / "b", {1: 4, 2: 2}, overrides=[
+        "dataset.size=tiny", "nuisance=off", "paths.root=/x", "paths.cache_dir=/y",
+        "compute.max_bytes=1000000", "compute=default", "experiment.figures=false",
+        "hydra.job.chdir=true", "features.workers=1"])  # fmt: skip
+    assert sorted(r.row for r in report.find_runs([a, b])) == ["default", "nuisance=off"]
+    assert report.config_name(["experiment.tn_sweep=[10]", "compute.shard=true"], "x") == (
+        "experiment.tn_sweep=[10]"
+    )
+
+
+def _drawn_outside(fig) -> list[str]:
+    """The axis labels and tick labels of a matplotlib figure drawn (partly) outside it."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    canvas = FigureCanvasAgg(fig)  # the report closed it
+    canvas.draw()
+    renderer = canvas.get_renderer()
+    w, h = canvas.get_width_height()
+    texts = []
+    for ax in fig.axes:
+        texts += [ax.xaxis.label, ax.yaxis.label, ax.title]
+        for axis in (ax.xaxis, ax.yaxis):  # the ticks drawn: those inside the view
+            lo, hi = sorted(axis.get_view_interval())
+            texts += [t.label1 for t in axis.get_major_ticks() if lo <= t.get_loc() <= hi]
+    out = []
+    for t in texts:
+        if t.get_text() and t.get_visible():
+            box = t.get_window_extent(renderer)
+            if box.x0 < -1 or box.y0 < -1 or box.x1 > w + 1 or box.y1 > h + 1:
+                out.append(t.get_text())
+    return out
+
+
+def test_report_png_keeps_every_label_inside(tmp_path, monkeypatch):
+    import matplotlib.figure
+
+    figs = []
+    save = matplotlib.figure.Figure.savefig
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig",
+                        lambda self, *a, **k: (figs.append(self), save(self, *a, **k))[1])  # fmt: skip
+    long = "nuisance=off classifier.c_points=1024 nuisance.positives=random_experience"
+    _write_run(tmp_path / "a", {1: 3, 2: 5, 3: 9}, overrides=["row=baseline"])
+    _write_run(tmp_path / "b", {1: 4, 2: 2, 3: 1}, overrides=long.split())
+    assert report.main([str(tmp_path)]) == 0
+    assert figs and (tmp_path / "report.png").is_file()
+    assert _drawn_outside(figs[-1]) == []  # was: "mean rank (95 % bootstrap CI; lower is bette"
+    labels = [ax.get_xlabel() for ax in figs[-1].axes]
+    assert len(labels) == 2 and "gain" in labels[1]  # the forest plot of gains beside the ranks
+
+
+def test_html_report_links_each_row_to_its_runs_pages(tmp_path, capsys):
+    from test_page import parse_page
+
+    sweep = tmp_path / "sweep"
+    for job, (row, seed) in enumerate([(r, s) for r in ("baseline", "tn30") for s in (0, 1)]):
+        d = _write_run(sweep / str(job), {1: 3 + job, 2: 5, 3: 7 - job}, seed=seed,
+                       overrides=[f"row={row}", f"seed={seed}"])  # fmt: skip
+        if job != 3:  # a run without a page links its summary.json
+            (d / "report.html").write_text("<html></html>")
+    assert report.main([str(sweep), "--html", "--out", str(tmp_path / "out")]) == 0
+    assert "report.html" in capsys.readouterr().out
+    p = parse_page(tmp_path / "out" / "report.html")  # every link resolves
+    assert [r["data-order"] for r in p.rows] == ["0", "1"]
+    links = [r for r in p.refs if r.endswith(("report.html", "summary.json"))]
+    assert len(links) == 4 and sum(r.endswith("summary.json") for r in links) == 1
+    assert "report.png" in p.refs and {h["data-key"] for h in p.heads} >= {"mean_rank", "gain"}

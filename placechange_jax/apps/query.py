@@ -8,8 +8,9 @@ extractor settings; its place is the pose prior's (``pose``: the place of the ne
 the nearest place mean or the nearest keyframe) where a position is given, else the keyframe
 whose LCF grid is nearest by NBNN (the "no GPS" case). The nuisance filter (the bank's Tn and
 drop rule unless overridden) drops features, the anomaly score ranks the rest. The run dir gets
-``changes.csv`` (one row per feature), ``query.json`` (one entry per image) and one PNG per
-image with its top-k changes drawn. ``query(cfg)`` is the plain function tests call.
+``changes.csv`` (one row per feature), ``query.json`` (one entry per image), one PNG per
+image with its top-k changes drawn and ``index.html`` over them (place, top changes).
+``query(cfg)`` is the plain function tests call.
 """
 
 from __future__ import annotations
@@ -18,7 +19,6 @@ import csv
 import dataclasses
 import json
 import logging
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -26,7 +26,6 @@ from typing import Any, NamedTuple
 import cv2
 import jax.numpy as jnp
 import numpy as np
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from placechange_jax import bank as B
 from placechange_jax.apps.hydra_app import hydra_main, register_schema
@@ -37,7 +36,9 @@ from placechange_jax.features import lcf as L
 from placechange_jax.features import sift as S
 from placechange_jax.features.store import FeatureError, sift_from_frames
 from placechange_jax.ops.nbnn import nbnn_distances
+from placechange_jax.outputs.page import write_query_index
 from placechange_jax.predictors.scoring import Scorer, anomaly_scores
+from placechange_jax.runtime.progress import progress_bar
 
 log = logging.getLogger("placechange-query")
 
@@ -129,17 +130,12 @@ def _settings(manifest: dict, what: str, cls: type) -> Any:
     return cls(**given)
 
 
-def _progress(on: bool) -> Progress:
-    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                    TimeElapsedColumn(), disable=not on or not sys.stderr.isatty())  # fmt: skip
-
-
 def extract(paths: list[Path], sift_cfg: SiftConfig, lcf_cfg: LCFConfig | None, size, progress):
     """SIFT of every image (and its LCF grid when ``lcf_cfg``); ConfigError naming a bad file."""
     detector, dense = S.make_detector(sift_cfg), cv2.SIFT_create()
     per_frame, grids = [], []
-    with _progress(progress and len(paths) > 1) as bar:
-        task = bar.add_task("query images", total=len(paths))
+    with progress_bar("query images", len(paths), unit="images",
+                      enabled=progress and len(paths) > 1) as advance:  # fmt: skip
         for i, p in enumerate(paths):
             try:
                 per_frame.append(S.sift_image(p, i, sift_cfg, detector))
@@ -149,7 +145,7 @@ def extract(paths: list[Path], sift_cfg: SiftConfig, lcf_cfg: LCFConfig | None, 
                     grids.append(L.lcf_chunk([p], i, lcf_cfg, size)["grid"][0])
             except FeatureError as e:
                 raise ConfigError(f"images[{i}]={p}: {e}") from e
-            bar.advance(task)
+            advance()
     grid = None if lcf_cfg is None else np.stack(grids).astype(L.storage_dtype(lcf_cfg))
     return sift_from_frames(per_frame, S.sift_identity(sift_cfg)), grid
 
@@ -336,6 +332,8 @@ def query(cfg: QueryConfig) -> dict[str, Any]:
     result = {"bank": str(Path(cfg.bank).absolute()), "version": B.current_version(cfg.bank),
               "tn": tn, "drop": drop, "max_drop": float(max_drop), "images": rows}  # fmt: skip
     (out / "query.json").write_text(json.dumps(result, indent=1))
+    if cfg.figures:  # index.html over the PNGs
+        write_query_index(out / "index.html", result, s)
     return {**result, "scores": s, "selection": sel}
 
 

@@ -4,11 +4,14 @@ Reads every run below the given folders (a ``summary.json`` beside a ``queries.c
 runs, Hydra runs and multiruns alike), pools each distinct config's runs into one row, and
 compares every row with a reference row on the queries both ran: the mean-rank gain
 ``1 - mean(A)/mean(B)`` with a stratified 95 % bootstrap CI, the per-query win share and a
-Wilcoxon signed-rank p. Writes ``report.md``, ``report.csv`` and ``report.png``.
+Wilcoxon signed-rank p. Writes ``report.md``, ``report.csv`` and ``report.png`` (each row's mean
+rank and its gain, with CIs), and with ``--html`` a ``report.html`` whose rows link to their
+runs' pages.
 
 A config's name is its ``row=`` override (if any) followed by its other method overrides —
-every override but the group keys, ``experiment`` and ``hydra.*`` — or, with no ``.hydra/``,
-the run folder's name. The group keys (the seed-like :data:`SEED_KEYS` and any ``dataset.*``)
+every override but the group keys, ``experiment`` and the settings that do not change results
+(:func:`_is_result_neutral`: ``paths.*``, ``hydra.*``, ``compute.*``, ``experiment.figures``,
+``features.workers`` / ``progress``) — or, with no ``.hydra/``, the run folder's name. The group keys (the seed-like :data:`SEED_KEYS` and any ``dataset.*``)
 name the queries: the dataset's sequence name and the seed-like values form the query's
 *group* (its city / seed / split); queries are paired by (group, query frame) and resampled
 within their group.
@@ -18,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import html
 import json
 import math
 import re
@@ -100,14 +104,26 @@ def _is_group_key(key: str) -> bool:
     return key in SEED_KEYS or key == "dataset" or key.startswith("dataset.")
 
 
+# Settings that never change a run's results: where files go, how it is computed (threads,
+# devices, memory budget: banks bit-identical), whether figures and pages are drawn.
+RESULT_NEUTRAL_PREFIXES = ("paths.", "hydra.", "compute.")
+RESULT_NEUTRAL_KEYS = ("paths", "compute", "experiment.figures", "features.workers",
+                       "features.progress")  # fmt: skip
+
+
+def _is_result_neutral(key: str) -> bool:
+    """Keys that change where or how a run is computed, never what it finds."""
+    return key.startswith(RESULT_NEUTRAL_PREFIXES) or key in RESULT_NEUTRAL_KEYS
+
+
 def _is_name_key(key: str) -> bool:
-    return not (_is_group_key(key) or key == "experiment" or key.startswith("hydra."))
+    return not (_is_group_key(key) or key == "experiment" or _is_result_neutral(key))
 
 
 def config_name(overrides: list[str] | None, fallback: str) -> str:
     """The row a run belongs to: its ``row=`` choice, then its other method overrides
-    (everything but the group keys, ``experiment`` and ``hydra.*``), sorted; see the module
-    docstring."""
+    (everything but the group keys, ``experiment`` and the result-neutral settings), sorted;
+    see the module docstring."""
     if overrides is None:
         return fallback
     pairs = [_split(o) for o in overrides]
@@ -383,25 +399,48 @@ def markdown(table: list[dict]) -> str:
     return "\n".join([head, rule, *body, "", note, ""])
 
 
-def _figure(table: list[dict], path: Path) -> None:
+def forest_figure(table: list[dict]):
+    """The report's forest plot: each row's mean rank with its 95 % CI and, beside it, its gain
+    against the reference with the paired 95 % CI (a matplotlib Figure).
+
+    The figure is as wide as its longest row name needs, and every label fits inside it.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     names = [e["row"] for e in table]
     mean = np.array([e["mean_rank"] for e in table])
     lo = mean - np.array([e["mean_rank_ci_low"] for e in table])
     hi = np.array([e["mean_rank_ci_high"] for e in table]) - mean
-    fig, ax = plt.subplots(figsize=(6, 0.4 * len(table) + 1.2))
+    gains = [i for i, e in enumerate(table) if e.get("gain") is not None]
+    panels = 2 if gains else 1
+    label_in = 0.3 + 0.085 * max(len(n) for n in names)  # tick labels at 10 pt: ~0.08 in a char
+    fig, axes = plt.subplots(1, panels, sharey=True, squeeze=False,
+                             figsize=(label_in + 3.4 * panels + 0.4, 0.4 * len(table) + 1.5))  # fmt: skip
     y = np.arange(len(table))[::-1]
+    ax = axes[0, 0]
     ax.errorbar(mean, y, xerr=[lo, hi], fmt="o", capsize=3)
     ax.axvline(mean[0], color="grey", ls="--", lw=0.8)
     ax.set_yticks(y, names)
-    ax.set_xlabel("mean rank (95 % bootstrap CI; lower is better)")
+    ax.set_xlabel("mean rank, 95 % bootstrap CI\n(lower is better)")
+    if gains:
+        ref, metric = table[0]["ref"], table[0]["metric"]
+        g = np.array([table[i]["gain"] for i in gains]) * 100
+        glo = g - np.array([table[i]["ci_low"] for i in gains], float) * 100
+        ghi = np.array([table[i]["ci_high"] for i in gains], float) * 100 - g
+        ax = axes[0, 1]
+        ax.errorbar(g, y[gains], xerr=[np.nan_to_num(glo), np.nan_to_num(ghi)], fmt="o",
+                    capsize=3, color="C1")  # fmt: skip
+        ax.axvline(0, color="grey", ls="--", lw=0.8)
+        what = {"rank": "mean rank", "ap": "mean AP", "auroc": "mean AUROC"}.get(metric, metric)
+        ax.set_xlabel(f"gain in {what} vs {ref} (%), paired 95 % CI\n(above 0: better)")
+    for a in axes[0]:
+        a.xaxis.set_major_locator(MaxNLocator(5))  # tick labels never run into each other
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    return fig
 
 
 def write_report(table: list[dict], out: Path) -> list[Path]:
@@ -414,8 +453,48 @@ def write_report(table: list[dict], out: Path) -> list[Path]:
         w = csv.DictWriter(f, fieldnames=keys)
         w.writeheader()
         w.writerows([{k: ("" if e.get(k) is None else e.get(k)) for k in keys} for e in table])
-    _figure(table, paths[2])
+    fig = forest_figure(table)
+    fig.savefig(paths[2], dpi=120)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
     return paths
+
+
+def write_html(table: list[dict], runs: Sequence[RunDir], out: Path) -> Path:
+    """``report.html`` in ``out``: the table and ``report.png``; each row links to the pages
+    (``report.html``, else ``summary.json``) of the runs pooled into it."""
+    import os
+
+    from placechange_jax.outputs.page import write_table_page
+
+    sortable = {"n_queries": "low", "mean_rank": "high", "median_rank": "high", "misses": "high",
+                "recall@1": "low", "recall@10": "low", "recall@100": "low", "mean_ap": "low",
+                "mean_auroc": "low", "pixel_f1": "low", "gain": "low", "wilcoxon_p": "high"}  # fmt: skip
+    columns = [(h, k if k in sortable else None, sortable.get(k, "")) for k, h in COLUMNS]
+    columns.append(("runs", None, ""))
+    rows = []
+    for e in table:
+        links = []
+        for r in (x for x in runs if x.row == e["row"]):
+            target = r.path / "report.html"
+            target = target if target.is_file() else r.path / "summary.json"
+            href = Path(os.path.relpath(target, out.resolve())).as_posix()
+            links.append(f'<a href="{html.escape(href)}" title="{html.escape(str(r.path))}">'
+                         f"{html.escape(r.path.name)}</a>")  # fmt: skip
+        cells = [html.escape(_cell(e, k)) if k == "row" else ("num", html.escape(_cell(e, k)))
+                 for k, _ in COLUMNS]  # fmt: skip
+        rows.append({"cells": [*cells, " ".join(links)],
+                     "sort": {k: e.get(k) for k in sortable}})  # fmt: skip
+    ref, metric = table[0]["ref"], table[0]["metric"]
+    intro = (
+        f"<p>Paired against <b>{html.escape(ref)}</b> on {html.escape(metric)} over the queries "
+        "both rows ran (group, frame); gain CI: stratified bootstrap within each city/seed, "
+        f"{N_BOOT:,} resamples. Click a header to sort; a row's runs link to their pages.</p>"
+        '<p><a href="report.png"><img src="report.png" alt="forest plot" '
+        'style="max-width:100%"></a></p>'
+    )
+    return write_table_page(out / "report.html", "placechange report", columns, rows, intro=intro)
 
 
 def _print(table: list[dict]) -> None:
@@ -440,9 +519,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=None, help="output folder (default: first DIR)")
     p.add_argument("--metric", default="rank", choices=sorted(LOWER_IS_BETTER))
     p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    p.add_argument("--html", action="store_true",
+                   help="also write report.html: the table, the plot, links to each run's page")  # fmt: skip
     args = p.parse_args(argv)
-    table = build_report(find_runs(args.dirs), args.ref, args.metric, seed=args.seed)
+    runs = find_runs(args.dirs)
+    table = build_report(runs, args.ref, args.metric, seed=args.seed)
     paths = write_report(table, args.out or args.dirs[0])
+    if args.html:
+        paths.append(write_html(table, runs, args.out or args.dirs[0]))
     _print(table)
     print("wrote " + ", ".join(map(str, paths)))
     return 0

@@ -47,6 +47,18 @@ BANK_FORMAT = 2  # one ClassifierBank checkpoint
 logging.getLogger("absl").setLevel(logging.WARNING)
 
 
+def _checkpointer() -> ocp.StandardCheckpointer:
+    """An orbax checkpointer for this process alone: under ``jax.distributed`` only process 0
+    writes the bank, and orbax's default (every process joins each save's barriers) would wait
+    for the others forever."""
+    me = jax.process_index()
+    return ocp.StandardCheckpointer(
+        multiprocessing_options=ocp.options.MultiprocessingOptions(
+            primary_host=me, active_processes={me}
+        )
+    )
+
+
 def save_bank(path: str | Path, bank: ClassifierBank) -> Path:
     """Writes the bank to ``path`` (a directory, replaced if it exists)."""
     path = Path(path).absolute()
@@ -58,7 +70,7 @@ def save_bank(path: str | Path, bank: ClassifierBank) -> Path:
     leaves = jax.tree_util.tree_leaves(bank.params)
     tree = {"leaves": {f"{i:03d}": np.asarray(x) for i, x in enumerate(leaves)},
             "trained": np.asarray(bank.trained)}  # fmt: skip
-    with ocp.StandardCheckpointer() as ckpt:
+    with _checkpointer() as ckpt:
         ckpt.save(path / "arrays", tree)
     meta = {
         "format": BANK_FORMAT,
@@ -116,7 +128,7 @@ def load_bank(path: str | Path, family: ClassifierFamily, dim: int = 128) -> Cla
 def _restore(arrays: Path) -> Any:
     """The orbax checkpoint at ``arrays``."""
     try:
-        with ocp.StandardCheckpointer() as ckpt:
+        with _checkpointer() as ckpt:
             return ckpt.restore(arrays)
     except Exception:
         _quiet_late_reads()
