@@ -8,6 +8,7 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from sklearn.svm import LinearSVC
 
 from placechange_jax.ops import svm
@@ -199,14 +200,17 @@ def test_squared_hinge_reaches_the_mlp():
     rows = np.stack([rng.choice(300, 64, replace=False) for _ in range(2)])
     y = np.where(rng.random((2, 64)) < 0.5, 1.0, -1.0).astype(np.float32)
     sets = TrainingSets(rows, y, np.ones((2, 64), bool))
-    banks = {}
+    x = jnp.asarray(rng.standard_normal((64, 16)), jnp.float32)
+    banks, objective = {}, {}
     for loss in ("hinge", "squared_hinge"):
         cfg = ClassifierConfig(family="mlp", loss=loss, hidden=8, steps=40, threads=1)
         fam = make_family(cfg)
-        assert dict(fam.recipe[1])["loss"] == loss  # what worker processes rebuild, too
         manifest = {"classifier": dataclasses.asdict(cfg), "nuisance": {"family": None}}
         for which in ("anomaly", "nuisance"):
             assert family_of(manifest, which) == fam  # the bank reads back the family it ran
+        params = fam.init(jax.random.key(1), 16)
+        objective[loss] = float(fam.loss(params, 3 * x, jnp.asarray(y[0]), jnp.ones(64, bool), 1.0))
         banks[loss] = train.train_sets(fam, pool, sets, cfg, jax.random.key(0), "anomaly")
+    assert objective["hinge"] != pytest.approx(objective["squared_hinge"])
     leaves = [jax.tree_util.tree_leaves(b.params) for b in banks.values()]
     assert any(not np.allclose(a, b) for a, b in zip(*leaves, strict=True))

@@ -1,9 +1,9 @@
 """The method works on a synthetic city, not only its invariants: the pose prior beats random
 place selection and the default's change ranking beats chance.
 
-The default city 0 (360 frames) under the defaults, through the pipeline's own stages; both
-selections score the same banks. Cold (city generated, SIFT extracted) a few minutes on 2
-cores; with ``PLACECHANGE_HOME`` set its cache is used (about 20 s warm).
+The default city 0 (360 frames) under the defaults, through the pipeline's own stages; every
+selection scores the same banks and memory. Cold (city generated, SIFT extracted) about 3 min
+on 2 cores; with ``PLACECHANGE_HOME`` set its cache is used (about 1 min warm).
 """
 
 from __future__ import annotations
@@ -17,11 +17,12 @@ import pytest
 from placechange_jax import pipeline as P
 from placechange_jax.config import Config, replace
 
-# Measured on city 0 (2-core VM): pose prior mean rank 55.05 over 91 queries, random selection
-# 83.88 / 96.96 / 94.57 (seeds 0-2, mean 91.80); mean AUROC 0.578 (random 0.513-0.538).
-RANDOM_SEEDS = (0, 1, 2)
-POSE_OVER_RANDOM = 0.8  # the pose prior's mean rank below 80 % of random selection's (0.60 now)
-CHANCE_AUROC = 0.52  # above chance (0.5) by a margin; 0.578 now
+# Measured on city 0 (2-core VM), the defaults (the place memory, decision rule capped at 0.7):
+# pose prior mean rank 33.69 over 91 queries, random selection 55.56 / 52.58 (seeds 0-1, mean
+# 54.07); mean AUROC 0.626 (random selection 0.555-0.563). Each selection's scoring ~17 s here.
+RANDOM_SEEDS = (0, 1)
+POSE_OVER_RANDOM = 0.8  # the pose prior's mean rank below 80 % of random selection's (0.62 now)
+CHANCE_AUROC = 0.52  # above chance (0.5) by a margin; 0.626 now
 
 
 @pytest.mark.slow
