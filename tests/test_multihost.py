@@ -55,6 +55,8 @@ def _env(home: Path) -> dict[str, str]:
 def _command(out: Path, *overrides: str) -> list[str]:
     return [
         sys.executable, "-m", "placechange_jax.apps.main", "dataset.size=tiny",
+        # both banks trained (the SVM scorer): what the sharded training must reproduce
+        "anomaly=other_places",
         "experiment.figures=false", "features.progress=false", f"hydra.run.dir={out}",
         *overrides,
     ]  # fmt: skip
