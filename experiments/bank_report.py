@@ -35,6 +35,7 @@ from placechange_jax.apps import query as Q
 from placechange_jax.config import Config, _schema, validate
 from placechange_jax.data.queries import Queries
 from placechange_jax.outputs import writers
+from placechange_jax.predictors.scoring import Scorer, anomaly_scores
 from placechange_jax.predictors.sets import TrainingSets
 
 # ----------------------------------------------------------------------------- pure helpers
@@ -151,17 +152,22 @@ def selections(bank: B.Bank, cfg: Config, qcsv: dict, grids: np.ndarray, own: np
 
 def rank_rows(bank: B.Bank, inputs: P.Inputs, feats: P.Features, qcsv: dict, chosen: dict):
     """The rank metric of each selection with the run's banks, nuisance filter at its Tn."""
-    family = B.family_of(bank.manifest)
+    scaling = bank.manifest["scaling"]
     queries = Queries(qcsv["frame"], qcsv["reference"], np.zeros(len(qcsv["frame"])))
-    batch = P.query_batch(inputs.seq, feats.sift, queries, qcsv["place"], bank.manifest["scaling"])
-    tn, drop = bank.manifest["nuisance"]["tn"], bank.manifest["nuisance"]["drop"]
+    batch = P.query_batch(inputs.seq, feats.sift, queries, qcsv["place"], scaling)
+    rule = bank.manifest["nuisance"]
+    tn, drop, max_drop = rule["tn"], rule["drop"], rule.get("max_drop", 1.0)
     rows, ranks = {}, {}
     for name, place in chosen.items():
         b = batch._replace(place=np.asarray(place))
-        anomaly = B.score_queries(family, bank.anomaly, b.x, b.place)
+        anomaly = anomaly_scores(  # the run's own scorer: the SVM bank, the memory or both
+            Scorer.of(B.scorer_entry(bank.manifest)), b.x, b.mask, b.place,
+            family=B.family_of(bank.manifest), bank=bank.anomaly, memory=bank.memory,
+            scaling=scaling, source=bank.places.source,
+        )  # fmt: skip
         nuisance = None if bank.nuisance is None else B.score_queries(
             B.family_of(bank.manifest, "nuisance"), bank.nuisance, b.x, b.place)  # fmt: skip
-        res = P.evaluate_queries(b, anomaly, nuisance, tn, drop)
+        res = P.evaluate_queries(b, anomaly, nuisance, tn, drop, max_drop)
         rows[name], ranks[name] = res["metrics"], np.asarray(res["rank"])
     return rows, ranks
 
@@ -267,13 +273,16 @@ def retrain_timing(part1: dict, repeats: int = 3) -> dict[str, Any]:
     places = P.discover_places(cfg, inputs, feats)
     if not np.array_equal(places.of_frame[inputs.map_frames], bank.track.place):
         raise ValueError("place discovery now differs from the bank's places (other code?)")
-    family, key = P.make_family(cfg.classifier), jax.random.key(cfg.seed)
+    key = jax.random.key(cfg.seed)
+    family = P.make_family(cfg.classifier)
     with recording_train_sets() as calls:
         t0 = time.perf_counter()
         if P.uses_nuisance(cfg):
-            P.train_nuisance_bank(cfg, family, inputs, feats, places, jax.random.fold_in(key, 1))
+            nfamily = P.make_family(cfg.classifier, cfg.nuisance.family)
+            P.train_nuisance_bank(cfg, nfamily, inputs, feats, places, jax.random.fold_in(key, 1))
         t_n = time.perf_counter() - t0
-        P.train_anomaly_bank(cfg, family, inputs, feats, places, jax.random.fold_in(key, 2))
+        if Scorer.of(cfg.anomaly).uses_predictor:  # a memory bank has no anomaly predictor
+            P.train_anomaly_bank(cfg, family, inputs, feats, places, jax.random.fold_in(key, 2))
         t_a = time.perf_counter() - t0 - t_n
     banks = {"nuisance": bank.nuisance, "anomaly": bank.anomaly}
     out = {"stage_cold_s": {"nuisance": round(t_n, 2), "anomaly": round(t_a, 2)}, "banks": {}}

@@ -34,7 +34,9 @@ import numpy as np
 
 MALAGA_FRAMES = 17_310
 STAGES = ("matching", "upd_appearance", "upd_baseline", "mining_farthest", "mining_unmatched",
-          "nuisance_bank", "anomaly_sets", "anomaly_bank", "queries")  # fmt: skip
+          "nuisance_bank", "anomaly_sets", "anomaly_bank", "queries",
+          "memory_build_c100", "memory_queries_c100", "memory_build_c10", "memory_queries_c10")  # fmt: skip
+MEMORY_CORESETS = {"c100": 1.0, "c10": 0.1}  # the place memory's rows kept: all, a k-centre 10 %
 
 
 # ----------------------------------------------------------------------------- memory
@@ -211,12 +213,24 @@ def run_one(fraction: float, per_frame: int, root: str | None) -> dict:
             family, apool, asets, c, jax.random.fold_in(key, 2), "anomaly"))  # fmt: skip
         stage = meter("queries", lambda: P.run_queries(
             cfg, family, inputs, feats, places, P.Banks(abank, nbank)))  # fmt: skip
+        memories = {}
+        for tag, share in MEMORY_CORESETS.items():  # the place memory in place of the SVM bank
+            mcfg = replace(cfg, **{"anomaly.scorer": "memory", "anomaly.coreset": share})
+            memory = meter(f"memory_build_{tag}", lambda c=mcfg: P.build_place_memory(
+                c, feats, places))  # fmt: skip
+            mstage = meter(f"memory_queries_{tag}", lambda c=mcfg, m=memory: P.run_queries(
+                c, family, inputs, feats, places, P.Banks(None, nbank, m)))  # fmt: skip
+            memories[tag] = {"coreset": share, "rows": int(memory.rows.shape[0]),
+                             "bytes": memory.nbytes(),
+                             "bytes_per_place": memory.nbytes() / max(memory.n_places, 1),
+                             "mean_rank": float(mstage.result["metrics"]["mean_rank"])}  # fmt: skip
         return {
             "fraction": fraction, "frames": n, "descriptors": int(sift.n_features),
             "per_frame": per_frame, "places": int(table.n_places),
             "appearance_places": int(upd[0].n_places), "queries": len(queries.frames),
             "experience": len(experience), "synthesise_s": round(synth_s, 1),
-            "mean_rank": float(stage.result["metrics"]["mean_rank"]), "stages": meter.rows,
+            "mean_rank": float(stage.result["metrics"]["mean_rank"]), "memory": memories,
+            "stages": meter.rows,
         }  # fmt: skip
 
 
@@ -240,7 +254,9 @@ def markdown(results: list[dict], slopes: dict[str, float]) -> str:
         cells = [f"{r['stages'][s]['seconds']:.1f} s / {r['stages'][s]['peak_rss_mib'] / 1024:.2f} GiB"
                  for r in results]  # fmt: skip
         lines.append(f"| {s} | " + " | ".join(cells) + f" | {slopes[s]:.2f} |")
-    total = [sum(v["seconds"] for v in r["stages"].values()) for r in results]
+    # the SVM product's stages; the memory rows are the alternative scorer, beside them
+    total = [sum(v["seconds"] for k, v in r["stages"].items() if not k.startswith("memory_"))
+             for r in results]  # fmt: skip
     peak = [max(v["peak_rss_mib"] for v in r["stages"].values()) / 1024 for r in results]
     lines.append("| **all stages** | " + " | ".join(
         f"**{t / 60:.1f} min / {p:.2f} GiB**" for t, p in zip(total, peak, strict=True)) + " | |")  # fmt: skip
@@ -248,6 +264,15 @@ def markdown(results: list[dict], slopes: dict[str, float]) -> str:
     lines.append("Seconds / peak RSS (VmHWM, mapped feature pages included). Descriptors: "
                  + ", ".join(f"{r['descriptors']:,}" for r in results)
                  + f"; places {', '.join(str(r['places']) for r in results)}.")  # fmt: skip
+    for tag in MEMORY_CORESETS:
+        mem = [r["memory"][tag] for r in results if tag in r.get("memory", {})]
+        if mem:
+            lines.append(f"Place memory {tag} (coreset {mem[0]['coreset']:g}): "
+                         + ", ".join(f"{m['bytes'] / 2**30:.2f} GiB ({m['bytes_per_place'] / 2**20:.2f} MiB"
+                                     f" per place), mean rank {m['mean_rank']:.1f}" for m in mem)
+                         + "; all stages exclude the memory rows.")  # fmt: skip
+    lines.append("SVM pipeline mean rank: " + ", ".join(f"{r['mean_rank']:.1f}" for r in results)
+                 + ".")  # fmt: skip
     return "\n".join(lines)
 
 

@@ -20,20 +20,19 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 from pathlib import Path
 
 import jax
 import numpy as np
-from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from placechange_jax import pipeline as P
-from placechange_jax.apps.hydra_app import CONF_DIR
+from placechange_jax.apps.hydra_app import compose_config
 from placechange_jax.config import Config, register_configs
 from placechange_jax.evaluation import evaluate_queries, query_batch, select_places
 from placechange_jax.outputs.writers import write_queries_csv
 from placechange_jax.predictors.scoring import Scorer, anomaly_scores, standardise
+from placechange_jax.runtime.files import write_json
 
 # The memory's options (one anomaly-score computation each) and, for each, the nuisance rules
 # evaluated on it: (overrides naming the scorer, [nuisance overrides ...]).
@@ -59,13 +58,6 @@ SCORERS = {  # in the order they run: the cheapest and most telling first
 PAPER_BASELINE = ["experiment=paper", "row=baseline"]  # Table A's baseline (its own banks)
 
 
-def _compose(overrides: list[str]) -> Config:
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        dcfg = compose(config_name="config", overrides=overrides)
-    cfg = OmegaConf.to_object(dcfg)
-    return dataclasses.replace(cfg, output_dir=None)
-
-
 def _write(out: Path, overrides: list[str], cfg: Config, inputs, stage_batch, result) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / ".hydra").mkdir(exist_ok=True)
@@ -77,7 +69,7 @@ def _write(out: Path, overrides: list[str], cfg: Config, inputs, stage_batch, re
                      "nuisance": dataclasses.asdict(cfg.nuisance)},
         **result["metrics"],
     }  # fmt: skip
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    write_json(out / "summary.json", summary)
     write_queries_csv(out / "queries.csv", inputs.seq.images, stage_batch, result)
 
 
@@ -92,7 +84,7 @@ def _banks(cfg: Config, inputs, feats, places, key, nuisance=True):
 
 def study_city(city: int, extra: list[str], out: Path, only: set[str] | None) -> None:
     base = [f"dataset.city_seed={city}", *extra]
-    cfg = _compose(base)
+    cfg = compose_config(base)
     key = jax.random.key(cfg.seed)
     inputs = P.load_inputs(cfg)
     feats = P.extract_features(cfg, inputs)
@@ -109,7 +101,7 @@ def study_city(city: int, extra: list[str], out: Path, only: set[str] | None) ->
     for name, (scorer_over, rules) in SCORERS.items():
         if only and name not in only:
             continue
-        scfg = _compose([*base, *scorer_over])
+        scfg = compose_config([*base, *scorer_over])
         scorer, a = Scorer.of(scfg.anomaly), scfg.anomaly
         if scorer.uses_predictor and svm is None:
             svm = P.train_anomaly_bank(
@@ -132,7 +124,7 @@ def study_city(city: int, extra: list[str], out: Path, only: set[str] | None) ->
             anomaly = standardise(scored["svm"], batch.mask) + standardise(scored[mkey], batch.mask)
         for rule in rules:
             overrides = [*scorer_over, *RULES[rule]]
-            rcfg = _compose([*base, *overrides])
+            rcfg = compose_config([*base, *overrides])
             n = rcfg.nuisance
             filt = nuisance if n.enabled else None
             result = evaluate_queries(batch, anomaly, filt, n.tn if n.enabled else 0.0, n.drop,
@@ -144,7 +136,7 @@ def study_city(city: int, extra: list[str], out: Path, only: set[str] | None) ->
                   f"AUROC {m.get('mean_auroc') or 0:.3f} r@1 {m['recall@1']:.2f} "
                   f"kept {m['mean_survivor_share']:.2f}", flush=True)  # fmt: skip
     if not only or "paper_baseline" in only:  # the paper's Table A baseline: its own SVM bank
-        pcfg = _compose([*base, *PAPER_BASELINE])
+        pcfg = compose_config([*base, *PAPER_BASELINE])
         pinputs = P.Inputs(inputs.seq, None, inputs.queries, inputs.map_frames)
         pplaces = P.discover_places(pcfg, pinputs, feats)
         pfam = P.make_family(pcfg.classifier)

@@ -290,6 +290,11 @@ def _fail(setting: str, value: Any, why: str) -> None:
 
 def validate(cfg: Config) -> Config:
     """Checks the ranges a type cannot express; returns ``cfg`` unchanged or raises ConfigError."""
+    # The registries' own names (imported here: config stays importable without JAX loaded).
+    from placechange_jax.predictors.families import FAMILIES
+    from placechange_jax.predictors.memory import SCOPES
+    from placechange_jax.predictors.scoring import SCORERS
+
     d, u, n, c, a, s = (
         cfg.dataset,
         cfg.upd,
@@ -343,10 +348,10 @@ def validate(cfg: Config) -> Config:
     if not 0 <= n.tn < 100:
         _fail("nuisance.tn", n.tn, "Tn is a percentage in [0, 100)")
     _validate_nuisance(n)
-    if c.family not in ("linear_svm", "mlp"):
-        _fail("classifier.family", c.family, "expected linear_svm | mlp")
-    if cfg.nuisance.family not in (None, "linear_svm", "mlp"):
-        _fail("nuisance.family", cfg.nuisance.family, "expected linear_svm | mlp (or null)")
+    if c.family not in FAMILIES:
+        _fail("classifier.family", c.family, f"expected {' | '.join(FAMILIES)}")
+    if cfg.nuisance.family not in (None, *FAMILIES):
+        _fail("nuisance.family", cfg.nuisance.family, f"expected {' | '.join(FAMILIES)} (or null)")
     if c.loss not in ("hinge", "squared_hinge"):
         _fail("classifier.loss", c.loss, "expected hinge | squared_hinge")
     if c.c is not None and not c.c > 0:
@@ -369,14 +374,14 @@ def validate(cfg: Config) -> Config:
         )
     if a.mining not in ("other_places", "farthest"):
         _fail("anomaly.mining", a.mining, "expected other_places | farthest")
-    if a.scorer not in ("svm", "memory", "fused"):
-        _fail("anomaly.scorer", a.scorer, "expected svm | memory | fused")
+    if a.scorer not in SCORERS:
+        _fail("anomaly.scorer", a.scorer, f"expected {' | '.join(SCORERS)}")
     if not 0 < a.coreset <= 1:
         _fail("anomaly.coreset", a.coreset, "a share of each place's features, in (0, 1]")
     if a.k < 1:
         _fail("anomaly.k", a.k, "must be >= 1")
-    if a.scope not in ("place", "neighbours"):
-        _fail("anomaly.scope", a.scope, "expected place | neighbours")
+    if a.scope not in SCOPES:
+        _fail("anomaly.scope", a.scope, f"expected {' | '.join(SCOPES)}")
     if not a.ratio > 0:
         _fail("anomaly.ratio", a.ratio, "must be > 0")
     if s.name not in ("pose", "random"):

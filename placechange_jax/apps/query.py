@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +37,7 @@ from placechange_jax.features.store import FeatureError, sift_from_frames
 from placechange_jax.ops.nbnn import nbnn_distances
 from placechange_jax.outputs.page import write_query_index
 from placechange_jax.predictors.scoring import Scorer, anomaly_scores
+from placechange_jax.runtime.files import atomic_write, write_json
 from placechange_jax.runtime.progress import progress_bar
 
 log = logging.getLogger("placechange-query")
@@ -245,7 +245,8 @@ def score(
 
 def write_changes(path: Path, paths: list[Path], sel: Selection, s: dict) -> None:
     """``changes.csv``: one row per feature, each image's survivors by rank, then the dropped."""
-    with open(path, "w", newline="") as f:
+
+    def write(f) -> None:
         w = csv.writer(f)
         w.writerow(["image", "place", "rank", "x", "y", "size", "anomaly_score",
                     "nuisance_score", "kept"])  # fmt: skip
@@ -259,6 +260,8 @@ def write_changes(path: Path, paths: list[Path], sel: Selection, s: dict) -> Non
                             f"{s['xy'][i, j, 0]:.2f}", f"{s['xy'][i, j, 1]:.2f}",
                             f"{s['size'][i, j]:.2f}", f"{s['anomaly'][i, j]:.6g}",
                             "" if np.isnan(nu) else f"{nu:.6g}", int(s["keep"][i, j])])  # fmt: skip
+
+    atomic_write(path, write, text=True)  # a crash never leaves half a table
 
 
 def draw_changes(image: Path, xy: np.ndarray, size: np.ndarray, rank: np.ndarray, top_k: int):
@@ -331,7 +334,7 @@ def query(cfg: QueryConfig) -> dict[str, Any]:
         )  # fmt: skip
     result = {"bank": str(Path(cfg.bank).absolute()), "version": B.current_version(cfg.bank),
               "tn": tn, "drop": drop, "max_drop": float(max_drop), "images": rows}  # fmt: skip
-    (out / "query.json").write_text(json.dumps(result, indent=1))
+    write_json(out / "query.json", result, indent=1)
     if cfg.figures:  # index.html over the PNGs
         write_query_index(out / "index.html", result, s)
     return {**result, "scores": s, "selection": sel}
