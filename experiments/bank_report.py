@@ -157,6 +157,7 @@ def rank_rows(bank: B.Bank, inputs: P.Inputs, feats: P.Features, qcsv: dict, cho
     batch = P.query_batch(inputs.seq, feats.sift, queries, qcsv["place"], scaling)
     rule = bank.manifest["nuisance"]
     tn, drop, max_drop = rule["tn"], rule["drop"], rule.get("max_drop", 1.0)
+    weight = rule.get("weight", 0.5)
     rows, ranks = {}, {}
     for name, place in chosen.items():
         b = batch._replace(place=np.asarray(place))
@@ -167,7 +168,7 @@ def rank_rows(bank: B.Bank, inputs: P.Inputs, feats: P.Features, qcsv: dict, cho
         )  # fmt: skip
         nuisance = None if bank.nuisance is None else B.score_queries(
             B.family_of(bank.manifest, "nuisance"), bank.nuisance, b.x, b.place)  # fmt: skip
-        res = P.evaluate_queries(b, anomaly, nuisance, tn, drop, max_drop)
+        res = P.evaluate_queries(b, anomaly, nuisance, tn, drop, max_drop, weight)
         rows[name], ranks[name] = res["metrics"], np.asarray(res["rank"])
     return rows, ranks
 

@@ -217,7 +217,7 @@ def run_one(fraction: float, per_frame: int, root: str | None) -> dict:
         for tag, share in MEMORY_CORESETS.items():  # the place memory in place of the SVM bank
             mcfg = replace(cfg, **{"anomaly.scorer": "memory", "anomaly.coreset": share})
             memory = meter(f"memory_build_{tag}", lambda c=mcfg: P.build_place_memory(
-                c, feats, places))  # fmt: skip
+                c, inputs, feats, places))  # fmt: skip
             mstage = meter(f"memory_queries_{tag}", lambda c=mcfg, m=memory: P.run_queries(
                 c, family, inputs, feats, places, P.Banks(None, nbank, m)))  # fmt: skip
             memories[tag] = {"coreset": share, "rows": int(memory.rows.shape[0]),

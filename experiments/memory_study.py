@@ -45,15 +45,31 @@ RULES = {
     "tn10": ["nuisance.drop=percent", "nuisance.tn=10"],
     "tn30": ["nuisance.drop=percent", "nuisance.tn=30"],
     "tn50": ["nuisance.drop=percent", "nuisance.tn=50"],
+    "soft0.25": ["nuisance.drop=soft", "nuisance.weight=0.25"],
+    "soft0.5": ["nuisance.drop=soft", "nuisance.weight=0.5"],
+    "soft1": ["nuisance.drop=soft", "nuisance.weight=1.0"],
 }
 SCORERS = {  # in the order they run: the cheapest and most telling first
     "memory": (["anomaly=memory"], list(RULES)),
-    "svm": (["anomaly=other_places"], ["off", "default", "cap0.5"]),
-    "fused": (["anomaly=fused"], ["off", "default", "cap0.5"]),
-    "memory_k3": (["anomaly=memory", "anomaly.k=3"], ["off", "default", "cap0.5"]),
-    "memory_c10": (["anomaly=memory", "anomaly.coreset=0.1"], ["off", "default", "cap0.5"]),
-    "memory_nb": (["anomaly=memory", "anomaly.scope=neighbours"], ["off", "default", "cap0.5"]),
-    "memory_c25": (["anomaly=memory", "anomaly.coreset=0.25"], ["off", "default", "cap0.5"]),
+    "svm": (["anomaly=other_places"], ["off", "default", "cap0.5", "soft0.5"]),
+    "fused": (["anomaly=fused"], ["off", "default", "cap0.5", "soft0.5"]),
+    "memory_k3": (["anomaly=memory", "anomaly.k=3"], ["off", "default", "cap0.5", "soft0.5"]),
+    "memory_c10": (
+        ["anomaly=memory", "anomaly.coreset=0.1"],
+        ["off", "default", "cap0.5", "soft0.5"],
+    ),
+    "memory_nb": (
+        ["anomaly=memory", "anomaly.scope=neighbours"],
+        ["off", "default", "cap0.5", "soft0.5"],
+    ),
+    "memory_c25": (
+        ["anomaly=memory", "anomaly.coreset=0.25"],
+        ["off", "default", "cap0.5", "soft0.5"],
+    ),
+    "memory_learned": (
+        ["anomaly=memory", "anomaly.projection=learned"],
+        ["off", "default", "cap0.5", "soft0.5"],
+    ),
 }
 PAPER_BASELINE = ["experiment=paper", "row=baseline"]  # Table A's baseline (its own banks)
 
@@ -109,12 +125,13 @@ def study_city(city: int, extra: list[str], out: Path, only: set[str] | None) ->
             )
             scored["svm"] = anomaly_scores(Scorer("svm"), batch.x, batch.mask, batch.place,
                                            family=family, bank=svm)  # fmt: skip
-        if scorer.uses_memory and a.coreset not in memories:
-            memories[a.coreset] = P.build_place_memory(scfg, feats, places)
-        mkey = (a.coreset, a.k, a.scope)
+        built = (a.coreset, a.projection)
+        if scorer.uses_memory and built not in memories:
+            memories[built] = P.build_place_memory(scfg, inputs, feats, places)
+        mkey = (*built, a.k, a.scope)
         if scorer.uses_memory and mkey not in scored:
             scored[mkey] = anomaly_scores(Scorer("memory", a.k, a.scope), batch.x, batch.mask,
-                                          batch.place, memory=memories[a.coreset],
+                                          batch.place, memory=memories[built],
                                           scaling=scfg.classifier.scaling)  # fmt: skip
         if scorer.name == "svm":
             anomaly = scored["svm"]
@@ -128,7 +145,7 @@ def study_city(city: int, extra: list[str], out: Path, only: set[str] | None) ->
             n = rcfg.nuisance
             filt = nuisance if n.enabled else None
             result = evaluate_queries(batch, anomaly, filt, n.tn if n.enabled else 0.0, n.drop,
-                                      n.max_drop)  # fmt: skip
+                                      n.max_drop, n.weight)  # fmt: skip
             label = "_".join([name, rule])
             _write(out / label / tag, [*overrides, *base], rcfg, inputs, batch, result)
             m = result["metrics"]

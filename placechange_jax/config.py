@@ -159,11 +159,14 @@ class ClassifierConfig:
 class NuisanceConfig:
     enabled: bool = True
     tn: float = 30.0  # percent of query features dropped as nuisance, in [0, 100)
-    # Query-time rule: percent = drop the top Tn % (the paper) | decision = drop score > 0.
+    # Query-time rule: percent = drop the top Tn % (the paper) | decision = drop score > 0 |
+    # soft = drop nothing, rank by the standardised change score less `weight` x the
+    # standardised nuisance score (docs/design.md §3.17).
     drop: str = "decision"
     # decision only: never drop more than this share of a query's features (1 = no cap; 0.7 was
     # chosen on the validation cities, README "The place memory").
     max_drop: float = 0.7
+    weight: float = 0.5  # soft only: the nuisance score's weight against the change score's
     # Non-nuisance (matched) features: mutual = mutual NN of successive frames (the paper) |
     # ratio = mutual NN + Lowe's test on both sides at `ratio` | track = on a chain of mutual
     # matches spanning >= `min_track` successive frames.
@@ -194,6 +197,11 @@ class AnomalyConfig:
     coreset: float = 1.0  # memory: share of a place's features kept (k-centre); 1 = all
     k: int = 1  # memory: nearest memory rows averaged
     scope: str = "place"  # memory: place | neighbours (with the places before and after it)
+    # memory: none = the scaled descriptors' distance | learned = through one small network
+    # trained on the map's successive-frame matches (predictors/projection.py)
+    projection: str = "none"
+    projection_dim: int = 32  # learned: output dimension
+    projection_steps: int = 500  # learned: Adam steps (512 match pairs each)
 
 
 @dataclass(frozen=True)
@@ -293,6 +301,7 @@ def validate(cfg: Config) -> Config:
     # The registries' own names (imported here: config stays importable without JAX loaded).
     from placechange_jax.predictors.families import FAMILIES
     from placechange_jax.predictors.memory import SCOPES
+    from placechange_jax.predictors.projection import PROJECTIONS
     from placechange_jax.predictors.scoring import SCORERS
 
     d, u, n, c, a, s = (
@@ -382,6 +391,14 @@ def validate(cfg: Config) -> Config:
         _fail("anomaly.k", a.k, "must be >= 1")
     if a.scope not in SCOPES:
         _fail("anomaly.scope", a.scope, f"expected {' | '.join(SCOPES)}")
+    if a.projection not in PROJECTIONS:
+        _fail("anomaly.projection", a.projection, f"expected {' | '.join(PROJECTIONS)}")
+    if a.projection_dim < 1 or a.projection_steps < 1:
+        _fail(
+            "anomaly.projection_dim/projection_steps",
+            (a.projection_dim, a.projection_steps),
+            "must be >= 1 / >= 1",
+        )
     if not a.ratio > 0:
         _fail("anomaly.ratio", a.ratio, "must be > 0")
     if s.name not in ("pose", "random"):
@@ -416,8 +433,12 @@ def _validate_compute(m: ComputeConfig) -> None:
 
 def _validate_nuisance(n: NuisanceConfig) -> None:
     """The nuisance stage's choices (drop rule, matcher, positives) and their numbers."""
-    if n.drop not in ("percent", "decision"):
-        _fail("nuisance.drop", n.drop, "expected percent | decision")
+    from placechange_jax.evaluation.queries import DROP_RULES
+
+    if n.drop not in DROP_RULES:
+        _fail("nuisance.drop", n.drop, f"expected {' | '.join(DROP_RULES)}")
+    if not n.weight >= 0:
+        _fail("nuisance.weight", n.weight, "the nuisance score's weight must be >= 0")
     if n.matcher not in ("mutual", "ratio", "track"):
         _fail("nuisance.matcher", n.matcher, "expected mutual | ratio | track")
     if not 0 < n.max_drop <= 1:

@@ -49,6 +49,7 @@ from placechange_jax.places import PlaceTable, make_places
 from placechange_jax.predictors import sets as S
 from placechange_jax.predictors.families import ClassifierFamily, family_from
 from placechange_jax.predictors.memory import PlaceMemory, build_memory
+from placechange_jax.predictors.projection import match_pairs, train_projection
 from placechange_jax.predictors.scoring import Scorer, anomaly_scores
 from placechange_jax.predictors.train import (
     train_sets,
@@ -136,6 +137,9 @@ def check_places(sift: SiftFeatures, place_of_frame: np.ndarray, table: PlaceTab
         )
 
 
+PROJECTION_PAIRS = 100_000  # anomaly.projection=learned: match pairs sampled from the map
+
+
 def cached_matches(
     seq: Sequence, sift: SiftFeatures, map_frames: np.ndarray, cfg: Config
 ) -> np.ndarray:
@@ -146,6 +150,15 @@ def cached_matches(
     ``nuisance.min_track`` — so every job of a sweep over UPD / Tn / selection / track length
     reuses one computation; the matched rows are derived from them in a moment.
     """
+    n = cfg.nuisance
+    return S.matched_from_links(cached_links(seq, sift, map_frames, cfg), n.matcher, n.min_track)
+
+
+def cached_links(
+    seq: Sequence, sift: SiftFeatures, map_frames: np.ndarray, cfg: Config
+) -> np.ndarray:
+    """(F,) row of each map row's match in the next map frame (-1: none), under the
+    ``nuisance.matcher``'s ratio test; cached beside the features (:func:`cached_matches`)."""
     n = cfg.nuisance
     ratio = n.ratio if n.matcher == "ratio" else n.ratio_test
     spec = {"sift": dataclasses.asdict(cfg.features.sift), "ratio": ratio,
@@ -161,7 +174,7 @@ def cached_matches(
         )  # fmt: skip
         path.parent.mkdir(parents=True, exist_ok=True)
         atomic_write(path, lambda f: np.save(f, links))  # a reader never sees half a file
-    return S.matched_from_links(links, n.matcher, n.min_track)
+    return links
 
 
 # ----------------------------------------------------------------------------- stages
@@ -214,10 +227,10 @@ class QueryStage(NamedTuple):
 
 
 def uses_nuisance(cfg: Config) -> bool:
-    """Whether the run trains a nuisance bank: on, and a rule that can drop runs (the decision
-    rule, or some Tn > 0)."""
+    """Whether the run trains a nuisance bank: on, and a rule that uses it runs (decision, soft,
+    or percent at some Tn > 0)."""
     n = cfg.nuisance
-    return n.enabled and (n.drop == "decision" or n.tn > 0 or any(cfg.experiment.tn_sweep))
+    return n.enabled and (n.drop != "percent" or n.tn > 0 or any(cfg.experiment.tn_sweep))
 
 
 def uses_experience(cfg: Config) -> bool:
@@ -338,14 +351,22 @@ def train_anomaly_bank(
     return train_sets(family, apool, asets, ccfg, key, "anomaly", shard, cfg.compute.max_bytes)
 
 
-def build_place_memory(cfg: Config, feats: Features, places: Places) -> PlaceMemory:
-    """Memory stage: every place's own features, or their k-centre coreset (``anomaly.coreset``)."""
-    sift = feats.sift
-    return build_memory(
+def build_place_memory(cfg: Config, inputs: Inputs, feats: Features, places: Places) -> PlaceMemory:
+    """Memory stage: every place's own features, or their k-centre coreset (``anomaly.coreset``),
+    with the learned metric trained on the map's successive-frame matches
+    (``anomaly.projection=learned``)."""
+    sift, a = feats.sift, cfg.anomaly
+    memory = build_memory(
         sift.descriptors, sift.offsets, places.of_frame, places.table.n_places,
-        coreset=cfg.anomaly.coreset, scaling=cfg.classifier.scaling,
-        max_bytes=cfg.compute.max_bytes,
+        coreset=a.coreset, scaling=cfg.classifier.scaling, max_bytes=cfg.compute.max_bytes,
     )  # fmt: skip
+    if a.projection == "none":
+        return memory
+    links = cached_links(inputs.seq, sift, inputs.map_frames, cfg)
+    pairs = match_pairs(links, sift.offsets, places.of_frame, PROJECTION_PAIRS, seed=cfg.seed)
+    params, _ = train_projection(sift.descriptors, pairs, scaling=cfg.classifier.scaling,
+                                 dim=a.projection_dim, steps=a.projection_steps, seed=cfg.seed)  # fmt: skip
+    return memory._replace(projection=params)
 
 
 def run_queries(
@@ -381,13 +402,15 @@ def run_queries(
     )
     tn = cfg.nuisance.tn if cfg.nuisance.enabled else 0.0
     n = cfg.nuisance
-    result = evaluate_queries(batch, anomaly, nuisance, tn, n.drop, n.max_drop)
+    result = evaluate_queries(batch, anomaly, nuisance, tn, n.drop, n.max_drop, n.weight)
     sweep = {
-        f"{t:g}": evaluate_queries(batch, anomaly, nuisance, t, n.drop, n.max_drop)["metrics"]
+        f"{t:g}": evaluate_queries(batch, anomaly, nuisance, t, n.drop, n.max_drop, n.weight)[
+            "metrics"
+        ]
         for t in track(cfg.experiment.tn_sweep, f"{len(batch.frames)} queries at each Tn")
     }
     shares = {
-        f"{s:g}": evaluate_queries(batch, anomaly, nuisance, tn, n.drop, s)["metrics"]
+        f"{s:g}": evaluate_queries(batch, anomaly, nuisance, tn, n.drop, s, n.weight)["metrics"]
         for s in track(cfg.experiment.max_drop_sweep, "queries at each max_drop")
     }
     return QueryStage(batch, anomaly, nuisance, tn, result, sweep, shares)
@@ -403,8 +426,9 @@ def write_outputs(
         return []
     from placechange_jax.outputs import figures as F
 
+    ranked = stage.result["score"]  # what the survivors were ranked by (soft: less nuisance)
     figures = F.run_figures(
-        out, inputs.seq, places.table, stage.batch, stage.anomaly, stage.nuisance, stage.result
+        out, inputs.seq, places.table, stage.batch, ranked, stage.nuisance, stage.result
     )
     return [str(Path(f).relative_to(out)) for f in figures]
 
@@ -415,8 +439,8 @@ def write_page(
     """Page stage: ``report.html`` over the summary, the figures and every query (read only)."""
     from placechange_jax.outputs.page import write_run_page
 
-    page = write_run_page(out, summary, inputs.seq, places.of_frame, stage.batch, stage.anomaly,
-                          stage.result)  # fmt: skip
+    page = write_run_page(out, summary, inputs.seq, places.of_frame, stage.batch,
+                          stage.result["score"], stage.result)  # fmt: skip
     return str(page.relative_to(out))
 
 
@@ -524,7 +548,7 @@ def train_stages(
             anomaly = train_anomaly_bank(cfg, family, inputs, feats, places, key_a)
     if scorer.uses_memory:
         with timer("memory"):
-            memory = build_place_memory(cfg, feats, places)
+            memory = build_place_memory(cfg, inputs, feats, places)
     return inputs, feats, places, Banks(anomaly, nuisance, memory)
 
 

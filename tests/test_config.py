@@ -121,6 +121,11 @@ def test_wrong_key_or_type_fails_at_start(override):
         ({"classifier.c": -1.0}, "classifier.c"),
         ({"selection.name": "gps"}, "selection.name"),
         ({"experiment.tn_sweep": (10.0, 120.0)}, "experiment.tn_sweep"),
+        ({"nuisance.drop": "top"}, "nuisance.drop"),
+        ({"nuisance.weight": -0.5}, "nuisance.weight"),
+        ({"classifier.family": "svm"}, "classifier.family"),
+        ({"anomaly.scorer": "patchcore"}, "anomaly.scorer"),
+        ({"anomaly.scope": "map"}, "anomaly.scope"),
     ],
 )
 def test_out_of_range_settings_are_named(changes, setting):

@@ -523,3 +523,50 @@ def test_evaluate_queries_metrics_and_drop():
     np.testing.assert_array_equal(dec["keep"], batch.mask & ~(np.asarray(nuisance) > 0))
     with pytest.raises(ConfigError, match="nuisance.drop"):
         evaluate_queries(batch, anomaly, nuisance, 30.0, drop="top")
+
+
+def _soft_reference(anomaly, nuisance, mask, weight):
+    """Plain loop: per query, each score less its mean over the real features, over their
+    (population) std, then change - weight * nuisance; 0 where padded."""
+    out = np.zeros(anomaly.shape)
+    for q in range(anomaly.shape[0]):
+        idx = np.flatnonzero(mask[q])
+        z = lambda s, idx=idx, q=q: (s[q, idx] - s[q, idx].mean()) / (s[q, idx].std() or 1.0)
+        out[q, idx] = z(anomaly) - weight * z(nuisance)
+    return out
+
+
+@pytest.mark.parametrize("weight", [0.0, 0.5, 2.0])
+def test_soft_rule_keeps_all_and_ranks_by_change_less_nuisance(weight):
+    from placechange_jax.evaluation import evaluate_queries, ranking_scores
+
+    rng = np.random.default_rng(6)
+    batch, _ = _stub_batch(rng)
+    q, f = batch.mask.shape
+    anomaly = rng.normal(size=(q, f)).astype(np.float32)
+    nuisance = rng.normal(size=(q, f)).astype(np.float32)
+    want = _soft_reference(anomaly, nuisance, batch.mask, weight)
+    got = np.asarray(ranking_scores(anomaly, nuisance, batch.mask, "soft", weight))
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    res = evaluate_queries(batch, anomaly, nuisance, 30.0, drop="soft", weight=weight)
+    np.testing.assert_array_equal(res["keep"], batch.mask)  # nothing is dropped
+    ranks = evaluation.ranks_from_inside(want.astype(np.float32), batch.mask, batch.inside,
+                                         batch.mask)  # fmt: skip
+    np.testing.assert_array_equal(res["rank"], ranks[0])
+    # the other rules rank by the change score itself; without a nuisance bank so does soft
+    np.testing.assert_array_equal(
+        ranking_scores(anomaly, nuisance, batch.mask, "decision"), anomaly
+    )
+    np.testing.assert_array_equal(ranking_scores(anomaly, None, batch.mask, "soft"), anomaly)
+
+
+def test_soft_rule_moves_a_nuisance_down():
+    from placechange_jax.evaluation import ranking_scores
+
+    # feature 0 is the most anomalous but also the most nuisance-like: soft ranks it below 1
+    anomaly = np.array([[3.0, 2.9, 0.0, 0.1]], np.float32)
+    nuisance = np.array([[5.0, 0.0, 0.0, 0.0]], np.float32)
+    mask = np.ones((1, 4), bool)
+    s = np.asarray(ranking_scores(anomaly, nuisance, mask, "soft", 0.5))
+    assert s[0, 1] > s[0, 0]
+    assert np.argmax(np.asarray(ranking_scores(anomaly, nuisance, mask, "soft", 0.0))) == 0

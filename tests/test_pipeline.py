@@ -228,7 +228,7 @@ def stages(home) -> _Stages:
     feats = pipeline.extract_features(with_experience, inputs)
     places = pipeline.discover_places(cfg, inputs, feats)
     staged = _Stages(cfg, inputs, feats, places, None)
-    memory = pipeline.build_place_memory(cfg, feats, places)
+    memory = pipeline.build_place_memory(cfg, inputs, feats, places)
     banks = pipeline.Banks(_train(staged, "anomaly"), _train(staged, "nuisance"), memory)
     return staged._replace(banks=banks)
 

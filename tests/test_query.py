@@ -40,10 +40,13 @@ def trained(tmp_path_factory):
     stage = P.run_queries(cfg, family, inputs, feats, places, banks)
     P.write_outputs(cfg, home / "run", inputs, places, banks, stage)
     # ... and a memory bank (a k-centre coreset of half of each place's features, 3 neighbours,
-    # the places around it), whose queries must read nothing of the map either
+    # the places around it, the learned metric; ranked by the soft nuisance rule), whose
+    # queries must read nothing of the map either
     mcfg = replace(cfg, **{"anomaly.scorer": "memory", "anomaly.coreset": 0.5, "anomaly.k": 3,
-                           "anomaly.scope": "neighbours", "output_dir": str(home / "mrun")})  # fmt: skip
-    mbanks = P.Banks(None, banks.nuisance, P.build_place_memory(mcfg, feats, places))
+                           "anomaly.scope": "neighbours", "anomaly.projection": "learned",
+                           "anomaly.projection_steps": 50, "nuisance.drop": "soft",
+                           "output_dir": str(home / "mrun")})  # fmt: skip
+    mbanks = P.Banks(None, banks.nuisance, P.build_place_memory(mcfg, inputs, feats, places))
     mstage = P.run_queries(mcfg, family, inputs, feats, places, mbanks)
     P.write_outputs(mcfg, home / "mrun", inputs, places, mbanks, mstage)
     images = home / "images"  # the query images, copied out of the map
@@ -56,7 +59,8 @@ def trained(tmp_path_factory):
     shutil.move(home / "data", home / "data-gone")
     shutil.move(home / "features", home / "features-gone")
     return {"home": home, "bank": home / "run" / "bank", "stage": stage, "paths": paths,
-            "xy_ref": xy_ref, "memory_bank": home / "mrun" / "bank", "memory_stage": mstage}  # fmt: skip
+            "xy_ref": xy_ref, "memory_bank": home / "mrun" / "bank", "memory_stage": mstage,
+            "memory": mbanks.memory}  # fmt: skip
 
 
 @pytest.mark.parametrize("which", ["svm", "memory"])
@@ -86,6 +90,11 @@ def test_query_equals_the_pipeline_given_positions(trained, tmp_path, which):
         mem = B.load(bank).memory
         assert B.load(bank).anomaly is None and mem.n_places == B.load(bank).n_places
         assert 0 < mem.sizes().min() and mem.rows.dtype == np.uint8
+        built = trained["memory"].projection
+        assert mem.projection is not None and set(mem.projection) == set(built)
+        for k, v in built.items():  # the learned metric round-trips through the bank
+            np.testing.assert_array_equal(mem.projection[k], v)
+        assert s["keep"][s["mask"]].all()  # the soft rule drops nothing
         return
     with open(tmp_path / "changes.csv") as f:
         rows = list(csv.DictReader(f))

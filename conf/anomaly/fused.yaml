@@ -5,6 +5,9 @@ scorer: fused
 coreset: 1.0
 k: 1
 scope: place
+projection: none  # none | learned (a metric trained on the map's successive-frame matches)
+projection_dim: 32
+projection_steps: 500
 mining: other_places
 ratio: 1.0
 seed: ${seed}

@@ -4,8 +4,9 @@
 # paper's farthest_experience positives, mutual-NN matcher and top-Tn % rule.
 enabled: true
 tn: 30.0  # drop=percent only
-drop: decision  # decision (drop features with nuisance score > 0) | percent (the paper: top Tn %)
+drop: decision  # decision (drop features with nuisance score > 0) | percent (the paper: top Tn %) | soft (drop nothing, rank lower)
 max_drop: 0.7  # decision: never drop more than 70 % of a query's features (chosen on validation)
+weight: 0.5  # soft: rank by the standardised change score less weight x the standardised nuisance score
 matcher: ratio  # ratio (mutual NN + Lowe's test both sides) | mutual (the paper) | track (>= min_track frames)
 ratio: 0.8  # matcher=ratio
 min_track: 3  # matcher=track

@@ -30,7 +30,12 @@ from placechange_jax import bank as B
 from placechange_jax.apps.hydra_app import hydra_main, register_schema
 from placechange_jax.config import ConfigError, LCFConfig, SiftConfig
 from placechange_jax.data.readers import IMAGE_SUFFIXES
-from placechange_jax.evaluation import nuisance_filter, query_descriptors, survivor_order
+from placechange_jax.evaluation import (
+    nuisance_filter,
+    query_descriptors,
+    ranking_scores,
+    survivor_order,
+)
 from placechange_jax.features import lcf as L
 from placechange_jax.features import sift as S
 from placechange_jax.features.store import FeatureError, sift_from_frames
@@ -54,8 +59,9 @@ class QueryConfig:
     places: Any = None  # restrict the selection to these place ids (e.g. one source's)
     top_k: int = 100  # changes drawn per image
     tn: float | None = None  # nuisance Tn override (default: the bank's)
-    drop: str | None = None  # nuisance drop rule override: percent | decision
+    drop: str | None = None  # nuisance drop rule override: percent | decision | soft
     max_drop: float | None = None  # decision rule's cap override (default: the bank's)
+    weight: float | None = None  # soft rule's nuisance weight override (default: the bank's)
     figures: bool = True
     progress: bool = True
     output_dir: str | None = None  # Hydra's runtime.output_dir
@@ -210,12 +216,19 @@ def keyframe_places(
 
 
 def score(
-    bank: B.Bank, feats, place: np.ndarray, tn: float, drop: str, max_drop: float = 1.0
+    bank: B.Bank,
+    feats,
+    place: np.ndarray,
+    tn: float,
+    drop: str,
+    max_drop: float = 1.0,
+    weight: float = 0.5,
 ) -> dict[str, np.ndarray]:
     """Anomaly and nuisance scores of every feature and the nuisance filter's survivors.
 
     Returns (Q, F) arrays ``anomaly``, ``nuisance`` (NaN without a nuisance predictor),
-    ``keep``, ``rank`` (1-based among survivors by anomaly score, 0 where dropped or padding),
+    ``keep``, ``rank`` (1-based among survivors by anomaly score — under the soft rule less
+    ``weight`` x the nuisance score — 0 where dropped or padding),
     ``mask``, ``xy``, ``size``.
     """
     family, nfamily = B.family_of(bank.manifest), B.family_of(bank.manifest, "nuisance")
@@ -229,9 +242,10 @@ def score(
     if bank.nuisance is not None:
         nuisance = np.asarray(B.score_queries(nfamily, bank.nuisance, x, place))
     keep = np.asarray(nuisance_filter(nuisance, padded.mask, tn, drop, max_drop))
+    ranked = np.asarray(ranking_scores(anomaly, nuisance, padded.mask, drop, weight))
     if nuisance is None:
         nuisance = np.full(anomaly.shape, np.nan, np.float32)
-    order = survivor_order(anomaly, keep)  # (Q, F) survivors first, best first
+    order = survivor_order(ranked, keep)  # (Q, F) survivors first, best first
     rank = np.zeros(anomaly.shape, np.int64)
     np.put_along_axis(rank, order, np.arange(1, anomaly.shape[1] + 1)[None], axis=1)
     rank = np.where(keep, rank, 0)
@@ -305,6 +319,10 @@ def query(cfg: QueryConfig) -> dict[str, Any]:
     )
     if not 0 < float(max_drop) <= 1:
         raise ConfigError(f"max_drop={max_drop}: a share of the features in (0, 1]")
+    # banks written before the soft rule existed never use the weight
+    weight = bank.manifest["nuisance"].get("weight", 0.5) if cfg.weight is None else cfg.weight
+    if not float(weight) >= 0:
+        raise ConfigError(f"weight={weight}: the nuisance score's weight must be >= 0")
     feats, grids = extract(paths, sift_cfg, None if xy is not None else lcf_cfg, size,
                            cfg.progress)  # fmt: skip
     if xy is not None:
@@ -312,7 +330,7 @@ def query(cfg: QueryConfig) -> dict[str, Any]:
     else:
         normalized = bool(bank.manifest["config"]["upd"]["normalized"])
         sel = keyframe_places(bank, grids, normalized, cfg.places)
-    s = score(bank, feats, sel.place, tn, drop, float(max_drop))
+    s = score(bank, feats, sel.place, tn, drop, float(max_drop), float(weight))
     out = Path(cfg.output_dir or "outputs/query").absolute()
     out.mkdir(parents=True, exist_ok=True)
     write_changes(out / "changes.csv", paths, sel, s)
@@ -333,7 +351,8 @@ def query(cfg: QueryConfig) -> dict[str, Any]:
             len(empty), len(rows), drop, ", ".join(empty[:5]) + (" …" if len(empty) > 5 else ""),
         )  # fmt: skip
     result = {"bank": str(Path(cfg.bank).absolute()), "version": B.current_version(cfg.bank),
-              "tn": tn, "drop": drop, "max_drop": float(max_drop), "images": rows}  # fmt: skip
+              "tn": tn, "drop": drop, "max_drop": float(max_drop), "weight": float(weight),
+              "images": rows}  # fmt: skip
     write_json(out / "query.json", result, indent=1)
     if cfg.figures:  # index.html over the PNGs
         write_query_index(out / "index.html", result, s)

@@ -331,9 +331,16 @@ def from_run(
             "tn": float(cfg.nuisance.tn) if nuisance is not None else 0.0,
             "drop": cfg.nuisance.drop,
             "max_drop": float(cfg.nuisance.max_drop),
+            "weight": float(cfg.nuisance.weight),
             "family": cfg.nuisance.family or cfg.classifier.family,
         },
-        "anomaly": {"scorer": a.scorer, "k": a.k, "scope": a.scope, "coreset": a.coreset},
+        "anomaly": {
+            "scorer": a.scorer,
+            "k": a.k,
+            "scope": a.scope,
+            "coreset": a.coreset,
+            "projection": a.projection,
+        },  # fmt: skip
         "config": dataclasses.asdict(cfg),
         "sources": [{"name": seq.name, "dataset": dataclasses.asdict(cfg.dataset)}],
     }

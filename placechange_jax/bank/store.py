@@ -262,7 +262,9 @@ def save(root: str | Path, bank: Bank, *, op: str, parent: int | None = None) ->
         if bank.anomaly is not None:
             save_bank(tmp / "anomaly", bank.anomaly)
         if bank.memory is not None:  # uint8 rows as extracted: 1 byte per descriptor entry
-            np.savez(tmp / "memory.npz", rows=bank.memory.rows, offsets=bank.memory.offsets)
+            learned = {f"projection/{k}": v for k, v in (bank.memory.projection or {}).items()}
+            np.savez(tmp / "memory.npz", rows=bank.memory.rows, offsets=bank.memory.offsets,
+                     **learned)  # fmt: skip
         if bank.nuisance is not None:
             save_bank(tmp / "nuisance", bank.nuisance)
         np.savez(tmp / "places.npz", **bank.places._asdict(),
@@ -314,7 +316,8 @@ def _load_version(path: Path) -> Bank:
     memory = None
     if (path / "memory.npz").is_file():
         with _reading(path / "memory.npz"), np.load(path / "memory.npz") as z:
-            memory = PlaceMemory(z["rows"], z["offsets"])
+            learned = {k.split("/", 1)[1]: z[k] for k in z.files if k.startswith("projection/")}
+            memory = PlaceMemory(z["rows"], z["offsets"], learned or None)
     nuisance = None
     if (path / "nuisance").is_dir():
         with _reading(file):

@@ -25,6 +25,7 @@ from placechange_jax.evaluation.queries import (
     nuisance_filter,
     query_batch,
     query_descriptors,
+    ranking_scores,
     survivor_order,
 )
 
@@ -45,6 +46,7 @@ __all__ = [
     "query_descriptors",
     "query_ranks",
     "rank_metrics",
+    "ranking_scores",
     "ranks_from_inside",
     "select_places",
     "survivor_order",

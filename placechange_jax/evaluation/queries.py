@@ -21,13 +21,16 @@ from placechange_jax.data.sequence import Sequence
 from placechange_jax.evaluation import metrics
 from placechange_jax.features import SiftFeatures, pad_frames
 from placechange_jax.predictors.scaling import scale_descriptors
+from placechange_jax.predictors.scoring import standardise
 
 __all__ = [
+    "DROP_RULES",
     "QueryBatch",
     "evaluate_queries",
     "nuisance_filter",
     "query_batch",
     "query_descriptors",
+    "ranking_scores",
     "survivor_order",
 ]
 
@@ -74,23 +77,39 @@ def query_batch(
     )  # fmt: skip
 
 
+DROP_RULES = ("percent", "decision", "soft")
+
+
 def nuisance_filter(
     nuisance: jax.Array | None, mask, tn: float, drop: str, max_drop: float = 1.0
 ) -> jax.Array:
-    """(Q, F) survivors of the nuisance filter (``nuisance.drop``: percent | decision).
+    """(Q, F) survivors of the nuisance filter (``nuisance.drop``: percent | decision | soft).
 
     The one query-time filter: the pipeline's query stage and ``placechange-query`` both call
     it. ``nuisance`` None (no nuisance predictor) keeps every valid feature, as does ``tn = 0``
-    under the percent rule; ``max_drop`` caps the decision rule (``nuisance.max_drop``).
+    under the percent rule and the soft rule, which ranks instead (:func:`ranking_scores`);
+    ``max_drop`` caps the decision rule (``nuisance.max_drop``).
     """
     mask = jnp.asarray(mask)
-    if nuisance is None:
+    if drop not in DROP_RULES:
+        raise ConfigError(f"nuisance.drop={drop!r}: expected {' | '.join(DROP_RULES)}")
+    if nuisance is None or drop == "soft":
         return mask
     if drop == "decision":
         return metrics.nuisance_keep_decision(nuisance, mask, max_drop)
-    if drop != "percent":
-        raise ConfigError(f"nuisance.drop={drop!r}: expected percent | decision")
     return mask if tn == 0 else metrics.nuisance_keep(nuisance, mask, tn)
+
+
+def ranking_scores(anomaly, nuisance, mask, drop: str, weight: float = 0.5):
+    """The scores survivors are ranked by: the change score, or under ``nuisance.drop=soft``
+    the change score less ``weight`` x the nuisance score, each standardised over the query's
+    real features (``docs/design.md`` §3.17: a likely nuisance moves down, nothing is dropped).
+    """
+    if drop != "soft" or nuisance is None:
+        return anomaly
+    return jnp.asarray(
+        standardise(anomaly, mask) - np.float32(weight) * standardise(nuisance, mask)
+    )
 
 
 def query_descriptors(sift: SiftFeatures, frames: np.ndarray, scaling: str):
@@ -143,14 +162,18 @@ def evaluate_queries(
     tn: float,
     drop: str = "percent",
     max_drop: float = 1.0,
+    weight: float = 0.5,
 ) -> dict[str, Any]:
-    """Nuisance filter (``drop``: top ``tn`` % | decision capped at ``max_drop``) then ranking.
+    """Nuisance filter (``drop``: top ``tn`` % | decision capped at ``max_drop`` | soft, ranked
+    by the change score less ``weight`` x the nuisance score), then ranking.
 
-    Returns per-query arrays (``keep``, ``rank``, ``miss``, ``n_kept``, ``ap``, ``auroc``,
-    ``pixel_f1``) and ``metrics``: :func:`metrics.rank_metrics`, :func:`metrics.anomaly_metrics`
-    and, where queries have change masks, the pooled pixel F1 of their dense change maps.
+    Returns per-query arrays (``keep``, ``score`` the survivors are ranked by, ``rank``,
+    ``miss``, ``n_kept``, ``ap``, ``auroc``, ``pixel_f1``) and ``metrics``:
+    :func:`metrics.rank_metrics`, :func:`metrics.anomaly_metrics` and, where queries have change
+    masks, the pooled pixel F1 of their dense change maps.
     """
     keep = nuisance_filter(nuisance, batch.mask, tn, drop, max_drop)
+    anomaly = ranking_scores(anomaly, nuisance, batch.mask, drop, weight)
     inside = batch.inside
     if inside is None:  # a batch made without ground truth ``inside``: the box rule
         inside = metrics.inside_boxes(batch.xy, batch.boxes, batch.box_mask)
@@ -164,5 +187,6 @@ def evaluate_queries(
         **metrics.anomaly_metrics(ap, auroc),
         **pixel["metrics"],
     }
-    return {"keep": keep, "rank": rank, "miss": miss, "n_kept": n_kept, "ap": ap,
+    return {"keep": keep, "score": np.asarray(anomaly), "rank": rank, "miss": miss,
+            "n_kept": n_kept, "ap": ap,
             "auroc": auroc, "pixel_f1": pixel["query_f1"], "metrics": summary}  # fmt: skip

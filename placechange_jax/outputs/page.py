@@ -308,7 +308,7 @@ def tn_sweep_figure(summary: Mapping[str, Any], path: Path) -> Path | None:
     ax.set_xlabel("Tn (%)")
     ax.set_ylabel("mean rank (lower is better)")
     if not percent:
-        ax.set_title("drop=decision: Tn plays no part", fontsize=9)
+        ax.set_title(f"drop={nuis.get('drop')}: Tn plays no part", fontsize=9)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
@@ -369,6 +369,7 @@ def _settings_line(summary: Mapping[str, Any]) -> str:
     n = s.get("nuisance", {})
     drop = n.get("drop")
     rule = f" Tn={n.get('tn'):g}" if drop == "percent" else (
+        f" weight={n.get('weight', 0.5):g}" if drop == "soft" else
         f" max_drop={n['max_drop']:g}" if n.get("max_drop") is not None else "")  # fmt: skip
     nuis = (
         "off"

@@ -113,10 +113,13 @@ def _ts(threshold: float | None) -> str:
 
 def nuisance_rule(s: dict) -> str:
     """The nuisance filter a run's queries went through, from its summary: ``off`` (the stage
-    off, or no nuisance bank trained), ``decision (score > 0[, at most X %])`` or ``top Tn %``."""
+    off, or no nuisance bank trained), ``decision (score > 0[, at most X %])``, ``soft (...)``
+    or ``top Tn %``."""
     n = s["settings"]["nuisance"]
     if not n["enabled"] or s.get("nuisance_matched_fraction") is None:
         return "off"
+    if n["drop"] == "soft":
+        return f"soft (ranked by change - {n.get('weight', 0.5):g} x nuisance, nothing dropped)"
     if n["drop"] == "decision":  # Tn plays no part
         cap = n.get("max_drop", 1.0)
         return "decision (score > 0" + ("" if cap >= 1 else f", at most {100 * cap:g} %") + ")"

@@ -4,7 +4,8 @@ A place's memory is the SIFT rows of its map frames as extracted (uint8), or a g
 coreset of them (``anomaly.coreset``: the share kept; :func:`placechange_jax.ops.kcenter_batch`
 on the scaled rows, deterministic). A query feature's change score is its mean Euclidean
 distance, after the descriptor scaling, to the ``anomaly.k`` nearest rows of the selected
-place's memory; ``anomaly.scope=neighbours`` adds the places just before and after it along the
+place's memory (``anomaly.projection=learned``: between rows seen through one learned network,
+:mod:`.projection`); ``anomaly.scope=neighbours`` adds the places just before and after it along the
 map (a query near a place boundary sees part of the next place). A feature with no near
 neighbour is new there: a change, or an unstable feature the nuisance filter exists to remove.
 
@@ -21,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from placechange_jax.ops.memory import kcenter_batch, knn_distances
+from placechange_jax.predictors.projection import project
 from placechange_jax.predictors.scaling import scale_descriptors
 from placechange_jax.predictors.sets import rows_by_place
 from placechange_jax.runtime.budget import per_chunk
@@ -39,6 +41,9 @@ class PlaceMemory(NamedTuple):
 
     rows: np.ndarray  # (R, D) uint8 descriptors, as extracted
     offsets: np.ndarray  # (P + 1,) int64
+    # anomaly.projection=learned: the shared metric's params (predictors.projection); None = the
+    # scaled descriptors' own Euclidean distance
+    projection: dict[str, np.ndarray] | None = None
 
     @property
     def n_places(self) -> int:
@@ -49,7 +54,8 @@ class PlaceMemory(NamedTuple):
         return np.diff(self.offsets)
 
     def nbytes(self) -> int:
-        return int(self.rows.nbytes + self.offsets.nbytes)
+        extra = sum(v.nbytes for v in (self.projection or {}).values())
+        return int(self.rows.nbytes + self.offsets.nbytes + extra)
 
     def take(self, ids) -> PlaceMemory:
         """The memory of places ``ids`` (in that order)."""
@@ -58,13 +64,19 @@ class PlaceMemory(NamedTuple):
         rows = np.concatenate(parts) if parts else np.zeros(0, np.int64)
         sizes = self.sizes()[ids]
         return PlaceMemory(
-            self.rows[rows], np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-        )
+            self.rows[rows], np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64),
+            self.projection,
+        )  # fmt: skip
 
     def concat(self, other: PlaceMemory) -> PlaceMemory:
-        """This memory's places, then ``other``'s (this one's rows stay bit-identical)."""
+        """This memory's places, then ``other``'s (this one's rows stay bit-identical).
+
+        The rows are raw descriptors, so one metric scores them all: this memory's projection
+        (a learned one is a property of the bank, not of a place).
+        """
         offsets = np.concatenate([self.offsets, self.offsets[-1] + other.offsets[1:]])
-        return PlaceMemory(np.concatenate([self.rows, other.rows]), offsets.astype(np.int64))
+        return PlaceMemory(np.concatenate([self.rows, other.rows]), offsets.astype(np.int64),
+                           self.projection)  # fmt: skip
 
 
 def coreset_size(n: int, coreset: float) -> int:
@@ -188,6 +200,9 @@ def memory_scores(
     # Only the memories the queries read are scaled (float32, as the queries).
     local = memory.take(needed)
     rows = scale_descriptors(local.rows, scaling)
+    if memory.projection is not None:  # the learned metric: both sides through the network
+        rows = np.asarray(project(memory.projection, rows))
+        x = project(memory.projection, x) * jnp.asarray(mask)[..., None]
     where = {int(p): i for i, p in enumerate(needed)}
     parts = [
         np.concatenate([np.arange(local.offsets[where[int(p)]], local.offsets[where[int(p)] + 1])
