@@ -38,37 +38,36 @@ from placechange_jax.runtime.files import write_json
 # evaluated on it: (overrides naming the scorer, [nuisance overrides ...]).
 RULES = {
     "off": ["nuisance=off"],
-    "default": [],
-    "cap0.3": ["nuisance.max_drop=0.3"],
-    "cap0.5": ["nuisance.max_drop=0.5"],
-    "cap0.7": ["nuisance.max_drop=0.7"],
+    "default": [],  # the soft rule at nuisance.weight=0.5
+    "soft0.25": ["nuisance.weight=0.25"],
+    "soft1": ["nuisance.weight=1.0"],
+    "decision": ["nuisance.drop=decision"],  # capped at nuisance.max_drop=0.7
+    "cap0.3": ["nuisance.drop=decision", "nuisance.max_drop=0.3"],
+    "cap0.5": ["nuisance.drop=decision", "nuisance.max_drop=0.5"],
     "tn10": ["nuisance.drop=percent", "nuisance.tn=10"],
     "tn30": ["nuisance.drop=percent", "nuisance.tn=30"],
     "tn50": ["nuisance.drop=percent", "nuisance.tn=50"],
-    "soft0.25": ["nuisance.drop=soft", "nuisance.weight=0.25"],
-    "soft0.5": ["nuisance.drop=soft", "nuisance.weight=0.5"],
-    "soft1": ["nuisance.drop=soft", "nuisance.weight=1.0"],
 }
 SCORERS = {  # in the order they run: the cheapest and most telling first
     "memory": (["anomaly=memory"], list(RULES)),
-    "svm": (["anomaly=other_places"], ["off", "default", "cap0.5", "soft0.5"]),
-    "fused": (["anomaly=fused"], ["off", "default", "cap0.5", "soft0.5"]),
-    "memory_k3": (["anomaly=memory", "anomaly.k=3"], ["off", "default", "cap0.5", "soft0.5"]),
+    "svm": (["anomaly=other_places"], ["off", "default", "decision"]),
+    "fused": (["anomaly=fused"], ["off", "default", "decision"]),
+    "memory_k3": (["anomaly=memory", "anomaly.k=3"], ["off", "default", "decision"]),
     "memory_c10": (
         ["anomaly=memory", "anomaly.coreset=0.1"],
-        ["off", "default", "cap0.5", "soft0.5"],
+        ["off", "default", "decision"],
     ),
     "memory_nb": (
         ["anomaly=memory", "anomaly.scope=neighbours"],
-        ["off", "default", "cap0.5", "soft0.5"],
+        ["off", "default", "decision"],
     ),
     "memory_c25": (
         ["anomaly=memory", "anomaly.coreset=0.25"],
-        ["off", "default", "cap0.5", "soft0.5"],
+        ["off", "default", "decision"],
     ),
     "memory_learned": (
         ["anomaly=memory", "anomaly.projection=learned"],
-        ["off", "default", "cap0.5", "soft0.5"],
+        ["off", "default", "decision"],
     ),
 }
 PAPER_BASELINE = ["experiment=paper", "row=baseline"]  # Table A's baseline (its own banks)

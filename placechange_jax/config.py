@@ -161,8 +161,9 @@ class NuisanceConfig:
     tn: float = 30.0  # percent of query features dropped as nuisance, in [0, 100)
     # Query-time rule: percent = drop the top Tn % (the paper) | decision = drop score > 0 |
     # soft = drop nothing, rank by the standardised change score less `weight` x the
-    # standardised nuisance score (docs/design.md §3.17).
-    drop: str = "decision"
+    # standardised nuisance score (docs/design.md §3.17; chosen on the validation cities and
+    # TSUNAMI pairs 0-49, README "The place memory").
+    drop: str = "soft"
     # decision only: never drop more than this share of a query's features (1 = no cap; 0.7 was
     # chosen on the validation cities, README "The place memory").
     max_drop: float = 0.7

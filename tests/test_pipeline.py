@@ -222,7 +222,7 @@ def stages(home) -> _Stages:
         "features.progress": False, "experiment.figures": False,
         "output_dir": str(home / "defaults")})  # fmt: skip
     assert (cfg.upd.name, cfg.nuisance.positives, cfg.nuisance.drop) == (
-        "baseline", "unmatched", "decision")  # fmt: skip
+        "baseline", "unmatched", "soft")  # fmt: skip
     with_experience = replace(cfg, **{"nuisance.positives": "farthest_experience"})
     inputs = pipeline.load_inputs(with_experience)
     feats = pipeline.extract_features(with_experience, inputs)
@@ -300,21 +300,29 @@ def _survivors(stages, banks=None, **changes):
 
 def test_each_query_option_changes_the_survivors(stages):
     """The query stage's options on one pair of banks: the nuisance rule, Tn, the decision
-    rule's cap and the stage off change which features survive; the selection the place."""
-    n, decision, _ = _survivors(stages)
+    rule's cap and the stage off change which features survive (the soft rule, the default,
+    how they rank); the selection the place."""
+    n, decision, _ = _survivors(stages, **{"nuisance.drop": "decision"})
     assert (decision <= n).all()
     _, tn10, _ = _survivors(stages, **{"nuisance.drop": "percent", "nuisance.tn": 10.0})
     _, tn50, _ = _survivors(stages, **{"nuisance.drop": "percent", "nuisance.tn": 50.0})
     assert (tn10 >= tn50).all() and tn10.sum() > tn50.sum()
     assert (np.abs(tn10 - 0.9 * n) <= 1).all() and (np.abs(tn50 - 0.5 * n) <= 1).all()
     assert not np.array_equal(decision, tn10) or not np.array_equal(decision, tn50)
-    _, capped, _ = _survivors(stages, **{"nuisance.max_drop": 0.1})
+    _, capped, _ = _survivors(stages, **{"nuisance.drop": "decision", "nuisance.max_drop": 0.1})
     assert (capped >= decision).all() and (capped >= np.floor(0.9 * n)).all()
     # the stage off: no nuisance bank is trained (pipeline.uses_nuisance), nothing is dropped
     assert not pipeline.uses_nuisance(replace(stages.cfg, **{"nuisance.enabled": False}))
-    _, off, _ = _survivors(stages, stages.banks._replace(nuisance=None),
-                           **{"nuisance.enabled": False})  # fmt: skip
+    _, off, off_stage = _survivors(stages, stages.banks._replace(nuisance=None),
+                                   **{"nuisance.enabled": False})  # fmt: skip
     np.testing.assert_array_equal(off, n)
+    # the soft rule keeps every feature but ranks likely nuisances lower: other ranks than off,
+    # and more so at a larger weight
+    _, soft, soft_stage = _survivors(stages)
+    _, _, heavy = _survivors(stages, **{"nuisance.weight": 2.0})
+    np.testing.assert_array_equal(soft, n)
+    r_off, r_soft = off_stage.result["rank"], soft_stage.result["rank"]
+    assert not np.array_equal(r_off, r_soft) and not np.array_equal(r_soft, heavy.result["rank"])
     pose = _survivors(stages)[2].batch.place
     random = _survivors(stages, **{"selection.name": "random", "selection.seed": 3})[2].batch.place
     assert not np.array_equal(np.asarray(pose), np.asarray(random))
@@ -464,6 +472,8 @@ def test_features_workers_zero_is_every_core_in_every_app(tmp_path, monkeypatch)
      ({"enabled": True, "drop": "decision", "tn": 30.0, "max_drop": 0.2}, True,
       "decision (score > 0, at most 20 %)"),
      ({"enabled": True, "drop": "percent", "tn": 30.0}, True, "top 30 %"),
+     ({"enabled": True, "drop": "soft", "tn": 30.0, "weight": 0.5}, True,
+      "soft (ranked by change - 0.5 x nuisance, nothing dropped)"),
      ({"enabled": True, "drop": "percent", "tn": 0.0}, False, "off"),  # no bank trained
      ({"enabled": False, "drop": "decision", "tn": 0.0}, False, "off")],
 )  # fmt: skip

@@ -355,7 +355,7 @@ def test_strided_anomaly_sets_do_not_depend_on_the_seed(mining):
 def test_nuisance_and_sampling_settings_are_validated(key, value):
     defaults = validate(Config())  # the validated defaults (experiment=paper pins the paper's)
     assert (defaults.nuisance.positives, defaults.nuisance.matcher, defaults.nuisance.drop) == (
-        "unmatched", "ratio", "decision",
+        "unmatched", "ratio", "soft",
     )  # fmt: skip
     assert defaults.classifier.sampling == "strided"
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):

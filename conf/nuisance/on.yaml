@@ -1,10 +1,11 @@
-# Nuisance predictor on: drop the query features its place's predictor calls nuisance.
-# Every default below is the paper's nuisance predictor but `positives`, `matcher` and `drop`,
+# Nuisance predictor on: its place's predictor scores every query feature as nuisance or not;
+# the drop rule uses the score (default: ranks likely nuisances lower, drops nothing). Every
+# default below is the paper's nuisance predictor but `positives`, `matcher` and `drop`,
 # chosen on the validation cities (README, "The nuisance stage"); `experiment=paper` pins the
 # paper's farthest_experience positives, mutual-NN matcher and top-Tn % rule.
 enabled: true
 tn: 30.0  # drop=percent only
-drop: decision  # decision (drop features with nuisance score > 0) | percent (the paper: top Tn %) | soft (drop nothing, rank lower)
+drop: soft  # soft (drop nothing, rank lower; chosen on validation) | decision (drop features with nuisance score > 0) | percent (the paper: top Tn %)
 max_drop: 0.7  # decision: never drop more than 70 % of a query's features (chosen on validation)
 weight: 0.5  # soft: rank by the standardised change score less weight x the standardised nuisance score
 matcher: ratio  # ratio (mutual NN + Lowe's test both sides) | mutual (the paper) | track (>= min_track frames)
