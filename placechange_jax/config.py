@@ -27,6 +27,9 @@ from omegaconf import OmegaConf
 
 from placechange_jax.errors import PlacechangeError
 
+# The query-time nuisance rules (docs/design.md §3.17; evaluation.queries applies them).
+DROP_RULES = ("percent", "decision", "soft")
+
 __all__ = [
     "AnomalyConfig",
     "ClassifierConfig",
@@ -434,8 +437,6 @@ def _validate_compute(m: ComputeConfig) -> None:
 
 def _validate_nuisance(n: NuisanceConfig) -> None:
     """The nuisance stage's choices (drop rule, matcher, positives) and their numbers."""
-    from placechange_jax.evaluation.queries import DROP_RULES
-
     if n.drop not in DROP_RULES:
         _fail("nuisance.drop", n.drop, f"expected {' | '.join(DROP_RULES)}")
     if not n.weight >= 0:

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from placechange_jax.config import ConfigError
+from placechange_jax.config import DROP_RULES, ConfigError
 from placechange_jax.data.queries import Queries
 from placechange_jax.data.sequence import Sequence
 from placechange_jax.evaluation import metrics
@@ -75,9 +75,6 @@ def query_batch(
         queries.frames, queries.refs, place, x, padded.mask, xy, boxes, box_mask,
         inside, padded.keypoints[..., 2], gt_masks,
     )  # fmt: skip
-
-
-DROP_RULES = ("percent", "decision", "soft")
 
 
 def nuisance_filter(
