@@ -78,10 +78,14 @@ def pooled(jobs: list[dict], get) -> float:
 
 
 def write_tables(sweep: Path, results: dict[str, list[dict]], out: Path) -> list[dict]:
-    paired = {e["row"]: e for e in report.build_report(report.find_runs([sweep]), ref="baseline")}
+    runs = report.find_runs([sweep])
+    # rows are named by their overrides: "tn30", or "tn30 anomaly.scorer=memory" with extra ones
+    by_row = {r: next(n for n in {x.row for x in runs} if n.split()[0] == r) for r in results}
+    entries = report.build_report(runs, ref=by_row["baseline"])
+    paired = {e["row"]: e for e in entries}
     table = []
     for row, label, paper, paper_svms in ROWS:
-        e, jobs = paired[row], results[row]
+        e, jobs = paired[by_row[row]], results[row]
         table.append({
             "row": row, "method": label,
             **{k: e.get(k) for k in (
