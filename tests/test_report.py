@@ -165,6 +165,13 @@ def test_row_names_keep_method_overrides_and_groups_keep_the_dataset():
     assert group_key(["dataset.pairs=0:50"], one) != group_key(["dataset.pairs=50:100"], two)
     # an override that does not change the sequence (its size named or not) still pairs
     assert group_key(["dataset.size=default"], one) == group_key([], one)
+    # a run that loads the city's own experience (city + 100) pairs with one that loads none;
+    # another experience city is another group
+    city = {"sequence": "city-s3", "city_seed": 3}
+    runs = [{"dataset": {**city, "experience_seed": e}, "settings": {"seed": 0}}
+            for e in (103, None, 7)]  # fmt: skip
+    assert group_key([], runs[0]) == group_key([], runs[1]) != group_key([], runs[2])
+    assert group_key(["dataset.experience_seed=7"], runs[1]) == group_key([], runs[2])
 
 
 def test_settings_that_do_not_change_results_stay_out_of_row_names(tmp_path):

@@ -134,18 +134,25 @@ def config_name(overrides: list[str] | None, fallback: str) -> str:
 
 def group_key(overrides: list[str] | None, summary: dict) -> str:
     """The dataset's sequence name (it names the images, so a PCD split or another size is
-    another sequence) and the seed-like values (summary first, then overrides)."""
+    another sequence) and the seed-like values (summary first, then overrides).
+
+    The experience city counts only where it is not the city's own (``city_seed + 100``): a run
+    that loads no experience (unmatched positives, nuisance off) answers the same queries as
+    one that loads the default experience, and the two must pair.
+    """
     given = dict(_split(o) for o in overrides or [])
+    data = summary.get("dataset", {})
     found = {
         "seed": summary.get("settings", {}).get("seed"),
-        "dataset.city_seed": summary.get("dataset", {}).get("city_seed"),
-        "dataset.experience_seed": summary.get("dataset", {}).get("experience_seed"),
+        "dataset.city_seed": data.get("city_seed"),
+        "dataset.experience_seed": data.get("experience_seed"),
     }
-    parts = [str(summary.get("dataset", {}).get("sequence", ""))]
-    for key in SEED_KEYS:
-        value = found[key] if found[key] is not None else given.get(key)
-        if value is not None:
-            parts.append(f"{key}={value}")
+    value = {k: found[k] if found[k] is not None else given.get(k) for k in SEED_KEYS}
+    city, experience = value["dataset.city_seed"], value["dataset.experience_seed"]
+    if city is not None and experience is not None and int(experience) == int(city) + 100:
+        value["dataset.experience_seed"] = None  # the city's own experience: implied by city
+    parts = [str(data.get("sequence", ""))]
+    parts += [f"{k}={value[k]}" for k in SEED_KEYS if value[k] is not None]
     return ",".join(parts)
 
 
