@@ -1,6 +1,7 @@
 """Table A, Table B and Fig. E of the paper on synthetic cities, paired against the baseline.
 
     python -m experiments.table_a [--cities 0,1,2,3,4] [--out experiments/results/table_a] [--collect DIR]
+        [--pair-with SWEEP]
 
 About 25 min on 2 cores for 11 rows x 5 cities once each city's features are cached (a cold
 city adds ~2 min of generation and extraction, and its first job ~1 min of matching). Runs one
@@ -11,7 +12,8 @@ query against the baseline, 95 % bootstrap CI of the mean-rank gain resampling q
 each city, Wilcoxon p — into ``table_a.md`` / ``table_a.csv`` / ``table_a.json`` beside the
 paper's numbers, and plots ``fig_e.png`` (a: mean rank vs Tn with the baseline as a line;
 b: Tn x Ts curves; each point the mean over every city's queries). ``--collect DIR`` only
-re-collects an existing sweep directory. Tn in {10..50} is evaluated inside each job on its own
+re-collects an existing sweep directory; ``--pair-with SWEEP`` also pairs each row with the same
+row of another sweep (``paired.md``: e.g. the memory's rows against the SVM's). Tn in {10..50} is evaluated inside each job on its own
 banks (``experiment.tn_sweep``), which is how Fig. E is drawn without retraining.
 """
 
@@ -108,6 +110,38 @@ def write_tables(sweep: Path, results: dict[str, list[dict]], out: Path) -> list
     return table
 
 
+def write_paired(sweep: Path, twin: Path, out: Path) -> Path:
+    """Each row of ``sweep`` against the same row of the ``twin`` sweep (e.g. the SVM's), paired
+    by query, in rank and AP -> ``out/paired.md``."""
+    mine, theirs = (report.pool_rows(report.find_runs([d])) for d in (sweep, twin))
+    lines = [
+        f"# Table A: each row of `{sweep.parent.name}/{sweep.name}` against the same row of "
+        f"`{twin.parent.name}/{twin.name}`",
+        "",
+        "Paired by query; gain = 1 − mean(row)/mean(twin) for rank, mean(row)/mean(twin) − 1 for",
+        "AP, with its 95 % stratified bootstrap CI (queries resampled within each city).",
+        "",
+        "| row | twin rank | rank | rank gain [95 % CI] | twin AP | AP | AP gain [95 % CI] |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for row, *_ in ROWS:
+        a = next(r for n, r in mine.items() if n.split()[0] == row)
+        b = next(r for n, r in theirs.items() if n.split()[0] == row)
+        ma, mb = report.row_metrics(a), report.row_metrics(b)
+        cells = []
+        for metric in ("rank", "ap"):
+            c = report.compare(a, b, metric)
+            ci = f" [{_pct(c['ci_low'])}, {_pct(c['ci_high'])}]" if c["ci_low"] is not None else ""
+            cells.append(f"{_pct(c['gain']) or '—'}{ci}")
+        ap = ["—" if m["mean_ap"] is None else f"{m['mean_ap']:.3f}" for m in (mb, ma)]
+        lines.append(f"| {row} | {mb['mean_rank']:.2f} | {ma['mean_rank']:.2f} | {cells[0]} | "
+                     f"{ap[0]} | {ap[1]} | {cells[1]} |")  # fmt: skip
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "paired.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
 def _pct(v) -> str:
     return "" if v is None else f"{v:+.1%}"
 
@@ -187,6 +221,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("experiments/results/table_a"))
     ap.add_argument("--cities", default="0,1,2,3,4", help="dataset.city_seed values of the sweep")
     ap.add_argument("--collect", type=Path, default=None, help="only collect this sweep dir")
+    ap.add_argument("--pair-with", type=Path, default=None,
+                    help="another Table A sweep dir: pair each row with its twin there")  # fmt: skip
     ap.add_argument("overrides", nargs="*", help="extra Hydra overrides for every row")
     args = ap.parse_args()
     sweep = args.collect or (args.out / "sweep").absolute()
@@ -196,6 +232,8 @@ def main() -> None:
     write_tables(sweep, results, args.out)
     plot_fig_e(results, args.out)
     print((args.out / "table_a.md").read_text())
+    if args.pair_with is not None:
+        print(write_paired(sweep, args.pair_with.absolute(), args.out).read_text())
 
 
 if __name__ == "__main__":

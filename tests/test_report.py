@@ -243,3 +243,23 @@ def test_html_report_links_each_row_to_its_runs_pages(tmp_path, capsys):
     links = [r for r in p.refs if r.endswith(("report.html", "summary.json"))]
     assert len(links) == 4 and sum(r.endswith("summary.json") for r in links) == 1
     assert "report.png" in p.refs and {h["data-key"] for h in p.heads} >= {"mean_rank", "gain"}
+
+
+def test_table_a_pairs_each_row_with_its_twin_in_another_sweep(tmp_path):
+    from experiments import table_a
+
+    # two sweeps of every Table A row on two cities; the twin's rows carry an extra override
+    ranks = {r: ({1: 10 + i, 2: 20}, {1: 8, 2: 4 + i}) for i, (r, *_) in enumerate(table_a.ROWS)}
+    for sweep, extra, scale in (("svm", [], 1), ("mem", ["anomaly.scorer=memory"], 2)):
+        for row, per_city in ranks.items():
+            for c, rk in enumerate(per_city):
+                over = [f"row={row}", f"dataset.city_seed={c}", *extra]
+                _write_run(tmp_path / sweep / f"{row}_{c}", {f: v // scale for f, v in rk.items()},
+                           city=f"city-{c}", overrides=over)  # fmt: skip
+    text = table_a.write_paired(tmp_path / "mem", tmp_path / "svm", tmp_path / "out").read_text()
+    for row, (a, b) in ranks.items():
+        twin = np.array([*a.values(), *b.values()])
+        mine = twin // 2
+        line = next(x for x in text.splitlines() if x.startswith(f"| {row} |"))
+        gain = 1 - mine.mean() / twin.mean()  # every query halved: the gain a hand sum gives
+        assert f"| {twin.mean():.2f} | {mine.mean():.2f} | {gain:+.1%} [" in line, line
