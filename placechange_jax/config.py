@@ -25,10 +25,8 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 
-from placechange_jax.errors import PlacechangeError
-
-# The query-time nuisance rules (docs/design.md §3.17; evaluation.queries applies them).
-DROP_RULES = ("percent", "decision", "soft")
+from placechange_jax.errors import ConfigError
+from placechange_jax.names import CHOICES, FAMILIES, SIZES
 
 __all__ = [
     "AnomalyConfig",
@@ -48,10 +46,6 @@ __all__ = [
     "register_configs",
     "validate",
 ]
-
-
-class ConfigError(PlacechangeError, ValueError):
-    """An out-of-range or inconsistent setting; the message names the setting."""
 
 
 @dataclass(frozen=True)
@@ -300,13 +294,14 @@ def _fail(setting: str, value: Any, why: str) -> None:
     raise ConfigError(f"{setting}={value!r}: {why}")
 
 
+def _choice(setting: str, value: Any) -> None:
+    """Fails unless ``value`` is one of the names ``names.CHOICES`` lists for ``setting``."""
+    if value not in CHOICES[setting]:
+        _fail(setting, value, f"expected {' | '.join(CHOICES[setting])}")
+
+
 def validate(cfg: Config) -> Config:
     """Checks the ranges a type cannot express; returns ``cfg`` unchanged or raises ConfigError."""
-    # The registries' own names (imported here: config stays importable without JAX loaded).
-    from placechange_jax.predictors.families import FAMILIES
-    from placechange_jax.predictors.memory import SCOPES
-    from placechange_jax.predictors.projection import PROJECTIONS
-    from placechange_jax.predictors.scoring import SCORERS
 
     d, u, n, c, a, s = (
         cfg.dataset,
@@ -316,14 +311,12 @@ def validate(cfg: Config) -> Config:
         cfg.anomaly,
         cfg.selection,
     )
-    if d.name not in ("synthetic", "folder", "malaga", "pcd"):
-        _fail("dataset.name", d.name, "expected synthetic | folder | malaga | pcd")
-    if d.name in ("synthetic", "pcd") and d.size not in ("tiny", "default", "malaga"):
-        _fail("dataset.size", d.size, "expected tiny | default | malaga")
+    _choice("dataset.name", d.name)
+    if d.name in ("synthetic", "pcd") and d.size not in SIZES:
+        _fail("dataset.size", d.size, f"expected {' | '.join(SIZES)}")
     if d.name in ("folder", "malaga", "pcd") and not d.root:
         _fail("dataset.root", d.root, f"dataset={d.name} needs dataset.root=PATH")
-    if d.camera not in ("left", "right"):
-        _fail("dataset.camera", d.camera, "expected left | right")
+    _choice("dataset.camera", d.camera)
     if d.name == "pcd" and d.crops < 1:
         _fail("dataset.crops", d.crops, "must be >= 1")
     if d.name == "pcd" and not 0 < d.crop_width <= 1:
@@ -334,8 +327,7 @@ def validate(cfg: Config) -> Config:
         _fail("dataset.max_ref_dist_m", d.max_ref_dist_m, "must be > 0")
     if d.n_queries < 1:
         _fail("dataset.n_queries", d.n_queries, "must be >= 1")
-    if cfg.features.lcf.extractor not in ("dense_sift", "vgg16"):
-        _fail("features.lcf.extractor", cfg.features.lcf.extractor, "expected dense_sift | vgg16")
+    _choice("features.lcf.extractor", cfg.features.lcf.extractor)
     if cfg.features.lcf.extractor == "vgg16" and not cfg.features.lcf.weights:
         _fail("features.lcf.weights", None, "the vgg16 extractor needs a local .npz weights file")
     if cfg.features.sift.image_scale <= 0:
@@ -344,8 +336,7 @@ def validate(cfg: Config) -> Config:
         _fail("features.workers", cfg.features.workers, "must be >= 0 (0 = number of cores)")
     if cfg.features.chunk_size < 1:
         _fail("features.chunk_size", cfg.features.chunk_size, "must be >= 1")
-    if u.name not in ("baseline", "time", "appearance"):
-        _fail("upd.name", u.name, "expected baseline | time | appearance")
+    _choice("upd.name", u.name)
     if u.chunk < 1:
         _fail("upd.chunk", u.chunk, "must be >= 1")
     if u.num_places is not None and u.num_places < 1:
@@ -361,42 +352,34 @@ def validate(cfg: Config) -> Config:
     if not 0 <= n.tn < 100:
         _fail("nuisance.tn", n.tn, "Tn is a percentage in [0, 100)")
     _validate_nuisance(n)
-    if c.family not in FAMILIES:
-        _fail("classifier.family", c.family, f"expected {' | '.join(FAMILIES)}")
+    _choice("classifier.family", c.family)
     if cfg.nuisance.family not in (None, *FAMILIES):
         _fail("nuisance.family", cfg.nuisance.family, f"expected {' | '.join(FAMILIES)} (or null)")
-    if c.loss not in ("hinge", "squared_hinge"):
-        _fail("classifier.loss", c.loss, "expected hinge | squared_hinge")
+    _choice("classifier.loss", c.loss)
     if c.c is not None and not c.c > 0:
         _fail("classifier.c", c.c, "C must be > 0 (or null for SVMlight's default)")
-    if c.scaling not in ("l2", "rootsift", "none"):
-        _fail("classifier.scaling", c.scaling, "expected l2 | rootsift | none")
+    _choice("classifier.scaling", c.scaling)
     if c.steps < 1:
         _fail("classifier.steps", c.steps, "must be >= 1")
     if c.threads < 0:
         _fail("classifier.threads", c.threads, "must be >= 0 (0 = one per core)")
     if c.c_points is not None and c.c_points < 1:
         _fail("classifier.c_points", c.c_points, "expected null or a number of points >= 1")
-    if c.sampling not in ("seeded", "strided"):
-        _fail("classifier.sampling", c.sampling, "expected seeded | strided")
+    _choice("classifier.sampling", c.sampling)
     if c.place_chunk < 1 or c.max_points < 2:
         _fail(
             "classifier.place_chunk/max_points",
             (c.place_chunk, c.max_points),
             "must be >= 1 / >= 2",
         )
-    if a.mining not in ("other_places", "farthest"):
-        _fail("anomaly.mining", a.mining, "expected other_places | farthest")
-    if a.scorer not in SCORERS:
-        _fail("anomaly.scorer", a.scorer, f"expected {' | '.join(SCORERS)}")
+    _choice("anomaly.mining", a.mining)
+    _choice("anomaly.scorer", a.scorer)
     if not 0 < a.coreset <= 1:
         _fail("anomaly.coreset", a.coreset, "a share of each place's features, in (0, 1]")
     if a.k < 1:
         _fail("anomaly.k", a.k, "must be >= 1")
-    if a.scope not in SCOPES:
-        _fail("anomaly.scope", a.scope, f"expected {' | '.join(SCOPES)}")
-    if a.projection not in PROJECTIONS:
-        _fail("anomaly.projection", a.projection, f"expected {' | '.join(PROJECTIONS)}")
+    _choice("anomaly.scope", a.scope)
+    _choice("anomaly.projection", a.projection)
     if a.projection_dim < 1 or a.projection_steps < 1:
         _fail(
             "anomaly.projection_dim/projection_steps",
@@ -405,8 +388,7 @@ def validate(cfg: Config) -> Config:
         )
     if not a.ratio > 0:
         _fail("anomaly.ratio", a.ratio, "must be > 0")
-    if s.name not in ("pose", "random"):
-        _fail("selection.name", s.name, "expected pose | random")
+    _choice("selection.name", s.name)
     for tn in cfg.experiment.tn_sweep:
         if not 0 <= tn < 100:
             _fail("experiment.tn_sweep", tn, "every Tn is a percentage in [0, 100)")
@@ -419,8 +401,7 @@ def validate(cfg: Config) -> Config:
 
 def _validate_compute(m: ComputeConfig) -> None:
     """Sharding mode and the jax.distributed settings (each optional: null = auto-detected)."""
-    if m.shard not in ("auto", "on", "off"):
-        _fail("compute.shard", m.shard, "expected auto | on | off")
+    _choice("compute.shard", m.shard)
     if m.max_bytes is not None and m.max_bytes < 1:
         _fail(
             "compute.max_bytes", m.max_bytes, "must be >= 1 byte (or null for 1/4 of free memory)"
@@ -437,12 +418,10 @@ def _validate_compute(m: ComputeConfig) -> None:
 
 def _validate_nuisance(n: NuisanceConfig) -> None:
     """The nuisance stage's choices (drop rule, matcher, positives) and their numbers."""
-    if n.drop not in DROP_RULES:
-        _fail("nuisance.drop", n.drop, f"expected {' | '.join(DROP_RULES)}")
+    _choice("nuisance.drop", n.drop)
     if not n.weight >= 0:
         _fail("nuisance.weight", n.weight, "the nuisance score's weight must be >= 0")
-    if n.matcher not in ("mutual", "ratio", "track"):
-        _fail("nuisance.matcher", n.matcher, "expected mutual | ratio | track")
+    _choice("nuisance.matcher", n.matcher)
     if not 0 < n.max_drop <= 1:
         _fail("nuisance.max_drop", n.max_drop, "a share of a query's features, in (0, 1]")
     if not 0 < n.ratio <= 1:
@@ -453,11 +432,7 @@ def _validate_nuisance(n: NuisanceConfig) -> None:
         _fail("nuisance.ratio_test", n.ratio_test, "Lowe's ratio must lie in (0, 1] (or null)")
     if n.ratio_test is not None and n.matcher == "ratio":
         _fail("nuisance.ratio_test", n.ratio_test, "matcher=ratio uses nuisance.ratio instead")
-    if n.positives not in ("farthest_experience", "unmatched", "random_experience"):
-        _fail(
-            "nuisance.positives", n.positives,
-            "expected farthest_experience | unmatched | random_experience",
-        )  # fmt: skip
+    _choice("nuisance.positives", n.positives)
     if n.max_negatives < 1:
         _fail("nuisance.max_negatives", n.max_negatives, "must be >= 1")
     if n.max_experience < 1:

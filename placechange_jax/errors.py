@@ -21,7 +21,22 @@ import sys
 from collections.abc import Callable
 from typing import Any, TypeVar
 
-__all__ = ["EXIT_STATUS", "PlacechangeError", "job_boundary", "one_line", "script_boundary"]
+__all__ = [
+    "EXIT_STATUS",
+    "BankDamaged",
+    "BankError",
+    "ConfigError",
+    "DatasetError",
+    "DistributedError",
+    "FeatureError",
+    "PipelineError",
+    "PlacechangeError",
+    "QueriesCsvError",
+    "ReportError",
+    "job_boundary",
+    "one_line",
+    "script_boundary",
+]
 
 EXIT_STATUS = 2  # a reported error (bad input or setting); 1 stays Python's "crashed"
 
@@ -32,6 +47,42 @@ _jobs: dict[str, Any] = {"run": 0, "failed": []}  # Hydra jobs of this process; 
 
 class PlacechangeError(Exception):
     """Base of the project's own errors: bad input or settings, the message names which."""
+
+
+class ConfigError(PlacechangeError, ValueError):
+    """An out-of-range or inconsistent setting; the message names the setting."""
+
+
+class DatasetError(PlacechangeError, ValueError):
+    """Bad dataset input; the message names the file, row, column or frame."""
+
+
+class FeatureError(PlacechangeError, ValueError):
+    """Feature extraction failed; the message names the file, frame or setting."""
+
+
+class PipelineError(PlacechangeError, RuntimeError):
+    """A stage cannot go on (empty place, no queries ...); the message says which and why."""
+
+
+class BankError(PlacechangeError, RuntimeError):
+    """A missing, half-written or inconsistent checkpoint; the message names the path."""
+
+
+class BankDamaged(BankError):
+    """A bank file that cannot be read as written (truncated, emptied, its bytes corrupted)."""
+
+
+class QueriesCsvError(PlacechangeError, ValueError):
+    """A ``queries.csv`` that cannot be read; the message names the file, line and column."""
+
+
+class ReportError(PlacechangeError, ValueError):
+    """Bad report input; the message names the folder, file, row or setting."""
+
+
+class DistributedError(PlacechangeError, RuntimeError):
+    """``jax.distributed`` could not start; the message names the ``compute.*`` settings."""
 
 
 def full_error() -> bool:

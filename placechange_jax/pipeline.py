@@ -33,7 +33,7 @@ from placechange_jax.config import ClassifierConfig, Config, ConfigError, valida
 from placechange_jax.data import experience_seed, load_dataset
 from placechange_jax.data.queries import Queries, select_queries
 from placechange_jax.data.sequence import Sequence
-from placechange_jax.errors import PlacechangeError
+from placechange_jax.errors import PipelineError
 from placechange_jax.evaluation import QueryBatch, evaluate_queries, query_batch
 from placechange_jax.features import (
     LCFGrid,
@@ -68,10 +68,6 @@ __all__ = [
 ]
 
 console = Console(stderr=True)
-
-
-class PipelineError(PlacechangeError, RuntimeError):
-    """A stage cannot go on (empty place, no queries ...); the message says which and why."""
 
 
 def with_output_dir(cfg: Config, output_dir: str | Path) -> Config:

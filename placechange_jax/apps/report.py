@@ -31,7 +31,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from placechange_jax.errors import PlacechangeError, script_boundary
+from placechange_jax.errors import ReportError, script_boundary
 from placechange_jax.outputs.writers import QueriesCsvError, read_queries_csv
 
 __all__ = [
@@ -52,10 +52,6 @@ __all__ = [
 SEED_KEYS = ("seed", "dataset.city_seed", "dataset.experience_seed")
 LOWER_IS_BETTER = {"rank": True, "ap": False, "auroc": False}
 N_BOOT = 10_000
-
-
-class ReportError(PlacechangeError, ValueError):
-    """Bad report input; the message names the folder, file, row or setting."""
 
 
 class RunDir(NamedTuple):

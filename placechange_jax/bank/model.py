@@ -22,7 +22,7 @@ import numpy as np
 
 from placechange_jax.config import Config
 from placechange_jax.data.sequence import Sequence
-from placechange_jax.errors import PlacechangeError
+from placechange_jax.errors import BankError
 from placechange_jax.features.extract import extract_lcf
 from placechange_jax.features.lcf import frame_size, lcf_grid_shape, lcf_identity, lcf_images
 from placechange_jax.features.sift import sift_identity
@@ -36,10 +36,6 @@ SIFT_DIM = 128  # OpenCV SIFT descriptors: the dimension of banks written before
 
 # ClassifierBank.meta entries that hold one value per place (sliced and joined with the places).
 _PER_PLACE_META = ("sizes", "objective")
-
-
-class BankError(PlacechangeError, RuntimeError):
-    """A missing, half-written or inconsistent checkpoint; the message names the path."""
 
 
 class PlaceIndex(NamedTuple):

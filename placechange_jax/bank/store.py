@@ -37,6 +37,7 @@ from placechange_jax.bank.model import (
     _check_loaded,
     family_of,
 )
+from placechange_jax.errors import BankDamaged
 from placechange_jax.predictors.families import ClassifierFamily
 from placechange_jax.predictors.memory import PlaceMemory
 from placechange_jax.runtime.files import atomic_dir, atomic_write, write_json
@@ -155,10 +156,6 @@ def _quiet_late_reads() -> None:
 
 
 # ----------------------------------------------------------------------------- damaged files
-
-
-class BankDamaged(BankError):
-    """A bank file that cannot be read as written (truncated, emptied, its bytes corrupted)."""
 
 
 def _why(err: BaseException) -> str:

@@ -2,10 +2,6 @@
 
 from __future__ import annotations
 
-from placechange_jax.errors import PlacechangeError
+from placechange_jax.errors import DatasetError
 
 __all__ = ["DatasetError"]
-
-
-class DatasetError(PlacechangeError, ValueError):
-    """Bad dataset input; the message names the file, row, column or frame."""

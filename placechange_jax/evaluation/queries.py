@@ -15,11 +15,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from placechange_jax.config import DROP_RULES, ConfigError
 from placechange_jax.data.queries import Queries
 from placechange_jax.data.sequence import Sequence
+from placechange_jax.errors import ConfigError
 from placechange_jax.evaluation import metrics
 from placechange_jax.features import SiftFeatures, pad_frames
+from placechange_jax.names import DROP_RULES
 from placechange_jax.predictors.scaling import scale_descriptors
 from placechange_jax.predictors.scoring import standardise
 

@@ -44,7 +44,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from placechange_jax.data.sequence import Sequence
-from placechange_jax.errors import PlacechangeError
+from placechange_jax.errors import FeatureError
 from placechange_jax.runtime.files import atomic_path, atomic_write, write_json
 
 __all__ = [
@@ -71,10 +71,6 @@ FORMAT_VERSION = 1
 SIFT_ARRAYS = ("descriptors", "keypoints", "offsets")
 LCF_ARRAYS = ("grid",)
 _CHUNK_RE = re.compile(r"^chunk_(\d{6})\.npz$")
-
-
-class FeatureError(PlacechangeError, ValueError):
-    """Feature extraction failed; the message names the file, frame or setting."""
 
 
 # ----------------------------------------------------------------------------------------------

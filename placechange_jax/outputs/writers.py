@@ -16,7 +16,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from placechange_jax.errors import PlacechangeError
+from placechange_jax.errors import QueriesCsvError
 
 __all__ = [
     "QUERY_COLUMNS",
@@ -33,10 +33,6 @@ QUERY_COLUMNS = ("frame", "image", "reference", "place", "n_features", "n_surviv
 TEXT_COLUMNS = ("image",)  # every other column of QUERY_COLUMNS holds a number
 
 console = Console(stderr=True)
-
-
-class QueriesCsvError(PlacechangeError, ValueError):
-    """A ``queries.csv`` that cannot be read; the message names the file, line and column."""
 
 
 def write_queries_csv(path: Path, images, batch, result: dict) -> None:

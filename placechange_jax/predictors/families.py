@@ -20,6 +20,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from placechange_jax.names import FAMILIES
 from placechange_jax.ops import svm
 
 
@@ -126,9 +127,6 @@ def mlp(hidden: int = 64, loss: str = "hinge") -> ClassifierFamily:
     return ClassifierFamily("mlp", init, apply, objective)
 
 
-FAMILIES = ("linear_svm", "mlp")
-
-
 def family_from(name: str, *, loss: str = "hinge", hidden: int = 64) -> ClassifierFamily:
     """The family called ``name`` with the ``classifier`` settings that shape it.
 
@@ -144,19 +142,3 @@ def family_from(name: str, *, loss: str = "hinge", hidden: int = 64) -> Classifi
     if name == "mlp":
         return mlp(hidden=hidden, loss=loss)
     raise ValueError(f"family={name!r}: expected {' | '.join(FAMILIES)}")
-
-
-def score_selected(apply: Callable, params: Any, x: jax.Array, place: jax.Array) -> jax.Array:
-    """Each query's features scored by the classifier of its selected place (traceable).
-
-    Args:
-      apply: the family's ``apply(params, x (F, D)) -> (F,)``.
-      params: params stacked on a leading (P,) place axis.
-      x: (Q, F, D) scaled query features.
-      place: (Q,) int selected place per query.
-
-    Returns:
-      (Q, F) scores, higher = positive class.
-    """
-    chosen = jax.tree.map(lambda leaf: leaf[place], params)  # (Q, ...) each query's place
-    return jax.vmap(apply)(chosen, x)  # (Q, F)

@@ -21,6 +21,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from placechange_jax.names import SCOPES
 from placechange_jax.ops.memory import kcenter_batch, knn_distances
 from placechange_jax.predictors.projection import project
 from placechange_jax.predictors.scaling import scale_descriptors
@@ -29,7 +30,6 @@ from placechange_jax.runtime.budget import per_chunk
 
 __all__ = ["SCOPES", "PlaceMemory", "build_memory", "coreset_size", "memory_scores"]
 
-SCOPES = ("place", "neighbours")
 _ROW_MULTIPLE = 256  # padded sizes (memory rows per place or query) round up to this: few shapes
 # k-centre selection runs on a fixed random projection of the scaled rows to this many dimensions
 # (PatchCore's speed-up: the greedy loop is memory-bound, 4x less to read per step at 128 -> 32).

@@ -24,11 +24,10 @@ import numpy as np
 import optax
 from flax import traverse_util
 
+from placechange_jax.names import PROJECTIONS
 from placechange_jax.predictors.scaling import scale_descriptors
 
 __all__ = ["PROJECTIONS", "Projection", "match_pairs", "project", "train_projection"]
-
-PROJECTIONS = ("none", "learned")
 
 
 class Projection(nn.Module):

@@ -15,14 +15,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from placechange_jax.predictors.families import ClassifierFamily, score_selected
+from placechange_jax.names import SCORERS
+from placechange_jax.ops.select import score_selected_jit
+from placechange_jax.predictors.families import ClassifierFamily
 from placechange_jax.predictors.memory import PlaceMemory, memory_scores
 from placechange_jax.predictors.train import ClassifierBank
 from placechange_jax.runtime.shard import score_sharded
 
 __all__ = ["SCORERS", "Scorer", "anomaly_scores", "score_queries", "standardise"]
-
-SCORERS = ("svm", "memory", "fused")
 
 
 class Scorer(NamedTuple):
@@ -47,9 +47,6 @@ class Scorer(NamedTuple):
         return self.name in ("svm", "fused")
 
 
-_score = jax.jit(score_selected, static_argnums=0)
-
-
 def score_queries(
     family: ClassifierFamily,
     bank: ClassifierBank,
@@ -72,7 +69,7 @@ def score_queries(
     """
     if shard:
         return score_sharded(family.apply, bank.params, x, place)
-    return _score(family.apply, bank.params, x, jnp.asarray(place))
+    return score_selected_jit(family.apply, bank.params, x, jnp.asarray(place))
 
 
 def standardise(scores, mask) -> np.ndarray:

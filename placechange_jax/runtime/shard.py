@@ -27,11 +27,11 @@ from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from placechange_jax.errors import PlacechangeError
-from placechange_jax.predictors.families import score_selected
+from placechange_jax.errors import DistributedError
+from placechange_jax.names import SHARD_MODES
+from placechange_jax.ops.select import score_selected_jit
 
 AXIS = "places"
-SHARD_MODES = ("auto", "on", "off")
 
 __all__ = [
     "AXIS",
@@ -44,10 +44,6 @@ __all__ = [
     "shard_places",
     "use_sharding",
 ]
-
-
-class DistributedError(PlacechangeError, RuntimeError):
-    """``jax.distributed`` could not start; the message names the ``compute.*`` settings."""
 
 
 def use_sharding(mode: str, n_devices: int | None = None) -> bool:
@@ -153,9 +149,6 @@ def shard_places(
     return _to_caller(out, n_places)
 
 
-_score = jax.jit(score_selected, static_argnums=0)
-
-
 def score_sharded(
     apply: Callable, params: Any, x: jax.Array, place: jax.Array, *, mesh: Mesh | None = None
 ) -> jax.Array:
@@ -178,7 +171,7 @@ def score_sharded(
     n_queries = x.shape[0]
     params = jax.tree.map(lambda a: _to_global(a, placed), pad_places(params, mesh.size))
     x, place = (_to_global(a, placed) for a in pad_places((x, place), mesh.size))
-    return _to_caller(_score(apply, params, x, place), n_queries)
+    return _to_caller(score_selected_jit(apply, params, x, place), n_queries)
 
 
 def initialize_distributed(compute: Any) -> bool:

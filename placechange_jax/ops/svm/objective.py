@@ -18,7 +18,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-LOSSES = ("hinge", "squared_hinge")
+from placechange_jax.names import LOSSES
 
 
 class SVMParams(NamedTuple):
