@@ -19,6 +19,7 @@ positives, mutual matcher, top Tn %, seeded sets); ``apps.hydra_app.paper_config
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -200,6 +201,16 @@ class AnomalyConfig:
     projection: str = "none"
     projection_dim: int = 32  # learned: output dimension
     projection_steps: int = 500  # learned: Adam steps (512 match pairs each)
+    # memory: the distance as is (none) or against the novelty the place shows of itself: each
+    # memory row's self-novelty is its distance to the place's rows from frames at least `gap`
+    # frames away; lof = LOF's reachability ratio over the k nearest rows | ratio = distance over
+    # the nearest rows' self-novelty | diff = distance less it (docs/design.md §7)
+    normalise: str = "none"
+    gap: int = 2
+    # memory: none | homography | fundamental — only map rows whose keypoint the query's model to
+    # its reference frame maps within `radius` px of the feature count as "seen here"
+    geometry: str = "none"
+    radius: float = 24.0
 
 
 @dataclass(frozen=True)
@@ -380,6 +391,14 @@ def validate(cfg: Config) -> Config:
         _fail("anomaly.k", a.k, "must be >= 1")
     _choice("anomaly.scope", a.scope)
     _choice("anomaly.projection", a.projection)
+    _choice("anomaly.normalise", a.normalise)
+    _choice("anomaly.geometry", a.geometry)
+    if a.gap < 1:
+        _fail(
+            "anomaly.gap", a.gap, "frames between a memory row and the rows it is compared to: >= 1"
+        )
+    if not (math.isfinite(a.radius) and a.radius > 0):
+        _fail("anomaly.radius", a.radius, "a distance in pixels, > 0 and finite")
     if a.projection_dim < 1 or a.projection_steps < 1:
         _fail(
             "anomaly.projection_dim/projection_steps",
@@ -419,8 +438,8 @@ def _validate_compute(m: ComputeConfig) -> None:
 def _validate_nuisance(n: NuisanceConfig) -> None:
     """The nuisance stage's choices (drop rule, matcher, positives) and their numbers."""
     _choice("nuisance.drop", n.drop)
-    if not n.weight >= 0:
-        _fail("nuisance.weight", n.weight, "the nuisance score's weight must be >= 0")
+    if not (math.isfinite(n.weight) and n.weight >= 0):
+        _fail("nuisance.weight", n.weight, "the nuisance score's weight must be finite and >= 0")
     _choice("nuisance.matcher", n.matcher)
     if not 0 < n.max_drop <= 1:
         _fail("nuisance.max_drop", n.max_drop, "a share of a query's features, in (0, 1]")

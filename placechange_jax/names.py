@@ -26,6 +26,8 @@ MINING = ("other_places", "farthest")
 SCORERS = ("svm", "memory", "fused")  # anomaly.scorer: the change scorers
 SCOPES = ("place", "neighbours")  # anomaly.scope: which places' memory a query searches
 PROJECTIONS = ("none", "learned")
+NORMALISE = ("none", "lof", "ratio", "diff")  # anomaly.normalise: against the self-novelty
+GEOMETRY = ("none", "homography", "fundamental")  # anomaly.geometry: "seen here", not anywhere
 SELECTIONS = ("pose", "random")  # selection.name: the run's place selection
 POSE_MODES = ("frame", "mean", "keyframe")  # placechange-query's pose prior
 SHARD_MODES = ("auto", "on", "off")  # compute.shard
@@ -47,6 +49,8 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "anomaly.scorer": SCORERS,
     "anomaly.scope": SCOPES,
     "anomaly.projection": PROJECTIONS,
+    "anomaly.normalise": NORMALISE,
+    "anomaly.geometry": GEOMETRY,
     "selection.name": SELECTIONS,
     "compute.shard": SHARD_MODES,
 }

@@ -8,6 +8,10 @@ scope: place
 projection: none  # none | learned (a metric trained on the map's successive-frame matches)
 projection_dim: 32
 projection_steps: 500
+normalise: none  # none | lof | ratio | diff (against the place's own novelty)
+gap: 2  # frames between a memory row and the rows its self-novelty is measured on
+geometry: none  # none | homography | fundamental (seen here, not only seen)
+radius: 24.0  # px: how near the model must map a map row to the feature
 mining: other_places
 ratio: 1.0
 seed: ${seed}
