@@ -28,15 +28,17 @@ import numpy as np
 from omegaconf import OmegaConf
 
 from placechange_jax import bank as B
-from placechange_jax import evaluation
 from placechange_jax import pipeline as P
+from placechange_jax import ranking
 from placechange_jax.apps import bank as bank_cli
-from placechange_jax.apps import query as Q
 from placechange_jax.config import Config, _schema, validate
 from placechange_jax.data.queries import Queries
+from placechange_jax.evaluation import evaluate_queries
 from placechange_jax.outputs import writers
-from placechange_jax.predictors.scoring import Scorer, anomaly_scores
 from placechange_jax.predictors.sets import TrainingSets
+from placechange_jax.ranking import Rule, Scorer
+from placechange_jax.ranking.images import extract, extractors
+from placechange_jax.ranking.select import keyframe_places, pose_places, reference_places
 
 # ----------------------------------------------------------------------------- pure helpers
 
@@ -128,8 +130,8 @@ def run_config(bank: B.Bank) -> Config:
 
 def query_grids(bank: B.Bank, paths: list[Path]) -> np.ndarray:
     """(Q, G, C) LCF grids of the query images, extracted as ``placechange-query`` does."""
-    sift_cfg, lcf_cfg, size = Q.extractors(bank)
-    _, grids = Q.extract(paths, sift_cfg, lcf_cfg, size, progress=False)
+    sift_cfg, lcf_cfg, size = extractors(bank)
+    _, grids = extract(paths, sift_cfg, lcf_cfg, size, progress=False)
     return grids
 
 
@@ -138,37 +140,29 @@ def selections(bank: B.Bank, cfg: Config, qcsv: dict, grids: np.ndarray, own: np
     holding the query frame itself, where the map contains it), seeded random.
     """
     normalized = bool(bank.manifest["config"]["upd"]["normalized"])
-    nbnn = Q.keyframe_places(bank, grids, normalized).place
+    nbnn = keyframe_places(bank, grids, normalized).place
     others = np.asarray([
-        Q.keyframe_places(bank, grids[i : i + 1], normalized,
+        keyframe_places(bank, grids[i : i + 1], normalized,
                           np.setdiff1d(np.arange(bank.n_places), [own[i]])).place[0]
         for i in range(len(grids))
     ])  # fmt: skip
-    rand = evaluation.select_places(qcsv["reference"], bank.track.place, bank.n_places, "random",
+    rand = reference_places(qcsv["reference"], bank.track.place, bank.n_places, "random",
                                   cfg.selection.seed)  # fmt: skip
     return {"pose prior": qcsv["place"], "keyframe NBNN": nbnn, "NBNN not own": others,
             "random ref": rand}  # fmt: skip
 
 
 def rank_rows(bank: B.Bank, inputs: P.Inputs, feats: P.Features, qcsv: dict, chosen: dict):
-    """The rank metric of each selection with the run's banks, nuisance filter at its Tn."""
-    scaling = bank.manifest["scaling"]
+    """The rank metric of each selection with the run's banks and nuisance rule (``ranking``)."""
+    predictors = ranking.Predictors.of_bank(bank)
     queries = Queries(qcsv["frame"], qcsv["reference"], np.zeros(len(qcsv["frame"])))
-    batch = P.query_batch(inputs.seq, feats.sift, queries, qcsv["place"], scaling)
-    rule = bank.manifest["nuisance"]
-    tn, drop, max_drop = rule["tn"], rule["drop"], rule.get("max_drop", 1.0)
-    weight = rule.get("weight", 0.5)
+    batch = P.query_batch(inputs.seq, feats.sift, queries, qcsv["place"], predictors.scaling)
+    scorer = Scorer.of(B.scorer_entry(bank.manifest))  # the SVM bank, the memory or both
+    rule = Rule.of_manifest(bank.manifest["nuisance"])
     rows, ranks = {}, {}
     for name, place in chosen.items():
         b = batch._replace(place=np.asarray(place))
-        anomaly = anomaly_scores(  # the run's own scorer: the SVM bank, the memory or both
-            Scorer.of(B.scorer_entry(bank.manifest)), b.x, b.mask, b.place,
-            family=B.family_of(bank.manifest), bank=bank.anomaly, memory=bank.memory,
-            scaling=scaling, source=bank.places.source,
-        )  # fmt: skip
-        nuisance = None if bank.nuisance is None else B.score_queries(
-            B.family_of(bank.manifest, "nuisance"), bank.nuisance, b.x, b.place)  # fmt: skip
-        res = P.evaluate_queries(b, anomaly, nuisance, tn, drop, max_drop, weight)
+        res = evaluate_queries(b, ranking.rank(scorer, rule, predictors, b.x, b.mask, b.place))
         rows[name], ranks[name] = res["metrics"], np.asarray(res["rank"])
     return rows, ranks
 
@@ -197,7 +191,7 @@ def place_recognition(run: Path) -> dict[str, Any]:
         rows[name] = {**recognition(place, qcsv["place"], own[qcsv["frame"]]),
                       "near": float(at.mean()), **rows[name]}  # fmt: skip
     # placechange-query's own pose prior (positions given: the nearest map pose) on these queries
-    query_pose = {m: recognition(Q.pose_places(bank, inputs.seq.xy[qcsv["frame"]], m).place,
+    query_pose = {m: recognition(pose_places(bank, inputs.seq.xy[qcsv["frame"]], m).place,
                                  qcsv["place"], own[qcsv["frame"]])
                   for m in ("frame", "mean", "keyframe")}  # fmt: skip
     grid_check = None

@@ -27,11 +27,13 @@ import numpy as np
 from omegaconf import OmegaConf
 
 from placechange_jax import pipeline as P
+from placechange_jax import ranking
 from placechange_jax.apps.hydra_app import compose_config
 from placechange_jax.config import Config, register_configs
-from placechange_jax.evaluation import evaluate_queries, query_batch, select_places
+from placechange_jax.evaluation import evaluate_queries, query_batch
 from placechange_jax.outputs.writers import write_queries_csv
-from placechange_jax.predictors.scoring import Scorer, anomaly_scores, standardise
+from placechange_jax.ranking import Rule, Scorer
+from placechange_jax.ranking.select import reference_places
 from placechange_jax.runtime.files import write_json
 
 # The memory's options (one anomaly-score computation each) and, for each, the nuisance rules
@@ -105,13 +107,15 @@ def study_city(city: int, extra: list[str], out: Path, only: set[str] | None) ->
     feats = P.extract_features(cfg, inputs)
     places = P.discover_places(cfg, inputs, feats)
     family, nb = _banks(cfg, inputs, feats, places, key)
-    place = select_places(inputs.queries.refs, places.of_frame, places.table.n_places,
-                          cfg.selection.name, cfg.selection.seed)  # fmt: skip
+    place = reference_places(inputs.queries.refs, places.of_frame, places.table.n_places,
+                             cfg.selection.name, cfg.selection.seed)  # fmt: skip
     batch = query_batch(inputs.seq, feats.sift, inputs.queries, np.asarray(place),
                         cfg.classifier.scaling)  # fmt: skip
-    nuisance = P.score_queries(P.make_family(cfg.classifier, cfg.nuisance.family), nb, batch.x,
-                               batch.place)  # fmt: skip
-    svm, memories, scored = None, {}, {}
+    scaling, nfam = cfg.classifier.scaling, P.make_family(cfg.classifier, cfg.nuisance.family)
+    nuisance = ranking.score(
+        Scorer("svm"), ranking.Predictors(scaling, nfam, nb), batch.x, batch.mask, batch.place
+    ).anomaly  # the nuisance bank's own scores
+    svm, memories, scores = None, {}, {}
     tag = f"{inputs.seq.name}-{city}"
     for name, (scorer_over, rules) in SCORERS.items():
         if only and name not in only:
@@ -122,30 +126,22 @@ def study_city(city: int, extra: list[str], out: Path, only: set[str] | None) ->
             svm = P.train_anomaly_bank(
                 scfg, family, inputs, feats, places, jax.random.fold_in(key, 2)
             )
-            scored["svm"] = anomaly_scores(Scorer("svm"), batch.x, batch.mask, batch.place,
-                                           family=family, bank=svm)  # fmt: skip
         built = (a.coreset, a.projection)
         if scorer.uses_memory and built not in memories:
             memories[built] = P.build_place_memory(scfg, inputs, feats, places)
-        mkey = (*built, a.k, a.scope)
-        if scorer.uses_memory and mkey not in scored:
-            scored[mkey] = anomaly_scores(Scorer("memory", a.k, a.scope), batch.x, batch.mask,
-                                          batch.place, memory=memories[built],
-                                          scaling=scfg.classifier.scaling)  # fmt: skip
-        if scorer.name == "svm":
-            anomaly = scored["svm"]
-        elif scorer.name == "memory":
-            anomaly = scored[mkey]
-        else:
-            anomaly = standardise(scored["svm"], batch.mask) + standardise(scored[mkey], batch.mask)
-        for rule in rules:
-            overrides = [*scorer_over, *RULES[rule]]
+        skey = (scorer, built)
+        if skey not in scores:  # one scoring per scorer and memory; every rule re-orders it
+            predictors = ranking.Predictors(scaling, family, svm, memories.get(built))
+            scores[skey] = ranking.score(scorer, predictors, batch.x, batch.mask, batch.place)
+        for rule_name in rules:
+            overrides = [*scorer_over, *RULES[rule_name]]
             rcfg = compose_config([*base, *overrides])
-            n = rcfg.nuisance
-            filt = nuisance if n.enabled else None
-            result = evaluate_queries(batch, anomaly, filt, n.tn if n.enabled else 0.0, n.drop,
-                                      n.max_drop, n.weight)  # fmt: skip
-            label = "_".join([name, rule])
+            with_nuisance = scores[skey]._replace(
+                nuisance=nuisance if rcfg.nuisance.enabled else None
+            )
+            ranked = ranking.order(with_nuisance, Rule.of_config(rcfg.nuisance), batch.mask)
+            result = evaluate_queries(batch, ranked)
+            label = "_".join([name, rule_name])
             _write(out / label / tag, [*overrides, *base], rcfg, inputs, batch, result)
             m = result["metrics"]
             print(f"{tag} {label:24s} rank {m['mean_rank']:7.1f} AP {m.get('mean_ap') or 0:.3f} "
@@ -159,12 +155,15 @@ def study_city(city: int, extra: list[str], out: Path, only: set[str] | None) ->
         pbank = P.train_anomaly_bank(
             pcfg, pfam, pinputs, feats, pplaces, jax.random.fold_in(key, 2)
         )
-        pplace = select_places(inputs.queries.refs, pplaces.of_frame, pplaces.table.n_places,
-                               pcfg.selection.name, pcfg.selection.seed)  # fmt: skip
+        pplace = reference_places(inputs.queries.refs, pplaces.of_frame,
+                                  pplaces.table.n_places, pcfg.selection.name,
+                                  pcfg.selection.seed)  # fmt: skip
         pbatch = query_batch(inputs.seq, feats.sift, inputs.queries, np.asarray(pplace),
                              pcfg.classifier.scaling)  # fmt: skip
-        anomaly = P.score_queries(pfam, pbank, pbatch.x, pbatch.place)
-        result = evaluate_queries(pbatch, anomaly, None, 0.0)
+        ranked = ranking.rank(Scorer("svm"), Rule.of_config(pcfg.nuisance)._replace(tn=0.0),
+                              ranking.Predictors(pcfg.classifier.scaling, pfam, pbank),
+                              pbatch.x, pbatch.mask, pbatch.place)  # fmt: skip
+        result = evaluate_queries(pbatch, ranked)
         _write(out / "paper_baseline" / tag, [*PAPER_BASELINE, *base], pcfg, inputs, pbatch, result)
         m = result["metrics"]
         print(f"{tag} {'paper_baseline':24s} rank {m['mean_rank']:7.1f} AP "

@@ -20,14 +20,15 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from placechange_jax import evaluation
-from placechange_jax.bank import family_of, load, score_queries
+from placechange_jax.bank import family_of, load
 from placechange_jax.config import Config, replace
 from placechange_jax.data import load_dataset
 from placechange_jax.data import synthetic as syn
 from placechange_jax.features import extract_sift, pad_frames
 from placechange_jax.pipeline import cached_matches
 from placechange_jax.predictors.scaling import scale_descriptors
+from placechange_jax.ranking import keep as evaluation
+from placechange_jax.ranking.score import score_queries
 
 CLASSES = {"facade": [syn.LABEL_FACADE], "ground": [syn.LABEL_GROUND],
            "vegetation": [syn.LABEL_VEGETATION], "objects": None}  # fmt: skip

@@ -226,6 +226,8 @@ class ExperimentConfig:
     tn_sweep: tuple[float, ...] = ()  # extra Tn values evaluated on the trained banks (no retrain)
     # extra nuisance.max_drop values (drop=decision) evaluated on the trained banks
     max_drop_sweep: tuple[float, ...] = ()
+    # extra nuisance.weight values (drop=soft) evaluated on the trained banks
+    weight_sweep: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -414,6 +416,9 @@ def validate(cfg: Config) -> Config:
     for share in cfg.experiment.max_drop_sweep:
         if not 0 < share <= 1:
             _fail("experiment.max_drop_sweep", share, "every share lies in (0, 1]")
+    for w in cfg.experiment.weight_sweep:
+        if not (math.isfinite(w) and w >= 0):
+            _fail("experiment.weight_sweep", w, "every weight is finite and >= 0")
     _validate_compute(cfg.compute)
     return cfg
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import hashlib
+import logging
 import resource
 import sys
 import time
@@ -27,8 +28,8 @@ import numpy as np
 from rich.console import Console
 
 from placechange_jax import bank as bank_dir
-from placechange_jax import evaluation
-from placechange_jax.bank import ClassifierBank, score_queries
+from placechange_jax import ranking
+from placechange_jax.bank import ClassifierBank
 from placechange_jax.config import ClassifierConfig, Config, ConfigError, validate
 from placechange_jax.data import experience_seed, load_dataset
 from placechange_jax.data.queries import Queries, select_queries
@@ -50,10 +51,12 @@ from placechange_jax.predictors import sets as S
 from placechange_jax.predictors.families import ClassifierFamily, family_from
 from placechange_jax.predictors.memory import PlaceMemory, build_memory
 from placechange_jax.predictors.projection import match_pairs, train_projection
-from placechange_jax.predictors.scoring import Scorer, anomaly_scores
 from placechange_jax.predictors.train import (
     train_sets,
 )
+from placechange_jax.ranking import Rule, Scorer
+from placechange_jax.ranking.rule import ignored_settings
+from placechange_jax.ranking.select import reference_places
 from placechange_jax.runtime.files import atomic_write, write_json
 from placechange_jax.runtime.progress import track
 from placechange_jax.runtime.shard import initialize_distributed, use_sharding
@@ -68,6 +71,7 @@ __all__ = [
 ]
 
 console = Console(stderr=True)
+log = logging.getLogger("placechange")
 
 
 def with_output_dir(cfg: Config, output_dir: str | Path) -> Config:
@@ -220,6 +224,8 @@ class QueryStage(NamedTuple):
     sweep: dict[str, dict[str, Any]]  # metrics at every ``experiment.tn_sweep`` value
     # metrics at every ``experiment.max_drop_sweep`` value (the decision rule's cap)
     max_drop_sweep: dict[str, dict[str, Any]] = {}
+    # metrics at every ``experiment.weight_sweep`` value (the soft rule's nuisance weight)
+    weight_sweep: dict[str, dict[str, Any]] = {}
 
 
 def uses_nuisance(cfg: Config) -> bool:
@@ -374,42 +380,33 @@ def run_queries(
     banks: Banks,
     nuisance_family: ClassifierFamily | None = None,
 ) -> QueryStage:
-    """Query stage: select each query's place, score its features, filter at Tn and rank.
+    """Query stage: select each query's place, then ``ranking.rank`` (score, nuisance rule,
+    order) and the metrics; the sweeps re-order the same scores under other settings of the rule.
 
     ``nuisance_family`` scores the nuisance bank (``nuisance.family``; default ``family``).
     """
-    place = evaluation.select_places(
-        inputs.queries.refs, places.of_frame, places.table.n_places, cfg.selection.name,
-        cfg.selection.seed,
-    )  # fmt: skip
+    place = reference_places(inputs.queries.refs, places.of_frame, places.table.n_places,
+                             cfg.selection.name, cfg.selection.seed)  # fmt: skip
     batch = query_batch(inputs.seq, feats.sift, inputs.queries, np.asarray(place),
                         cfg.classifier.scaling)  # fmt: skip
-    shard = use_sharding(cfg.compute.shard)
-    anomaly = anomaly_scores(
-        Scorer.of(cfg.anomaly), batch.x, batch.mask, batch.place, family=family,
-        bank=banks.anomaly, memory=banks.memory, scaling=cfg.classifier.scaling, shard=shard,
-    )  # fmt: skip
-    nuisance = (
-        None
-        if banks.nuisance is None
-        else score_queries(
-            nuisance_family or family, banks.nuisance, batch.x, batch.place, shard=shard
-        )
-    )
-    tn = cfg.nuisance.tn if cfg.nuisance.enabled else 0.0
-    n = cfg.nuisance
-    result = evaluate_queries(batch, anomaly, nuisance, tn, n.drop, n.max_drop, n.weight)
-    sweep = {
-        f"{t:g}": evaluate_queries(batch, anomaly, nuisance, t, n.drop, n.max_drop, n.weight)[
-            "metrics"
-        ]
-        for t in track(cfg.experiment.tn_sweep, f"{len(batch.frames)} queries at each Tn")
-    }
-    shares = {
-        f"{s:g}": evaluate_queries(batch, anomaly, nuisance, tn, n.drop, s, n.weight)["metrics"]
-        for s in track(cfg.experiment.max_drop_sweep, "queries at each max_drop")
-    }
-    return QueryStage(batch, anomaly, nuisance, tn, result, sweep, shares)
+    predictors = ranking.Predictors(cfg.classifier.scaling, family, banks.anomaly, banks.memory,
+                                    nuisance_family or family, banks.nuisance)  # fmt: skip
+    scores = ranking.score(Scorer.of(cfg.anomaly), predictors, batch.x, batch.mask, batch.place,
+                           shard=use_sharding(cfg.compute.shard))  # fmt: skip
+    rule = Rule.of_config(cfg.nuisance)
+
+    def metrics_at(**change: float) -> dict[str, Any]:
+        return evaluate_queries(batch, ranking.order(scores, rule._replace(**change), batch.mask))
+
+    result = metrics_at()
+    e, n = cfg.experiment, len(batch.frames)
+    sweep = {f"{t:g}": metrics_at(tn=t)["metrics"] for t in track(e.tn_sweep, f"{n} queries at each Tn")}  # fmt: skip
+    shares = {f"{s:g}": metrics_at(max_drop=s)["metrics"]
+              for s in track(e.max_drop_sweep, "queries at each max_drop")}  # fmt: skip
+    weights = {f"{w:g}": metrics_at(weight=w)["metrics"]
+               for w in track(e.weight_sweep, "queries at each weight")}  # fmt: skip
+    return QueryStage(batch, scores.anomaly, scores.nuisance, rule.tn, result, sweep, shares,
+                      weights)  # fmt: skip
 
 
 def write_outputs(
@@ -462,6 +459,7 @@ def summarize(
         **stage.result["metrics"],
         "tn_sweep": stage.sweep,
         "max_drop_sweep": stage.max_drop_sweep,
+        "weight_sweep": stage.weight_sweep,
         "bank_bytes": {
             "anomaly": 0 if banks.anomaly is None else banks.anomaly.nbytes(),
             "nuisance": 0 if nb is None else nb.nbytes(),
@@ -560,6 +558,10 @@ def run(cfg: Config) -> dict[str, Any]:
     ``summary["peak_rss_mib"]``.
     """
     cfg = validate(cfg)
+    e = cfg.experiment
+    for line in ignored_settings(cfg.nuisance, {"tn": e.tn_sweep, "max_drop": e.max_drop_sweep,
+                                                "weight": e.weight_sweep}):  # fmt: skip
+        log.warning(line)
     initialize_distributed(cfg.compute)  # before any JAX computation; no-op unless configured
     out = Path(cfg.output_dir or "outputs/run").absolute()
     # Every process of a multi-host run computes the whole run; only process 0 writes it.

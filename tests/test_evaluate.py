@@ -1,4 +1,4 @@
-"""Nuisance filter, rank metric and place selection against hand-made cases and plain loops."""
+"""Nuisance rules, rank metric and place selection against hand-made cases and plain loops."""
 
 from __future__ import annotations
 
@@ -12,6 +12,10 @@ import pytest
 
 from placechange_jax import evaluation
 from placechange_jax.config import ConfigError
+from placechange_jax.ranking import Rule, Scores, order
+from placechange_jax.ranking import keep as K
+from placechange_jax.ranking.rule import ranking_scores
+from placechange_jax.ranking.select import reference_places
 
 # ------------------------------------------------------------------------------------ nuisance
 
@@ -29,24 +33,24 @@ def _keep_reference(scores: np.ndarray, valid: np.ndarray, tn: float) -> np.ndar
 
 def test_nuisance_keep_hand():
     scores = np.array([0.1, 0.9, 0.5, 0.9, 0.2, 0.3, 0.8, 5.0, 5.0])  # last two are padding
-    keep = np.asarray(evaluation.nuisance_keep(scores, 7, 30.0))  # drop ceil(2.1) = 3
+    keep = np.asarray(K.nuisance_keep(scores, 7, 30.0))  # drop ceil(2.1) = 3
     np.testing.assert_array_equal(keep, [1, 0, 1, 0, 1, 1, 0, 0, 0])
-    np.testing.assert_array_equal(evaluation.nuisance_keep(scores, 7, 0.0), [1] * 7 + [0] * 2)
+    np.testing.assert_array_equal(K.nuisance_keep(scores, 7, 0.0), [1] * 7 + [0] * 2)
     ties = np.ones(4)
-    np.testing.assert_array_equal(evaluation.nuisance_keep(ties, 4, 50.0), [1, 1, 0, 0])
+    np.testing.assert_array_equal(K.nuisance_keep(ties, 4, 50.0), [1, 1, 0, 0])
     # ceil(tn/100 * n) without float noise: 0.3 * 10 = 3.0000000000000004 must drop 3, not 4.
-    assert int(np.asarray(evaluation.nuisance_keep(np.arange(10.0), 10, 30.0)).sum()) == 7
-    assert int(np.asarray(evaluation.nuisance_keep(np.arange(10.0), 10, 10.0)).sum()) == 9
-    assert int(np.asarray(evaluation.nuisance_keep(np.arange(10.0), 10, 99.0)).sum()) == 0
-    assert int(np.asarray(evaluation.nuisance_keep(np.arange(10.0), 0, 30.0)).sum()) == 0
-    assert evaluation.n_drop(7, 30.0) == 3 and evaluation.n_drop(10, 30.0) == 3
+    assert int(np.asarray(K.nuisance_keep(np.arange(10.0), 10, 30.0)).sum()) == 7
+    assert int(np.asarray(K.nuisance_keep(np.arange(10.0), 10, 10.0)).sum()) == 9
+    assert int(np.asarray(K.nuisance_keep(np.arange(10.0), 10, 99.0)).sum()) == 0
+    assert int(np.asarray(K.nuisance_keep(np.arange(10.0), 0, 30.0)).sum()) == 0
+    assert K.n_drop(7, 30.0) == 3 and K.n_drop(10, 30.0) == 3
 
 
 def test_nuisance_drop_count_exact_for_integer_tn():
     counts = np.arange(61)
     scores = np.zeros((61, 60))  # counts 0..60; F = 60 (count 60 = all)
     for tn in range(100):
-        kept = np.asarray(evaluation.nuisance_keep(scores, counts, float(tn))).sum(1)
+        kept = np.asarray(K.nuisance_keep(scores, counts, float(tn))).sum(1)
         n_drop = -(-tn * counts // 100)  # exact integer ceil(tn * n / 100)
         np.testing.assert_array_equal(kept, counts - n_drop, err_msg=f"tn={tn}")
 
@@ -61,27 +65,27 @@ def test_nuisance_keep_batched_vs_reference(tn):
     counts[1] = f
     valid = np.arange(f)[None] < counts[:, None]
     want = _keep_reference(scores, valid, tn)
-    np.testing.assert_array_equal(evaluation.nuisance_keep(scores, counts, tn), want)
-    np.testing.assert_array_equal(evaluation.nuisance_keep(scores, valid, tn), want)
+    np.testing.assert_array_equal(K.nuisance_keep(scores, counts, tn), want)
+    np.testing.assert_array_equal(K.nuisance_keep(scores, valid, tn), want)
     # a scattered (non-leading) mask
     mask = rng.random((q, f)) > 0.4
     np.testing.assert_array_equal(
-        evaluation.nuisance_keep(scores, mask, tn), _keep_reference(scores, mask, tn)
+        K.nuisance_keep(scores, mask, tn), _keep_reference(scores, mask, tn)
     )
     # jit with a traced Tn (a sweep value) gives the same
-    jitted = jax.jit(evaluation.nuisance_keep)(jnp.asarray(scores), jnp.asarray(mask), tn)
+    jitted = jax.jit(K.nuisance_keep)(jnp.asarray(scores), jnp.asarray(mask), tn)
     np.testing.assert_array_equal(jitted, _keep_reference(scores, mask, tn))
 
 
 def test_nuisance_keep_bad_input():
     with pytest.raises(ConfigError, match="nuisance.tn"):
-        evaluation.nuisance_keep(np.zeros(3), 3, 100.0)
+        K.nuisance_keep(np.zeros(3), 3, 100.0)
     with pytest.raises(ConfigError, match="nuisance.tn"):
-        evaluation.nuisance_keep(np.zeros(3), 3, -1.0)
+        K.nuisance_keep(np.zeros(3), 3, -1.0)
     with pytest.raises(ValueError, match="mask"):
-        evaluation.nuisance_keep(np.zeros((2, 3)), np.ones((2, 4), bool), 10.0)
+        K.nuisance_keep(np.zeros((2, 3)), np.ones((2, 4), bool), 10.0)
     with pytest.raises(ValueError, match="n_valid"):
-        evaluation.nuisance_keep(np.zeros((2, 3)), np.array([1, 2, 3]), 10.0)
+        K.nuisance_keep(np.zeros((2, 3)), np.array([1, 2, 3]), 10.0)
 
 
 # ------------------------------------------------------------------------------------ rank metric
@@ -203,26 +207,24 @@ def test_rank_metrics_hand():
 
 def test_select_places_pose():
     place = np.array([0, 0, 1, 1, 2])
-    np.testing.assert_array_equal(
-        evaluation.select_places([4, 0, 2], place, 3, "pose", 0), [2, 0, 1]
-    )
+    np.testing.assert_array_equal(reference_places([4, 0, 2], place, 3, "pose", 0), [2, 0, 1])
     with pytest.raises(IndexError, match="ref_frames"):
-        evaluation.select_places([5], place, 3, "pose", 0)
+        reference_places([5], place, 3, "pose", 0)
     with pytest.raises(ConfigError, match="selection.name"):
-        evaluation.select_places([0], place, 3, "nearest", 0)
+        reference_places([0], place, 3, "nearest", 0)
 
 
 def test_select_places_random():
     refs = np.zeros(200, np.int64)
     place = np.zeros(10, np.int64)
-    a = evaluation.select_places(refs, place, 7, "random", 3)
-    b = evaluation.select_places(refs, place, 7, "random", 3)
-    c = evaluation.select_places(refs, place, 7, "random", 4)
+    a = reference_places(refs, place, 7, "random", 3)
+    b = reference_places(refs, place, 7, "random", 3)
+    c = reference_places(refs, place, 7, "random", 4)
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
     assert a.shape == (200,) and a.min() >= 0 and a.max() < 7
     assert len(np.unique(a)) == 7  # uniform over all places (200 draws)
-    assert evaluation.select_places([], place, 7, "random", 0).shape == (0,)
+    assert reference_places([], place, 7, "random", 0).shape == (0,)
 
 
 # ------------------------------------------------------------------ ground truth as "inside"
@@ -330,11 +332,11 @@ def test_anomaly_metrics_excludes_undefined():
 def test_nuisance_keep_decision():
     scores = np.array([[0.5, -0.1, 0.0, 2.0], [-1.0, 1e-6, -3.0, 4.0]])
     mask = np.array([[1, 1, 1, 0], [1, 1, 1, 1]], bool)
-    keep = evaluation.nuisance_keep_decision(scores, mask)
+    keep = K.nuisance_keep_decision(scores, mask)
     np.testing.assert_array_equal(keep, [[0, 1, 1, 0], [1, 0, 1, 0]])
     np.testing.assert_array_equal(keep, mask & ~(scores > 0))
     with pytest.raises(ValueError, match="mask"):
-        evaluation.nuisance_keep_decision(scores, mask[:, :2])
+        K.nuisance_keep_decision(scores, mask[:, :2])
 
 
 def _decision_reference(scores, mask, max_drop):
@@ -356,20 +358,20 @@ def test_nuisance_keep_decision_cap_vs_loop(max_drop):
     q, f = 12, 37
     scores = np.round(rng.normal(0.4, 1.0, size=(q, f)), 1)  # ties, most positive
     mask = np.arange(f)[None] < rng.integers(0, f + 1, size=q)[:, None]
-    got = np.asarray(evaluation.nuisance_keep_decision(scores, mask, max_drop))
+    got = np.asarray(K.nuisance_keep_decision(scores, mask, max_drop))
     np.testing.assert_array_equal(got, _decision_reference(scores, mask, max_drop))
     dropped = (mask & ~got).sum(1)
     assert (dropped <= np.floor(max_drop * mask.sum(1) + 1e-6)).all()
     if max_drop < 1:  # the cap bites somewhere: without it more would go
         assert (dropped < (mask & (scores > 0)).sum(1)).any()
     np.testing.assert_array_equal(  # one query (F,) gives the batch's row
-        np.asarray(evaluation.nuisance_keep_decision(scores[1], mask[1], max_drop)), got[1]
+        np.asarray(K.nuisance_keep_decision(scores[1], mask[1], max_drop)), got[1]
     )
 
 
 def test_nuisance_keep_decision_cap_is_checked():
     with pytest.raises(ConfigError, match="nuisance.max_drop"):
-        evaluation.nuisance_keep_decision(np.zeros((1, 3)), np.ones((1, 3), bool), 0.0)
+        K.nuisance_keep_decision(np.zeros((1, 3)), np.ones((1, 3), bool), 0.0)
 
 
 # ------------------------------------------------------------------ dense change map, pixel F1
@@ -509,8 +511,10 @@ def test_evaluate_queries_metrics_and_drop():
     q, f = batch.mask.shape
     anomaly = jnp.asarray(rng.normal(size=(q, f)), jnp.float32)
     nuisance = jnp.asarray(rng.normal(size=(q, f)), jnp.float32)
-    res = evaluate_queries(batch, anomaly, nuisance, 30.0)
-    np.testing.assert_array_equal(res["keep"], evaluation.nuisance_keep(nuisance, batch.mask, 30.0))
+    res = evaluate_queries(
+        batch, order(Scores(anomaly, nuisance), Rule("percent", 30.0, 1.0, 0.5), batch.mask)
+    )
+    np.testing.assert_array_equal(res["keep"], K.nuisance_keep(nuisance, batch.mask, 30.0))
     want = evaluation.ranks_from_inside(anomaly, res["keep"], batch.inside, batch.mask)
     np.testing.assert_array_equal(res["rank"], want[0])
     ap, auroc = evaluation.ap_auroc(anomaly, res["keep"], batch.mask, batch.inside)
@@ -519,10 +523,14 @@ def test_evaluate_queries_metrics_and_drop():
     assert {"mean_rank", "mean_ap", "mean_auroc", "n_no_positive", "pixel_f1"} <= set(m)
     assert m["n_masked_queries"] == 1 and np.isnan(res["pixel_f1"][0])
     json.dumps(m, allow_nan=False)
-    dec = evaluate_queries(batch, anomaly, nuisance, 30.0, drop="decision")
+    dec = evaluate_queries(
+        batch, order(Scores(anomaly, nuisance), Rule("decision", 30.0, 1.0, 0.5), batch.mask)
+    )
     np.testing.assert_array_equal(dec["keep"], batch.mask & ~(np.asarray(nuisance) > 0))
     with pytest.raises(ConfigError, match="nuisance.drop"):
-        evaluate_queries(batch, anomaly, nuisance, 30.0, drop="top")
+        evaluate_queries(
+            batch, order(Scores(anomaly, nuisance), Rule("top", 30.0, 1.0, 0.5), batch.mask)
+        )
 
 
 def _soft_reference(anomaly, nuisance, mask, weight):
@@ -538,7 +546,7 @@ def _soft_reference(anomaly, nuisance, mask, weight):
 
 @pytest.mark.parametrize("weight", [0.0, 0.5, 2.0])
 def test_soft_rule_keeps_all_and_ranks_by_change_less_nuisance(weight):
-    from placechange_jax.evaluation import evaluate_queries, ranking_scores
+    from placechange_jax.evaluation import evaluate_queries
 
     rng = np.random.default_rng(6)
     batch, _ = _stub_batch(rng)
@@ -546,27 +554,32 @@ def test_soft_rule_keeps_all_and_ranks_by_change_less_nuisance(weight):
     anomaly = rng.normal(size=(q, f)).astype(np.float32)
     nuisance = rng.normal(size=(q, f)).astype(np.float32)
     want = _soft_reference(anomaly, nuisance, batch.mask, weight)
-    got = np.asarray(ranking_scores(anomaly, nuisance, batch.mask, "soft", weight))
+    got = np.asarray(ranking_scores(Rule("soft", 30.0, 1.0, weight), anomaly, nuisance, batch.mask))
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
-    res = evaluate_queries(batch, anomaly, nuisance, 30.0, drop="soft", weight=weight)
+    res = evaluate_queries(
+        batch, order(Scores(anomaly, nuisance), Rule("soft", 30.0, 1.0, weight), batch.mask)
+    )
     np.testing.assert_array_equal(res["keep"], batch.mask)  # nothing is dropped
     ranks = evaluation.ranks_from_inside(want.astype(np.float32), batch.mask, batch.inside,
                                          batch.mask)  # fmt: skip
     np.testing.assert_array_equal(res["rank"], ranks[0])
     # the other rules rank by the change score itself; without a nuisance bank so does soft
     np.testing.assert_array_equal(
-        ranking_scores(anomaly, nuisance, batch.mask, "decision"), anomaly
+        ranking_scores(Rule("decision", 30.0, 1.0, 0.5), anomaly, nuisance, batch.mask), anomaly
     )
-    np.testing.assert_array_equal(ranking_scores(anomaly, None, batch.mask, "soft"), anomaly)
+    np.testing.assert_array_equal(
+        ranking_scores(Rule("soft", 30.0, 1.0, 0.5), anomaly, None, batch.mask), anomaly
+    )
 
 
 def test_soft_rule_moves_a_nuisance_down():
-    from placechange_jax.evaluation import ranking_scores
-
     # feature 0 is the most anomalous but also the most nuisance-like: soft ranks it below 1
     anomaly = np.array([[3.0, 2.9, 0.0, 0.1]], np.float32)
     nuisance = np.array([[5.0, 0.0, 0.0, 0.0]], np.float32)
     mask = np.ones((1, 4), bool)
-    s = np.asarray(ranking_scores(anomaly, nuisance, mask, "soft", 0.5))
+    s = np.asarray(ranking_scores(Rule("soft", 30.0, 1.0, 0.5), anomaly, nuisance, mask))
     assert s[0, 1] > s[0, 0]
-    assert np.argmax(np.asarray(ranking_scores(anomaly, nuisance, mask, "soft", 0.0))) == 0
+    assert (
+        np.argmax(np.asarray(ranking_scores(Rule("soft", 30.0, 1.0, 0.0), anomaly, nuisance, mask)))
+        == 0
+    )

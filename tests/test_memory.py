@@ -13,7 +13,8 @@ from placechange_jax.predictors.memory import (
     projection,
 )
 from placechange_jax.predictors.scaling import scale_descriptors
-from placechange_jax.predictors.scoring import Scorer, anomaly_scores, standardise
+from placechange_jax.ranking.rule import standardise
+from placechange_jax.ranking.score import Scorer, anomaly_scores
 
 
 def _map(rng, frames=12, per_place=3, dim=16):

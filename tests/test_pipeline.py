@@ -411,6 +411,7 @@ def test_nuisance_family_differs_from_the_anomaly_family(home):
 
     from placechange_jax import bank as B
     from placechange_jax.apps.query import score
+    from placechange_jax.ranking import Rule
     from placechange_jax.data import load_dataset
     from placechange_jax.features import extract_sift
     from placechange_jax.features.store import sift_from_frames
@@ -428,8 +429,8 @@ def test_nuisance_family_differs_from_the_anomaly_family(home):
     frames = [int(r["frame"]) for r in rows]
     feats = extract_sift(seq, cfg.features, cfg.paths.cache_dir)
     sub = sift_from_frames([feats.frame(f) for f in frames], feats.extractor)
-    out = score(bank, sub, np.array([int(r["place"]) for r in rows]), cfg.nuisance.tn,
-                cfg.nuisance.drop)  # fmt: skip
+    out = score(bank, sub, np.array([int(r["place"]) for r in rows]),
+                Rule.of_config(cfg.nuisance))  # fmt: skip
     assert out["keep"].sum(1).tolist() == [int(r["n_survivors"]) for r in rows]
     with pytest.raises(ConfigError, match="nuisance.family"):
         pipeline.run(replace(cfg, **{"nuisance.family": "forest"}))

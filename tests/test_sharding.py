@@ -34,7 +34,7 @@ FOUR_DEVICES = textwrap.dedent(
     """
     import json, sys
     import jax, numpy as np
-    from placechange_jax.predictors.scoring import _score
+    from placechange_jax.ops.select import score_selected_jit as _score
     from placechange_jax.ops import svm
     from placechange_jax.runtime import shard
     from placechange_jax.predictors import families

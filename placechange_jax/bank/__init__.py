@@ -32,7 +32,6 @@ from placechange_jax.bank.store import (
     save_bank,
     versions,
 )
-from placechange_jax.predictors.scoring import score_queries
 
 __all__ = [
     "BANK_DIR_FORMAT",
@@ -59,7 +58,6 @@ __all__ = [
     "restore",
     "save",
     "save_bank",
-    "score_queries",
     "scorer_entry",
     "take",
     "take_places",

@@ -1,7 +1,7 @@
-"""Evaluation: place selection, the nuisance filter, rank / AP / AUROC, pixel F1 (``docs/design.md`` §3).
+"""Evaluation: ground truth and metrics — rank / AP / AUROC, pixel F1 (``docs/design.md`` §3).
 
 :mod:`.metrics` holds the jitted rules on padded arrays; :mod:`.queries` the query batch of a run
-and the one function that filters and scores it.
+(its ground truth) and the summary of a ranked batch (``placechange_jax.ranking``).
 """
 
 from placechange_jax.evaluation.metrics import (
@@ -10,23 +10,15 @@ from placechange_jax.evaluation.metrics import (
     change_map,
     inside_boxes,
     inside_mask,
-    n_drop,
-    nuisance_keep,
-    nuisance_keep_decision,
     pixel_f1,
     query_ranks,
     rank_metrics,
     ranks_from_inside,
-    select_places,
 )
 from placechange_jax.evaluation.queries import (
     QueryBatch,
     evaluate_queries,
-    nuisance_filter,
     query_batch,
-    query_descriptors,
-    ranking_scores,
-    survivor_order,
 )
 
 __all__ = [
@@ -37,17 +29,9 @@ __all__ = [
     "evaluate_queries",
     "inside_boxes",
     "inside_mask",
-    "n_drop",
-    "nuisance_filter",
-    "nuisance_keep",
-    "nuisance_keep_decision",
     "pixel_f1",
     "query_batch",
-    "query_descriptors",
     "query_ranks",
     "rank_metrics",
-    "ranking_scores",
     "ranks_from_inside",
-    "select_places",
-    "survivor_order",
 ]

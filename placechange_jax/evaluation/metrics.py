@@ -1,4 +1,4 @@
-"""Evaluation (docs/design.md §3): place selection, nuisance filter, rank / AP / AUROC, pixel F1.
+"""Evaluation (docs/design.md §3): ground truth and the metrics — rank / AP / AUROC, pixel F1.
 
 Queries are batched: ``Q`` queries padded to ``F`` features and ``B`` change boxes, with masks.
 Ground truth reaches the metrics as ``inside (Q, F) bool`` ("keypoint inside a change"), made
@@ -6,8 +6,8 @@ from boxes (:func:`inside_boxes`) or from a change mask (:func:`inside_mask`).
 
 Tie-breaking (both documented here and used identically by the tests' references):
 
-* :func:`nuisance_keep` drops features in the order *score descending, then higher feature index
-  first*, i.e. among equal nuisance scores the **lower index is kept**.
+* the nuisance rules (``ranking.keep``) drop features in the order *score descending, then
+  higher feature index first*, i.e. among equal nuisance scores the **lower index is kept**.
 * :func:`query_ranks` / :func:`ranks_from_inside` order surviving features by *anomaly score
   descending, then lower feature index first*; a miss ranks the query's number of valid
   features + 1, whatever the filter dropped. NaN scores are not supported.
@@ -17,14 +17,10 @@ Tie-breaking (both documented here and used identically by the tests' references
 
 from __future__ import annotations
 
-import functools
-import math
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from placechange_jax.config import ConfigError
 from placechange_jax.data.readers import mask_hits
 
 __all__ = [
@@ -33,123 +29,11 @@ __all__ = [
     "change_map",
     "inside_boxes",
     "inside_mask",
-    "n_drop",
-    "nuisance_keep",
-    "nuisance_keep_decision",
     "pixel_f1",
     "query_ranks",
     "rank_metrics",
     "ranks_from_inside",
-    "select_places",
 ]
-
-
-# ----------------------------------------------------------------------------------------------
-# Nuisance filter.
-
-
-def _keep_one(scores, valid, tn):
-    """One query: (F,), (F,) bool, scalar -> (F,) bool keep mask."""
-    f = scores.shape[0]
-    idx = jnp.arange(f)
-    n = valid.sum()
-    # ceil(tn/100 * n), computed as ceil(tn * n / 100) so that e.g. tn=30, n=10 gives exactly 3.
-    n_drop = jnp.ceil(tn * n.astype(jnp.float32) / 100.0).astype(jnp.int32)
-    # Drop order: valid first, score descending, higher index first (lexsort: last key primary).
-    order = jnp.lexsort((-idx, -scores, ~valid))  # (F,)
-    pos = jnp.zeros(f, jnp.int32).at[order].set(jnp.arange(f, dtype=jnp.int32))  # inverse perm
-    return valid & (pos >= n_drop)
-
-
-@jax.jit
-def _keep_batched(scores, valid, tn):
-    """(Q, F) float, (Q, F) bool, scalar -> (Q, F) bool."""
-    return jax.vmap(_keep_one, in_axes=(0, 0, None))(scores, valid, tn)
-
-
-def nuisance_keep(scores, n_valid_or_mask, tn: float) -> jax.Array:
-    """Keeps all but the top ``ceil(tn/100 * n)`` of a query's ``n`` valid features.
-
-    Higher score = more nuisance. Among equal scores the lower feature index is kept (the higher
-    index is dropped first). ``tn = 0`` keeps every valid feature; padded features are never kept.
-
-    Args:
-      scores: (F,) or (Q, F) nuisance scores.
-      n_valid_or_mask: number of valid (leading) features -- an int, or (Q,) ints for a batch --
-        or a bool mask with the shape of ``scores``.
-      tn: ``Tn`` in percent, in ``[0, 100)`` (a traced scalar is accepted, unchecked).
-
-    Returns:
-      bool mask with the shape of ``scores``.
-    """
-    if isinstance(tn, int | float | np.number) and not 0 <= float(tn) < 100:
-        raise ConfigError(f"nuisance.tn={tn!r}: Tn is a percentage in [0, 100)")
-    scores = jnp.asarray(scores, jnp.float32)
-    single = scores.ndim == 1
-    if scores.ndim not in (1, 2):
-        raise ValueError(f"scores: expected (F,) or (Q, F), got shape {scores.shape}")
-    s2 = scores[None] if single else scores  # (Q, F)
-    m = jnp.asarray(n_valid_or_mask)
-    if m.dtype == jnp.bool_:
-        if m.shape != scores.shape:
-            raise ValueError(f"mask: expected shape {scores.shape} like scores, got {m.shape}")
-        valid = m[None] if single else m
-    else:
-        counts = jnp.broadcast_to(m, s2.shape[:1]) if m.ndim == 0 else m
-        if counts.shape != s2.shape[:1]:
-            raise ValueError(f"n_valid: expected a scalar or shape {s2.shape[:1]}, got {m.shape}")
-        valid = jnp.arange(s2.shape[1])[None, :] < counts[:, None]  # (Q, F)
-    keep = _keep_batched(s2, valid, jnp.asarray(tn, jnp.float32))
-    return keep[0] if single else keep
-
-
-def _keep_decision_one(scores, valid, max_drop):
-    """One query: drop score > 0, at most ``floor(max_drop * n)`` of its ``n`` valid features.
-
-    Beyond the cap the highest-scoring are dropped, in the percent rule's order (score
-    descending, higher index first), so among equal scores the lower index is kept.
-    """
-    f = scores.shape[0]
-    idx = jnp.arange(f)
-    cap = jnp.floor(max_drop * valid.sum().astype(jnp.float32) + 1e-6).astype(jnp.int32)
-    order = jnp.lexsort((-idx, -scores, ~valid))  # drop order (as _keep_one)
-    pos = jnp.zeros(f, jnp.int32).at[order].set(jnp.arange(f, dtype=jnp.int32))
-    return valid & ~((scores > 0) & (pos < cap))
-
-
-_keep_decision = jax.jit(jax.vmap(_keep_decision_one, in_axes=(0, 0, None)))
-
-
-def nuisance_keep_decision(scores, mask, max_drop: float = 1.0) -> jax.Array:
-    """``nuisance.drop=decision``: drops the features the predictor itself calls nuisance.
-
-    A feature is dropped when its nuisance score is ``> 0`` (the SVM's decision), so a place with
-    few nuisances loses few features — but never more than ``max_drop`` (``nuisance.max_drop``)
-    of a query's valid features: past that share the highest-scoring go first (ties: the lower
-    index is kept), so a predictor that calls everything nuisance cannot empty a query
-    (``docs/design.md`` §3.17). Padded features (``mask`` False) are never kept.
-
-    Args:
-      scores: (F,) or (Q, F) nuisance scores (higher = more nuisance).
-      mask: bool with the shape of ``scores``, True for real features.
-      max_drop: the largest share of a query's features dropped, in (0, 1]; 1 = no cap.
-
-    Returns:
-      bool keep mask with the shape of ``scores``.
-    """
-    if isinstance(max_drop, int | float | np.number) and not 0 < float(max_drop) <= 1:
-        raise ConfigError(f"nuisance.max_drop={max_drop!r}: a share of the features in (0, 1]")
-    scores = jnp.asarray(scores, jnp.float32)
-    mask = jnp.asarray(mask)
-    if mask.dtype != jnp.bool_ or mask.shape != scores.shape:
-        raise ValueError(
-            f"mask: expected a bool mask of shape {scores.shape} like scores, "
-            f"got {mask.dtype} {mask.shape}"
-        )
-    single = scores.ndim == 1
-    s2, m2 = (scores[None], mask[None]) if single else (scores, mask)
-    keep = _keep_decision(s2, m2, jnp.asarray(max_drop, jnp.float32))
-    return keep[0] if single else keep
 
 
 # ----------------------------------------------------------------------------------------------
@@ -500,50 +384,3 @@ def pixel_f1(maps, masks) -> dict:
         denom = pred.sum() + g.sum()
         query_f1[i] = 2 * (pred & g).sum() / denom if denom else np.nan
     return {"pixel_f1": float(f1[k]), "threshold": t, "query_f1": query_f1}
-
-
-# ----------------------------------------------------------------------------------------------
-# Place selection.
-
-
-@functools.partial(jax.jit, static_argnames=("q",))
-def _random_places(key, n_places, *, q):
-    return jax.random.randint(key, (q,), 0, n_places)
-
-
-def select_places(ref_frames, place_of_frame, n_places: int, mode: str, seed: int) -> np.ndarray:
-    """The place whose classifiers score each query -> (Q,) int64.
-
-    Args:
-      ref_frames: (Q,) map frame index of each query's reference.
-      place_of_frame: (N,) place id of each map frame.
-      n_places: number of places K.
-      mode: ``"pose"`` (the place holding the reference frame) or ``"random"`` (a seeded uniformly
-        random place per query; the same ``seed`` gives the same places).
-      seed: random seed for ``"random"``.
-    """
-    ref = np.asarray(ref_frames).reshape(-1)
-    place = np.asarray(place_of_frame).reshape(-1)
-    if int(n_places) < 1:
-        raise ValueError(f"n_places={n_places}: need at least one place")
-    if mode == "pose":
-        if ref.size and (
-            not np.issubdtype(ref.dtype, np.integer) or ref.min() < 0 or ref.max() >= place.size
-        ):
-            bad = ref[(ref < 0) | (ref >= place.size)] if ref.dtype.kind in "iu" else ref
-            raise IndexError(
-                f"ref_frames: reference frames must be map frame ids in [0, {place.size}); "
-                f"got {bad[:5].tolist()}"
-            )
-        return place[ref].astype(np.int64)
-    if mode == "random":
-        if ref.size == 0:
-            return np.zeros((0,), np.int64)
-        key = jax.random.PRNGKey(int(seed))
-        return np.asarray(_random_places(key, int(n_places), q=int(ref.size))).astype(np.int64)
-    raise ConfigError(f"selection.name={mode!r}: expected pose | random")
-
-
-def n_drop(n: int, tn: float) -> int:
-    """Host-side ``ceil(tn/100 * n)`` as :func:`nuisance_keep` computes it (for reports)."""
-    return int(math.ceil(tn * n / 100.0))

@@ -1,10 +1,9 @@
-"""The query batch and its evaluation: padded query features, ground truth, filter, metrics.
+"""The query batch and its evaluation: padded query features, ground truth, metrics.
 
 :func:`query_batch` pads a run's queries and computes on the host which keypoints lie inside a
-change (a mask where the frame has one, else its boxes). :func:`nuisance_filter` is the one
-query-time nuisance filter (the run's query stage and ``placechange-query`` share it), and
-:func:`evaluate_queries` ranks the survivors and summarises ranks, AP / AUROC and pixel F1 with
-the rules of :mod:`.metrics` (``docs/design.md`` §3).
+change (a mask where the frame has one, else its boxes); :func:`evaluate_queries` summarises a
+ranked batch (``placechange_jax.ranking``) — ranks, AP / AUROC and pixel F1 — with the rules of
+:mod:`.metrics` (``docs/design.md`` §3).
 """
 
 from __future__ import annotations
@@ -12,28 +11,15 @@ from __future__ import annotations
 from typing import Any, NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from placechange_jax.data.queries import Queries
 from placechange_jax.data.sequence import Sequence
-from placechange_jax.errors import ConfigError
 from placechange_jax.evaluation import metrics
-from placechange_jax.features import SiftFeatures, pad_frames
-from placechange_jax.names import DROP_RULES
-from placechange_jax.predictors.scaling import scale_descriptors
-from placechange_jax.predictors.scoring import standardise
+from placechange_jax.features import SiftFeatures
+from placechange_jax.ranking import Ranked, query_descriptors
 
-__all__ = [
-    "DROP_RULES",
-    "QueryBatch",
-    "evaluate_queries",
-    "nuisance_filter",
-    "query_batch",
-    "query_descriptors",
-    "ranking_scores",
-    "survivor_order",
-]
+__all__ = ["QueryBatch", "evaluate_queries", "query_batch"]
 
 
 class QueryBatch(NamedTuple):
@@ -78,58 +64,6 @@ def query_batch(
     )  # fmt: skip
 
 
-def nuisance_filter(
-    nuisance: jax.Array | None, mask, tn: float, drop: str, max_drop: float = 1.0
-) -> jax.Array:
-    """(Q, F) survivors of the nuisance filter (``nuisance.drop``: percent | decision | soft).
-
-    The one query-time filter: the pipeline's query stage and ``placechange-query`` both call
-    it. ``nuisance`` None (no nuisance predictor) keeps every valid feature, as does ``tn = 0``
-    under the percent rule and the soft rule, which ranks instead (:func:`ranking_scores`);
-    ``max_drop`` caps the decision rule (``nuisance.max_drop``).
-    """
-    mask = jnp.asarray(mask)
-    if drop not in DROP_RULES:
-        raise ConfigError(f"nuisance.drop={drop!r}: expected {' | '.join(DROP_RULES)}")
-    if nuisance is None or drop == "soft":
-        return mask
-    if drop == "decision":
-        return metrics.nuisance_keep_decision(nuisance, mask, max_drop)
-    return mask if tn == 0 else metrics.nuisance_keep(nuisance, mask, tn)
-
-
-def ranking_scores(anomaly, nuisance, mask, drop: str, weight: float = 0.5):
-    """The scores survivors are ranked by: the change score, or under ``nuisance.drop=soft``
-    the change score less ``weight`` x the nuisance score, each standardised over the query's
-    real features (``docs/design.md`` §3.17: a likely nuisance moves down, nothing is dropped).
-    """
-    if drop != "soft" or nuisance is None:
-        return anomaly
-    return jnp.asarray(
-        standardise(anomaly, mask) - np.float32(weight) * standardise(nuisance, mask)
-    )
-
-
-def query_descriptors(sift: SiftFeatures, frames: np.ndarray, scaling: str):
-    """The frames' features padded to a multiple of 128 and scaled as the banks were trained.
-
-    Returns:
-      ``x`` (Q, F, D) float32 scaled descriptors (0 where padded) and the padded frames
-      (:func:`placechange_jax.features.pad_frames`: descriptors, keypoints, mask).
-    """
-    padded = pad_frames(sift, frames, multiple=128)
-    x = jnp.asarray(scale_descriptors(padded.descriptors, scaling)) * padded.mask[..., None]
-    return x, padded
-
-
-def survivor_order(anomaly: np.ndarray, keep: np.ndarray) -> np.ndarray:
-    """Feature indices along the last axis, survivors first, best anomaly score first.
-
-    Ties keep the lower feature index first (a stable sort), as the rank metric orders them.
-    """
-    return np.argsort(-np.where(keep, anomaly, -np.inf), axis=-1, kind="stable")
-
-
 def _pixel_scores(batch: QueryBatch, anomaly: np.ndarray, keep: np.ndarray) -> dict[str, Any]:
     """Pixel F1 of the dense change maps over the queries with a change mask."""
     with_mask = [i for i, m in enumerate(batch.gt_masks) if m is not None]
@@ -153,25 +87,16 @@ def _pixel_scores(batch: QueryBatch, anomaly: np.ndarray, keep: np.ndarray) -> d
     return {"metrics": pooled, "query_f1": query_f1}
 
 
-def evaluate_queries(
-    batch: QueryBatch,
-    anomaly: jax.Array,
-    nuisance: jax.Array | None,
-    tn: float,
-    drop: str = "percent",
-    max_drop: float = 1.0,
-    weight: float = 0.5,
-) -> dict[str, Any]:
-    """Nuisance filter (``drop``: top ``tn`` % | decision capped at ``max_drop`` | soft, ranked
-    by the change score less ``weight`` x the nuisance score), then ranking.
+def evaluate_queries(batch: QueryBatch, ranked: Ranked) -> dict[str, Any]:
+    """The metrics of a ranked query batch (:func:`placechange_jax.ranking.order`'s survivors and
+    the scores they are ranked by) against the batch's ground truth.
 
     Returns per-query arrays (``keep``, ``score`` the survivors are ranked by, ``rank``,
     ``miss``, ``n_kept``, ``ap``, ``auroc``, ``pixel_f1``) and ``metrics``:
     :func:`metrics.rank_metrics`, :func:`metrics.anomaly_metrics` and, where queries have change
     masks, the pooled pixel F1 of their dense change maps.
     """
-    keep = nuisance_filter(nuisance, batch.mask, tn, drop, max_drop)
-    anomaly = ranking_scores(anomaly, nuisance, batch.mask, drop, weight)
+    keep, anomaly = ranked.keep, ranked.score
     inside = batch.inside
     if inside is None:  # a batch made without ground truth ``inside``: the box rule
         inside = metrics.inside_boxes(batch.xy, batch.boxes, batch.box_mask)

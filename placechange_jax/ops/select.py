@@ -3,7 +3,7 @@
 A bank stacks every place's params on a leading (P,) axis; a query batch names one place per
 query. :func:`score_selected` gathers each query's params and ``vmap``s the family's ``apply``
 over the queries; :data:`score_selected_jit` is it compiled once per family (``apply`` static).
-The one-device path (``predictors.scoring``) and the sharded one (``runtime.shard``) both call it.
+The one-device path (``ranking.score``) and the sharded one (``runtime.shard``) both call it.
 """
 
 from __future__ import annotations

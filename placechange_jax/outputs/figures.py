@@ -12,8 +12,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from placechange_jax import evaluation
-from placechange_jax.evaluation import survivor_order
+from placechange_jax.ranking import survivor_order
+from placechange_jax.ranking.keep import nuisance_keep
 
 __all__ = ["draw_boxes", "fig_a", "fig_c", "fig_d", "run_figures"]
 
@@ -71,7 +71,7 @@ def fig_c(img, xy, mask, nuisance, tns=(10, 30, 50)) -> np.ndarray:
     """Rows: Tn; left kept (non-nuisance) keypoints, right filtered (nuisance) ones."""
     rows = []
     for tn in tns:
-        keep = np.asarray(evaluation.nuisance_keep(nuisance[None], mask[None], float(tn)))[0]
+        keep = np.asarray(nuisance_keep(nuisance[None], mask[None], float(tn)))[0]
         kept = _label(
             _points(img, xy[keep & mask], GREEN), f"Tn={tn}: kept {int((keep & mask).sum())}"
         )

@@ -26,8 +26,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from placechange_jax.evaluation import survivor_order
 from placechange_jax.outputs.figures import _read
+from placechange_jax.ranking import survivor_order
 from placechange_jax.runtime.progress import track
 
 __all__ = [

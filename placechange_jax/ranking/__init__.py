@@ -1,0 +1,124 @@
+"""The query-time method in one home: select a place, score its features, apply the nuisance rule,
+order them.
+
+The run (``pipeline.run_queries``), ``placechange-query``, ``experiments/memory_study.py`` and
+``experiments/bank_report.py`` all rank a query through :func:`rank` (or its two halves,
+:func:`score` — the expensive part — then :func:`order`, so a study evaluates many rules on one
+scoring). :mod:`.select` picks the place, :mod:`.score` holds the change scorers and the
+classifier banks' scoring, :mod:`.rule` the nuisance rules (read from the config or a bank's
+manifest), :mod:`.keep` their kernels.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from placechange_jax.features import SiftFeatures, pad_frames
+from placechange_jax.predictors.families import ClassifierFamily
+from placechange_jax.predictors.memory import PlaceMemory
+from placechange_jax.predictors.scaling import scale_descriptors
+from placechange_jax.predictors.train import ClassifierBank
+from placechange_jax.ranking.rule import Rule, ranking_scores, survivors
+from placechange_jax.ranking.score import Scorer, anomaly_scores, score_queries
+
+__all__ = [
+    "Predictors",
+    "Ranked",
+    "Rule",
+    "Scorer",
+    "Scores",
+    "order",
+    "query_descriptors",
+    "rank",
+    "score",
+    "survivor_order",
+]
+
+
+class Predictors(NamedTuple):
+    """What scores a query batch: the change scorer's parts and the nuisance predictor."""
+
+    scaling: str  # the descriptor scaling the banks were trained with
+    family: ClassifierFamily | None = None  # the anomaly predictor's family
+    anomaly: ClassifierBank | None = None
+    memory: PlaceMemory | None = None
+    nuisance_family: ClassifierFamily | None = None
+    nuisance: ClassifierBank | None = None
+    source: np.ndarray | None = None  # (P,) map of each place (a bank joined from several)
+
+    @classmethod
+    def of_bank(cls, bank: Any) -> Predictors:
+        """A carried bank's predictors (``bank.Bank``: its manifest names the families)."""
+        from placechange_jax.bank.model import family_of
+
+        m = bank.manifest
+        return cls(m["scaling"], family_of(m), bank.anomaly, bank.memory,
+                   family_of(m, "nuisance"), bank.nuisance, bank.places.source)  # fmt: skip
+
+
+class Scores(NamedTuple):
+    anomaly: jax.Array  # (Q, F) change scores, higher = change
+    nuisance: jax.Array | None  # (Q, F) nuisance scores, or None without a nuisance predictor
+
+
+class Ranked(NamedTuple):
+    anomaly: jax.Array  # (Q, F) change scores
+    nuisance: jax.Array | None  # (Q, F) nuisance scores or None
+    keep: np.ndarray  # (Q, F) bool survivors of the rule
+    score: np.ndarray  # (Q, F) what the survivors are ranked by
+    rank: np.ndarray  # (Q, F) 1-based rank among the survivors, 0 where dropped or padded
+
+
+def query_descriptors(sift: SiftFeatures, frames: np.ndarray, scaling: str):
+    """The frames' features padded to a multiple of 128 and scaled as the banks were trained.
+
+    Returns:
+      ``x`` (Q, F, D) float32 scaled descriptors (0 where padded) and the padded frames
+      (:func:`placechange_jax.features.pad_frames`: descriptors, keypoints, mask).
+    """
+    padded = pad_frames(sift, frames, multiple=128)
+    x = jnp.asarray(scale_descriptors(padded.descriptors, scaling)) * padded.mask[..., None]
+    return x, padded
+
+
+def survivor_order(score: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """Feature indices along the last axis, survivors first, best score first.
+
+    Ties keep the lower feature index first (a stable sort), as the rank metric orders them.
+    """
+    return np.argsort(-np.where(keep, score, -np.inf), axis=-1, kind="stable")
+
+
+def score(scorer: Scorer, predictors: Predictors, x, mask, place, *, shard: bool = False) -> Scores:
+    """The change scores of the queries' features and, with a nuisance bank, their nuisance
+    scores; ``place`` (Q,) is each query's selected place."""
+    p = predictors
+    anomaly = anomaly_scores(scorer, x, mask, place, family=p.family, bank=p.anomaly,
+                             memory=p.memory, scaling=p.scaling, source=p.source,
+                             shard=shard)  # fmt: skip
+    nuisance = None
+    if p.nuisance is not None:
+        nuisance = score_queries(p.nuisance_family or p.family, p.nuisance, x, place, shard=shard)
+    return Scores(anomaly, nuisance)
+
+
+def order(scores: Scores, rule: Rule, mask) -> Ranked:
+    """The rule's survivors, the scores they are ranked by and their ranks."""
+    keep = np.asarray(survivors(rule, scores.nuisance, mask))
+    ranked = np.asarray(ranking_scores(rule, scores.anomaly, scores.nuisance, mask))
+    idx = survivor_order(ranked, keep)  # (Q, F) survivors first, best first
+    rank = np.zeros(ranked.shape, np.int64)
+    np.put_along_axis(rank, idx, np.arange(1, ranked.shape[1] + 1)[None], axis=1)
+    return Ranked(scores.anomaly, scores.nuisance, keep, ranked, np.where(keep, rank, 0))
+
+
+def rank(
+    scorer: Scorer, rule: Rule, predictors: Predictors, x, mask, place, *, shard: bool = False
+) -> Ranked:
+    """The query-time method: score each query's features with its place's predictors, apply the
+    nuisance rule, order the survivors (the run, ``placechange-query`` and the studies call it)."""
+    return order(score(scorer, predictors, x, mask, place, shard=shard), rule, mask)
