@@ -4,7 +4,9 @@ defaults:
   - bank_schema
   - paths: default
   - dataset: null
-  - override hydra/job_logging: stdout  # a bank op logs to the terminal only (no log file in .)
+  - override hydra/job_logging: terminal  # logs on stderr only (stdout: the JSON; no log file)
+  - override hydra/hydra_logging: placechange
+  - override hydra/help: bank
   - _self_
 
 op: info

@@ -2,6 +2,9 @@
 #   placechange-query bank=outputs/DATE/TIME/bank 'images=[a.png,b.png]' ['positions=[[x,y],[x,y]]']
 defaults:
   - query_schema
+  - override hydra/job_logging: placechange  # logs on stderr and in OUTPUT_DIR/query.log
+  - override hydra/hydra_logging: placechange
+  - override hydra/help: query
   - _self_
 
 bank: ???
@@ -14,9 +17,10 @@ tn: null
 drop: null
 figures: true
 progress: true
+output_dir: outputs/query/${now:%Y-%m-%d}/${now:%H-%M-%S}  # hydra.run.dir follows it
 
 hydra:
   run:
-    dir: outputs/query/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    dir: ${output_dir}
   job:
     chdir: false

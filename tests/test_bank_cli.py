@@ -1,6 +1,13 @@
-"""placechange-bank on the tiny city: add, remove, retrain and restore, each a new version."""
+"""placechange-bank on the tiny city: add, remove, retrain and restore, each a new version;
+the command line itself (JSON on stdout, renumbering said, errors in one line) on a small bank."""
 
 from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -8,12 +15,12 @@ import pytest
 
 from placechange_jax import bank as B
 from placechange_jax import pipeline as P
-from placechange_jax.apps.bank import BankAppConfig, bank_op
+from placechange_jax.apps.bank import BankAppConfig, bank_op, renumbering
 from placechange_jax.apps.hydra_app import paper_config
 from placechange_jax.config import Config, ConfigError, DatasetConfig, PathsConfig
+from placechange_jax.ops.svm import SVMParams
 
-# Whole tiny-city trainings: run by .ci/run with the slow tests.
-pytestmark = pytest.mark.slow
+# The tiny-city tests (the `home` fixture) are whole trainings: marked slow, run by .ci/run.
 
 
 def _cfg(root, out, **changes) -> Config:
@@ -49,6 +56,7 @@ def _app(home, op, **kw) -> BankAppConfig:
     return BankAppConfig(op=op, bank=str(home / "city0" / "bank"), paths=paths, **kw)
 
 
+@pytest.mark.slow
 def test_add_remove_retrain_restore(home):
     city1 = DatasetConfig(size="tiny", city_seed=1)
     a = B.load(home / "city0" / "bank")
@@ -79,6 +87,7 @@ def test_add_remove_retrain_restore(home):
     assert ops[0] == "train" and ops[-2:] == ["restore 1", "restore 2"]
 
 
+@pytest.mark.slow
 def test_retrain_all_equals_a_fresh_run(home):
     root = home / "city0" / "bank"
     bank_op(_app(home, "restore", version=1))
@@ -97,6 +106,7 @@ def test_retrain_all_equals_a_fresh_run(home):
     _same(B.take(one, [0, 2]), B.take(a, [0, 2]))
 
 
+@pytest.mark.slow
 def test_add_and_retrain_need_the_dataset(home):
     with pytest.raises(ConfigError, match="needs the training data"):
         bank_op(_app(home, "add"))
@@ -104,3 +114,81 @@ def test_add_and_retrain_need_the_dataset(home):
         bank_op(_app(home, "restore"))
     info = bank_op(_app(home, "info"))
     assert info["bytes_per_place"]["total"] > 0 and info["versions"][0]["op"] == "train"
+
+
+# ----------------------------------------------------------------------------- the command line
+
+
+def _small_bank(root: Path, k: int = 4, dim: int = 8) -> Path:
+    """A bank directory of ``k`` places as a run writes one, with seeded (untrained) SVMs."""
+    rng = np.random.default_rng(0)
+    params = SVMParams(rng.standard_normal((k, dim)).astype(np.float32),
+                       rng.standard_normal(k).astype(np.float32))  # fmt: skip
+    anomaly = B.ClassifierBank("linear_svm", params, np.ones(k, bool), "l2", {})
+    first = np.arange(k, dtype=np.int64) * 10
+    places = B.PlaceIndex(rng.standard_normal((k, 2)), rng.standard_normal((k, 2)),
+                          np.zeros((k, 4, 3), np.float16),
+                          np.stack([first, first + 5, first + 9], 1), np.zeros(k, np.int32))  # fmt: skip
+    track = B.Track(rng.standard_normal((3 * k, 2)), np.repeat(np.arange(k), 3).astype(np.int32))
+    manifest = {"dim": dim, "scaling": "l2", "sources": [{"name": "city"}],
+                "classifier": {"family": "linear_svm", "loss": "hinge", "hidden": 64},
+                "nuisance": {"family": "linear_svm"}, "anomaly": {"scorer": "svm"},
+                "extractor": {"sift": {"identity": "s"},
+                              "lcf": {"identity": "l", "grid_shape": [2, 2], "dim": 3}},
+                "config": dataclasses.asdict(Config())}  # fmt: skip
+    B.save(root, B.Bank(anomaly, None, places, track, manifest), op="train")
+    return root
+
+
+def _bank_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "placechange_jax.apps.bank", *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=180, cwd=cwd)
+
+
+def test_info_prints_json_alone_on_stdout(tmp_path):
+    """`placechange-bank info bank=DIR | python -m json.tool` works: JAX's backend probing
+    ("Unable to initialize backend 'tpu'") and every log line go to stderr."""
+    root = _small_bank(tmp_path / "bank")
+    done = _bank_cli("info", f"bank={root}", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    info = json.loads(done.stdout)
+    assert info["n_places"] == 4 and info["version"] == 1
+
+
+def test_remove_says_which_places_were_renumbered(tmp_path):
+    root = _small_bank(tmp_path / "bank", k=6)
+    before = B.load(root)
+    done = _bank_cli("remove", f"bank={root}", "places=[1,3]", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout)
+    assert result["renumbered"] == "2 -> 1, 4..5 -> 2..3" and result["n_places"] == 4
+    after = B.load(root)
+    for pair in result["renumbered"].split(", "):  # the line says what the bank did
+        old, new = ([int(i) for i in side.split("..")] for side in pair.split(" -> "))
+        np.testing.assert_array_equal(after.places.mean_xy[new[0] : new[-1] + 1],
+                                      before.places.mean_xy[old[0] : old[-1] + 1])  # fmt: skip
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_renumbering_matches_a_plain_loop(seed):
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 30))
+    removed = rng.choice(n, int(rng.integers(0, n + 1)), replace=False).tolist()
+    kept = [i for i in range(n) if i not in removed]
+    want = {old: new for new, old in enumerate(kept) if old != new}
+    line, got = renumbering(n, removed), {}
+    for pair in [] if line == "none" else line.split(", "):
+        old, new = ([int(i) for i in side.split("..")] for side in pair.split(" -> "))
+        old_ids, new_ids = range(old[0], old[-1] + 1), range(new[0], new[-1] + 1)
+        assert len(old_ids) == len(new_ids), line
+        got.update(zip(old_ids, new_ids, strict=True))
+    assert got == want, line
+
+
+def test_a_bank_error_is_one_line_and_changes_nothing(tmp_path):
+    root = _small_bank(tmp_path / "bank")
+    done = _bank_cli("remove", f"bank={root}", "places=[7]", cwd=tmp_path)
+    assert done.returncode == 2 and done.stdout == ""
+    assert done.stderr.strip().splitlines() == [
+        "placechange-bank: error: places=[7]: the bank has places 0..3"]  # fmt: skip
+    assert B.current_version(root) == 1

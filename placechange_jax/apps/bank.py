@@ -3,11 +3,13 @@
     placechange-bank info bank=DIR                     # places, bytes per place, versions, settings
     placechange-bank versions bank=DIR
     placechange-bank restore bank=DIR version=N        # N written again as the newest version
-    placechange-bank remove bank=DIR 'places=[3,4]'
+    placechange-bank remove bank=DIR 'places=[3,4]'     # the places after them are renumbered
     placechange-bank add bank=DIR dataset=folder dataset.root=NEW_SEQ
     placechange-bank retrain bank=DIR dataset=synthetic ['places=[..]'] ['set=[classifier.c=0.5]']
 
-Every operation but ``info``/``versions`` writes a new version. The bank keeps nothing of the
+Every operation but ``info``/``versions`` writes a new version; ``remove`` says which places
+were renumbered (``"renumbered": "5..9 -> 3..7"``: ids stay 0..n-1). The result is JSON on
+stdout, the logs go to stderr (``conf/bank.yaml``). The bank keeps nothing of the
 map (no images, no features; only poses and keyframe LCF grids), so ``add`` and ``retrain``
 need the training data again: they run the pipeline's own stages (dataset, features, places,
 both predictors) on ``dataset=`` with the bank's recorded config (``set=`` overrides keys of
@@ -39,7 +41,7 @@ from placechange_jax.config import (
     validate,
 )
 
-__all__ = ["OPS", "BankAppConfig", "bank_op", "bank_config", "train_places"]
+__all__ = ["OPS", "BankAppConfig", "bank_op", "bank_config", "renumbering", "train_places"]
 
 OPS = ("info", "versions", "restore", "remove", "add", "retrain")
 
@@ -153,6 +155,23 @@ def retrain(bank: B.Bank, new: B.Bank, places: Any = None) -> B.Bank:
 # ----------------------------------------------------------------------------- operations
 
 
+def renumbering(n_places: int, removed: Any) -> str:
+    """Which old place ids became which new ones once ``removed`` are gone, in one line.
+
+    The remaining places keep their order and take the ids 0..n-1, so every place after a
+    removed one moves down: removing [1, 4] of 7 gives ``"2..3 -> 1..2, 5..6 -> 3..4"`` (runs of
+    consecutive old ids, each with its new ids); ``"none"`` when no id changed.
+    """
+    keep = np.setdiff1d(np.arange(n_places), np.asarray(removed, np.int64))  # old ids, in order
+    new = np.arange(len(keep))  # their new ids
+    old, new = keep[keep != new], new[keep != new]  # the places whose id changed
+    if not old.size:
+        return "none"
+    runs = np.split(np.arange(old.size), np.flatnonzero(np.diff(old) != 1) + 1)
+    span = lambda ids: f"{ids[0]}" if len(ids) == 1 else f"{ids[0]}..{ids[-1]}"
+    return ", ".join(f"{span(old[r])} -> {span(new[r])}" for r in runs)
+
+
 def info(root: str | Path) -> dict[str, Any]:
     """Places, bytes per place, versions and settings of a bank directory."""
     bank = B.load(root)
@@ -193,10 +212,12 @@ def bank_op(cfg: BankAppConfig) -> dict[str, Any]:
         return {"version": n, "n_places": B.load(root).n_places}
     parent = B.current_version(root)
     bank = B.load(root)
+    said = {}  # what the operation adds to its result
     if cfg.op == "remove":
         if not cfg.places:
             raise ConfigError("op=remove needs 'places=[..]' (the place ids to remove)")
         new, what = B.remove(bank, list(cfg.places)), f"remove {list(cfg.places)}"
+        said = {"renumbered": renumbering(bank.n_places, list(cfg.places))}
     else:
         trained = train_places(bank_config(bank, _need_dataset(cfg), cfg.paths, cfg.set))
         if cfg.op == "add":
@@ -207,7 +228,7 @@ def bank_op(cfg: BankAppConfig) -> dict[str, Any]:
             new = new._replace(manifest={**new.manifest, "config": trained.manifest["config"],
                                          "classifier": trained.manifest["classifier"]})  # fmt: skip
     n = B.save(root, new, op=what, parent=parent)
-    return {"version": n, "n_places": new.n_places, "op": what}
+    return {"version": n, "n_places": new.n_places, "op": what, **said}
 
 
 # ----------------------------------------------------------------------------- Hydra app
