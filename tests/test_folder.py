@@ -360,3 +360,108 @@ def test_load_dataset_synthetic_branch(tmp_path, monkeypatch):
     data_dir = tmp_path / "home" / "data"
     assert calls == [(data_dir, "tiny", 3, False), (data_dir, "tiny", 4, True)]
     assert (len(seq), len(exp)) == (4, 3) and seq.name != exp.name
+
+
+# --------------------------------------------------------------------------- kinds and nuisances
+
+KINDS = (
+    "image,x0,y0,x1,y1,kind,from_x0,from_y0,from_x1,from_y1\n"
+    "images/f02.png,1,2,30,40,Added,,,,\n"
+    "images/f02.png,3,4,10,12,moved,20,21,30,31\n"
+    "images/f03.png,0,0,5,5,,,,,\n"
+    "images/f03.png,5,5,9,9,removed,,,,\n"
+    "images/f01.png,2.4,1,4.6,3,nuisance,,,,\n"
+    "images/f03.png,1,1,3,3,moved,,,,\n"
+)
+
+
+def test_kinds_old_positions_removed_and_nuisance_rows(tmp_path):
+    _dataset(tmp_path, n=4, split=["map", "query", "query", "query"])
+    (tmp_path / "changes.csv").write_text(KINDS)
+    seq = load_folder(tmp_path)
+    # removed / nuisance rows are not change truth: the boxes are the other four rows
+    np.testing.assert_array_equal(seq.box_frame, [2, 2, 3, 3])
+    np.testing.assert_array_equal(seq.boxes_of(3), [[0, 0, 5, 5], [1, 1, 3, 3]])
+    assert seq.kinds_of(2) == ["added", "moved"] and seq.kinds_of(3) == ["unknown", "moved"]
+    assert seq.kinds_of(0) == []
+    old = seq.moved_from_of(2)
+    assert np.isnan(old[0]).all() and old[1].tolist() == [20, 21, 30, 31]
+    assert np.isnan(seq.moved_from_of(3)).all()
+    np.testing.assert_array_equal(seq.removed_of(3), [[5, 5, 9, 9]])
+    assert seq.removed_of(2).shape == (0, 4)
+    # a nuisance box as a mask: pixel (col, row) is in when x0 <= col <= x1, y0 <= row <= y1
+    m = seq.nuisance_of(1)
+    ref = np.zeros((H, W), bool)
+    for r in range(H):
+        for c in range(W):
+            ref[r, c] = 2.4 <= c <= 4.6 and 1 <= r <= 3
+    np.testing.assert_array_equal(m, ref)
+    assert seq.nuisance_of(0) is None
+    # written back and read again: the same record
+    out = tmp_path / "copy"
+    for name in seq.images:
+        (out / name).parent.mkdir(parents=True, exist_ok=True)
+        (out / name).write_bytes((tmp_path / name).read_bytes())
+    again = load_folder(write_folder(seq, out))
+    for i in range(4):
+        np.testing.assert_array_equal(again.boxes_of(i), seq.boxes_of(i))
+        assert again.kinds_of(i) == seq.kinds_of(i)
+        np.testing.assert_array_equal(again.moved_from_of(i), seq.moved_from_of(i))
+        np.testing.assert_array_equal(again.removed_of(i), seq.removed_of(i))
+    np.testing.assert_array_equal(again.nuisance_boxes, seq.nuisance_boxes)
+
+
+def test_without_kinds_everything_is_unknown(tmp_path):
+    _dataset(tmp_path, n=3, changes="images/f01.png,1,2,30,40\nimages/f01.png,0,0,3,3\n")
+    seq = load_folder(tmp_path)
+    assert seq.box_kind is None and seq.kinds_of(1) == ["unknown", "unknown"]
+    assert np.isnan(seq.moved_from_of(1)).all() and seq.moved_from_of(1).shape == (2, 4)
+    assert seq.removed_of(1).shape == (0, 4) and seq.nuisance_of(1) is None
+    # a sequence built in memory without the info says the same
+    bare = Sequence(tmp_path, seq.images, seq.t, seq.xy, None, seq.box_frame, seq.boxes)
+    assert bare.kinds_of(1) == ["unknown", "unknown"] and bare.nuisance_of(0) is None
+    # writing it back keeps the plain five columns
+    write_folder(bare)
+    assert (tmp_path / "changes.csv").read_text().splitlines()[0] == "image,x0,y0,x1,y1"
+
+
+HEAD = "image,x0,y0,x1,y1,kind,from_x0,from_y0,from_x1,from_y1\n"
+
+
+@pytest.mark.parametrize(
+    ("changes", "pattern"),
+    [
+        (HEAD + "a.png,0,0,5,5,added,,,,\nb.png,0,0,5,5,gone,,,,\n",
+         r"changes\.csv: line 3, column 'kind': 'gone' is not one of added \| moved"),
+        (HEAD + "a.png,0,0,5,5,added,1,1,2,2\n",
+         r"line 2: from_\* columns are set on a row of kind 'added'"),
+        (HEAD + "a.png,0,0,5,5,moved,1,,2,2\n", r"line 2: column\(s\) \['from_y0'\] empty"),
+        (HEAD + "a.png,0,0,5,5,moved,1,1,1,2\n", r"line 2: empty from_\* box, x1=1 <= x0=1"),
+        (HEAD + f"a.png,0,0,5,5,moved,1,1,{W + 1},2\n", r"line 2: from_\* box .* outside"),
+        (HEAD + "a.png,0,0,5,5,moved,1,1,x,2\n", r"line 2, column 'from_x1': 'x' is not a num"),
+        (HEAD + "a.png,0,0,5,5,removed,,,\n", r"line 2 has 9 fields but the header has 10"),
+        ("image,x0,y0,x1,y1,from_x0,from_y0\na.png,0,0,5,5,1,1\n",
+         r"changes\.csv: has column\(s\) \['from_x0', 'from_y0'\] but not all"),
+        ("image,x0,y0,x1,y1,kind\na.png,0,9,5,3,nuisance\n", r"line 2: empty box, y1=3 <= y0=9"),
+    ],
+)  # fmt: skip
+def test_kind_and_from_errors_name_file_and_row(tmp_path, changes, pattern):
+    for n in "abc":
+        _img(tmp_path / f"{n}.png")
+    _write_seq(tmp_path, ROWS)
+    (tmp_path / "changes.csv").write_text(changes)
+    with pytest.raises(DatasetError, match=pattern):
+        load_folder(tmp_path)
+
+
+def test_sequence_checks_its_kinds(tmp_path):
+    kw = dict(root=tmp_path, images=("a", "b"), t=np.zeros(2), xy=np.zeros((2, 2)),
+              box_frame=np.array([1]), boxes=np.zeros((1, 4), np.float32))  # fmt: skip
+    with pytest.raises(DatasetError, match="2 box kinds for 1 boxes"):
+        Sequence(**kw, box_kind=("added", "moved"))
+    with pytest.raises(DatasetError, match=r"box kind\(s\) \['removed'\] are not change truth"):
+        Sequence(**kw, box_kind=("removed",))
+    with pytest.raises(DatasetError, match=r"box_from has shape \(2, 4\)"):
+        Sequence(**kw, box_from=np.zeros((2, 4)))
+    with pytest.raises(DatasetError, match="1 nuisance mask entries for 2 frames"):
+        Sequence(**kw, nuisance=(None,))

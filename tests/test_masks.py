@@ -113,3 +113,35 @@ def test_mask_hits_matches_a_plain_loop():
     ]
     np.testing.assert_array_equal(mask_hits(mask, xy), want)
     assert mask_hits(mask, np.zeros((0, 2))).shape == (0,)
+
+
+def test_nuisance_masks_are_found_checked_united_with_boxes_and_copied(tmp_path):
+    from placechange_jax.data.readers import nuisance_name
+
+    names = _dataset(tmp_path)
+    leaves = np.zeros((H, W), np.uint8)
+    leaves[2:6, 3:9] = 255
+    _mask(tmp_path / nuisance_name(names[1]), leaves)
+    (tmp_path / "changes.csv").write_text(
+        f"image,x0,y0,x1,y1,kind\n{names[1]},30,20,32,22,nuisance\n{names[2]},1,1,4,4,added\n"
+    )
+    seq = load_folder(tmp_path)
+    assert seq.nuisance == (None, nuisance_name(names[1]), None, None)
+    assert seq.masks is None  # nuisance masks are not change masks
+    ref = leaves != 0
+    ref[20:23, 30:33] = True  # the nuisance box, edges included
+    np.testing.assert_array_equal(seq.nuisance_of(1), ref)
+    assert seq.nuisance_of(0) is None
+    np.testing.assert_array_equal(seq.truth_frames, [False, False, True, False])
+    out = write_folder(seq, tmp_path / "copy")
+    assert (out / nuisance_name(names[1])).read_bytes() == (
+        tmp_path / nuisance_name(names[1])
+    ).read_bytes()
+    # a stray or mis-sized nuisance mask names the file, as a change mask does
+    _mask(tmp_path / "nuisance/images/zz.jpg.png", leaves)
+    with pytest.raises(DatasetError, match=r"zz\.jpg\.png: nuisance mask of no image"):
+        load_folder(tmp_path)
+    (tmp_path / "nuisance/images/zz.jpg.png").unlink()
+    _mask(tmp_path / nuisance_name(names[0]), np.zeros((H + 1, W), np.uint8))
+    with pytest.raises(DatasetError, match=rf"nuisance mask .*f0\.jpg\.png is {W}x{H + 1}"):
+        load_folder(tmp_path)

@@ -3,10 +3,19 @@
 ::
 
     ROOT/sequence.csv   image,t,x,y[,split]   (image relative to ROOT; x, y metres; split: map|query)
-    ROOT/changes.csv    image,x0,y0,x1,y1     (optional; pixel boxes; rows may repeat an image)
+    ROOT/changes.csv    image,x0,y0,x1,y1[,kind][,from_x0,from_y0,from_x1,from_y1]
+                                              (optional; pixel boxes; rows may repeat an image)
     ROOT/masks/<image>.png                    (optional; change mask of the image's size, non-zero
                                                = changed; images/a.jpg -> masks/images/a.jpg.png)
+    ROOT/nuisance/<image>.png                 (optional; known nuisances, same layout as masks/)
     ROOT/...            the images
+
+``kind`` (optional; empty = ``unknown``) says what a row is: ``added``, ``moved`` or ``unknown``
+rows are change truth (§3.4); a ``removed`` row marks where an object of the map is missing
+from the frame and a ``nuisance`` row a known unstable region (foliage, a pedestrian, glare):
+neither counts as a change, both are there for per-kind diagnostics (``Sequence.removed_of``,
+``Sequence.nuisance_of``). ``from_*`` (optional, all four or none, only on ``moved`` rows): the
+moved object's old position in the same frame's pixels (``Sequence.moved_from_of``).
 
 Every check names the file, the 1-based CSV line (line 1 is the header) and the column; the
 shared readers (image sizes, CSV fields, boxes, masks) are in :mod:`placechange_jax.data.readers`.
@@ -19,13 +28,14 @@ from pathlib import Path
 import numpy as np
 
 from placechange_jax.data.readers import (
+    NUISANCE_DIR,
     csv_columns,
     csv_field,
     csv_number,
     dataset_name,
     find_masks,
     image_size,
-    read_changes,
+    read_change_rows,
     read_csv,
 )
 from placechange_jax.data.sequence import DatasetError, Sequence
@@ -141,7 +151,8 @@ def load_folder(
     """Loads a folder-format dataset into a :class:`Sequence`, validating everything.
 
     Args:
-      root: the folder holding ``sequence.csv`` (and optionally ``changes.csv``, ``masks/``).
+      root: the folder holding ``sequence.csv`` (and optionally ``changes.csv``, ``masks/``,
+        ``nuisance/``).
       check_images: check that every image exists and is readable (headers, plus a decode of
         files that fail the quick check). Without it no image is opened, except the images of
         frames that carry change boxes or masks, whose size bounds them (when they exist).
@@ -156,20 +167,26 @@ def load_folder(
     seq_csv = _sequence_csv(root)
     rows, has_split = _read_rows(seq_csv)
     size_of = _size_reader(root, seq_csv, rows, check_images)
-    box_frame = np.zeros((0,), np.int64)
-    boxes = np.zeros((0, 4), np.float32)
     changes = root / "changes.csv"
+    extra = {}
     if changes.is_file():
         frame_of = {im: i for i, im in enumerate(rows.images)}
-        box_frame, boxes = read_changes(changes, frame_of, size_of, missing_hint=str(seq_csv))
+        got = read_change_rows(changes, frame_of, size_of, missing_hint=str(seq_csv))
+        extra = dict(
+            box_frame=got.box_frame, boxes=got.boxes,
+            box_kind=got.kind if got.has_kind else None,
+            box_from=got.moved_from if np.isfinite(got.moved_from).all(1).any() else None,
+            removed_frame=got.removed_frame, removed_boxes=got.removed_boxes,
+            nuisance_frame=got.nuisance_frame, nuisance_boxes=got.nuisance_boxes,
+        )  # fmt: skip
     return Sequence(
         root=root,
         images=tuple(rows.images),
         t=rows.t,
         xy=rows.xy,
         split=np.asarray(rows.split) if has_split else None,
-        box_frame=box_frame,
-        boxes=boxes,
         masks=find_masks(root, rows.images, size_of),
+        nuisance=find_masks(root, rows.images, size_of, NUISANCE_DIR),
         name=name or dataset_name(root, seq_csv.read_bytes()),
+        **extra,
     )

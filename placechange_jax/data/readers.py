@@ -17,14 +17,21 @@ import struct
 import warnings
 from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from placechange_jax.data.errors import DatasetError
 
 __all__ = [
+    "BOX_KINDS",
     "CHANGES_COLUMNS",
+    "FROM_COLUMNS",
     "IMAGE_SUFFIXES",
+    "NUISANCE_DIR",
+    "TRUTH_KINDS",
+    "ChangeRows",
+    "boxes_mask",
     "csv_columns",
     "csv_field",
     "csv_number",
@@ -34,6 +41,8 @@ __all__ = [
     "list_images",
     "mask_hits",
     "mask_name",
+    "nuisance_name",
+    "read_change_rows",
     "read_changes",
     "read_csv",
     "read_mask",
@@ -41,6 +50,15 @@ __all__ = [
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 CHANGES_COLUMNS = ("image", "x0", "y0", "x1", "y1")
+# Optional columns of changes.csv: the kind of each row, and a moved object's old position.
+KIND_COLUMN = "kind"
+FROM_COLUMNS = ("from_x0", "from_y0", "from_x1", "from_y1")
+# What a changes.csv row is (docs/design.md §5.2). ``added`` / ``moved`` / ``unknown`` rows are
+# change truth (§3.4); ``removed`` marks where an object of the map is missing from the frame
+# (the frame shows what was behind it) and ``nuisance`` a known unstable region (foliage, a
+# pedestrian): neither is change truth, both are kept beside it for per-kind diagnostics.
+BOX_KINDS = ("added", "moved", "removed", "nuisance", "unknown")
+TRUTH_KINDS = ("added", "moved", "unknown")
 
 
 # --------------------------------------------------------------------------- image headers
@@ -214,14 +232,87 @@ def csv_number(path: Path, line: int, name: str, value: str) -> float:
     return v
 
 
-def read_changes(
+class ChangeRows(NamedTuple):
+    """Everything a ``changes.csv`` holds, split by what each row is.
+
+    Attributes:
+      box_frame: (B,) int64 frame of each change box (kinds ``added`` / ``moved`` / ``unknown``).
+      boxes: (B, 4) float32 change boxes ``x0, y0, x1, y1``.
+      kind: (B,) the kind of each change box (``unknown`` where the CSV has no ``kind``).
+      moved_from: (B, 4) float32 a moved box's old position in the same frame's pixels; NaN
+        where the row gives none.
+      removed_frame: (R,) int64 and removed_boxes: (R, 4) float32, the ``removed`` rows.
+      nuisance_frame: (U,) int64 and nuisance_boxes: (U, 4) float32, the ``nuisance`` rows.
+      has_kind: whether the CSV has a ``kind`` column.
+    """
+
+    box_frame: np.ndarray
+    boxes: np.ndarray
+    kind: tuple[str, ...]
+    moved_from: np.ndarray
+    removed_frame: np.ndarray
+    removed_boxes: np.ndarray
+    nuisance_frame: np.ndarray
+    nuisance_boxes: np.ndarray
+    has_kind: bool
+
+
+def _check_box(path, line, image, box, size, what="box") -> None:
+    x0, y0, x1, y1 = box
+    if x1 <= x0:
+        raise DatasetError(f"{path}: line {line}: empty {what}, x1={x1:g} <= x0={x0:g}")
+    if y1 <= y0:
+        raise DatasetError(f"{path}: line {line}: empty {what}, y1={y1:g} <= y0={y0:g}")
+    if size is not None:
+        w, h = size
+        if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
+            raise DatasetError(
+                f"{path}: line {line}: {what} ({x0:g}, {y0:g}, {x1:g}, {y1:g}) lies outside "
+                f"image {image!r} of size {w}x{h} (need 0 <= x0 < x1 <= {w}, "
+                f"0 <= y0 < y1 <= {h})"
+            )
+
+
+def _kind_value(path: Path, line: int, value: str) -> str:
+    kind = value.strip().lower() or "unknown"
+    if kind not in BOX_KINDS:
+        raise DatasetError(
+            f"{path}: line {line}, column 'kind': {value!r} is not one of "
+            f"{' | '.join(BOX_KINDS)} (or empty: unknown)"
+        )
+    return kind
+
+
+def _from_box(path: Path, line: int, fields, header, cols, kind: str):
+    """The ``from_*`` columns of one row -> 4 floats, or None where they are all empty."""
+    values = [csv_field(path, line, fields, header, cols[c]) for c in FROM_COLUMNS]
+    if not any(values):
+        return None
+    if not all(values):
+        empty = [c for c, v in zip(FROM_COLUMNS, values, strict=True) if not v]
+        raise DatasetError(
+            f"{path}: line {line}: column(s) {empty} empty but other from_* columns set "
+            "(give all four of from_x0,from_y0,from_x1,from_y1 or none)"
+        )
+    if kind != "moved":
+        raise DatasetError(
+            f"{path}: line {line}: from_* columns are set on a row of kind {kind!r}; only a "
+            "'moved' row has an old position"
+        )
+    return tuple(csv_number(path, line, c, v) for c, v in zip(FROM_COLUMNS, values, strict=True))
+
+
+def read_change_rows(
     path: Path,
     frame_of: Mapping[str, int],
     size_of: Callable[[int], tuple[int, int] | None],
     *,
     missing_hint: str = "sequence.csv",
-) -> tuple[np.ndarray, np.ndarray]:
-    """Reads a ``changes.csv`` (``image,x0,y0,x1,y1``) and checks every box.
+) -> ChangeRows:
+    """Reads a ``changes.csv`` and checks every row (docs/design.md §5.2).
+
+    Columns ``image,x0,y0,x1,y1`` and optionally ``kind`` (:data:`BOX_KINDS`; empty =
+    ``unknown``) and ``from_x0,from_y0,from_x1,from_y1`` (a ``moved`` row's old position).
 
     Args:
       path: the CSV file.
@@ -229,42 +320,72 @@ def read_changes(
       size_of: frame index -> ``(width, height)``, or None to skip the bounds check.
       missing_hint: where the image names come from, for the "not in ..." message.
 
-    Returns:
-      ``box_frame`` (B,) int64 and ``boxes`` (B, 4) float32 ``x0, y0, x1, y1``.
+    Raises:
+      DatasetError: naming the file, the line and the column of the first bad value.
     """
     header, rows = read_csv(path)
     cols = csv_columns(path, header, CHANGES_COLUMNS)
-    box_frame, boxes = [], []
+    has_kind = KIND_COLUMN in cols
+    present = [c for c in FROM_COLUMNS if c in cols]
+    if present and len(present) != len(FROM_COLUMNS):
+        raise DatasetError(
+            f"{path}: has column(s) {present} but not all of {', '.join(FROM_COLUMNS)}"
+        )
+    by_kind: dict[str, tuple[list, list]] = {"removed": ([], []), "nuisance": ([], [])}
+    box_frame, boxes, kinds, moved_from = [], [], [], []
+    nan4 = (float("nan"),) * 4
     for line, fields in rows:
         image = csv_field(path, line, fields, header, cols["image"])
         if image not in frame_of:
             raise DatasetError(
                 f"{path}: line {line}, column 'image': {image!r} is not a frame of {missing_hint}"
             )
-        x0, y0, x1, y1 = (
-            csv_number(path, line, c, csv_field(path, line, fields, header, cols[c]))
-            for c in CHANGES_COLUMNS[1:]
-        )
-        if x1 <= x0:
-            raise DatasetError(f"{path}: line {line}: empty box, x1={x1:g} <= x0={x0:g}")
-        if y1 <= y0:
-            raise DatasetError(f"{path}: line {line}: empty box, y1={y1:g} <= y0={y0:g}")
+        box = tuple(csv_number(path, line, c, fields[cols[c]]) for c in CHANGES_COLUMNS[1:])
+        kind = _kind_value(path, line, fields[cols[KIND_COLUMN]]) if has_kind else "unknown"
         i = frame_of[image]
         size = size_of(i)
-        if size is not None:
-            w, h = size
-            if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
-                raise DatasetError(
-                    f"{path}: line {line}: box ({x0:g}, {y0:g}, {x1:g}, {y1:g}) lies outside "
-                    f"image {image!r} of size {w}x{h} (need 0 <= x0 < x1 <= {w}, "
-                    f"0 <= y0 < y1 <= {h})"
-                )
+        _check_box(path, line, image, box, size)
+        old = _from_box(path, line, fields, header, cols, kind) if present else None
+        if old is not None:
+            _check_box(path, line, image, old, size, what="from_* box")
+        if kind in by_kind:
+            by_kind[kind][0].append(i)
+            by_kind[kind][1].append(box)
+            continue
         box_frame.append(i)
-        boxes.append((x0, y0, x1, y1))
-    return (
-        np.asarray(box_frame, np.int64).reshape(-1),
-        np.asarray(boxes, np.float32).reshape(-1, 4),
-    )
+        boxes.append(box)
+        kinds.append(kind)
+        moved_from.append(nan4 if old is None else old)
+
+    def frames(v):
+        return np.asarray(v, np.int64).reshape(-1)
+
+    def quads(v):
+        return np.asarray(v, np.float32).reshape(-1, 4)
+
+    return ChangeRows(
+        frames(box_frame), quads(boxes), tuple(kinds), quads(moved_from),
+        frames(by_kind["removed"][0]), quads(by_kind["removed"][1]),
+        frames(by_kind["nuisance"][0]), quads(by_kind["nuisance"][1]), has_kind,
+    )  # fmt: skip
+
+
+def read_changes(
+    path: Path,
+    frame_of: Mapping[str, int],
+    size_of: Callable[[int], tuple[int, int] | None],
+    *,
+    missing_hint: str = "sequence.csv",
+) -> tuple[np.ndarray, np.ndarray]:
+    """The change boxes of a ``changes.csv`` (:func:`read_change_rows` without the extras).
+
+    Returns:
+      ``box_frame`` (B,) int64 and ``boxes`` (B, 4) float32 ``x0, y0, x1, y1``: the rows that
+      are change truth (kinds ``added`` / ``moved`` / ``unknown``, or every row without a
+      ``kind`` column).
+    """
+    got = read_change_rows(path, frame_of, size_of, missing_hint=missing_hint)
+    return got.box_frame, got.boxes
 
 
 def dataset_name(root: Path, *parts: bytes) -> str:
@@ -295,82 +416,118 @@ def list_images(folder: str | Path) -> list[str]:
 # --------------------------------------------------------------------------- change masks
 
 MASK_DIR = "masks"
+NUISANCE_DIR = "nuisance"  # known nuisance masks, the same layout as the change masks
 
 
-def mask_name(image: str) -> str:
-    """Where the change mask of ``image`` lies, relative to the root: ``masks/<image>.png``."""
-    return f"{MASK_DIR}/{image}.png"
+def mask_name(image: str, folder: str = MASK_DIR) -> str:
+    """Where the mask of ``image`` lies, relative to the root: ``masks/<image>.png``.
+
+    ``folder``: :data:`MASK_DIR` (change masks) or :data:`NUISANCE_DIR` (nuisance masks).
+    """
+    return f"{folder}/{image}.png"
 
 
-def _mask_alternative(image: str) -> str:
+def nuisance_name(image: str) -> str:
+    """Where the nuisance mask of ``image`` lies: ``nuisance/<image>.png``."""
+    return mask_name(image, NUISANCE_DIR)
+
+
+def _mask_alternative(image: str, folder: str) -> str:
     # Also accepted: the image's suffix replaced, masks/images/000012.png for images/000012.jpg.
-    return f"{MASK_DIR}/{Path(image).with_suffix('.png').as_posix()}"
+    return f"{folder}/{Path(image).with_suffix('.png').as_posix()}"
+
+
+_MASK_WHAT = {MASK_DIR: "change mask", NUISANCE_DIR: "nuisance mask"}
 
 
 def find_masks(
     root: Path,
     images: tuple[str, ...] | list[str],
     size_of: Callable[[int], tuple[int, int] | None],
+    folder: str = MASK_DIR,
 ) -> tuple[str | None, ...] | None:
-    """The change mask of every frame, found under ``ROOT/masks/`` (docs/design.md §5).
+    """The mask of every frame, found under ``ROOT/masks/`` (docs/design.md §5).
 
     Args:
       root: the dataset root.
       images: (N,) image paths relative to ``root``.
       size_of: frame index -> ``(width, height)`` of its image, or None to skip the size check.
+      folder: :data:`MASK_DIR` (change masks) or :data:`NUISANCE_DIR` (known nuisances).
 
     Returns:
       (N,) mask paths relative to ``root`` (None for a frame without one), or None when
-      ``ROOT/masks/`` does not exist.
+      ``ROOT/<folder>/`` does not exist.
 
     Raises:
       DatasetError: a mask that matches no image, two masks for one image, an unreadable mask,
         or one whose size differs from its image's.
     """
-    folder = root / MASK_DIR
-    if not folder.is_dir():
+    what = _MASK_WHAT.get(folder, "mask")
+    base = root / folder
+    if not base.is_dir():
         return None
     found = {
-        f"{MASK_DIR}/{p.relative_to(folder).as_posix()}"
-        for p in folder.rglob("*")
+        f"{folder}/{p.relative_to(base).as_posix()}"
+        for p in base.rglob("*")
         if p.is_file() and p.suffix.lower() == ".png"
     }
     out: list[str | None] = []
     for i, image in enumerate(images):
         names = [
-            n for n in dict.fromkeys((mask_name(image), _mask_alternative(image))) if n in found
+            n
+            for n in dict.fromkeys((mask_name(image, folder), _mask_alternative(image, folder)))
+            if n in found
         ]
         if len(names) > 1:
-            raise DatasetError(f"{root}: image {image!r} has two change masks, {names}; keep one")
+            raise DatasetError(f"{root}: image {image!r} has two {what}s, {names}; keep one")
         out.append(names[0] if names else None)
         if names:
             found.discard(names[0])
-            _check_mask_size(root / names[0], image, size_of(i))
+            _check_mask_size(root / names[0], image, size_of(i), what)
     if found:
         stray = sorted(found)
         raise DatasetError(
-            f"{root / stray[0]}: change mask of no image in the sequence (expected "
-            f"{MASK_DIR}/<image path>.png; {len(stray)} such file(s))"
+            f"{root / stray[0]}: {what} of no image in the sequence (expected "
+            f"{folder}/<image path>.png; {len(stray)} such file(s))"
         )
     return tuple(out)
 
 
-def _check_mask_size(path: Path, image: str, size: tuple[int, int] | None) -> None:
-    mw, mh = image_size(path, what="change mask")
+def _check_mask_size(
+    path: Path, image: str, size: tuple[int, int] | None, what: str = "change mask"
+) -> None:
+    mw, mh = image_size(path, what=what)
     if size is not None and (mw, mh) != tuple(size):
         raise DatasetError(
-            f"change mask {path} is {mw}x{mh} but its image {image!r} is {size[0]}x{size[1]} "
+            f"{what} {path} is {mw}x{mh} but its image {image!r} is {size[0]}x{size[1]} "
             "(a mask must have its image's size)"
         )
 
 
-def read_mask(path: str | Path) -> np.ndarray:
-    """(H, W) bool change mask: any non-zero channel of the PNG (read ``IMREAD_UNCHANGED``)."""
+def boxes_mask(boxes: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(H, W) bool: the pixels whose centre ``(col, row)`` lies in a box (edges included, §3.4).
+
+    Args:
+      boxes: (k, 4) ``x0, y0, x1, y1`` in pixels.
+      shape: ``(H, W)``.
+    """
+    h, w = shape
+    out = np.zeros((h, w), bool)
+    for x0, y0, x1, y1 in np.asarray(boxes, np.float64).reshape(-1, 4):
+        c0, c1 = max(0, int(np.ceil(x0))), min(w - 1, int(np.floor(x1)))
+        r0, r1 = max(0, int(np.ceil(y0))), min(h - 1, int(np.floor(y1)))
+        if c0 <= c1 and r0 <= r1:
+            out[r0 : r1 + 1, c0 : c1 + 1] = True
+    return out
+
+
+def read_mask(path: str | Path, what: str = "change mask") -> np.ndarray:
+    """(H, W) bool mask: any non-zero channel of the PNG (read ``IMREAD_UNCHANGED``)."""
     import cv2
 
     m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if m is None:
-        raise DatasetError(f"change mask {path} is unreadable (cv2.imread returns None)")
+        raise DatasetError(f"{what} {path} is unreadable (cv2.imread returns None)")
     return np.any(m != 0, axis=2) if m.ndim == 3 else m != 0
 
 

@@ -6,6 +6,9 @@ and sidewalks, parked objects (cars, vans, bins, boards: textured 3-D boxes) and
 objects are added, removed or moved (the changes: every object of lap 2 that was not at its
 spot in lap 1 gets per-frame boxes of its visible part), the lighting shifts a little and the
 camera's lateral offset changes. Vegetation redraws its leaves every frame (the nuisances).
+Each box has a kind (added / moved, with a moved object's old position), the removed objects'
+boxes and each frame's vegetation mask (the known nuisances) are written beside it
+(:func:`frame_truth`).
 
 Three modules: :mod:`.plan` (layout, poses, objects, changes; no pixels), :mod:`.render`
 (textures and drawing) and :mod:`.disk` (:func:`ensure_city`, the folder format on disk).
@@ -27,7 +30,13 @@ from placechange_jax.data.synthetic.plan import (
     CitySize,
     plan_city,
 )
-from placechange_jax.data.synthetic.render import change_boxes, render_city, render_frame
+from placechange_jax.data.synthetic.render import (
+    FrameTruth,
+    change_boxes,
+    frame_truth,
+    render_city,
+    render_frame,
+)
 
 __all__ = [
     "GENERATOR_VERSION",
@@ -40,9 +49,11 @@ __all__ = [
     "SIZES",
     "CityPlan",
     "CitySize",
+    "FrameTruth",
     "change_boxes",
     "city_root",
     "ensure_city",
+    "frame_truth",
     "plan_city",
     "render_city",
     "render_frame",

@@ -601,14 +601,20 @@ def _draw_placement(img, ids, cam, plan, i, k, p, gain_of) -> None:
 
 
 def render_frame(
-    plan: CityPlan, i: int, *, hide_changed: bool = False
+    plan: CityPlan,
+    i: int,
+    *,
+    hide_changed: bool = False,
+    extra: tuple[Placement, ...] = (),
 ) -> tuple[np.ndarray, np.ndarray]:
     """Renders frame ``i`` -> (image (H, W, 3) uint8 BGR, ids (H, W) int32).
 
     ``ids`` holds the class (:data:`LABEL_SKY`, ``LABEL_GROUND``, ``LABEL_FACADE``,
     ``LABEL_VEGETATION``, ``LABEL_OBJECT`` for tree trunks) or ``OBJECT_ID0 + k`` for the
     k-th placement of the frame's lap (``plan.placements[lap][k]``) of each pixel.
-    ``hide_changed`` leaves out the lap-2 objects that are changes (for tests).
+    ``hide_changed`` leaves out the lap-2 objects that are changes (for tests). ``extra``
+    placements are drawn as if present, numbered after the lap's own (``k = len(lap) + j``):
+    :func:`frame_truth` draws the objects that left their spot to see where they would show.
     """
     prm = plan.params
     lap = int(plan.lap[i])
@@ -632,7 +638,7 @@ def render_frame(
             pyr = _lazy(plan.seed, q.tex, q.size)
             _draw_quad(img, ids, cam, q, pyr, LABEL_FACADE, gain_of(q.normal))
     items = []
-    for k, p in enumerate(plan.placements[lap]):
+    for k, p in enumerate(tuple(plan.placements[lap]) + tuple(extra)):
         if hide_changed and p.changed:
             continue
         if not _in_range(cam, p.xy, 70.0):
@@ -665,21 +671,95 @@ def render_frame(
     return _clip8(img + noise), ids
 
 
-def change_boxes(plan: CityPlan, i: int, ids: np.ndarray) -> np.ndarray:
-    """(k, 4) float32 boxes x0, y0, x1, y1 of the visible changed objects of frame ``i``."""
+def _visible_box(plan: CityPlan, ids: np.ndarray, oid: int) -> np.ndarray | None:
+    """(4,) float32 box of the pixels drawn with id ``oid``, or None (none, or too small)."""
+    ys, xs = np.nonzero(ids == oid)
+    if len(xs) == 0:
+        return None
+    x0, y0, x1, y1 = xs.min(), ys.min(), xs.max() + 1, ys.max() + 1
+    if min(x1 - x0, y1 - y0) < plan.params.min_box_px:
+        return None
+    return np.array((x0, y0, x1, y1), np.float32)
+
+
+def _changed_boxes(plan: CityPlan, i: int, ids: np.ndarray) -> list[tuple[int, np.ndarray]]:
+    """``(k, box)`` of every visible changed placement of frame ``i``'s lap, in order of k."""
     lap = int(plan.lap[i])
     out = []
     for k, p in enumerate(plan.placements[lap]):
         if not p.changed:
             continue
-        ys, xs = np.nonzero(ids == OBJECT_ID0 + k)
-        if len(xs) == 0:
-            continue
-        x0, y0, x1, y1 = xs.min(), ys.min(), xs.max() + 1, ys.max() + 1
-        if min(x1 - x0, y1 - y0) < plan.params.min_box_px:
-            continue
-        out.append((x0, y0, x1, y1))
-    return np.array(out, np.float32).reshape(-1, 4)
+        box = _visible_box(plan, ids, OBJECT_ID0 + k)
+        if box is not None:
+            out.append((k, box))
+    return out
+
+
+def change_boxes(plan: CityPlan, i: int, ids: np.ndarray) -> np.ndarray:
+    """(k, 4) float32 boxes x0, y0, x1, y1 of the visible changed objects of frame ``i``."""
+    return np.array([b for _, b in _changed_boxes(plan, i, ids)], np.float32).reshape(-1, 4)
+
+
+class FrameTruth(NamedTuple):
+    """What is known about one frame beyond its change boxes (:func:`frame_truth`).
+
+    Attributes:
+      boxes: (k, 4) float32, :func:`change_boxes` of the frame.
+      kinds: (k,) ``added`` (an object not in lap 1) or ``moved`` (one that stood elsewhere).
+      moved_from: (k, 4) float32 where a moved object stood in lap 1, seen from this frame's
+        camera (its visible part; NaN where out of view or for an added one).
+      removed: (r, 4) float32 where the lap-1 objects absent from lap 2 would be seen.
+      nuisance: (H, W) bool the leaves of trees and hedges, redrawn every frame.
+    """
+
+    boxes: np.ndarray
+    kinds: tuple[str, ...]
+    moved_from: np.ndarray
+    removed: np.ndarray
+    nuisance: np.ndarray
+
+
+def _departed(plan: CityPlan) -> tuple[tuple[Placement, ...], frozenset[int]]:
+    """The lap-1 placements of objects that left their spot (removed or moved), and the ids
+    of the objects present in lap 2."""
+    if len(plan.placements) < 2:
+        return (), frozenset()
+    lap1, lap2 = plan.placements
+    now = frozenset(p.obj for p in lap2)
+    moved = {p.obj for p in lap2 if p.changed}
+    return tuple(p for p in lap1 if p.obj not in now or p.obj in moved), now
+
+
+def frame_truth(plan: CityPlan, i: int, ids: np.ndarray) -> FrameTruth:
+    """Kinds, old positions, removed objects and nuisances of frame ``i`` (ids from
+    :func:`render_frame`). Lap-2 frames with a departed object in range are drawn a second time
+    with those objects put back (``extra``), so their boxes are exact and occlusion-aware."""
+    changed = _changed_boxes(plan, i, ids)
+    boxes = np.array([b for _, b in changed], np.float32).reshape(-1, 4)
+    lap = int(plan.lap[i])
+    departed, now = _departed(plan) if lap == 1 else ((), frozenset())
+    lap1_objs = {p.obj for p in plan.placements[0]}
+    kinds = tuple(
+        "moved" if plan.placements[lap][k].obj in lap1_objs else "added" for k, _ in changed
+    )
+    ghost: dict[int, np.ndarray] = {}  # obj -> its lap-1 box in this frame
+    cam = _camera(plan, i)
+    if any(_in_range(cam, p.xy, 70.0) for p in departed):
+        _, ids2 = render_frame(plan, i, extra=departed)
+        k0 = OBJECT_ID0 + len(plan.placements[lap])
+        for j, p in enumerate(departed):
+            box = _visible_box(plan, ids2, k0 + j)
+            if box is not None:
+                ghost[p.obj] = box
+    nan = np.full(4, np.nan, np.float32)
+    moved_from = np.array(
+        [ghost.get(plan.placements[lap][k].obj, nan) if kd == "moved" else nan
+         for (k, _), kd in zip(changed, kinds, strict=True)], np.float32,
+    ).reshape(-1, 4)  # fmt: skip
+    removed = np.array(
+        [ghost[p.obj] for p in departed if p.obj not in now and p.obj in ghost], np.float32
+    ).reshape(-1, 4)
+    return FrameTruth(boxes, kinds, moved_from, removed, ids == LABEL_VEGETATION)
 
 
 def render_city(size: str = "default", seed: int = 0, experience: bool = False, frames=None):
