@@ -10,16 +10,18 @@ Range checks that a type cannot express (``Tn`` in [0, 100), ``Ts`` > 0 ...) are
 :func:`validate`, which names the offending setting.
 
 The dataclass defaults are what ``conf/config.yaml`` composes (``tests/test_config.py`` holds
-them equal): the validated defaults — 10-frame places, the nuisance stage on unmatched
-positives, the ratio matcher and the decision rule, strided sets. ``conf/experiment/paper.yaml``
-is the one place that pins the paper's settings (appearance places, farthest-experience
-positives, mutual matcher, top Tn %, seeded sets); ``apps.hydra_app.paper_config`` composes it.
+them equal): the validated defaults — 10-frame places, the place memory as the change scorer,
+the nuisance stage on unmatched positives with the ratio matcher and the soft rule, strided sets.
+``conf/experiment/paper.yaml`` is the one place that pins the paper's settings (appearance
+places, the anomaly SVM, farthest-experience positives, mutual matcher, top Tn %, seeded sets);
+``paper_config`` composes it. ``names.py`` holds every setting's choices.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -45,6 +47,7 @@ __all__ = [
     "SiftConfig",
     "UPDConfig",
     "register_configs",
+    "resolve_paths",
     "validate",
 ]
 
@@ -461,6 +464,21 @@ def _validate_nuisance(n: NuisanceConfig) -> None:
         _fail("nuisance.max_negatives", n.max_negatives, "must be >= 1")
     if n.max_experience < 1:
         _fail("nuisance.max_experience", n.max_experience, "must be >= 1")
+
+
+def resolve_paths(cfg: Config) -> Config:
+    """``cfg`` with ``paths.*`` resolved: interpolations (``${.root}``, ``${oc.env:...}``), ``~``
+    and environment variables. Hydra resolves them when it composes; a :class:`Config` built in
+    Python (``Config()``, ``dataclasses.replace``) still holds the templates, so ``pipeline.run``
+    resolves them here, once, before any stage reads a path."""
+    p = cfg.paths
+    if any("${" in str(v) for v in dataclasses.asdict(p).values()):
+        p = OmegaConf.to_object(OmegaConf.structured(p))
+    expand = lambda v: os.path.expanduser(os.path.expandvars(v)) if isinstance(v, str) else v
+    p = dataclasses.replace(
+        p, **{f.name: expand(getattr(p, f.name)) for f in dataclasses.fields(p)}
+    )
+    return dataclasses.replace(cfg, paths=p)
 
 
 def replace(cfg: Any, **changes: Any) -> Any:

@@ -30,7 +30,7 @@ from rich.console import Console
 from placechange_jax import bank as bank_dir
 from placechange_jax import ranking
 from placechange_jax.bank import ClassifierBank
-from placechange_jax.config import ClassifierConfig, Config, ConfigError, validate
+from placechange_jax.config import ClassifierConfig, Config, ConfigError, resolve_paths, validate
 from placechange_jax.data import experience_seed, load_dataset
 from placechange_jax.data.queries import Queries, select_queries
 from placechange_jax.data.sequence import Sequence
@@ -518,7 +518,7 @@ def train_stages(
     What ``run`` does before its query stage, and what ``placechange-bank add`` / ``retrain``
     do on a new sequence (``queries=False``: no loop-closing queries are selected).
     """
-    timer = timer or _Timer()
+    timer, cfg = timer or _Timer(), resolve_paths(cfg)
     key = jax.random.key(cfg.seed)
     family = make_family(cfg.classifier)
     nuisance_family = make_family(cfg.classifier, cfg.nuisance.family)
@@ -557,7 +557,7 @@ def run(cfg: Config) -> dict[str, Any]:
     name in ``summary["seconds"]``, with the peak RSS reached by its end in
     ``summary["peak_rss_mib"]``.
     """
-    cfg = validate(cfg)
+    cfg = resolve_paths(validate(cfg))
     e = cfg.experiment
     for line in ignored_settings(cfg.nuisance, {"tn": e.tn_sweep, "max_drop": e.max_drop_sweep,
                                                 "weight": e.weight_sweep}):  # fmt: skip

@@ -583,3 +583,13 @@ def test_soft_rule_moves_a_nuisance_down():
         np.argmax(np.asarray(ranking_scores(Rule("soft", 30.0, 1.0, 0.0), anomaly, nuisance, mask)))
         == 0
     )
+
+
+def test_a_query_with_nothing_to_find_is_not_a_miss():
+    """A query with no feature inside a change still ranks by the miss rule (n + 1) but is
+    counted apart (``n_no_positive``), not among the misses of the method."""
+    rank, miss, n = np.array([3, 6, 9]), np.array([False, True, True]), np.array([5, 5, 8])
+    positive = np.array([True, True, False])  # query 2 has nothing inside a change
+    m = evaluation.rank_metrics(rank, miss, n, positive=positive)
+    assert m["misses"] == 1 and m["mean_rank"] == 6.0
+    assert evaluation.rank_metrics(rank, miss, n)["misses"] == 2  # without the ground truth

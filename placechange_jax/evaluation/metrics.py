@@ -164,13 +164,16 @@ def query_ranks(anomaly_scores, keep, kp_xy, boxes, box_mask, valid):
     return ranks_from_inside(scores, keep, inside_boxes(kp_xy, boxes, box_mask), valid)
 
 
-def rank_metrics(rank, miss, n_features, n_kept=None) -> dict:
+def rank_metrics(rank, miss, n_features, n_kept=None, positive=None) -> dict:
     """Summary of per-query ranks; plain Python numbers (JSON-ready).
 
     ``mean_normalized_rank`` is the mean of ``rank / (n_features + 1)``: in ``(0, 1]``, 1 for a
     miss. ``recall@k`` is the fraction of queries with ``rank <= k`` that are not misses. With
     ``n_kept`` (survivors per query) also ``mean_survivor_share`` (the mean of
-    ``n_kept / n_features``) and ``no_survivors`` (queries whose filter kept nothing).
+    ``n_kept / n_features``) and ``no_survivors`` (queries whose filter kept nothing). With
+    ``positive`` ((Q,) bool: some real feature lies inside a change) ``misses`` counts only the
+    queries that had one to find; a query with none still ranks as a miss (the miss rule) and is
+    counted apart by :func:`anomaly_metrics` (``n_no_positive``).
     """
     rank = np.asarray(rank, np.float64).reshape(-1)
     miss = np.asarray(miss, bool).reshape(-1)
@@ -186,7 +189,7 @@ def rank_metrics(rank, miss, n_features, n_kept=None) -> dict:
         "n_queries": int(rank.size),
         "mean_rank": float(rank.mean()),
         "median_rank": float(np.median(rank)),
-        "misses": int(miss.sum()),
+        "misses": int((miss if positive is None else miss & np.asarray(positive, bool)).sum()),
         "mean_normalized_rank": float(np.mean(rank / (n_features + 1.0))),
     }
     for k in (1, 10, 100):

@@ -106,7 +106,13 @@ def evaluate_queries(batch: QueryBatch, ranked: Ranked) -> dict[str, Any]:
     keep = np.asarray(keep)
     pixel = _pixel_scores(batch, np.asarray(anomaly), keep)
     summary = {
-        **metrics.rank_metrics(rank, miss, np.asarray(batch.mask).sum(1), n_kept),
+        **metrics.rank_metrics(
+            rank,
+            miss,
+            np.asarray(batch.mask).sum(1),
+            n_kept,
+            positive=(np.asarray(inside) & batch.mask).any(1),
+        ),
         **metrics.anomaly_metrics(ap, auroc),
         **pixel["metrics"],
     }
