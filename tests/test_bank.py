@@ -15,10 +15,10 @@ from placechange_jax.bank import (
     remove_places,
     replace_places,
     save_bank,
-    score_queries,
 )
 from placechange_jax.ops.svm import SVMParams
 from placechange_jax.predictors.families import linear_svm, mlp
+from placechange_jax.ranking.score import score_queries
 
 D = 8
 
@@ -139,3 +139,157 @@ def test_retrain_takes_each_named_place_once():
     np.testing.assert_array_equal(np.asarray(retrain(bank, new).anomaly.params.w), fresh)
     with pytest.raises(ConfigError, match=r"places=\[7\]: not places of 'city'"):
         retrain(bank, new, places=[1, 7])
+
+
+# ----------------------------------------------------------------------------- memory banks
+
+
+def _memory_bank(k: int = 3, novelty: bool = True) -> Bank:
+    """A carried bank whose change scorer is the place memory (frames, keypoints, self-novelty)."""
+    import dataclasses
+
+    from placechange_jax.bank import BANK_DIR_FORMAT
+    from placechange_jax.config import ClassifierConfig
+    from placechange_jax.predictors.memory import build_memory
+
+    rng = np.random.default_rng(7)
+    counts = rng.integers(3, 7, size=3 * k)  # three frames per place
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    desc = rng.integers(0, 255, size=(offsets[-1], D), dtype=np.uint8)
+    keypoints = rng.random((offsets[-1], 5)).astype(np.float32)
+    place = np.repeat(np.arange(k), 3)
+    memory = build_memory(desc, offsets, place, k, keypoints=keypoints,
+                          gap=2 if novelty else None)  # fmt: skip
+    first = np.arange(k, dtype=np.int64) * 3
+    places = PlaceIndex(rng.standard_normal((k, 2)), rng.standard_normal((k, 2)),
+                        np.zeros((k, 4, 3), np.float16), np.stack([first, first + 1, first + 2], 1),
+                        np.zeros(k, np.int32))  # fmt: skip
+    track = Track(rng.standard_normal((3 * k, 2)), place.astype(np.int32))
+    manifest = {"format": BANK_DIR_FORMAT, "dim": D, "scaling": "l2", "sources": [{"name": "m"}],
+                "classifier": dataclasses.asdict(ClassifierConfig()), "nuisance": {"tn": 0.0},
+                "anomaly": {"scorer": "memory", "k": 1, "scope": "place", "coreset": 1.0},
+                "extractor": {"sift": {"identity": "s"},
+                              "lcf": {"identity": "l", "grid_shape": [2, 2], "dim": 3}},
+                "config": {}}  # fmt: skip
+    return Bank(None, None, places, track, manifest, memory)
+
+
+def _queries(rng, q=3, f=5):
+    from placechange_jax.predictors.scaling import scale_descriptors
+
+    x = scale_descriptors(rng.integers(0, 255, size=(q, f, D)), "l2")
+    return x, np.ones((q, f), bool), np.arange(q) % 3
+
+
+def test_memory_bank_round_trip_keeps_frames_keypoints_and_novelty(tmp_path):
+    from placechange_jax import bank as B
+    from placechange_jax.predictors.memory import PER_ROW, memory_scores
+
+    bank = _memory_bank()
+    B.save(tmp_path / "bank", bank, op="by hand")
+    back = B.load(tmp_path / "bank")
+    for f in ("rows", "offsets", *PER_ROW):
+        np.testing.assert_array_equal(getattr(back.memory, f), getattr(bank.memory, f))
+    assert (back.memory.gap, back.memory.novelty_k) == (2, 1)
+    per_row = sum(getattr(bank.memory, f).nbytes for f in PER_ROW)
+    assert back.memory.nbytes() == bank.memory.rows.nbytes + bank.memory.offsets.nbytes + per_row
+    assert back.bytes_per_place()["memory"] == back.memory.nbytes() / 3  # what `info` reports
+    x, mask, sel = _queries(np.random.default_rng(8))
+    for how in ("none", "lof"):
+        np.testing.assert_array_equal(memory_scores(back.memory, x, mask, sel, normalise=how),
+                                      memory_scores(bank.memory, x, mask, sel, normalise=how))  # fmt: skip
+    # remove / append keep the extras with their rows
+    kept = B.remove(back, [1])
+    np.testing.assert_array_equal(kept.memory.novelty, bank.memory.take([0, 2]).novelty)
+
+
+def test_an_older_memory_npz_scores_plain_and_refuses_normalise(tmp_path):
+    """A memory.npz of rows and offsets only (written before the self-novelty) loads and scores
+    with normalise=none as before; asked to normalise it is one BankError naming memory.npz."""
+    from placechange_jax import bank as B
+    from placechange_jax.predictors.memory import memory_scores
+
+    bank = _memory_bank()
+    root = tmp_path / "bank"
+    B.save(root, bank, op="by hand")
+    npz = root / "versions" / "0001" / "memory.npz"
+    np.savez(npz, rows=bank.memory.rows, offsets=bank.memory.offsets)
+    old = B.load(root).memory
+    assert old.novelty is None and old.frame is None and old.keypoints is None
+    x, mask, sel = _queries(np.random.default_rng(9))
+    np.testing.assert_array_equal(memory_scores(old, x, mask, sel),
+                                  memory_scores(bank.memory, x, mask, sel))  # fmt: skip
+    for how in ("lof", "ratio", "diff"):
+        with pytest.raises(BankError, match=r"memory\.npz .*retrain / rebuild the bank") as e:
+            memory_scores(old, x, mask, sel, normalise=how)
+        assert "\n" not in str(e.value)
+
+
+def test_removing_every_place_is_one_bank_error_and_the_bank_is_unchanged(tmp_path):
+    """Before: `placechange-bank remove` of every place died in orbax's save with "Cannot save
+    arrays with zero size" (a 57-line traceback); now one BankError, no version written."""
+    from placechange_jax import bank as B
+    from placechange_jax.apps.bank import BankAppConfig, bank_op
+
+    root = tmp_path / "bank"
+    B.save(root, _memory_bank(), op="by hand")
+    for ids in ([0, 1, 2], [2, 1, 0, 1]):
+        with pytest.raises(BankError, match="a bank keeps at least one place") as e:
+            bank_op(BankAppConfig(op="remove", bank=str(root), places=ids))
+        assert "\n" not in str(e.value)
+    with pytest.raises(BankError, match="a bank keeps at least one place"):
+        B.remove(_carried(2, 0), [0, 1])  # an SVM bank: orbax could not save its empty params
+    assert [v["version"] for v in B.versions(root)] == [1] and B.current_version(root) == 1
+    assert B.load(root).n_places == 3
+    assert bank_op(BankAppConfig(op="remove", bank=str(root), places=[0, 2]))["n_places"] == 1
+
+
+def _garbage(path):
+    path.write_bytes(b"\x93NUMPY garbage: not what save wrote" * 7)
+
+
+MEMORY_DAMAGE = {
+    "deleted": lambda p: p.unlink(),
+    "garbage": _garbage,
+    "emptied": lambda p: p.write_bytes(b""),
+    "truncated": lambda p: p.write_bytes(p.read_bytes()[: p.stat().st_size // 2]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(MEMORY_DAMAGE))
+def test_a_damaged_memory_file_is_one_bank_damaged_line(tmp_path, case):
+    """Before: a deleted memory.npz said "neither an anomaly predictor nor a place memory"
+    (no file, no way back) and a garbage one quoted numpy's advice to load it "unsafely using
+    allow_pickle"; now one BankDamaged naming the file, the version and `restore`."""
+    from placechange_jax import bank as B
+
+    root = tmp_path / "bank"
+    B.save(root, _memory_bank(), op="by hand")
+    B.save(root, B.load(root), op="again", parent=1)
+    file = root / "versions" / "0002" / "memory.npz"
+    MEMORY_DAMAGE[case](file)
+    with pytest.raises(B.BankDamaged) as e:
+        B.load(root)
+    line = str(e.value)
+    assert "\n" not in line and f"{file}: damaged (" in line, line
+    assert f"version 2 of the bank {root} cannot be read" in line, line
+    assert f"placechange-bank restore bank={root} version=N" in line, line
+    assert "pickle" not in line.lower() and "neither" not in line, line
+    assert B.restore(root, 1) == 3 and B.load(root).memory.n_places == 3
+
+
+def test_a_bank_written_before_parts_were_recorded_still_names_a_missing_memory(tmp_path):
+    import json
+
+    from placechange_jax import bank as B
+
+    root = tmp_path / "bank"
+    B.save(root, _memory_bank(), op="by hand")
+    version = root / "versions" / "0001"
+    manifest = json.loads((version / "manifest.json").read_text())
+    del manifest["parts"]  # as an older bank's manifest
+    (version / "manifest.json").write_text(json.dumps(manifest))
+    assert B.load(root).memory is not None
+    (version / "memory.npz").unlink()
+    with pytest.raises(B.BankDamaged, match=r"memory\.npz: damaged \(missing"):
+        B.load(root)

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from placechange_jax.config import Config
+from placechange_jax.config import AnomalyConfig, Config
 from placechange_jax.data.sequence import Sequence
 from placechange_jax.errors import BankError
 from placechange_jax.features.extract import extract_lcf
@@ -71,8 +71,9 @@ class Bank(NamedTuple):
     ``manifest`` (JSON): ``format``, ``classifier`` (family settings), ``dim``, ``scaling``,
     ``extractor`` (``sift``/``lcf``: ``identity`` and ``config``; lcf also ``image_size``,
     ``grid_shape``), ``nuisance`` (the query-time ``tn``, ``drop`` and ``max_drop``), ``anomaly``
-    (the change scorer: ``scorer``, ``k``, ``scope``, ``coreset``), ``config`` (the whole run
-    config), ``sources`` (``name`` and ``dataset`` config of each sequence places came from).
+    (the change scorer: ``scorer``, ``k``, ``scope``, ``coreset``, ``normalise``, ``gap``),
+    ``config`` (the whole run config), ``sources`` (``name`` and ``dataset`` config of each
+    sequence places came from); on disk also ``parts`` (the files the version holds).
     """
 
     anomaly: ClassifierBank | None  # None when the change scorer is the memory alone
@@ -100,10 +101,12 @@ class Bank(NamedTuple):
 
 
 def scorer_entry(manifest: dict) -> dict:
-    """The bank's change scorer (``anomaly.scorer``, ``k``, ``scope``, ``coreset``); banks written
-    before the memory existed score with the anomaly predictor."""
-    return {"scorer": "svm", "k": 1, "scope": "place", "coreset": 1.0,
-            **manifest.get("anomaly", {})}  # fmt: skip
+    """The bank's change scorer (``anomaly.scorer``, ``k``, ``scope``, ``coreset``,
+    ``normalise``, ``gap``): the one place where an older bank's missing keys get their values.
+    Banks written before the memory existed score with the anomaly predictor, before the
+    self-novelty existed with the plain distance (``normalise=none``; ``gap``: the config's)."""
+    return {"scorer": "svm", "k": 1, "scope": "place", "coreset": 1.0, "normalise": "none",
+            "gap": AnomalyConfig.gap, **manifest.get("anomaly", {})}  # fmt: skip
 
 
 def family_of(manifest: dict, which: str = "anomaly") -> ClassifierFamily:
@@ -193,12 +196,23 @@ def take(bank: Bank, ids) -> Bank:
 
 
 def remove(bank: Bank, ids) -> Bank:
-    """The bank without places ``ids``; the others keep their order (and their bits)."""
+    """The bank without places ``ids``; the others keep their order (and their bits).
+
+    Raises:
+      BankError: an id outside the bank, or ids naming every place (a bank keeps at least one:
+        an empty one could not be saved, nor score a query).
+    """
     ids = np.asarray(ids, np.int64).reshape(-1)
     bad = ids[(ids < 0) | (ids >= bank.n_places)]
     if bad.size:
         raise BankError(f"places={bad.tolist()}: the bank has places 0..{bank.n_places - 1}")
-    return take(bank, np.setdiff1d(np.arange(bank.n_places), ids))
+    keep = np.setdiff1d(np.arange(bank.n_places), ids)
+    if keep.size == 0:
+        raise BankError(
+            f"places={sorted(set(ids.tolist()))}: that is every place of the bank, and a bank "
+            "keeps at least one place (nothing was removed)"
+        )
+    return take(bank, keep)
 
 
 def append(bank: Bank, new: Bank) -> Bank:
@@ -336,6 +350,8 @@ def from_run(
             "scope": a.scope,
             "coreset": a.coreset,
             "projection": a.projection,
+            "normalise": a.normalise,
+            "gap": a.gap,
         },  # fmt: skip
         "config": dataclasses.asdict(cfg),
         "sources": [{"name": seq.name, "dataset": dataclasses.asdict(cfg.dataset)}],

@@ -19,6 +19,7 @@ import json
 import logging
 import shutil
 import sys
+import zipfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -36,10 +37,11 @@ from placechange_jax.bank.model import (
     Track,
     _check_loaded,
     family_of,
+    scorer_entry,
 )
 from placechange_jax.errors import BankDamaged
 from placechange_jax.predictors.families import ClassifierFamily
-from placechange_jax.predictors.memory import PlaceMemory
+from placechange_jax.predictors.memory import PER_ROW, PlaceMemory
 from placechange_jax.runtime.files import atomic_dir, atomic_write, write_json
 
 BANK_FORMAT = 2  # one ClassifierBank checkpoint
@@ -259,9 +261,7 @@ def save(root: str | Path, bank: Bank, *, op: str, parent: int | None = None) ->
         if bank.anomaly is not None:
             save_bank(tmp / "anomaly", bank.anomaly)
         if bank.memory is not None:  # uint8 rows as extracted: 1 byte per descriptor entry
-            learned = {f"projection/{k}": v for k, v in (bank.memory.projection or {}).items()}
-            np.savez(tmp / "memory.npz", rows=bank.memory.rows, offsets=bank.memory.offsets,
-                     **learned)  # fmt: skip
+            np.savez(tmp / "memory.npz", **_memory_arrays(bank.memory))
         if bank.nuisance is not None:
             save_bank(tmp / "nuisance", bank.nuisance)
         np.savez(tmp / "places.npz", **bank.places._asdict(),
@@ -271,7 +271,7 @@ def save(root: str | Path, bank: Bank, *, op: str, parent: int | None = None) ->
         history = {"op": op, "parent": parent,
                    "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}  # fmt: skip
         manifest = {**bank.manifest, "format": BANK_DIR_FORMAT, "n_places": bank.n_places,
-                    "history": history}  # fmt: skip
+                    "parts": _parts(bank), "history": history}  # fmt: skip
         write_json(tmp / "manifest.json", manifest, indent=1)  # last inside the version
     atomic_write(root / "CURRENT", lambda f: f.write(f"{n:04d}\n".encode()))
     return n
@@ -309,24 +309,83 @@ def _load_version(path: Path) -> Bank:
         raise BankError(f"{path}: bank format {fmt!r}, this code reads {BANK_DIR_FORMAT}")
     with _reading(file):
         family, dim = family_of(manifest), int(manifest["dim"])
+    for part in _expected_parts(manifest):
+        if not (path / part).exists():
+            raise BankDamaged(f"{path / part}: damaged (missing; the version was written with it)")
     anomaly = load_bank(path / "anomaly", family, dim) if (path / "anomaly").is_dir() else None
     memory = None
     if (path / "memory.npz").is_file():
-        with _reading(path / "memory.npz"), np.load(path / "memory.npz") as z:
-            learned = {k.split("/", 1)[1]: z[k] for k in z.files if k.startswith("projection/")}
-            memory = PlaceMemory(z["rows"], z["offsets"], learned or None)
+        with _reading(path / "memory.npz"), _npz(path / "memory.npz") as z:
+            memory = _memory_of(path / "memory.npz", z)
     nuisance = None
     if (path / "nuisance").is_dir():
         with _reading(file):
             nuisance_family = family_of(manifest, "nuisance")
         nuisance = load_bank(path / "nuisance", nuisance_family, dim)
-    with _reading(path / "places.npz"), np.load(path / "places.npz") as z:
+    with _reading(path / "places.npz"), _npz(path / "places.npz") as z:
         places = PlaceIndex(**{k: z[k] for k in PlaceIndex._fields})
         track = Track(**{k: z[f"track_{k}"] for k in Track._fields})
     bank = Bank(anomaly, nuisance, places, track, manifest, memory)
     with _reading(file):
         _check_loaded(path, bank)
     return bank
+
+
+# ----------------------------------------------------------------------------- parts and files
+
+
+def _parts(bank: Bank) -> list[str]:
+    """The files and folders of a version besides the manifest (recorded in it)."""
+    have = {"anomaly": bank.anomaly, "memory.npz": bank.memory, "nuisance": bank.nuisance}
+    return [name for name, part in have.items() if part is not None] + ["places.npz"]
+
+
+def _expected_parts(manifest: dict) -> list[str]:
+    """What a version must hold: its manifest's ``parts``; for a version written before they
+    were recorded, what its change scorer reads (every scorer but the SVM reads the memory)."""
+    if "parts" in manifest:
+        return list(manifest["parts"])
+    scorer = scorer_entry(manifest)["scorer"]
+    return [p for p, need in (("anomaly", scorer != "memory"), ("memory.npz", scorer != "svm"))
+            if need]  # fmt: skip
+
+
+@contextlib.contextmanager
+def _npz(file: Path) -> Iterator[Any]:
+    """``np.load`` of an ``.npz`` written by :func:`save`; anything else (an emptied or garbage
+    file) is damaged — never loaded as a pickle, whatever numpy would suggest."""
+    if not zipfile.is_zipfile(file):
+        raise BankDamaged(f"{file}: damaged (not an .npz archive: {file.stat().st_size} bytes)")
+    with np.load(file, allow_pickle=False) as z:
+        yield z
+
+
+def _memory_arrays(memory: PlaceMemory) -> dict[str, np.ndarray]:
+    """The arrays of ``memory.npz``: rows, offsets, the learned metric's params, the per-row
+    extras that were built (frame, keypoints, self-novelty and reach) and their settings."""
+    out = {"rows": memory.rows, "offsets": memory.offsets}
+    out |= {f"projection/{k}": v for k, v in (memory.projection or {}).items()}
+    out |= {f: getattr(memory, f) for f in PER_ROW if getattr(memory, f) is not None}
+    if memory.novelty is not None:
+        out["novelty_settings"] = np.array([memory.gap, memory.novelty_k], np.int64)
+    return out
+
+
+def _memory_of(file: Path, z) -> PlaceMemory:
+    """The :class:`PlaceMemory` of an open ``memory.npz`` (an older one lacks the extras: it
+    scores with ``anomaly.normalise=none``); BankDamaged when its arrays disagree."""
+    learned = {k.split("/", 1)[1]: z[k] for k in z.files if k.startswith("projection/")}
+    rows, offsets = z["rows"], z["offsets"]
+    extras = {f: z[f] if f in z.files else None for f in PER_ROW}
+    for f, v in extras.items():
+        if v is not None and len(v) != len(rows):
+            raise BankDamaged(f"{file}: damaged ({f} has {len(v)} entries for {len(rows)} rows)")
+    if offsets.ndim != 1 or len(offsets) == 0 or offsets[-1] != len(rows):
+        raise BankDamaged(f"{file}: damaged (offsets do not end at its {len(rows)} rows)")
+    if (extras["novelty"] is None) != (extras["reach"] is None):
+        raise BankDamaged(f"{file}: damaged (self-novelty without its reach, or the reverse)")
+    gap, k = z["novelty_settings"].tolist() if "novelty_settings" in z.files else (0, 0)
+    return PlaceMemory(rows, offsets, learned or None, **extras, gap=int(gap), novelty_k=int(k))
 
 
 def restore(root: str | Path, version: int) -> int:

@@ -11,24 +11,43 @@ neighbour is new there: a change, or an unstable feature the nuisance filter exi
 
 :class:`PlaceMemory` is CSR over places (rows, offsets): what the bank stores and slices like
 the predictors' params; :func:`build_memory` makes it, :func:`memory_scores` scores with it.
+Each row may carry its map frame and keypoint, and its *self-novelty* (:func:`self_novelty`):
+its distance to the place's rows from frames at least ``anomaly.gap`` away. Foliage or glare is
+novel in every pass, in the map as much as in a query; ``anomaly.normalise`` scores a query
+feature against the novelty of the rows it lands on (a ratio, a difference, or LOF's
+reachability; Breunig et al., SIGMOD 2000) instead of by its distance alone.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
-from placechange_jax.names import SCOPES
+from placechange_jax.errors import BankError
+from placechange_jax.names import NORMALISE, SCOPES
 from placechange_jax.ops.memory import kcenter_batch, knn_distances
+from placechange_jax.ops.novelty import knn_pairs
 from placechange_jax.predictors.projection import project
 from placechange_jax.predictors.scaling import scale_descriptors
 from placechange_jax.predictors.sets import rows_by_place
 from placechange_jax.runtime.budget import per_chunk
 
-__all__ = ["SCOPES", "PlaceMemory", "build_memory", "coreset_size", "memory_scores"]
+__all__ = [
+    "PER_ROW",
+    "SCOPES",
+    "PlaceMemory",
+    "build_memory",
+    "coreset_size",
+    "memory_scores",
+    "normalised",
+    "self_novelty",
+    "with_self_novelty",
+]
 
 _ROW_MULTIPLE = 256  # padded sizes (memory rows per place or query) round up to this: few shapes
 # k-centre selection runs on a fixed random projection of the scaled rows to this many dimensions
@@ -37,13 +56,24 @@ PROJECTION_DIM = 32
 
 
 class PlaceMemory(NamedTuple):
-    """Every place's memory: place ``p`` owns ``rows[offsets[p]:offsets[p + 1]]``."""
+    """Every place's memory: place ``p`` owns ``rows[offsets[p]:offsets[p + 1]]``.
+
+    The per-row extras (``frame``, ``keypoints``, ``novelty``, ``reach``) are None when not
+    built; where present each has one entry per row, aligned with ``rows`` through
+    :meth:`take` and :meth:`concat`.
+    """
 
     rows: np.ndarray  # (R, D) uint8 descriptors, as extracted
     offsets: np.ndarray  # (P + 1,) int64
     # anomaly.projection=learned: the shared metric's params (predictors.projection); None = the
     # scaled descriptors' own Euclidean distance
     projection: dict[str, np.ndarray] | None = None
+    frame: np.ndarray | None = None  # (R,) int32 map frame of each row (index into the sequence)
+    keypoints: np.ndarray | None = None  # (R, 5) float32 x, y, size, angle, response (pixels)
+    novelty: np.ndarray | None = None  # (R,) float32 self-novelty (:func:`self_novelty`)
+    reach: np.ndarray | None = None  # (R,) float32 mean reachability distance to its neighbours
+    gap: int = 0  # frames between a row and the rows its novelty is measured on (0: none)
+    novelty_k: int = 0  # neighbours averaged in the self-novelty (0: none)
 
     @property
     def n_places(self) -> int:
@@ -55,28 +85,41 @@ class PlaceMemory(NamedTuple):
 
     def nbytes(self) -> int:
         extra = sum(v.nbytes for v in (self.projection or {}).values())
+        extra += sum(getattr(self, f).nbytes for f in PER_ROW if getattr(self, f) is not None)
         return int(self.rows.nbytes + self.offsets.nbytes + extra)
 
     def take(self, ids) -> PlaceMemory:
-        """The memory of places ``ids`` (in that order)."""
+        """The memory of places ``ids`` (in that order), each row with its extras."""
         ids = np.asarray(ids, np.int64)
         parts = [np.arange(self.offsets[i], self.offsets[i + 1]) for i in ids]
         rows = np.concatenate(parts) if parts else np.zeros(0, np.int64)
         sizes = self.sizes()[ids]
-        return PlaceMemory(
-            self.rows[rows], np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64),
-            self.projection,
-        )  # fmt: skip
+        extras = {f: None if getattr(self, f) is None else getattr(self, f)[rows] for f in PER_ROW}
+        offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        return self._replace(rows=self.rows[rows], offsets=offsets, **extras)
 
     def concat(self, other: PlaceMemory) -> PlaceMemory:
         """This memory's places, then ``other``'s (this one's rows stay bit-identical).
 
         The rows are raw descriptors, so one metric scores them all: this memory's projection
-        (a learned one is a property of the bank, not of a place).
+        (a learned one is a property of the bank, not of a place). An extra is kept only where
+        both sides have it (the self-novelty: measured with the same ``gap`` and ``novelty_k``);
+        otherwise the joined memory lacks it.
         """
         offsets = np.concatenate([self.offsets, self.offsets[-1] + other.offsets[1:]])
+        same = (self.gap, self.novelty_k) == (other.gap, other.novelty_k)
+        extras = {}
+        for f in PER_ROW:
+            a, b = getattr(self, f), getattr(other, f)
+            keep = a is not None and b is not None and (same or f not in _NOVELTY)
+            extras[f] = np.concatenate([a, b]) if keep else None
+        settings = (self.gap, self.novelty_k) if extras["novelty"] is not None else (0, 0)
         return PlaceMemory(np.concatenate([self.rows, other.rows]), offsets.astype(np.int64),
-                           self.projection)  # fmt: skip
+                           self.projection, **extras, gap=settings[0], novelty_k=settings[1])  # fmt: skip
+
+
+PER_ROW = ("frame", "keypoints", "novelty", "reach")  # PlaceMemory's (R, ...) extras
+_NOVELTY = ("novelty", "reach")
 
 
 def coreset_size(n: int, coreset: float) -> int:
@@ -99,21 +142,205 @@ def build_memory(
     coreset: float = 1.0,
     scaling: str = "l2",
     max_bytes: int | None = None,
+    keypoints: np.ndarray | None = None,
+    gap: int | None = None,
+    k: int = 1,
 ) -> PlaceMemory:
     """Every place's memory from its map frames' SIFT rows (CSR ``descriptors``/``offsets``).
 
     With ``coreset < 1`` each place keeps :func:`coreset_size` rows chosen by greedy k-centre
     selection on the scaled rows seen through :func:`projection` (first centre its first row;
-    then the row farthest from the chosen ones; ties to the lower index), in their frame order. Places go through the kernel in
-    chunks of one padded shape (one compile), as many per chunk as ``max_bytes`` allows.
+    then the row farthest from the chosen ones; ties to the lower index), in their frame order.
+    Places go through the kernel in chunks of one padded shape (one compile), as many per chunk
+    as ``max_bytes`` allows.
+
+    With ``keypoints`` ((F, 5), the SIFT keypoints beside ``descriptors``) each row keeps its
+    keypoint and map frame; with ``gap`` its frame and its :func:`self_novelty` (``k``
+    neighbours, frames at least ``gap`` away), measured in the scaled descriptors against the
+    place's *full* rows, also under a coreset: a kept row is as novel as the map showed it, not
+    as the thinned memory would make it look. With neither, the memory is today's, bit for bit.
     """
     per_place = rows_by_place(np.asarray(offsets), np.asarray(place_of_frame), n_places)
+    full = per_place
     if coreset < 1:
         per_place = _coresets(descriptors, per_place, coreset, scaling, max_bytes)
     sizes = np.array([len(r) for r in per_place], np.int64)
     rows = np.concatenate(per_place) if per_place else np.zeros(0, np.int64)
     out = np.asarray(descriptors[rows])
-    return PlaceMemory(out.astype(np.uint8), np.concatenate([[0], np.cumsum(sizes)]))
+    memory = PlaceMemory(out.astype(np.uint8), np.concatenate([[0], np.cumsum(sizes)]))
+    if keypoints is None and gap is None:
+        return memory
+    frame = (np.searchsorted(np.asarray(offsets), rows, side="right") - 1).astype(np.int32)
+    memory = memory._replace(frame=frame)
+    if keypoints is not None:
+        memory = memory._replace(keypoints=np.asarray(keypoints[rows], np.float32))
+    if gap is None:
+        return memory
+    all_rows = np.concatenate(full) if full else np.zeros(0, np.int64)
+    all_offsets = np.concatenate([[0], np.cumsum([len(r) for r in full])]).astype(np.int64)
+    all_frame = np.searchsorted(np.asarray(offsets), all_rows, side="right") - 1
+    x = scale_descriptors(np.asarray(descriptors[all_rows]), scaling)
+    novelty, reach = self_novelty(x, all_frame, all_offsets, k=k, gap=gap, max_bytes=max_bytes)
+    # each kept row's position among its place's full rows (both ascending within a place)
+    at = np.concatenate(
+        [all_offsets[p] + np.searchsorted(full[p], per_place[p]) for p in range(n_places)]
+    ) if n_places else np.zeros(0, np.int64)  # fmt: skip
+    return memory._replace(novelty=novelty[at], reach=reach[at], gap=int(gap), novelty_k=int(k))
+
+
+def with_self_novelty(
+    memory: PlaceMemory, *, gap: int, k: int = 1, scaling: str = "l2", max_bytes=None
+) -> PlaceMemory:
+    """``memory`` with its rows' :func:`self_novelty` measured among its own rows, through its
+    projection where it has one (``anomaly.projection=learned``: the space the queries are
+    scored in). Under a coreset this is against the *kept* rows (:func:`build_memory` measures
+    against the full ones). Needs ``memory.frame``."""
+    if memory.frame is None:
+        raise ValueError("with_self_novelty: the memory has no frame ids (build it with gap=)")
+    x = scale_descriptors(memory.rows, scaling)
+    if memory.projection is not None:
+        x = np.asarray(project(memory.projection, x))
+    novelty, reach = self_novelty(x, memory.frame, memory.offsets, k=k, gap=gap,
+                                  max_bytes=max_bytes)  # fmt: skip
+    return memory._replace(novelty=novelty, reach=reach, gap=int(gap), novelty_k=int(k))
+
+
+def self_novelty(
+    x: np.ndarray,
+    frame: np.ndarray,
+    offsets: np.ndarray,
+    *,
+    k: int = 1,
+    gap: int = 2,
+    m_chunk: int = 1024,
+    max_bytes: int | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each row's novelty within its own place, leaving its neighbouring frames out.
+
+    Row ``j`` of place ``p`` (frame ``f_j``) is compared with the rows of ``p`` whose frame is
+    at least ``gap`` away (``|f_o - f_j| >= gap``; ``gap = 1``: every other frame). Its
+    *self-novelty* ``s_j`` is the mean distance to its ``k`` nearest such rows ``N(j)`` (the
+    statistic the query score uses, so ``d / s`` is unit-free); its *reach* is LOF's mean
+    reachability distance ``r_j = mean_{o in N(j)} max(s_o, d(j, o))``, with ``s_o`` standing
+    for ``o``'s k-distance (``1 / r_j`` is LOF's local reachability density). One
+    :func:`~placechange_jax.ops.novelty.knn_pairs` pass: a query per (place, frame), its memory
+    rows the place's rows of the far frames.
+
+    A row with no far row (a place of fewer than ``gap + 1`` frames' span) gets its place's
+    median ``s`` and ``r`` over the rows that have one; a place with none the median over all
+    places; a memory with none 0 (a constant: the normalised scores then order a query's
+    features as the plain distance does).
+
+    Args:
+      x: (R, D) float32 rows (scaled; through the projection where the queries are).
+      frame: (R,) frame of each row.
+      offsets: (P + 1,) CSR over places.
+      k: neighbours averaged (``anomaly.k``).
+      gap: frames left out on each side, ``>= 1``.
+      m_chunk: memory rows per kernel step.
+      max_bytes: working-set bound of one kernel call (None: the runtime budget).
+
+    Returns:
+      ``(novelty, reach)``, each (R,) float32.
+    """
+    if int(gap) < 1:
+        raise ValueError(f"anomaly.gap={gap}: frames between a row and its far rows, >= 1")
+    frame, offsets = np.asarray(frame, np.int64), np.asarray(offsets, np.int64)
+    queries, far = far_groups(frame, offsets, int(gap))
+    dist, idx = pairs_by_group(np.asarray(x, np.float32), queries, far, int(k), m_chunk,
+                               max_bytes)  # fmt: skip
+    return novelty_from_pairs(dist, idx, offsets)
+
+
+def novelty_from_pairs(dist, idx, offsets) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`self_novelty`'s ``(novelty, reach)`` from each row's (R, k) nearest far rows
+    (distances, indices; −1: none), the fallbacks filled in."""
+    found = idx >= 0  # (R, k)
+    n = found.sum(1)
+    novelty = np.where(found, dist, 0).sum(1) / np.maximum(n, 1)
+    # every neighbour o of j lies >= gap frames from j, so j is one of o's far rows: s_o is set
+    s_nb = novelty[np.where(found, idx, 0)]
+    reach = np.where(found, np.maximum(s_nb, dist), 0).sum(1) / np.maximum(n, 1)
+    return (_fill(novelty, n > 0, offsets).astype(np.float32),
+            _fill(reach, n > 0, offsets).astype(np.float32))  # fmt: skip
+
+
+def far_groups(frame, offsets, gap: int, until: int | None = None):
+    """Per (place, frame): its rows, and the place's rows whose frame is at least ``gap``
+    (and, with ``until``, less than ``until``) frames away. Lists of index arrays."""
+    queries, far = [], []
+    for p in range(len(offsets) - 1):
+        lo, hi = offsets[p], offsets[p + 1]
+        if hi == lo:
+            continue
+        order = lo + np.argsort(frame[lo:hi], kind="stable")  # the place's rows by frame
+        fs = frame[order]
+        starts = np.flatnonzero(np.r_[True, fs[1:] != fs[:-1]])
+        for a, b in zip(starts, np.r_[starts[1:], len(fs)], strict=True):
+            f = fs[a]
+            left = [np.searchsorted(fs, f - gap, side="right")]  # frames <= f - gap
+            right = [np.searchsorted(fs, f + gap, side="left")]  # frames >= f + gap
+            if until is not None:  # ... and within until - 1 frames
+                left.insert(0, np.searchsorted(fs, f - until, side="right"))
+                right.append(np.searchsorted(fs, f + until, side="left"))
+            lo_rows = order[left[0] : left[1]] if until is not None else order[: left[0]]
+            hi_rows = order[right[0] : right[1]] if until is not None else order[right[0] :]
+            queries.append(order[a:b])
+            far.append(np.concatenate([lo_rows, hi_rows]))
+    return queries, far
+
+
+def _bucket(n: int, unit: int) -> int:
+    """``n`` rounded up to ``unit`` times a power of two (few padded shapes, < 2x waste)."""
+    steps = max(1, -(-int(n) // unit))
+    return unit * (1 << (steps - 1).bit_length())
+
+
+def pairs_by_group(x, queries, far, k, m_chunk=1024, max_bytes=None):
+    """(R, k) distances and indices of each row's ``k`` nearest rows among its group's ``far``
+    rows (:func:`~placechange_jax.ops.novelty.knn_pairs`): groups sorted by their far rows'
+    count, in chunks padded to a few bucketed shapes (one compile each)."""
+    r = x.shape[0]
+    dist = np.full((r, k), np.inf, np.float32)
+    idx = np.full((r, k), -1, np.int64)
+    order = sorted((g for g in range(len(queries)) if len(far[g])), key=lambda g: -len(far[g]))
+    if not order or r == 0:
+        return dist, idx
+    f_all = _bucket(max(len(queries[g]) for g in order), 64)
+    m_all = _bucket(len(far[order[0]]), m_chunk)
+    per = f_all * (4 * x.shape[1] + 4 * min(m_chunk, m_all) + 16 * k) + 5 * m_all
+    chunk = min(len(order), 64, per_chunk(per, max_bytes, len(order)))
+    rows_dev = jnp.asarray(x)
+    for start in range(0, len(order), chunk):
+        group = order[start : start + chunk]
+        f_max = _bucket(max(len(queries[g]) for g in group), 64)
+        m_max = _bucket(max(len(far[g]) for g in group), min(m_chunk, m_all))
+        pos = np.full((chunk, f_max), -1, np.int64)
+        mem = np.zeros((chunk, m_max), np.int32)
+        valid = np.zeros((chunk, m_max), bool)
+        for i, g in enumerate(group):
+            pos[i, : len(queries[g])] = queries[g]
+            mem[i, : len(far[g])], valid[i, : len(far[g])] = far[g], True
+        real = pos >= 0
+        q = x[np.maximum(pos, 0)] * real[..., None]  # (chunk, f_max, D)
+        d, j = knn_pairs(jnp.asarray(q), jnp.asarray(real), rows_dev, jnp.asarray(mem),
+                         jnp.asarray(valid), k=k, m_chunk=min(m_chunk, m_max))  # fmt: skip
+        dist[pos[real]], idx[pos[real]] = np.asarray(d)[real], np.asarray(j)[real]
+    return dist, idx
+
+
+def _fill(value, known, offsets):
+    """``value`` where ``known``, else its place's median over the known rows (else all
+    places' median, else 0)."""
+    out = np.asarray(value, np.float64).copy()
+    overall = float(np.median(out[known])) if known.any() else 0.0
+    for p in range(len(offsets) - 1):
+        lo, hi = offsets[p], offsets[p + 1]
+        miss = ~known[lo:hi]
+        if miss.any():
+            have = known[lo:hi]
+            out[lo:hi][miss] = np.median(out[lo:hi][have]) if have.any() else overall
+    return out
 
 
 def projection(dim: int, out: int = PROJECTION_DIM) -> np.ndarray:
@@ -175,11 +402,26 @@ def memory_scores(
     scaling: str = "l2",
     source=None,
     m_chunk: int = 1024,
+    normalise: str = "none",
+    eps: float = 0.05,
+    alpha: float = 1.0,
 ) -> np.ndarray:
-    """Each query feature's mean distance to its ``k`` nearest memory rows -> (Q, F) float32.
+    """Each query feature's distance to its ``k`` nearest memory rows, as is or normalised by
+    those rows' own novelty -> (Q, F) float32.
+
+    With ``d`` the mean distance to the ``k`` nearest rows ``N(q)`` and ``s_o``, ``r_o`` the
+    rows' self-novelty and reach (:func:`self_novelty`), ``s* = mean_{o in N(q)} s_o``:
+
+    * ``none``: ``d`` (bit-identical to the memory before self-novelty existed);
+    * ``ratio``: ``d / (s* + eps) ** alpha`` (``alpha = 1``: the plain ratio; ``alpha < 1`` a
+      blend that keeps part of ``d``'s own scale);
+    * ``diff``: ``d − s*``;
+    * ``lof``: LOF (Breunig et al. 2000) with ``s_o`` as ``o``'s k-distance: the query's mean
+      reachability distance ``mean_o max(s_o, d(q, o))`` times the rows' mean local
+      reachability density ``mean_o 1 / (r_o + eps)``.
 
     Args:
-      memory: every place's memory.
+      memory: every place's memory (``normalise != none``: with its self-novelty).
       x: (Q, F, D) the queries' scaled descriptors (0 where padded).
       mask: (Q, F) bool real features.
       place: (Q,) the selected place of each query.
@@ -189,11 +431,27 @@ def memory_scores(
       scaling: the descriptor scaling the queries had (the memory is scaled the same way).
       source: optional (P,) map of each place (a bank joined from several maps).
       m_chunk: memory rows per kernel step.
+      normalise: ``none | ratio | diff | lof`` (``anomaly.normalise``).
+      eps: added to the denominators of ``ratio`` and ``lof`` (distances of unit-norm rows).
+      alpha: the exponent of ``ratio``'s denominator.
 
     Returns:
-      (Q, F) float32 scores, higher = farther from everything the place remembers; 0 where
-      padded.
+      (Q, F) float32 scores, higher = more novel here; +inf for a feature whose query has no
+      memory row; 0 where padded.
+
+    Raises:
+      ValueError: an unknown ``scope`` or ``normalise``.
+      BankError: ``normalise != none`` on a memory without self-novelty (a bank's
+        ``memory.npz`` written before it existed).
     """
+    if normalise not in NORMALISE:
+        raise ValueError(f"anomaly.normalise={normalise!r}: expected {' | '.join(NORMALISE)}")
+    if normalise != "none" and memory.novelty is None:
+        raise BankError(
+            f"anomaly.normalise={normalise} needs each memory row's self-novelty, which this "
+            "place memory lacks (a bank's memory.npz written before it existed, or a memory "
+            "built without gap=): retrain / rebuild the bank, or use anomaly.normalise=none"
+        )
     place = np.asarray(place, np.int64).reshape(-1)
     groups = _query_places(place, memory.n_places, scope, source)
     needed = np.unique(np.concatenate(groups)) if groups else np.zeros(0, np.int64)
@@ -203,6 +461,21 @@ def memory_scores(
     if memory.projection is not None:  # the learned metric: both sides through the network
         rows = np.asarray(project(memory.projection, rows))
         x = project(memory.projection, x) * jnp.asarray(mask)[..., None]
+    idx, valid = _rows_of_queries(local, needed, groups, m_chunk)
+    if len(rows) == 0:  # no place has a memory row: nothing is known, every feature is new
+        return np.where(np.asarray(mask), np.float32(np.inf), np.float32(0)).astype(np.float32)
+    args = (jnp.asarray(x), jnp.asarray(mask), jnp.asarray(rows), jnp.asarray(idx),
+            jnp.asarray(valid))  # fmt: skip
+    if normalise == "none":
+        return np.asarray(knn_distances(*args, k=int(k), m_chunk=m_chunk))
+    dist, near = knn_pairs(*args, k=int(k), m_chunk=m_chunk)
+    out = normalised(dist, near, jnp.asarray(local.novelty), jnp.asarray(local.reach),
+                     jnp.asarray(mask), normalise=normalise, eps=eps, alpha=alpha)  # fmt: skip
+    return np.asarray(out)
+
+
+def _rows_of_queries(local: PlaceMemory, needed, groups, m_chunk):
+    """(Q, M) int32 rows of ``local`` each query searches, and their (Q, M) mask."""
     where = {int(p): i for i, p in enumerate(needed)}
     parts = [
         np.concatenate([np.arange(local.offsets[where[int(p)]], local.offsets[where[int(p)] + 1])
@@ -214,8 +487,37 @@ def memory_scores(
     valid = np.zeros((len(parts), width), bool)
     for i, r in enumerate(parts):
         idx[i, : len(r)], valid[i, : len(r)] = r, True
-    if len(rows) == 0:  # no place has a memory row: nothing is known, every feature is new
-        return np.where(np.asarray(mask), np.float32(np.inf), np.float32(0)).astype(np.float32)
-    d = knn_distances(jnp.asarray(x), jnp.asarray(mask), jnp.asarray(rows), jnp.asarray(idx),
-                      jnp.asarray(valid), k=int(k), m_chunk=m_chunk)  # fmt: skip
-    return np.asarray(d)
+    return idx, valid
+
+
+@functools.partial(jax.jit, static_argnames=("normalise",))
+def normalised(dist, near, novelty, reach, mask, *, normalise: str, eps, alpha=1.0):
+    """The normalised scores of :func:`memory_scores` from the k nearest (distance, row) pairs.
+
+    Args:
+      dist: (Q, F, k) distances to the nearest rows, ascending (+inf: no row).
+      near: (Q, F, k) int32 their rows (−1: none).
+      novelty, reach: (R,) the rows' self-novelty and reach.
+      mask: (Q, F) bool real features.
+      normalise: ``ratio | diff | lof`` (static).
+      eps, alpha: as in :func:`memory_scores`.
+
+    Returns:
+      (Q, F) float32: +inf where a real feature has no row, 0 where padded.
+    """
+    found = near >= 0  # (Q, F, k)
+    n = found.sum(-1)
+    row = jnp.where(found, near, 0)
+
+    def mean(v):  # over the found neighbours
+        return jnp.where(found, v, 0.0).sum(-1) / jnp.maximum(n, 1).astype(jnp.float32)
+
+    s = novelty[row]  # (Q, F, k) the neighbours' self-novelty
+    if normalise == "ratio":
+        out = mean(dist) / (mean(s) + eps) ** alpha
+    elif normalise == "diff":
+        out = mean(dist) - mean(s)
+    else:  # lof: reach-dist_k(q, o) = max(k-distance(o), d(q, o)), k-distance(o) := s_o
+        out = mean(jnp.maximum(s, dist)) * mean(1.0 / (reach[row] + eps))
+    out = jnp.where(n > 0, out, jnp.inf)
+    return jnp.where(mask, out, 0.0).astype(jnp.float32)

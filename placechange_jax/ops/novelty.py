@@ -1,0 +1,133 @@
+"""The k nearest memory rows of every query feature, as (distance, index) pairs.
+
+:func:`placechange_jax.ops.memory.knn_distances` keeps only the mean distance; scoring a feature
+against the novelty of the rows it lands on (a ratio to their self-novelty, LOF's reachability)
+needs *which* rows those are. :func:`knn_pairs` has the same structure: all memories in one
+``(R, D)`` array, query ``i`` names its rows with ``rows[i]`` (indices + mask), a ``lax.scan``
+gathers ``m_chunk`` rows per step and keeps a running top-k of the squared distances
+``|q|² + (|m|² − 2 q·m)`` together with the rows' indices, ``lax.map`` walks the queries.
+
+Compute is float32, squared distances clamped at 0 before the square root; masked-out rows
+never win. Ties keep the row met first (the lower position in ``rows[i]``).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .memory import _check_ndim, _check_shape, _check_static_int
+
+__all__ = ["knn_pairs"]
+
+_F32 = jnp.float32
+
+
+def _merge(best, best_i, s, s_i, k: int):
+    """The ``k`` smallest of ``[best, s]`` per row with their indices, ascending.
+
+    Args:
+      best, best_i: (F, k) running smallest squared scores (+inf: none yet) and their rows.
+      s, s_i: (F, c) this chunk's scores and rows.
+      k: how many to keep (static).
+
+    Returns:
+      (F, k) scores and (F, k) int32 rows.
+    """
+    if s.shape[1] > k:  # the chunk's own top-k first: the merge sees 2k columns
+        neg, j = jax.lax.top_k(-s, k)
+        s, s_i = -neg, jnp.take_along_axis(s_i, j, axis=1)
+    merged = jnp.concatenate([best, s], axis=1)  # (F, k + c)
+    merged_i = jnp.concatenate([best_i, s_i], axis=1)
+    neg, j = jax.lax.top_k(-merged, k)
+    return -neg, jnp.take_along_axis(merged_i, j, axis=1)
+
+
+def _pairs_one(q, q_mask, memory, rows_c, rows_mask_c, k: int):
+    """:func:`knn_pairs` for one query: (F, k) distances and (F, k) int32 rows."""
+    qf = q.astype(_F32)
+    nq = (qf * qf).sum(1)  # (F,)
+    q2 = -2.0 * qf  # the −2 folded into the query once
+
+    def step(carry, x):
+        r, rm = x  # (m_chunk,) rows of this step, (m_chunk,) valid
+        mc = jnp.take(memory, r, axis=0, mode="clip").astype(_F32)  # (m_chunk, D)
+        nm = jnp.where(rm, (mc * mc).sum(1), jnp.inf)  # masked rows never win
+        s = nm[None, :] + q2 @ mc.T  # (F, D) @ (D, m_chunk) -> (F, m_chunk) = |m|² − 2 q·m
+        s_i = jnp.broadcast_to(r[None, :], s.shape)
+        return _merge(*carry, s, s_i, k), None
+
+    f = q.shape[0]
+    init = (jnp.full((f, k), jnp.inf, _F32), jnp.full((f, k), -1, jnp.int32))
+    (best, best_i), _ = jax.lax.scan(step, init, (rows_c, rows_mask_c))
+    found = jnp.isfinite(best) & q_mask[:, None]  # fewer than k valid rows leave +inf slots
+    d = jnp.sqrt(jnp.maximum(nq[:, None] + jnp.where(found, best, 0.0), 0.0))
+    return jnp.where(found, d, jnp.inf), jnp.where(found, best_i, -1)
+
+
+def _knn_pairs(
+    q: jax.Array,
+    q_mask: jax.Array,
+    memory: jax.Array,
+    rows: jax.Array,
+    rows_mask: jax.Array,
+    *,
+    k: int = 1,
+    m_chunk: int = 1024,
+    batch_size: int = 1,
+) -> tuple[jax.Array, jax.Array]:
+    """The ``k`` nearest valid memory rows of every query feature: distances and indices.
+
+    Args:
+      q: (Q, F, D) query features (any real dtype; already scaled like the memory).
+      q_mask: (Q, F) bool valid features.
+      memory: (R, D) the rows of all memories (float32, float16 or uint8; cast per chunk).
+      rows: (Q, M) int index into ``memory`` of query ``i``'s rows, in ``[0, R)`` where valid.
+      rows_mask: (Q, M) bool valid rows.
+      k: neighbours kept (static, ≥ 1).
+      m_chunk: memory rows per scan step (static).
+      batch_size: queries computed together in ``lax.map`` (static).
+
+    Returns:
+      ``(dist, index)``: (Q, F, k) float32 Euclidean distances, ascending, and (Q, F, k) int32
+      indices into ``memory``; slots beyond the valid rows, and padded features, hold
+      ``(+inf, -1)``.
+
+    Raises:
+      ValueError: wrong ranks, mismatched shapes, a non-integer ``rows``, or ``k`` /
+        ``m_chunk`` / ``batch_size`` below 1.
+    """
+    fn = "knn_pairs"
+    _check_ndim(fn, "q", q, 3)
+    _check_ndim(fn, "memory", memory, 2)
+    _check_ndim(fn, "rows", rows, 2)
+    _check_shape(fn, "q_mask", q_mask, q.shape[:2])
+    _check_shape(fn, "rows_mask", rows_mask, (q.shape[0], rows.shape[1]))
+    if memory.shape[1] != q.shape[2]:
+        raise ValueError(
+            f"{fn}: q and memory must share the feature dim D, got {q.shape} and {memory.shape}"
+        )
+    if not jnp.issubdtype(rows.dtype, jnp.integer):
+        raise ValueError(f"{fn}: rows must be an integer array, got dtype {rows.dtype}")
+    for name, value in (("k", k), ("m_chunk", m_chunk), ("batch_size", batch_size)):
+        _check_static_int(fn, name, value, 1)
+    nq_, f = q.shape[:2]
+    m = rows.shape[1]
+    if nq_ == 0 or f == 0 or m == 0 or memory.shape[0] == 0:
+        return jnp.full((nq_, f, k), jnp.inf, _F32), jnp.full((nq_, f, k), -1, jnp.int32)
+    m_chunk = min(m_chunk, m)
+    pad = (-m) % m_chunk
+    rows = jnp.pad(rows.astype(jnp.int32), ((0, 0), (0, pad)))  # padding: row 0, masked
+    rows_mask = jnp.pad(rows_mask.astype(bool), ((0, 0), (0, pad)))
+    rows_c = rows.reshape(nq_, -1, m_chunk)  # (Q, C, m_chunk)
+    rows_mask_c = rows_mask.reshape(nq_, -1, m_chunk)
+
+    def one(x):
+        return _pairs_one(*x[:2], memory, *x[2:], k)
+
+    return jax.lax.map(
+        one, (q, q_mask.astype(bool), rows_c, rows_mask_c), batch_size=max(1, min(batch_size, nq_))
+    )
+
+
+knn_pairs = jax.jit(_knn_pairs, static_argnames=("k", "m_chunk", "batch_size"))
