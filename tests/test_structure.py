@@ -76,6 +76,17 @@ def _imports(name: str, path: Path) -> Iterator[tuple[ast.AST, list[str]]]:
             yield node, [base, *(f"{base}.{alias.name}" for alias in node.names)]
 
 
+def package_graph(graph: dict[str, set[str]]) -> dict[str, set[str]]:
+    """The module graph collapsed to the package's top level (``pkg.sub.m`` -> ``pkg.sub``): a
+    cycle here (``runtime/`` importing ``predictors/`` while ``predictors/`` imports
+    ``runtime/``) is a layering loop even when no two modules import each other."""
+    top = lambda m: ".".join(m.split(".")[:2])
+    out: dict[str, set[str]] = {}
+    for a, edges in graph.items():
+        out.setdefault(top(a), set()).update(top(b) for b in edges if top(b) != top(a))
+    return out
+
+
 def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
     """One cycle of ``graph`` as ``[a, b, ..., a]``, or None when it is acyclic (iterative DFS)."""
     state: dict[str, int] = {}  # 1 = on the current path, 2 = done
@@ -181,6 +192,14 @@ def test_no_import_cycle_in_the_package():
     assert cycle is None, "import cycle: " + " -> ".join(cycle)
 
 
+def test_no_import_cycle_between_the_subpackages():
+    graph = package_graph(import_graph())
+    assert "placechange_jax.ranking" in graph["placechange_jax.pipeline"]
+    cycle = find_cycle(graph)
+    assert cycle is None, "subpackage cycle: " + " -> ".join(cycle)
+    assert not graph["placechange_jax.runtime"] & {"placechange_jax.predictors"}
+
+
 def test_no_function_over_120_lines():
     found = long_functions()
     assert not found, "functions over 120 lines:\n" + "\n".join(found)
@@ -268,3 +287,17 @@ def test_host_execution_and_citations_are_found(tmp_path):
         "pkg/ops/r.py:1 placechange_jax.runtime",
     ]  # fmt: skip
     assert files_naming(OLD_DESIGN, tmp_path) == ["conf/a.yaml:1"]
+
+
+def test_a_subpackage_loop_is_found_where_modules_do_not_loop(tmp_path):
+    pkg = _write(tmp_path, {
+        "pkg/__init__.py": "",
+        "pkg/run/__init__.py": "", "pkg/run/shard.py": "from pkg.model.fam import f\n",
+        "pkg/model/__init__.py": "", "pkg/model/fam.py": "def f(): pass\n",
+        "pkg/model/score.py": "from pkg.run.budget import g\n",
+        "pkg/run/budget.py": "def g(): pass\n",
+    })  # fmt: skip
+    graph = import_graph(pkg)
+    assert find_cycle(graph) is None  # no module imports one that imports it back
+    cycle = find_cycle(package_graph(graph))
+    assert cycle is not None and set(cycle) == {"pkg.run", "pkg.model"}
