@@ -48,7 +48,7 @@ class Scorer(NamedTuple):
         get = settings.get if isinstance(settings, dict) else lambda k, d: getattr(settings, k, d)
         return cls(get("scorer", "svm"), int(get("k", 1)), get("scope", "place"),
                    get("normalise", "none"), get("geometry", "none"),
-                   float(get("radius", cls.radius)))  # fmt: skip
+                   float(get("radius", cls._field_defaults["radius"])))  # fmt: skip
 
     @property
     def uses_memory(self) -> bool:
