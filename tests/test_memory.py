@@ -366,3 +366,27 @@ def test_far_groups_bands_partition_the_far_rows():
         for (lo, hi), b in zip(((1, 2), (2, 5), (5, 99)), bands, strict=True):
             d = np.abs(frame[b[1][g]] - f)
             assert ((d >= lo) & (d < hi)).all()
+
+
+@pytest.mark.parametrize("learned", [False, True])
+def test_with_self_novelty_measures_the_kept_rows_in_the_scored_space(learned):
+    """anomaly.projection=learned: the self-novelty in the space the queries are scored in."""
+    from placechange_jax.predictors.memory import with_self_novelty
+    from placechange_jax.predictors.projection import project, train_projection
+
+    rng = np.random.default_rng(18)
+    desc, offsets, place, n = _map(rng)
+    mem = build_memory(desc, offsets, place, n, coreset=0.5, keypoints=np.zeros((len(desc), 5)))
+    if learned:
+        pairs = (np.arange(20), np.arange(20) + 20, np.zeros(20, np.int32))
+        params, _ = train_projection(desc, pairs, dim=4, hidden=8, steps=5, batch=16)
+        mem = mem._replace(projection=params)
+    got = with_self_novelty(mem, gap=1, k=2)
+    x = scale_descriptors(mem.rows, "l2")
+    x = np.asarray(project(mem.projection, x)) if learned else x
+    s, r = _novelty_loop(x, mem.frame, mem.offsets, 2, 1)
+    np.testing.assert_allclose(got.novelty, s, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(got.reach, r, rtol=1e-5, atol=1e-5)
+    assert (got.gap, got.novelty_k) == (1, 2)
+    with pytest.raises(ValueError, match="no frame ids"):
+        with_self_novelty(build_memory(desc, offsets, place, n), gap=1)
