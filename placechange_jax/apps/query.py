@@ -218,9 +218,9 @@ def _job(dcfg) -> None:
     from hydra.core.hydra_config import HydraConfig
     from omegaconf import OmegaConf
 
-    cfg = OmegaConf.to_object(dcfg)
-    if not cfg.output_dir:  # output_dir=DIR writes there; else Hydra's run dir
-        cfg = dataclasses.replace(cfg, output_dir=HydraConfig.get().runtime.output_dir)
+    # Hydra's run dir: output_dir=DIR (hydra.run.dir follows it, conf/query.yaml) or hydra.run.dir
+    cfg = dataclasses.replace(OmegaConf.to_object(dcfg),
+                              output_dir=HydraConfig.get().runtime.output_dir)  # fmt: skip
     result = query(cfg)
     for r in result["images"]:
         print(f"{r['image']}: place {r['place']} ({r['how']}), "
