@@ -149,9 +149,11 @@ def hydra_main(prog: str, config_name: str, job: Callable[[Any], Any]) -> Callab
         import hydra
 
         if not (Path(CONF_DIR) / f"{config_name}.yaml").is_file():
+            package = Path(__file__).resolve().parents[1]
             raise ConfigError(
-                f"{Path(CONF_DIR) / config_name}.yaml: no such file: this install of "
-                "placechange_jax has no conf/ (install from a checkout: pip install -e .)"
+                f"no {config_name}.yaml in {package}/conf nor in {package.parent}/conf: this "
+                "install of placechange_jax lacks its config tree (build the wheel from a "
+                "checkout with setup.py, or install the checkout editable: pip install -e .)"
             )
         register_help_resolvers()
         app = hydra.main(config_path=CONF_DIR, config_name=config_name, version_base="1.3")
