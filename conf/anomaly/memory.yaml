@@ -1,5 +1,6 @@
-# The place memory (docs/design.md §7): a query feature's change score is its distance to the
-# nearest of its place's own map features (or of a k-centre coreset of them); nothing is trained.
+# The place memory, the default change scorer (docs/design.md §7): a query feature's change score
+# is its distance to the nearest of its place's own map features (or of a k-centre coreset of
+# them); nothing is trained.
 #   placechange anomaly=memory [anomaly.coreset=0.25] [anomaly.k=3] [anomaly.scope=neighbours]
 scorer: memory
 coreset: 1.0
