@@ -215,3 +215,129 @@ def test_the_page_in_headless_chromium(run, tmp_path):
     assert head[:8] == b"\x89PNG\r\n\x1a\n" and struct.unpack(">II", head[16:24]) == (1280, 900)
     img = cv2.imread(str(shot))
     assert img.std() > 20 and len(np.unique(img.reshape(-1, 3), axis=0)) > 200  # not blank
+
+
+# ----------------------------------------------------------------------------- what it draws
+
+
+def test_overlays_follow_the_thumbnail_on_a_narrow_frame():
+    # The tiny city's 160 x 120 frames became 320 x 120 thumbnails with every overlay drawn at
+    # its unscaled position: a van at the right edge was boxed mid-road. Now the thumbnail keeps
+    # the aspect ratio (320 x 240) and every overlay moves with it (x 2).
+    img = np.full((120, 160, 3), 90, np.uint8)
+    xy = np.array([[150.0, 60.0], [20.0, 100.0], [80.0, 30.0]])  # a change at the right edge
+    mask, keep = np.ones(3, bool), np.array([True, True, False])
+    anomaly, inside = np.array([2.0, 1.0, 0.0]), np.array([True, False, False])
+    box = np.array([[130.0, 40.0, 158.0, 80.0]])
+    out = page_mod.draw_query(img, xy, mask, keep, anomaly, inside, box, None, top_k=10)
+    assert out.shape == (240, 320, 3)
+    ys, xs = np.nonzero((out == page_mod.HIT).all(axis=2))  # the hit ring around feature 0
+    assert abs(xs.mean() - 300) < 1 and abs(ys.mean() - 120) < 1
+    assert xs.max() - xs.min() >= 14  # radius 7 (+ the line): a ring, not a dot
+    ys, xs = np.nonzero((out == page_mod.GT).all(axis=2))  # the box, 2 px wide, at twice its place
+    assert (xs.min(), xs.max(), ys.min(), ys.max()) == (259, 317, 79, 161)
+    # a change mask's outline is scaled the same way (the nearest pixel, no blur)
+    gt = np.zeros((120, 160), bool)
+    gt[40:80, 130:158] = True
+    out = page_mod.draw_query(img, xy, mask, keep, anomaly, None, box, gt, top_k=10)
+    ys, xs = np.nonzero((out == page_mod.GT).all(axis=2))
+    assert 258 <= xs.min() <= 261 and 313 <= xs.max() <= 317 and 78 <= ys.min() <= 81
+    # a 640-wide frame is shrunk to 320, its overlays halved
+    big = cv2.resize(img, (640, 480))
+    out = page_mod.draw_query(big, xy * 4, mask, keep, anomaly, inside, box * 4, None, top_k=10)
+    ys, xs = np.nonzero((out == page_mod.HIT).all(axis=2))
+    assert out.shape == (240, 320, 3) and abs(xs.mean() - 300) < 1 and abs(ys.mean() - 120) < 1
+
+
+def test_fig_d_draws_the_truth_green_as_the_page_says_and_its_title_fits():
+    from placechange_jax.outputs import figures
+
+    img = np.full((120, 160, 3), 90, np.uint8)  # the tiny city's frames
+    xy = np.array([[20.0, 100.0], [60.0, 90.0]])
+    box = np.array([[100.0, 60.0, 150.0, 110.0]])
+    out = figures.fig_d(img, xy, np.ones(2, bool), np.array([1.0, 0.5]), box)
+    truth = (out == page_mod.GT).all(axis=2)
+    assert page_mod.GT == figures.TRUTH and truth[60:111, 99:152].sum() > 150
+    assert not (out == figures.YELLOW).all(axis=2).any()
+    assert "(green)" in page_mod.FIGURES["fig_d_changes.png"]
+    # the title: it was cut at the right edge of a 160-pixel frame; now it shrinks and wraps
+    text = "top-2 change features, 1 true change box(es)"
+    drawn = np.flatnonzero((figures._label(img, text) != img).any(axis=(0, 2)))
+    assert drawn.max() <= img.shape[1] - 3
+    lines = figures._wrap(text, cv2.FONT_HERSHEY_SIMPLEX, figures.MIN_SCALE, 148)
+    assert " ".join(lines) == text and len(lines) > 1
+    for line in lines:
+        assert cv2.getTextSize(line, cv2.FONT_HERSHEY_SIMPLEX, figures.MIN_SCALE, 1)[0][0] <= 148
+    wide = np.full((480, 640, 3), 90, np.uint8)  # a title that fits stays one line
+    rows = np.flatnonzero((figures._label(wide, text) != wide).any(axis=(1, 2)))
+    assert rows.max() <= 30
+
+
+def test_fig_c_shows_what_the_runs_rule_does():
+    from placechange_jax.outputs import figures
+    from placechange_jax.ranking import Rule
+
+    h, w = 120, 160
+    img = np.full((h, w, 3), 90, np.uint8)
+    xy = np.array([[20.0 + 20 * i, 80.0] for i in range(6)])  # below the titles
+    mask = np.ones(6, bool)
+    nuisance = np.array([1.0, 1.0, 1.0, -1.0, -1.0, -1.0])
+
+    def near(out, j, colour, x0=0) -> bool:  # feature j's circle drawn in (about) ``colour``
+        x, y = int(xy[j, 0]) + x0, int(xy[j, 1])
+        ring = out[y - 4 : y + 5, x - 4 : x + 5].reshape(-1, 3).astype(int)
+        return bool((np.abs(ring - np.array(colour)).max(axis=1) <= 30).any())
+
+    # soft: nothing dropped; the top-3 by change alone beside the top-3 under the rule
+    soft = Rule("soft", 30.0, 0.7, 0.5)
+    change = np.array([6.0, 5.0, 4.0, 3.0, 2.0, 1.0])  # top-3: 0, 1, 2
+    ranked = np.array([6.0, 1.0, 4.0, 5.0, 2.0, 3.0])  # top-3: 0, 3, 2 (1 out, 3 in)
+    out = figures.fig_c(img, xy, mask, nuisance, rule=soft, change=change, ranked=ranked, top=3)
+    assert out.shape == (h, 2 * w, 3)  # one row: no Tn, no drops
+    assert near(out, 1, figures.RED) and not near(out, 1, figures.RED, w)  # moved down
+    assert near(out, 3, figures.YELLOW, w) and not near(out, 3, figures.RED)  # moved up
+    assert all(near(out, j, figures.GREEN) and near(out, j, figures.GREEN, w) for j in (0, 2))
+    assert not any(near(out, j, c, x0) for j in (4, 5) for c in (figures.RED, figures.GREEN)
+                   for x0 in (0, w))  # fmt: skip
+    # decision: the rule's own survivors (score > 0, at most half of them here)
+    decision = Rule("decision", 30.0, 0.5, 0.5)
+    out = figures.fig_c(img, xy, mask, nuisance, rule=decision)
+    assert out.shape == (h, 2 * w, 3)
+    for j in range(6):  # kept (left, green) exactly where the nuisance score is not > 0
+        assert near(out, j, figures.GREEN) == (nuisance[j] <= 0), j
+        assert near(out, j, figures.RED, w) == (nuisance[j] > 0), j
+    # the paper's percent rule: one row per Tn
+    assert figures.fig_c(img, xy, mask, nuisance).shape == (3 * h, 2 * w, 3)
+    # the page's caption says the same
+    summary = {"settings": {"nuisance": {"enabled": True, **soft._asdict()}}}
+    caption = page_mod._caption("fig_c_nuisance.png", summary)
+    assert "drops no feature" in caption and "Tn = 10" not in caption and "0.5" in caption
+    summary["settings"]["nuisance"].update(drop="percent")
+    assert "Tn = 10 / 30 / 50" in page_mod._caption("fig_c_nuisance.png", summary)
+
+
+def test_query_index_names_the_rule_and_lists_changes_best_first(tmp_path):
+    # its header said "Tn=30.0 drop=soft" (Tn plays no part under soft) and its "top 5 changes"
+    # showed the change scores, out of the order the soft rule ranked them in
+    rng = np.random.default_rng(0)
+    q, f = 2, 12
+    score = rng.normal(size=(q, f))
+    rank = np.argsort(np.argsort(-score, axis=1), axis=1) + 1  # 1 = the highest score
+    scores = {"rank": rank, "score": score, "anomaly": rng.normal(size=(q, f)),
+              "nuisance": rng.normal(size=(q, f)), "xy": rng.uniform(0, 99, (q, f, 2))}  # fmt: skip
+    images = [{"image": f"/x/{i}.png", "place": i, "how": "pose", "distance": 1.0,
+               "n_features": f, "n_kept": f, "png": None} for i in range(q)]  # fmt: skip
+    result = {"bank": "/b", "version": 1, "tn": 30.0, "drop": "soft", "max_drop": 0.7,
+              "weight": 0.25, "images": images}  # fmt: skip
+    path = page_mod.write_query_index(tmp_path / "index.html", result, scores)
+    text = path.read_text()
+    assert "change - 0.25 x nuisance" in text and "Tn=" not in text
+    for i in range(q):
+        cell = text.split('<td class="nowrap">')[i + 1].split("</td>")[0]
+        shown = [float(line.rsplit(" ", 1)[1]) for line in cell.split("<br>")]
+        assert len(shown) == 5 and shown == sorted(shown, reverse=True)
+        np.testing.assert_allclose(shown, np.sort(score[i])[::-1][:5], rtol=1e-2)
+    scores["nuisance"][:] = np.nan  # a bank without a nuisance predictor
+    result.update(drop="percent")
+    text = page_mod.write_query_index(tmp_path / "index.html", result, scores).read_text()
+    assert "nuisance off" in text

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -237,8 +238,8 @@ def test_html_report_links_each_row_to_its_runs_pages(tmp_path, capsys):
         if job != 3:  # a run without a page links its summary.json
             (d / "report.html").write_text("<html></html>")
     assert report.main([str(sweep), "--html", "--out", str(tmp_path / "out")]) == 0
-    assert "report.html" in capsys.readouterr().out
-    p = parse_page(tmp_path / "out" / "report.html")  # every link resolves
+    assert report.SWEEP_PAGE in capsys.readouterr().out
+    p = parse_page(tmp_path / "out" / report.SWEEP_PAGE)  # every link resolves
     assert [r["data-order"] for r in p.rows] == ["0", "1"]
     links = [r for r in p.refs if r.endswith(("report.html", "summary.json"))]
     assert len(links) == 4 and sum(r.endswith("summary.json") for r in links) == 1
@@ -263,3 +264,108 @@ def test_table_a_pairs_each_row_with_its_twin_in_another_sweep(tmp_path):
         line = next(x for x in text.splitlines() if x.startswith(f"| {row} |"))
         gain = 1 - mine.mean() / twin.mean()  # every query halved: the gain a hand sum gives
         assert f"| {twin.mean():.2f} | {mine.mean():.2f} | {gain:+.1%} [" in line, line
+
+
+def test_the_sweep_page_never_replaces_a_run_page(tmp_path, capsys):
+    # `placechange-report A B --html` wrote its page over A's report.html (which then linked to
+    # itself); it goes beside the runs, under its own name, with the rest of the report
+    runs = tmp_path / "runs"
+    pages = {}
+    for name, ranks in (("a", {1: 3, 2: 5}), ("b", {1: 4, 2: 2})):
+        d = _write_run(runs / name, ranks, overrides=[f"row={name}"])
+        pages[name] = f"<html><body>the run page of {name}</body></html>"
+        (d / "report.html").write_text(pages[name])
+    assert report.main([str(runs / "a"), str(runs / "b"), "--html"]) == 0
+    for name, text in pages.items():
+        assert (runs / name / "report.html").read_text() == text
+    assert sorted(p.name for p in runs.iterdir() if p.is_file()) == sorted(
+        ["report.md", "report.csv", "report.png", report.SWEEP_PAGE]
+    )
+    assert str(runs / report.SWEEP_PAGE) in capsys.readouterr().out
+    # one run folder: the report goes into it, and its page still stays the run's
+    assert report.main([str(runs / "a"), "--html"]) == 0
+    assert (runs / "a" / "report.html").read_text() == pages["a"]
+    assert (runs / "a" / report.SWEEP_PAGE).is_file()
+    assert report.default_out([runs / "a" / "x", runs / "b"]) == runs.resolve()
+
+
+def test_one_config_run_into_two_folders_keeps_two_rows(tmp_path, capsys):
+    # `placechange-report runs/def1 runs/def2` (the same command twice): the two answered the same
+    # queries; pooled, the second run's were silently dropped and the report had one row
+    a = _write_run(tmp_path / "runs" / "def1", {1: 3, 2: 5}, overrides=[])
+    b = _write_run(tmp_path / "runs" / "def2", {1: 4, 2: 9}, overrides=[])
+    runs = report.find_runs([a, b])
+    assert [r.row for r in runs] == ["default [def1]", "default [def2]"]
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and "'default'" in err and "default [def2]" in err
+    table = report.build_report(runs, n_boot=50)
+    assert [e["row"] for e in table] == ["default [def1]", "default [def2]"]
+    assert table[1]["mean_rank"] == 6.5 and table[1]["n_paired"] == 2
+    # seeds of one config (each its own queries) still pool into one row, with no line
+    for seed in (0, 1):
+        _write_run(tmp_path / "sweep" / str(seed), {1: 3 + seed}, seed=seed,
+                   overrides=[f"seed={seed}"])  # fmt: skip
+    assert [r.row for r in report.find_runs([tmp_path / "sweep"])] == ["default", "default"]
+    assert capsys.readouterr().err == ""
+    # two sweeps of the same seeds: a row per sweep, each pooling its seeds
+    for seed in (0, 1):
+        _write_run(tmp_path / "again" / str(seed), {1: 5}, seed=seed, overrides=[f"seed={seed}"])
+    rows = report.pool_rows(report.find_runs([tmp_path / "sweep", tmp_path / "again"]))
+    assert {k: v.n_runs for k, v in rows.items()} == {"default [sweep]": 2, "default [again]": 2}
+
+
+def test_a_run_killed_while_writing_is_skipped_with_a_line(tmp_path, capsys):
+    good = _write_run(tmp_path / "good", {1: 3, 2: 5})
+    summary = json.loads((good / "summary.json").read_text())
+    text = (good / "queries.csv").read_text()
+    lines = text.splitlines(keepends=True)
+
+    def run(name: str, queries: str | None, with_summary: bool = True) -> Path:
+        d = tmp_path / name
+        d.mkdir()
+        if with_summary:
+            (d / "summary.json").write_text(json.dumps({**summary, "n_queries": 2}))
+        if queries is not None:
+            (d / "queries.csv").write_text(queries)
+        return d
+
+    killed = [
+        run("no_queries", None),  # killed between summary.json and queries.csv
+        run("cut_mid_line", text[: len(text) - 7]),  # a partial (non-atomic) write
+        run("one_row_short", "".join(lines[:2])),  # cut at a line's end: fewer rows than queries
+        run("no_summary", text, with_summary=False),  # killed between queries.csv and summary
+    ]
+    runs = report.find_runs([tmp_path])
+    assert [r.path for r in runs] == [good.resolve()]
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == len(killed)
+    for d in killed:
+        assert sum(str(d.resolve()) in line for line in err) == 1, d.name
+    assert any("1 queries, summary.json 2" in line for line in err)
+    assert any("ends mid-line" in line for line in err)
+
+
+@pytest.mark.slow
+def test_the_sweep_page_fits_a_1280_pixel_window(tmp_path):
+    """In headless Chromium at 1,280 px: the page never scrolls sideways (it did: 16 columns of
+    numbers and long row names); a table wider than the window scrolls inside its own box."""
+    from test_page import _browser, _chromium
+
+    assert _chromium(), "chromium is not installed: apt-get install -y chromium (.ci/run does)"
+    names = ["row=baseline", "nuisance=off classifier.c_points=1024 nuisance.positives="
+             "random_experience", "anomaly=memory anomaly.scope=neighbours"]  # fmt: skip
+    rng = np.random.default_rng(0)
+    for j, name in enumerate(names):
+        for seed in (0, 1):
+            ranks = {f: int(r) for f, r in zip(range(30), rng.integers(1, 41, 30), strict=True)}
+            _write_run(tmp_path / "sweep" / f"{j}_{seed}", ranks, seed=seed,
+                       overrides=[*name.split(), f"seed={seed}"], ap=[0.5] * 30)  # fmt: skip
+    assert report.main([str(tmp_path / "sweep"), "--html"]) == 0
+    page = tmp_path / "sweep" / report.SWEEP_PAGE
+    probe = tmp_path / "sweep" / "probe.html"  # the page, and a script that reports its width
+    probe.write_text(page.read_text().replace("</body>", "<script>document.body.setAttribute("
+                     "'data-width', document.documentElement.scrollWidth)</script></body>"))  # fmt: skip
+    done = _browser(probe.resolve().as_uri(), tmp_path, "--dump-dom", "--window-size=1280,900")
+    assert done.returncode == 0, done.stderr[-2000:]
+    width = int(re.search(r'data-width="(\d+)"', done.stdout).group(1))
+    assert width <= 1280, width

@@ -1,12 +1,14 @@
 """``placechange-report DIR...``: paired comparisons of runs (docs/design.md §3 "Comparisons").
 
-Reads every run below the given folders (a ``summary.json`` beside a ``queries.csv``: single
-runs, Hydra runs and multiruns alike), pools each distinct config's runs into one row, and
-compares every row with a reference row on the queries both ran: the mean-rank gain
-``1 - mean(A)/mean(B)`` with a stratified 95 % bootstrap CI, the per-query win share and a
-Wilcoxon signed-rank p. Writes ``report.md``, ``report.csv`` and ``report.png`` (each row's mean
-rank and its gain, with CIs), and with ``--html`` a ``report.html`` whose rows link to their
-runs' pages.
+Reads every finished run below the given folders (a ``summary.json`` beside a whole
+``queries.csv``: single runs, Hydra runs and multiruns alike; a run killed mid-write is skipped
+with one line), pools each distinct config's runs into one row (runs that answered the same
+queries twice are kept apart, labelled by folder), and compares every row with a reference row
+on the queries both ran: the mean-rank gain ``1 - mean(A)/mean(B)`` with a stratified 95 %
+bootstrap CI, the per-query win share and a Wilcoxon signed-rank p. Writes ``report.md``,
+``report.csv`` and ``report.png`` (each row's mean rank and its gain, with CIs) into ``--out``
+(default: the one DIR, else the folder holding them all), and with ``--html`` a
+``sweep_report.html`` whose rows link to their runs' pages (never a run's own ``report.html``).
 
 A config's name is its ``row=`` override (if any) followed by its other method overrides —
 every override but the group keys, ``experiment`` and the settings that do not change results
@@ -24,7 +26,9 @@ import csv
 import html
 import json
 import math
+import os
 import re
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -36,13 +40,16 @@ from placechange_jax.outputs.writers import QueriesCsvError, read_queries_csv
 
 __all__ = [
     "SEED_KEYS",
+    "SWEEP_PAGE",
     "ReportError",
     "Row",
     "RunDir",
     "bootstrap_sums",
     "build_report",
     "compare",
+    "default_out",
     "find_runs",
+    "keep_repeats_apart",
     "main",
     "pool_rows",
     "wilcoxon_p",
@@ -51,6 +58,7 @@ __all__ = [
 
 SEED_KEYS = ("seed", "dataset.city_seed", "dataset.experience_seed")
 LOWER_IS_BETTER = {"rank": True, "ap": False, "auroc": False}
+SWEEP_PAGE = "sweep_report.html"  # --html's page: a name no run writes (a run's is report.html)
 N_BOOT = 10_000
 
 
@@ -166,27 +174,87 @@ def _natural(path: Path) -> list:
 
 
 def find_runs(dirs: Sequence[str | Path]) -> list[RunDir]:
-    """Every run (``summary.json`` beside ``queries.csv``) below ``dirs``, in natural path order."""
-    seen: dict[Path, None] = {}
+    """Every complete run (``summary.json`` beside a whole ``queries.csv``) below ``dirs``, in
+    natural path order.
+
+    A folder holding one of the two files without a complete other (a run killed while writing
+    its outputs: no ``summary.json`` yet, or no / a partial ``queries.csv``) is skipped with one
+    line on stderr naming it. Runs of one config that answered the same queries (two folders
+    of one command) are kept apart, each row labelled by its folder (:func:`keep_repeats_apart`).
+    """
+    seen: dict[Path, Path] = {}  # run folder -> the DIR it was found under
     for d in dirs:
         d = Path(d)
         if not d.is_dir():
             raise ReportError(f"{d}: not a folder")
-        for s in d.rglob("summary.json"):
-            if (s.parent / "queries.csv").is_file():
-                seen.setdefault(s.parent.resolve(), None)
+        for name in ("summary.json", "queries.csv"):
+            for f in d.rglob(name):
+                seen.setdefault(f.parent.resolve(), d)
     runs = []
     for run in sorted(seen, key=_natural):
+        if not (run / "summary.json").is_file():
+            _skip(run, "queries.csv but no summary.json (the run did not finish)")
+            continue
         try:
             summary = json.loads((run / "summary.json").read_text())
         except json.JSONDecodeError as e:
             raise ReportError(f"{run / 'summary.json'}: not JSON ({e})") from e
+        why = _incomplete(run / "queries.csv", summary)
+        if why:
+            _skip(run, why)
+            continue
         overrides = _overrides(run)
         runs.append(RunDir(run, config_name(overrides, run.name), group_key(overrides, summary),
                            summary, read_queries(run / "queries.csv")))  # fmt: skip
     if not runs:
         raise ReportError(f"{', '.join(map(str, dirs))}: no run (summary.json + queries.csv) found")
-    return runs
+    return keep_repeats_apart(runs)
+
+
+def _skip(run: Path, why: str) -> None:
+    print(f"placechange-report: skipped {run}: {why}", file=sys.stderr)
+
+
+def _incomplete(path: Path, summary: dict) -> str | None:
+    """Why ``queries.csv`` at ``path`` is not a finished run's (None: it is): missing, cut
+    mid-line, or fewer / more rows than the ``n_queries`` its ``summary.json`` counts."""
+    if not path.is_file():
+        return "summary.json but no queries.csv (the run stopped before writing it)"
+    text = path.read_text()
+    if not text.endswith("\n"):
+        return "queries.csv ends mid-line (a partial write)"
+    n = summary.get("n_queries")
+    if n is not None:
+        rows = sum(1 for _ in csv.reader(text.splitlines())) - 1  # less the header
+        if rows != n:
+            return f"queries.csv has {rows} queries, summary.json {n} (a partial write)"
+    return None
+
+
+def keep_repeats_apart(runs: Sequence[RunDir]) -> list[RunDir]:
+    """Runs of one row that answered the same queries (the same group twice: one command run
+    into two folders) renamed ``ROW [FOLDER]``, so no row silently drops a run's queries; one
+    line on stderr says so. ``FOLDER`` is each run's first folder below the folder the repeated
+    runs share (its path below it where that is not enough), so seeds under one folder still
+    pool."""
+    by_row: dict[str, list[int]] = {}
+    for i, r in enumerate(runs):
+        by_row.setdefault(r.row, []).append(i)
+    out = list(runs)
+    for name, idx in by_row.items():
+        if len({runs[i].group for i in idx}) == len(idx):
+            continue  # every run answered its own queries (seeds, cities): they pool
+        common = Path(os.path.commonpath([str(runs[i].path) for i in idx]))
+        rel = {i: runs[i].path.relative_to(common) for i in idx}
+        label = {i: rel[i].parts[0] if rel[i].parts else runs[i].path.name for i in idx}
+        if len({(label[i], runs[i].group) for i in idx}) < len(idx):
+            label = {i: rel[i].as_posix() for i in idx}
+        for i in idx:
+            out[i] = runs[i]._replace(row=f"{name} [{label[i]}]")
+        kept = ", ".join(dict.fromkeys(f"'{out[i].row}'" for i in idx))
+        print(f"placechange-report: the runs of '{name}' answered the same queries in several "
+              f"folders: kept apart as {kept}", file=sys.stderr)  # fmt: skip
+    return out
 
 
 def pool_rows(runs: Sequence[RunDir]) -> dict[str, Row]:
@@ -371,6 +439,11 @@ COLUMNS = [
 ]  # fmt: skip
 
 
+# The HTML table's cell classes (page.CSS): the row's name wraps anywhere, the two-number cells
+# between their numbers, every other cell is one number that never wraps.
+CELL_CLASS = {"row": "name", "ci": "num wrap", "wlt": "num wrap"}
+
+
 def _cell(entry: dict, key: str) -> str:
     v = entry.get(key)
     if key == "ci":
@@ -465,10 +538,9 @@ def write_report(table: list[dict], out: Path) -> list[Path]:
 
 
 def write_html(table: list[dict], runs: Sequence[RunDir], out: Path) -> Path:
-    """``report.html`` in ``out``: the table and ``report.png``; each row links to the pages
-    (``report.html``, else ``summary.json``) of the runs pooled into it."""
-    import os
-
+    """:data:`SWEEP_PAGE` in ``out``: the table and ``report.png``; each row links to the pages
+    (``report.html``, else ``summary.json``) of the runs pooled into it. Its own name: it never
+    replaces a run's ``report.html``, whatever folder ``out`` is."""
     from placechange_jax.outputs.page import write_table_page
 
     sortable = {"n_queries": "low", "mean_rank": "high", "median_rank": "high", "misses": "high",
@@ -485,8 +557,7 @@ def write_html(table: list[dict], runs: Sequence[RunDir], out: Path) -> Path:
             href = Path(os.path.relpath(target, out.resolve())).as_posix()
             links.append(f'<a href="{html.escape(href)}" title="{html.escape(str(r.path))}">'
                          f"{html.escape(r.path.name)}</a>")  # fmt: skip
-        cells = [html.escape(_cell(e, k)) if k == "row" else ("num", html.escape(_cell(e, k)))
-                 for k, _ in COLUMNS]  # fmt: skip
+        cells = [(CELL_CLASS.get(k, "num"), html.escape(_cell(e, k))) for k, _ in COLUMNS]
         rows.append({"cells": [*cells, " ".join(links)],
                      "sort": {k: e.get(k) for k in sortable}})  # fmt: skip
     ref, metric = table[0]["ref"], table[0]["metric"]
@@ -497,7 +568,19 @@ def write_html(table: list[dict], runs: Sequence[RunDir], out: Path) -> Path:
         '<p><a href="report.png"><img src="report.png" alt="forest plot" '
         'style="max-width:100%"></a></p>'
     )
-    return write_table_page(out / "report.html", "placechange report", columns, rows, intro=intro)
+    return write_table_page(out / SWEEP_PAGE, "placechange report", columns, rows, intro=intro)
+
+
+def default_out(dirs: Sequence[Path]) -> Path:
+    """Where the report goes without ``--out``: the one DIR given (a sweep's folder), else the
+    folder that holds every DIR (``runs/`` for ``runs/a runs/b``): beside the runs, never in
+    the first one's folder."""
+    if len(dirs) == 1:
+        return Path(dirs[0])
+    common = Path(os.path.commonpath([str(Path(d).resolve()) for d in dirs]))
+    if common == Path(common.anchor):
+        raise ReportError(f"{', '.join(map(str, dirs))}: no folder holds them all: give --out")
+    return common
 
 
 def _print(table: list[dict]) -> None:
@@ -519,17 +602,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="placechange-report", description=__doc__.splitlines()[0])
     p.add_argument("dirs", nargs="+", type=Path, help="run or Hydra multirun folders")
     p.add_argument("--ref", default=None, help="reference row (default: baseline, or the first)")
-    p.add_argument("--out", type=Path, default=None, help="output folder (default: first DIR)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output folder (default: the one DIR, else the folder holding them all)")  # fmt: skip
     p.add_argument("--metric", default="rank", choices=sorted(LOWER_IS_BETTER))
     p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
     p.add_argument("--html", action="store_true",
-                   help="also write report.html: the table, the plot, links to each run's page")  # fmt: skip
+                   help=f"also write {SWEEP_PAGE}: the table, the plot, links to each run's page")  # fmt: skip
     args = p.parse_args(argv)
     runs = find_runs(args.dirs)
     table = build_report(runs, args.ref, args.metric, seed=args.seed)
-    paths = write_report(table, args.out or args.dirs[0])
+    out = args.out or default_out(args.dirs)
+    paths = write_report(table, out)
     if args.html:
-        paths.append(write_html(table, runs, args.out or args.dirs[0]))
+        paths.append(write_html(table, runs, out))
     _print(table)
     print("wrote " + ", ".join(map(str, paths)))
     return 0

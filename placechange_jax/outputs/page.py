@@ -26,8 +26,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from placechange_jax.outputs.figures import _read
-from placechange_jax.ranking import survivor_order
+from placechange_jax.outputs.figures import TRUTH, _read
+from placechange_jax.outputs.writers import rule_text, scorer_text
+from placechange_jax.ranking import Rule, survivor_order
 from placechange_jax.runtime.progress import track
 
 __all__ = [
@@ -41,8 +42,8 @@ __all__ = [
 ]
 
 PAGE_DIR = "page"  # the run page's images, under the run dir
-THUMB_WIDTH = 320  # pixels of a thumbnail's width (smaller images keep theirs)
-GT = (60, 230, 60)  # BGR: ground truth (boxes, mask outline)
+THUMB_WIDTH = 320  # pixels of a thumbnail's width (a narrower frame is enlarged to it)
+GT = TRUTH  # BGR: ground truth (boxes, mask outline), green as in Fig. D
 DROPPED = (255, 190, 90)  # BGR: features the nuisance filter dropped
 HIT = (255, 255, 255)  # BGR: the first surviving feature inside a change (it gives the rank)
 # Red (highest anomaly score) .. yellow (the k-th): OpenCV's autumn map, reversed.
@@ -110,6 +111,10 @@ th[data-key]::after { content: " \\2195"; color: #999; }
 th[aria-sort=ascending]::after { content: " \\2191"; color: #222; }
 th[aria-sort=descending]::after { content: " \\2193"; color: #222; }
 td.num { text-align: right; font-variant-numeric: tabular-nums; white-space: nowrap; }
+td.num.wrap { white-space: normal; min-width: 5.5em; } td.name { min-width: 12em; max-width: 20em;
+  overflow-wrap: anywhere; }
+.wide { max-width: 100%; overflow-x: auto; } .wide th { position: static; }
+.wide td, .wide th { padding: 3px 5px; }
 td.img { padding: 2px; } td.img img { display: block; max-width: 480px; height: auto; }
 td.nowrap { white-space: nowrap; }
 .grid { display: flex; flex-wrap: wrap; gap: 0 2em; align-items: flex-start; }
@@ -182,6 +187,7 @@ def write_table_page(
     *,
     intro: str = "",
     after: str = "",
+    scroll: bool = True,
 ) -> Path:
     """A page with one sortable table; returns ``path``.
 
@@ -192,6 +198,9 @@ def write_table_page(
       rows: per row ``cells`` (in column order: the cell's HTML, or (CSS class, HTML), e.g.
         ``("num", "12")`` right-aligned) and ``sort`` (key -> number, the row's ``data-KEY``).
       intro: HTML between the heading and the table; ``after``: HTML after it.
+      scroll: the table scrolls sideways inside its own box when wider than the window (the
+        page never does); False keeps its header row sticky while the page scrolls down (the
+        run page, whose columns fit).
     """
     heads = "".join(
         f'<th data-key="{_e(k)}" data-worst="{_e(w)}">{_e(h)}</th>' if k else f"<th>{_e(h)}</th>"
@@ -210,6 +219,8 @@ def write_table_page(
         + "\n".join(body_rows)
         + "\n</tbody></table>"
     )
+    if scroll:
+        table = f'<div class="wide">{table}</div>'
     text = _page(title, f"<h1>{_e(title)}</h1>\n{intro}\n{table}\n{after}")
     path = Path(path)
     path.write_text(text, encoding="utf-8")
@@ -220,10 +231,13 @@ def write_table_page(
 
 
 def _thumb(img: np.ndarray, width: int) -> tuple[np.ndarray, float]:
-    """``img`` at ``width`` pixels (never enlarged) and the scale applied."""
-    s = min(1.0, width / img.shape[1])
+    """``img`` at ``width`` pixels wide, its aspect ratio kept, and the scale applied (every
+    overlay's positions are multiplied by it). A narrower frame is enlarged, so the overlays
+    drawn at a fixed size in pixels stay apart on the tiny city's 160-pixel frames."""
+    s = width / img.shape[1]
     size = (width, max(1, round(img.shape[0] * s)))
-    return cv2.resize(img, size, interpolation=cv2.INTER_AREA), s
+    how = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
+    return cv2.resize(img, size, interpolation=how), s
 
 
 def draw_query(
@@ -257,7 +271,9 @@ def draw_query(
         cv2.drawMarker(marks, pts[j], DROPPED, cv2.MARKER_TILTED_CROSS, 4, 1)
     out = cv2.addWeighted(marks, 0.6, out, 0.4, 0)
     if gt_mask is not None:
-        small = cv2.resize(gt_mask.astype(np.uint8), out.shape[1::-1], cv2.INTER_NEAREST)
+        small = cv2.resize(
+            gt_mask.astype(np.uint8), out.shape[1::-1], interpolation=cv2.INTER_NEAREST
+        )
         contours, _ = cv2.findContours(small, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         cv2.drawContours(out, contours, -1, GT, 2, cv2.LINE_AA)
     else:
@@ -291,10 +307,10 @@ def tn_sweep_figure(summary: Mapping[str, Any], path: Path) -> Path | None:
     """Mean rank against Tn over ``summary["tn_sweep"]`` (and the run's own Tn); None if empty."""
     sweep = summary.get("tn_sweep") or {}
     points = {float(t): m["mean_rank"] for t, m in sweep.items() if m.get("mean_rank") is not None}
-    nuis = summary.get("settings", {}).get("nuisance", {})
-    percent = nuis.get("drop", "percent") == "percent"
-    if percent and nuis.get("enabled") and summary.get("mean_rank") is not None:
-        points.setdefault(float(nuis.get("tn", 0.0)), summary["mean_rank"])
+    rule = _rule(summary)
+    percent = rule is not None and rule.drop == "percent"
+    if percent and summary.get("mean_rank") is not None:
+        points.setdefault(rule.tn, summary["mean_rank"])
     if not sweep:
         return None
     import matplotlib
@@ -307,8 +323,8 @@ def tn_sweep_figure(summary: Mapping[str, Any], path: Path) -> Path | None:
     ax.plot(tn, [points[t] for t in tn], "o-")
     ax.set_xlabel("Tn (%)")
     ax.set_ylabel("mean rank (lower is better)")
-    if not percent:
-        ax.set_title(f"drop={nuis.get('drop')}: Tn plays no part", fontsize=9)
+    if not percent and rule is not None:
+        ax.set_title(f"drop={rule.drop}: Tn plays no part", fontsize=9)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
@@ -336,8 +352,22 @@ FIGURES = {
     "fig_c_nuisance.png": "Fig. C — the best-ranked query's features kept (left) and dropped "
     "as nuisance (right) at Tn = 10 / 30 / 50 %.",
     "fig_d_changes.png": "Fig. D — the best-ranked query's top-100 change features (red) and "
-    "its true change boxes (yellow).",
+    "its true change boxes (green).",
 }
+
+
+def _caption(name: str, summary: Mapping[str, Any]) -> str:
+    """A figure's caption; Fig. C's says what the run's own nuisance rule does (as it draws)."""
+    rule = _rule(summary)
+    if name != "fig_c_nuisance.png" or rule is None or rule.drop == "percent":
+        return FIGURES.get(name, name)
+    if rule.drop == "decision":
+        return (f"Fig. C — the best-ranked query's features kept (left) and dropped as nuisance "
+                f"(right) by the run's rule, {rule_text(rule)}.")  # fmt: skip
+    return (f"Fig. C — the run's rule, {rule_text(rule)}, drops no feature, so there are no "
+            "drops to show: the best-ranked query's top-100 by change score alone (left; red: "
+            "those the rule moves down out of it) and under the rule (right; yellow: those it "
+            "moves up into it).")  # fmt: skip
 
 
 def _metrics_html(summary: Mapping[str, Any]) -> str:
@@ -367,27 +397,21 @@ def _settings_line(summary: Mapping[str, Any]) -> str:
     """The settings a reader asks for first, on one line."""
     s = summary.get("settings", {})
     n = s.get("nuisance", {})
-    drop = n.get("drop")
-    rule = f" Tn={n.get('tn'):g}" if drop == "percent" else (
-        f" weight={n.get('weight', 0.5):g}" if drop == "soft" else
-        f" max_drop={n['max_drop']:g}" if n.get("max_drop") is not None else "")  # fmt: skip
-    nuis = (
-        "off"
-        if not n.get("enabled")
-        else (f"drop={drop}{rule} positives={n.get('positives')} matcher={n.get('matcher')}")
-    )
-    a, c = s.get("anomaly", {}), s.get("classifier", {})
-    scorer = a.get("scorer", "svm")
-    anomaly = (
-        f"memory (coreset {a.get('coreset')}, k {a.get('k')}, {a.get('scope')})"
-        if scorer == "memory"
-        else f"{scorer} {a.get('mining')}, {c.get('family')} (scaling {c.get('scaling')})"
-    )
+    nuis = "off"
+    if n.get("enabled"):
+        nuis = (f"{_rule(summary).describe()} positives={n.get('positives')} "
+                f"matcher={n.get('matcher')}")  # fmt: skip
     return (
         f"{summary.get('n_places')} places ({s.get('upd', {}).get('upd')}), nuisance {nuis}, "
-        f"anomaly {anomaly}, selection {s.get('selection', {}).get('name')}, "
+        f"change scorer {scorer_text(s)}, selection {s.get('selection', {}).get('name')}, "
         f"seed {s.get('seed')}"
     )
+
+
+def _rule(summary: Mapping[str, Any]) -> Rule | None:
+    """The run's nuisance rule, read from its summary's settings (None: no nuisance stage)."""
+    n = summary.get("settings", {}).get("nuisance", {})
+    return Rule.of_manifest(n) if n.get("enabled") and "drop" in n else None
 
 
 def _provenance_line(summary: Mapping[str, Any]) -> str:
@@ -439,7 +463,7 @@ def _provenance_html(summary: Mapping[str, Any]) -> str:
 
 
 def _figures_html(out: Path, summary: Mapping[str, Any], sweep: Path | None) -> str:
-    shown = [(n, FIGURES.get(n, n)) for n in summary.get("figures", []) if (out / n).is_file()]
+    shown = [(n, _caption(n, summary)) for n in summary.get("figures", []) if (out / n).is_file()]
     if sweep is not None:
         shown.append((str(sweep.relative_to(out)), "The Tn sweep (experiment.tn_sweep) on the "
                       "same banks: mean rank against Tn."))  # fmt: skip
@@ -558,7 +582,7 @@ def write_run_page(
         f"<h2>Queries ({n_q})</h2>{legend}"
     )
     title = f"placechange — {d.get('sequence', '')}"
-    return write_table_page(out / "report.html", title, columns, rows, intro=intro)
+    return write_table_page(out / "report.html", title, columns, rows, intro=intro, scroll=False)
 
 
 # ----------------------------------------------------------------------------- the query page
@@ -572,11 +596,19 @@ def write_query_index(
     Args:
       path: the HTML file (beside the PNGs it shows).
       result: the query's ``query.json`` content (``images``: image, place, how, distance,
-        n_features, n_kept, png per image; ``bank``, ``version``, ``tn``, ``drop``).
-      scores: (Q, F) ``rank`` (1-based among survivors, 0 where dropped), ``xy`` (Q, F, 2) and
-        ``anomaly``.
-      top: changes listed per image.
+        n_features, n_kept, png per image; ``bank``, ``version``; the rule's ``drop``, ``tn``,
+        ``max_drop``, ``weight``).
+      scores: (Q, F) ``rank`` (1-based among survivors, 0 where dropped), ``xy`` (Q, F, 2),
+        ``score`` (what the survivors were ranked by: the rank's order) and ``nuisance`` (NaN
+        without a nuisance predictor).
+      top: changes listed per image, best first, with the score that ranked them.
     """
+    rule = Rule.of_manifest(dict(result))
+    if np.isnan(np.asarray(scores["nuisance"], np.float64)).all():
+        nuisance = "off (the bank has no nuisance predictor)"
+    else:
+        nuisance = rule_text(rule)
+    what = "change − weight × nuisance, standardised" if rule.drop == "soft" else "change score"
     rows = []
     for i, r in enumerate(result["images"]):
         rank = np.asarray(scores["rank"][i])
@@ -585,7 +617,7 @@ def write_query_index(
         changes = (
             "<br>".join(
                 f"{int(rank[j])}: ({scores['xy'][i, j, 0]:.0f}, {scores['xy'][i, j, 1]:.0f}) "
-                f"{scores['anomaly'][i, j]:.3g}"
+                f"{scores['score'][i, j]:.3g}"
                 for j in best
             )
             or "<span class='miss'>no feature kept</span>"
@@ -603,11 +635,10 @@ def write_query_index(
                                               "kept": r["n_kept"]}})  # fmt: skip
     columns = [("image", "image", "low"), ("top changes drawn", None, ""),
                ("place", "place", "low"), ("selected by", None, ""),
-               ("kept / features", "kept", "low"), (f"top {top} changes: rank (x, y) score", None, "")]  # fmt: skip
+               ("kept / features", "kept", "low"), (f"top {top} changes: rank (x, y) {what}", None, "")]  # fmt: skip
     intro = (
         f"<p class='small'>bank {_e(result.get('bank', ''))} (version "
-        f"{_e(result.get('version', ''))}), nuisance Tn={_e(result.get('tn'))} "
-        f"drop={_e(result.get('drop'))}; every feature in changes.csv, every image in "
-        "query.json.</p>"
+        f"{_e(result.get('version', ''))}), nuisance {_e(nuisance)}; every feature in "
+        "changes.csv, every image in query.json.</p>"
     )
     return write_table_page(path, "placechange-query", columns, rows, intro=intro)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import csv
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -17,13 +17,16 @@ from rich.console import Console
 from rich.table import Table
 
 from placechange_jax.errors import QueriesCsvError
+from placechange_jax.runtime.files import atomic_write
 
 __all__ = [
     "QUERY_COLUMNS",
     "QueriesCsvError",
     "nuisance_rule",
+    "plural",
     "print_summary",
     "read_queries_csv",
+    "scorer_text",
     "write_queries_csv",
 ]
 
@@ -36,7 +39,11 @@ console = Console(stderr=True)
 
 
 def write_queries_csv(path: Path, images, batch, result: dict) -> None:
-    """One row per query; ``ap`` / ``auroc`` / ``pixel_f1`` are empty where undefined."""
+    """One row per query; ``ap`` / ``auroc`` / ``pixel_f1`` are empty where undefined.
+
+    Written whole or not at all (:func:`~placechange_jax.runtime.files.atomic_write`): a run
+    killed while writing it leaves no partial ``queries.csv`` for ``placechange-report``.
+    """
     nq = len(batch.frames)
     ap = result.get("ap", np.full(nq, np.nan))
     auroc = result.get("auroc", np.full(nq, np.nan))
@@ -45,7 +52,7 @@ def write_queries_csv(path: Path, images, batch, result: dict) -> None:
     def num(v) -> str:
         return f"{float(v):.6g}" if np.isfinite(v) else ""
 
-    with open(path, "w", newline="") as f:
+    def write(f) -> None:
         w = csv.writer(f)
         w.writerow(QUERY_COLUMNS)
         for i, q in enumerate(batch.frames):
@@ -54,6 +61,8 @@ def write_queries_csv(path: Path, images, batch, result: dict) -> None:
                 int(batch.mask[i].sum()), int(result["n_kept"][i]), int(result["rank"][i]),
                 int(result["miss"][i]), num(ap[i]), num(auroc[i]), num(pf1[i]),
             ])  # fmt: skip
+
+    atomic_write(path, write, text=True)
 
 
 def read_queries_csv(path: Path, required: Sequence[str] = ()) -> dict[str, np.ndarray]:
@@ -107,19 +116,51 @@ def _ts(threshold: float | None) -> str:
     return "" if threshold is None else f", Ts={threshold:.4g}"
 
 
-def nuisance_rule(s: dict) -> str:
+def plural(n: int, word: str, many: str | None = None) -> str:
+    """``1 miss``, ``2 misses``: ``n`` and the word in the number it takes."""
+    return f"{n} {word if n == 1 else many or word + 's'}"
+
+
+def rule_text(rule) -> str:
+    """A nuisance rule (``ranking.Rule``) in words: ``decision (score > 0[, at most X %])``,
+    ``soft (ranked by change - W x nuisance, nothing dropped)`` or ``top Tn %``."""
+    if rule.drop == "soft":
+        return f"soft (ranked by change - {rule.weight:g} x nuisance, nothing dropped)"
+    if rule.drop == "decision":  # Tn plays no part
+        cap = rule.max_drop
+        return "decision (score > 0" + ("" if cap >= 1 else f", at most {100 * cap:g} %") + ")"
+    return f"top {rule.tn:g} %"
+
+
+def nuisance_rule(s: Mapping) -> str:
     """The nuisance filter a run's queries went through, from its summary: ``off`` (the stage
-    off, or no nuisance bank trained), ``decision (score > 0[, at most X %])``, ``soft (...)``
-    or ``top Tn %``."""
+    off, or no nuisance bank trained), else :func:`rule_text` of the rule its settings name
+    (read by ``ranking.Rule.of_manifest``, where a summary's missing key gets its default)."""
+    from placechange_jax.ranking.rule import Rule  # the rule's home; JAX only when asked
+
     n = s["settings"]["nuisance"]
     if not n["enabled"] or s.get("nuisance_matched_fraction") is None:
         return "off"
-    if n["drop"] == "soft":
-        return f"soft (ranked by change - {n.get('weight', 0.5):g} x nuisance, nothing dropped)"
-    if n["drop"] == "decision":  # Tn plays no part
-        cap = n.get("max_drop", 1.0)
-        return "decision (score > 0" + ("" if cap >= 1 else f", at most {100 * cap:g} %") + ")"
-    return f"top {n['tn']:g} %"
+    return rule_text(Rule.of_manifest(n))
+
+
+def scorer_text(settings: Mapping) -> str:
+    """The change scorer of a run's settings: ``memory (...)`` (``memory, learned metric`` with
+    ``anomaly.projection=learned``), ``svm (...)`` or ``fused: svm (...) + memory (...)``, with
+    the settings that shape it (those the summary holds)."""
+    a, c = settings.get("anomaly", {}), settings.get("classifier", {})
+    scorer = a.get("scorer", "svm")  # a summary written before the memory scorer: the SVMs
+
+    def named(name: str, pairs) -> str:
+        shown = ", ".join(f"{k} {v}" for k, v in pairs if v is not None and v != "none")
+        return f"{name} ({shown})" if shown else name
+
+    learned = ", learned metric" if a.get("projection") == "learned" else ""
+    memory = named(f"memory{learned}", [(k, a.get(k)) for k in ("k", "coreset", "scope",
+                                                                "normalise", "geometry")])  # fmt: skip
+    svm = named("svm", [("mining", a.get("mining")), ("family", c.get("family")),
+                        ("scaling", c.get("scaling"))])  # fmt: skip
+    return {"memory": memory, "svm": svm, "fused": f"fused: {svm} + {memory}"}.get(scorer, scorer)
 
 
 def _survivors(s: dict) -> str:
@@ -127,7 +168,8 @@ def _survivors(s: dict) -> str:
     share = s.get("mean_survivor_share")
     if share is None:
         return "all"
-    return f"{100 * share:.1f} % of features kept; {s.get('no_survivors', 0)} queries kept none"
+    none = plural(s.get("no_survivors", 0), "query", "queries")
+    return f"{100 * share:.1f} % of features kept; {none} kept none"
 
 
 def print_summary(s: dict) -> None:
@@ -138,11 +180,13 @@ def print_summary(s: dict) -> None:
     rows = [
         ("places (UPD)", f"{s['n_places']} ({upd.get('upd')}" + _ts(upd.get("threshold")) + ")"),
         ("nuisance", nuisance_rule(s)),
+        ("change scorer", scorer_text(s["settings"])),
         ("selection", s["settings"]["selection"]["name"]),
         ("queries", str(s["n_queries"])),
         (
             "mean rank",
-            f"{s['mean_rank']:.2f} ({s['misses']} misses; a miss ranks all features + 1)",
+            f"{s['mean_rank']:.2f} ({plural(s['misses'], 'miss', 'misses')}; a miss ranks all "
+            "features + 1)",
         ),
         ("survivors", _survivors(s)),
         ("median rank", f"{s['median_rank']:.1f}"),
