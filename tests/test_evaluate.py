@@ -593,3 +593,45 @@ def test_a_query_with_nothing_to_find_is_not_a_miss():
     m = evaluation.rank_metrics(rank, miss, n, positive=positive)
     assert m["misses"] == 1 and m["mean_rank"] == 6.0
     assert evaluation.rank_metrics(rank, miss, n)["misses"] == 2  # without the ground truth
+
+
+def test_kind_metrics_against_a_plain_loop():
+    """recall@k of each kind's boxes (a box is found when a top-k survivor lies inside it) and
+    the mean share of the top-k on known nuisances, against loops over boxes and features."""
+    from placechange_jax.evaluation.kinds import kind_metrics
+
+    rng = np.random.default_rng(11)
+    q, f, k = 6, 40, 10
+    xy = rng.uniform(0, 100, size=(q, f, 2)).astype(np.float32)
+    rank = np.zeros((q, f), np.int64)
+    for i in range(q):  # a random ranking of a random set of survivors
+        keep = rng.random(f) < 0.7
+        rank[i, keep] = rng.permutation(int(keep.sum())) + 1
+    kinds = ("added", "moved", "moved_from", "removed")
+    boxes = []
+    for _ in range(q):
+        per = []
+        for _ in range(rng.integers(0, 4)):
+            x0, y0 = rng.uniform(0, 80, 2)
+            per.append(
+                (kinds[rng.integers(0, 4)], np.array([x0, y0, x0 + 20, y0 + 20], np.float32))
+            )
+        boxes.append(per)
+    on = rng.random((q, f)) < 0.3
+    marked = np.array([True, True, False, True, False, True])
+    got = kind_metrics(boxes, xy, rank, on, marked, k=k)
+    hits: dict[str, list[bool]] = {}
+    for i, per in enumerate(boxes):
+        for kind, (x0, y0, x1, y1) in per:
+            found = any(1 <= rank[i, j] <= k and x0 <= xy[i, j, 0] <= x1 and y0 <= xy[i, j, 1] <= y1
+                        for j in range(f))  # fmt: skip
+            hits.setdefault(kind, []).append(found)
+    assert set(got["per_kind"]) == set(hits)
+    for kind, v in hits.items():
+        assert got["per_kind"][kind] == {"n_boxes": len(v), "recall@10": float(np.mean(v))}
+    shares = [sum(on[i, j] for j in range(f) if 1 <= rank[i, j] <= k)
+              / max(1, sum(1 <= rank[i, j] <= k for j in range(f))) for i in range(q) if marked[i]]  # fmt: skip
+    assert got["top10_nuisance_share"] == pytest.approx(np.mean(shares))
+    assert got["n_nuisance_queries"] == 4
+    none = kind_metrics(boxes, xy, rank)
+    assert none["top10_nuisance_share"] is None and none["n_nuisance_queries"] == 0

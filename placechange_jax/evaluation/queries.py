@@ -1,9 +1,10 @@
 """The query batch and its evaluation: padded query features, ground truth, metrics.
 
 :func:`query_batch` pads a run's queries and computes on the host which keypoints lie inside a
-change (a mask where the frame has one, else its boxes); :func:`evaluate_queries` summarises a
-ranked batch (``placechange_jax.ranking``) — ranks, AP / AUROC and pixel F1 — with the rules of
-:mod:`.metrics` (``docs/design.md`` §3).
+change (a mask where the frame has one, else its boxes), its boxes by kind and its features on
+known nuisances; :func:`evaluate_queries` summarises a ranked batch (``placechange_jax.ranking``)
+— ranks, AP / AUROC, pixel F1, recall by kind and the nuisance share of the top — with the rules
+of :mod:`.metrics` and :mod:`.kinds` (``docs/design.md`` §3).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import numpy as np
 
 from placechange_jax.data.queries import Queries
 from placechange_jax.data.sequence import Sequence
+from placechange_jax.evaluation import kinds as K
 from placechange_jax.evaluation import metrics
 from placechange_jax.features import SiftFeatures
 from placechange_jax.ranking import Ranked, query_descriptors
@@ -34,6 +36,9 @@ class QueryBatch(NamedTuple):
     inside: np.ndarray | None = None  # (Q, F) bool keypoint inside a change (mask, else boxes)
     sizes: np.ndarray | None = None  # (Q, F) keypoint sizes (diameters) in pixels
     gt_masks: tuple[np.ndarray | None, ...] = ()  # (Q,) of (H, W) bool change masks or None
+    kinds: tuple[list, ...] = ()  # (Q,) of [(kind, (4,) box), ...] (evaluation.kinds)
+    on_nuisance: np.ndarray | None = None  # (Q, F) bool feature on a known nuisance
+    nuisance_marked: np.ndarray | None = None  # (Q,) bool the frame marks its known nuisances
 
 
 def query_batch(
@@ -58,9 +63,13 @@ def query_batch(
     for i, m in enumerate(gt_masks):
         if m is not None:
             inside[i] = metrics.inside_mask(xy[i], padded.mask[i], m)
+    kinds, on, marked = (), None, None
+    if hasattr(seq, "kinds_of"):  # a data.Sequence (a stand-in may lack the kinds)
+        kinds = tuple(K.kind_boxes(seq, int(q)) for q in queries.frames)
+        on, marked = K.on_nuisance(seq, queries.frames, xy, padded.mask)
     return QueryBatch(
         queries.frames, queries.refs, place, x, padded.mask, xy, boxes, box_mask,
-        inside, padded.keypoints[..., 2], gt_masks,
+        inside, padded.keypoints[..., 2], gt_masks, kinds, on, marked,
     )  # fmt: skip
 
 
@@ -116,6 +125,9 @@ def evaluate_queries(batch: QueryBatch, ranked: Ranked) -> dict[str, Any]:
         **metrics.anomaly_metrics(ap, auroc),
         **pixel["metrics"],
     }
+    if batch.kinds:  # by kind of change, and the head of the ranking on known nuisances
+        summary.update(K.kind_metrics(list(batch.kinds), batch.xy, np.asarray(ranked.rank),
+                                      batch.on_nuisance, batch.nuisance_marked))  # fmt: skip
     return {"keep": keep, "score": np.asarray(anomaly), "rank": rank, "miss": miss,
             "n_kept": n_kept, "ap": ap,
             "auroc": auroc, "pixel_f1": pixel["query_f1"], "metrics": summary}  # fmt: skip
