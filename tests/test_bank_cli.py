@@ -192,3 +192,15 @@ def test_a_bank_error_is_one_line_and_changes_nothing(tmp_path):
     assert done.stderr.strip().splitlines() == [
         "placechange-bank: error: places=[7]: the bank has places 0..3"]  # fmt: skip
     assert B.current_version(root) == 1
+
+
+def test_removing_every_place_is_one_line_and_changes_nothing(tmp_path):
+    """Was a 57-line traceback from orbax ("Cannot save arrays with zero size")."""
+    root = _small_bank(tmp_path / "bank")
+    done = _bank_cli("remove", f"bank={root}", "places=[0,1,2,3]", cwd=tmp_path)
+    assert done.returncode == 2 and done.stdout == ""
+    (line,) = done.stderr.strip().splitlines()
+    assert (
+        line.startswith("placechange-bank: error: places=[0, 1, 2, 3]") and "at least one" in line
+    )
+    assert B.current_version(root) == 1 and B.load(root).n_places == 4
