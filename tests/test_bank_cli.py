@@ -15,7 +15,7 @@ import pytest
 
 from placechange_jax import bank as B
 from placechange_jax import pipeline as P
-from placechange_jax.apps.bank import BankAppConfig, bank_op, renumbering
+from placechange_jax.apps.bank import BankAppConfig, bank_op, place_ids, renumbering
 from placechange_jax.apps.hydra_app import paper_config
 from placechange_jax.config import Config, ConfigError, DatasetConfig, PathsConfig
 from placechange_jax.ops.svm import SVMParams
@@ -204,3 +204,11 @@ def test_removing_every_place_is_one_line_and_changes_nothing(tmp_path):
         line.startswith("placechange-bank: error: places=[0, 1, 2, 3]") and "at least one" in line
     )
     assert B.current_version(root) == 1 and B.load(root).n_places == 4
+
+
+def test_places_is_a_list_of_ids_or_one_line():
+    """``places=3`` was ``list(3)``: a TypeError traceback."""
+    assert place_ids(3) == [3] and place_ids([0, 2]) == [0, 2] and place_ids(None) == []
+    for bad in (["a"], 1.5, [True], "x"):
+        with pytest.raises(ConfigError, match="places=.*expected place ids"):
+            place_ids(bad)

@@ -155,6 +155,15 @@ def retrain(bank: B.Bank, new: B.Bank, places: Any = None) -> B.Bank:
 # ----------------------------------------------------------------------------- operations
 
 
+def place_ids(places: Any) -> list[int]:
+    """``places=`` as a list of ints (``places=3`` is ``[3]``, unset is ``[]``); ConfigError
+    naming the setting on anything else (``places=[a]``, ``places=1.5``)."""
+    given = [] if places is None else places if isinstance(places, list | tuple) else [places]
+    if not all(isinstance(p, int) and not isinstance(p, bool) for p in given):
+        raise ConfigError(f"places={places}: expected place ids, e.g. 'places=[3,4]'")
+    return [int(p) for p in given]
+
+
 def renumbering(n_places: int, removed: Any) -> str:
     """Which old place ids became which new ones once ``removed`` are gone, in one line.
 
@@ -214,16 +223,17 @@ def bank_op(cfg: BankAppConfig) -> dict[str, Any]:
     bank = B.load(root)
     said = {}  # what the operation adds to its result
     if cfg.op == "remove":
-        if not cfg.places:
+        ids = place_ids(cfg.places)
+        if not ids:
             raise ConfigError("op=remove needs 'places=[..]' (the place ids to remove)")
-        new, what = B.remove(bank, list(cfg.places)), f"remove {list(cfg.places)}"
-        said = {"renumbered": renumbering(bank.n_places, list(cfg.places))}
+        new, what = B.remove(bank, ids), f"remove {ids}"
+        said = {"renumbered": renumbering(bank.n_places, ids)}
     else:
         trained = train_places(bank_config(bank, _need_dataset(cfg), cfg.paths, cfg.set))
         if cfg.op == "add":
             new, what = add(bank, trained), f"add {trained.manifest['sources'][0]['name']}"
         else:
-            new = retrain(bank, trained, cfg.places)
+            new = retrain(bank, trained, None if cfg.places is None else place_ids(cfg.places))
             what = f"retrain {trained.manifest['sources'][0]['name']} places={cfg.places or 'all'}"
             new = new._replace(manifest={**new.manifest, "config": trained.manifest["config"],
                                          "classifier": trained.manifest["classifier"]})  # fmt: skip
