@@ -64,14 +64,20 @@ def test_main_help_footer_and_group_blurbs():
     assert "place memory" in blurb["anomaly"] and "soft" in blurb["nuisance"]
 
 
-@pytest.mark.parametrize(
-    ("config_name", "schema"), [("query", QueryConfig), ("bank", BankAppConfig)]
-)
-def test_every_log_handler_writes_to_stderr(config_name, schema):
-    register_schema(f"{config_name}_schema", schema)
+# Every app's config and the overrides it needs to compose. `placechange` (config) joins once
+# conf/config.yaml selects `override hydra/job_logging: placechange` (and hydra_logging).
+APP_CONFIGS = [("query", ["bank=b", "images=[a.png]"]), ("bank", ["bank=b"])]
+
+
+@pytest.mark.parametrize(("config_name", "overrides"), APP_CONFIGS)
+def test_every_log_handler_writes_to_stderr(config_name, overrides):
+    from placechange_jax.config import register_configs
+
+    register_configs()
+    register_schema("query_schema", QueryConfig)
+    register_schema("bank_schema", BankAppConfig)
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose(config_name=config_name, return_hydra_config=True,
-                      overrides=["bank=b", "images=[a.png]"][: 2 if config_name == "query" else 1])  # fmt: skip
+        cfg = compose(config_name=config_name, return_hydra_config=True, overrides=overrides)
     for which in ("job_logging", "hydra_logging"):
         handlers = cfg.hydra[which]["handlers"]
         streams = [h["stream"] for h in handlers.values() if "StreamHandler" in h["class"]]
