@@ -49,7 +49,7 @@ from placechange_jax.outputs.writers import print_summary, write_queries_csv
 from placechange_jax.places import PlaceTable, make_places
 from placechange_jax.predictors import sets as S
 from placechange_jax.predictors.families import ClassifierFamily, family_from
-from placechange_jax.predictors.memory import PlaceMemory, build_memory
+from placechange_jax.predictors.memory import PlaceMemory, build_memory, with_self_novelty
 from placechange_jax.predictors.projection import match_pairs, train_projection
 from placechange_jax.predictors.train import (
     train_sets,
@@ -355,12 +355,16 @@ def train_anomaly_bank(
 
 def build_place_memory(cfg: Config, inputs: Inputs, feats: Features, places: Places) -> PlaceMemory:
     """Memory stage: every place's own features, or their k-centre coreset (``anomaly.coreset``),
-    with the learned metric trained on the map's successive-frame matches
+    with each row's self-novelty (``anomaly.normalise``), keypoint (``anomaly.geometry``) and
+    the learned metric trained on the map's successive-frame matches
     (``anomaly.projection=learned``)."""
     sift, a = feats.sift, cfg.anomaly
     memory = build_memory(
         sift.descriptors, sift.offsets, places.of_frame, places.table.n_places,
         coreset=a.coreset, scaling=cfg.classifier.scaling, max_bytes=cfg.compute.max_bytes,
+        # what the options read, only when they do: rows' keypoints (geometry), self-novelty
+        keypoints=None if a.geometry == "none" else sift.keypoints,
+        gap=None if a.normalise == "none" else a.gap, k=a.k,
     )  # fmt: skip
     if a.projection == "none":
         return memory
@@ -368,7 +372,12 @@ def build_place_memory(cfg: Config, inputs: Inputs, feats: Features, places: Pla
     pairs = match_pairs(links, sift.offsets, places.of_frame, PROJECTION_PAIRS, seed=cfg.seed)
     params, _ = train_projection(sift.descriptors, pairs, scaling=cfg.classifier.scaling,
                                  dim=a.projection_dim, steps=a.projection_steps, seed=cfg.seed)  # fmt: skip
-    return memory._replace(projection=params)
+    memory = memory._replace(projection=params)
+    if a.normalise == "none":
+        return memory
+    # the self-novelty measured in the metric the queries are scored in
+    return with_self_novelty(memory, gap=a.gap, k=a.k, scaling=cfg.classifier.scaling,
+                             max_bytes=cfg.compute.max_bytes)  # fmt: skip
 
 
 def run_queries(
