@@ -13,6 +13,8 @@ defaults:
   - compute: default
   - row: null
   - override hydra/help: placechange
+  - override hydra/job_logging: placechange  # logs on stderr and in RUN_DIR/main.log
+  - override hydra/hydra_logging: placechange
   - _self_
 
 seed: 0

@@ -66,7 +66,7 @@ def test_main_help_footer_and_group_blurbs():
 
 # Every app's config and the overrides it needs to compose. `placechange` (config) joins once
 # conf/config.yaml selects `override hydra/job_logging: placechange` (and hydra_logging).
-APP_CONFIGS = [("query", ["bank=b", "images=[a.png]"]), ("bank", ["bank=b"])]
+APP_CONFIGS = [("config", []), ("query", ["bank=b", "images=[a.png]"]), ("bank", ["bank=b"])]
 
 
 @pytest.mark.parametrize(("config_name", "overrides"), APP_CONFIGS)
