@@ -288,17 +288,22 @@ def test_fig_c_shows_what_the_runs_rule_does():
         ring = out[y - 4 : y + 5, x - 4 : x + 5].reshape(-1, 3).astype(int)
         return bool((np.abs(ring - np.array(colour)).max(axis=1) <= 30).any())
 
-    # soft: nothing dropped; the top-3 by change alone beside the top-3 under the rule
+    # soft: nothing dropped; the top-3 by change alone beside the top-3 under the rule (of 15
+    # features: at most a fifth of them)
     soft = Rule("soft", 30.0, 0.7, 0.5)
-    change = np.array([6.0, 5.0, 4.0, 3.0, 2.0, 1.0])  # top-3: 0, 1, 2
-    ranked = np.array([6.0, 1.0, 4.0, 5.0, 2.0, 3.0])  # top-3: 0, 3, 2 (1 out, 3 in)
-    out = figures.fig_c(img, xy, mask, nuisance, rule=soft, change=change, ranked=ranked, top=3)
+    xy = np.array([[10.0 + 10 * i, 80.0] for i in range(15)])
+    change = 15.0 - np.arange(15)  # top-3: 0, 1, 2
+    ranked = change.copy()
+    ranked[[1, 3]] = ranked[[3, 1]]  # top-3: 0, 3, 2 (1 moved down, 3 up)
+    out = figures.fig_c(img, xy, np.ones(15, bool), np.zeros(15), rule=soft, change=change,
+                        ranked=ranked, top=3)  # fmt: skip
     assert out.shape == (h, 2 * w, 3)  # one row: no Tn, no drops
     assert near(out, 1, figures.RED) and not near(out, 1, figures.RED, w)  # moved down
     assert near(out, 3, figures.YELLOW, w) and not near(out, 3, figures.RED)  # moved up
     assert all(near(out, j, figures.GREEN) and near(out, j, figures.GREEN, w) for j in (0, 2))
-    assert not any(near(out, j, c, x0) for j in (4, 5) for c in (figures.RED, figures.GREEN)
-                   for x0 in (0, w))  # fmt: skip
+    assert not any(near(out, j, c, x0) for j in range(4, 15)
+                   for c in (figures.RED, figures.GREEN, figures.YELLOW) for x0 in (0, w))  # fmt: skip
+    xy = np.array([[20.0 + 20 * i, 80.0] for i in range(6)])
     # decision: the rule's own survivors (score > 0, at most half of them here)
     decision = Rule("decision", 30.0, 0.5, 0.5)
     out = figures.fig_c(img, xy, mask, nuisance, rule=decision)
@@ -341,3 +346,14 @@ def test_query_index_names_the_rule_and_lists_changes_best_first(tmp_path):
     result.update(drop="percent")
     text = page_mod.write_query_index(tmp_path / "index.html", result, scores).read_text()
     assert "nuisance off" in text
+
+
+def test_a_query_with_nothing_to_find_is_not_shown_as_a_miss(run):
+    # the summary counts a query with no feature inside a change apart from the misses; its row
+    # said "miss" all the same
+    text = (run["dir"] / "report.html").read_text()
+    s = run["summary"]
+    rows = text.split('<table class="sortable" id="rows">')[1]
+    assert rows.count('<span class="miss">miss</span>') == s["misses"]
+    assert rows.count("no feature in a change</span>") == s.get("n_no_positive", 0)
+    assert s["n_queries"] > s["misses"]

@@ -115,3 +115,11 @@ def test_no_output_module_retypes_a_rule_setting():
                     and isinstance(node.args[1], ast.Constant)):  # fmt: skip
                 found.append(f"{path.name}:{node.lineno}")
     assert found == []
+
+
+def test_console_counts_the_queries_with_nothing_to_find_apart(capsys):
+    writers.console.width = 200
+    writers.print_summary({**_summary(anomaly={"scorer": "memory"}), "misses": 0,
+                           "n_no_positive": 1})  # fmt: skip
+    out = capsys.readouterr().err
+    assert "(0 misses, 1 query with no feature in a change;" in out

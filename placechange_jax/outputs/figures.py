@@ -112,9 +112,10 @@ def fig_c(
 
     * percent: one row per Tn of ``tns``; left the kept keypoints, right the dropped ones.
     * decision: one row, the rule's own kept / dropped (its cap ``max_drop`` included).
-    * soft (nothing is dropped): the top-``top`` by ``change`` alone (left; red: pushed out of
-      the top by the rule) beside the top-``top`` by ``ranked``, the scores the rule ranks by
-      (right; yellow: moved into the top). Without ``change`` / ``ranked``: one panel saying so.
+    * soft (nothing is dropped): the top-k by ``change`` alone (left; red: pushed out of the
+      top by the rule) beside the top-k by ``ranked``, the scores the rule ranks by (right;
+      yellow: moved into the top); k is ``top``, at most a fifth of the query's features.
+      Without ``change`` / ``ranked``: one panel saying so.
 
     Args:
       img: (H, W, 3) the query; xy: (F, 2) keypoints; mask: (F,) real features;
@@ -145,7 +146,7 @@ def _soft_shift(img, xy, mask, rule: Rule, change, ranked, top: int) -> np.ndarr
     if change is None or ranked is None:
         return _label(_points(img, xy[mask], GREEN),
                       f"{rule.describe()}: nothing dropped, {int(mask.sum())} kept")  # fmt: skip
-    k = min(top, int(mask.sum()))
+    k = min(top, max(1, int(mask.sum()) // 5))  # at most a fifth of them: the shift shows
     before = survivor_order(np.asarray(change), mask)[:k]
     after = survivor_order(np.asarray(ranked), mask)[:k]
     out, came = np.setdiff1d(before, after), np.setdiff1d(after, before)

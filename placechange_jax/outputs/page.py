@@ -342,6 +342,7 @@ METRICS = (
     ("recall@10", "recall@10", ".3f"), ("recall@100", "recall@100", ".3f"),
     ("mean_survivor_share", "mean survivor share", ".3f"),
     ("no_survivors", "queries with no survivor", "d"),
+    ("n_no_positive", "queries with no feature in a change", "d"),
     ("mean_ap", "mean AP", ".3f"), ("mean_auroc", "mean AUROC", ".3f"),
     ("pixel_f1", "pixel F1", ".3f"), ("mean_query_pixel_f1", "mean query pixel F1", ".3f"),
     ("n_masked_queries", "queries with a mask", "d"),
@@ -365,9 +366,9 @@ def _caption(name: str, summary: Mapping[str, Any]) -> str:
         return (f"Fig. C — the best-ranked query's features kept (left) and dropped as nuisance "
                 f"(right) by the run's rule, {rule_text(rule)}.")  # fmt: skip
     return (f"Fig. C — the run's rule, {rule_text(rule)}, drops no feature, so there are no "
-            "drops to show: the best-ranked query's top-100 by change score alone (left; red: "
-            "those the rule moves down out of it) and under the rule (right; yellow: those it "
-            "moves up into it).")  # fmt: skip
+            "drops to show: the best-ranked query's top-100 features (at most a fifth of them) "
+            "by change score alone (left; red: those the rule moves down out of the top) and "
+            "under the rule (right; yellow: those it moves up into it).")  # fmt: skip
 
 
 def _metrics_html(summary: Mapping[str, Any]) -> str:
@@ -529,9 +530,11 @@ def write_run_page(
         r_src, r_size = refs_done[ref]
         ref_place = int(place_of_frame[ref]) if 0 <= ref < len(place_of_frame) else -1
         n_feat, n_kept = int(mask[q].sum()), int(result["n_kept"][q])
-        rank_cell = (
-            f'<span class="miss">miss</span> ({int(rank[q])})' if miss[q] else f"{int(rank[q])}"
-        )
+        rank_cell = f"{int(rank[q])}"
+        if miss[q] and inside is not None and not (inside & mask[q]).any():
+            rank_cell = f"<span class='small'>no feature in a change</span> ({int(rank[q])})"
+        elif miss[q]:
+            rank_cell = f'<span class="miss">miss</span> ({int(rank[q])})'
         ref_note = f"ref frame {ref}, place {ref_place}"
         if ref_place != place:
             ref_note += f"; scored by place {place}"

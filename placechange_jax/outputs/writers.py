@@ -172,6 +172,12 @@ def _survivors(s: dict) -> str:
     return f"{100 * share:.1f} % of features kept; {none} kept none"
 
 
+def _no_positive(s: dict) -> str:
+    """``, 1 query with no feature in a change`` (ranked as a miss, counted apart), or nothing."""
+    n = s.get("n_no_positive") or 0
+    return f", {plural(n, 'query', 'queries')} with no feature in a change" if n else ""
+
+
 def print_summary(s: dict) -> None:
     t = Table(title=f"placechange — {s['dataset']['sequence']}", show_header=False)
     t.add_column("key", style="bold")
@@ -185,8 +191,8 @@ def print_summary(s: dict) -> None:
         ("queries", str(s["n_queries"])),
         (
             "mean rank",
-            f"{s['mean_rank']:.2f} ({plural(s['misses'], 'miss', 'misses')}; a miss ranks all "
-            "features + 1)",
+            f"{s['mean_rank']:.2f} ({plural(s['misses'], 'miss', 'misses')}{_no_positive(s)}; "
+            "a miss ranks all features + 1)",
         ),
         ("survivors", _survivors(s)),
         ("median rank", f"{s['median_rank']:.1f}"),
