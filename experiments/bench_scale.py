@@ -90,7 +90,7 @@ class StageMeter:
 
 def _source(root: str | None):
     """The default city 0 (map and experience sequences), its SIFT and LCF grids."""
-    from placechange_jax.apps.hydra_app import paper_config
+    from placechange_jax.config import paper_config
     from placechange_jax.data import load_dataset
     from placechange_jax.features import extract_lcf, extract_sift
 

@@ -28,8 +28,7 @@ from omegaconf import OmegaConf
 
 from placechange_jax import pipeline as P
 from placechange_jax import ranking
-from placechange_jax.apps.hydra_app import compose_config
-from placechange_jax.config import Config, register_configs
+from placechange_jax.config import Config, compose_config, register_configs
 from placechange_jax.evaluation import evaluate_queries, query_batch
 from placechange_jax.outputs.writers import write_queries_csv
 from placechange_jax.ranking import Rule, Scorer

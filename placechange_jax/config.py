@@ -22,7 +22,9 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
@@ -32,6 +34,7 @@ from placechange_jax.errors import ConfigError
 from placechange_jax.names import CHOICES, FAMILIES, SIZES
 
 __all__ = [
+    "CONF_DIR",
     "AnomalyConfig",
     "ClassifierConfig",
     "ComputeConfig",
@@ -46,6 +49,8 @@ __all__ = [
     "SelectionConfig",
     "SiftConfig",
     "UPDConfig",
+    "compose_config",
+    "paper_config",
     "register_configs",
     "resolve_paths",
     "validate",
@@ -494,3 +499,44 @@ def replace(cfg: Any, **changes: Any) -> Any:
     for head, sub in nested.items():
         flat[head] = replace(getattr(cfg, head), **sub)
     return dataclasses.replace(cfg, **flat)
+
+
+# ----------------------------------------------------------------------------- composing
+
+
+def _find_conf() -> Path:
+    """The config tree: ``placechange_jax/conf`` where the package was installed from a wheel
+    (``pip install .``; ``setup.py`` ships ``conf/`` as package data), else the checkout's
+    ``conf/`` beside the package (an editable install). Neither there: the checkout's path,
+    which the apps' bootstrap (``apps.hydra_app.hydra_main``) refuses in one line."""
+    package = Path(__file__).resolve().parent
+    for conf in (package / "conf", package.parent / "conf"):
+        if (conf / "config.yaml").is_file():
+            return conf
+    return package.parent / "conf"
+
+
+CONF_DIR = str(_find_conf())
+
+
+def compose_config(overrides: Sequence[str] = (), config_name: str = "config") -> Any:
+    """``conf/<config_name>.yaml`` composed with ``overrides``, as ``placechange OVERRIDES``
+    would run it (a frozen :class:`~placechange_jax.config.Config`; ``output_dir`` None).
+
+    For tests and experiments that want a configuration by its overrides; not inside a running
+    Hydra app (Hydra is initialised there already).
+    """
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    register_configs()
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        dcfg = compose(config_name=config_name, overrides=list(overrides))
+    cfg = OmegaConf.to_object(dcfg)
+    return dataclasses.replace(cfg, output_dir=None) if config_name == "config" else cfg
+
+
+def paper_config(**changes: Any) -> Any:
+    """The paper's configuration (``experiment=paper``, composed from ``conf/``: the one place
+    that pins it), then ``changes`` as dotted keys (``config.replace``)."""
+    return replace(compose_config(["experiment=paper"]), **changes)

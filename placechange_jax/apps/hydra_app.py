@@ -15,6 +15,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from placechange_jax.config import CONF_DIR, compose_config, paper_config
 from placechange_jax.errors import ConfigError, job_boundary, script_boundary
 
 __all__ = [
@@ -26,21 +27,6 @@ __all__ = [
     "register_schema",
     "schema",
 ]
-
-
-def _find_conf() -> Path:
-    """The config tree: ``placechange_jax/conf`` where the package was installed from a wheel
-    (``pip install .``; ``setup.py`` ships ``conf/`` as package data), else the checkout's
-    ``conf/`` beside the package (an editable install). Neither there: the checkout's path,
-    which :func:`hydra_main` refuses in one line."""
-    package = Path(__file__).resolve().parents[1]
-    for conf in (package / "conf", package.parent / "conf"):
-        if (conf / "config.yaml").is_file():
-            return conf
-    return package.parent / "conf"
-
-
-CONF_DIR = str(_find_conf())
 
 
 def schema(node: type) -> Any:
@@ -56,35 +42,6 @@ def register_schema(name: str, node: type) -> None:
     from hydra.core.config_store import ConfigStore
 
     ConfigStore.instance().store(name=name, node=schema(node))
-
-
-def compose_config(overrides: Sequence[str] = (), config_name: str = "config") -> Any:
-    """``conf/<config_name>.yaml`` composed with ``overrides``, as ``placechange OVERRIDES``
-    would run it (a frozen :class:`~placechange_jax.config.Config`; ``output_dir`` None).
-
-    For tests and experiments that want a configuration by its overrides; not inside a running
-    Hydra app (Hydra is initialised there already).
-    """
-    import dataclasses
-
-    from hydra import compose, initialize_config_dir
-    from omegaconf import OmegaConf
-
-    from placechange_jax.config import register_configs
-
-    register_configs()
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        dcfg = compose(config_name=config_name, overrides=list(overrides))
-    cfg = OmegaConf.to_object(dcfg)
-    return dataclasses.replace(cfg, output_dir=None) if config_name == "config" else cfg
-
-
-def paper_config(**changes: Any) -> Any:
-    """The paper's configuration (``experiment=paper``, composed from ``conf/``: the one place
-    that pins it), then ``changes`` as dotted keys (``config.replace``)."""
-    from placechange_jax.config import replace
-
-    return replace(compose_config(["experiment=paper"]), **changes)
 
 
 def config_groups(
