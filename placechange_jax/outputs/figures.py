@@ -3,8 +3,8 @@
 * Fig. A — sample frames of one discovered place (``fig_a_place.png``).
 * Fig. C — what the run's nuisance rule does to a query (``fig_c_nuisance.png``): under the
   percent rule its keypoints kept / dropped for Tn in {10, 30, 50}, under the decision rule the
-  run's own kept / dropped, under the soft rule (nothing dropped) its top-100 by change score
-  alone beside its top-100 after the rule.
+  run's own kept / dropped, under the soft rule (nothing dropped) its top features by change
+  score alone beside its top features after the rule (``run_figures`` is told the rule).
 * Fig. D — a query with its ground truth (green, as on the run page) and the top-100 change
   features (red) (``fig_d_changes.png``).
 """

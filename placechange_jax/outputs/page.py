@@ -398,10 +398,10 @@ def _settings_line(summary: Mapping[str, Any]) -> str:
     """The settings a reader asks for first, on one line."""
     s = summary.get("settings", {})
     n = s.get("nuisance", {})
-    nuis = "off"
+    rule, nuis = _rule(summary), "off"
     if n.get("enabled"):
-        nuis = (f"{_rule(summary).describe()} positives={n.get('positives')} "
-                f"matcher={n.get('matcher')}")  # fmt: skip
+        how = rule.describe() if rule is not None else "percent"  # a summary from before the rules
+        nuis = f"{how} positives={n.get('positives')} matcher={n.get('matcher')}"
     return (
         f"{summary.get('n_places')} places ({s.get('upd', {}).get('upd')}), nuisance {nuis}, "
         f"change scorer {scorer_text(s)}, selection {s.get('selection', {}).get('name')}, "
@@ -611,7 +611,9 @@ def write_query_index(
         nuisance = "off (the bank has no nuisance predictor)"
     else:
         nuisance = rule_text(rule)
-    what = "change − weight × nuisance, standardised" if rule.drop == "soft" else "change score"
+    what = "change score"
+    if rule.drop == "soft" and not nuisance.startswith("off"):
+        what = f"score (change − {rule.weight:g} × nuisance, standardised)"
     rows = []
     for i, r in enumerate(result["images"]):
         rank = np.asarray(scores["rank"][i])
