@@ -30,7 +30,7 @@ from omegaconf import OmegaConf
 from placechange_jax import bank as B
 from placechange_jax import pipeline as P
 from placechange_jax import ranking
-from placechange_jax.apps import bank as bank_cli
+from placechange_jax.bank.info import info as bank_info
 from placechange_jax.config import Config, _schema, validate
 from placechange_jax.data.queries import Queries
 from placechange_jax.evaluation import evaluate_queries
@@ -297,7 +297,7 @@ def bank_bytes(run: Path) -> dict[str, Any]:
     n = B.current_version(root)
     folder = next(p for p in (root / "versions").iterdir() if p.name.isdigit() and int(p.name) == n)
     on_disk = dir_bytes(folder)
-    per_place = bank_cli.info(root)["bytes_per_place"]
+    per_place = bank_info(root)["bytes_per_place"]
     k = B.load(root).n_places
     return {"info": per_place, "on_disk_version": n, "on_disk_total": on_disk,
             "on_disk_per_place": on_disk / max(k, 1)}  # fmt: skip

@@ -23,7 +23,6 @@ import dataclasses
 import json
 import sys
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -32,6 +31,7 @@ from omegaconf import OmegaConf
 
 from placechange_jax import bank as B
 from placechange_jax.apps.hydra_app import hydra_main, register_schema, schema
+from placechange_jax.bank.info import info
 from placechange_jax.config import (
     Config,
     ConfigError,
@@ -179,28 +179,6 @@ def renumbering(n_places: int, removed: Any) -> str:
     runs = np.split(np.arange(old.size), np.flatnonzero(np.diff(old) != 1) + 1)
     span = lambda ids: f"{ids[0]}" if len(ids) == 1 else f"{ids[0]}..{ids[-1]}"
     return ", ".join(f"{span(old[r])} -> {span(new[r])}" for r in runs)
-
-
-def info(root: str | Path) -> dict[str, Any]:
-    """Places, bytes per place, versions and settings of a bank directory."""
-    bank = B.load(root)
-    m = bank.manifest
-    return {
-        "bank": str(Path(root).absolute()),
-        "version": B.current_version(root),
-        "n_places": bank.n_places,
-        "places_per_source": {
-            s["name"]: int((bank.places.source == i).sum()) for i, s in enumerate(m["sources"])
-        },  # fmt: skip
-        "bytes_per_place": bank.bytes_per_place(),
-        "nuisance": m["nuisance"] if bank.nuisance is not None else None,
-        "anomaly": B.scorer_entry(m),
-        "memory_rows_per_place": None if bank.memory is None else float(bank.memory.sizes().mean()),
-        "classifier": m["classifier"],
-        "scaling": m["scaling"],
-        "extractor": {k: v["identity"] for k, v in m["extractor"].items()},
-        "versions": B.versions(root),
-    }
 
 
 def bank_op(cfg: BankAppConfig) -> dict[str, Any]:

@@ -1,0 +1,38 @@
+"""What a bank directory holds, as ``placechange-bank info`` prints it (a JSON-ready dict).
+
+Places (per source map), bytes per place (the arrays of each part: predictors, memory rows and
+their self-novelty, the place index), versions, and the settings a query reads (the nuisance
+rule, the change scorer, the classifier, the scaling, the extractors' identities).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from placechange_jax.bank.model import scorer_entry
+from placechange_jax.bank.store import current_version, load, versions
+
+__all__ = ["info"]
+
+
+def info(root: str | Path) -> dict[str, Any]:
+    """Places, bytes per place, versions and settings of a bank directory."""
+    bank = load(root)
+    m = bank.manifest
+    return {
+        "bank": str(Path(root).absolute()),
+        "version": current_version(root),
+        "n_places": bank.n_places,
+        "places_per_source": {
+            s["name"]: int((bank.places.source == i).sum()) for i, s in enumerate(m["sources"])
+        },  # fmt: skip
+        "bytes_per_place": bank.bytes_per_place(),
+        "nuisance": m["nuisance"] if bank.nuisance is not None else None,
+        "anomaly": scorer_entry(m),
+        "memory_rows_per_place": None if bank.memory is None else float(bank.memory.sizes().mean()),
+        "classifier": m["classifier"],
+        "scaling": m["scaling"],
+        "extractor": {k: v["identity"] for k, v in m["extractor"].items()},
+        "versions": versions(root),
+    }
