@@ -287,6 +287,8 @@ def test_the_sweep_page_never_replaces_a_run_page(tmp_path, capsys):
     assert (runs / "a" / "report.html").read_text() == pages["a"]
     assert (runs / "a" / report.SWEEP_PAGE).is_file()
     assert report.default_out([runs / "a" / "x", runs / "b"]) == runs.resolve()
+    with pytest.raises(report.ReportError, match="give --out"):  # nothing but / holds them
+        report.default_out([Path("/one_place"), Path("/another")])
 
 
 def test_one_config_run_into_two_folders_keeps_two_rows(tmp_path, capsys):
