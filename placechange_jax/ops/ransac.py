@@ -16,10 +16,12 @@ on the best model's inliers (the LO step) follow. No host loop, no early stop.
 * **Errors (pixels²).** Homography: the symmetric transfer error, the mean of the forward and the
   backward squared reprojection errors (OpenCV USAC's ``SYMM_REPR_ERR``). Fundamental matrix: the
   Sampson error. A match is an inlier when its error ≤ ``threshold²``.
-* **Choice.** The best hypothesis minimises the MSAC loss ``Σ min(e / t², 1)`` over the pair's
-  valid matches (ties: the first drawn). ``refine`` LO steps refit the normalised DLT / 8-point
-  on the current inliers (smallest eigenvector of ``AᵀA``) and keep the refit only if it lowers
-  the loss.
+* **Choice.** Each chunk of ``chunk`` hypotheses yields its best by the MSAC loss
+  ``Σ min(e / t², 1)`` over the pair's valid matches (ties: the first drawn); each of these
+  candidates gets ``refine`` LO steps (a least-squares refit of the normalised DLT / 8-point on
+  its inliers, the smallest eigenvector of ``AᵀA``, kept only if it lowers the loss), and the
+  lowest loss wins. A noisy minimal sample's model is a poor seed: LO on one seed alone left
+  1 fit in 9 at a wrong fundamental matrix.
 * **ok.** A pair is ok when it has at least the minimal sample (4 / 8 valid matches) and its
   final model has ≥ ``min_inliers`` inliers; otherwise the caller falls back and counts it.
 
@@ -289,14 +291,10 @@ def _fit_one(key, src, dst, valid, t2, min_inliers, *, kind, hypotheses, chunk, 
     models = jnp.concatenate([models, jnp.broadcast_to(models[:1], (pad, 3, 3))])
     models = models.reshape(-1, chunk, 3, 3)
 
-    def step(best, m):  # m (chunk, 3, 3)
+    def best_of(m):  # m (chunk, 3, 3) -> this chunk's lowest loss and its model
         loss = _msac(_errors(m, xs, xd, kind, ss, sd), valid, t2)  # (chunk,)
         i = jnp.argmin(loss)
-        better = loss[i] < best[0]
-        return (jnp.where(better, loss[i], best[0]), jnp.where(better, m[i], best[1])), None
-
-    init = (jnp.asarray(jnp.inf, _F32), jnp.eye(3, dtype=_F32))
-    (loss, model), _ = jax.lax.scan(step, init, models)
+        return loss[i], m[i]
 
     def local(_, best):  # LO: refit on the inliers, kept only if the loss drops
         loss, model = best
@@ -306,7 +304,9 @@ def _fit_one(key, src, dst, valid, t2, min_inliers, *, kind, hypotheses, chunk, 
         better = loss2 < loss
         return jnp.where(better, loss2, loss), jnp.where(better, m2, model)
 
-    loss, model = jax.lax.fori_loop(0, refine, local, (loss, model))
+    losses, cands = jax.lax.map(best_of, models)  # (C,), (C, 3, 3): one candidate per chunk
+    losses, cands = jax.vmap(lambda c: jax.lax.fori_loop(0, refine, local, c))((losses, cands))
+    model = cands[jnp.argmin(losses)]  # ties: the first chunk's
     enough = n >= s
     inliers = valid & enough & (_errors(model, xs, xd, kind, ss, sd) <= t2)
     count = inliers.sum().astype(jnp.int32)
@@ -345,7 +345,7 @@ def ransac(
     threshold: float = 3.0,
     hypotheses: int = 1000,
     min_inliers: int = 15,
-    refine: int = 2,
+    refine: int = 4,
     chunk: int = 128,
 ) -> RansacResult:
     """Robust homography / fundamental-matrix fits for ``P`` pairs of matches at once.
@@ -385,5 +385,9 @@ def ransac(
     mask = jnp.ones(src.shape[:2], bool) if mask is None else jnp.asarray(mask, bool)
     if mask.shape != src.shape[:2]:
         raise ValueError(f"ransac: mask must have shape {src.shape[:2]}, got {mask.shape}")
+    p, m = src.shape[:2]
+    if p == 0 or m == 0:  # nothing to sample: every pair is not ok
+        z = jnp.zeros((p,), jnp.int32)
+        return RansacResult(jnp.zeros((p, 3, 3), _F32), jnp.zeros((p, m), bool), z, z > 0)
     return _ransac_jit(key, src, dst, mask, threshold, min_inliers, kind=model,
                        hypotheses=hypotheses, chunk=min(chunk, hypotheses), refine=refine)  # fmt: skip
