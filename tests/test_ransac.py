@@ -221,3 +221,85 @@ def test_bad_settings_name_them():
         ransac(key, src, src, np.ones((1, 9), bool))
     empty = ransac(key, np.zeros((2, 0, 2)), np.zeros((2, 0, 2)))
     assert empty.inliers.shape == (2, 0) and not np.asarray(empty.ok).any()
+
+
+# ----------------------------------------------------------------------------- geometry kernel
+
+
+def _geometry_inputs(kind: str, seed: int = 0):
+    """Random queries, memory rows with keypoints and frames, and per-query models."""
+    rng = np.random.default_rng(seed)
+    nq, f, d, r, m, k = 3, 24, 8, 70, 50, 2
+    q = rng.normal(size=(nq, f, d)).astype(np.float32)
+    q_kp = rng.uniform(0, 100, (nq, f, 2)).astype(np.float32)
+    q_mask = rng.random((nq, f)) < 0.9
+    memory = rng.normal(size=(r, d)).astype(np.float32)
+    memory_kp = rng.uniform(0, 100, (r, 2)).astype(np.float32)
+    memory_frame = rng.integers(0, 4, r)
+    rows = rng.integers(0, r, (nq, m))
+    rows_mask = rng.random((nq, m)) < 0.8
+    if kind == "homography":
+        models = np.eye(3) + rng.normal(0, [[0.05, 0.05, 5], [0.05, 0.05, 5], [1e-4, 1e-4, 0]],
+                                        (nq, k, 3, 3))  # fmt: skip
+    else:
+        t = rng.normal(size=(nq, k, 3))
+        models = np.cross(t[..., None, :], np.eye(3) * -1.0)  # [t]_x: epipole t, lines through it
+        models = models + rng.normal(0, 0.01, models.shape)
+    model_frame = rng.integers(0, 4, (nq, k))
+    model_mask = np.array([[True, True], [True, False], [False, False]])
+    return (q, q_kp, q_mask, memory, memory_kp, memory_frame, rows, rows_mask,
+            models.astype(np.float32), model_frame, model_mask)  # fmt: skip
+
+
+def _geometry_loop(args, kind, radius):
+    """The plain loop: every feature, every valid row, the first ok model of its frame."""
+    q, q_kp, q_mask, memory, memory_kp, memory_frame, rows, rows_mask, models, mf, mm = args
+    near, plain = np.zeros(q_mask.shape), np.zeros(q_mask.shape)
+    for i, j in np.ndindex(*q_mask.shape):
+        if not q_mask[i, j]:
+            continue
+        best_near = best_plain = np.inf
+        for r in rows[i][rows_mask[i]]:
+            dist = float(np.linalg.norm(q[i, j].astype(np.float64) - memory[r]))
+            best_plain = min(best_plain, dist)
+            ks = [kk for kk in range(mf.shape[1]) if mm[i, kk] and mf[i, kk] == memory_frame[r]]
+            if not ks:
+                continue
+            p = models[i, ks[0]].astype(np.float64) @ np.r_[memory_kp[r], 1.0]
+            x, y = q_kp[i, j]
+            if kind == "homography":
+                gap = np.hypot(x - p[0] / p[2], y - p[1] / p[2])
+            else:
+                gap = abs(p[0] * x + p[1] * y + p[2]) / np.hypot(p[0], p[1])
+            if gap <= radius:
+                best_near = min(best_near, dist)
+        near[i, j], plain[i, j] = best_near, best_plain
+    return near, plain
+
+
+@pytest.mark.parametrize("kind", ["homography", "fundamental"])
+def test_geometric_distances_match_a_loop(kind):
+    from placechange_jax.ops.geometry import geometric_distances
+
+    args = _geometry_inputs(kind)
+    radius = 20.0 if kind == "homography" else 4.0
+    out = geometric_distances(*args, kind=kind, radius=radius, m_chunk=16, batch_size=2)
+    near, plain = _geometry_loop(args, kind, radius)
+    np.testing.assert_allclose(np.asarray(out.plain), plain, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(out.near), near, rtol=1e-4, atol=1e-4)
+    valid = args[2]
+    assert np.isinf(near[valid]).any() and np.isfinite(near[valid]).any()  # both cases occur
+    assert np.all(np.isinf(np.asarray(out.near)[2][valid[2]]))  # query 2: no ok model
+    assert np.all(np.asarray(out.near) >= np.asarray(out.plain) - 1e-5)
+
+
+def test_geometric_distances_bad_input():
+    from placechange_jax.ops.geometry import geometric_distances
+
+    args = _geometry_inputs("homography")
+    with pytest.raises(ConfigError, match="kind"):
+        geometric_distances(*args, kind="affine")
+    with pytest.raises(ConfigError, match="radius"):
+        geometric_distances(*args, radius=0.0)
+    with pytest.raises(ValueError, match="model_frame"):
+        geometric_distances(*args[:9], args[9][:, :1], args[10])
