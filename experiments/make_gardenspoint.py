@@ -32,7 +32,7 @@ from placechange_jax.data.readers import list_images
 from placechange_jax.outputs.figures import draw_boxes
 
 
-def contact_sheet(root: Path, out: Path, n: int = 6, width: int = 480) -> Path:
+def contact_sheet(root: Path, out: Path, n: int = 6, width: int = 360) -> Path:
     """``n`` pasted query frames of the folder dataset ``root``, each beside its map frame
     (change boxes drawn on the query), resized to ``width`` px per image, as one JPEG."""
     seq = load_folder(root, check_images=False)
