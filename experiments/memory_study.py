@@ -70,6 +70,15 @@ SCORERS = {  # in the order they run: the cheapest and most telling first
         ["anomaly=memory", "anomaly.projection=learned"],
         ["off", "default", "decision"],
     ),
+    # issue 30: novelty against the novelty the place shows of itself (anomaly.normalise)
+    **{
+        f"memory_{n}{tag}": (
+            ["anomaly=memory", f"anomaly.normalise={n}", *extra],
+            ["off", "default", "soft0.25", "soft1"],
+        )
+        for n in ("ratio", "diff", "lof")
+        for tag, extra in (("", []), ("_g5", ["anomaly.gap=5"]), ("_k3", ["anomaly.k=3"]))
+    },
 }
 PAPER_BASELINE = ["experiment=paper", "row=baseline"]  # Table A's baseline (its own banks)
 
@@ -125,7 +134,13 @@ def study_city(city: int, extra: list[str], out: Path, only: set[str] | None) ->
             svm = P.train_anomaly_bank(
                 scfg, family, inputs, feats, places, jax.random.fold_in(key, 2)
             )
-        built = (a.coreset, a.projection)
+        normalised = a.normalise != "none"  # a memory with its rows' self-novelty
+        built = (
+            a.coreset,
+            a.projection,
+            a.gap if normalised else None,
+            a.k if normalised else None,
+        )
         if scorer.uses_memory and built not in memories:
             memories[built] = P.build_place_memory(scfg, inputs, feats, places)
         skey = (scorer, built)
