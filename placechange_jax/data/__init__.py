@@ -3,7 +3,8 @@
 :func:`load_dataset` is the one dispatcher the pipeline uses: it turns a ``DatasetConfig`` into
 the map sequence and the visual experience sequence (docs/design.md §3, nuisance pseudo-positives);
 :func:`load_experience` is the one that tells a folder dataset, a Malaga extract and a folder of
-plain images apart. The loaders themselves never call each other.
+plain images apart. The loaders themselves never call each other. :mod:`.gardens` writes a real
+walk (a map traversal and a revisit with objects pasted in) as a folder dataset.
 """
 
 from __future__ import annotations
