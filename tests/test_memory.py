@@ -390,3 +390,20 @@ def test_with_self_novelty_measures_the_kept_rows_in_the_scored_space(learned):
     assert (got.gap, got.novelty_k) == (1, 2)
     with pytest.raises(ValueError, match="no frame ids"):
         with_self_novelty(build_memory(desc, offsets, place, n), gap=1)
+
+
+@pytest.mark.parametrize("k", [1, 2])
+def test_knn_pairs_ties_keep_the_row_met_first(k):
+    """Exact copies (integer-valued rows: exact float32 arithmetic) across and within chunks."""
+    from placechange_jax.ops.novelty import knn_pairs
+
+    rng = np.random.default_rng(19)
+    base = rng.integers(0, 16, size=(6, 4)).astype(np.float32)
+    memory = np.concatenate([base, base, base])  # row i == row i + 6 == row i + 12
+    q = base[None, :3] + 0.0
+    rows = rng.permutation(18)[None].astype(np.int32)
+    got_d, got_i = (np.asarray(a) for a in knn_pairs(q, np.ones((1, 3), bool), memory, rows,
+                                                     np.ones((1, 18), bool), k=k, m_chunk=4))  # fmt: skip
+    want_d, want_i = _pairs_loop(q, np.ones((1, 3), bool), memory, rows, np.ones((1, 18), bool), k)
+    np.testing.assert_array_equal(got_i, want_i)
+    np.testing.assert_array_equal(got_d[..., 0], 0.0)

@@ -54,6 +54,12 @@ def _pairs_one(q, q_mask, memory, rows_c, rows_mask_c, k: int):
         mc = jnp.take(memory, r, axis=0, mode="clip").astype(_F32)  # (m_chunk, D)
         nm = jnp.where(rm, (mc * mc).sum(1), jnp.inf)  # masked rows never win
         s = nm[None, :] + q2 @ mc.T  # (F, D) @ (D, m_chunk) -> (F, m_chunk) = |m|² − 2 q·m
+        if k == 1:  # fast path: a running (min, argmin); a later chunk wins only if strictly nearer
+            best, best_i = carry
+            j = jnp.argmin(s, axis=1)  # (F,) first minimum
+            v = jnp.take_along_axis(s, j[:, None], axis=1)  # (F, 1)
+            nearer = v < best
+            return (jnp.where(nearer, v, best), jnp.where(nearer, r[j][:, None], best_i)), None
         s_i = jnp.broadcast_to(r[None, :], s.shape)
         return _merge(*carry, s, s_i, k), None
 

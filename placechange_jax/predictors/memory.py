@@ -291,9 +291,11 @@ def far_groups(frame, offsets, gap: int, until: int | None = None):
 
 
 def _bucket(n: int, unit: int) -> int:
-    """``n`` rounded up to ``unit`` times a power of two (few padded shapes, < 2x waste)."""
+    """``n`` rounded up to ``unit`` times a number of three significant bits (1 .. 8, 10, 12,
+    14, 16, 20 ...): four padded shapes per octave, under 25 % padding."""
     steps = max(1, -(-int(n) // unit))
-    return unit * (1 << (steps - 1).bit_length())
+    grain = 1 << max(0, steps.bit_length() - 3)  # keep the top three bits
+    return unit * grain * -(-steps // grain)
 
 
 def pairs_by_group(x, queries, far, k, m_chunk=1024, max_bytes=None):
