@@ -313,12 +313,9 @@ def test_fig_c_shows_what_the_runs_rule_does():
         assert near(out, j, figures.RED, w) == (nuisance[j] > 0), j
     # the paper's percent rule: one row per Tn
     assert figures.fig_c(img, xy, mask, nuisance).shape == (3 * h, 2 * w, 3)
-    # the page's caption says the same
-    summary = {"settings": {"nuisance": {"enabled": True, **soft._asdict()}}}
-    caption = page_mod._caption("fig_c_nuisance.png", summary)
-    assert "drops no feature" in caption and "Tn = 10" not in caption and "0.5" in caption
-    summary["settings"]["nuisance"].update(drop="percent")
-    assert "Tn = 10 / 30 / 50" in page_mod._caption("fig_c_nuisance.png", summary)
+    # the page's caption names what each rule shows (the panels' titles say which one ran)
+    caption = page_mod.FIGURES["fig_c_nuisance.png"]
+    assert "Tn = 10 / 30 / 50" in caption and "the soft rule drops none" in caption
 
 
 def test_query_index_names_the_rule_and_lists_changes_best_first(tmp_path):

@@ -350,25 +350,14 @@ METRICS = (
 
 FIGURES = {
     "fig_a_place.png": "Fig. A — frames of one discovered place.",
-    "fig_c_nuisance.png": "Fig. C — the best-ranked query's features kept (left) and dropped "
-    "as nuisance (right) at Tn = 10 / 30 / 50 %.",
+    "fig_c_nuisance.png": "Fig. C — what the nuisance rule does to the best-ranked query, as "
+    "each panel's title says: the features it keeps (green, left) and drops (red, right), at "
+    "Tn = 10 / 30 / 50 % under the percent rule and as the run did under the decision rule; "
+    "the soft rule drops none: its top features by change score alone (left; red: those the "
+    "rule moves down out of the top) and under the rule (right; yellow: those it moves up).",
     "fig_d_changes.png": "Fig. D — the best-ranked query's top-100 change features (red) and "
     "its true change boxes (green).",
 }
-
-
-def _caption(name: str, summary: Mapping[str, Any]) -> str:
-    """A figure's caption; Fig. C's says what the run's own nuisance rule does (as it draws)."""
-    rule = _rule(summary)
-    if name != "fig_c_nuisance.png" or rule is None or rule.drop == "percent":
-        return FIGURES.get(name, name)
-    if rule.drop == "decision":
-        return (f"Fig. C — the best-ranked query's features kept (left) and dropped as nuisance "
-                f"(right) by the run's rule, {rule_text(rule)}.")  # fmt: skip
-    return (f"Fig. C — the run's rule, {rule_text(rule)}, drops no feature, so there are no "
-            "drops to show: the best-ranked query's top-100 features (at most a fifth of them) "
-            "by change score alone (left; red: those the rule moves down out of the top) and "
-            "under the rule (right; yellow: those it moves up into it).")  # fmt: skip
 
 
 def _metrics_html(summary: Mapping[str, Any]) -> str:
@@ -464,7 +453,7 @@ def _provenance_html(summary: Mapping[str, Any]) -> str:
 
 
 def _figures_html(out: Path, summary: Mapping[str, Any], sweep: Path | None) -> str:
-    shown = [(n, _caption(n, summary)) for n in summary.get("figures", []) if (out / n).is_file()]
+    shown = [(n, FIGURES.get(n, n)) for n in summary.get("figures", []) if (out / n).is_file()]
     if sweep is not None:
         shown.append((str(sweep.relative_to(out)), "The Tn sweep (experiment.tn_sweep) on the "
                       "same banks: mean rank against Tn."))  # fmt: skip
