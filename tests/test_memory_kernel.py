@@ -209,7 +209,7 @@ def test_kcenter_minus_one_slots():
 
 
 def test_kcenter_batch_counts_and_compiles_once():
-    """vmap over places: each place its own count (−1 beyond it, or beyond its valid rows)."""
+    """Every place at once: each place its own count (−1 beyond it, or beyond its valid rows)."""
     rng = np.random.default_rng(14)
     x = rng.integers(0, 50, (4, 60, 6)).astype(np.float32)
     mask = rng.random((4, 60)) < 0.8
@@ -225,6 +225,54 @@ def test_kcenter_batch_counts_and_compiles_once():
     assert again.shape == (4, 10)
     with pytest.raises(AssertionError):
         f(x[:, :30], mask[:, :30], counts, n_select=10)
+
+
+def _vmapped_full_loop(x, mask, counts, n_select):
+    """The batch as it was before issue 31: ``vmap`` over places of a ``fori_loop`` that always
+    runs ``n_select`` steps (the selection the faster kernel must reproduce bit for bit)."""
+    from placechange_jax.ops.matching import _first_copies, _first_extreme
+
+    def one(xp, mp, cp):
+        n = xp.shape[0]
+        nx = (xp * xp).sum(1)
+        first = _first_copies(xp, mp)
+        iota = jax.numpy.arange(n, dtype=np.int32)
+        start = jax.numpy.minimum(jax.numpy.min(jax.numpy.where(mp, iota, n)), n - 1)
+
+        def add(c, mind):
+            d = nx + nx[c] - 2.0 * (xp @ xp[c])
+            d = jax.numpy.where(first == first[c], 0.0, jax.numpy.maximum(d, 0.0))
+            return jax.numpy.minimum(mind, d).at[c].set(-np.inf)
+
+        def body(i, carry):
+            mind, idx = carry
+            best, w = _first_extreme(mind, 0, "max")
+            w = jax.numpy.where(best > 0, first[w], w).astype(np.int32)
+            return add(w, mind), idx.at[i].set(w)
+
+        mind0 = jax.numpy.where(mp, np.inf, -np.inf).astype(np.float32)
+        idx0 = jax.numpy.zeros((n_select,), np.int32).at[0].set(start)
+        _, idx = jax.lax.fori_loop(1, n_select, body, (add(start, mind0), idx0))
+        limit = jax.numpy.minimum(mp.sum(), cp)
+        return jax.numpy.where(jax.numpy.arange(n_select) < limit, idx, -1)
+
+    return np.asarray(jax.jit(jax.vmap(one))(x, mask, counts))
+
+
+def test_kcenter_batch_selects_what_the_full_vmapped_loop_selected():
+    """Float rows (rounding inside the matmul matters) with copies, padding and uneven counts:
+    the per-place loop that stops at each place's count picks the full loop's rows exactly."""
+    rng = np.random.default_rng(31)
+    base = rng.integers(0, 120, (16, 128))
+    u8 = np.clip(base[rng.integers(0, 16, (5, 700))] + rng.integers(-20, 21, (5, 700, 128)), 0, 255)
+    u8[:, 7] = u8[:, 2]  # exact copies of a row
+    x = u8.astype(np.float32) / np.linalg.norm(u8, axis=-1, keepdims=True).astype(np.float32)
+    x = x @ (rng.standard_normal((128, 32)) / np.sqrt(32)).astype(np.float32)
+    mask = np.arange(700)[None, :] < np.array([700, 650, 300, 10, 0])[:, None]
+    counts = np.array([128, 65, 30, 128, 5], np.int32)
+    got = np.asarray(kcenter_batch(x, mask, counts, 128))
+    np.testing.assert_array_equal(got, _vmapped_full_loop(x, mask, counts, 128))
+    assert (got[3, 10:] == -1).all() and (got[4] == -1).all() and (got[2, 30:] == -1).all()
 
 
 def test_kcenter_bad_input():

@@ -9,8 +9,9 @@ A query feature far from every feature its place's memory holds is likely a chan
   ``m_chunk`` rows per step and keeps a running top-k (``k = 1``: a running min) of the squared
   distances ``|q|² + (|m|² − 2 q·m)``, ``lax.map`` walks the queries.
 * :func:`kcenter` / :func:`kcenter_batch` pick a memory's coreset by greedy farthest-point
-  (k-centre) selection: a ``lax.fori_loop`` keeps each row's squared distance to its nearest
-  chosen centre, ``O(n_select · N · D)``.
+  (k-centre) selection: a ``lax.while_loop`` keeps each row's squared distance to its nearest
+  chosen centre, ``O(count · N · D)``; the batch walks its places one at a time (``lax.map``),
+  so each place's rows stay in cache across its steps.
 
 Compute is float32 (uint8 / float16 / bfloat16 inputs are cast chunk by chunk). Squared
 distances are clamped at 0 before the square root. For uint8-valued rows every term of the
@@ -185,7 +186,12 @@ def _knn_distances(
 
 
 def _kcenter_core(x: jax.Array, mask: jax.Array, n_select: int, count=None) -> jax.Array:
-    """Greedy k-centre of one set of rows; slots at or beyond ``count`` (if given) get −1."""
+    """Greedy k-centre of one set of rows; slots at or beyond ``count`` (if given) get −1.
+
+    The loop runs ``min(n_select, valid rows, count)`` steps (a ``while_loop``), not
+    ``n_select``: a slot that is set to −1 afterwards costs nothing, and the steps before it
+    do not depend on how many follow, so the selection is the full loop's.
+    """
     n = x.shape[0]
     if n_select == 0:
         return jnp.zeros((0,), jnp.int32)
@@ -199,6 +205,8 @@ def _kcenter_core(x: jax.Array, mask: jax.Array, n_select: int, count=None) -> j
     n_valid = mask.sum().astype(jnp.int32)
     start = jnp.min(jnp.where(mask, iota, n)).astype(jnp.int32)  # lowest valid index (n: none)
     start = jnp.minimum(start, n - 1)
+    limit = n_valid if count is None else jnp.minimum(n_valid, count)
+    steps = jnp.minimum(limit, n_select)  # slots the loop fills; the rest stay −1
 
     def add_centre(c, mind):
         """Distances to centre ``c`` folded into ``mind``; every copy of ``c`` at exactly 0."""
@@ -207,17 +215,17 @@ def _kcenter_core(x: jax.Array, mask: jax.Array, n_select: int, count=None) -> j
         mind = jnp.minimum(mind, d)
         return mind.at[c].set(-jnp.inf)  # a chosen row is never chosen again
 
-    def body(i, carry):
-        mind, idx = carry
+    def body(carry):
+        i, mind, idx = carry
         best, w = _first_extreme(mind, 0, "max")
         # A positive winner's copies are all unchosen: take the first one (rounding-proof ties).
         w = jnp.where(best > 0, first[w], w).astype(jnp.int32)
-        return add_centre(w, mind), idx.at[i].set(w)
+        return i + 1, add_centre(w, mind), idx.at[i].set(w)
 
     mind0 = jnp.where(mask, jnp.inf, -jnp.inf).astype(_F32)  # masked rows never win
     idx0 = jnp.zeros((n_select,), jnp.int32).at[0].set(start)
-    _, idx = jax.lax.fori_loop(1, n_select, body, (add_centre(start, mind0), idx0))
-    limit = n_valid if count is None else jnp.minimum(n_valid, count)
+    init = (jnp.int32(1), add_centre(start, mind0), idx0)
+    _, _, idx = jax.lax.while_loop(lambda c: c[0] < steps, body, init)
     return jnp.where(jnp.arange(n_select) < limit, idx, -1).astype(jnp.int32)
 
 
@@ -273,8 +281,11 @@ def _kcenter_batch(x: jax.Array, mask: jax.Array, counts: jax.Array, n_select: i
     _check_shape(fn, "counts", counts, x.shape[:1])
     if not jnp.issubdtype(counts.dtype, jnp.integer):
         raise ValueError(f"{fn}: counts must be an integer array, got dtype {counts.dtype}")
-    one = lambda xp, mp, cp: _kcenter_core(xp, mp, n_select, cp)
-    return jax.vmap(one)(x, mask.astype(bool), counts.astype(jnp.int32))
+    # One place at a time (lax.map, not vmap): each place's rows (N × D float32, a few MiB)
+    # stay in cache across its steps instead of every step streaming all P places from memory,
+    # and each place runs its own number of steps (vmap would run the largest count for all).
+    one = lambda a: _kcenter_core(a[0], a[1], n_select, a[2])
+    return jax.lax.map(one, (x, mask.astype(bool), counts.astype(jnp.int32)))
 
 
 knn_distances = jax.jit(_knn_distances, static_argnames=("k", "m_chunk", "batch_size"))
