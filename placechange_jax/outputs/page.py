@@ -120,7 +120,7 @@ td.nowrap { white-space: nowrap; }
 .grid { display: flex; flex-wrap: wrap; gap: 0 2em; align-items: flex-start; }
 .grid h2 { margin-top: .6em; } .grid p.small { max-width: 34em; }
 details { margin: .8em 0; } summary { cursor: pointer; font-weight: 600; }
-.figs figure { display: table; margin-bottom: .8em; }
+.figs figure { display: table; margin-bottom: .8em; min-width: 16em; }
 .figs figcaption { display: table-caption; caption-side: bottom; }
 .figs img { max-height: 150px; max-width: 480px; }
 .kv td:first-child { font-weight: 600; white-space: nowrap; }
@@ -350,11 +350,10 @@ METRICS = (
 
 FIGURES = {
     "fig_a_place.png": "Fig. A — frames of one discovered place.",
-    "fig_c_nuisance.png": "Fig. C — what the nuisance rule does to the best-ranked query, as "
-    "each panel's title says: the features it keeps (green, left) and drops (red, right), at "
-    "Tn = 10 / 30 / 50 % under the percent rule and as the run did under the decision rule; "
-    "the soft rule drops none: its top features by change score alone (left; red: those the "
-    "rule moves down out of the top) and under the rule (right; yellow: those it moves up).",
+    "fig_c_nuisance.png": "Fig. C — the nuisance rule on the best-ranked query (each panel's "
+    "title names it): kept (green) and dropped (red) features, at Tn = 10 / 30 / 50 % for the "
+    "percent rule; the soft rule drops none: the top features by change score alone (red: "
+    "moved down by the rule) and under it (yellow: moved up).",
     "fig_d_changes.png": "Fig. D — the best-ranked query's top-100 change features (red) and "
     "its true change boxes (green).",
 }
