@@ -307,3 +307,25 @@ def test_slurm_launcher_config_composes():
     assert launcher._target_.endswith("SlurmLauncher") and launcher.partition == "gpu"
     assert (launcher.timeout_min, launcher.gpus_per_node, launcher.mem_gb) == (60, 1, 32)
     assert launcher.cpus_per_task == 8
+
+
+def test_placechange_gives_jax_one_cpu_device_per_core():
+    """``placechange`` (apps/main.py) and the benchmarks set one CPU device per core before JAX
+    starts (``runtime.shard.one_cpu_device_per_core``), so
+    ``compute.shard=auto`` spreads the banks over the cores; a count the user set is kept."""
+    code = textwrap.dedent(
+        """
+        import os, jax
+        from placechange_jax.runtime.shard import one_cpu_device_per_core
+        print(one_cpu_device_per_core(), jax.device_count(), len(os.sched_getaffinity(0)))
+        """
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_NUM_CPU_DEVICES", "XLA_FLAGS")}
+    env["JAX_PLATFORMS"] = "cpu"
+    run = lambda e: subprocess.run(
+        [sys.executable, "-c", code], env=e, capture_output=True, text=True, check=True
+    ).stdout.split()
+    set_to, devices, cores = run(env)
+    assert set_to == cores == devices
+    kept = run({**env, "JAX_NUM_CPU_DEVICES": "3"})
+    assert kept[:2] == ["None", "3"]

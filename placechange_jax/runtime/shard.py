@@ -38,12 +38,35 @@ __all__ = [
     "SHARD_MODES",
     "DistributedError",
     "initialize_distributed",
+    "one_cpu_device_per_core",
     "pad_places",
     "place_mesh",
     "score_sharded",
     "shard_places",
     "use_sharding",
 ]
+
+
+def one_cpu_device_per_core() -> int | None:
+    """Gives JAX one CPU device per core before its backend starts; returns the count it set.
+
+    With several devices ``compute.shard=auto`` cuts a bank's places over them: one
+    ``shard_map`` call in which each device solves its own share, the way one process trains
+    on every core (the console script and the benchmarks call this first). Left alone (returns
+    None): a count the user chose (``JAX_NUM_CPU_DEVICES``, or
+    ``--xla_force_host_platform_device_count`` in ``XLA_FLAGS``) and a backend already started.
+    Accelerators are unaffected: the CPU devices are only JAX's default where there is no other.
+    """
+    if os.environ.get("JAX_NUM_CPU_DEVICES") or "device_count" in os.environ.get("XLA_FLAGS", ""):
+        return None
+    from jax._src import xla_bridge  # no public "has the backend started" yet
+
+    if xla_bridge.backends_are_initialized():
+        return None
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    cores = max(1, cores or 1)
+    jax.config.update("jax_num_cpu_devices", cores)
+    return cores
 
 
 def use_sharding(mode: str, n_devices: int | None = None) -> bool:
