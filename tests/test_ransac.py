@@ -298,8 +298,8 @@ def test_geometric_distances_bad_input():
 
     args = _geometry_inputs("homography")
     with pytest.raises(ConfigError, match="kind"):
-        geometric_distances(*args, kind="affine")
+        geometric_distances(*args, kind="affine", radius=5.0)
     with pytest.raises(ConfigError, match="radius"):
-        geometric_distances(*args, radius=0.0)
+        geometric_distances(*args, kind="homography", radius=0.0)
     with pytest.raises(ValueError, match="model_frame"):
-        geometric_distances(*args[:9], args[9][:, :1], args[10])
+        geometric_distances(*args[:9], args[9][:, :1], args[10], kind="homography", radius=5.0)

@@ -125,8 +125,8 @@ def geometric_distances(
     model_frame: jax.Array,
     model_mask: jax.Array,
     *,
-    kind: str = "homography",
-    radius: float = 24.0,
+    kind: str,
+    radius: float,
     m_chunk: int = 1024,
     batch_size: int = 1,
 ) -> GeometricDistances:
@@ -146,7 +146,8 @@ def geometric_distances(
       model_frame: (Q, K) int the map frame of each model.
       model_mask: (Q, K) bool which models are usable (the fits' ``ok``).
       kind: ``"homography"`` or ``"fundamental"`` (static).
-      radius: pixels (traced): transfer distance, or distance to the epipolar line.
+      radius: pixels (traced): transfer distance, or distance to the epipolar line (the
+        setting ``anomaly.radius``; no default here, the config holds it).
       m_chunk: rows per scan step (static; the tile is ``F × m_chunk``).
       batch_size: queries per ``lax.map`` step (static).
 
