@@ -70,14 +70,21 @@ SCORERS = {  # in the order they run: the cheapest and most telling first
         ["anomaly=memory", "anomaly.projection=learned"],
         ["off", "default", "decision"],
     ),
-    # issue 30: novelty against the novelty the place shows of itself (anomaly.normalise)
+    # issue 30: novelty against the novelty the place shows of itself (anomaly.normalise;
+    # docs/notes/self-novelty.md: gap 1, k 1 chosen on city 100; alpha < 1 keeps some of d's scale)
     **{
         f"memory_{n}{tag}": (
             ["anomaly=memory", f"anomaly.normalise={n}", *extra],
-            ["off", "default", "soft0.25", "soft1"],
+            ["off", "default", "soft0.25"],
         )
-        for n in ("ratio", "diff", "lof")
-        for tag, extra in (("", []), ("_g5", ["anomaly.gap=5"]), ("_k3", ["anomaly.k=3"]))
+        for n, tag, extra in (
+            ("ratio", "", []),
+            ("ratio", "_a75", ["anomaly.alpha=0.75"]),
+            ("ratio", "_a50", ["anomaly.alpha=0.5"]),
+            ("diff", "", []),
+            ("lof", "", []),
+            ("ratio", "_g2", ["anomaly.gap=2"]),
+        )  # fmt: skip
     },
 }
 PAPER_BASELINE = ["experiment=paper", "row=baseline"]  # Table A's baseline (its own banks)

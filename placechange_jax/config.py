@@ -214,7 +214,11 @@ class AnomalyConfig:
     # frames away; lof = LOF's reachability ratio over the k nearest rows | ratio = distance over
     # the nearest rows' self-novelty | diff = distance less it (docs/design.md §7)
     normalise: str = "none"
-    gap: int = 2
+    gap: int = 1  # chosen on validation city 100 (docs/notes/self-novelty.md: 1 > 2 > 5)
+    # ratio: distance / (s* + eps) ** alpha (alpha < 1 keeps part of the distance's own scale);
+    # lof: eps in the reachability density's denominator
+    eps: float = 0.05
+    alpha: float = 1.0
     # memory: none | homography | fundamental — only map rows whose keypoint the query's model to
     # its reference frame maps within `radius` px of the feature count as "seen here"
     geometry: str = "none"
@@ -403,6 +407,10 @@ def validate(cfg: Config) -> Config:
     _choice("anomaly.projection", a.projection)
     _choice("anomaly.normalise", a.normalise)
     _choice("anomaly.geometry", a.geometry)
+    if not (math.isfinite(a.eps) and a.eps > 0):
+        _fail("anomaly.eps", a.eps, "the self-novelty's offset: > 0 and finite")
+    if not (math.isfinite(a.alpha) and 0 < a.alpha <= 1):
+        _fail("anomaly.alpha", a.alpha, "the ratio's exponent, in (0, 1]")
     if a.gap < 1:
         _fail(
             "anomaly.gap", a.gap, "frames between a memory row and the rows it is compared to: >= 1"

@@ -10,7 +10,9 @@ projection: none  # none | learned (a metric trained on the map's successive-fra
 projection_dim: 32
 projection_steps: 500
 normalise: none  # none | lof | ratio | diff (against the place's own novelty)
-gap: 2  # frames between a memory row and the rows its self-novelty is measured on
+gap: 1  # frames between a memory row and the rows its self-novelty is measured on
+eps: 0.05  # ratio: distance / (self-novelty + eps) ** alpha
+alpha: 1.0
 geometry: none  # none | homography | fundamental (seen here, not only seen)
 radius: 24.0  # px: how near the model must map a map row to the feature
 mining: other_places  # unused by the memory

@@ -39,6 +39,8 @@ class Scorer(NamedTuple):
     normalise: str = "none"
     geometry: str = "none"
     radius: float = 24.0
+    eps: float = 0.05
+    alpha: float = 1.0
 
     @classmethod
     def of(cls, settings: Any) -> Scorer:
@@ -46,9 +48,11 @@ class Scorer(NamedTuple):
         takes the value it was scored with (``svm`` before the memory, no normalisation or
         geometry before them)."""
         get = settings.get if isinstance(settings, dict) else lambda k, d: getattr(settings, k, d)
+        d = cls._field_defaults
         return cls(get("scorer", "svm"), int(get("k", 1)), get("scope", "place"),
                    get("normalise", "none"), get("geometry", "none"),
-                   float(get("radius", cls._field_defaults["radius"])))  # fmt: skip
+                   float(get("radius", d["radius"])), float(get("eps", d["eps"])),
+                   float(get("alpha", d["alpha"])))  # fmt: skip
 
     @property
     def uses_memory(self) -> bool:
@@ -137,7 +141,7 @@ def anomaly_scores(
         learned = score_queries(family, bank, x, place, shard=shard)
     if scorer.uses_memory:
         check_k(scorer, memory, place)
-        extra = {} if scorer.normalise == "none" else {"normalise": scorer.normalise}
+        extra = {"normalise": scorer.normalise, "eps": scorer.eps, "alpha": scorer.alpha}
         remembered = memory_scores(memory, x, mask, place, k=scorer.k, scope=scorer.scope,
                                    scaling=scaling, source=source, **extra)  # fmt: skip
     if scorer.name == "svm":
