@@ -74,7 +74,8 @@ def _cfg(root: Path, out: Path, **changes) -> Config:
     base = {"dataset.size": "tiny", "paths.root": str(root), "paths.data_dir": str(root / "data"),
             "paths.cache_dir": str(root / "features"), "features.workers": 1,
             "features.progress": False, "upd.places_per_frame": 0.1,
-            "experiment.tn_sweep": (10.0, 50.0), "output_dir": str(out)}  # fmt: skip
+            "experiment.tn_sweep": (10.0, 50.0), "experiment.weight_sweep": (0.0, 1.0),
+            "output_dir": str(out)}  # fmt: skip
     return replace(Config(), **{**base, **changes})
 
 
@@ -105,7 +106,8 @@ def test_page_parses_and_every_file_it_names_exists(run):
     text = path.read_text()
     for name in run["summary"]["figures"]:  # Figs A / C / D and the Tn sweep are embedded
         assert f'src="{name}"' in text
-    assert 'src="page/tn_sweep.png"' in text and (run["dir"] / "page" / "tn_sweep.png").is_file()
+    for name in ("tn_sweep.png", "weight_sweep.png"):  # Tn's (ignored by soft) and the weight's
+        assert f'src="page/{name}"' in text and (run["dir"] / "page" / name).is_file()
     for word in ("mean rank", "recall@10", "AUROC", "nuisance", "provenance", "peak RSS"):
         assert word.lower() in text.lower(), word
     commit = run["summary"]["provenance"]["git"]["commit"]
@@ -354,3 +356,26 @@ def test_a_query_with_nothing_to_find_is_not_shown_as_a_miss(run):
     assert rows.count('<span class="miss">miss</span>') == s["misses"]
     assert rows.count("no feature in a change</span>") == s.get("n_no_positive", 0)
     assert s["n_queries"] > s["misses"]
+
+
+def test_the_page_sweeps_what_the_rule_reads(tmp_path, monkeypatch):
+    # under the soft rule the Tn sweep is flat (Tn plays no part); the weight sweep is the one
+    # that moves, with the run's own weight on its curve
+    import matplotlib.figure
+
+    figs = []
+    save = matplotlib.figure.Figure.savefig
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig",
+                        lambda self, *a, **k: (figs.append(self), save(self, *a, **k))[1])  # fmt: skip
+    rule = {"enabled": True, "drop": "soft", "tn": 30.0, "max_drop": 0.7, "weight": 0.5}
+    summary = {"settings": {"nuisance": rule}, "mean_rank": 19.0,
+               "tn_sweep": {"10": {"mean_rank": 19.0}, "50": {"mean_rank": 19.0}},
+               "weight_sweep": {"0": {"mean_rank": 24.0}, "1": {"mean_rank": 21.0}}}  # fmt: skip
+    assert page_mod.sweep_figure(summary, "max_drop", tmp_path / "m.png") is None  # none run
+    assert page_mod.sweep_figure(summary, "weight", tmp_path / "w.png").is_file()
+    ax = figs[-1].axes[0]
+    assert list(ax.lines[0].get_xdata()) == [0.0, 0.5, 1.0] and ax.get_title() == ""
+    assert list(ax.lines[0].get_ydata()) == [24.0, 19.0, 21.0]
+    assert page_mod.sweep_figure(summary, "tn", tmp_path / "t.png").is_file()
+    ax = figs[-1].axes[0]
+    assert list(ax.lines[0].get_xdata()) == [10.0, 50.0] and "plays no part" in ax.get_title()

@@ -1,12 +1,13 @@
 """HTML pages a person opens in a browser: the run's ``report.html``, the sweep's, the query's.
 
 * :func:`write_run_page` — ``RUN/report.html``: the summary (metrics, settings, seconds and peak
-  RSS per stage, provenance), Figs. A / C / D and the Tn sweep, then one row per query, worst
-  rank first, with its thumbnail (top-k surviving features coloured by anomaly score, the
-  dropped ones marked apart, the ground truth) and its reference map frame. The thumbnails are
-  JPEG files under ``RUN/page/`` drawn with OpenCV.
+  RSS per stage, provenance), Figs. A / C / D and the sweeps of the rule's settings, then one
+  row per query, worst rank first, with its thumbnail (top-k surviving features coloured by
+  anomaly score, the dropped ones marked apart, the ground truth; as wide as
+  :data:`THUMB_WIDTH` whatever the frame's width, every overlay scaled with it) and its
+  reference map frame. The thumbnails are JPEG files under ``RUN/page/`` drawn with OpenCV.
 * :func:`write_table_page` — a plain sortable table with links and images (``placechange-report
-  --html``'s ``report.html``, ``placechange-query``'s ``index.html``).
+  --html``'s ``sweep_report.html``, ``placechange-query``'s ``index.html``).
 
 The pages are static files: no CDN, no framework, they work opened from the file system. A
 table is sorted by clicking its headers, or from the address (``report.html?sort=ap``, with
@@ -29,13 +30,14 @@ import numpy as np
 from placechange_jax.outputs.figures import TRUTH, _read
 from placechange_jax.outputs.writers import rule_text, scorer_text
 from placechange_jax.ranking import Rule, survivor_order
+from placechange_jax.ranking.rule import USES
 from placechange_jax.runtime.progress import track
 
 __all__ = [
     "SORT_JS",
     "draw_query",
     "query_order",
-    "tn_sweep_figure",
+    "sweep_figure",
     "write_query_index",
     "write_run_page",
     "write_table_page",
@@ -303,28 +305,37 @@ def _rank_key(rank: Any, miss: Any) -> float:
     return float(rank) + (1e9 if bool(miss) else 0.0)
 
 
-def tn_sweep_figure(summary: Mapping[str, Any], path: Path) -> Path | None:
-    """Mean rank against Tn over ``summary["tn_sweep"]`` (and the run's own Tn); None if empty."""
-    sweep = summary.get("tn_sweep") or {}
-    points = {float(t): m["mean_rank"] for t, m in sweep.items() if m.get("mean_rank") is not None}
-    rule = _rule(summary)
-    percent = rule is not None and rule.drop == "percent"
-    if percent and summary.get("mean_rank") is not None:
-        points.setdefault(rule.tn, summary["mean_rank"])
+# The rule's settings a run sweeps on its trained banks (experiment.KEY_sweep): axis labels.
+SWEEPS = {"tn": "Tn (%)", "max_drop": "max_drop (share dropped at most)",
+          "weight": "nuisance weight"}  # fmt: skip
+
+
+def sweep_figure(summary: Mapping[str, Any], setting: str, path: Path) -> Path | None:
+    """Mean rank against one setting of the rule over ``summary[f"{setting}_sweep"]`` (and the
+    run's own value where its rule reads it); None if the sweep is empty.
+
+    A sweep of a setting the run's rule ignores (Tn under the soft rule) says so in its title.
+    """
+    sweep = summary.get(f"{setting}_sweep") or {}
     if not sweep:
         return None
+    points = {float(t): m["mean_rank"] for t, m in sweep.items() if m.get("mean_rank") is not None}
+    rule = _rule(summary)
+    reads = rule is not None and setting in USES[rule.drop]
+    if reads and summary.get("mean_rank") is not None:
+        points.setdefault(float(getattr(rule, setting)), summary["mean_rank"])
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    tn = sorted(points)
+    xs = sorted(points)
     fig, ax = plt.subplots(figsize=(4.2, 2.8))
-    ax.plot(tn, [points[t] for t in tn], "o-")
-    ax.set_xlabel("Tn (%)")
+    ax.plot(xs, [points[x] for x in xs], "o-")
+    ax.set_xlabel(SWEEPS[setting])
     ax.set_ylabel("mean rank (lower is better)")
-    if not percent and rule is not None:
-        ax.set_title(f"drop={rule.drop}: Tn plays no part", fontsize=9)
+    if not reads and rule is not None:
+        ax.set_title(f"drop={rule.drop}: {setting} plays no part", fontsize=9)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
@@ -451,11 +462,12 @@ def _provenance_html(summary: Mapping[str, Any]) -> str:
     return _kv_table(pairs)
 
 
-def _figures_html(out: Path, summary: Mapping[str, Any], sweep: Path | None) -> str:
+def _figures_html(out: Path, summary: Mapping[str, Any], sweeps: dict[str, Path]) -> str:
     shown = [(n, FIGURES.get(n, n)) for n in summary.get("figures", []) if (out / n).is_file()]
-    if sweep is not None:
-        shown.append((str(sweep.relative_to(out)), "The Tn sweep (experiment.tn_sweep) on the "
-                      "same banks: mean rank against Tn."))  # fmt: skip
+    for setting, path in sweeps.items():
+        name = SWEEPS[setting].split(" (")[0]
+        shown.append((str(path.relative_to(out)), f"The {name} sweep (experiment.{setting}_sweep)"
+                      f" on the same banks: mean rank against {name}."))  # fmt: skip
     figs = [
         f'<figure><a href="{_e(n)}">{_img(n, n)}</a><figcaption>{_e(c)}</figcaption></figure>'
         for n, c in shown
@@ -540,7 +552,8 @@ def write_run_page(
         sort = {"frame": frame, "place": place, "rank": _rank_key(rank[q], miss[q]),
                 "ap": ap[q], "auroc": auroc[q], "survivors": n_kept}  # fmt: skip
         rows.append({"cells": cells, "sort": sort})
-    sweep = tn_sweep_figure(summary, out / PAGE_DIR / "tn_sweep.png")
+    sweeps = {k: sweep_figure(summary, k, out / PAGE_DIR / f"{k}_sweep.png") for k in SWEEPS}
+    sweeps = {k: p for k, p in sweeps.items() if p is not None}
     columns = [
         ("query frame", "frame", "low"), ("query: top-k survivors, dropped, truth", None, ""),
         ("reference map frame", None, ""), ("place", "place", "low"),
@@ -569,7 +582,7 @@ def write_run_page(
         f"{_settings_html(summary)}</details>"
         f"<details><summary>Provenance: {_e(_provenance_line(summary))}</summary>"
         f"{_provenance_html(summary)}</details>"
-        f"<h2>Figures</h2>{_figures_html(out, summary, sweep)}"
+        f"<h2>Figures</h2>{_figures_html(out, summary, sweeps)}"
         f"<h2>Queries ({n_q})</h2>{legend}"
     )
     title = f"placechange — {d.get('sequence', '')}"
