@@ -200,3 +200,25 @@ def test_make_gardenspoint_writes_both_halves_and_a_sheet(tmp_path, capsys):
     assert read_log(tmp_path / "o" / "report")["frames"] == [4, 8]
     assert cv2.imread(str(sheet)) is not None
     assert "pasted objects" in capsys.readouterr().out
+
+
+def test_dataset_gardenspoint_reads_a_converted_walk(tmp_path):
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from placechange_jax.apps.main import CONF_DIR
+    from placechange_jax.config import register_configs
+    from placechange_jax.data import load_dataset
+
+    register_configs()
+    a, b = _walk(tmp_path, "left", 6, 0), _walk(tmp_path, "right", 6, 1)
+    root = convert_walk(a, b, cutouts(_tsunami(tmp_path / "ts")), tmp_path / "out",
+                        cfg=PasteConfig(share=0.7))  # fmt: skip
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        dcfg = compose(
+            config_name="config", overrides=["dataset=gardenspoint", f"dataset.root={root}"]
+        )
+    cfg = OmegaConf.to_object(dcfg)
+    assert cfg.dataset.name == "folder" and cfg.dataset.root == str(root)
+    seq, exp = load_dataset(cfg.dataset, cfg.paths, experience=False)
+    assert exp is None and len(seq) == 12 and seq.images == load_folder(root).images
