@@ -32,14 +32,18 @@ def _homography_pair(rng):
     return src, clean, h
 
 
-def _fundamental_pair(rng):
-    """300 projections of 3-D points into two cameras: (src, noise-free dst, F)."""
+def _fundamental_pair(rng, forward: bool = False):
+    """300 projections of 3-D points into two cameras: (src, noise-free dst, F). ``forward``:
+    the camera drives straight ahead, the epipole inside both images (``F[2, 2] ≈ 0`` once
+    normalised: the case a solver that fixes the last entry of ``F`` to 1 gets wrong)."""
     pts = np.c_[
         rng.uniform(-4, 4, N_VALID), rng.uniform(-3, 3, N_VALID), rng.uniform(4, 12, N_VALID)
     ]
     rot, _ = cv2.Rodrigues(rng.normal(0, 0.1, 3))
     t = rng.normal(0, 1, 3)
     t[2] = 0.3 * abs(t[2])
+    if forward:
+        rot, t = np.eye(3), np.array([0.02, 0.01, -1.0])
     x1, x2 = pts @ K.T, (pts @ rot.T + t) @ K.T
     tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
     ki = np.linalg.inv(K)
@@ -56,7 +60,10 @@ def _batch(kind: str, seed: int = 0):
     mask, true = np.zeros((2, p, M), bool)
     models = np.zeros((p, 3, 3))
     for i in range(P_GOOD):
-        s, d, models[i] = (_homography_pair if kind == "homography" else _fundamental_pair)(rng)
+        if kind == "homography":
+            s, d, models[i] = _homography_pair(rng)
+        else:
+            s, d, models[i] = _fundamental_pair(rng, forward=i == P_GOOD - 1)
         clean_s[i, :N_VALID], clean_d[i, :N_VALID] = s, d
         out = rng.random(N_VALID) < 0.4
         src[i, :N_VALID] = s + rng.normal(0, 0.5, s.shape)
@@ -199,6 +206,10 @@ def test_solvers_against_numpy_svd():
     rng = np.random.default_rng(3)
     a = rng.normal(size=(50, 8, 9)).astype(np.float32)
     a[:10, :, 8] = 0.0  # a null vector with only its last entry non-zero
+    n = rng.normal(size=(10, 9))
+    n[:, 8] = 0.0  # ... and null vectors whose last entry is 0 (F[2, 2] = 0)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    a[10:20] -= np.einsum("pij,pj,pk->pik", a[10:20], n, n).astype(np.float32)
     x = np.asarray(_null_vector(a))
     ref = np.linalg.svd(a.astype(np.float64))[2][:, -1]
     np.testing.assert_allclose(np.abs((x * ref).sum(-1)), 1.0, atol=1e-4)
