@@ -430,8 +430,9 @@ def write_outputs(
 
     ranked = stage.result["score"]  # what the survivors were ranked by (soft: less nuisance)
     figures = F.run_figures(
-        out, inputs.seq, places.table, stage.batch, ranked, stage.nuisance, stage.result
-    )
+        out, inputs.seq, places.table, stage.batch, ranked, stage.nuisance, stage.result,
+        rule=Rule.of_config(cfg.nuisance), change=stage.anomaly,
+    )  # fmt: skip
     return [str(Path(f).relative_to(out)) for f in figures]
 
 
