@@ -56,10 +56,14 @@ def _pairs_one(q, q_mask, memory, rows_c, rows_mask_c, k: int):
         s = nm[None, :] + q2 @ mc.T  # (F, D) @ (D, m_chunk) -> (F, m_chunk) = |m|² − 2 q·m
         if k == 1:  # fast path: a running (min, argmin); a later chunk wins only if strictly nearer
             best, best_i = carry
-            j = jnp.argmin(s, axis=1)  # (F,) first minimum
-            v = jnp.take_along_axis(s, j[:, None], axis=1)  # (F, 1)
+            v = s.min(1, keepdims=True)  # (F, 1)
+            # the first column holding it: a plain min over positions (argmin is a slow
+            # variadic reduction on CPU)
+            iota = jnp.arange(s.shape[1], dtype=jnp.int32)
+            j = jnp.where(s == v, iota[None, :], s.shape[1]).min(1)  # (F,)
             nearer = v < best
-            return (jnp.where(nearer, v, best), jnp.where(nearer, r[j][:, None], best_i)), None
+            row = jnp.take(r, j, mode="clip")[:, None]
+            return (jnp.where(nearer, v, best), jnp.where(nearer, row, best_i)), None
         s_i = jnp.broadcast_to(r[None, :], s.shape)
         return _merge(*carry, s, s_i, k), None
 
