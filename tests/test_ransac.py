@@ -14,7 +14,13 @@ import numpy as np
 import pytest
 
 from placechange_jax.errors import ConfigError
-from placechange_jax.ops.ransac import _null_vector, _rank2, ransac, transfer_errors
+from placechange_jax.ops.ransac import (
+    _null_vector,
+    _rank2,
+    matched_points,
+    ransac,
+    transfer_errors,
+)
 
 P_GOOD, M, N_VALID = 6, 320, 300  # matches per pair: 300 valid, 20 masked slots
 W, H = 640.0, 480.0
@@ -314,3 +320,14 @@ def test_geometric_distances_bad_input():
         geometric_distances(*args, kind="homography", radius=0.0)
     with pytest.raises(ValueError, match="model_frame"):
         geometric_distances(*args[:9], args[9][:, :1], args[10], kind="homography", radius=5.0)
+
+
+def test_matched_points_gathers_the_matches():
+    rng = np.random.default_rng(5)
+    kp_a, kp_b = rng.uniform(0, 100, (2, 6, 2)), rng.uniform(0, 100, (2, 9, 2))
+    match = rng.integers(-1, 9, (2, 6))
+    src, dst, mask = (np.asarray(x) for x in matched_points(kp_a, kp_b, match))
+    np.testing.assert_array_equal(mask, match >= 0)
+    for p, i in zip(*np.nonzero(match >= 0), strict=True):
+        np.testing.assert_allclose(dst[p, i], kp_b[p, match[p, i]], rtol=1e-6)
+    np.testing.assert_allclose(src, kp_a, rtol=1e-6)

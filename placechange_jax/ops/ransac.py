@@ -39,7 +39,7 @@ import jax.numpy as jnp
 from ..errors import ConfigError
 from ..names import GEOMETRY
 
-__all__ = ["MODELS", "RansacResult", "ransac", "transfer_errors"]
+__all__ = ["MODELS", "RansacResult", "matched_points", "ransac", "transfer_errors"]
 
 MODELS = tuple(g for g in GEOMETRY if g != "none")  # "homography", "fundamental"
 SAMPLE_SIZE = {"homography": 4, "fundamental": 8}
@@ -235,6 +235,22 @@ def transfer_errors(model: jax.Array, src: jax.Array, dst: jax.Array, kind: str)
     return jax.vmap(lambda m, s, d: _errors(m, s, d, kind, one, one))(
         model.astype(_F32), src.astype(_F32), dst.astype(_F32)
     )
+
+
+def matched_points(kp_a: jax.Array, kp_b: jax.Array, match: jax.Array):
+    """:func:`ransac`'s inputs from a matcher's output (e.g. :func:`.matching.mutual_nn_batch`).
+
+    Args:
+      kp_a: (P, N, 2) keypoints of each pair's first frame (the model maps from it).
+      kp_b: (P, N_b, 2) keypoints of the second frame.
+      match: (P, N) int index into ``kp_b`` of each ``kp_a`` row's match, −1 for none.
+
+    Returns:
+      ``(src (P, N, 2), dst (P, N, 2), mask (P, N))`` float32, float32, bool.
+    """
+    match = jnp.asarray(match)
+    dst = jnp.take_along_axis(jnp.asarray(kp_b, _F32), jnp.maximum(match, 0)[..., None], axis=1)
+    return jnp.asarray(kp_a, _F32), dst, match >= 0
 
 
 # ----------------------------------------------------------------------------- refit (LO)
