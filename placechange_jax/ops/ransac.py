@@ -288,9 +288,8 @@ def _floyd(u: jax.Array, n: jax.Array, s: int) -> jax.Array:
         for c in chosen:
             taken = taken | (t == c)
         chosen.append(jnp.where(taken, top, t))
-    return jnp.clip(
-        jnp.stack(chosen), 0, jnp.maximum(n - 1, 0)
-    )  # (s, H); n < s: not ok  # n < s: not ok anyway
+    picks = jnp.stack(chosen)  # (s, H)
+    return jnp.clip(picks, 0, jnp.maximum(n - 1, 0))  # n < s: repeats, and the pair is not ok
 
 
 def _fit_one(key, src, dst, valid, t2, min_inliers, *, kind, hypotheses, chunk, refine):
