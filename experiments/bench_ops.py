@@ -4,7 +4,7 @@ Run from the repository root (full size: about 15-18 minutes on a quiet 2-core C
 the peers and the 2.6-TFLOP farthest-point case; ``--quick``: about a minute)::
 
     .venv/bin/python -m experiments.bench_ops [--quick]
-        [--cases nbnn,mnn,memory,far,svm256,svm1731] [--out bench_ops.json]
+        [--cases nbnn,mnn,memory,svm256,svm1731,ransac,far] [--out bench_ops.json]
 
 Cases (peer, target speedup = peer_s / ours_s):
 
@@ -20,7 +20,15 @@ Cases (peer, target speedup = peer_s / ours_s):
   round-robin; unit-L2 float32), ``knn_distances`` vs faiss-cpu ``IndexFlatL2`` built per place
   and searched with that place's queries (2 threads, target ≥ 1×).
 * ``svm256`` / ``svm1731``: the SVM-bank rows from :mod:`experiments.tuning.bench_svm` (another module;
-  skipped with a message if it cannot be imported).
+  skipped with a message if it cannot be imported): ours is the bank sharded over one CPU device
+  per core (the process gets them before JAX starts, as ``placechange`` does), the threaded bank
+  beside it in the same rounds.
+* ``ransac``: the batched RANSAC rows of :mod:`experiments.bench_ransac` (its ``run(quick)``;
+  skipped with a message if that module is missing), ours vs OpenCV's loop.
+
+Every row also records the UTC time, the 1-minute load average before and after it (the CPU is
+shared: a figure is only as good as the load beside it); the run prints the date, the CPU model,
+the device count and the matmul rate first.
 
 Timing: median of 5 runs after a warm-up, ``block_until_ready`` before the clock stops (the slow
 NumPy farthest-point peer runs once, without warm-up: noted in its row). The SVM rows, whose
@@ -40,8 +48,11 @@ default.
 from __future__ import annotations
 
 import argparse
+import datetime
 import inspect
 import json
+import os
+import platform
 import sys
 from pathlib import Path
 
@@ -60,8 +71,9 @@ from placechange_jax.ops import (  # noqa: E402
     mutual_nn_batch,
     nbnn_distances,
 )
+from placechange_jax.runtime.shard import one_cpu_device_per_core  # noqa: E402
 
-ALL_CASES = ("nbnn", "mnn", "memory", "svm256", "svm1731", "far")
+ALL_CASES = ("nbnn", "mnn", "memory", "svm256", "svm1731", "ransac", "far")
 REPEATS = 5
 
 
@@ -401,6 +413,27 @@ def _svm_case(name: str):
     return run
 
 
+# ----------------------------------------------------------------------------- RANSAC
+
+
+def case_ransac(quick: bool, gflops: float) -> list[dict]:
+    """The rows of :mod:`experiments.bench_ransac` (batched RANSAC vs OpenCV's loop)."""
+    try:
+        from experiments import bench_ransac
+    except Exception as e:  # noqa: BLE001 - another module; report, do not fail the table
+        print(f"[bench_ops] ransac: experiments.bench_ransac not importable ({e!r}): skipped")
+        return []
+    rows = []
+    for r in bench_ransac.run(quick)["rows"]:
+        notes = (f"{r['pairs']} pairs x {r['matches']} matches, {r['outliers']:.0%} outliers, "
+                 f"{r['hypotheses']} hypotheses; agree = share of matches classified alike; "
+                 f"true inliers found ours {r['ours_true']:.3f} / OpenCV {r['peer_true']:.3f}")  # fmt: skip
+        row = _row(f"ransac_{r['case']}", r["ours_s"], r["peer"], r["peer_s"], r["agree"] >= 0.95,
+                   1.0 - r["agree"], 0.0, gflops, notes)  # fmt: skip
+        rows.append(row)
+    return rows
+
+
 CASES = {
     "nbnn": case_nbnn,
     "mnn": case_mnn,
@@ -408,19 +441,44 @@ CASES = {
     "memory": case_memory,
     "svm256": _svm_case("svm256"),
     "svm1731": _svm_case("svm1731"),
+    "ransac": case_ransac,
 }
 
 
 def markdown_table(rows: list[dict]) -> str:
-    head = "| case | ours_s | peer | peer_s | speedup | agree | max_rel_err | floor_s |"
-    lines = [head, "|---|---:|---|---:|---:|---|---:|---:|"]
+    head = "| case | ours_s | peer | peer_s | speedup | agree | max_rel_err | floor_s | load |"
+    lines = [head, "|---|---:|---|---:|---:|---|---:|---:|---|"]
     for r in rows:
         peer = r["peer"].replace("|", "\\|")  # a pipe in a cell would end it
+        load = r.get("load_avg")
+        load = f"{load[0]:.1f}–{load[1]:.1f}" if load else ""
         lines.append(
             f"| {r['case']} | {r['ours_s']:.3f} | {peer} | {r['peer_s']:.3f} | "
-            f"{r['speedup']:.2f}x | {r['agree']} | {r['max_rel_err']:.2e} | {r['floor_s']:.3f} |"
+            f"{r['speedup']:.2f}x | {r['agree']} | {r['max_rel_err']:.2e} | {r['floor_s']:.3f} | "
+            f"{load} |"
         )
     return "\n".join(lines)
+
+
+def machine() -> dict:
+    """Date, CPU model, cores and JAX devices of this run (the header of its table)."""
+    model = platform.processor() or "unknown CPU"
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next(
+                line.split(":", 1)[1].strip() for line in f if line.startswith("model name")
+            )
+    except (OSError, StopIteration):
+        pass
+    return {
+        "date_utc": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M"),
+        "cpu": model,
+        "cores": len(os.sched_getaffinity(0))
+        if hasattr(os, "sched_getaffinity")
+        else os.cpu_count(),
+        "devices": f"{jax.device_count()} x {jax.devices()[0].platform}",
+        "jax": jax.__version__,
+    }
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -434,24 +492,29 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if unknown:
         ap.error(f"--cases: unknown case(s) {unknown}; choose from {sorted(CASES)}")
 
+    one_cpu_device_per_core()  # before JAX starts: the SVM rows shard over the cores
     gflops = matmul_gflops()
-    print(
-        f"[bench_ops] jax {jax.__version__} on {jax.devices()[0].platform}; matmul {gflops:.1f} GFLOP/s"
-    )
+    head = {**machine(), "matmul_gflops": round(gflops, 1), "load_avg": os.getloadavg()}
+    print(f"[bench_ops] {json.dumps(head)}", flush=True)
     rows: list[dict] = []
     for name in names:
+        load0, t0 = os.getloadavg()[0], datetime.datetime.now(datetime.UTC)
         new = CASES[name](args.quick, gflops)
         for r in new:
+            r["utc"] = t0.strftime("%H:%M")
+            r["load_avg"] = [load0, os.getloadavg()[0]]  # 1-minute load before / after the case
             print(json.dumps(r), flush=True)
         rows += new
         print(f"[bench_ops] after {name}: peak RSS {peak_rss_mb():.0f} MiB", flush=True)
 
     print()
+    print(f"{head['date_utc']} UTC, {head['cpu']} ({head['cores']} cores, {head['devices']}), "
+          f"matmul {gflops:.1f} GFLOP/s")  # fmt: skip
     print(markdown_table(rows))
     print(f"\npeak RSS of the whole run: {peak_rss_mb():.0f} MiB; matmul rate {gflops:.1f} GFLOP/s")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(rows, indent=2))  # a list of rows, one per case
+    out.write_text(json.dumps({"machine": head, "rows": rows}, indent=2))
     print(f"[bench_ops] wrote {out}")
     return rows
 

@@ -1,6 +1,7 @@
 """Paper scale after extraction: time and peak memory of every stage at 1/8 … full Malaga size.
 
     python -m experiments.bench_scale [--fractions 0.125,0.25,0.5,1] [--out DIR]
+    python -m experiments.bench_scale --coreset [--fractions 1]   # the k-centre build alone, ~5 min
 
 The paper's largest map (Malaga #10) has 17,310 frames and ~26 M SIFT descriptors. Rendering and
 extracting that many frames takes hours here, so the feature arrays are synthesised from the
@@ -17,6 +18,13 @@ nuisance mining (farthest point in a ``nuisance.max_experience`` sample; the def
 positives too), both banks, the 109 queries. Printed per stage: seconds, peak RSS (mapped
 feature pages included) and peak anonymous memory; then each stage's growth exponent (least
 squares of log time on log frames). Writes ``bench_scale.json`` / ``.md`` into ``--out``.
+
+``--coreset`` times only the place memory's k-centre build (``anomaly.coreset=0.1``, the
+pipeline's own ``build_place_memory`` on the 10-frame places) twice in one process: as the
+pipeline runs it (one device) and with each chunk's places sharded over one CPU device per core
+(``runtime.shard.shard_places`` around ``kcenter_batch``: the change proposed for
+``predictors/memory.py`` in issue 31), checks that both pick the same rows and writes
+``bench_scale_coreset.json`` into ``--out``.
 """
 
 from __future__ import annotations
@@ -234,6 +242,65 @@ def run_one(fraction: float, per_frame: int, root: str | None) -> dict:
         }  # fmt: skip
 
 
+def _kcenter_share(x, mask, counts, *, n_select):
+    """One device's places of a coreset chunk (inside ``shard_map``)."""
+    from placechange_jax.ops.memory import kcenter_batch
+
+    return kcenter_batch(x, mask, counts, n_select)
+
+
+def run_coreset(fraction: float, per_frame: int, root: str | None, share: float = 0.1) -> dict:
+    """The k-centre memory build at one size: one device, then sharded over the devices."""
+    import os
+
+    import jax
+
+    from placechange_jax import pipeline as P
+    from placechange_jax.config import replace
+    from placechange_jax.data.queries import select_queries
+    from placechange_jax.places import make_places
+    from placechange_jax.predictors import memory as M
+    from placechange_jax.runtime import shard
+
+    src = _source(root)
+    n = round(MALAGA_FRAMES * fraction)
+    meter = StageMeter()
+    with tempfile.TemporaryDirectory(prefix="bench_scale_") as tmp:
+        work = Path(tmp)
+        seq, sift, lcf = synthesise(n, per_frame, src, work)
+        base = src[0]
+        cfg = replace(base, **{"paths.cache_dir": str(work / "cache"), "experiment.figures": False,
+                               "anomaly.scorer": "memory", "anomaly.coreset": share})  # fmt: skip
+        inputs = P.Inputs(seq, seq, select_queries(seq, n_queries=109, seed=0), np.arange(n))
+        feats = P.Features(sift, src[3], lcf)
+        base_upd = replace(cfg.upd, name="baseline", chunk=10)
+        table, info = make_places(base_upd, n, seq.xy)
+        places = P.Places(table, info, table.place.astype(np.int64))
+        one = M.kcenter_batch
+
+        def sharded(x, mask, counts, n_select):
+            return shard.shard_places(_kcenter_share, (x, mask, counts), int(counts.shape[0]),
+                                      static=(("n_select", n_select),))  # fmt: skip
+
+        load = {}
+        mems = {}
+        for tag, fn in (("one_device", one), ("sharded", sharded)):
+            M.kcenter_batch = fn  # what predictors.memory._coresets calls for each chunk
+            try:
+                load[tag] = os.getloadavg()
+                mems[tag] = meter(f"coreset_{tag}", lambda: P.build_place_memory(
+                    cfg, inputs, feats, places))  # fmt: skip
+            finally:
+                M.kcenter_batch = one
+        same = bool(np.array_equal(mems["one_device"].rows, mems["sharded"].rows))
+        return {
+            "fraction": fraction, "frames": n, "places": int(table.n_places),
+            "rows_kept": int(mems["one_device"].rows.shape[0]), "coreset": share,
+            "devices": jax.device_count(), "same_rows": same,
+            "load_avg_before": load, "stages": meter.rows,
+        }  # fmt: skip
+
+
 # ----------------------------------------------------------------------------- table
 
 
@@ -342,6 +409,8 @@ def main() -> None:
     ap.add_argument("--root", default=None, help="paths.root holding the default city's cache")
     ap.add_argument("--out", type=Path, default=Path("experiments/results"))
     ap.add_argument("--one", type=float, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--coreset", action="store_true",
+                    help="only the k-centre memory build (anomaly.coreset=0.1), one device vs sharded")  # fmt: skip
     ap.add_argument("--model", type=Path, default=None,
                     help="bench_scale.json: print the cost model against its measurements")  # fmt: skip
     args = ap.parse_args()
@@ -350,6 +419,17 @@ def main() -> None:
 
         results = json.loads(args.model.read_text())["results"]
         print(model_table(results, matmul_gflops()))
+        return
+    if args.coreset:
+        from placechange_jax.runtime.shard import one_cpu_device_per_core
+
+        one_cpu_device_per_core()  # before JAX starts
+        rows = [run_coreset(float(f), args.features_per_frame, args.root)
+                for f in args.fractions.split(",")]  # fmt: skip
+        for r in rows:
+            print(json.dumps(r), flush=True)
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "bench_scale_coreset.json").write_text(json.dumps(rows, indent=1))
         return
     if args.one is not None:  # child: one size, its JSON on the last line
         print(json.dumps(run_one(args.one, args.features_per_frame, args.root)))
