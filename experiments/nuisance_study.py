@@ -22,7 +22,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from placechange_jax.apps import report
+from placechange_jax.evaluation import compare
+from placechange_jax.outputs import sweep
 
 STRIDED = "classifier.sampling=strided"
 DEFAULT = ["nuisance.positives=unmatched", STRIDED]
@@ -110,8 +111,8 @@ def main() -> None:
         for name, row, extra in STUDY:
             if only is None or name in only:
                 run_row(name, row, extra, args.cities, out, args.overrides)
-    table = report.build_report(report.find_runs([out / "sweep"]), ref="baseline")
-    report.write_report(table, out)
+    table = compare.build_report(compare.find_runs([out / "sweep"]), ref="baseline")
+    sweep.write_report(table, out)
     print((out / "report.md").read_text())
 
 

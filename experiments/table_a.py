@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from placechange_jax.apps import report
+from placechange_jax.evaluation import compare
 
 ROWS = [
     # (row config, label as in the paper, paper's mean rank, paper's # SVMs)
@@ -80,10 +80,10 @@ def pooled(jobs: list[dict], get) -> float:
 
 
 def write_tables(sweep: Path, results: dict[str, list[dict]], out: Path) -> list[dict]:
-    runs = report.find_runs([sweep])
+    runs = compare.find_runs([sweep])
     # rows are named by their overrides: "tn30", or "tn30 anomaly.scorer=memory" with extra ones
     by_row = {r: next(n for n in {x.row for x in runs} if n.split()[0] == r) for r in results}
-    entries = report.build_report(runs, ref=by_row["baseline"])
+    entries = compare.build_report(runs, ref=by_row["baseline"])
     paired = {e["row"]: e for e in entries}
     table = []
     for row, label, paper, paper_svms in ROWS:
@@ -113,7 +113,7 @@ def write_tables(sweep: Path, results: dict[str, list[dict]], out: Path) -> list
 def write_paired(sweep: Path, twin: Path, out: Path) -> Path:
     """Each row of ``sweep`` against the same row of the ``twin`` sweep (e.g. the SVM's), paired
     by query, in rank and AP -> ``out/paired.md``."""
-    mine, theirs = (report.pool_rows(report.find_runs([d])) for d in (sweep, twin))
+    mine, theirs = (compare.pool_rows(compare.find_runs([d])) for d in (sweep, twin))
     lines = [
         f"# Table A: each row of `{sweep.parent.name}/{sweep.name}` against the same row of "
         f"`{twin.parent.name}/{twin.name}`",
@@ -127,10 +127,10 @@ def write_paired(sweep: Path, twin: Path, out: Path) -> Path:
     for row, *_ in ROWS:
         a = next(r for n, r in mine.items() if n.split()[0] == row)
         b = next(r for n, r in theirs.items() if n.split()[0] == row)
-        ma, mb = report.row_metrics(a), report.row_metrics(b)
+        ma, mb = compare.row_metrics(a), compare.row_metrics(b)
         cells = []
         for metric in ("rank", "ap"):
-            c = report.compare(a, b, metric)
+            c = compare.compare(a, b, metric)
             ci = f" [{_pct(c['ci_low'])}, {_pct(c['ci_high'])}]" if c["ci_low"] is not None else ""
             cells.append(f"{_pct(c['gain']) or '—'}{ci}")
         ap = ["—" if m["mean_ap"] is None else f"{m['mean_ap']:.3f}" for m in (mb, ma)]

@@ -411,10 +411,10 @@ def test_nuisance_family_differs_from_the_anomaly_family(home):
 
     from placechange_jax import bank as B
     from placechange_jax.apps.query import score
-    from placechange_jax.ranking import Rule
     from placechange_jax.data import load_dataset
     from placechange_jax.features import extract_sift
     from placechange_jax.features.store import sift_from_frames
+    from placechange_jax.ranking import Rule
 
     cfg = _cfg(home, home / "nmlp", **{"nuisance.family": "mlp", "classifier.hidden": 8,
                                        "classifier.steps": 30, "experiment.figures": False})  # fmt: skip

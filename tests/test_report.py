@@ -12,6 +12,10 @@ import numpy as np
 import pytest
 
 from placechange_jax.apps import report
+from placechange_jax.errors import ReportError
+from placechange_jax.evaluation import compare
+from placechange_jax.outputs import sweep
+from placechange_jax.outputs.sweep import SWEEP_PAGE
 from placechange_jax.outputs.writers import QUERY_COLUMNS
 
 
@@ -47,8 +51,8 @@ def test_wilcoxon_vs_scipy():
         if not d.any():
             continue
         want = wilcoxon(d, zero_method="wilcox", correction=False, method="approx").pvalue
-        assert report.wilcoxon_p(d) == pytest.approx(want, rel=1e-9), trial
-    assert report.wilcoxon_p(np.zeros(5)) is None
+        assert compare.wilcoxon_p(d) == pytest.approx(want, rel=1e-9), trial
+    assert compare.wilcoxon_p(np.zeros(5)) is None
 
 
 def test_bootstrap_vs_plain_loop():
@@ -56,7 +60,7 @@ def test_bootstrap_vs_plain_loop():
     a, b = rng.integers(1, 50, 17).astype(float), rng.integers(1, 50, 17).astype(float)
     groups = np.array(["c1"] * 5 + ["c0"] * 9 + ["c2"] * 3)
     n_boot, seed = 300, 7
-    got = report.bootstrap_sums([a, b], groups, n_boot, seed)
+    got = compare.bootstrap_sums([a, b], groups, n_boot, seed)
     # the same draws, consumed by a plain loop: groups in sorted order, (n_boot, n_g) each
     loop_rng = np.random.default_rng(seed)
     want = [[0.0, 0.0] for _ in range(n_boot)]
@@ -70,7 +74,7 @@ def test_bootstrap_vs_plain_loop():
     np.testing.assert_allclose(got, np.array(want))
     # stratified: each resample keeps every group's size, so a constant per group is exact
     const = np.where(groups == "c0", 1.0, 0.0)
-    np.testing.assert_array_equal(report.bootstrap_sums([const], groups, 50, 0)[:, 0], 9.0)
+    np.testing.assert_array_equal(compare.bootstrap_sums([const], groups, 50, 0)[:, 0], 9.0)
 
 
 def test_paired_alignment_rows_with_different_queries(tmp_path):
@@ -80,7 +84,7 @@ def test_paired_alignment_rows_with_different_queries(tmp_path):
     _write_run(tmp_path / "b1", {1: 8, 2: 8}, city="city-1", overrides=["row=baseline"])
     _write_run(tmp_path / "a0", {1: 5, 2: 20, 3: 40, 9: 1}, overrides=["row=better"])
     _write_run(tmp_path / "a1", {1: 4}, city="city-1", overrides=["row=better"])
-    table = report.build_report(report.find_runs([tmp_path]), n_boot=500)
+    table = compare.build_report(compare.find_runs([tmp_path]), n_boot=500)
     assert [e["row"] for e in table] == ["baseline", "better"]
     base, better = table
     assert base["n_queries"] == 6 and better["n_queries"] == 5 and base["gain"] is None
@@ -89,7 +93,7 @@ def test_paired_alignment_rows_with_different_queries(tmp_path):
     assert better["gain"] == pytest.approx(1 - 69 / 68)
     assert (better["win"], better["tie"], better["loss"]) == (0.5, 0.25, 0.25)
     assert better["ci_low"] <= better["gain"] <= better["ci_high"]
-    assert better["wilcoxon_p"] == pytest.approx(report.wilcoxon_p([-5, 0, 10, -4]))
+    assert better["wilcoxon_p"] == pytest.approx(compare.wilcoxon_p([-5, 0, 10, -4]))
 
 
 def test_multirun_dir_names_rows_and_pools_seeds(tmp_path, capsys):
@@ -119,39 +123,39 @@ def test_loose_run_dirs_and_default_ref(tmp_path):
     a = _write_run(tmp_path / "x" / "full", {1: 3, 2: 5})  # no .hydra: named by its folder
     b = _write_run(tmp_path / "y" / "plain_baseline", {1: 6, 2: 5})
     c = _write_run(tmp_path / "z", {1: 2, 2: 2}, overrides=[])  # a Hydra run, no overrides
-    runs = report.find_runs([a, b, c])
+    runs = compare.find_runs([a, b, c])
     assert sorted(r.row for r in runs) == ["default", "full", "plain_baseline"]
-    table = report.build_report(runs, n_boot=200)
+    table = compare.build_report(runs, n_boot=200)
     assert table[0]["row"] == "plain_baseline"  # the row named like "baseline"
     full = next(e for e in table if e["row"] == "full")
     assert full["gain"] == pytest.approx(1 - 8 / 11) and full["n_paired"] == 2
     assert full["mean_ap"] is None  # empty ap column: no NaN in the report
-    report.write_report(table, tmp_path / "out")
+    sweep.write_report(table, tmp_path / "out")
     assert "nan" not in (tmp_path / "out" / "report.csv").read_text().lower()
     assert not math.isnan(table[0]["mean_rank"])
 
 
 def test_bad_input_is_named(tmp_path):
-    with pytest.raises(report.ReportError, match="no run"):
-        report.find_runs([tmp_path])
+    with pytest.raises(ReportError, match="no run"):
+        compare.find_runs([tmp_path])
     d = _write_run(tmp_path / "r", {1: 3})
     (d / "queries.csv").write_text("frame,rank,miss\n1,three,0\n")
-    with pytest.raises(report.ReportError, match=r"queries.csv: line 2: column 'rank'"):
-        report.find_runs([tmp_path])
+    with pytest.raises(ReportError, match=r"queries.csv: line 2: column 'rank'"):
+        compare.find_runs([tmp_path])
     (d / "queries.csv").write_text("frame,miss\n1,0\n")
-    with pytest.raises(report.ReportError, match=r"missing column\(s\) \['rank'\]"):
-        report.find_runs([tmp_path])
+    with pytest.raises(ReportError, match=r"missing column\(s\) \['rank'\]"):
+        compare.find_runs([tmp_path])
     _write_run(tmp_path / "s", {1: 3})
     (d / "queries.csv").unlink()
-    runs = report.find_runs([tmp_path])
-    with pytest.raises(report.ReportError, match="--ref 'nope'"):
-        report.build_report(runs, ref="nope", n_boot=10)
-    with pytest.raises(report.ReportError, match="--metric"):
-        report.build_report(runs, metric="f1", n_boot=10)
+    runs = compare.find_runs([tmp_path])
+    with pytest.raises(ReportError, match="--ref 'nope'"):
+        compare.build_report(runs, ref="nope", n_boot=10)
+    with pytest.raises(ReportError, match="--metric"):
+        compare.build_report(runs, metric="f1", n_boot=10)
 
 
 def test_row_names_keep_method_overrides_and_groups_keep_the_dataset():
-    from placechange_jax.apps.report import config_name, group_key
+    from placechange_jax.evaluation.compare import config_name, group_key
 
     base = ["experiment=table_a", "row=tn30_ts100", "dataset.city_seed=3"]
     assert config_name(base, "x") == "tn30_ts100"
@@ -182,8 +186,8 @@ def test_settings_that_do_not_change_results_stay_out_of_row_names(tmp_path):
         "dataset.size=tiny", "nuisance=off", "paths.root=/x", "paths.cache_dir=/y",
         "compute.max_bytes=1000000", "compute=default", "experiment.figures=false",
         "hydra.job.chdir=true", "features.workers=1"])  # fmt: skip
-    assert sorted(r.row for r in report.find_runs([a, b])) == ["default", "nuisance=off"]
-    assert report.config_name(["experiment.tn_sweep=[10]", "compute.shard=true"], "x") == (
+    assert sorted(r.row for r in compare.find_runs([a, b])) == ["default", "nuisance=off"]
+    assert compare.config_name(["experiment.tn_sweep=[10]", "compute.shard=true"], "x") == (
         "experiment.tn_sweep=[10]"
     )
 
@@ -238,8 +242,8 @@ def test_html_report_links_each_row_to_its_runs_pages(tmp_path, capsys):
         if job != 3:  # a run without a page links its summary.json
             (d / "report.html").write_text("<html></html>")
     assert report.main([str(sweep), "--html", "--out", str(tmp_path / "out")]) == 0
-    assert report.SWEEP_PAGE in capsys.readouterr().out
-    p = parse_page(tmp_path / "out" / report.SWEEP_PAGE)  # every link resolves
+    assert SWEEP_PAGE in capsys.readouterr().out
+    p = parse_page(tmp_path / "out" / SWEEP_PAGE)  # every link resolves
     assert [r["data-order"] for r in p.rows] == ["0", "1"]
     links = [r for r in p.refs if r.endswith(("report.html", "summary.json"))]
     assert len(links) == 4 and sum(r.endswith("summary.json") for r in links) == 1
@@ -251,11 +255,11 @@ def test_table_a_pairs_each_row_with_its_twin_in_another_sweep(tmp_path):
 
     # two sweeps of every Table A row on two cities; the twin's rows carry an extra override
     ranks = {r: ({1: 10 + i, 2: 20}, {1: 8, 2: 4 + i}) for i, (r, *_) in enumerate(table_a.ROWS)}
-    for sweep, extra, scale in (("svm", [], 1), ("mem", ["anomaly.scorer=memory"], 2)):
+    for name, extra, scale in (("svm", [], 1), ("mem", ["anomaly.scorer=memory"], 2)):
         for row, per_city in ranks.items():
             for c, rk in enumerate(per_city):
                 over = [f"row={row}", f"dataset.city_seed={c}", *extra]
-                _write_run(tmp_path / sweep / f"{row}_{c}", {f: v // scale for f, v in rk.items()},
+                _write_run(tmp_path / name / f"{row}_{c}", {f: v // scale for f, v in rk.items()},
                            city=f"city-{c}", overrides=over)  # fmt: skip
     text = table_a.write_paired(tmp_path / "mem", tmp_path / "svm", tmp_path / "out").read_text()
     for row, (a, b) in ranks.items():
@@ -279,16 +283,16 @@ def test_the_sweep_page_never_replaces_a_run_page(tmp_path, capsys):
     for name, text in pages.items():
         assert (runs / name / "report.html").read_text() == text
     assert sorted(p.name for p in runs.iterdir() if p.is_file()) == sorted(
-        ["report.md", "report.csv", "report.png", report.SWEEP_PAGE]
+        ["report.md", "report.csv", "report.png", SWEEP_PAGE]
     )
-    assert str(runs / report.SWEEP_PAGE) in capsys.readouterr().out
+    assert str(runs / SWEEP_PAGE) in capsys.readouterr().out
     # one run folder: the report goes into it, and its page still stays the run's
     assert report.main([str(runs / "a"), "--html"]) == 0
     assert (runs / "a" / "report.html").read_text() == pages["a"]
-    assert (runs / "a" / report.SWEEP_PAGE).is_file()
-    assert report.default_out([runs / "a" / "x", runs / "b"]) == runs.resolve()
-    with pytest.raises(report.ReportError, match="give --out"):  # nothing but / holds them
-        report.default_out([Path("/one_place"), Path("/another")])
+    assert (runs / "a" / SWEEP_PAGE).is_file()
+    assert sweep.default_out([runs / "a" / "x", runs / "b"]) == runs.resolve()
+    with pytest.raises(ReportError, match="give --out"):  # nothing but / holds them
+        sweep.default_out([Path("/one_place"), Path("/another")])
 
 
 def test_one_config_run_into_two_folders_keeps_two_rows(tmp_path, capsys):
@@ -296,23 +300,23 @@ def test_one_config_run_into_two_folders_keeps_two_rows(tmp_path, capsys):
     # queries; pooled, the second run's were silently dropped and the report had one row
     a = _write_run(tmp_path / "runs" / "def1", {1: 3, 2: 5}, overrides=[])
     b = _write_run(tmp_path / "runs" / "def2", {1: 4, 2: 9}, overrides=[])
-    runs = report.find_runs([a, b])
+    runs = compare.find_runs([a, b])
     assert [r.row for r in runs] == ["default [def1]", "default [def2]"]
     err = capsys.readouterr().err
     assert len(err.splitlines()) == 1 and "'default'" in err and "default [def2]" in err
-    table = report.build_report(runs, n_boot=50)
+    table = compare.build_report(runs, n_boot=50)
     assert [e["row"] for e in table] == ["default [def1]", "default [def2]"]
     assert table[1]["mean_rank"] == 6.5 and table[1]["n_paired"] == 2
     # seeds of one config (each its own queries) still pool into one row, with no line
     for seed in (0, 1):
         _write_run(tmp_path / "sweep" / str(seed), {1: 3 + seed}, seed=seed,
                    overrides=[f"seed={seed}"])  # fmt: skip
-    assert [r.row for r in report.find_runs([tmp_path / "sweep"])] == ["default", "default"]
+    assert [r.row for r in compare.find_runs([tmp_path / "sweep"])] == ["default", "default"]
     assert capsys.readouterr().err == ""
     # two sweeps of the same seeds: a row per sweep, each pooling its seeds
     for seed in (0, 1):
         _write_run(tmp_path / "again" / str(seed), {1: 5}, seed=seed, overrides=[f"seed={seed}"])
-    rows = report.pool_rows(report.find_runs([tmp_path / "sweep", tmp_path / "again"]))
+    rows = compare.pool_rows(compare.find_runs([tmp_path / "sweep", tmp_path / "again"]))
     assert {k: v.n_runs for k, v in rows.items()} == {"default [sweep]": 2, "default [again]": 2}
 
 
@@ -337,7 +341,7 @@ def test_a_run_killed_while_writing_is_skipped_with_a_line(tmp_path, capsys):
         run("one_row_short", "".join(lines[:2])),  # cut at a line's end: fewer rows than queries
         run("no_summary", text, with_summary=False),  # killed between queries.csv and summary
     ]
-    runs = report.find_runs([tmp_path])
+    runs = compare.find_runs([tmp_path])
     assert [r.path for r in runs] == [good.resolve()]
     err = capsys.readouterr().err.splitlines()
     assert len(err) == len(killed)
@@ -363,7 +367,7 @@ def test_the_sweep_page_fits_a_1280_pixel_window(tmp_path):
             _write_run(tmp_path / "sweep" / f"{j}_{seed}", ranks, seed=seed,
                        overrides=[*name.split(), f"seed={seed}"], ap=[0.5] * 30)  # fmt: skip
     assert report.main([str(tmp_path / "sweep"), "--html"]) == 0
-    page = tmp_path / "sweep" / report.SWEEP_PAGE
+    page = tmp_path / "sweep" / SWEEP_PAGE
     probe = tmp_path / "sweep" / "probe.html"  # the page, and a script that reports its width
     probe.write_text(page.read_text().replace("</body>", "<script>document.body.setAttribute("
                      "'data-width', document.documentElement.scrollWidth)</script></body>"))  # fmt: skip
