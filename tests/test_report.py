@@ -375,3 +375,12 @@ def test_the_sweep_page_fits_a_1280_pixel_window(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     width = int(re.search(r'data-width="(\d+)"', done.stdout).group(1))
     assert width <= 1280, width
+
+
+def test_a_query_with_nothing_to_find_is_counted_apart_from_the_misses(tmp_path):
+    """queries.csv leaves ``ap`` empty where no feature lies inside a change: such a miss ranks
+    by the miss rule but the report counts it apart, as the run's summary does."""
+    run = _write_run(tmp_path / "a", {1: 3, 2: 41, 3: 41}, ap=[0.5, 0.1, ""])
+    (row,) = compare.pool_rows(compare.find_runs([run])).values()
+    m = compare.row_metrics(row, n_boot=10)
+    assert (m["misses"], m["n_no_positive"], m["mean_rank"]) == (1, 1, 85 / 3)

@@ -383,7 +383,10 @@ def row_metrics(row: Row, n_boot: int = N_BOOT, seed: int = 0) -> dict:
         "mean_rank_ci_low": float(np.percentile(sums, 2.5)),
         "mean_rank_ci_high": float(np.percentile(sums, 97.5)),
         "median_rank": float(np.median(rank)),
-        "misses": int(miss.sum()),
+        # a query with nothing inside a change (its AP undefined) ranks as a miss but is counted
+        # apart, as the run's summary counts it
+        "misses": int((miss & np.isfinite(row.values["ap"])).sum()),
+        "n_no_positive": int((miss & ~np.isfinite(row.values["ap"])).sum()),
     }
     for k in (1, 10, 100):
         out[f"recall@{k}"] = float(np.mean(~miss & (rank <= k)))
