@@ -521,6 +521,8 @@ def test_evaluate_queries_metrics_and_drop():
     np.testing.assert_allclose(res["ap"], ap)
     m = res["metrics"]
     assert {"mean_rank", "mean_ap", "mean_auroc", "n_no_positive", "pixel_f1"} <= set(m)
+    share = [batch.inside[i][batch.mask[i]].mean() for i in range(q) if batch.inside[i].any()]
+    assert m["chance_ap"] == pytest.approx(np.mean(share))  # a random ranking's expected AP
     assert m["n_masked_queries"] == 1 and np.isnan(res["pixel_f1"][0])
     json.dumps(m, allow_nan=False)
     dec = evaluate_queries(

@@ -96,6 +96,15 @@ def _pixel_scores(batch: QueryBatch, anomaly: np.ndarray, keep: np.ndarray) -> d
     return {"metrics": pooled, "query_f1": query_f1}
 
 
+def _chance_ap(inside, mask) -> float | None:
+    """The AP a random ranking expects: the mean share of a query's real features inside a
+    change, over the queries with one (those with an AP)."""
+    inside, mask = np.asarray(inside, bool), np.asarray(mask, bool)
+    n, hit = mask.sum(1), (inside & mask).sum(1)
+    has = (n > 0) & (hit > 0)
+    return float((hit[has] / n[has]).mean()) if has.any() else None
+
+
 def evaluate_queries(batch: QueryBatch, ranked: Ranked) -> dict[str, Any]:
     """The metrics of a ranked query batch (:func:`placechange_jax.ranking.order`'s survivors and
     the scores they are ranked by) against the batch's ground truth.
@@ -123,6 +132,7 @@ def evaluate_queries(batch: QueryBatch, ranked: Ranked) -> dict[str, Any]:
             positive=(np.asarray(inside) & batch.mask).any(1),
         ),
         **metrics.anomaly_metrics(ap, auroc),
+        "chance_ap": _chance_ap(inside, batch.mask),
         **pixel["metrics"],
     }
     if batch.kinds:  # by kind of change, and the head of the ranking on known nuisances
