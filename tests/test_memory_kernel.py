@@ -227,6 +227,31 @@ def test_kcenter_batch_counts_and_compiles_once():
         f(x[:, :30], mask[:, :30], counts, n_select=10)
 
 
+@pytest.mark.parametrize("k", [1, 3])
+def test_knn_padding_is_skipped_without_changing_a_distance(k):
+    """A batch padded far beyond its queries (features to 1,300 of which ~600 valid, rows to
+    5,000 of which ~1,500 valid, holes inside both) gives each query what it gets alone on its
+    own valid rows and features, and the float64 reference's distances."""
+    rng = np.random.default_rng(310)
+    n_q, f, m, d = 3, 1300, 5000, 16
+    mem = rng.standard_normal((4000, d)).astype(np.float32)
+    q = rng.standard_normal((n_q, f, d)).astype(np.float32)
+    nf, nm = np.array([640, 1, 520]), np.array([1500, 2100, 700])
+    q_mask = (np.arange(f)[None] < nf[:, None]) & (rng.random((n_q, f)) < 0.9)
+    rows = rng.integers(0, 4000, (n_q, m)).astype(np.int32)
+    rows_mask = (np.arange(m)[None] < nm[:, None]) & (rng.random((n_q, m)) < 0.9)
+    got = np.asarray(knn_distances(q, q_mask, mem, rows, rows_mask, k=k, m_chunk=256))
+    np.testing.assert_allclose(
+        got, _np_knn(q, q_mask, mem, rows, rows_mask, k), rtol=2e-5, atol=2e-5
+    )
+    for i in range(n_q):
+        fi, mi = q_mask[i].nonzero()[0], rows_mask[i].nonzero()[0]
+        alone = knn_distances(q[i : i + 1, fi], q_mask[i : i + 1, fi], mem, rows[i : i + 1, mi],
+                              rows_mask[i : i + 1, mi], k=k, m_chunk=256)  # fmt: skip
+        np.testing.assert_allclose(got[i, fi], np.asarray(alone)[0], rtol=1e-6)
+        assert (got[i, ~q_mask[i]] == 0).all()
+
+
 def _vmapped_full_loop(x, mask, counts, n_select):
     """The batch as it was before issue 31: ``vmap`` over places of a ``fori_loop`` that always
     runs ``n_select`` steps (the selection the faster kernel must reproduce bit for bit)."""

@@ -5,9 +5,10 @@ A query feature far from every feature its place's memory holds is likely a chan
 * :func:`knn_distances` scores every query feature by the mean Euclidean distance to its ``k``
   nearest valid memory rows. All places' memories live in one ``(R, D)`` array; query ``i``
   names its rows with ``rows[i]`` (``(M,)`` indices + mask), so one compiled call serves queries
-  of different places without materialising a ``(Q, M, D)`` copy: a ``lax.scan`` gathers
-  ``m_chunk`` rows per step and keeps a running top-k (``k = 1``: a running min) of the squared
-  distances ``|q|² + (|m|² − 2 q·m)``, ``lax.map`` walks the queries.
+  of different places without materialising a ``(Q, M, D)`` copy: a loop gathers ``m_chunk``
+  rows per step and keeps a running top-k (``k = 1``: a running min) of the squared distances
+  ``|q|² + (|m|² − 2 q·m)``, 512 query features at a time, and stops at the query's own last
+  valid row and feature (a batch's padding costs nothing); ``lax.map`` walks the queries.
 * :func:`kcenter` / :func:`kcenter_batch` pick a memory's coreset by greedy farthest-point
   (k-centre) selection: a ``lax.while_loop`` keeps each row's squared distance to its nearest
   chosen centre, ``O(count · N · D)``; the batch walks its places one at a time (``lax.map``),
@@ -32,6 +33,7 @@ from .matching import _first_copies, _first_extreme
 __all__ = ["knn_distances", "kcenter", "kcenter_batch"]
 
 _F32 = jnp.float32
+_F_BLOCK = 512  # query features per k-NN product: a (512, D) @ (D, m_chunk) tile
 
 
 def _check_ndim(fn: str, name: str, x, ndim: int) -> None:
@@ -69,8 +71,23 @@ def _merge_top_k(best: jax.Array, s: jax.Array, k: int) -> jax.Array:
     return -jax.lax.top_k(-merged, k)[0]
 
 
+def _leading_blocks(valid: jax.Array, block: int) -> jax.Array:
+    """How many leading ``block``-sized pieces of ``valid`` (N,) hold its last True (0: none)."""
+    iota = jnp.arange(valid.shape[0], dtype=jnp.int32)
+    last = jnp.max(jnp.where(valid, iota, -1))
+    return (last + block) // block
+
+
 def _knn_one(q, q_mask, memory, rows_c, rows_mask_c, k: int) -> jax.Array:
     """:func:`knn_distances` for one query.
+
+    A query computes only what its masks leave: the chunks of memory rows up to its last valid
+    row and, in each, the blocks of ``_F_BLOCK`` features up to its last valid feature (both
+    ``fori_loop``s with the query's own trip counts). A skipped chunk or block has no valid row
+    or feature, so it could not change a valid feature's top-k: the distances are the full
+    product's, while the padding of a batch (features padded to its longest query, rows to its
+    largest memory) costs nothing. Each step multiplies a (block, D) slice by the gathered
+    (m_chunk, D) rows, a tile small enough to stay in cache.
 
     Args:
       q: (F, D) the query's features.
@@ -83,22 +100,31 @@ def _knn_one(q, q_mask, memory, rows_c, rows_mask_c, k: int) -> jax.Array:
     Returns:
       (F,) float32 mean distance to the ``k`` nearest valid rows (+inf: none), 0 where padded.
     """
+    f = q.shape[0]
+    fb = min(_F_BLOCK, f)
+    f_pad = -(-f // fb) * fb
     qf = q.astype(_F32)
     nq = (qf * qf).sum(1)  # (F,)
-    q2 = -2.0 * qf  # fold the −2 into the query once
+    q2 = jnp.pad(-2.0 * qf, ((0, f_pad - f), (0, 0)))  # fold the −2 into the query once
+    n_blocks = _leading_blocks(q_mask, fb)
+    n_chunks = _leading_blocks(jnp.any(rows_mask_c, axis=1), 1)
 
-    def step(best, x):
-        r, rm = x  # (m_chunk,), (m_chunk,)
+    def chunk(c, best):
+        r, rm = rows_c[c], rows_mask_c[c]  # (m_chunk,), (m_chunk,)
         mc = jnp.take(memory, r, axis=0, mode="clip").astype(_F32)  # (m_chunk, D) gathered here
         nm = jnp.where(rm, (mc * mc).sum(1), jnp.inf)  # (m_chunk,): masked rows never win
-        s = nm[None, :] + q2 @ mc.T  # (F, D) @ (D, m_chunk) -> (F, m_chunk) = |m|² − 2 q·m
-        if k == 1:
-            return jnp.minimum(best, s.min(1)), None  # fast path: a running min
-        return _merge_top_k(best, s, k), None
 
-    f = q.shape[0]
-    best0 = jnp.full((f,) if k == 1 else (f, k), jnp.inf, _F32)
-    best, _ = jax.lax.scan(step, best0, (rows_c, rows_mask_c))
+        def block(i, best):
+            qb = jax.lax.dynamic_slice_in_dim(q2, i * fb, fb)  # (fb, D)
+            s = nm[None, :] + qb @ mc.T  # (fb, D) @ (D, m_chunk) -> (fb, m_chunk) = |m|² − 2 q·m
+            cur = jax.lax.dynamic_slice_in_dim(best, i * fb, fb)
+            new = jnp.minimum(cur, s.min(1)) if k == 1 else _merge_top_k(cur, s, k)
+            return jax.lax.dynamic_update_slice_in_dim(best, new, i * fb, 0)
+
+        return jax.lax.fori_loop(0, n_blocks, block, best)
+
+    best0 = jnp.full((f_pad,) if k == 1 else (f_pad, k), jnp.inf, _F32)
+    best = jax.lax.fori_loop(0, n_chunks, chunk, best0)[:f]
     if k == 1:
         out = jnp.sqrt(jnp.maximum(nq + best, 0.0))  # +inf stays +inf
     else:
