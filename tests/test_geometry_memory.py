@@ -162,6 +162,7 @@ def test_fallback_counted_and_logged(scene, caplog):
     assert len(lines) == 1 and "3 of 3 queries" in lines[0]
 
 
+@pytest.mark.slow  # ~50 s at load 9: the fundamental matrix's own compile
 def test_fundamental_places_static_rows(scene):
     memory, x, qkp, mask = scene
     out = geometric_memory_scores(memory, x, mask, qkp, np.zeros(3, int), kind="fundamental",
@@ -186,3 +187,16 @@ def test_bad_settings(scene):
                                 kind="homography", radius=RADIUS)  # fmt: skip
     with pytest.raises(ConfigError, match="anomaly.geometry='affine'"):
         geometric_memory_scores(memory, *args, kind="affine", radius=RADIUS)
+
+
+def test_anomaly_scores_routes_geometry(scene, homography):
+    from placechange_jax.ranking.score import Scorer, anomaly_scores
+
+    memory, x, qkp, mask = scene
+    scorer = Scorer("memory", geometry="homography", radius=RADIUS)
+    out = anomaly_scores(scorer, x, mask, np.zeros(3, int), memory=memory, kp=qkp)
+    np.testing.assert_array_equal(np.asarray(out), homography.scores)
+    with pytest.raises(ConfigError, match="keypoints"):
+        anomaly_scores(scorer, x, mask, np.zeros(3, int), memory=memory)
+    plain = anomaly_scores(Scorer("memory"), x, mask, np.zeros(3, int), memory=memory, kp=qkp)
+    np.testing.assert_array_equal(np.asarray(plain), memory_scores(memory, x, mask, [0, 0, 0]))

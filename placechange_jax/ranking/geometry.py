@@ -172,6 +172,11 @@ def geometric_memory_scores(
                 f"anomaly.geometry={kind} is not combined with {setting}={value}: set {setting}="
                 f"{want} or anomaly.geometry=none"
             )
+    if kp is None:
+        raise ConfigError(
+            f"anomaly.geometry={kind} needs the query features' keypoints, which the caller did "
+            "not pass (anomaly_scores(..., kp=batch.xy))"
+        )
     if memory.frame is None or memory.keypoints is None:
         raise BankError(
             f"anomaly.geometry={kind} needs each memory row's map frame and keypoint, which this "

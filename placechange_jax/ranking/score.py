@@ -22,6 +22,7 @@ from placechange_jax.ops.select import score_selected_jit
 from placechange_jax.predictors.families import ClassifierFamily
 from placechange_jax.predictors.memory import PlaceMemory, memory_scores
 from placechange_jax.predictors.train import ClassifierBank
+from placechange_jax.ranking.geometry import geometric_memory_scores
 from placechange_jax.ranking.rule import standardise
 from placechange_jax.runtime.shard import score_sharded
 
@@ -127,12 +128,14 @@ def anomaly_scores(
     scaling: str = "l2",
     source=None,
     shard: bool = False,
+    kp=None,
 ) -> jax.Array:
     """(Q, F) change scores of the queries' features under ``scorer`` (higher = change).
 
     ``svm`` needs ``family`` and ``bank`` (the anomaly predictors), ``memory`` the place memory,
     ``fused`` both; ``scaling`` is the descriptor scaling of ``x`` (the memory is scaled alike),
-    ``source`` the map of each place where a bank joins several.
+    ``source`` the map of each place where a bank joins several; ``kp`` (Q, F, 2+) the features'
+    keypoints, which ``anomaly.geometry`` reads (:mod:`.geometry`).
     """
     if scorer.name not in SCORERS:
         raise ConfigError(f"anomaly.scorer={scorer.name!r}: expected {' | '.join(SCORERS)}")
@@ -142,8 +145,15 @@ def anomaly_scores(
     if scorer.uses_memory:
         check_k(scorer, memory, place)
         extra = {"normalise": scorer.normalise, "eps": scorer.eps, "alpha": scorer.alpha}
-        remembered = memory_scores(memory, x, mask, place, k=scorer.k, scope=scorer.scope,
-                                   scaling=scaling, source=source, **extra)  # fmt: skip
+        if scorer.geometry == "none":
+            remembered = memory_scores(memory, x, mask, place, k=scorer.k, scope=scorer.scope,
+                                       scaling=scaling, source=source, **extra)  # fmt: skip
+        else:  # "seen here": the nearest row the query's fitted geometry places at the feature
+            remembered = geometric_memory_scores(
+                memory, x, mask, kp, place, kind=scorer.geometry, radius=scorer.radius,
+                scaling=scaling, k=scorer.k, scope=scorer.scope, source=source,
+                normalise=scorer.normalise,
+            ).scores  # fmt: skip
     if scorer.name == "svm":
         return learned
     if scorer.name == "memory":
