@@ -3,7 +3,7 @@
 Run from the repository root (full size: about 15-18 minutes on a quiet 2-core CPU, most of it
 the peers and the 2.6-TFLOP farthest-point case; ``--quick``: about a minute)::
 
-    .venv/bin/python -m experiments.bench_ops [--quick]
+    .venv/bin/python -m experiments.bench_ops [--quick] [--quick-cases nbnn,memory] [--repeats 5]
         [--cases nbnn,mnn,memory,svm256,svm1731,ransac,far] [--out bench_ops.json]
 
 Cases (peer, target speedup = peer_s / ours_s):
@@ -407,7 +407,9 @@ def _svm_case(name: str):
                 f"[bench_ops] {name}: experiments.tuning.bench_svm has no case_{name[:3]}_{name[3:]}: skipped"
             )
             return []
-        row = fn(quick) if inspect.signature(fn).parameters else fn()
+        params = inspect.signature(fn).parameters
+        kwargs = {"repeats": REPEATS} if "repeats" in params else {}
+        row = fn(quick, **kwargs) if params else fn()
         return [row]
 
     return run
@@ -485,6 +487,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", default=",".join(ALL_CASES), help=f"comma list of {','.join(CASES)}")
     ap.add_argument("--quick", action="store_true", help="small sizes (smoke run, about a minute)")
+    ap.add_argument(
+        "--quick-cases",
+        default="",
+        help="comma list of cases run at their quick size (the others full size)",
+    )
+    ap.add_argument("--repeats", type=int, default=REPEATS,
+                    help="timed runs per side (median; the SVM rows: interleaved rounds)")  # fmt: skip
     ap.add_argument("--out", default="bench_ops.json", help="json output path")
     args = ap.parse_args(argv)
     names = [c.strip() for c in args.cases.split(",") if c.strip()]
@@ -492,6 +501,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if unknown:
         ap.error(f"--cases: unknown case(s) {unknown}; choose from {sorted(CASES)}")
 
+    globals()["REPEATS"] = max(1, args.repeats)  # read by every case
     one_cpu_device_per_core()  # before JAX starts: the SVM rows shard over the cores
     gflops = matmul_gflops()
     head = {**machine(), "matmul_gflops": round(gflops, 1), "load_avg": os.getloadavg()}
@@ -499,10 +509,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
     rows: list[dict] = []
     for name in names:
         load0, t0 = os.getloadavg()[0], datetime.datetime.now(datetime.UTC)
-        new = CASES[name](args.quick, gflops)
+        quick = args.quick or name in args.quick_cases.split(",")
+        new = CASES[name](quick, gflops)
         for r in new:
             r["utc"] = t0.strftime("%H:%M")
             r["load_avg"] = [load0, os.getloadavg()[0]]  # 1-minute load before / after the case
+            r["size"] = "quick" if quick else "full"
             print(json.dumps(r), flush=True)
         rows += new
         print(f"[bench_ops] after {name}: peak RSS {peak_rss_mb():.0f} MiB", flush=True)

@@ -175,18 +175,18 @@ def _case(name: str, p: int, n: int, d: int, *, repeats: int) -> dict:
     }
 
 
-def case_svm_256(quick: bool = False) -> dict:
+def case_svm_256(quick: bool = False, repeats: int = 5) -> dict:
     """256 places x 2,048 points x 128 (quick: 32 x 512 x 128)."""
     if quick:
-        return _case("svm_bank_32x512x128", 32, 512, 128, repeats=5)
-    return _case("svm_bank_256x2048x128", 256, 2048, 128, repeats=5)
+        return _case("svm_bank_32x512x128", 32, 512, 128, repeats=repeats)
+    return _case("svm_bank_256x2048x128", 256, 2048, 128, repeats=repeats)
 
 
-def case_svm_1731(quick: bool = False) -> dict:
+def case_svm_1731(quick: bool = False, repeats: int = 5) -> dict:
     """1,731 places x 1,000 points x 128, in 16-place blocks (quick: 173 x 200 x 128)."""
     if quick:
-        return _case("svm_bank_173x200x128", 173, 200, 128, repeats=5)
-    return _case("svm_bank_1731x1000x128", 1731, 1000, 128, repeats=5)
+        return _case("svm_bank_173x200x128", 173, 200, 128, repeats=repeats)
+    return _case("svm_bank_1731x1000x128", 1731, 1000, 128, repeats=repeats)
 
 
 def main() -> None:
