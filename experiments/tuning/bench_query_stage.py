@@ -1,0 +1,124 @@
+"""Run: ``python -m experiments.tuning.bench_query_stage [--rounds 3] [--base OLD/ops/memory.py]``.
+
+Where the default city's query stage spends its time (issue 31), about 3-5 minutes warm: the
+training stages run once (``pipeline.train_stages``), then ``--rounds`` rounds each time the
+stage's pieces as ``pipeline.run_queries`` calls them (the query batch, the place memory's k-NN
+kernel on the batch ``predictors.memory.memory_scores`` builds, the nuisance scores, the
+ordering and metrics) and the whole stage. Printed beside them: the batch's shapes (padded and
+valid), the matmul floor of the valid (feature, memory row) pairs and of the padded shape, at
+the float32 matmul rate measured in the same round, and the load average (the CPU is shared).
+``--base`` also times another version's ``knn_distances`` (a path to its ``ops/memory.py``) on
+the same batch, interleaved with ours, and checks both give the same bits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import sys
+import time
+
+import numpy as np
+
+from placechange_jax.runtime.shard import one_cpu_device_per_core
+
+
+def _load_base(path: str):
+    """``knn_distances`` of another ``ops/memory.py`` (its relative imports from this tree)."""
+    spec = importlib.util.spec_from_file_location("placechange_jax.ops._base_memory", path)
+    mod = importlib.util.module_from_spec(spec)
+    mod.__package__ = "placechange_jax.ops"
+    spec.loader.exec_module(mod)
+    return mod.knn_distances
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--base", default=None, help="another ops/memory.py to time beside ours")
+    ap.add_argument("overrides", nargs="*", default=[])
+    args = ap.parse_args()
+    one_cpu_device_per_core()  # as placechange does
+    import jax
+    import jax.numpy as jnp
+
+    from experiments.benchutil import matmul_gflops
+    from placechange_jax import pipeline as P
+    from placechange_jax import ranking
+    from placechange_jax.apps.hydra_app import compose_config
+    from placechange_jax.evaluation import evaluate_queries, query_batch
+    from placechange_jax.predictors import memory as M
+    from placechange_jax.ranking import Rule, Scorer
+    from placechange_jax.ranking.score import score_queries
+    from placechange_jax.ranking.select import reference_places
+    from placechange_jax.runtime.shard import use_sharding
+
+    cfg = compose_config(["experiment.figures=false", *args.overrides])
+    inputs, feats, places, banks = P.train_stages(cfg)
+    family = P.make_family(cfg.classifier)
+    base = _load_base(args.base) if args.base else None
+    shard = use_sharding(cfg.compute.shard)
+    a, m_chunk = cfg.anomaly, 1024  # memory_scores' default chunk
+
+    def one_round(r: int) -> None:
+        load0, gflops, t = os.getloadavg()[0], matmul_gflops(), {}
+
+        def tick(name, fn):
+            t0 = time.perf_counter()
+            out = jax.block_until_ready(fn())
+            t[name] = time.perf_counter() - t0
+            return out
+
+        place = reference_places(inputs.queries.refs, places.of_frame, places.table.n_places,
+                                 cfg.selection.name, cfg.selection.seed)  # fmt: skip
+        batch = tick("query_batch", lambda: query_batch(
+            inputs.seq, feats.sift, inputs.queries, np.asarray(place), cfg.classifier.scaling))  # fmt: skip
+        mem = banks.memory
+        groups = M._query_places(np.asarray(batch.place, np.int64), mem.n_places, a.scope, None)
+        needed = np.unique(np.concatenate(groups))
+        local = mem.take(needed)
+        rows = M.scale_descriptors(local.rows, cfg.classifier.scaling)
+        idx, valid = M._rows_of_queries(local, needed, groups, m_chunk)
+        kargs = tuple(map(jnp.asarray, (batch.x, batch.mask, rows, idx, valid)))
+        kernels = {"knn_distances": M.knn_distances}
+        if base is not None:
+            kernels["knn_distances (base)"] = base
+        names = list(kernels) if r % 2 == 0 else list(kernels)[::-1]
+        got = {
+            n: tick(n, lambda n=n: kernels[n](*kargs, k=int(a.k), m_chunk=m_chunk)) for n in names
+        }
+        preds = ranking.Predictors(cfg.classifier.scaling, family, banks.anomaly, banks.memory,
+                                   family, banks.nuisance)  # fmt: skip
+        scores = tick("ranking.score (memory + nuisance)", lambda: ranking.score(
+            Scorer.of(a), preds, batch.x, batch.mask, batch.place, shard=shard))  # fmt: skip
+        if banks.nuisance is not None:
+            tick("  nuisance scores", lambda: score_queries(
+                family, banks.nuisance, batch.x, batch.place, shard=shard))  # fmt: skip
+        rule = Rule.of_config(cfg.nuisance)
+        tick("order + metrics", lambda: evaluate_queries(
+            batch, ranking.order(scores, rule, batch.mask)))  # fmt: skip
+        tick("run_queries (the stage)", lambda: P.run_queries(
+            cfg, family, inputs, feats, places, banks))  # fmt: skip
+        fv, mv = np.asarray(batch.mask).sum(1), np.asarray(valid).sum(1)
+        q, f, d = np.asarray(batch.x).shape
+        floor = 2.0 * float((fv * mv).sum()) * d / (gflops * 1e9)
+        padded = 2.0 * q * f * idx.shape[1] * d / (gflops * 1e9)
+        same = (
+            ""
+            if base is None
+            else f"; base bit-identical {bool(np.array_equal(*map(np.asarray, got.values())))}"
+        )
+        print(f"round {r}: load {load0:.1f} -> {os.getloadavg()[0]:.1f}, matmul {gflops:.1f} GFLOP/s; "
+              f"Q={q} F {f} (valid mean {fv.mean():.0f}) M {idx.shape[1]} (valid mean {mv.mean():.0f}); "
+              f"floor: valid pairs {floor:.2f} s, padded shape {padded:.2f} s{same}", flush=True)  # fmt: skip
+        for name, sec in t.items():
+            print(f"  {name:36s} {sec:8.3f} s  ({sec / floor:.2f}x the valid floor)", flush=True)
+
+    for r in range(args.rounds):
+        one_round(r)
+    sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()
