@@ -293,3 +293,30 @@ def test_a_bank_written_before_parts_were_recorded_still_names_a_missing_memory(
     (version / "memory.npz").unlink()
     with pytest.raises(B.BankDamaged, match=r"memory\.npz: damaged \(missing"):
         B.load(root)
+
+
+def test_scorer_entry_gives_an_older_bank_the_plain_distance():
+    from placechange_jax.bank import scorer_entry
+    from placechange_jax.config import AnomalyConfig
+
+    old = scorer_entry({"anomaly": {"scorer": "memory", "k": 1}})
+    assert old["normalise"] == "none" and old["gap"] == AnomalyConfig().gap
+    assert scorer_entry({})["scorer"] == "svm"
+    new = scorer_entry({"anomaly": {"scorer": "memory", "normalise": "ratio", "gap": 1}})
+    assert (new["normalise"], new["gap"]) == ("ratio", 1)
+
+
+def test_appending_memory_banks_keeps_each_rows_extras():
+    from placechange_jax import bank as B
+
+    a, b = _memory_bank(3), _memory_bank(2)
+    b = b._replace(manifest={**b.manifest, "sources": [{"name": "other"}]})
+    both = B.append(a, b)
+    assert both.n_places == 5 and both.memory.n_places == 5
+    for f in ("frame", "keypoints", "novelty", "reach"):
+        np.testing.assert_array_equal(
+            getattr(both.memory, f),
+            np.concatenate([getattr(a.memory, f), getattr(b.memory, f)]),
+        )
+    old = b._replace(memory=b.memory._replace(novelty=None, reach=None, gap=0, novelty_k=0))
+    assert B.append(a, old).memory.novelty is None  # scores with normalise=none until rebuilt
