@@ -17,9 +17,10 @@ import pytest
 from placechange_jax import pipeline as P
 from placechange_jax.config import Config, replace
 
-# Measured on city 0 (2-core VM), the defaults (the place memory, decision rule capped at 0.7):
-# pose prior mean rank 33.69 over 91 queries, random selection 55.56 / 52.58 (seeds 0-1, mean
-# 54.07); mean AUROC 0.626 (random selection 0.555-0.563). Each selection's scoring ~17 s here.
+# Measured on city 0 (2-core VM). Today's defaults (the place memory, the soft rule at weight
+# 0.5): pose prior mean rank 19.0 over 91 queries, mean AUROC 0.731 (`placechange`, 2026-12-23).
+# Under the earlier default (decision rule capped at 0.7): pose prior 33.69, random selection
+# 55.56 / 52.58 (seeds 0-1), AUROC 0.626 (random 0.555-0.563). Each selection's scoring ~17 s.
 RANDOM_SEEDS = (0, 1)
 POSE_OVER_RANDOM = 0.8  # the pose prior's mean rank below 80 % of random selection's (0.62 now)
 CHANCE_AUROC = 0.52  # above chance (0.5) by a margin; 0.626 now
