@@ -7,7 +7,9 @@ of the device count with empty places (no valid point: untrained, dropped after)
 as ``NamedSharding(mesh, P("places"))`` and runs the one-device kernel on every device's places
 under ``jax.shard_map``; :func:`score_sharded` scores queries with a bank spread the same way.
 With ``jax.distributed`` (:func:`initialize_distributed`) the mesh spans every process's devices
-and each process gets the whole result back. ``compute.shard`` picks it (:func:`use_sharding`);
+and each process gets the whole result back. On a CPU-only machine :func:`one_cpu_device_per_core`
+(called by the ``placechange`` script before JAX starts) makes one device per core, so the same
+path spreads a bank over the cores of one process. ``compute.shard`` picks it (:func:`use_sharding`);
 the banks (``predictors.train.train_bank_sharded``) and ``bank.score_queries`` use it. How to run on many
 devices and hosts: ``docs/scaling.md``.
 """
