@@ -247,6 +247,12 @@ def test_build_memory_carries_frames_keypoints_and_novelty(coreset):
         )
     extra = mem.frame.nbytes + mem.keypoints.nbytes + mem.novelty.nbytes + mem.reach.nbytes
     assert mem.nbytes() == plain.nbytes() + extra
+    # a working-set bound of one place at a time: the same figures, the fallback across places
+    small = build_memory(desc, offsets, place, n, coreset=coreset, gap=2, k=2, max_bytes=64)
+    np.testing.assert_array_equal(small.novelty, mem.novelty)
+    np.testing.assert_array_equal(small.reach, mem.reach)
+    with pytest.raises(ValueError, match="anomaly.gap=0"):
+        build_memory(desc, offsets, place, n, gap=0)
     only_kp = build_memory(desc, offsets, place, n, keypoints=keypoints)
     assert only_kp.novelty is None and only_kp.frame is not None
 

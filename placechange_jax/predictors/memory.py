@@ -35,7 +35,7 @@ from placechange_jax.ops.novelty import knn_pairs
 from placechange_jax.predictors.projection import project
 from placechange_jax.predictors.scaling import scale_descriptors
 from placechange_jax.predictors.sets import rows_by_place
-from placechange_jax.runtime.budget import per_chunk
+from placechange_jax.runtime.budget import budget_bytes, per_chunk
 
 __all__ = [
     "PER_ROW",
@@ -176,16 +176,35 @@ def build_memory(
         memory = memory._replace(keypoints=np.asarray(keypoints[rows], np.float32))
     if gap is None:
         return memory
-    all_rows = np.concatenate(full) if full else np.zeros(0, np.int64)
-    all_offsets = np.concatenate([[0], np.cumsum([len(r) for r in full])]).astype(np.int64)
-    all_frame = np.searchsorted(np.asarray(offsets), all_rows, side="right") - 1
-    x = scale_descriptors(np.asarray(descriptors[all_rows]), scaling)
-    novelty, reach = self_novelty(x, all_frame, all_offsets, k=k, gap=gap, max_bytes=max_bytes)
+    raw = []  # (novelty, reach) of every full row, NaN where no far row, place by place
+    for group in _place_groups([len(r) for r in full], descriptors.shape[1], max_bytes):
+        rows_g = np.concatenate([full[p] for p in group])
+        offsets_g = np.concatenate([[0], np.cumsum([len(full[p]) for p in group])])
+        frame_g = np.searchsorted(np.asarray(offsets), rows_g, side="right") - 1
+        x = scale_descriptors(np.asarray(descriptors[rows_g]), scaling)  # these places only
+        raw.append(_raw_novelty(x, frame_g, offsets_g, int(k), int(gap), 1024, max_bytes))
+    full_offsets = np.concatenate([[0], np.cumsum([len(r) for r in full])]).astype(np.int64)
+    novelty, reach = (_fill(np.concatenate([g[j] for g in raw]) if raw else np.zeros(0),
+                            full_offsets) for j in (0, 1))  # fmt: skip
     # each kept row's position among its place's full rows (both ascending within a place)
-    at = np.concatenate(
-        [all_offsets[p] + np.searchsorted(full[p], per_place[p]) for p in range(n_places)]
-    ) if n_places else np.zeros(0, np.int64)  # fmt: skip
+    at = [full_offsets[p] + np.searchsorted(full[p], per_place[p]) for p in range(n_places)]
+    at = np.concatenate(at) if at else np.zeros(0, np.int64)
     return memory._replace(novelty=novelty[at], reach=reach[at], gap=int(gap), novelty_k=int(k))
+
+
+def _place_groups(sizes, dim: int, max_bytes: int | None) -> list[list[int]]:
+    """Consecutive places whose scaled rows (float32) take at most a quarter of the budget
+    together (at least one place per group): the self-novelty never scales the whole map."""
+    room = budget_bytes(max_bytes) // 4
+    groups, size = [], 0
+    for p, n in enumerate(sizes):
+        if groups and size + 4 * dim * n <= room:
+            groups[-1].append(p)
+            size += 4 * dim * n
+        else:
+            groups.append([p])
+            size = 4 * dim * n
+    return groups
 
 
 def with_self_novelty(
@@ -196,7 +215,9 @@ def with_self_novelty(
     scored in). Under a coreset this is against the *kept* rows (:func:`build_memory` measures
     against the full ones). Needs ``memory.frame``."""
     if memory.frame is None:
-        raise ValueError("with_self_novelty: the memory has no frame ids (build it with gap=)")
+        raise ValueError(
+            "with_self_novelty: the memory has no frame ids (build it with keypoints= or gap=)"
+        )
     x = scale_descriptors(memory.rows, scaling)
     if memory.projection is not None:
         x = np.asarray(project(memory.projection, x))
@@ -243,26 +264,32 @@ def self_novelty(
     Returns:
       ``(novelty, reach)``, each (R,) float32.
     """
-    if int(gap) < 1:
+    offsets = np.asarray(offsets, np.int64)
+    raw = _raw_novelty(np.asarray(x, np.float32), frame, offsets, int(k), int(gap), m_chunk,
+                       max_bytes)  # fmt: skip
+    return _fill(raw[0], offsets), _fill(raw[1], offsets)
+
+
+def _raw_novelty(x, frame, offsets, k, gap, m_chunk, max_bytes):
+    """:func:`self_novelty` before the fallbacks: NaN where a row has no far row."""
+    if gap < 1:
         raise ValueError(f"anomaly.gap={gap}: frames between a row and its far rows, >= 1")
-    frame, offsets = np.asarray(frame, np.int64), np.asarray(offsets, np.int64)
-    queries, far = far_groups(frame, offsets, int(gap))
-    dist, idx = pairs_by_group(np.asarray(x, np.float32), queries, far, int(k), m_chunk,
-                               max_bytes)  # fmt: skip
-    return novelty_from_pairs(dist, idx, offsets)
+    queries, far = far_groups(np.asarray(frame, np.int64), np.asarray(offsets, np.int64), gap)
+    dist, idx = pairs_by_group(x, queries, far, k, m_chunk, max_bytes)
+    return novelty_from_pairs(dist, idx, offsets, fill=False)
 
 
-def novelty_from_pairs(dist, idx, offsets) -> tuple[np.ndarray, np.ndarray]:
+def novelty_from_pairs(dist, idx, offsets, *, fill: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """:func:`self_novelty`'s ``(novelty, reach)`` from each row's (R, k) nearest far rows
-    (distances, indices; −1: none), the fallbacks filled in."""
+    (distances, indices; −1: none); the fallbacks filled in (``fill=False``: NaN there)."""
     found = idx >= 0  # (R, k)
     n = found.sum(1)
     novelty = np.where(found, dist, 0).sum(1) / np.maximum(n, 1)
     # every neighbour o of j lies >= gap frames from j, so j is one of o's far rows: s_o is set
     s_nb = novelty[np.where(found, idx, 0)]
     reach = np.where(found, np.maximum(s_nb, dist), 0).sum(1) / np.maximum(n, 1)
-    return (_fill(novelty, n > 0, offsets).astype(np.float32),
-            _fill(reach, n > 0, offsets).astype(np.float32))  # fmt: skip
+    novelty, reach = np.where(n > 0, novelty, np.nan), np.where(n > 0, reach, np.nan)
+    return (_fill(novelty, offsets), _fill(reach, offsets)) if fill else (novelty, reach)
 
 
 def far_groups(frame, offsets, gap: int, until: int | None = None):
@@ -331,18 +358,18 @@ def pairs_by_group(x, queries, far, k, m_chunk=1024, max_bytes=None):
     return dist, idx
 
 
-def _fill(value, known, offsets):
-    """``value`` where ``known``, else its place's median over the known rows (else all
-    places' median, else 0)."""
+def _fill(value, offsets) -> np.ndarray:
+    """(R,) float32 ``value`` where finite, else its place's median over the finite rows (else
+    all places' median, else 0)."""
     out = np.asarray(value, np.float64).copy()
+    known = np.isfinite(out)
     overall = float(np.median(out[known])) if known.any() else 0.0
     for p in range(len(offsets) - 1):
         lo, hi = offsets[p], offsets[p + 1]
-        miss = ~known[lo:hi]
-        if miss.any():
-            have = known[lo:hi]
-            out[lo:hi][miss] = np.median(out[lo:hi][have]) if have.any() else overall
-    return out
+        have = known[lo:hi]
+        if not have.all():
+            out[lo:hi][~have] = np.median(out[lo:hi][have]) if have.any() else overall
+    return out.astype(np.float32)
 
 
 def projection(dim: int, out: int = PROJECTION_DIM) -> np.ndarray:
