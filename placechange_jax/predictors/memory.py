@@ -43,8 +43,11 @@ __all__ = [
     "PlaceMemory",
     "build_memory",
     "coreset_size",
+    "far_groups",
     "memory_scores",
     "normalised",
+    "novelty_from_pairs",
+    "pairs_by_group",
     "self_novelty",
     "with_self_novelty",
 ]
