@@ -234,11 +234,16 @@ def _kcenter_core(x: jax.Array, mask: jax.Array, n_select: int, count=None) -> j
     limit = n_valid if count is None else jnp.minimum(n_valid, count)
     steps = jnp.minimum(limit, n_select)  # slots the loop fills; the rest stay −1
 
+    group = jnp.zeros((n,), jnp.int32).at[first].add(1)  # (N,) copies of each group's first row
+
     def add_centre(c, mind):
         """Distances to centre ``c`` folded into ``mind``; every copy of ``c`` at exactly 0."""
         d = nx + nx[c] - 2.0 * (xf @ xf[c])  # (N, D) @ (D,) -> (N,)
-        d = jnp.where(first == first[c], 0.0, jnp.maximum(d, 0.0))
-        mind = jnp.minimum(mind, d)
+        mind = jnp.minimum(mind, jnp.maximum(d, 0.0))
+        # min(mind, max(d, 0), 0) = min(mind, 0) on c's copies: set only when c has any
+        # (a pass over ``first`` that most centres skip).
+        copies = lambda m: jnp.where(first == first[c], jnp.minimum(m, 0.0), m)
+        mind = jax.lax.cond(group[first[c]] > 1, copies, lambda m: m, mind)
         return mind.at[c].set(-jnp.inf)  # a chosen row is never chosen again
 
     def body(carry):
