@@ -102,11 +102,14 @@ class Bank(NamedTuple):
 
 def scorer_entry(manifest: dict) -> dict:
     """The bank's change scorer (``anomaly.scorer``, ``k``, ``scope``, ``coreset``,
-    ``normalise``, ``gap``): the one place where an older bank's missing keys get their values.
-    Banks written before the memory existed score with the anomaly predictor, before the
-    self-novelty existed with the plain distance (``normalise=none``; ``gap``: the config's)."""
+    ``normalise``, ``gap``, ``eps``, ``alpha``, ``geometry``, ``radius``): the one place where an
+    older bank's missing keys get their values. Banks written before the memory existed score
+    with the anomaly predictor, before the self-novelty and the geometry existed with the plain
+    distance (``normalise=none``, ``geometry=none``; their numbers: the config's)."""
+    a = AnomalyConfig
     return {"scorer": "svm", "k": 1, "scope": "place", "coreset": 1.0, "normalise": "none",
-            "gap": AnomalyConfig.gap, **manifest.get("anomaly", {})}  # fmt: skip
+            "gap": a.gap, "eps": a.eps, "alpha": a.alpha, "geometry": "none",
+            "radius": a.radius, **manifest.get("anomaly", {})}  # fmt: skip
 
 
 def family_of(manifest: dict, which: str = "anomaly") -> ClassifierFamily:
@@ -352,6 +355,10 @@ def from_run(
             "projection": a.projection,
             "normalise": a.normalise,
             "gap": a.gap,
+            "eps": a.eps,
+            "alpha": a.alpha,
+            "geometry": a.geometry,
+            "radius": a.radius,
         },  # fmt: skip
         "config": dataclasses.asdict(cfg),
         "sources": [{"name": seq.name, "dataset": dataclasses.asdict(cfg.dataset)}],

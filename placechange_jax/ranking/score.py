@@ -45,15 +45,12 @@ class Scorer(NamedTuple):
 
     @classmethod
     def of(cls, settings: Any) -> Scorer:
-        """From ``cfg.anomaly`` or a bank manifest's ``anomaly`` entry: what an older bank lacks
-        takes the value it was scored with (``svm`` before the memory, no normalisation or
-        geometry before them)."""
-        get = settings.get if isinstance(settings, dict) else lambda k, d: getattr(settings, k, d)
-        d = cls._field_defaults
-        return cls(get("scorer", "svm"), int(get("k", 1)), get("scope", "place"),
-                   get("normalise", "none"), get("geometry", "none"),
-                   float(get("radius", d["radius"])), float(get("eps", d["eps"])),
-                   float(get("alpha", d["alpha"])))  # fmt: skip
+        """From ``cfg.anomaly`` or a bank's ``bank.model.scorer_entry`` (which gives an older
+        bank's missing keys their values)."""
+        get = settings.__getitem__ if isinstance(settings, dict) else settings.__getattribute__
+        return cls(get("scorer"), int(get("k")), get("scope"), get("normalise"),
+                   get("geometry"), float(get("radius")), float(get("eps")),
+                   float(get("alpha")))  # fmt: skip
 
     @property
     def uses_memory(self) -> bool:
