@@ -150,6 +150,17 @@ def test_deterministic_and_batch_independent(scene, homography):
     np.testing.assert_allclose(other.scores, homography.scores, rtol=1e-5)  # clean scene
 
 
+def test_weight_blends_with_the_plain_distance(scene, homography):
+    memory, x, qkp, mask = scene
+    plain = memory_scores(memory, x, mask, np.zeros(3, int), k=1)
+    for w in (0.0, 0.25):
+        out = geometric_memory_scores(memory, x, mask, qkp, np.zeros(3, int), kind="homography",
+                                      radius=RADIUS, weight=w)  # fmt: skip
+        want = np.where(mask, plain + w * (homography.scores - plain), 0)
+        np.testing.assert_allclose(out.scores, want, rtol=1e-5, atol=1e-6)
+    assert out.scores[0, MOVED] > 2 * plain[0, MOVED]
+
+
 def test_fallback_counted_and_logged(scene, caplog):
     memory, x, qkp, mask = scene
     with caplog.at_level(logging.INFO, logger="placechange_jax.ranking.geometry"):

@@ -117,6 +117,7 @@ def geometric_memory_scores(
     scope: str = "place",
     source=None,
     normalise: str = "none",
+    weight: float = 1.0,
     key: jax.Array | None = None,
     index=None,
     hypotheses: int = 500,
@@ -143,6 +144,8 @@ def geometric_memory_scores(
       scope: ``place`` or ``neighbours`` (``anomaly.scope``: which places' frames are fitted).
       source: optional (P,) map of each place (a bank joined from several maps).
       normalise: ``anomaly.normalise``; only ``none``.
+      weight: the score is ``plain + weight · (near − plain)`` where a row is placed at the
+        feature (1: ``near`` itself; city 100's pilot preferred 0.25, docs/notes/geometry-memory.md).
       key: the RANSAC key (None: ``jax.random.key(0)``); query ``i`` draws from
         ``fold_in(key, index[i])``, pair ``j`` of it from ``fold_in(that, j)``.
       index: (Q,) each query's index for its key (None: ``0 .. Q − 1``), so a query scores the
@@ -213,7 +216,10 @@ def geometric_memory_scores(
         jnp.asarray(ok), kind=kind, radius=float(radius), m_chunk=m_chunk,
     )  # fmt: skip
     near, plain = np.asarray(near), np.asarray(plain)
-    scores = np.where(mask, np.where(np.isfinite(near), near, plain), 0).astype(np.float32)
+    placed = np.isfinite(near)
+    if weight != 1:  # a blend: part of the plain distance's scale, part of "seen here"
+        near = np.where(placed, plain + np.float32(weight) * (near - plain), near)
+    scores = np.where(mask, np.where(placed, near, plain), 0).astype(np.float32)
     fallback = ~ok.any(1)
     n_fallback = int(fallback.sum())
     log.info("anomaly.geometry=%s radius %g: %d of %d queries had no ok model (plain distance); "
