@@ -217,17 +217,20 @@ def geometric_memory_scores(
     )  # fmt: skip
     near, plain = np.asarray(near), np.asarray(plain)
     placed = np.isfinite(near)
+    near = np.where(placed, near, plain)  # no row placed at it: the plain distance
     if weight != 1:  # a blend: part of the plain distance's scale, part of "seen here"
-        near = np.where(placed, plain + np.float32(weight) * (near - plain), near)
-    scores = np.where(mask, np.where(placed, near, plain), 0).astype(np.float32)
+        with np.errstate(invalid="ignore"):  # inf − inf where the place has no row at all
+            near = np.where(np.isfinite(plain), plain + np.float32(weight) * (near - plain), plain)
+    scores = np.where(mask, near, 0).astype(np.float32)
     fallback = ~ok.any(1)
     n_fallback = int(fallback.sum())
     log.info("anomaly.geometry=%s radius %g: %d of %d queries had no ok model (plain distance); "
              "%.1f %% of the others' features had a row placed at them", kind, radius,
-             n_fallback, q_, 100 * _placed_share(near, mask, ~fallback))  # fmt: skip
+             n_fallback, q_, 100 * _placed_share(placed, mask, ~fallback))  # fmt: skip
     return GeometricScores(scores, n_fallback, ok, frames)
 
 
-def _placed_share(near: np.ndarray, mask: np.ndarray, queries: np.ndarray) -> float:
+def _placed_share(placed: np.ndarray, mask: np.ndarray, queries: np.ndarray) -> float:
+    """Share of the real features of ``queries`` with some row placed at them."""
     m = mask & queries[:, None]
-    return float((np.isfinite(near) & m).sum() / max(1, m.sum()))
+    return float((placed & m).sum() / max(1, m.sum()))
