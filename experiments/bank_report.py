@@ -162,7 +162,8 @@ def rank_rows(bank: B.Bank, inputs: P.Inputs, feats: P.Features, qcsv: dict, cho
     rows, ranks = {}, {}
     for name, place in chosen.items():
         b = batch._replace(place=np.asarray(place))
-        res = evaluate_queries(b, ranking.rank(scorer, rule, predictors, b.x, b.mask, b.place))
+        ranked = ranking.rank(scorer, rule, predictors, b.x, b.mask, b.place, kp=b.xy)
+        res = evaluate_queries(b, ranked)
         rows[name], ranks[name] = res["metrics"], np.asarray(res["rank"])
     return rows, ranks
 

@@ -86,6 +86,15 @@ SCORERS = {  # in the order they run: the cheapest and most telling first
             ("ratio", "_g2", ["anomaly.gap=2"]),
         )  # fmt: skip
     },
+    # issue 30 §2: seen here, not only seen (docs/notes/geometry-memory.md: a blend with the plain
+    # distance, w 0.1-0.25, on city 100)
+    **{
+        f"memory_geo_w{int(w * 100)}": (
+            ["anomaly=memory", "anomaly.geometry=homography", f"anomaly.geometry_weight={w}"],
+            ["off", "default"],
+        )
+        for w in (0.1, 0.25)
+    },
 }
 PAPER_BASELINE = ["experiment=paper", "row=baseline"]  # Table A's baseline (its own banks)
 
@@ -142,18 +151,15 @@ def study_city(city: int, extra: list[str], out: Path, only: set[str] | None) ->
                 scfg, family, inputs, feats, places, jax.random.fold_in(key, 2)
             )
         normalised = a.normalise != "none"  # a memory with its rows' self-novelty
-        built = (
-            a.coreset,
-            a.projection,
-            a.gap if normalised else None,
-            a.k if normalised else None,
-        )
+        built = (a.coreset, a.projection, a.gap if normalised else None,
+                 a.k if normalised else None, a.geometry != "none")  # fmt: skip
         if scorer.uses_memory and built not in memories:
             memories[built] = P.build_place_memory(scfg, inputs, feats, places)
         skey = (scorer, built)
         if skey not in scores:  # one scoring per scorer and memory; every rule re-orders it
             predictors = ranking.Predictors(scaling, family, svm, memories.get(built))
-            scores[skey] = ranking.score(scorer, predictors, batch.x, batch.mask, batch.place)
+            scores[skey] = ranking.score(scorer, predictors, batch.x, batch.mask, batch.place,
+                                         kp=batch.xy)  # fmt: skip
         for rule_name in rules:
             overrides = [*scorer_over, *RULES[rule_name]]
             rcfg = compose_config([*base, *overrides])

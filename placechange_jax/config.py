@@ -223,6 +223,8 @@ class AnomalyConfig:
     # its reference frame maps within `radius` px of the feature count as "seen here"
     geometry: str = "none"
     radius: float = 24.0
+    # the score: plain + geometry_weight x (placed - plain); 1 = the placed distance alone
+    geometry_weight: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -415,6 +417,8 @@ def validate(cfg: Config) -> Config:
         _fail(
             "anomaly.gap", a.gap, "frames between a memory row and the rows it is compared to: >= 1"
         )
+    if not (math.isfinite(a.geometry_weight) and 0 <= a.geometry_weight <= 1):
+        _fail("anomaly.geometry_weight", a.geometry_weight, "a blend weight in [0, 1]")
     if not (math.isfinite(a.radius) and a.radius > 0):
         _fail("anomaly.radius", a.radius, "a distance in pixels, > 0 and finite")
     if a.projection_dim < 1 or a.projection_steps < 1:

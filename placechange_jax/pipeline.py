@@ -401,7 +401,7 @@ def run_queries(
     predictors = ranking.Predictors(cfg.classifier.scaling, family, banks.anomaly, banks.memory,
                                     nuisance_family or family, banks.nuisance)  # fmt: skip
     scores = ranking.score(Scorer.of(cfg.anomaly), predictors, batch.x, batch.mask, batch.place,
-                           shard=use_sharding(cfg.compute.shard))  # fmt: skip
+                           kp=batch.xy, shard=use_sharding(cfg.compute.shard))  # fmt: skip
     rule = Rule.of_config(cfg.nuisance)
 
     def metrics_at(**change: float) -> dict[str, Any]:

@@ -211,3 +211,45 @@ def test_anomaly_scores_routes_geometry(scene, homography):
         anomaly_scores(scorer, x, mask, np.zeros(3, int), memory=memory)
     plain = anomaly_scores(Scorer("memory"), x, mask, np.zeros(3, int), memory=memory, kp=qkp)
     np.testing.assert_array_equal(np.asarray(plain), memory_scores(memory, x, mask, [0, 0, 0]))
+
+
+@pytest.mark.slow
+def test_a_geometry_run_and_its_bank_rank_the_same(tmp_path):
+    """anomaly.geometry end to end on the tiny city: the run scores through the fitted geometry,
+    the bank carries its rows' keypoints and frames, and placechange-query's scoring from the
+    bank alone reproduces the run's ranks of its queries (the one query-time method)."""
+    import csv
+
+    from placechange_jax import bank as B
+    from placechange_jax import pipeline
+    from placechange_jax.apps.query import score
+    from placechange_jax.config import Config, PathsConfig, replace, resolve_paths
+    from placechange_jax.data import load_dataset
+    from placechange_jax.data.queries import Queries
+    from placechange_jax.evaluation import evaluate_queries, query_batch
+    from placechange_jax.features import extract_sift
+    from placechange_jax.features.store import sift_from_frames
+    from placechange_jax.ranking import Ranked, Rule
+
+    cfg = replace(Config(paths=PathsConfig(root=str(tmp_path / "home")), output_dir=str(tmp_path / "run")),
+                  **{"dataset.size": "tiny", "experiment.figures": False, "features.workers": 1,
+                     "features.progress": False, "anomaly.geometry": "homography",
+                     "anomaly.geometry_weight": 0.25})  # fmt: skip
+    s = pipeline.run(cfg)
+    assert s["settings"]["anomaly"]["geometry"] == "homography" and np.isfinite(s["mean_rank"])
+    bank = B.load(tmp_path / "run" / "bank")
+    assert B.scorer_entry(bank.manifest)["geometry_weight"] == 0.25
+    assert bank.memory.keypoints is not None and bank.memory.frame is not None
+    rows = list(csv.DictReader(open(tmp_path / "run" / "queries.csv")))
+    cfg = resolve_paths(cfg)
+    seq, _ = load_dataset(cfg.dataset, cfg.paths)
+    feats = extract_sift(seq, cfg.features, cfg.paths.cache_dir)
+    sub = sift_from_frames([feats.frame(int(r["frame"])) for r in rows], feats.extractor)
+    out = score(bank, sub, np.array([int(r["place"]) for r in rows]), Rule.of_config(cfg.nuisance))
+    # the run's rank of each query (its first hit among the ranked features), from the bank's
+    queries = Queries(np.array([int(r["frame"]) for r in rows]),
+                      np.array([int(r["reference"]) for r in rows]), np.zeros(len(rows)))  # fmt: skip
+    batch = query_batch(seq, feats, queries, np.array([int(r["place"]) for r in rows]), "l2")
+    ranked = Ranked(out["anomaly"], out["nuisance"], out["keep"], out["score"], out["rank"])
+    got = evaluate_queries(batch, ranked)["rank"]
+    assert got.tolist() == [int(r["rank"]) for r in rows]

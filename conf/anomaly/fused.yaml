@@ -14,6 +14,7 @@ eps: 0.05  # ratio: distance / (self-novelty + eps) ** alpha
 alpha: 1.0
 geometry: none  # none | homography | fundamental (seen here, not only seen)
 radius: 24.0  # px: how near the model must map a map row to the feature
+geometry_weight: 1.0  # plain + w x (placed - plain)
 mining: other_places
 ratio: 1.0
 seed: ${seed}

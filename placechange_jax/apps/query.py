@@ -110,7 +110,8 @@ def score(bank: B.Bank, feats, place: np.ndarray, rule: Rule) -> dict[str, np.nd
     predictors = ranking.Predictors.of_bank(bank)
     x, padded = ranking.query_descriptors(feats, np.arange(feats.n_frames), predictors.scaling)
     scorer = Scorer.of(B.scorer_entry(bank.manifest))
-    r = ranking.rank(scorer, rule, predictors, x, padded.mask, place)
+    r = ranking.rank(scorer, rule, predictors, x, padded.mask, place,
+                     kp=padded.keypoints[..., :2])  # fmt: skip
     anomaly = np.asarray(r.anomaly)
     nuisance = np.full(anomaly.shape, np.nan, np.float32) if r.nuisance is None else r.nuisance
     return {"anomaly": anomaly, "nuisance": np.asarray(nuisance), "keep": r.keep,

@@ -109,7 +109,8 @@ def scorer_entry(manifest: dict) -> dict:
     a = AnomalyConfig
     return {"scorer": "svm", "k": 1, "scope": "place", "coreset": 1.0, "normalise": "none",
             "gap": a.gap, "eps": a.eps, "alpha": a.alpha, "geometry": "none",
-            "radius": a.radius, **manifest.get("anomaly", {})}  # fmt: skip
+            "radius": a.radius, "geometry_weight": a.geometry_weight,
+            **manifest.get("anomaly", {})}  # fmt: skip
 
 
 def family_of(manifest: dict, which: str = "anomaly") -> ClassifierFamily:
@@ -359,6 +360,7 @@ def from_run(
             "alpha": a.alpha,
             "geometry": a.geometry,
             "radius": a.radius,
+            "geometry_weight": a.geometry_weight,
         },  # fmt: skip
         "config": dataclasses.asdict(cfg),
         "sources": [{"name": seq.name, "dataset": dataclasses.asdict(cfg.dataset)}],

@@ -93,12 +93,15 @@ def survivor_order(score: np.ndarray, keep: np.ndarray) -> np.ndarray:
     return np.argsort(-np.where(keep, score, -np.inf), axis=-1, kind="stable")
 
 
-def score(scorer: Scorer, predictors: Predictors, x, mask, place, *, shard: bool = False) -> Scores:
+def score(
+    scorer: Scorer, predictors: Predictors, x, mask, place, *, kp=None, shard: bool = False
+) -> Scores:
     """The change scores of the queries' features and, with a nuisance bank, their nuisance
-    scores; ``place`` (Q,) is each query's selected place."""
+    scores; ``place`` (Q,) is each query's selected place, ``kp`` (Q, F, 2) the features'
+    keypoints (what ``anomaly.geometry`` reads)."""
     p = predictors
     anomaly = anomaly_scores(scorer, x, mask, place, family=p.family, bank=p.anomaly,
-                             memory=p.memory, scaling=p.scaling, source=p.source,
+                             memory=p.memory, scaling=p.scaling, source=p.source, kp=kp,
                              shard=shard)  # fmt: skip
     nuisance = None
     if p.nuisance is not None:
@@ -117,8 +120,16 @@ def order(scores: Scores, rule: Rule, mask) -> Ranked:
 
 
 def rank(
-    scorer: Scorer, rule: Rule, predictors: Predictors, x, mask, place, *, shard: bool = False
+    scorer: Scorer,
+    rule: Rule,
+    predictors: Predictors,
+    x,
+    mask,
+    place,
+    *,
+    kp=None,
+    shard: bool = False,
 ) -> Ranked:
     """The query-time method: score each query's features with its place's predictors, apply the
     nuisance rule, order the survivors (the run, ``placechange-query`` and the studies call it)."""
-    return order(score(scorer, predictors, x, mask, place, shard=shard), rule, mask)
+    return order(score(scorer, predictors, x, mask, place, kp=kp, shard=shard), rule, mask)

@@ -42,6 +42,7 @@ class Scorer(NamedTuple):
     radius: float = 24.0
     eps: float = 0.05
     alpha: float = 1.0
+    geometry_weight: float = 1.0
 
     @classmethod
     def of(cls, settings: Any) -> Scorer:
@@ -50,7 +51,7 @@ class Scorer(NamedTuple):
         get = settings.__getitem__ if isinstance(settings, dict) else settings.__getattribute__
         return cls(get("scorer"), int(get("k")), get("scope"), get("normalise"),
                    get("geometry"), float(get("radius")), float(get("eps")),
-                   float(get("alpha")))  # fmt: skip
+                   float(get("alpha")), float(get("geometry_weight")))  # fmt: skip
 
     @property
     def uses_memory(self) -> bool:
@@ -149,7 +150,7 @@ def anomaly_scores(
             remembered = geometric_memory_scores(
                 memory, x, mask, kp, place, kind=scorer.geometry, radius=scorer.radius,
                 scaling=scaling, k=scorer.k, scope=scorer.scope, source=source,
-                normalise=scorer.normalise,
+                normalise=scorer.normalise, weight=scorer.geometry_weight,
             ).scores  # fmt: skip
     if scorer.name == "svm":
         return learned
