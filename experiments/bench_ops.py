@@ -20,9 +20,9 @@ Cases (peer, target speedup = peer_s / ours_s):
   round-robin; unit-L2 float32), ``knn_distances`` vs faiss-cpu ``IndexFlatL2`` built per place
   and searched with that place's queries (2 threads, target ≥ 1×).
 * ``svm256`` / ``svm1731``: the SVM-bank rows from :mod:`experiments.tuning.bench_svm` (another module;
-  skipped with a message if it cannot be imported): ours is the bank sharded over one CPU device
-  per core (the process gets them before JAX starts, as ``placechange`` does), the threaded bank
-  beside it in the same rounds.
+  skipped with a message if it cannot be imported): ours is the threaded bank, the bank sharded
+  over one CPU device per core (the process gets them before JAX starts) beside it in the same
+  rounds.
 * ``ransac``: the batched RANSAC rows of :mod:`experiments.bench_ransac` (its ``run(quick)``;
   skipped with a message if that module is missing), ours vs OpenCV's loop.
 
@@ -502,7 +502,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         ap.error(f"--cases: unknown case(s) {unknown}; choose from {sorted(CASES)}")
 
     globals()["REPEATS"] = max(1, args.repeats)  # read by every case
-    one_cpu_device_per_core()  # before JAX starts: the SVM rows shard over the cores
+    one_cpu_device_per_core()  # before JAX starts: the SVM rows' sharded bank, a device per core
     gflops = matmul_gflops()
     head = {**machine(), "matmul_gflops": round(gflops, 1), "load_avg": os.getloadavg()}
     print(f"[bench_ops] {json.dumps(head)}", flush=True)

@@ -309,10 +309,10 @@ def test_slurm_launcher_config_composes():
     assert launcher.cpus_per_task == 8
 
 
-def test_placechange_gives_jax_one_cpu_device_per_core():
-    """``placechange`` (apps/main.py) and the benchmarks set one CPU device per core before JAX
-    starts (``runtime.shard.one_cpu_device_per_core``), so
-    ``compute.shard=auto`` spreads the banks over the cores; a count the user set is kept."""
+def test_one_cpu_device_per_core_before_jax_starts():
+    """The benchmarks set one CPU device per core before JAX starts
+    (``runtime.shard.one_cpu_device_per_core``), so ``compute.shard=auto`` spreads the banks over
+    the cores; a count the user set is kept."""
     code = textwrap.dedent(
         """
         import os, jax

@@ -1,14 +1,15 @@
 """Run: ``python -m experiments.tuning.bench_svm [--quick]`` (about 3-5 minutes; --quick seconds).
 
 SVM-bank benchmark rows: ours vs a scikit-learn ``LinearSVC`` loop. Ours =
-``train_svm_bank_sharded``: one compiled call of the dual-CD bank with the place axis sharded over
-one JAX CPU device per core (``runtime.shard.one_cpu_device_per_core``, then
-``runtime.shard.shard_places``: ``shard_map``, each device solving its own share), what
-``placechange`` does with ``compute.shard=auto`` (issue 31), with the solver's defaults (16-place
-cache blocks; four full sweeps, then working-set phases). Timed beside it in the same rounds:
-``train_svm_bank_threaded``, one compiled call per slice of places dispatched from a thread per
-core (``runtime.spread``; the rows' "ours" from issue 22 to 31). (Until issue 22 the rows were
-timed in a pool of worker processes pinned one per core, since removed:
+``train_svm_bank_threaded``: one compiled dual-CD call per slice of places, a slice per core, each
+dispatched from its own thread (``runtime.spread``, what ``placechange`` does on one device), with
+the solver's defaults (16-place cache blocks; four full sweeps, then working-set phases). Timed
+beside it in the same rounds (issue 31): ``train_svm_bank_sharded``, one compiled call with the
+place axis sharded over one JAX CPU device per core (``runtime.shard.one_cpu_device_per_core``,
+then ``runtime.shard.shard_places``: ``shard_map``, each device solving its own share; what
+``compute.shard=auto`` does with several devices). It gives the same bits and, on this 2-core VM
+under load, was slower than the threads on these banks (``docs/benchmarks.md``). (Until issue 22
+the rows were timed in a pool of worker processes pinned one per core, since removed:
 ``docs/notes/worker-pool.md``.)
 
 ``experiments/bench_ops.py`` imports :func:`case_svm_256` and :func:`case_svm_1731` and prints
@@ -119,22 +120,22 @@ def _case(name: str, p: int, n: int, d: int, *, repeats: int) -> dict:
     x, y = make_places(jax.random.PRNGKey(0), p, n, d)
     mask = jnp.ones((p, n), bool)
     c = svmlight_c(x, mask)
-    fit = lambda: train_svm_bank_sharded(x, y, mask, c, return_info=True)
-    threads = lambda: train_svm_bank_threaded(x, y, mask, c, return_info=True)
+    fit = lambda: train_svm_bank_threaded(x, y, mask, c, return_info=True)
+    sharded = lambda: train_svm_bank_sharded(x, y, mask, c, return_info=True)
     xn, yn = np.asarray(x), np.asarray(y)  # zero-copy views of the CPU buffers
     cf = float(c)
     times, results = time_interleaved(
-        {"ours": fit, "threads": threads, "peer": lambda: _peer_fit(xn, yn, cf)},
+        {"ours": fit, "sharded": sharded, "peer": lambda: _peer_fit(xn, yn, cf)},
         repeats=repeats,
         warmups={"peer": lambda: _peer_fit(xn[:1], yn[:1], cf)},  # imports, one place
     )
     ours_s, peer_s = float(np.median(times["ours"])), float(np.median(times["peer"]))
-    threads_s = float(np.median(times["threads"]))
+    sharded_s = float(np.median(times["sharded"]))
     per_round = np.asarray(times["peer"]) / np.asarray(times["ours"])
-    per_round_t = np.asarray(times["peer"]) / np.asarray(times["threads"])
+    per_round_s = np.asarray(times["peer"]) / np.asarray(times["sharded"])
     params, info = results["ours"]
-    t_params = results["threads"][0]
-    same_w = float(np.max(np.abs(np.asarray(params.w) - np.asarray(t_params.w))))
+    s_params = results["sharded"][0]
+    same_w = float(np.max(np.abs(np.asarray(params.w) - np.asarray(s_params.w))))
     ours_obj = np.asarray(svm_objective(params, x, y, mask, c))
     peer = SVMParams(*map(jnp.asarray, results["peer"]))
     peer_obj = np.asarray(svm_objective(peer, x, y, mask, c))
@@ -156,13 +157,13 @@ def _case(name: str, p: int, n: int, d: int, *, repeats: int) -> dict:
         "agree": bool(np.all(ratio <= 1.01)),  # the issue's target; sign agreement in notes
         "max_rel_err": float(np.max(np.abs(ratio - 1.0))),
         "floor_s": floor_s,
-        "threads_s": threads_s,  # the threaded bank, timed in the same rounds
-        "threads_speedup": peer_s / threads_s,
+        "sharded_s": sharded_s,  # the bank sharded over the devices, timed in the same rounds
+        "sharded_speedup": peer_s / sharded_s,
         "notes": (
             f"P={p} N={n} D={d} C={cf:.3g} solver defaults ({_solver_defaults()}), "
-            f"places sharded over {jax.device_count()} CPU devices of this process "
-            f"(threads beside it: {default_slices(p)} slices, {threads_s:.3f} s, "
-            f"{peer_s / threads_s:.2f}x, per round median {np.median(per_round_t):.2f}; "
+            f"places in {default_slices(p)} slices from threads of this process (sharded over "
+            f"{jax.device_count()} CPU devices beside it: {sharded_s:.3f} s, "
+            f"{peer_s / sharded_s:.2f}x, per round median {np.median(per_round_s):.2f}; "
             f"max |w_sharded - w_threads| {same_w:.1e}); "
             f"ours and peer timed in the same process on the same data and C; objective ours/peer "
             f"max {ratio.max():.4f} mean {ratio.mean():.4f}; sign agreement min {same.min():.4f}; "
@@ -190,7 +191,7 @@ def case_svm_1731(quick: bool = False, repeats: int = 5) -> dict:
 
 
 def main() -> None:
-    shard.one_cpu_device_per_core()  # before JAX starts: ours shards over one device per core
+    shard.one_cpu_device_per_core()  # before JAX starts: the sharded bank gets a device per core
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small sizes (seconds)")
     ap.add_argument("--only", choices=["256", "1731"], default=None)

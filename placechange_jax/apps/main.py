@@ -21,9 +21,6 @@ __all__ = ["CONF_DIR", "config_groups", "main", "run_job"]  # CONF_DIR, config_g
 
 
 def run_job(dcfg: DictConfig) -> float | None:
-    from placechange_jax.runtime.shard import one_cpu_device_per_core
-
-    one_cpu_device_per_core()  # before anything starts JAX's backend: the banks shard over cores
     from placechange_jax import pipeline  # import after Hydra has parsed argv: --help stays fast
 
     # Hydra logs at INFO; JAX's backend probing at that level is noise.

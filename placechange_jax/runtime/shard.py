@@ -8,8 +8,8 @@ as ``NamedSharding(mesh, P("places"))`` and runs the one-device kernel on every 
 under ``jax.shard_map``; :func:`score_sharded` scores queries with a bank spread the same way.
 With ``jax.distributed`` (:func:`initialize_distributed`) the mesh spans every process's devices
 and each process gets the whole result back. On a CPU-only machine :func:`one_cpu_device_per_core`
-(called by the ``placechange`` script before JAX starts) makes one device per core, so the same
-path spreads a bank over the cores of one process. ``compute.shard`` picks it (:func:`use_sharding`);
+(called before JAX starts) makes one device per core, so the same path can spread a bank over the
+cores of one process. ``compute.shard`` picks it (:func:`use_sharding`);
 the banks (``predictors.train.train_bank_sharded``) and ``bank.score_queries`` use it. How to run on many
 devices and hosts: ``docs/scaling.md``.
 """
@@ -53,8 +53,9 @@ def one_cpu_device_per_core() -> int | None:
     """Gives JAX one CPU device per core before its backend starts; returns the count it set.
 
     With several devices ``compute.shard=auto`` cuts a bank's places over them: one
-    ``shard_map`` call in which each device solves its own share, the way one process trains
-    on every core (the console script and the benchmarks call this first). Left alone (returns
+    ``shard_map`` call in which each device solves its own share, one process on every core
+    (the benchmarks call this first; ``placechange`` does not: on the 2-core VM the threads were
+    as fast on the pipeline's banks and faster on larger ones, ``docs/benchmarks.md``). Left alone (returns
     None): a count the user chose (``JAX_NUM_CPU_DEVICES``, or
     ``--xla_force_host_platform_device_count`` in ``XLA_FLAGS``) and a backend already started.
     Accelerators are unaffected: the CPU devices are only JAX's default where there is no other.
