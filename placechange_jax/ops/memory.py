@@ -54,6 +54,25 @@ def _check_static_int(fn: str, name: str, value, low: int) -> None:
 # ----------------------------------------------------------------------------- k-NN distances
 
 
+def check_knn_inputs(fn, q, q_mask, memory, rows, rows_mask, k, m_chunk, batch_size) -> None:
+    """The shape, dtype and static-setting checks every place-memory k-NN kernel makes (``fn``
+    names the kernel in the message): (Q, F, D) queries and their mask, (R, D) rows, (Q, M)
+    integer row indices and their mask, ``k`` / ``m_chunk`` / ``batch_size`` >= 1."""
+    _check_ndim(fn, "q", q, 3)
+    _check_ndim(fn, "memory", memory, 2)
+    _check_ndim(fn, "rows", rows, 2)
+    _check_shape(fn, "q_mask", q_mask, q.shape[:2])
+    _check_shape(fn, "rows_mask", rows_mask, (q.shape[0], rows.shape[1]))
+    if memory.shape[1] != q.shape[2]:
+        raise ValueError(
+            f"{fn}: q and memory must share the feature dim D, got {q.shape} and {memory.shape}"
+        )
+    if not jnp.issubdtype(rows.dtype, jnp.integer):
+        raise ValueError(f"{fn}: rows must be an integer array, got dtype {rows.dtype}")
+    for name, value in (("k", k), ("m_chunk", m_chunk), ("batch_size", batch_size)):
+        _check_static_int(fn, name, value, 1)
+
+
 def _merge_top_k(best: jax.Array, s: jax.Array, k: int) -> jax.Array:
     """The ``k`` smallest of each row of ``[best, s]``, ascending.
 
@@ -173,19 +192,7 @@ def _knn_distances(
         ``m_chunk`` / ``batch_size`` below 1.
     """
     fn = "knn_distances"
-    _check_ndim(fn, "q", q, 3)
-    _check_ndim(fn, "memory", memory, 2)
-    _check_ndim(fn, "rows", rows, 2)
-    _check_shape(fn, "q_mask", q_mask, q.shape[:2])
-    _check_shape(fn, "rows_mask", rows_mask, (q.shape[0], rows.shape[1]))
-    if memory.shape[1] != q.shape[2]:
-        raise ValueError(
-            f"{fn}: q and memory must share the feature dim D, got {q.shape} and {memory.shape}"
-        )
-    if not jnp.issubdtype(rows.dtype, jnp.integer):
-        raise ValueError(f"{fn}: rows must be an integer array, got dtype {rows.dtype}")
-    for name, value in (("k", k), ("m_chunk", m_chunk), ("batch_size", batch_size)):
-        _check_static_int(fn, name, value, 1)
+    check_knn_inputs(fn, q, q_mask, memory, rows, rows_mask, k, m_chunk, batch_size)
     nq_, f = q.shape[:2]
     m = rows.shape[1]
     q_mask = q_mask.astype(bool)

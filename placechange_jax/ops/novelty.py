@@ -16,7 +16,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .memory import _check_ndim, _check_shape, _check_static_int
+from .memory import check_knn_inputs
 
 __all__ = ["knn_pairs"]
 
@@ -108,19 +108,7 @@ def _knn_pairs(
         ``m_chunk`` / ``batch_size`` below 1.
     """
     fn = "knn_pairs"
-    _check_ndim(fn, "q", q, 3)
-    _check_ndim(fn, "memory", memory, 2)
-    _check_ndim(fn, "rows", rows, 2)
-    _check_shape(fn, "q_mask", q_mask, q.shape[:2])
-    _check_shape(fn, "rows_mask", rows_mask, (q.shape[0], rows.shape[1]))
-    if memory.shape[1] != q.shape[2]:
-        raise ValueError(
-            f"{fn}: q and memory must share the feature dim D, got {q.shape} and {memory.shape}"
-        )
-    if not jnp.issubdtype(rows.dtype, jnp.integer):
-        raise ValueError(f"{fn}: rows must be an integer array, got dtype {rows.dtype}")
-    for name, value in (("k", k), ("m_chunk", m_chunk), ("batch_size", batch_size)):
-        _check_static_int(fn, name, value, 1)
+    check_knn_inputs(fn, q, q_mask, memory, rows, rows_mask, k, m_chunk, batch_size)
     nq_, f = q.shape[:2]
     m = rows.shape[1]
     if nq_ == 0 or f == 0 or m == 0 or memory.shape[0] == 0:
