@@ -16,7 +16,6 @@ of both banks in one ``train.train_sets`` call is timed against a loop of one-pl
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import time
@@ -27,6 +26,7 @@ import jax
 import numpy as np
 from omegaconf import OmegaConf
 
+from experiments.benchutil import recording_train_sets
 from placechange_jax import bank as B
 from placechange_jax import pipeline as P
 from placechange_jax import ranking
@@ -207,22 +207,6 @@ def place_recognition(run: Path) -> dict[str, Any]:
 
 
 # ----------------------------------------------------------------------------- retrain timing
-
-
-@contextlib.contextmanager
-def recording_train_sets():
-    """``train.train_sets`` records its arguments while the stage functions call it."""
-    calls, real = [], P.train_sets
-
-    def record(*args, **kwargs):
-        calls.append((args, kwargs))
-        return real(*args, **kwargs)
-
-    P.train_sets = record
-    try:
-        yield calls
-    finally:
-        P.train_sets = real
 
 
 def _timed(fn) -> tuple[Any, float]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import resource
 import statistics
 import time
@@ -77,3 +78,22 @@ def matmul_gflops(n: int = 2048, repeats: int = 5) -> float:
 def peak_rss_mb() -> float:
     """Peak resident memory of this process so far, in MiB."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+@contextlib.contextmanager
+def recording_train_sets():
+    """``pipeline.train_sets`` records its ``(args, kwargs)`` while the stage functions call it
+    (the banks' training sets, to replay them in a benchmark)."""
+    from placechange_jax import pipeline as P
+
+    calls, real = [], P.train_sets
+
+    def record(*args, **kwargs):
+        calls.append((args, kwargs))
+        return real(*args, **kwargs)
+
+    P.train_sets = record
+    try:
+        yield calls
+    finally:
+        P.train_sets = real

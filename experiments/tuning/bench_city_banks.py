@@ -26,21 +26,12 @@ from placechange_jax.runtime.shard import one_cpu_device_per_core
 
 def _captured_sets(overrides: list[str]) -> list[tuple]:
     """The ``train_sets`` calls of the pipeline's training stages (args, kwargs), in order."""
+    from experiments.benchutil import recording_train_sets
     from placechange_jax import pipeline as P
-    from placechange_jax.apps.hydra_app import compose_config
+    from placechange_jax.config import compose_config
 
-    cfg = compose_config(overrides)
-    calls, real = [], P.train_sets
-
-    def record(*args, **kwargs):
-        calls.append((args, kwargs))
-        return real(*args, **kwargs)
-
-    P.train_sets = record
-    try:
-        P.train_stages(cfg, queries=False)
-    finally:
-        P.train_sets = real
+    with recording_train_sets() as calls:
+        P.train_stages(compose_config(overrides), queries=False)
     return calls
 
 

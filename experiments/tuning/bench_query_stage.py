@@ -46,7 +46,7 @@ def main() -> None:
     from experiments.benchutil import matmul_gflops
     from placechange_jax import pipeline as P
     from placechange_jax import ranking
-    from placechange_jax.apps.hydra_app import compose_config
+    from placechange_jax.config import compose_config
     from placechange_jax.evaluation import evaluate_queries, query_batch
     from placechange_jax.predictors import memory as M
     from placechange_jax.ranking import Rule, Scorer

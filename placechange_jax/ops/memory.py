@@ -54,6 +54,17 @@ def _check_static_int(fn: str, name: str, value, low: int) -> None:
 # ----------------------------------------------------------------------------- k-NN distances
 
 
+def chunk_rows(rows, rows_mask, m_chunk: int):
+    """(Q, M) row indices and mask -> (Q, C, c) chunks of ``c = min(m_chunk, M)`` rows, the last
+    padded with row 0, masked out: what a kernel's ``lax.scan`` walks."""
+    nq_, m = rows.shape
+    m_chunk = min(m_chunk, m)
+    pad = (-m) % m_chunk
+    rows = jnp.pad(rows.astype(jnp.int32), ((0, 0), (0, pad)))  # padding: row 0, masked
+    rows_mask = jnp.pad(rows_mask.astype(bool), ((0, 0), (0, pad)))
+    return rows.reshape(nq_, -1, m_chunk), rows_mask.reshape(nq_, -1, m_chunk)
+
+
 def check_knn_inputs(fn, q, q_mask, memory, rows, rows_mask, k, m_chunk, batch_size) -> None:
     """The shape, dtype and static-setting checks every place-memory k-NN kernel makes (``fn``
     names the kernel in the message): (Q, F, D) queries and their mask, (R, D) rows, (Q, M)
@@ -200,12 +211,7 @@ def _knn_distances(
         return jnp.zeros((nq_, f), _F32)
     if m == 0 or memory.shape[0] == 0:
         return jnp.where(q_mask, jnp.inf, 0.0).astype(_F32)
-    m_chunk = min(m_chunk, m)
-    pad = (-m) % m_chunk
-    rows = jnp.pad(rows.astype(jnp.int32), ((0, 0), (0, pad)))  # padding: row 0, masked
-    rows_mask = jnp.pad(rows_mask.astype(bool), ((0, 0), (0, pad)))
-    rows_c = rows.reshape(nq_, -1, m_chunk)  # (Q, C, m_chunk)
-    rows_mask_c = rows_mask.reshape(nq_, -1, m_chunk)
+    rows_c, rows_mask_c = chunk_rows(rows, rows_mask, m_chunk)  # (Q, C, m_chunk) each
 
     def one(x):
         return _knn_one(*x[:2], memory, *x[2:], k)

@@ -16,7 +16,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .memory import check_knn_inputs
+from .memory import check_knn_inputs, chunk_rows
 
 __all__ = ["knn_pairs"]
 
@@ -113,12 +113,7 @@ def _knn_pairs(
     m = rows.shape[1]
     if nq_ == 0 or f == 0 or m == 0 or memory.shape[0] == 0:
         return jnp.full((nq_, f, k), jnp.inf, _F32), jnp.full((nq_, f, k), -1, jnp.int32)
-    m_chunk = min(m_chunk, m)
-    pad = (-m) % m_chunk
-    rows = jnp.pad(rows.astype(jnp.int32), ((0, 0), (0, pad)))  # padding: row 0, masked
-    rows_mask = jnp.pad(rows_mask.astype(bool), ((0, 0), (0, pad)))
-    rows_c = rows.reshape(nq_, -1, m_chunk)  # (Q, C, m_chunk)
-    rows_mask_c = rows_mask.reshape(nq_, -1, m_chunk)
+    rows_c, rows_mask_c = chunk_rows(rows, rows_mask, m_chunk)  # (Q, C, m_chunk) each
 
     def one(x):
         return _pairs_one(*x[:2], memory, *x[2:], k)
