@@ -6,10 +6,11 @@ Places are independent, so a bank of P places can be cut anywhere along its lead
 its own Python thread.
 
 Every cut has one size, the last piece aligned to the end (overlapping its neighbour) instead of
-padding P, so each function compiles once and the inputs are never copied whole. The SVM bank
-(:mod:`placechange_jax.ops.svm`) and the family banks (:mod:`placechange_jax.predictors.train`)
-use it alike. ``docs/notes/worker-pool.md`` has the measurements behind the defaults (and
-why the worker-process pool that once sat beside the threads was removed).
+padding P, so each function compiles once and the inputs are never copied whole.
+``predictors.train`` spreads every bank with it (the SVM's exact solver and the optax-trained
+families alike) when ``compute.shard`` does not shard the places over devices instead
+(``runtime.shard``). ``docs/notes/worker-pool.md`` has the measurements behind the thread count
+and why the worker-process pool that once sat beside the threads was removed.
 """
 
 from __future__ import annotations
