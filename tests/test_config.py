@@ -123,6 +123,14 @@ def test_wrong_key_or_type_fails_at_start(override):
         ({"experiment.tn_sweep": (10.0, 120.0)}, "experiment.tn_sweep"),
         ({"nuisance.drop": "top"}, "nuisance.drop"),
         ({"nuisance.weight": -0.5}, "nuisance.weight"),
+        ({"nuisance.weight": float("inf")}, "nuisance.weight"),  # accepted before (nan was not)
+        ({"experiment.weight_sweep": (0.5, float("nan"))}, "experiment.weight_sweep"),
+        ({"anomaly.normalise": "zscore"}, "anomaly.normalise"),
+        ({"anomaly.gap": 0}, "anomaly.gap"),
+        ({"anomaly.alpha": 1.5}, "anomaly.alpha"),
+        ({"anomaly.geometry": "affine"}, "anomaly.geometry"),
+        ({"anomaly.geometry_weight": -0.1}, "anomaly.geometry_weight"),
+        ({"anomaly.radius": float("inf")}, "anomaly.radius"),
         ({"classifier.family": "svm"}, "classifier.family"),
         ({"anomaly.scorer": "patchcore"}, "anomaly.scorer"),
         ({"anomaly.scope": "map"}, "anomaly.scope"),
@@ -166,3 +174,19 @@ def test_config_groups_lists_files_only(tmp_path):
         "  a           the a group", "              only",
         "  b           ", "              x, y*",
     ]  # fmt: skip
+
+
+def test_a_setting_the_rule_ignores_is_named_once():
+    """nuisance.tn under the soft rule, and a sweep over it, changed nothing and said nothing
+    (the report then showed +0.0 % [+0.0, +0.0]): each gets one line naming what the rule reads."""
+    from placechange_jax.ranking.rule import ignored_settings
+
+    soft = replace(Config(), **{"nuisance.tn": 10.0}).nuisance
+    lines = ignored_settings(soft, {"tn": (10.0, 50.0), "max_drop": (), "weight": (0.25,)})
+    assert len(lines) == 2 and "nuisance.tn=10" in lines[0] and "nuisance.weight" in lines[0]
+    assert "experiment.tn_sweep" in lines[1] and "experiment.weight_sweep" in lines[1]
+    assert ignored_settings(Config().nuisance, {"tn": (), "max_drop": (), "weight": ()}) == []
+    percent = replace(Config(), **{"nuisance.drop": "percent", "nuisance.weight": 2.0}).nuisance
+    assert ignored_settings(percent, {"tn": (10.0,)}) == [
+        "nuisance.weight=2 is ignored by nuisance.drop=percent (it reads nuisance.tn)"
+    ]

@@ -413,3 +413,18 @@ def test_knn_pairs_ties_keep_the_row_met_first(k):
     want_d, want_i = _pairs_loop(q, np.ones((1, 3), bool), memory, rows, np.ones((1, 18), bool), k)
     np.testing.assert_array_equal(got_i, want_i)
     np.testing.assert_array_equal(got_d[..., 0], 0.0)
+
+
+def test_k_above_every_scored_memory_is_refused_in_one_line():
+    """anomaly.k=100000 was accepted (the query stage took 155 s instead of 5 s): k above the
+    largest memory among the scored places is one ConfigError; above a smaller one, a warning."""
+    from placechange_jax.errors import ConfigError
+    from placechange_jax.ranking.score import check_k
+
+    memory = PlaceMemory(np.zeros((7, 128), np.uint8), np.array([0, 2, 7]))
+    check_k(Scorer("memory", k=5), memory, [1])  # place 1 keeps 5 rows: fine
+    with pytest.raises(ConfigError, match=r"anomaly\.k=6.*5 rows"):
+        check_k(Scorer("memory", k=6), memory, [1, 1])
+    with pytest.raises(ConfigError, match=r"anomaly\.k=100000"):
+        anomaly_scores(Scorer("memory", k=100000), np.zeros((1, 4, 128), np.float32), np.ones((1, 4), bool),
+                       [0], memory=memory)  # fmt: skip
