@@ -103,6 +103,31 @@ def _fit_models(keys, x, mask, kp, rows, rows_mask, memory, memory_kp, threshold
     return jax.lax.map(one, xs, batch_size=max(1, min(batch_size, x.shape[0])))
 
 
+def _check_inputs(memory: PlaceMemory, kp, *, kind: str, k: int, normalise: str) -> None:
+    """The settings and inputs the geometry-verified memory needs, each refusal one line."""
+    if kind not in MODELS:
+        raise ConfigError(f"anomaly.geometry={kind!r}: expected none | {' | '.join(MODELS)}")
+    projection = "none" if memory.projection is None else "learned"
+    for setting, value, want in (("anomaly.k", int(k), 1), ("anomaly.normalise", normalise, "none"),
+                                 ("anomaly.projection", projection, "none")):  # fmt: skip
+        if value != want:
+            raise ConfigError(
+                f"anomaly.geometry={kind} is not combined with {setting}={value}: set {setting}="
+                f"{want} or anomaly.geometry=none"
+            )
+    if kp is None:
+        raise ConfigError(
+            f"anomaly.geometry={kind} needs the query features' keypoints, which the caller did "
+            "not pass (anomaly_scores(..., kp=batch.xy))"
+        )
+    if memory.frame is None or memory.keypoints is None:
+        raise BankError(
+            f"anomaly.geometry={kind} needs each memory row's map frame and keypoint, which this "
+            "place memory lacks (a bank built with anomaly.geometry=none): rebuild the bank with "
+            "anomaly.geometry set, or use anomaly.geometry=none"
+        )
+
+
 def geometric_memory_scores(
     memory: PlaceMemory,
     x,
@@ -165,27 +190,7 @@ def geometric_memory_scores(
         projection (not combined with the geometry).
       BankError: a memory without rows' frames / keypoints.
     """
-    if kind not in MODELS:
-        raise ConfigError(f"anomaly.geometry={kind!r}: expected none | {' | '.join(MODELS)}")
-    projection = "none" if memory.projection is None else "learned"
-    for setting, value, want in (("anomaly.k", int(k), 1), ("anomaly.normalise", normalise, "none"),
-                                 ("anomaly.projection", projection, "none")):  # fmt: skip
-        if value != want:
-            raise ConfigError(
-                f"anomaly.geometry={kind} is not combined with {setting}={value}: set {setting}="
-                f"{want} or anomaly.geometry=none"
-            )
-    if kp is None:
-        raise ConfigError(
-            f"anomaly.geometry={kind} needs the query features' keypoints, which the caller did "
-            "not pass (anomaly_scores(..., kp=batch.xy))"
-        )
-    if memory.frame is None or memory.keypoints is None:
-        raise BankError(
-            f"anomaly.geometry={kind} needs each memory row's map frame and keypoint, which this "
-            "place memory lacks (a bank built with anomaly.geometry=none): rebuild the bank with "
-            "anomaly.geometry set, or use anomaly.geometry=none"
-        )
+    _check_inputs(memory, kp, kind=kind, k=k, normalise=normalise)
     mask = np.asarray(mask, bool)
     q_, f_ = mask.shape
     place = np.asarray(place, np.int64).reshape(-1)
