@@ -30,6 +30,7 @@ from placechange_jax import pipeline as P
 from placechange_jax import ranking
 from placechange_jax.config import Config, compose_config, register_configs
 from placechange_jax.evaluation import evaluate_queries, query_batch
+from placechange_jax.names import PLACED
 from placechange_jax.outputs.writers import write_queries_csv
 from placechange_jax.ranking import Rule, Scorer
 from placechange_jax.ranking.select import reference_places
@@ -84,6 +85,12 @@ SCORERS = {  # in the order they run: the cheapest and most telling first
             ("diff", "", []),
             ("lof", "", []),
             ("ratio", "_g2", ["anomaly.gap=2"]),
+            ("local", "", []),  # docs/notes/self-novelty.md: where it stands, alone
+            ("local", "_a50", ["anomaly.alpha=0.5"]),
+            ("local", "_s64_a50", ["anomaly.sigma=64", "anomaly.alpha=0.5"]),
+            ("local", "_s96_a50", ["anomaly.sigma=96", "anomaly.alpha=0.5"]),
+            ("both", "", []),  # as a descriptor and where it stands: the geometric mean
+            ("both", "_s64", ["anomaly.sigma=64"]),
         )  # fmt: skip
     },
     # issue 30 §2: seen here, not only seen (docs/notes/geometry-memory.md: a blend with the plain
@@ -152,7 +159,8 @@ def study_city(city: int, extra: list[str], out: Path, only: set[str] | None) ->
             )
         normalised = a.normalise != "none"  # a memory with its rows' self-novelty
         built = (a.coreset, a.projection, a.gap if normalised else None,
-                 a.k if normalised else None, a.geometry != "none")  # fmt: skip
+                 a.k if normalised else None,
+                 a.geometry != "none" or a.normalise in PLACED)  # rows' keypoints  # fmt: skip
         if scorer.uses_memory and built not in memories:
             memories[built] = P.build_place_memory(scfg, inputs, feats, places)
         skey = (scorer, built)

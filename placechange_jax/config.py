@@ -212,13 +212,16 @@ class AnomalyConfig:
     # memory: the distance as is (none) or against the novelty the place shows of itself: each
     # memory row's self-novelty is its distance to the place's rows from frames at least `gap`
     # frames away; lof = LOF's reachability ratio over the k nearest rows | ratio = distance over
-    # the nearest rows' self-novelty | diff = distance less it (docs/design.md §7)
+    # the nearest rows' self-novelty | diff = distance less it | local = distance over the rows'
+    # self-novelty where the feature stands in the image (a Gaussian of `sigma` px) | both = over
+    # the geometric mean of ratio's and local's (docs/design.md §7)
     normalise: str = "none"
     gap: int = 1  # chosen on validation city 100 (docs/notes/self-novelty.md: 1 > 2 > 5)
     # ratio: distance / (s* + eps) ** alpha (alpha < 1 keeps part of the distance's own scale);
     # lof: eps in the reachability density's denominator
     eps: float = 0.05
     alpha: float = 1.0
+    sigma: float = 32.0  # local / both: pixels
     # memory: none | homography | fundamental — only map rows whose keypoint the query's model to
     # its reference frame maps within `radius` px of the feature count as "seen here"
     geometry: str = "none"
@@ -413,6 +416,10 @@ def validate(cfg: Config) -> Config:
         _fail("anomaly.eps", a.eps, "the self-novelty's offset: > 0 and finite")
     if not (math.isfinite(a.alpha) and 0 < a.alpha <= 1):
         _fail("anomaly.alpha", a.alpha, "the ratio's exponent, in (0, 1]")
+    if not (math.isfinite(a.sigma) and a.sigma > 0):
+        _fail(
+            "anomaly.sigma", a.sigma, "the local self-novelty's Gaussian in pixels, > 0 and finite"
+        )
     if a.gap < 1:
         _fail(
             "anomaly.gap", a.gap, "frames between a memory row and the rows it is compared to: >= 1"

@@ -26,7 +26,9 @@ MINING = ("other_places", "farthest")
 SCORERS = ("svm", "memory", "fused")  # anomaly.scorer: the change scorers
 SCOPES = ("place", "neighbours")  # anomaly.scope: which places' memory a query searches
 PROJECTIONS = ("none", "learned")
-NORMALISE = ("none", "lof", "ratio", "diff")  # anomaly.normalise: against the self-novelty
+# anomaly.normalise: against the self-novelty the place shows of itself
+NORMALISE = ("none", "lof", "ratio", "diff", "local", "both")
+PLACED = ("local", "both")  # the normalisations that read the features' keypoints
 GEOMETRY = ("none", "homography", "fundamental")  # anomaly.geometry: "seen here", not anywhere
 SELECTIONS = ("pose", "random")  # selection.name: the run's place selection
 POSE_MODES = ("frame", "mean", "keyframe")  # placechange-query's pose prior

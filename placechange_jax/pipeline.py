@@ -44,6 +44,7 @@ from placechange_jax.features import (
     n_workers,
 )
 from placechange_jax.features.store import cache_key
+from placechange_jax.names import PLACED
 from placechange_jax.outputs.provenance import provenance
 from placechange_jax.outputs.writers import print_summary, write_queries_csv
 from placechange_jax.places import PlaceTable, make_places
@@ -363,7 +364,7 @@ def build_place_memory(cfg: Config, inputs: Inputs, feats: Features, places: Pla
         sift.descriptors, sift.offsets, places.of_frame, places.table.n_places,
         coreset=a.coreset, scaling=cfg.classifier.scaling, max_bytes=cfg.compute.max_bytes,
         # what the options read, only when they do: rows' keypoints (geometry), self-novelty
-        keypoints=None if a.geometry == "none" else sift.keypoints,
+        keypoints=sift.keypoints if a.geometry != "none" or a.normalise in PLACED else None,
         gap=None if a.normalise == "none" else a.gap, k=a.k,
     )  # fmt: skip
     if a.projection == "none":

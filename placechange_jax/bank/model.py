@@ -102,13 +102,14 @@ class Bank(NamedTuple):
 
 def scorer_entry(manifest: dict) -> dict:
     """The bank's change scorer (``anomaly.scorer``, ``k``, ``scope``, ``coreset``,
-    ``normalise``, ``gap``, ``eps``, ``alpha``, ``geometry``, ``radius``): the one place where an
-    older bank's missing keys get their values. Banks written before the memory existed score
-    with the anomaly predictor, before the self-novelty and the geometry existed with the plain
-    distance (``normalise=none``, ``geometry=none``; their numbers: the config's)."""
+    ``normalise``, ``gap``, ``eps``, ``alpha``, ``sigma``, ``geometry``, ``radius``): the one
+    place where an older bank's missing keys get their values. Banks written before the memory
+    existed score with the anomaly predictor, before the self-novelty and the geometry existed
+    with the plain distance (``normalise=none``, ``geometry=none``, alpha 1; the other numbers:
+    the config's)."""
     a = AnomalyConfig
     return {"scorer": "svm", "k": 1, "scope": "place", "coreset": 1.0, "normalise": "none",
-            "gap": a.gap, "eps": a.eps, "alpha": a.alpha, "geometry": "none",
+            "gap": a.gap, "eps": a.eps, "alpha": 1.0, "sigma": a.sigma, "geometry": "none",
             "radius": a.radius, "geometry_weight": a.geometry_weight,
             **manifest.get("anomaly", {})}  # fmt: skip
 
@@ -358,6 +359,7 @@ def from_run(
             "gap": a.gap,
             "eps": a.eps,
             "alpha": a.alpha,
+            "sigma": a.sigma,
             "geometry": a.geometry,
             "radius": a.radius,
             "geometry_weight": a.geometry_weight,

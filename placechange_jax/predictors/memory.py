@@ -32,6 +32,7 @@ from placechange_jax.errors import BankError
 from placechange_jax.names import NORMALISE, SCOPES
 from placechange_jax.ops.memory import kcenter_batch, knn_distances
 from placechange_jax.ops.novelty import knn_pairs
+from placechange_jax.ops.spatial import grid_shape, local_novelty
 from placechange_jax.predictors.projection import project
 from placechange_jax.predictors.scaling import scale_descriptors
 from placechange_jax.predictors.sets import rows_by_place
@@ -437,6 +438,8 @@ def memory_scores(
     normalise: str = "none",
     eps: float = 0.05,
     alpha: float = 1.0,
+    kp=None,
+    sigma: float = 32.0,
 ) -> np.ndarray:
     """Each query feature's distance to its ``k`` nearest memory rows, as is or normalised by
     those rows' own novelty -> (Q, F) float32.
@@ -450,7 +453,13 @@ def memory_scores(
     * ``diff``: ``d − s*``;
     * ``lof``: LOF (Breunig et al. 2000) with ``s_o`` as ``o``'s k-distance: the query's mean
       reachability distance ``mean_o max(s_o, d(q, o))`` times the rows' mean local
-      reachability density ``mean_o 1 / (r_o + eps)``.
+      reachability density ``mean_o 1 / (r_o + eps)``;
+    * ``local``: ``d / (u(p) + eps) ** alpha``, ``u(p)`` the self-novelty of the rows the query
+      searches *where the feature stands* in the image (a Gaussian of ``sigma`` px over the
+      rows' keypoints; :func:`placechange_jax.ops.spatial.local_novelty`): a leaf lands where
+      the map's own rows were leaves, a new object where the map showed a steady wall;
+    * ``both``: ``d / ((s* + eps) (u(p) + eps)) ** (alpha / 2)``, the geometric mean of the
+      two: unstable as a descriptor *and* where it stands.
 
     Args:
       memory: every place's memory (``normalise != none``: with its self-novelty).
@@ -465,7 +474,9 @@ def memory_scores(
       m_chunk: memory rows per kernel step.
       normalise: ``none | ratio | diff | lof`` (``anomaly.normalise``).
       eps: added to the denominators of ``ratio`` and ``lof`` (distances of unit-norm rows).
-      alpha: the exponent of ``ratio``'s denominator.
+      alpha: the exponent of ``ratio``'s and ``local``'s denominator.
+      kp: (Q, F, 2+) the features' keypoints (pixels, x, y first); ``local`` reads them.
+      sigma: ``local``'s Gaussian in pixels (``anomaly.sigma``).
 
     Returns:
       (Q, F) float32 scores, higher = more novel here; +inf for a feature whose query has no
@@ -500,10 +511,34 @@ def memory_scores(
             jnp.asarray(valid))  # fmt: skip
     if normalise == "none":
         return np.asarray(knn_distances(*args, k=int(k), m_chunk=m_chunk))
+    if normalise == "local":  # no neighbour's own novelty: the plain distance over u(p)
+        d = knn_distances(*args, k=int(k), m_chunk=m_chunk)
+        u = _local_novelty(local, kp, mask, idx, valid, sigma)
+        out = jnp.where(jnp.asarray(mask), d / (u + eps) ** alpha, 0.0)
+        return np.asarray(out, np.float32)
     dist, near = knn_pairs(*args, k=int(k), m_chunk=m_chunk)
+    u = _local_novelty(local, kp, mask, idx, valid, sigma) if normalise == "both" else None
     out = normalised(dist, near, jnp.asarray(local.novelty), jnp.asarray(local.reach),
-                     jnp.asarray(mask), normalise=normalise, eps=eps, alpha=alpha)  # fmt: skip
+                     jnp.asarray(mask), normalise=normalise, eps=eps, alpha=alpha, local=u)  # fmt: skip
     return np.asarray(out)
+
+
+def _local_novelty(local: PlaceMemory, kp, mask, idx, valid, sigma: float) -> jax.Array:
+    """``anomaly.normalise=local``'s ``u(p)`` of every query feature, cells of ``sigma / 2``."""
+    if kp is None:
+        raise ValueError("anomaly.normalise=local needs the query features' keypoints (kp=)")
+    if local.keypoints is None:
+        raise BankError(
+            "anomaly.normalise=local needs each memory row's keypoint, which this place memory "
+            "lacks (a bank built with another anomaly.normalise): retrain the bank with "
+            "anomaly.normalise=local, or choose another"
+        )
+    q_kp = np.asarray(kp, np.float32)[..., :2]
+    cell = float(sigma) / 2
+    shape = grid_shape(q_kp, local.keypoints, cell=cell)
+    return local_novelty(jnp.asarray(q_kp), jnp.asarray(mask), jnp.asarray(local.keypoints[:, :2]),
+                         jnp.asarray(local.novelty), jnp.asarray(idx), jnp.asarray(valid),
+                         cell=cell, shape=shape, sigma=float(sigma))  # fmt: skip
 
 
 def _rows_of_queries(local: PlaceMemory, needed, groups, m_chunk):
@@ -523,7 +558,7 @@ def _rows_of_queries(local: PlaceMemory, needed, groups, m_chunk):
 
 
 @functools.partial(jax.jit, static_argnames=("normalise",))
-def normalised(dist, near, novelty, reach, mask, *, normalise: str, eps, alpha=1.0):
+def normalised(dist, near, novelty, reach, mask, *, normalise: str, eps, alpha=1.0, local=None):
     """The normalised scores of :func:`memory_scores` from the k nearest (distance, row) pairs.
 
     Args:
@@ -531,8 +566,9 @@ def normalised(dist, near, novelty, reach, mask, *, normalise: str, eps, alpha=1
       near: (Q, F, k) int32 their rows (−1: none).
       novelty, reach: (R,) the rows' self-novelty and reach.
       mask: (Q, F) bool real features.
-      normalise: ``ratio | diff | lof`` (static).
+      normalise: ``ratio | diff | lof | both`` (static).
       eps, alpha: as in :func:`memory_scores`.
+      local: (Q, F) ``both``'s local self-novelty ``u(p)`` (:func:`_local_novelty`).
 
     Returns:
       (Q, F) float32: +inf where a real feature has no row, 0 where padded.
@@ -547,6 +583,8 @@ def normalised(dist, near, novelty, reach, mask, *, normalise: str, eps, alpha=1
     s = novelty[row]  # (Q, F, k) the neighbours' self-novelty
     if normalise == "ratio":
         out = mean(dist) / (mean(s) + eps) ** alpha
+    elif normalise == "both":
+        out = mean(dist) / ((mean(s) + eps) * (local + eps)) ** (alpha / 2)
     elif normalise == "diff":
         out = mean(dist) - mean(s)
     else:  # lof: reach-dist_k(q, o) = max(k-distance(o), d(q, o)), k-distance(o) := s_o

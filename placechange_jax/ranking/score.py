@@ -43,6 +43,7 @@ class Scorer(NamedTuple):
     eps: float = 0.05
     alpha: float = 1.0
     geometry_weight: float = 1.0
+    sigma: float = 32.0
 
     @classmethod
     def of(cls, settings: Any) -> Scorer:
@@ -51,7 +52,7 @@ class Scorer(NamedTuple):
         get = settings.__getitem__ if isinstance(settings, dict) else settings.__getattribute__
         return cls(get("scorer"), int(get("k")), get("scope"), get("normalise"),
                    get("geometry"), float(get("radius")), float(get("eps")),
-                   float(get("alpha")), float(get("geometry_weight")))  # fmt: skip
+                   float(get("alpha")), float(get("geometry_weight")), float(get("sigma")))  # fmt: skip
 
     @property
     def uses_memory(self) -> bool:
@@ -142,7 +143,8 @@ def anomaly_scores(
         learned = score_queries(family, bank, x, place, shard=shard)
     if scorer.uses_memory:
         check_k(scorer, memory, place)
-        extra = {"normalise": scorer.normalise, "eps": scorer.eps, "alpha": scorer.alpha}
+        extra = dict(normalise=scorer.normalise, eps=scorer.eps, alpha=scorer.alpha, kp=kp,
+                     sigma=scorer.sigma)  # fmt: skip
         if scorer.geometry == "none":
             remembered = memory_scores(memory, x, mask, place, k=scorer.k, scope=scorer.scope,
                                        scaling=scaling, source=source, **extra)  # fmt: skip

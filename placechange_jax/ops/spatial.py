@@ -1,0 +1,85 @@
+"""How novel a place shows itself *where* a query feature stands: a smoothed map over the image.
+
+A memory row's self-novelty says how unstable its own descriptor was across the place's frames
+(foliage, glare, people: high; walls, kerbs, signs: low). :func:`local_novelty` turns the rows a
+query searches into a map over the image plane: the rows' self-novelty binned in cells of
+``cell`` px, both the sums and the counts blurred with the same Gaussian (``sigma`` px, on the
+cell centres), their ratio read at each query feature's cell, shrunk towards the rows' mean by a
+prior of ``prior`` pseudo-rows:
+
+    u(p) = (Σ_j g(c(p) − c(j)) s_j + prior · s̄) / (Σ_j g(c(p) − c(j)) + prior),
+    g(Δ) = exp(−|Δ|² / (2 sigma²)),
+
+``c(·)`` the centre of a point's cell, ``s̄`` the mean self-novelty of the query's rows. The
+blur is separable, two small matrix products per query; no (features × rows) array is formed.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["local_novelty", "grid_shape"]
+
+_F32 = jnp.float32
+
+
+def grid_shape(*keypoints, cell: float, multiple: int = 8) -> tuple[int, int]:
+    """(rows, cols) of cells covering every keypoint (x, y first), rounded up to ``multiple``
+    so that image sizes of one camera share a compiled shape."""
+    top = [np.max(np.asarray(k)[..., :2].reshape(-1, 2), axis=0) for k in keypoints if np.size(k)]
+    x_max, y_max = np.max(top, axis=0) if top else (0.0, 0.0)
+    rounded = (-(-(int(v // cell) + 1) // multiple) * multiple for v in (y_max, x_max))
+    return tuple(max(multiple, n) for n in rounded)  # type: ignore[return-value]
+
+
+def _blur_matrix(n: int, sigma_cells: float) -> jax.Array:
+    i = jnp.arange(n, dtype=_F32)
+    return jnp.exp(-((i[:, None] - i[None, :]) ** 2) / (2 * sigma_cells**2))
+
+
+def _cells(kp, cell: float, shape: tuple[int, int]):
+    cx = jnp.clip(jnp.floor(kp[..., 0] / cell), 0, shape[1] - 1).astype(jnp.int32)
+    cy = jnp.clip(jnp.floor(kp[..., 1] / cell), 0, shape[0] - 1).astype(jnp.int32)
+    return cy * shape[1] + cx
+
+
+@functools.partial(jax.jit, static_argnames=("cell", "shape", "sigma", "prior"))
+def local_novelty(q_kp, mask, rows_kp, novelty, idx, valid, *, cell: float,
+                  shape: tuple[int, int], sigma: float, prior: float = 1.0):  # fmt: skip
+    """Each query feature's local self-novelty ``u(p)`` (see the module docstring).
+
+    Args:
+      q_kp: (Q, F, 2) the query features' keypoints (x, y pixels).
+      mask: (Q, F) bool real features.
+      rows_kp: (R, 2) every memory row's keypoint (x, y pixels in its map frame).
+      novelty: (R,) float32 the rows' self-novelty.
+      idx: (Q, M) int32 the rows each query searches; valid: (Q, M) bool their mask.
+      cell: cell size in pixels (static).
+      shape: (rows, cols) of the grid (static; :func:`grid_shape`).
+      sigma: the Gaussian's standard deviation in pixels (static).
+      prior: pseudo-rows of the query's mean self-novelty added to every cell (static, > 0).
+
+    Returns:
+      (Q, F) float32 ``u``; 0 where padded. A query with no valid row gets 0 everywhere.
+    """
+    b_h = _blur_matrix(shape[0], sigma / cell)
+    b_w = _blur_matrix(shape[1], sigma / cell)
+    where = _cells(rows_kp, cell, shape)  # (R,)
+
+    def one(a):
+        qkp, qm, r, v = a
+        s = jnp.where(v, novelty[r], 0.0)
+        w = v.astype(_F32)
+        at = where[r]
+        sums = jnp.zeros(shape[0] * shape[1], _F32).at[at].add(s).reshape(shape)
+        counts = jnp.zeros(shape[0] * shape[1], _F32).at[at].add(w).reshape(shape)
+        sums, counts = (b_h @ g @ b_w.T for g in (sums, counts))
+        mean = s.sum() / jnp.maximum(w.sum(), 1.0)
+        u = (sums.reshape(-1) + prior * mean) / (counts.reshape(-1) + prior)
+        return jnp.where(qm, u[_cells(qkp, cell, shape)], 0.0)
+
+    return jax.lax.map(one, (q_kp.astype(_F32), mask, idx, valid))

@@ -1,0 +1,125 @@
+"""anomaly.normalise=local: the local self-novelty map against a plain NumPy loop, and the
+memory scores that divide by it."""
+
+import numpy as np
+import pytest
+
+from placechange_jax.ops.spatial import grid_shape, local_novelty
+from placechange_jax.predictors.memory import build_memory, memory_scores
+from placechange_jax.predictors.scaling import scale_descriptors
+
+
+def reference(q_kp, mask, rows_kp, novelty, idx, valid, cell, shape, sigma, prior=1.0):
+    """u(p) by the definition: a Gaussian over cell centres, one row at a time."""
+    out = np.zeros(mask.shape, np.float64)
+    for i in range(mask.shape[0]):
+        rows = idx[i][valid[i]]
+        mean = novelty[rows].mean() if len(rows) else 0.0
+
+        def centre(p):
+            cx = np.clip(np.floor(p[0] / cell), 0, shape[1] - 1)
+            cy = np.clip(np.floor(p[1] / cell), 0, shape[0] - 1)
+            return np.array([cx, cy]) * cell
+
+        for f in np.flatnonzero(mask[i]):
+            c = centre(q_kp[i, f])
+            g = np.array([np.exp(-np.sum((c - centre(rows_kp[j])) ** 2) / (2 * sigma**2))
+                          for j in rows])  # fmt: skip
+            s = novelty[rows]
+            out[i, f] = ((g * s).sum() + prior * mean) / (g.sum() + prior)
+    return out
+
+
+def test_local_novelty_matches_the_definition():
+    rng = np.random.default_rng(0)
+    q, f, r, m = 3, 40, 120, 64
+    q_kp = rng.uniform(0, 200, (q, f, 2)).astype(np.float32)
+    rows_kp = rng.uniform(0, 200, (r, 2)).astype(np.float32)
+    novelty = rng.uniform(0.1, 0.6, r).astype(np.float32)
+    mask = rng.random((q, f)) < 0.8
+    idx = np.stack([rng.permutation(r)[:m] for _ in range(q)]).astype(np.int32)
+    valid = np.ones((q, m), bool)
+    valid[1, 40:] = False
+    valid[2] = False  # no row at all: u = 0 (the prior's mean is 0)
+    cell, sigma = 8.0, 16.0
+    shape = grid_shape(q_kp, rows_kp, cell=cell)
+    assert shape[0] * cell > 200 and shape[1] * cell > 200
+    got = np.asarray(local_novelty(q_kp, mask, rows_kp, novelty, idx, valid, cell=cell,
+                                   shape=shape, sigma=sigma))  # fmt: skip
+    want = reference(q_kp, mask, rows_kp, novelty, idx, valid, cell, shape, sigma)
+    np.testing.assert_allclose(got, want, rtol=2e-5, atol=1e-6)
+    assert np.all(got[~mask] == 0)
+
+
+def test_local_scores_divide_the_distance_where_the_map_was_unstable():
+    """Two frames of one place: the left half's rows are unstable (each frame's leaves differ),
+    the right half's stable. A query feature equally far from the memory on either side scores
+    higher on the stable side; the plain distance scores them alike."""
+    rng = np.random.default_rng(1)
+    d = 128
+    stable = rng.integers(0, 120, (20, d))
+    frames = []
+    for _ in range(2):
+        leaves = rng.integers(0, 255, (20, d))
+        frames.append(np.concatenate([leaves, stable]))
+    desc = np.concatenate(frames).astype(np.uint8)
+    xy = np.concatenate([rng.uniform(0, 60, (20, 2)), rng.uniform(140, 200, (20, 2))])
+    kps = np.zeros((80, 5), np.float32)
+    kps[:, :2] = np.concatenate([xy, xy])
+    offsets = np.array([0, 40, 80])
+    memory = build_memory(desc, offsets, np.array([0, 0]), 1, keypoints=kps, gap=1)
+    assert memory.novelty[:20].mean() > 2 * memory.novelty[20:40].mean()
+    new = rng.integers(0, 255, (1, d)).astype(np.uint8)
+    x = scale_descriptors(np.concatenate([new, new])[None], "l2").astype(np.float32)
+    mask = np.ones((1, 2), bool)
+    q_kp = np.array([[[30.0, 30.0], [170.0, 170.0]]], np.float32)
+    plain = memory_scores(memory, x, mask, np.array([0]))
+    assert plain[0, 0] == plain[0, 1]
+    local = memory_scores(memory, x, mask, np.array([0]), normalise="local", kp=q_kp, sigma=16.0)
+    assert local[0, 1] > 1.5 * local[0, 0]
+
+
+def test_local_needs_keypoints():
+    desc = np.zeros((4, 128), np.uint8)
+    memory = build_memory(desc, np.array([0, 2, 4]), np.array([0, 0]), 1, gap=1)
+    x = np.zeros((1, 1, 128), np.float32)
+    with pytest.raises(Exception, match="keypoint"):
+        memory_scores(memory, x, np.ones((1, 1), bool), np.array([0]), normalise="local",
+                      kp=np.zeros((1, 1, 2), np.float32))  # fmt: skip
+
+
+def test_both_is_the_geometric_mean_of_the_two_self_novelties():
+    """``both`` against a NumPy loop: nearest row by brute force, its self-novelty, u(p) by the
+    definition."""
+    rng = np.random.default_rng(2)
+    n_frames, per_frame, d = 6, 30, 128
+    desc = rng.integers(0, 255, (n_frames * per_frame, d)).astype(np.uint8)
+    kps = np.zeros((len(desc), 5), np.float32)
+    kps[:, :2] = rng.uniform(0, 120, (len(desc), 2))
+    offsets = np.arange(0, len(desc) + 1, per_frame)
+    place_of_frame = np.array([0, 0, 0, 1, 1, 1])
+    memory = build_memory(desc, offsets, place_of_frame, 2, keypoints=kps, gap=1)
+    q = rng.integers(0, 255, (2, 25, d)).astype(np.uint8)
+    x = scale_descriptors(q.reshape(-1, d), "l2").reshape(q.shape).astype(np.float32)
+    mask = np.ones((2, 25), bool)
+    mask[1, 20:] = False
+    x[~mask] = 0
+    q_kp = rng.uniform(0, 120, (2, 25, 2)).astype(np.float32)
+    place = np.array([0, 1])
+    eps, alpha, sigma = 0.05, 0.8, 24.0
+    got = memory_scores(memory, x, mask, place, normalise="both", kp=q_kp, sigma=sigma,
+                        eps=eps, alpha=alpha)  # fmt: skip
+    rows = scale_descriptors(memory.rows, "l2").astype(np.float64)
+    cell = sigma / 2
+    shape = grid_shape(q_kp, memory.keypoints, cell=cell)
+    for i, p in enumerate(place):
+        lo, hi = memory.offsets[p], memory.offsets[p + 1]
+        idx = np.arange(lo, hi)[None]
+        u = reference(q_kp[i : i + 1], mask[i : i + 1], memory.keypoints[:, :2], memory.novelty,
+                      idx, np.ones_like(idx, bool), cell, shape, sigma)[0]  # fmt: skip
+        for f in np.flatnonzero(mask[i]):
+            dist = np.linalg.norm(rows[lo:hi] - x[i, f], axis=1)
+            j = lo + int(np.argmin(dist))
+            want = dist.min() / ((memory.novelty[j] + eps) * (u[f] + eps)) ** (alpha / 2)
+            np.testing.assert_allclose(got[i, f], want, rtol=1e-4)
+    assert np.all(got[~mask] == 0)
