@@ -220,6 +220,28 @@ def test_self_novelty_vs_brute_force(k, gap):
         self_novelty(x, frame, offsets, gap=0)
 
 
+@pytest.mark.parametrize("gap", [1, 3])
+def test_far_nearest_equals_the_grouped_kernel_bit_for_bit(gap):
+    """k = 1's whole-place blocks (ops.novelty.far_nearest) against the per-(place, frame)
+    knn_pairs path it replaced: the same distances to the bit, the same rows, ties included
+    (duplicated rows go to the lowest index), a one-row place and a one-frame place."""
+    from placechange_jax.predictors.memory import _far_nearest_by_place, far_groups, pairs_by_group
+
+    rng = np.random.default_rng(5)
+    r = 1300
+    x = rng.integers(0, 30, (r, 128)).astype(np.float32)
+    x[400], x[10] = x[900], x[12]  # exact ties across and within places
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    offsets = np.array([0, 700, 701, 760, r])
+    frame = np.sort(rng.integers(0, 25, r))
+    frame[701:760] = 30  # one frame only: no far row
+    want_d, want_i = pairs_by_group(x, *far_groups(frame, offsets, gap), 1)
+    got_d, got_i = _far_nearest_by_place(x, frame.astype(np.int32), offsets, gap, chunk=128)
+    np.testing.assert_array_equal(got_d, want_d)
+    np.testing.assert_array_equal(got_i, want_i)
+    assert np.isinf(got_d[701:760]).all() and (got_i[701:760] == -1).all()
+
+
 @pytest.mark.parametrize("coreset", [1.0, 0.5])
 def test_build_memory_carries_frames_keypoints_and_novelty(coreset):
     """Each kept row keeps its frame, keypoint and self-novelty against the place's full rows."""

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 
 from .memory import check_knn_inputs, chunk_rows
 
-__all__ = ["knn_pairs"]
+__all__ = ["far_nearest", "knn_pairs"]
 
 _F32 = jnp.float32
 
@@ -124,3 +124,45 @@ def _knn_pairs(
 
 
 knn_pairs = jax.jit(_knn_pairs, static_argnames=("k", "m_chunk", "batch_size"))
+
+
+def _far_nearest(x, frame, valid, *, gap: int, chunk: int):
+    """Each row's nearest row of the same place at least ``gap`` frames away (k = 1).
+
+    One place's rows, padded: the (R, R) squared distances in (chunk, R) blocks of one matrix
+    product each, the rows of near frames and the padding masked out, a running min with the
+    first column holding it (the lowest row: :func:`knn_pairs`' tie rule, its formula
+    ``|q|² + (|m|² − 2 q·m)``).
+
+    Args:
+      x: (R, D) float32 rows of one place (scaled), R a multiple of ``chunk``.
+      frame: (R,) int32 each row's frame.
+      valid: (R,) bool real rows.
+      gap: frames between a row and the rows it is compared with (static, >= 1).
+      chunk: rows per block (static).
+
+    Returns:
+      (R,) float32 distances (+inf: no far row) and (R,) int32 rows (−1: none).
+    """
+    r = x.shape[0]
+    nm = jnp.where(valid, (x * x).sum(1), jnp.inf)  # padded rows never win
+    iota = jnp.arange(r, dtype=jnp.int32)
+
+    def block(a):
+        xc, fc = a  # (chunk, D), (chunk,)
+        s = nm[None, :] + (-2.0 * xc) @ x.T  # (chunk, R) = |m|² − 2 q·m
+        far = jnp.abs(fc[:, None] - frame[None, :]) >= gap
+        s = jnp.where(far, s, jnp.inf)
+        v = s.min(1)
+        j = jnp.where(s == v[:, None], iota[None, :], r).min(1)
+        return v, j
+
+    xs = (x.reshape(-1, chunk, x.shape[1]), frame.reshape(-1, chunk))
+    v, j = jax.lax.map(block, xs)
+    v, j = v.reshape(-1), j.reshape(-1)
+    found = jnp.isfinite(v) & valid
+    d = jnp.sqrt(jnp.maximum((x * x).sum(1) + jnp.where(found, v, 0.0), 0.0))
+    return jnp.where(found, d, jnp.inf), jnp.where(found, j, -1)
+
+
+far_nearest = jax.jit(_far_nearest, static_argnames=("gap", "chunk"))

@@ -31,7 +31,7 @@ import numpy as np
 from placechange_jax.errors import BankError
 from placechange_jax.names import NORMALISE, SCOPES
 from placechange_jax.ops.memory import kcenter_batch, knn_distances
-from placechange_jax.ops.novelty import knn_pairs
+from placechange_jax.ops.novelty import far_nearest, knn_pairs
 from placechange_jax.ops.spatial import grid_shape, local_novelty
 from placechange_jax.predictors.projection import project
 from placechange_jax.predictors.scaling import scale_descriptors
@@ -278,9 +278,36 @@ def _raw_novelty(x, frame, offsets, k, gap, m_chunk, max_bytes):
     """:func:`self_novelty` before the fallbacks: NaN where a row has no far row."""
     if gap < 1:
         raise ValueError(f"anomaly.gap={gap}: frames between a row and its far rows, >= 1")
+    if k == 1:  # each place's (rows × rows) distances in blocks: the matmul rate
+        dist, idx = _far_nearest_by_place(x, np.asarray(frame), np.asarray(offsets), gap)
+        return novelty_from_pairs(dist, idx, offsets, fill=False)
     queries, far = far_groups(np.asarray(frame, np.int64), np.asarray(offsets, np.int64), gap)
     dist, idx = pairs_by_group(x, queries, far, k, m_chunk, max_bytes)
     return novelty_from_pairs(dist, idx, offsets, fill=False)
+
+
+def _far_nearest_by_place(x, frame, offsets, gap: int, chunk: int = 512):
+    """(R, 1) distances and indices of each row's nearest far row (:func:`far_nearest`), one
+    place at a time, padded to a few bucketed sizes (one compile each)."""
+    r = x.shape[0]
+    dist = np.full((r, 1), np.inf, np.float32)
+    idx = np.full((r, 1), -1, np.int64)
+    for p in range(len(offsets) - 1):
+        lo, hi = int(offsets[p]), int(offsets[p + 1])
+        if hi == lo:
+            continue
+        n = _bucket(hi - lo, chunk)
+        xp = np.zeros((n, x.shape[1]), np.float32)
+        xp[: hi - lo] = x[lo:hi]
+        fp = np.zeros(n, np.int32)
+        fp[: hi - lo] = frame[lo:hi]
+        valid = np.arange(n) < hi - lo
+        d, j = far_nearest(jnp.asarray(xp), jnp.asarray(fp), jnp.asarray(valid), gap=int(gap),
+                           chunk=chunk)  # fmt: skip
+        d, j = np.asarray(d)[: hi - lo], np.asarray(j)[: hi - lo]
+        dist[lo:hi, 0] = d
+        idx[lo:hi, 0] = np.where(j >= 0, j + lo, -1)
+    return dist, idx
 
 
 def novelty_from_pairs(dist, idx, offsets, *, fill: bool = True) -> tuple[np.ndarray, np.ndarray]:
