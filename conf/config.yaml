@@ -5,7 +5,7 @@ defaults:
   - features: default
   - upd: baseline  # chosen on the validation cities (README, "The nuisance stage")
   - nuisance: "on"
-  - anomaly: memory  # chosen on the validation cities and TSUNAMI 0-49 (README, "The place memory")
+  - anomaly: memory_local  # chosen on validation: cities 100-104, TSUNAMI 0-49, Gardens Point 0-99 (docs/results.md)
   - classifier: linear_svm
   - selection: pose
   - paths: default

@@ -214,14 +214,15 @@ class AnomalyConfig:
     # frames away; lof = LOF's reachability ratio over the k nearest rows | ratio = distance over
     # the nearest rows' self-novelty | diff = distance less it | local = distance over the rows'
     # self-novelty where the feature stands in the image (a Gaussian of `sigma` px) | both = over
-    # the geometric mean of ratio's and local's (docs/design.md §7)
-    normalise: str = "none"
+    # the geometric mean of ratio's and local's (docs/design.md §7); local chosen on validation
+    # (docs/results.md, "Issue 30"), the default scorer's (conf/anomaly/memory_local.yaml)
+    normalise: str = "local"
     gap: int = 1  # chosen on validation city 100 (docs/notes/self-novelty.md: 1 > 2 > 5)
     # ratio: distance / (s* + eps) ** alpha (alpha < 1 keeps part of the distance's own scale);
     # lof: eps in the reachability density's denominator
     eps: float = 0.05
-    alpha: float = 1.0
-    sigma: float = 32.0  # local / both: pixels
+    alpha: float = 0.5
+    sigma: float = 64.0  # local / both: pixels
     # memory: none | homography | fundamental — only map rows whose keypoint the query's model to
     # its reference frame maps within `radius` px of the feature count as "seen here"
     geometry: str = "none"

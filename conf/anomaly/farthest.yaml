@@ -1,4 +1,4 @@
-# The SVM anomaly predictor (not the default scorer: that is the place memory, anomaly=memory),
+# The SVM anomaly predictor (not the default scorer: that is the place memory, anomaly=memory_local),
 # its anomalies (positives) mined as: for each normal feature, the farthest feature of the rest
 # of the map (L2).
 scorer: svm

@@ -1,4 +1,4 @@
-# The SVM anomaly predictor (not the default scorer: that is the place memory, anomaly=memory),
+# The SVM anomaly predictor (not the default scorer: that is the place memory, anomaly=memory_local),
 # its anomalies (positives) mined as: a seeded sample of the other places' features (revisits
 # of the place left out).
 scorer: svm
