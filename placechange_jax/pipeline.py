@@ -50,7 +50,12 @@ from placechange_jax.outputs.writers import print_summary, write_queries_csv
 from placechange_jax.places import PlaceTable, make_places
 from placechange_jax.predictors import sets as S
 from placechange_jax.predictors.families import ClassifierFamily, family_from
-from placechange_jax.predictors.memory import PlaceMemory, build_memory, with_self_novelty
+from placechange_jax.predictors.memory import (
+    PlaceMemory,
+    build_memory,
+    full_self_novelty,
+    with_self_novelty,
+)
 from placechange_jax.predictors.projection import match_pairs, train_projection
 from placechange_jax.predictors.train import (
     train_sets,
@@ -116,6 +121,37 @@ def make_family(cfg: ClassifierConfig, family: str | None = None) -> ClassifierF
         return family_from(name, loss=cfg.loss, hidden=cfg.hidden)
     except ValueError as err:
         raise ConfigError(f"classifier.{err}") from err
+
+
+def cached_self_novelty(
+    seq: Sequence, sift: SiftFeatures, places: Places, cfg: Config
+) -> tuple[np.ndarray, np.ndarray]:
+    """Every map row's self-novelty and reach (:func:`~placechange_jax.predictors.memory.
+    full_self_novelty`), cached beside the features: a function of the SIFT arrays, the places,
+    the scaling, ``anomaly.gap`` and ``anomaly.k`` alone, so a sweep over the nuisance rule,
+    ``anomaly.sigma`` / ``alpha`` / ``normalise`` or the coreset measures it once."""
+    a = cfg.anomaly
+    placed = hashlib.sha256(np.asarray(places.of_frame, np.int64).tobytes()).hexdigest()[:16]
+    spec = {"sift": dataclasses.asdict(cfg.features.sift), "scaling": cfg.classifier.scaling,
+            "gap": a.gap, "k": a.k, "places": placed}  # fmt: skip
+    name = f"novelty-{cache_key(seq, 'self_novelty', spec, sift.extractor)}.npz"
+    path = Path(cfg.paths.cache_dir) / name
+    n_rows = int(sum(len(r) for r in S.rows_by_place(np.asarray(sift.offsets), places.of_frame,
+                                                     places.table.n_places)))  # fmt: skip
+    if path.is_file():
+        try:
+            with np.load(path) as z:
+                out = (z["novelty"], z["reach"])
+            if all(v.shape == (n_rows,) and v.dtype == np.float32 for v in out):
+                return out
+        except (OSError, ValueError, KeyError):
+            pass  # a damaged entry is measured again and replaced
+    out = full_self_novelty(sift.descriptors, sift.offsets, places.of_frame, places.table.n_places,
+                            scaling=cfg.classifier.scaling, gap=a.gap, k=a.k,
+                            max_bytes=cfg.compute.max_bytes)  # fmt: skip
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(path, lambda f: np.savez(f, novelty=out[0], reach=out[1]))
+    return out
 
 
 # ----------------------------------------------------------------------------- stages
@@ -360,12 +396,16 @@ def build_place_memory(cfg: Config, inputs: Inputs, feats: Features, places: Pla
     the learned metric trained on the map's successive-frame matches
     (``anomaly.projection=learned``)."""
     sift, a = feats.sift, cfg.anomaly
+    # the map rows' self-novelty, cached beside the features (the learned metric measures it
+    # after training, below)
+    novel = a.normalise != "none" and a.projection == "none"
     memory = build_memory(
         sift.descriptors, sift.offsets, places.of_frame, places.table.n_places,
         coreset=a.coreset, scaling=cfg.classifier.scaling, max_bytes=cfg.compute.max_bytes,
         # what the options read, only when they do: rows' keypoints (geometry), self-novelty
         keypoints=sift.keypoints if a.geometry != "none" or a.normalise in PLACED else None,
         gap=None if a.normalise == "none" else a.gap, k=a.k,
+        full_novelty=cached_self_novelty(inputs.seq, sift, places, cfg) if novel else None,
     )  # fmt: skip
     if a.projection == "none":
         return memory

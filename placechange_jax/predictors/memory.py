@@ -44,6 +44,7 @@ __all__ = [
     "PlaceMemory",
     "build_memory",
     "coreset_size",
+    "full_self_novelty",
     "far_groups",
     "memory_scores",
     "normalised",
@@ -149,6 +150,7 @@ def build_memory(
     keypoints: np.ndarray | None = None,
     gap: int | None = None,
     k: int = 1,
+    full_novelty: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> PlaceMemory:
     """Every place's memory from its map frames' SIFT rows (CSR ``descriptors``/``offsets``).
 
@@ -163,6 +165,8 @@ def build_memory(
     neighbours, frames at least ``gap`` away), measured in the scaled descriptors against the
     place's *full* rows, also under a coreset: a kept row is as novel as the map showed it, not
     as the thinned memory would make it look. With neither, the memory is today's, bit for bit.
+    ``full_novelty`` is :func:`full_self_novelty`'s result for these arguments, where a caller
+    has it already (the pipeline caches it beside the features).
     """
     per_place = rows_by_place(np.asarray(offsets), np.asarray(place_of_frame), n_places)
     full = per_place
@@ -180,6 +184,35 @@ def build_memory(
         memory = memory._replace(keypoints=np.asarray(keypoints[rows], np.float32))
     if gap is None:
         return memory
+    if full_novelty is None:
+        full_novelty = _full_novelty(descriptors, offsets, full, scaling, gap, k, max_bytes)
+    novelty, reach = full_novelty
+    full_offsets = np.concatenate([[0], np.cumsum([len(r) for r in full])]).astype(np.int64)
+    # each kept row's position among its place's full rows (both ascending within a place)
+    at = [full_offsets[p] + np.searchsorted(full[p], per_place[p]) for p in range(n_places)]
+    at = np.concatenate(at) if at else np.zeros(0, np.int64)
+    return memory._replace(novelty=novelty[at], reach=reach[at], gap=int(gap), novelty_k=int(k))
+
+
+def full_self_novelty(
+    descriptors: np.ndarray,
+    offsets: np.ndarray,
+    place_of_frame: np.ndarray,
+    n_places: int,
+    *,
+    scaling: str = "l2",
+    gap: int = 1,
+    k: int = 1,
+    max_bytes: int | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`self_novelty` of every map row of every place (the full rows, before any coreset),
+    place by place in :func:`build_memory`'s order: ``(novelty, reach)``, each (R_full,) float32.
+    A function of the map alone, so a caller may cache it (``build_memory(full_novelty=)``)."""
+    per_place = rows_by_place(np.asarray(offsets), np.asarray(place_of_frame), n_places)
+    return _full_novelty(descriptors, offsets, per_place, scaling, gap, k, max_bytes)
+
+
+def _full_novelty(descriptors, offsets, full, scaling, gap, k, max_bytes):
     raw = []  # (novelty, reach) of every full row, NaN where no far row, place by place
     for group in _place_groups([len(r) for r in full], descriptors.shape[1], max_bytes):
         rows_g = np.concatenate([full[p] for p in group])
@@ -188,12 +221,8 @@ def build_memory(
         x = scale_descriptors(np.asarray(descriptors[rows_g]), scaling)  # these places only
         raw.append(_raw_novelty(x, frame_g, offsets_g, int(k), int(gap), 1024, max_bytes))
     full_offsets = np.concatenate([[0], np.cumsum([len(r) for r in full])]).astype(np.int64)
-    novelty, reach = (_fill(np.concatenate([g[j] for g in raw]) if raw else np.zeros(0),
-                            full_offsets) for j in (0, 1))  # fmt: skip
-    # each kept row's position among its place's full rows (both ascending within a place)
-    at = [full_offsets[p] + np.searchsorted(full[p], per_place[p]) for p in range(n_places)]
-    at = np.concatenate(at) if at else np.zeros(0, np.int64)
-    return memory._replace(novelty=novelty[at], reach=reach[at], gap=int(gap), novelty_k=int(k))
+    return tuple(_fill(np.concatenate([g[j] for g in raw]) if raw else np.zeros(0), full_offsets)
+                 for j in (0, 1))  # fmt: skip
 
 
 def _place_groups(sizes, dim: int, max_bytes: int | None) -> list[list[int]]:
