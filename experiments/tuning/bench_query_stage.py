@@ -91,7 +91,7 @@ def main() -> None:
         preds = ranking.Predictors(cfg.classifier.scaling, family, banks.anomaly, banks.memory,
                                    family, banks.nuisance)  # fmt: skip
         scores = tick("ranking.score (memory + nuisance)", lambda: ranking.score(
-            Scorer.of(a), preds, batch.x, batch.mask, batch.place, shard=shard))  # fmt: skip
+            Scorer.of(a), preds, batch.x, batch.mask, batch.place, kp=batch.xy, shard=shard))  # fmt: skip
         if banks.nuisance is not None:
             tick("  nuisance scores", lambda: score_queries(
                 family, banks.nuisance, batch.x, batch.place, shard=shard))  # fmt: skip
