@@ -494,31 +494,30 @@ def test_console_summary_names_the_nuisance_rule_that_ran(capsys, nuisance, trai
     assert shown in line and "Tn" not in line, line
 
 
-def test_self_novelty_is_cached_beside_the_features(stages):
+def test_self_novelty_is_cached_beside_the_features(stages, tmp_path):
     """The default memory's rows' self-novelty is measured once per map: a second build reads
     the cache (the same bits, no kernel call), another gap is another entry, and a damaged entry
     is measured again."""
     from placechange_jax.predictors import memory as M
 
-    cfg, inputs, feats, places = stages.cfg, stages.inputs, stages.feats, stages.places
+    inputs, feats, places = stages.inputs, stages.feats, stages.places
+    cfg = replace(stages.cfg, **{"paths.cache_dir": str(tmp_path / "cache")})  # an empty cache
     assert cfg.anomaly.normalise == "local"
-    first = stages.banks.memory
-    files = sorted(Path(cfg.paths.cache_dir).glob("novelty-*.npz"))
-    assert len(files) == 1
     calls = []
     real = M._full_novelty
     try:
         M._full_novelty = lambda *a, **k: calls.append(1) or real(*a, **k)
+        first = pipeline.build_place_memory(cfg, inputs, feats, places)
+        files = sorted((tmp_path / "cache").glob("novelty-*.npz"))
+        assert len(calls) == 1 and len(files) == 1
         again = pipeline.build_place_memory(cfg, inputs, feats, places)
-        assert calls == []  # read from the cache
+        assert len(calls) == 1  # read from the cache
         np.testing.assert_array_equal(again.novelty, first.novelty)
         np.testing.assert_array_equal(again.reach, first.reach)
-        plain = M.build_memory(feats.sift.descriptors, feats.sift.offsets, places.of_frame,
-                               places.table.n_places, gap=cfg.anomaly.gap, k=cfg.anomaly.k)  # fmt: skip
-        np.testing.assert_array_equal(plain.novelty, first.novelty)  # what the cache holds
+        np.testing.assert_array_equal(first.novelty, stages.banks.memory.novelty)  # the fixture's
         gap2 = replace(cfg, **{"anomaly.gap": 2})
         pipeline.build_place_memory(gap2, inputs, feats, places)
-        assert len(calls) == 2 and len(list(files[0].parent.glob("novelty-*.npz"))) == 2
+        assert len(calls) == 2 and len(list((tmp_path / "cache").glob("novelty-*.npz"))) == 2
         files[0].write_bytes(b"not an npz")
         damaged = pipeline.build_place_memory(cfg, inputs, feats, places)
         assert len(calls) == 3
