@@ -1,5 +1,6 @@
 """The method works on a synthetic city, not only its invariants: the pose prior beats random
-place selection and the default's change ranking beats chance.
+place selection, the default's change ranking beats chance, and the default's local
+self-novelty ranks better than the plain memory distance it divides (issue 23's default).
 
 The default city 0 (360 frames) under the defaults, through the pipeline's own stages; every
 selection scores the same banks and memory. Cold (city generated, SIFT extracted) about 3 min
@@ -17,13 +18,15 @@ import pytest
 from placechange_jax import pipeline as P
 from placechange_jax.config import Config, replace
 
-# Measured on city 0 (2-core VM). Today's defaults (the place memory, the soft rule at weight
-# 0.5): pose prior mean rank 19.0 over 91 queries, mean AUROC 0.731 (`placechange`, 2026-12-23).
+# Measured on city 0 (2-core VM). Today's defaults (the place memory over its local self-novelty,
+# the soft rule at weight 0.5): pose prior mean rank 16.1 over 91 queries, mean AP 0.090, mean
+# AUROC 0.747; the plain memory distance (issue 23's default) 19.0 / 0.077 / 0.731 (2026-12-24).
 # Under the earlier default (decision rule capped at 0.7): pose prior 33.69, random selection
 # 55.56 / 52.58 (seeds 0-1), AUROC 0.626 (random 0.555-0.563). Each selection's scoring ~17 s.
 RANDOM_SEEDS = (0, 1)
 POSE_OVER_RANDOM = 0.8  # the pose prior's mean rank below 80 % of random selection's (0.62 now)
-CHANCE_AUROC = 0.52  # above chance (0.5) by a margin; 0.626 now
+CHANCE_AUROC = 0.52  # above chance (0.5) by a margin; 0.747 now
+LOCAL_OVER_PLAIN_AP = 1.05  # the local self-novelty's mean AP above 105 % of the plain's (1.17 now)
 
 
 @pytest.mark.slow
@@ -49,3 +52,8 @@ def test_the_pose_prior_beats_random_places_and_the_ranking_beats_chance(tmp_pat
     assert pose["n_queries"] >= 50
     assert pose["mean_rank"] < POSE_OVER_RANDOM * np.mean(random), (pose["mean_rank"], random)
     assert pose["mean_auroc"] > CHANCE_AUROC, pose["mean_auroc"]
+    assert cfg.anomaly.normalise == "local"
+    plain = metrics(**{"anomaly.normalise": "none"})  # the same memory, its plain distance
+    print(f"plain memory: mean rank {plain['mean_rank']:.2f}, AP {plain['mean_ap']:.4f}")
+    assert pose["mean_ap"] > LOCAL_OVER_PLAIN_AP * plain["mean_ap"], (pose, plain)
+    assert pose["mean_rank"] < plain["mean_rank"], (pose["mean_rank"], plain["mean_rank"])
