@@ -630,3 +630,30 @@ def test_versions_and_restore_work_on_a_damaged_current_version(two_versions, tm
     from placechange_jax import bank as B
 
     assert B.current_version(root) == 3 and B.load(root).n_places == B.load(root, 1).n_places
+
+
+def test_late_orbax_reads_after_a_failed_restore_print_nothing(monkeypatch, capsys):
+    """After a damaged checkpoint's restore fails, orbax's reads still in flight land in a
+    closed event loop; their ``Event loop is closed`` reports — unraisable, or through
+    ``sys.excepthook`` from a thread outside Python — are dropped, and nothing else is."""
+    import asyncio
+
+    from placechange_jax.bank import store
+
+    monkeypatch.setattr(sys, "excepthook", sys.__excepthook__)
+    monkeypatch.setattr(sys, "unraisablehook", sys.__unraisablehook__)
+    store._quiet_late_reads()
+    loop = asyncio.new_event_loop()
+    loop.close()
+    try:
+        loop.call_soon_threadsafe(lambda: None)
+    except RuntimeError as err:
+        late = err
+    tb = late.__traceback__.tb_next  # asyncio's frames only: as a callback from C sees them
+    sys.excepthook(RuntimeError, late, tb)
+    assert capsys.readouterr().err == ""
+    other = ValueError("a real error")
+    sys.excepthook(ValueError, other, None)
+    assert "a real error" in capsys.readouterr().err
+    sys.excepthook(RuntimeError, late, late.__traceback__)  # raised from our own code: shown
+    assert "Event loop is closed" in capsys.readouterr().err

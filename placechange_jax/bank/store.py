@@ -17,8 +17,10 @@ import contextlib
 import datetime
 import json
 import logging
+import os
 import shutil
 import sys
+import traceback
 import zipfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -141,20 +143,36 @@ def _restore(arrays: Path) -> Any:
 def _quiet_late_reads() -> None:
     """After a failed restore, orbax's other reads of it are still in flight: each completes
     later into its closed event loop, and Python reports every one as an unraisable
-    ``RuntimeError: Event loop is closed`` (a traceback on stderr after the one-line error).
-    From then on those reports, and only those, are dropped."""
+    ``RuntimeError: Event loop is closed`` — or, when tensorstore's thread calls back into
+    asyncio, through ``sys.excepthook`` (``PyErr_Print``) — a traceback on stderr after the
+    one-line error. From then on those reports, and only those, are dropped."""
     previous = sys.unraisablehook
     if getattr(previous, "quiets_late_reads", False):
         return
 
     def hook(unraisable) -> None:
-        late = unraisable.object is None and isinstance(unraisable.exc_value, RuntimeError)
-        if late and str(unraisable.exc_value) == "Event loop is closed":
-            return
-        previous(unraisable)
+        late = unraisable.object is None and _late_read(unraisable.exc_value)
+        if not late:
+            previous(unraisable)
+
+    previous_except = sys.excepthook
+
+    def excepthook(kind, value, tb) -> None:
+        if not (_late_read(value) and _only_asyncio(tb)):
+            previous_except(kind, value, tb)
 
     hook.quiets_late_reads = True
-    sys.unraisablehook = hook
+    sys.unraisablehook, sys.excepthook = hook, excepthook
+
+
+def _late_read(exc: BaseException | None) -> bool:
+    return isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed"
+
+
+def _only_asyncio(tb) -> bool:
+    """Every frame of ``tb`` is asyncio's own (a callback from outside Python into a closed loop)."""
+    frames = traceback.extract_tb(tb)
+    return bool(frames) and all(f"{os.sep}asyncio{os.sep}" in f.filename for f in frames)
 
 
 # ----------------------------------------------------------------------------- damaged files
