@@ -234,6 +234,7 @@ def test_a_geometry_run_and_its_bank_rank_the_same(tmp_path):
     cfg = replace(Config(paths=PathsConfig(root=str(tmp_path / "home")), output_dir=str(tmp_path / "run")),
                   **{"dataset.size": "tiny", "experiment.figures": False, "features.workers": 1,
                      "features.progress": False, "anomaly.geometry": "homography",
+                     "anomaly.normalise": "none",  # the geometry scores the plain distance
                      "anomaly.geometry_weight": 0.25})  # fmt: skip
     s = pipeline.run(cfg)
     assert s["settings"]["anomaly"]["geometry"] == "homography" and np.isfinite(s["mean_rank"])
