@@ -85,11 +85,11 @@ SCORERS = {  # in the order they run: the cheapest and most telling first
             ("diff", "", []),
             ("lof", "", []),
             ("ratio", "_g2", ["anomaly.gap=2"]),
-            ("local", "", []),  # docs/notes/self-novelty.md: where it stands, alone
-            ("local", "_a50", ["anomaly.alpha=0.5"]),
+            ("local", "", ["anomaly.sigma=32"]),  # notes/self-novelty.md: where it stands, alone
+            ("local", "_a50", ["anomaly.sigma=32", "anomaly.alpha=0.5"]),
             ("local", "_s64_a50", ["anomaly.sigma=64", "anomaly.alpha=0.5"]),
             ("local", "_s96_a50", ["anomaly.sigma=96", "anomaly.alpha=0.5"]),
-            ("both", "", []),  # as a descriptor and where it stands: the geometric mean
+            ("both", "", ["anomaly.sigma=32"]),  # as a descriptor and where it stands
             ("both", "_s64", ["anomaly.sigma=64"]),
         )  # fmt: skip
     },

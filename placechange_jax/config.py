@@ -218,8 +218,9 @@ class AnomalyConfig:
     # (docs/results.md, "Issue 30"), the default scorer's (conf/anomaly/memory_local.yaml)
     normalise: str = "local"
     gap: int = 1  # chosen on validation city 100 (docs/notes/self-novelty.md: 1 > 2 > 5)
-    # ratio: distance / (s* + eps) ** alpha (alpha < 1 keeps part of the distance's own scale);
-    # lof: eps in the reachability density's denominator
+    # ratio / local / both: distance / (their self-novelty + eps) ** alpha (alpha < 1 keeps part
+    # of the distance's own scale; conf/anomaly/memory.yaml keeps alpha 1 for the plain memory's
+    # options); lof: eps in the reachability density's denominator
     eps: float = 0.05
     alpha: float = 0.5
     sigma: float = 64.0  # local / both: pixels

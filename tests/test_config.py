@@ -131,6 +131,8 @@ def test_wrong_key_or_type_fails_at_start(override):
         ({"anomaly.geometry": "affine"}, "anomaly.geometry"),
         ({"anomaly.geometry_weight": -0.1}, "anomaly.geometry_weight"),
         ({"anomaly.radius": float("inf")}, "anomaly.radius"),
+        ({"anomaly.sigma": 0.0}, "anomaly.sigma"),
+        ({"anomaly.normalise": "locale"}, "anomaly.normalise"),
         ({"classifier.family": "svm"}, "classifier.family"),
         ({"anomaly.scorer": "patchcore"}, "anomaly.scorer"),
         ({"anomaly.scope": "map"}, "anomaly.scope"),

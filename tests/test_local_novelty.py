@@ -4,6 +4,7 @@ memory scores that divide by it."""
 import numpy as np
 import pytest
 
+from placechange_jax.errors import BankError, ConfigError
 from placechange_jax.ops.spatial import grid_shape, local_novelty
 from placechange_jax.predictors.memory import build_memory, memory_scores
 from placechange_jax.predictors.scaling import scale_descriptors
@@ -83,9 +84,13 @@ def test_local_needs_keypoints():
     desc = np.zeros((4, 128), np.uint8)
     memory = build_memory(desc, np.array([0, 2, 4]), np.array([0, 0]), 1, gap=1)
     x = np.zeros((1, 1, 128), np.float32)
-    with pytest.raises(Exception, match="keypoint"):
+    with pytest.raises(BankError, match="normalise=local needs each memory row's keypoint"):
         memory_scores(memory, x, np.ones((1, 1), bool), np.array([0]), normalise="local",
                       kp=np.zeros((1, 1, 2), np.float32))  # fmt: skip
+    with_kp = build_memory(desc, np.array([0, 2, 4]), np.array([0, 0]), 1, gap=1,
+                           keypoints=np.zeros((4, 5), np.float32))  # fmt: skip
+    with pytest.raises(ConfigError, match="normalise=both needs the query features' keypoints"):
+        memory_scores(with_kp, x, np.ones((1, 1), bool), np.array([0]), normalise="both")
 
 
 def test_both_is_the_geometric_mean_of_the_two_self_novelties():

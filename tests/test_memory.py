@@ -224,13 +224,13 @@ def test_self_novelty_vs_brute_force(k, gap):
 def test_far_nearest_equals_the_grouped_kernel_bit_for_bit(gap):
     """k = 1's whole-place blocks (ops.novelty.far_nearest) against the per-(place, frame)
     knn_pairs path it replaced: the same distances to the bit, the same rows, ties included
-    (duplicated rows go to the lowest index), a one-row place and a one-frame place."""
+    (copied rows go to the lowest index), a one-row place and a one-frame place."""
     from placechange_jax.predictors.memory import _far_nearest_by_place, far_groups, pairs_by_group
 
     rng = np.random.default_rng(5)
     r = 1300
     x = rng.integers(0, 30, (r, 128)).astype(np.float32)
-    x[400], x[10] = x[900], x[12]  # exact ties across and within places
+    x[1000], x[10] = x[900], x[12]  # exact copies within places: a third row's tie
     x /= np.linalg.norm(x, axis=1, keepdims=True)
     offsets = np.array([0, 700, 701, 760, r])
     frame = np.sort(rng.integers(0, 25, r))

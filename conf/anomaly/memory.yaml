@@ -13,7 +13,7 @@ normalise: none  # none | lof | ratio | diff | local (against the place's own no
 gap: 1  # frames between a memory row and the rows its self-novelty is measured on
 eps: 0.05  # ratio: distance / (self-novelty + eps) ** alpha
 alpha: 1.0
-sigma: 32.0  # local: px, the Gaussian over the memory rows' keypoints
+sigma: 64.0  # local / both: px, the Gaussian over the memory rows' keypoints
 geometry: none  # none | homography | fundamental (seen here, not only seen)
 radius: 24.0  # px: how near the model must map a map row to the feature
 geometry_weight: 1.0  # plain + w x (placed - plain)

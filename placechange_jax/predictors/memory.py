@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from placechange_jax.errors import BankError
+from placechange_jax.errors import BankError, ConfigError
 from placechange_jax.names import NORMALISE, SCOPES
 from placechange_jax.ops.memory import kcenter_batch, knn_distances
 from placechange_jax.ops.novelty import far_nearest, knn_pairs
@@ -495,7 +495,7 @@ def memory_scores(
     eps: float = 0.05,
     alpha: float = 1.0,
     kp=None,
-    sigma: float = 32.0,
+    sigma: float = 64.0,
 ) -> np.ndarray:
     """Each query feature's distance to its ``k`` nearest memory rows, as is or normalised by
     those rows' own novelty -> (Q, F) float32.
@@ -528,11 +528,11 @@ def memory_scores(
       scaling: the descriptor scaling the queries had (the memory is scaled the same way).
       source: optional (P,) map of each place (a bank joined from several maps).
       m_chunk: memory rows per kernel step.
-      normalise: ``none | ratio | diff | lof`` (``anomaly.normalise``).
-      eps: added to the denominators of ``ratio`` and ``lof`` (distances of unit-norm rows).
-      alpha: the exponent of ``ratio``'s and ``local``'s denominator.
-      kp: (Q, F, 2+) the features' keypoints (pixels, x, y first); ``local`` reads them.
-      sigma: ``local``'s Gaussian in pixels (``anomaly.sigma``).
+      normalise: ``none | ratio | diff | lof | local | both`` (``anomaly.normalise``).
+      eps: added to the denominators of every form but ``diff`` (distances of unit-norm rows).
+      alpha: the exponent of ``ratio``'s, ``local``'s and ``both``'s denominator.
+      kp: (Q, F, 2+) the features' keypoints (pixels, x, y first); ``local`` / ``both`` read them.
+      sigma: their Gaussian in pixels (``anomaly.sigma``).
 
     Returns:
       (Q, F) float32 scores, higher = more novel here; +inf for a feature whose query has no
@@ -569,25 +569,33 @@ def memory_scores(
         return np.asarray(knn_distances(*args, k=int(k), m_chunk=m_chunk))
     if normalise == "local":  # no neighbour's own novelty: the plain distance over u(p)
         d = knn_distances(*args, k=int(k), m_chunk=m_chunk)
-        u = _local_novelty(local, kp, mask, idx, valid, sigma)
+        u = _local_novelty(local, kp, mask, idx, valid, sigma, normalise)
         out = jnp.where(jnp.asarray(mask), d / (u + eps) ** alpha, 0.0)
         return np.asarray(out, np.float32)
     dist, near = knn_pairs(*args, k=int(k), m_chunk=m_chunk)
-    u = _local_novelty(local, kp, mask, idx, valid, sigma) if normalise == "both" else None
+    u = (
+        _local_novelty(local, kp, mask, idx, valid, sigma, normalise)
+        if normalise == "both"
+        else None
+    )
     out = normalised(dist, near, jnp.asarray(local.novelty), jnp.asarray(local.reach),
                      jnp.asarray(mask), normalise=normalise, eps=eps, alpha=alpha, local=u)  # fmt: skip
     return np.asarray(out)
 
 
-def _local_novelty(local: PlaceMemory, kp, mask, idx, valid, sigma: float) -> jax.Array:
-    """``anomaly.normalise=local``'s ``u(p)`` of every query feature, cells of ``sigma / 2``."""
+def _local_novelty(local: PlaceMemory, kp, mask, idx, valid, sigma: float, normalise: str):
+    """``u(p)`` of every query feature (``anomaly.normalise=local | both``), cells of
+    ``sigma / 2``."""
     if kp is None:
-        raise ValueError("anomaly.normalise=local needs the query features' keypoints (kp=)")
+        raise ConfigError(
+            f"anomaly.normalise={normalise} needs the query features' keypoints, which the caller "
+            "did not pass (anomaly_scores(..., kp=batch.xy))"
+        )
     if local.keypoints is None:
         raise BankError(
-            "anomaly.normalise=local needs each memory row's keypoint, which this place memory "
-            "lacks (a bank built with another anomaly.normalise): retrain the bank with "
-            "anomaly.normalise=local, or choose another"
+            f"anomaly.normalise={normalise} needs each memory row's keypoint, which this place "
+            "memory lacks (a bank built with another anomaly.normalise): retrain the bank with "
+            f"anomaly.normalise={normalise}, or choose another"
         )
     q_kp = np.asarray(kp, np.float32)[..., :2]
     cell = float(sigma) / 2

@@ -43,7 +43,7 @@ class Scorer(NamedTuple):
     eps: float = 0.05
     alpha: float = 1.0
     geometry_weight: float = 1.0
-    sigma: float = 32.0
+    sigma: float = 64.0
 
     @classmethod
     def of(cls, settings: Any) -> Scorer:
