@@ -20,6 +20,7 @@ import logging
 import resource
 import sys
 import time
+import zipfile
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -144,7 +145,7 @@ def cached_self_novelty(
                 out = (z["novelty"], z["reach"])
             if all(v.shape == (n_rows,) and v.dtype == np.float32 for v in out):
                 return out
-        except (OSError, ValueError, KeyError):
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
             pass  # a damaged entry is measured again and replaced
     out = full_self_novelty(sift.descriptors, sift.offsets, places.of_frame, places.table.n_places,
                             scaling=cfg.classifier.scaling, gap=a.gap, k=a.k,

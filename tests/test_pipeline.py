@@ -494,7 +494,7 @@ def test_console_summary_names_the_nuisance_rule_that_ran(capsys, nuisance, trai
     assert shown in line and "Tn" not in line, line
 
 
-def test_self_novelty_is_cached_beside_the_features(stages, tmp_path):
+def test_self_novelty_is_cached_beside_the_features(stages, tmp_path, monkeypatch):
     """The default memory's rows' self-novelty is measured once per map: a second build reads
     the cache (the same bits, no kernel call), another gap is another entry, and a damaged entry
     is measured again."""
@@ -505,22 +505,21 @@ def test_self_novelty_is_cached_beside_the_features(stages, tmp_path):
     assert cfg.anomaly.normalise == "local"
     calls = []
     real = M._full_novelty
-    try:
-        M._full_novelty = lambda *a, **k: calls.append(1) or real(*a, **k)
-        first = pipeline.build_place_memory(cfg, inputs, feats, places)
-        files = sorted((tmp_path / "cache").glob("novelty-*.npz"))
-        assert len(calls) == 1 and len(files) == 1
-        again = pipeline.build_place_memory(cfg, inputs, feats, places)
-        assert len(calls) == 1  # read from the cache
-        np.testing.assert_array_equal(again.novelty, first.novelty)
-        np.testing.assert_array_equal(again.reach, first.reach)
-        np.testing.assert_array_equal(first.novelty, stages.banks.memory.novelty)  # the fixture's
-        gap2 = replace(cfg, **{"anomaly.gap": 2})
-        pipeline.build_place_memory(gap2, inputs, feats, places)
-        assert len(calls) == 2 and len(list((tmp_path / "cache").glob("novelty-*.npz"))) == 2
-        files[0].write_bytes(b"not an npz")
+    monkeypatch.setattr(M, "_full_novelty", lambda *a, **k: calls.append(1) or real(*a, **k))
+    first = pipeline.build_place_memory(cfg, inputs, feats, places)
+    files = sorted((tmp_path / "cache").glob("novelty-*.npz"))
+    assert len(calls) == 1 and len(files) == 1
+    again = pipeline.build_place_memory(cfg, inputs, feats, places)
+    assert len(calls) == 1  # read from the cache
+    np.testing.assert_array_equal(again.novelty, first.novelty)
+    np.testing.assert_array_equal(again.reach, first.reach)
+    np.testing.assert_array_equal(first.novelty, stages.banks.memory.novelty)  # the fixture's
+    gap2 = replace(cfg, **{"anomaly.gap": 2})
+    pipeline.build_place_memory(gap2, inputs, feats, places)
+    assert len(calls) == 2 and len(list((tmp_path / "cache").glob("novelty-*.npz"))) == 2
+    good = files[0].read_bytes()
+    for n, bad in enumerate((b"not an npz", good[: len(good) // 2]), start=3):  # garbage, cut
+        files[0].write_bytes(bad)
         damaged = pipeline.build_place_memory(cfg, inputs, feats, places)
-        assert len(calls) == 3
+        assert len(calls) == n
         np.testing.assert_array_equal(damaged.novelty, first.novelty)
-    finally:
-        M._full_novelty = real
