@@ -1,7 +1,6 @@
 # placechange: the main job. `placechange --help` lists the groups; `placechange --cfg job` prints the config.
 defaults:
   - config_schema
-  - dataset: synthetic
   - features: default
   - upd: baseline  # chosen on the validation cities (README, "The nuisance stage")
   - nuisance: "on"
@@ -9,6 +8,7 @@ defaults:
   - classifier: linear_svm
   - selection: pose
   - paths: default
+  - dataset: synthetic  # after nuisance: a real walk's dataset turns the nuisance stage off (conf/dataset/folder.yaml)
   - experiment: main
   - compute: default
   - row: null

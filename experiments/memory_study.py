@@ -133,11 +133,14 @@ def _banks(cfg: Config, inputs, feats, places, key, nuisance=True):
 def study_city(city: int, extra: list[str], out: Path, only: set[str] | None) -> None:
     base = [f"dataset.city_seed={city}", *extra]
     cfg = compose_config(base)
+    # A real walk's dataset turns the nuisance stage off by default: every rule but "off" then
+    # names it (nuisance=on), so the rows say what ran and the stage is still measured.
+    on = [] if cfg.nuisance.enabled else ["nuisance=on"]
     key = jax.random.key(cfg.seed)
     inputs = P.load_inputs(cfg)
     feats = P.extract_features(cfg, inputs)
     places = P.discover_places(cfg, inputs, feats)
-    family, nb = _banks(cfg, inputs, feats, places, key)
+    family, nb = _banks(compose_config([*base, *on]), inputs, feats, places, key)
     place = reference_places(inputs.queries.refs, places.of_frame, places.table.n_places,
                              cfg.selection.name, cfg.selection.seed)  # fmt: skip
     batch = query_batch(inputs.seq, feats.sift, inputs.queries, np.asarray(place),
@@ -169,7 +172,7 @@ def study_city(city: int, extra: list[str], out: Path, only: set[str] | None) ->
             scores[skey] = ranking.score(scorer, predictors, batch.x, batch.mask, batch.place,
                                          kp=batch.xy)  # fmt: skip
         for rule_name in rules:
-            overrides = [*scorer_over, *RULES[rule_name]]
+            overrides = [*scorer_over, *([] if rule_name == "off" else on), *RULES[rule_name]]
             rcfg = compose_config([*base, *overrides])
             with_nuisance = scores[skey]._replace(
                 nuisance=nuisance if rcfg.nuisance.enabled else None

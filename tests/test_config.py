@@ -89,6 +89,23 @@ PAPER = {
 }  # fmt: skip
 
 
+REAL_WALKS = ["dataset=folder", "dataset=gardenspoint", "dataset=malaga"]
+
+
+@pytest.mark.parametrize("walk", REAL_WALKS)
+def test_a_real_walk_turns_the_nuisance_stage_off_unless_asked(walk):
+    """On Gardens Point's validation half the stage cost AP and AUROC (docs/results.md, "Real
+    walks"): a real walk's dataset selects nuisance=off; the command line, the paper and issue
+    23's pinned default still turn it on, with the very settings they have on the cities."""
+    walk_cfg = [walk, "dataset.root=/x"]
+    assert not _compose(walk_cfg).nuisance.enabled
+    assert _compose(walk_cfg + ["nuisance=on"]).nuisance == _compose(["nuisance=on"]).nuisance
+    for pinned in ("experiment=paper", "experiment=memory_soft"):
+        assert _compose(walk_cfg + [pinned]).nuisance == _compose([pinned]).nuisance, pinned
+    assert _compose(["dataset=pcd", "dataset.root=/x"]).nuisance.enabled  # TSUNAMI tied: kept
+    assert _compose([]).nuisance.enabled  # the synthetic cities keep it
+
+
 @pytest.mark.parametrize("extra", [[], ["experiment=table_a", "row=tn30_ts100"]])
 def test_paper_config_pins_the_papers_settings(extra):
     """experiment=paper (and Table A's rows, which start from it) is the paper's method, and

@@ -1,3 +1,6 @@
+defaults:  # a real walk: the nuisance stage off unless asked for (nuisance=on; docs/results.md, "Real walks")
+  - override /nuisance@_global_.nuisance: "off"
+
 # A real walk with objects pasted into its revisit (experiments/make_gardenspoint.py writes it):
 #   python -m experiments.make_gardenspoint --gardenspoint PATH --tsunami PATH --out DIR
 #   placechange dataset=gardenspoint dataset.root=DIR/val      (settings are chosen here)

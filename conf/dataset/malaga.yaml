@@ -1,3 +1,6 @@
+defaults:  # a real walk: the nuisance stage off unless asked for (nuisance=on; docs/results.md, "Real walks")
+  - override /nuisance@_global_.nuisance: "off"
+
 # A Malaga Urban Dataset extract as published: dataset.root=.../malaga-urban-dataset-extract-10
 # dataset.experience=<another extract or folder, where nuisance.positives reads it>  dataset.changes=<changes.csv, default ROOT/changes.csv>
 name: malaga

@@ -6,6 +6,6 @@
 #   placechange -m experiment=memory_soft dataset.city_seed=0,1,2,3,4
 anomaly: {scorer: memory, coreset: 1.0, k: 1, scope: place, projection: none, normalise: none,
           geometry: none}
-nuisance: {enabled: true, drop: soft, weight: 0.5, matcher: ratio, positives: unmatched}
+nuisance: {enabled: true, tn: 30.0, drop: soft, weight: 0.5, matcher: ratio, positives: unmatched}
 experiment:
   name: memory_soft
