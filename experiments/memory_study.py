@@ -89,6 +89,9 @@ SCORERS = {  # in the order they run: the cheapest and most telling first
             ("local", "_a50", ["anomaly.sigma=32", "anomaly.alpha=0.5"]),
             ("local", "_s64_a50", ["anomaly.sigma=64", "anomaly.alpha=0.5"]),
             ("local", "_s96_a50", ["anomaly.sigma=96", "anomaly.alpha=0.5"]),
+            # the self-novelty measured on a sample of each place's rows (issue 30's cost)
+            *(("local", f"_s64_a50_r{n}", ["anomaly.sigma=64", "anomaly.alpha=0.5",
+                                           f"anomaly.novelty_rows={n}"]) for n in (1024, 2048)),
             ("both", "", ["anomaly.sigma=32"]),  # as a descriptor and where it stands
             ("both", "_s64", ["anomaly.sigma=64"]),
         )  # fmt: skip
@@ -163,7 +166,8 @@ def study_city(city: int, extra: list[str], out: Path, only: set[str] | None) ->
         normalised = a.normalise != "none"  # a memory with its rows' self-novelty
         built = (a.coreset, a.projection, a.gap if normalised else None,
                  a.k if normalised else None,
-                 a.geometry != "none" or a.normalise in PLACED)  # rows' keypoints  # fmt: skip
+                 a.geometry != "none" or a.normalise in PLACED,  # rows' keypoints
+                 P.novelty_sample(a))  # fmt: skip
         if scorer.uses_memory and built not in memories:
             memories[built] = P.build_place_memory(scfg, inputs, feats, places)
         skey = (scorer, built)

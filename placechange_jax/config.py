@@ -224,6 +224,11 @@ class AnomalyConfig:
     eps: float = 0.05
     alpha: float = 0.5
     sigma: float = 64.0  # local / both: pixels
+    # local: each place's self-novelty measured on at most this many of its rows (a seeded draw,
+    # weighted by the inverse sampling rate; null: every row) — the map over the image needs a
+    # sample of positions, not every row; 1024 tied every row on the three validation sets at
+    # ~1/8 of the cost (docs/results.md, "Real walks and the sampled self-novelty")
+    novelty_rows: int | None = 1024
     # memory: none | homography | fundamental — only map rows whose keypoint the query's model to
     # its reference frame maps within `radius` px of the feature count as "seen here"
     geometry: str = "none"
@@ -422,6 +427,8 @@ def validate(cfg: Config) -> Config:
         _fail(
             "anomaly.sigma", a.sigma, "the local self-novelty's Gaussian in pixels, > 0 and finite"
         )
+    if a.novelty_rows is not None and a.novelty_rows < 1:
+        _fail("anomaly.novelty_rows", a.novelty_rows, "rows measured per place: >= 1, or null (all)")
     if a.gap < 1:
         _fail(
             "anomaly.gap", a.gap, "frames between a memory row and the rows it is compared to: >= 1"

@@ -124,6 +124,13 @@ def make_family(cfg: ClassifierConfig, family: str | None = None) -> ClassifierF
         raise ConfigError(f"classifier.{err}") from err
 
 
+def novelty_sample(a) -> int | None:
+    """Rows per place whose self-novelty is measured: ``anomaly.novelty_rows`` under
+    ``normalise=local`` (a map over the image needs a sample of positions); every row for the
+    forms that read the nearest rows' own novelty (ratio, diff, lof, both)."""
+    return a.novelty_rows if a.normalise == "local" else None
+
+
 def cached_self_novelty(
     seq: Sequence, sift: SiftFeatures, places: Places, cfg: Config
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -132,9 +139,12 @@ def cached_self_novelty(
     the scaling, ``anomaly.gap`` and ``anomaly.k`` alone, so a sweep over the nuisance rule,
     ``anomaly.sigma`` / ``alpha`` / ``normalise`` or the coreset measures it once."""
     a = cfg.anomaly
+    sample = novelty_sample(a)
     placed = hashlib.sha256(np.asarray(places.of_frame, np.int64).tobytes()).hexdigest()[:16]
     spec = {"sift": dataclasses.asdict(cfg.features.sift), "scaling": cfg.classifier.scaling,
             "gap": a.gap, "k": a.k, "places": placed}  # fmt: skip
+    if sample is not None:  # every row's entry keeps its key from before samples existed
+        spec |= {"sample": sample, "seed": a.seed}
     name = f"novelty-{cache_key(seq, 'self_novelty', spec, sift.extractor)}.npz"
     path = Path(cfg.paths.cache_dir) / name
     n_rows = int(sum(len(r) for r in S.rows_by_place(np.asarray(sift.offsets), places.of_frame,
@@ -149,7 +159,7 @@ def cached_self_novelty(
             pass  # a damaged entry is measured again and replaced
     out = full_self_novelty(sift.descriptors, sift.offsets, places.of_frame, places.table.n_places,
                             scaling=cfg.classifier.scaling, gap=a.gap, k=a.k,
-                            max_bytes=cfg.compute.max_bytes)  # fmt: skip
+                            max_bytes=cfg.compute.max_bytes, sample=sample, seed=a.seed)  # fmt: skip
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(path, lambda f: np.savez(f, novelty=out[0], reach=out[1]))
     return out

@@ -149,6 +149,7 @@ def test_wrong_key_or_type_fails_at_start(override):
         ({"anomaly.geometry_weight": -0.1}, "anomaly.geometry_weight"),
         ({"anomaly.radius": float("inf")}, "anomaly.radius"),
         ({"anomaly.sigma": 0.0}, "anomaly.sigma"),
+        ({"anomaly.novelty_rows": 0}, "anomaly.novelty_rows"),
         ({"anomaly.normalise": "locale"}, "anomaly.normalise"),
         ({"classifier.family": "svm"}, "classifier.family"),
         ({"anomaly.scorer": "patchcore"}, "anomaly.scorer"),

@@ -517,8 +517,19 @@ def test_self_novelty_is_cached_beside_the_features(stages, tmp_path, monkeypatc
     gap2 = replace(cfg, **{"anomaly.gap": 2})
     pipeline.build_place_memory(gap2, inputs, feats, places)
     assert len(calls) == 2 and len(list((tmp_path / "cache").glob("novelty-*.npz"))) == 2
+    # the default measures 1024 rows per place; every row is its own entry, and agrees with it
+    assert cfg.anomaly.novelty_rows == 1024
+    every = pipeline.build_place_memory(replace(cfg, **{"anomaly.novelty_rows": None}), inputs,
+                                        feats, places)  # fmt: skip
+    assert len(calls) == 3 and len(list((tmp_path / "cache").glob("novelty-*.npz"))) == 3
+    measured = np.isfinite(first.novelty)
+    assert measured.sum() == sum(min(1024, n) for n in np.diff(first.offsets)) < len(measured)
+    assert np.isfinite(every.novelty).all()
+    np.testing.assert_array_equal(first.novelty[measured], every.novelty[measured])
+    ratio = replace(cfg, **{"anomaly.normalise": "ratio"})  # reads every row's: not sampled
+    assert pipeline.novelty_sample(ratio.anomaly) is None
     good = files[0].read_bytes()
-    for n, bad in enumerate((b"not an npz", good[: len(good) // 2]), start=3):  # garbage, cut
+    for n, bad in enumerate((b"not an npz", good[: len(good) // 2]), start=4):  # garbage, cut
         files[0].write_bytes(bad)
         damaged = pipeline.build_place_memory(cfg, inputs, feats, places)
         assert len(calls) == n

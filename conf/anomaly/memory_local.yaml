@@ -18,6 +18,7 @@ gap: 1  # frames between a memory row and the rows its self-novelty is measured 
 eps: 0.05  # local: distance / (local self-novelty + eps) ** alpha
 alpha: 0.5
 sigma: 64.0  # px, the Gaussian over the memory rows' keypoints
+novelty_rows: 1024  # rows per place whose self-novelty is measured (a seeded draw; null: all)
 geometry: none  # none | homography | fundamental (seen here, not only seen)
 radius: 24.0  # px: how near the model must map a map row to the feature
 geometry_weight: 1.0  # plain + w x (placed - plain)

@@ -4,7 +4,9 @@ Where the default city's query stage spends its time (issue 31), about 3-5 minut
 training stages run once (``pipeline.train_stages``), then ``--rounds`` rounds each time the
 stage's pieces as ``pipeline.run_queries`` calls them (the query batch, the place memory's k-NN
 kernel on the batch ``predictors.memory.memory_scores`` builds, the nuisance scores, the
-ordering and metrics) and the whole stage. Printed beside them: the batch's shapes (padded and
+ordering and metrics) and the whole stage. With a normalised memory it also times what issue 30 adds: the
+rows' self-novelty at bank build (``anomaly.novelty_rows``; ``--full-novelty`` every row too) and
+the local map ``u(p)`` at query time. Printed beside them: the batch's shapes (padded and
 valid), the matmul floor of the valid (feature, memory row) pairs and of the padded shape, at
 the float32 matmul rate measured in the same round, and the load average (the CPU is shared).
 ``--base`` also times another version's ``knn_distances`` (a path to its ``ops/memory.py``) on
@@ -37,6 +39,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--base", default=None, help="another ops/memory.py to time beside ours")
+    ap.add_argument("--full-novelty", action="store_true",
+                    help="also time the self-novelty of every row (anomaly.novelty_rows=null)")
     ap.add_argument("overrides", nargs="*", default=[])
     args = ap.parse_args()
     one_cpu_device_per_core()  # as placechange does
@@ -88,6 +92,16 @@ def main() -> None:
         got = {
             n: tick(n, lambda n=n: kernels[n](*kargs, k=int(a.k), m_chunk=m_chunk)) for n in names
         }
+        if a.normalise != "none":  # issue 30's cost: what the bank build and the query add
+            sift, sample = feats.sift, P.novelty_sample(a)
+            for label, n in [(f"self-novelty ({sample or 'all'} rows/place)", sample),
+                             *([("self-novelty (all rows)", None)] if args.full_novelty and sample else [])]:  # fmt: skip
+                tick(label, lambda n=n: M.full_self_novelty(
+                    sift.descriptors, sift.offsets, places.of_frame, places.table.n_places,
+                    scaling=cfg.classifier.scaling, gap=a.gap, k=a.k, sample=n, seed=a.seed))  # fmt: skip
+        if a.normalise in ("local", "both"):
+            tick("local map u(p)", lambda: M._local_novelty(
+                local, batch.xy, batch.mask, idx, valid, a.sigma, a.normalise))  # fmt: skip
         preds = ranking.Predictors(cfg.classifier.scaling, family, banks.anomaly, banks.memory,
                                    family, banks.nuisance)  # fmt: skip
         scores = tick("ranking.score (memory + nuisance)", lambda: ranking.score(

@@ -126,24 +126,29 @@ def _knn_pairs(
 knn_pairs = jax.jit(_knn_pairs, static_argnames=("k", "m_chunk", "batch_size"))
 
 
-def _far_nearest(x, frame, valid, *, gap: int, chunk: int):
+def _far_nearest(x, frame, valid, *, gap: int, chunk: int, q=None, q_frame=None, q_valid=None):
     """Each row's nearest row of the same place at least ``gap`` frames away (k = 1).
 
     One place's rows, padded: the (R, R) squared distances in (chunk, R) blocks of one matrix
     product each, the rows of near frames and the padding masked out, a running min with the
     first column holding it (the lowest row: :func:`knn_pairs`' tie rule, its formula
-    ``|q|² + (|m|² − 2 q·m)``).
+    ``|q|² + (|m|² − 2 q·m)``). With ``q`` only those rows (a sample of the place's rows) are
+    measured against all of them: (Q, R) instead, each block's arithmetic unchanged.
 
     Args:
-      x: (R, D) float32 rows of one place (scaled), R a multiple of ``chunk``.
+      x: (R, D) float32 rows of one place (scaled); R a multiple of ``chunk`` without ``q``.
       frame: (R,) int32 each row's frame.
       valid: (R,) bool real rows.
       gap: frames between a row and the rows it is compared with (static, >= 1).
       chunk: rows per block (static).
+      q, q_frame, q_valid: optional (Q, D), (Q,), (Q,) the rows measured (Q a multiple of
+        ``chunk``); default ``x``, ``frame``, ``valid``.
 
     Returns:
-      (R,) float32 distances (+inf: no far row) and (R,) int32 rows (−1: none).
+      (Q,) float32 distances (+inf: no far row) and (Q,) int32 rows of ``x`` (−1: none).
     """
+    if q is None:
+        q, q_frame, q_valid = x, frame, valid
     r = x.shape[0]
     nm = jnp.where(valid, (x * x).sum(1), jnp.inf)  # padded rows never win
     iota = jnp.arange(r, dtype=jnp.int32)
@@ -157,11 +162,11 @@ def _far_nearest(x, frame, valid, *, gap: int, chunk: int):
         j = jnp.where(s == v[:, None], iota[None, :], r).min(1)
         return v, j
 
-    xs = (x.reshape(-1, chunk, x.shape[1]), frame.reshape(-1, chunk))
+    xs = (q.reshape(-1, chunk, q.shape[1]), q_frame.reshape(-1, chunk))
     v, j = jax.lax.map(block, xs)
     v, j = v.reshape(-1), j.reshape(-1)
-    found = jnp.isfinite(v) & valid
-    d = jnp.sqrt(jnp.maximum((x * x).sum(1) + jnp.where(found, v, 0.0), 0.0))
+    found = jnp.isfinite(v) & q_valid
+    d = jnp.sqrt(jnp.maximum((q * q).sum(1) + jnp.where(found, v, 0.0), 0.0))
     return jnp.where(found, d, jnp.inf), jnp.where(found, j, -1)
 
 

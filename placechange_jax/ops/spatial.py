@@ -7,10 +7,12 @@ query searches into a map over the image plane: the rows' self-novelty binned in
 cell centres), their ratio read at each query feature's cell, shrunk towards the rows' mean by a
 prior of ``prior`` pseudo-rows:
 
-    u(p) = (Σ_j g(c(p) − c(j)) s_j + prior · s̄) / (Σ_j g(c(p) − c(j)) + prior),
+    u(p) = (Σ_j w_j g(c(p) − c(j)) s_j + prior · s̄) / (Σ_j w_j g(c(p) − c(j)) + prior),
     g(Δ) = exp(−|Δ|² / (2 sigma²)),
 
-``c(·)`` the centre of a point's cell, ``s̄`` the mean self-novelty of the query's rows. The
+``c(·)`` the centre of a point's cell, ``w_j`` a row's weight (1; or, where only a sample of the
+rows was measured, the inverse of its place's sampling rate, so that the sums estimate the full
+ones), ``s̄ = Σ_j w_j s_j / Σ_j w_j`` the mean self-novelty of the query's rows. The
 blur is separable, two small matrix products per query; no (features × rows) array is formed.
 """
 
@@ -57,7 +59,8 @@ def local_novelty(q_kp, mask, rows_kp, novelty, idx, valid, *, cell: float,
       mask: (Q, F) bool real features.
       rows_kp: (R, 2) every memory row's keypoint (x, y pixels in its map frame).
       novelty: (R,) float32 the rows' self-novelty.
-      idx: (Q, M) int32 the rows each query searches; valid: (Q, M) bool their mask.
+      idx: (Q, M) int32 the rows each query searches; valid: (Q, M) bool their mask, or float32
+        their weights ``w_j`` (0: not read).
       cell: cell size in pixels (static).
       shape: (rows, cols) of the grid (static; :func:`grid_shape`).
       sigma: the Gaussian's standard deviation in pixels (static).
@@ -72,8 +75,8 @@ def local_novelty(q_kp, mask, rows_kp, novelty, idx, valid, *, cell: float,
 
     def one(a):
         qkp, qm, r, v = a
-        s = jnp.where(v, novelty[r], 0.0)
-        w = v.astype(_F32)
+        w = v.astype(_F32)  # a mask's 0 / 1, or the rows' weights
+        s = jnp.where(w > 0, novelty[r] * w, 0.0)
         at = where[r]
         sums = jnp.zeros(shape[0] * shape[1], _F32).at[at].add(s).reshape(shape)
         counts = jnp.zeros(shape[0] * shape[1], _F32).at[at].add(w).reshape(shape)

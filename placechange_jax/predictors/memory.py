@@ -40,12 +40,13 @@ from placechange_jax.runtime.budget import budget_bytes, per_chunk
 
 __all__ = [
     "PER_ROW",
-    "SCOPES",
     "PlaceMemory",
+    "SCOPES",
     "build_memory",
     "coreset_size",
-    "full_self_novelty",
     "far_groups",
+    "full_self_novelty",
+    "measured_rows",
     "memory_scores",
     "normalised",
     "novelty_from_pairs",
@@ -151,6 +152,8 @@ def build_memory(
     gap: int | None = None,
     k: int = 1,
     full_novelty: tuple[np.ndarray, np.ndarray] | None = None,
+    sample: int | None = None,
+    seed: int = 0,
 ) -> PlaceMemory:
     """Every place's memory from its map frames' SIFT rows (CSR ``descriptors``/``offsets``).
 
@@ -166,7 +169,8 @@ def build_memory(
     place's *full* rows, also under a coreset: a kept row is as novel as the map showed it, not
     as the thinned memory would make it look. With neither, the memory is today's, bit for bit.
     ``full_novelty`` is :func:`full_self_novelty`'s result for these arguments, where a caller
-    has it already (the pipeline caches it beside the features).
+    has it already (the pipeline caches it beside the features); ``sample`` / ``seed`` measure
+    only a sample of each place's rows (:func:`full_self_novelty`).
     """
     per_place = rows_by_place(np.asarray(offsets), np.asarray(place_of_frame), n_places)
     full = per_place
@@ -185,7 +189,8 @@ def build_memory(
     if gap is None:
         return memory
     if full_novelty is None:
-        full_novelty = _full_novelty(descriptors, offsets, full, scaling, gap, k, max_bytes)
+        full_novelty = _full_novelty(descriptors, offsets, full, scaling, gap, k, max_bytes,
+                                     sample, seed)  # fmt: skip
     novelty, reach = full_novelty
     full_offsets = np.concatenate([[0], np.cumsum([len(r) for r in full])]).astype(np.int64)
     # each kept row's position among its place's full rows (both ascending within a place)
@@ -204,25 +209,51 @@ def full_self_novelty(
     gap: int = 1,
     k: int = 1,
     max_bytes: int | None = None,
+    sample: int | None = None,
+    seed: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`self_novelty` of every map row of every place (the full rows, before any coreset),
     place by place in :func:`build_memory`'s order: ``(novelty, reach)``, each (R_full,) float32.
-    A function of the map alone, so a caller may cache it (``build_memory(full_novelty=)``)."""
+    A function of the map alone, so a caller may cache it (``build_memory(full_novelty=)``).
+
+    With ``sample`` only :func:`measured_rows` of each place (at most ``sample`` rows, a seeded
+    draw) are measured, each against all of its place's far rows; the others hold NaN
+    (``anomaly.novelty_rows``: the local map, ``normalise=local``, needs only a sample of
+    positions; at k = 1 the pass then costs ``sample / R_p`` of the full one)."""
     per_place = rows_by_place(np.asarray(offsets), np.asarray(place_of_frame), n_places)
-    return _full_novelty(descriptors, offsets, per_place, scaling, gap, k, max_bytes)
+    return _full_novelty(descriptors, offsets, per_place, scaling, gap, k, max_bytes, sample, seed)
 
 
-def _full_novelty(descriptors, offsets, full, scaling, gap, k, max_bytes):
+def measured_rows(n: int, sample: int | None, *, place: int, seed: int = 0) -> np.ndarray:
+    """The positions (ascending) among a place's ``n`` rows whose self-novelty is measured: all
+    of them, or ``sample`` drawn without replacement by ``default_rng([seed, place])``."""
+    if sample is None or n <= sample:
+        return np.arange(n)
+    return np.sort(np.random.default_rng([int(seed), int(place)]).choice(n, sample, replace=False))
+
+
+def _full_novelty(descriptors, offsets, full, scaling, gap, k, max_bytes, sample=None, seed=0):
     raw = []  # (novelty, reach) of every full row, NaN where no far row, place by place
+    measured = []  # (R_full,) bool, place by place
     for group in _place_groups([len(r) for r in full], descriptors.shape[1], max_bytes):
         rows_g = np.concatenate([full[p] for p in group])
         offsets_g = np.concatenate([[0], np.cumsum([len(full[p]) for p in group])])
         frame_g = np.searchsorted(np.asarray(offsets), rows_g, side="right") - 1
         x = scale_descriptors(np.asarray(descriptors[rows_g]), scaling)  # these places only
-        raw.append(_raw_novelty(x, frame_g, offsets_g, int(k), int(gap), 1024, max_bytes))
+        picked = [measured_rows(len(full[p]), sample, place=p, seed=seed) for p in group]
+        raw.append(_raw_novelty(x, frame_g, offsets_g, int(k), int(gap), 1024, max_bytes,
+                                None if sample is None else picked))  # fmt: skip
+        for p, at in zip(group, picked, strict=True):
+            m = np.zeros(len(full[p]), bool)
+            m[at] = True
+            measured.append(m)
     full_offsets = np.concatenate([[0], np.cumsum([len(r) for r in full])]).astype(np.int64)
-    return tuple(_fill(np.concatenate([g[j] for g in raw]) if raw else np.zeros(0), full_offsets)
-                 for j in (0, 1))  # fmt: skip
+    out = tuple(_fill(np.concatenate([g[j] for g in raw]) if raw else np.zeros(0), full_offsets)
+                for j in (0, 1))  # fmt: skip
+    if sample is None:
+        return out
+    unmeasured = ~np.concatenate(measured) if measured else np.zeros(0, bool)
+    return tuple(np.where(unmeasured, np.float32(np.nan), v) for v in out)
 
 
 def _place_groups(sizes, dim: int, max_bytes: int | None) -> list[list[int]]:
@@ -303,21 +334,24 @@ def self_novelty(
     return _fill(raw[0], offsets), _fill(raw[1], offsets)
 
 
-def _raw_novelty(x, frame, offsets, k, gap, m_chunk, max_bytes):
-    """:func:`self_novelty` before the fallbacks: NaN where a row has no far row."""
+def _raw_novelty(x, frame, offsets, k, gap, m_chunk, max_bytes, picked=None):
+    """:func:`self_novelty` before the fallbacks: NaN where a row has no far row. ``picked``:
+    per place, the positions measured (k = 1 measures only those; k > 1 measures all)."""
     if gap < 1:
         raise ValueError(f"anomaly.gap={gap}: frames between a row and its far rows, >= 1")
     if k == 1:  # each place's (rows × rows) distances in blocks: the matmul rate
-        dist, idx = _far_nearest_by_place(x, np.asarray(frame), np.asarray(offsets), gap)
+        dist, idx = _far_nearest_by_place(x, np.asarray(frame), np.asarray(offsets), gap,
+                                          picked=picked)  # fmt: skip
         return novelty_from_pairs(dist, idx, offsets, fill=False)
     queries, far = far_groups(np.asarray(frame, np.int64), np.asarray(offsets, np.int64), gap)
     dist, idx = pairs_by_group(x, queries, far, k, m_chunk, max_bytes)
     return novelty_from_pairs(dist, idx, offsets, fill=False)
 
 
-def _far_nearest_by_place(x, frame, offsets, gap: int, chunk: int = 512):
+def _far_nearest_by_place(x, frame, offsets, gap: int, chunk: int = 512, picked=None):
     """(R, 1) distances and indices of each row's nearest far row (:func:`far_nearest`), one
-    place at a time, padded to a few bucketed sizes (one compile each)."""
+    place at a time, padded to a few bucketed sizes (one compile each). ``picked``: per place,
+    the positions measured (the others keep ``(+inf, -1)``); None: all."""
     r = x.shape[0]
     dist = np.full((r, 1), np.inf, np.float32)
     idx = np.full((r, 1), -1, np.int64)
@@ -331,11 +365,21 @@ def _far_nearest_by_place(x, frame, offsets, gap: int, chunk: int = 512):
         fp = np.zeros(n, np.int32)
         fp[: hi - lo] = frame[lo:hi]
         valid = np.arange(n) < hi - lo
-        d, j = far_nearest(jnp.asarray(xp), jnp.asarray(fp), jnp.asarray(valid), gap=int(gap),
-                           chunk=chunk)  # fmt: skip
-        d, j = np.asarray(d)[: hi - lo], np.asarray(j)[: hi - lo]
-        dist[lo:hi, 0] = d
-        idx[lo:hi, 0] = np.where(j >= 0, j + lo, -1)
+        at = np.arange(hi - lo) if picked is None else np.asarray(picked[p], np.int64)
+        if picked is None or len(at) == hi - lo:
+            d, j = far_nearest(jnp.asarray(xp), jnp.asarray(fp), jnp.asarray(valid),
+                               gap=int(gap), chunk=chunk)  # fmt: skip
+        else:  # only the picked rows, against all of the place's rows
+            nq = _bucket(max(len(at), 1), chunk)
+            q, qf = np.zeros((nq, x.shape[1]), np.float32), np.zeros(nq, np.int32)
+            q[: len(at)], qf[: len(at)] = xp[at], fp[at]
+            d, j = far_nearest(jnp.asarray(xp), jnp.asarray(fp), jnp.asarray(valid),
+                               gap=int(gap), chunk=chunk, q=jnp.asarray(q),
+                               q_frame=jnp.asarray(qf),
+                               q_valid=jnp.asarray(np.arange(nq) < len(at)))  # fmt: skip
+        d, j = np.asarray(d)[: len(at)], np.asarray(j)[: len(at)]
+        dist[lo + at, 0] = d
+        idx[lo + at, 0] = np.where(j >= 0, j + lo, -1)
     return dist, idx
 
 
@@ -551,6 +595,12 @@ def memory_scores(
             "place memory lacks (a bank's memory.npz written before it existed, or a memory "
             "built without gap=): retrain / rebuild the bank, or use anomaly.normalise=none"
         )
+    if normalise not in ("none", "local") and np.isnan(memory.novelty).any():
+        raise BankError(
+            f"anomaly.normalise={normalise} reads the nearest rows' own self-novelty, but this "
+            "memory measured it on a sample of each place's rows (anomaly.novelty_rows, for "
+            "normalise=local): rebuild it with anomaly.novelty_rows=null"
+        )
     place = np.asarray(place, np.int64).reshape(-1)
     groups = _query_places(place, memory.n_places, scope, source)
     needed = np.unique(np.concatenate(groups)) if groups else np.zeros(0, np.int64)
@@ -600,9 +650,22 @@ def _local_novelty(local: PlaceMemory, kp, mask, idx, valid, sigma: float, norma
     q_kp = np.asarray(kp, np.float32)[..., :2]
     cell = float(sigma) / 2
     shape = grid_shape(q_kp, local.keypoints, cell=cell)
+    weight = np.where(valid, _sample_weights(local)[idx], np.float32(0))
     return local_novelty(jnp.asarray(q_kp), jnp.asarray(mask), jnp.asarray(local.keypoints[:, :2]),
-                         jnp.asarray(local.novelty), jnp.asarray(idx), jnp.asarray(valid),
+                         jnp.asarray(local.novelty), jnp.asarray(idx), jnp.asarray(weight),
                          cell=cell, shape=shape, sigma=float(sigma))  # fmt: skip
+
+
+def _sample_weights(memory: PlaceMemory) -> np.ndarray:
+    """(R,) float32 each row's weight in ``u(p)``: 0 where its self-novelty was not measured
+    (NaN: ``anomaly.novelty_rows``), else its place's rows over its measured rows (exactly 1
+    where every row was measured), so the weighted sums estimate the full ones."""
+    measured = np.isfinite(memory.novelty)
+    sizes = memory.sizes()
+    place = np.repeat(np.arange(len(sizes)), sizes)
+    counts = np.bincount(place, weights=measured, minlength=len(sizes))
+    rate = sizes / np.maximum(counts, 1)
+    return np.where(measured, rate[place], 0).astype(np.float32)
 
 
 def _rows_of_queries(local: PlaceMemory, needed, groups, m_chunk):
