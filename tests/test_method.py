@@ -18,15 +18,16 @@ import pytest
 from placechange_jax import pipeline as P
 from placechange_jax.config import Config, replace
 
-# Measured on city 0 (2-core VM). Today's defaults (the place memory over its local self-novelty,
-# the soft rule at weight 0.5): pose prior mean rank 16.1 over 91 queries, mean AP 0.090, mean
-# AUROC 0.747; the plain memory distance (issue 23's default) 19.0 / 0.077 / 0.731 (2026-12-24).
+# Measured on city 0 (2-core VM). Today's defaults (the place memory over its local self-novelty
+# of 1024 rows per place, the soft rule at weight 0.5): pose prior mean rank 15.9 over 91
+# queries, mean AP 0.089 (every row: 16.1 / 0.090 / AUROC 0.747); the plain memory distance
+# (issue 23's default) 19.0 / 0.077 / 0.731 (2026-12-24).
 # Under the earlier default (decision rule capped at 0.7): pose prior 33.69, random selection
 # 55.56 / 52.58 (seeds 0-1), AUROC 0.626 (random 0.555-0.563). Each selection's scoring ~17 s.
 RANDOM_SEEDS = (0, 1)
 POSE_OVER_RANDOM = 0.8  # the pose prior's mean rank below 80 % of random selection's (0.62 now)
 CHANCE_AUROC = 0.52  # above chance (0.5) by a margin; 0.747 now
-LOCAL_OVER_PLAIN_AP = 1.05  # the local self-novelty's mean AP above 105 % of the plain's (1.17 now)
+LOCAL_OVER_PLAIN_AP = 1.05  # the local self-novelty's mean AP above 105 % of the plain's (1.16 now)
 
 
 @pytest.mark.slow
