@@ -63,6 +63,7 @@ class PathsConfig:
     root: str = "${oc.env:PLACECHANGE_HOME,${oc.env:HOME}/.cache/placechange_jax}"
     data_dir: str = "${.root}/data"  # generated datasets (synthetic city)
     cache_dir: str = "${.root}/features"  # feature arrays, keyed by dataset + extractor config
+    compile_cache: str | None = "${.root}/jax"  # JAX's compiled programs for later runs (null: off)
 
 
 @dataclass(frozen=True)

@@ -64,6 +64,7 @@ from placechange_jax.predictors.train import (
 from placechange_jax.ranking import Rule, Scorer
 from placechange_jax.ranking.rule import ignored_settings
 from placechange_jax.ranking.select import reference_places
+from placechange_jax.runtime.compile_cache import use_compile_cache
 from placechange_jax.runtime.files import atomic_write, write_json
 from placechange_jax.runtime.progress import track
 from placechange_jax.runtime.shard import initialize_distributed, use_sharding
@@ -620,6 +621,7 @@ def run(cfg: Config) -> dict[str, Any]:
     ``summary["peak_rss_mib"]``.
     """
     cfg = resolve_paths(validate(cfg))
+    use_compile_cache(cfg.paths.compile_cache)  # before anything compiles: a warm run reuses them
     e = cfg.experiment
     for line in ignored_settings(cfg.nuisance, {"tn": e.tn_sweep, "max_drop": e.max_drop_sweep,
                                                 "weight": e.weight_sweep}):  # fmt: skip

@@ -37,7 +37,10 @@ def test_a_python_run_writes_data_and_features_under_the_root(monkeypatch, tmp_p
                           "features.workers": 1, "features.progress": False})  # fmt: skip
     pipeline.run(cfg)
     assert list(cwd.iterdir()) == []  # nothing in the working directory
-    assert {p.name for p in root.iterdir()} == {"data", "features"}
+    # and JAX's compiled programs under root/jax (where this process had not compiled into
+    # another test's root already: the cache is process-wide)
+    assert {p.name for p in root.iterdir()} - {"jax"} == {"data", "features"}
+    assert resolve_paths(cfg).paths.compile_cache == str(root / "jax")
     assert any(Path(root, "features").iterdir()) and any(Path(root, "data").iterdir())
     assert (out / "summary.json").is_file() and (out / "queries.csv").is_file()
     assert (out / "bank" / "CURRENT").exists()
