@@ -125,6 +125,17 @@ def make_family(cfg: ClassifierConfig, family: str | None = None) -> ClassifierF
         raise ConfigError(f"classifier.{err}") from err
 
 
+def _cached(path: Path, read):
+    """``read(path)`` of a cache entry beside the features, or None where there is none or it is
+    damaged (truncated, garbage, a key missing): the caller measures it again and replaces it."""
+    if not path.is_file():
+        return None
+    try:
+        return read(path)
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        return None
+
+
 def novelty_sample(a) -> int | None:
     """Rows per place whose self-novelty is measured: ``anomaly.novelty_rows`` under
     ``normalise=local`` (a map over the image needs a sample of positions); every row for the
@@ -150,14 +161,13 @@ def cached_self_novelty(
     path = Path(cfg.paths.cache_dir) / name
     n_rows = int(sum(len(r) for r in S.rows_by_place(np.asarray(sift.offsets), places.of_frame,
                                                      places.table.n_places)))  # fmt: skip
-    if path.is_file():
-        try:
-            with np.load(path) as z:
-                out = (z["novelty"], z["reach"])
-            if all(v.shape == (n_rows,) and v.dtype == np.float32 for v in out):
-                return out
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
-            pass  # a damaged entry is measured again and replaced
+    def read(path):
+        with np.load(path) as z:
+            return z["novelty"], z["reach"]
+
+    out = _cached(path, read)
+    if out is not None and all(v.shape == (n_rows,) and v.dtype == np.float32 for v in out):
+        return out
     out = full_self_novelty(sift.descriptors, sift.offsets, places.of_frame, places.table.n_places,
                             scaling=cfg.classifier.scaling, gap=a.gap, k=a.k,
                             max_bytes=cfg.compute.max_bytes, sample=sample, seed=a.seed)  # fmt: skip
@@ -215,8 +225,8 @@ def cached_links(
             "map": hashlib.sha256(map_frames.tobytes()).hexdigest()[:16]}  # fmt: skip
     name = f"links-{cache_key(seq, 'match_links', spec, sift.extractor)}.npy"
     path = Path(cfg.paths.cache_dir) / name
-    links = np.load(path) if path.is_file() else None
-    if links is None or links.shape != (sift.n_features,):
+    links = _cached(path, np.load)
+    if links is None or links.shape != (sift.n_features,) or links.dtype.kind != "i":
         links = S.match_links(
             sift.descriptors, sift.offsets, map_frames, ratio=ratio,
             symmetric=n.matcher == "ratio", max_bytes=cfg.compute.max_bytes,

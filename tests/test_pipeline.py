@@ -534,3 +534,28 @@ def test_self_novelty_is_cached_beside_the_features(stages, tmp_path, monkeypatc
         damaged = pipeline.build_place_memory(cfg, inputs, feats, places)
         assert len(calls) == n
         np.testing.assert_array_equal(damaged.novelty, first.novelty)
+
+
+def test_the_links_cache_replaces_a_damaged_entry(stages, tmp_path, monkeypatch):
+    """The mutual-NN links of successive map frames are cached beside the features; a garbage,
+    cut or wrong-typed entry is matched again and replaced, never a traceback from ``np.load``."""
+    inputs, feats = stages.inputs, stages.feats
+    cfg = replace(stages.cfg, **{"paths.cache_dir": str(tmp_path / "cache")})
+    calls = []
+    real = pipeline.S.match_links
+    monkeypatch.setattr(pipeline.S, "match_links", lambda *a, **k: calls.append(1) or real(*a, **k))
+    first = pipeline.cached_links(inputs.seq, feats.sift, inputs.map_frames, cfg)
+    (entry,) = (tmp_path / "cache").glob("links-*.npy")
+    assert len(calls) == 1 and first.shape == (feats.sift.n_features,)
+    np.testing.assert_array_equal(pipeline.cached_links(inputs.seq, feats.sift, inputs.map_frames,
+                                                        cfg), first)  # fmt: skip
+    assert len(calls) == 1  # read back
+    good = entry.read_bytes()
+    np.save(tmp_path / "floats.npy", first.astype(np.float32))
+    wrong_type = (tmp_path / "floats.npy").read_bytes()
+    for n, bad in enumerate((b"garbage", good[: len(good) // 2], wrong_type), start=2):
+        entry.write_bytes(bad)
+        again = pipeline.cached_links(inputs.seq, feats.sift, inputs.map_frames, cfg)
+        assert len(calls) == n
+        np.testing.assert_array_equal(again, first)
+        assert entry.read_bytes() == good  # replaced by a whole entry
