@@ -3,6 +3,7 @@
 defaults:
   - bank_schema
   - paths: default
+  - nuisance: null  # a real walk's dataset selects nuisance=off here too; add / retrain train with the bank's own settings
   - dataset: null
   - override hydra/job_logging: terminal  # logs on stderr only (stdout: the JSON; no log file)
   - override hydra/hydra_logging: placechange

@@ -9,6 +9,7 @@ JAX or as NaN in a summary.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import os
 import re
@@ -632,7 +633,7 @@ def test_versions_and_restore_work_on_a_damaged_current_version(two_versions, tm
     assert B.current_version(root) == 3 and B.load(root).n_places == B.load(root, 1).n_places
 
 
-def test_late_orbax_reads_after_a_failed_restore_print_nothing(monkeypatch, capsys):
+def test_late_orbax_reads_after_a_failed_restore_print_nothing(monkeypatch, capsys, caplog):
     """After a damaged checkpoint's restore fails, orbax's reads still in flight land in a
     closed event loop; their ``Event loop is closed`` reports — unraisable, or through
     ``sys.excepthook`` from a thread outside Python — are dropped, and nothing else is."""
@@ -642,6 +643,7 @@ def test_late_orbax_reads_after_a_failed_restore_print_nothing(monkeypatch, caps
 
     monkeypatch.setattr(sys, "excepthook", sys.__excepthook__)
     monkeypatch.setattr(sys, "unraisablehook", sys.__unraisablehook__)
+    monkeypatch.setattr(logging.getLogger("asyncio"), "filters", [])
     store._quiet_late_reads()
     loop = asyncio.new_event_loop()
     loop.close()
@@ -657,3 +659,12 @@ def test_late_orbax_reads_after_a_failed_restore_print_nothing(monkeypatch, caps
     assert "a real error" in capsys.readouterr().err
     sys.excepthook(RuntimeError, late, late.__traceback__)  # raised from our own code: shown
     assert "Event loop is closed" in capsys.readouterr().err
+    # a read that failed on the damaged bytes: its task's exception is never retrieved, and
+    # asyncio logs that when the task is collected — dropped; asyncio's other reports are not
+    log = logging.getLogger("asyncio")
+    failed = ValueError('Error opening "zarr" driver: Error reading "trained/.zarray"')
+    with caplog.at_level(logging.ERROR, logger="asyncio"):
+        log.error("Task exception was never retrieved\nfuture: <Task>", exc_info=failed)
+        assert caplog.records == []
+        log.error("Exception in callback <Handle>", exc_info=failed)
+        assert [r.getMessage() for r in caplog.records] == ["Exception in callback <Handle>"]

@@ -14,7 +14,14 @@ from omegaconf import OmegaConf
 from omegaconf.errors import ValidationError
 
 from placechange_jax.apps.main import CONF_DIR, config_groups
-from placechange_jax.config import Config, ConfigError, register_configs, replace, validate
+from placechange_jax.config import (
+    Config,
+    ConfigError,
+    compose_config,
+    register_configs,
+    replace,
+    validate,
+)
 
 register_configs()
 
@@ -104,6 +111,18 @@ def test_a_real_walk_turns_the_nuisance_stage_off_unless_asked(walk):
         assert _compose(walk_cfg + [pinned]).nuisance == _compose([pinned]).nuisance, pinned
     assert _compose(["dataset=pcd", "dataset.root=/x"]).nuisance.enabled  # TSUNAMI tied: kept
     assert _compose([]).nuisance.enabled  # the synthetic cities keep it
+
+
+@pytest.mark.parametrize("walk", REAL_WALKS)
+def test_the_bank_app_still_takes_a_real_walk(walk):
+    """``placechange-bank add dataset=folder ...`` composes (the walk's nuisance choice lands in
+    an unread field: the bank's recorded settings train the new places)."""
+    from placechange_jax.apps.bank import BankAppConfig
+    from placechange_jax.apps.hydra_app import register_schema
+
+    register_schema("bank_schema", BankAppConfig)  # as placechange-bank's main does
+    cfg = compose_config(["op=add", "bank=/b", walk, "dataset.root=/x"], config_name="bank")
+    assert isinstance(cfg, BankAppConfig) and cfg.dataset.root == "/x"
 
 
 @pytest.mark.parametrize("extra", [[], ["experiment=table_a", "row=tn30_ts100"]])

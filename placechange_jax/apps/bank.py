@@ -58,6 +58,9 @@ class BankAppConfig:
     places: Any = None  # remove: place ids; retrain: the places to retrain (default all)
     version: int | None = None  # restore: the version to bring back
     set: Any = None  # add / retrain: ["classifier.c=0.5", ...] overrides of the bank's config
+    # unread: where a real walk's dataset selects nuisance=off (conf/dataset/folder.yaml) it lands
+    # here; add / retrain train the new places with the bank's recorded nuisance settings
+    nuisance: Any = None
     paths: PathsConfig = field(default_factory=PathsConfig)  # data and feature cache here
 
 

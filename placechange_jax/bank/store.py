@@ -145,10 +145,13 @@ def _quiet_late_reads() -> None:
     later into its closed event loop, and Python reports every one as an unraisable
     ``RuntimeError: Event loop is closed`` — or, when tensorstore's thread calls back into
     asyncio, through ``sys.excepthook`` (``PyErr_Print``) — a traceback on stderr after the
-    one-line error. From then on those reports, and only those, are dropped."""
+    one-line error. A read that failed on the same damaged bytes leaves its task's exception
+    unretrieved, which asyncio logs (``Task exception was never retrieved``) when the task is
+    collected. From then on those reports, and only those, are dropped."""
     previous = sys.unraisablehook
     if getattr(previous, "quiets_late_reads", False):
         return
+    logging.getLogger("asyncio").addFilter(_drop_unretrieved_reads)
 
     def hook(unraisable) -> None:
         late = unraisable.object is None and _late_read(unraisable.exc_value)
@@ -163,6 +166,11 @@ def _quiet_late_reads() -> None:
 
     hook.quiets_late_reads = True
     sys.unraisablehook, sys.excepthook = hook, excepthook
+
+
+def _drop_unretrieved_reads(record: logging.LogRecord) -> bool:
+    """A logging filter: False (drop) for asyncio's report of a failed read's task."""
+    return not str(record.msg).startswith("Task exception was never retrieved")
 
 
 def _late_read(exc: BaseException | None) -> bool:

@@ -29,6 +29,8 @@ template: |
   dataset=NAME        add / retrain: the training data, one of the dataset group below
   set=LIST            add / retrain: overrides of the bank's recorded config, 'set=[classifier.c=0.5]'
   paths.KEY=VALUE     where the data and the feature cache live (paths group below)
+  nuisance=off        unread: a real walk's dataset selects it (as for placechange); add / retrain
+                      train the new places with the bank's own recorded nuisance settings
 
   == Configuration groups ==
   ${placechange_groups:${hydra.help.groups},${hydra.runtime.choices},[dataset,paths]}
