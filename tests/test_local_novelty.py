@@ -227,3 +227,13 @@ def test_local_scores_of_a_sampled_memory_read_only_the_measured_rows():
         np.testing.assert_allclose(got[i], d / (u + eps) ** alpha, rtol=1e-4)
     with pytest.raises(BankError, match=r"normalise=ratio .*anomaly.novelty_rows=null"):
         memory_scores(memory, x, mask, place, normalise="ratio")
+
+
+def test_bank_info_reports_the_share_of_rows_measured():
+    from placechange_jax.bank.info import _measured
+
+    _, desc, kps, offsets, pof = _map(6)
+    sampled = build_memory(desc, offsets, pof, 2, keypoints=kps, gap=1, sample=90)
+    assert _measured(sampled) == pytest.approx(180 / 320)
+    assert _measured(build_memory(desc, offsets, pof, 2, keypoints=kps, gap=1)) == 1.0
+    assert _measured(build_memory(desc, offsets, pof, 2)) is None  # no self-novelty at all

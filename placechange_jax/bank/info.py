@@ -1,7 +1,7 @@
 """What a bank directory holds, as ``placechange-bank info`` prints it (a JSON-ready dict).
 
 Places (per source map), bytes per place (the arrays of each part: predictors, memory rows and
-their self-novelty, the place index), versions, and the settings a query reads (the nuisance
+their self-novelty and the share of rows it was measured on, the place index), versions, and the settings a query reads (the nuisance
 rule, the change scorer, the classifier, the scaling, the extractors' identities).
 """
 
@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from placechange_jax.bank.model import scorer_entry
 from placechange_jax.bank.store import current_version, load, versions
@@ -31,8 +33,17 @@ def info(root: str | Path) -> dict[str, Any]:
         "nuisance": m["nuisance"] if bank.nuisance is not None else None,
         "anomaly": scorer_entry(m),
         "memory_rows_per_place": None if bank.memory is None else float(bank.memory.sizes().mean()),
+        # rows whose self-novelty was measured (anomaly.novelty_rows samples them for local)
+        "memory_novelty_measured": _measured(bank.memory),
         "classifier": m["classifier"],
         "scaling": m["scaling"],
         "extractor": {k: v["identity"] for k, v in m["extractor"].items()},
         "versions": versions(root),
     }
+
+
+def _measured(memory) -> float | None:
+    """The share of a memory's rows whose self-novelty was measured (None: it has none)."""
+    if memory is None or memory.novelty is None:
+        return None
+    return float(np.isfinite(memory.novelty).mean()) if len(memory.novelty) else 1.0
