@@ -90,8 +90,14 @@ SCORERS = {  # in the order they run: the cheapest and most telling first
             ("local", "_s64_a50", ["anomaly.sigma=64", "anomaly.alpha=0.5"]),
             ("local", "_s96_a50", ["anomaly.sigma=96", "anomaly.alpha=0.5"]),
             # the self-novelty measured on a sample of each place's rows (issue 30's cost)
-            *(("local", f"_s64_a50_r{n}", ["anomaly.sigma=64", "anomaly.alpha=0.5",
-                                           f"anomaly.novelty_rows={n}"]) for n in (1024, 2048)),
+            *(
+                (
+                    "local",
+                    f"_s64_a50_r{n}",
+                    ["anomaly.sigma=64", "anomaly.alpha=0.5", f"anomaly.novelty_rows={n}"],
+                )
+                for n in (1024, 2048)
+            ),
             ("both", "", ["anomaly.sigma=32"]),  # as a descriptor and where it stands
             ("both", "_s64", ["anomaly.sigma=64"]),
         )  # fmt: skip

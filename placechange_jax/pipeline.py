@@ -161,6 +161,7 @@ def cached_self_novelty(
     path = Path(cfg.paths.cache_dir) / name
     n_rows = int(sum(len(r) for r in S.rows_by_place(np.asarray(sift.offsets), places.of_frame,
                                                      places.table.n_places)))  # fmt: skip
+
     def read(path):
         with np.load(path) as z:
             return z["novelty"], z["reach"]

@@ -39,8 +39,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--base", default=None, help="another ops/memory.py to time beside ours")
-    ap.add_argument("--full-novelty", action="store_true",
-                    help="also time the self-novelty of every row (anomaly.novelty_rows=null)")
+    ap.add_argument(
+        "--full-novelty",
+        action="store_true",
+        help="also time the self-novelty of every row (anomaly.novelty_rows=null)",
+    )
     ap.add_argument("overrides", nargs="*", default=[])
     args = ap.parse_args()
     one_cpu_device_per_core()  # as placechange does
