@@ -429,9 +429,7 @@ def validate(cfg: Config) -> Config:
             "anomaly.sigma", a.sigma, "the local self-novelty's Gaussian in pixels, > 0 and finite"
         )
     if a.novelty_rows is not None and a.novelty_rows < 1:
-        _fail(
-            "anomaly.novelty_rows", a.novelty_rows, "rows measured per place: >= 1, or null (all)"
-        )
+        _fail("anomaly.novelty_rows", a.novelty_rows, "rows per place: >= 1, or null (all)")
     if a.gap < 1:
         _fail(
             "anomaly.gap", a.gap, "frames between a memory row and the rows it is compared to: >= 1"
