@@ -39,6 +39,7 @@ def test_match_links_in_budgeted_batches_equal_full_batches():
     assert (full >= 0).any()
 
 
+@pytest.mark.slow  # 8-10 s: the default suite stays near 10 min
 def test_train_sets_in_one_place_chunks_equal_one_chunk():
     """Every chunk shares the key and the dual solver's sweeps follow the key alone, so the
     linear SVM bank is bit-identical however compute.max_bytes chunks it (the MLP's places are

@@ -48,6 +48,7 @@ def test_linear_family_auto_uses_exact_solver():
     )
 
 
+@pytest.mark.slow  # 8-10 s: the default suite stays near 10 min
 def test_generic_optax_loop_on_linear_family():
     rng = np.random.default_rng(1)
     x, y, mask = _two_class(rng, 2, 80, 3)
@@ -78,6 +79,7 @@ def test_generic_optax_loop_on_linear_family():
     assert np.all(np.asarray(exact.objective) <= optimum * 1.001)
 
 
+@pytest.mark.slow  # 8-10 s: the default suite stays near 10 min
 def test_mlp_learns_xor_through_train_bank():
     rng = np.random.default_rng(2)
     p, n = 3, 400
@@ -160,6 +162,7 @@ def test_train_bank_threaded_equals_train_bank():
     )
 
 
+@pytest.mark.slow  # 8-10 s: the default suite stays near 10 min
 def test_mlp_bank_does_not_depend_on_its_slicing():
     # Each place's init key follows its index in the whole bank, so three threaded slices (the
     # last aligned to the end, overlapping) give the places what one call gives them.
@@ -184,6 +187,7 @@ def test_mlp_bank_does_not_depend_on_its_slicing():
     assert not np.allclose(first(moved, 0), first(alone, 0))
 
 
+@pytest.mark.slow  # 8-10 s: the default suite stays near 10 min
 def test_squared_hinge_reaches_the_mlp():
     """classifier.loss=squared_hinge with family=mlp: the pipeline's family and a bank's manifest
     (bank.family_of) give the squared-hinge MLP, and it trains another bank than hinge (the loss

@@ -137,6 +137,7 @@ def test_placechange_command(home, tmp_path):
     assert (run_dir / "queries.csv").is_file()
 
 
+@pytest.mark.slow  # 8-10 s: the default suite stays near 10 min
 def test_multirun_smoke(home, tmp_path):
     sweep = tmp_path / "sweep"
     cmd = [sys.executable, "-m", "placechange_jax.apps.main", "-m", "dataset.size=tiny", "upd=baseline",

@@ -149,6 +149,7 @@ def test_optax_solver_matches_liblinear():
         assert ours[i] <= 1.01 * ref
 
 
+@pytest.mark.slow  # 8-10 s: the default suite stays near 10 min
 def test_compiles_once_and_c_sweep_vmaps():
     rng = np.random.default_rng(6)
     x, y, mask = _data(rng, 3, 40, 4, 1.0)
