@@ -30,9 +30,10 @@ def test_the_cache_is_written_where_paths_compile_cache_says(tmp_path):
     target = tmp_path / "root" / "jax"
     got = _run(target)
     assert got == {"got": str(target), "dir": str(target)}
-    assert any(target.iterdir())  # the jitted program was written
-    again = _run(target)  # a second process finds it (the same program, read back)
-    assert again["got"] == str(target)
+    written = sorted(p.name for p in target.iterdir())
+    assert written  # the jitted program was written
+    again = _run(target)  # a second process: the same program's key is found, nothing is added
+    assert again["got"] == str(target) and sorted(p.name for p in target.iterdir()) == written
 
 
 def test_a_users_cache_wins_and_null_turns_it_off(tmp_path):
