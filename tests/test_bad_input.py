@@ -668,3 +668,32 @@ def test_late_orbax_reads_after_a_failed_restore_print_nothing(monkeypatch, caps
         assert caplog.records == []
         log.error("Exception in callback <Handle>", exc_info=failed)
         assert [r.getMessage() for r in caplog.records] == ["Exception in callback <Handle>"]
+
+
+def test_a_restore_is_quiet_from_before_it_starts(two_versions, tmp_path, monkeypatch):
+    """The quieting is in place while orbax reads (a late read can land before the error leaves
+    orbax, which is how a traceback once slipped through), is undone after a good restore, and
+    stays after a failed one."""
+    import orbax.checkpoint as ocp
+
+    from placechange_jax import bank as B
+
+    monkeypatch.setattr(sys, "excepthook", sys.__excepthook__)
+    monkeypatch.setattr(sys, "unraisablehook", sys.__unraisablehook__)
+    monkeypatch.setattr(logging.getLogger("asyncio"), "filters", [])
+    seen, restore = [], ocp.StandardCheckpointer.restore
+
+    def spying(self, *args, **kwargs):
+        seen.append(getattr(sys.unraisablehook, "quiets_late_reads", False))
+        return restore(self, *args, **kwargs)
+
+    monkeypatch.setattr(ocp.StandardCheckpointer, "restore", spying)
+    assert B.load(two_versions).n_places > 0
+    assert seen and all(seen)
+    assert sys.excepthook is sys.__excepthook__ and sys.unraisablehook is sys.__unraisablehook__
+    assert logging.getLogger("asyncio").filters == []
+    root, _ = _damaged(two_versions, tmp_path, "corrupted checkpoint")
+    with pytest.raises(B.BankDamaged):
+        B.load(root)
+    assert getattr(sys.unraisablehook, "quiets_late_reads", False)
+    assert logging.getLogger("asyncio").filters != []

@@ -22,7 +22,7 @@ import shutil
 import sys
 import traceback
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -131,26 +131,27 @@ def load_bank(path: str | Path, family: ClassifierFamily, dim: int = 128) -> Cla
 
 
 def _restore(arrays: Path) -> Any:
-    """The orbax checkpoint at ``arrays``."""
-    try:
-        with _checkpointer() as ckpt:
-            return ckpt.restore(arrays)
-    except Exception:
-        _quiet_late_reads()
-        raise
+    """The orbax checkpoint at ``arrays``. The late reads of a failed restore are quieted from
+    before it starts: they can land while the error is still on its way out of orbax."""
+    undo = _quiet_late_reads()
+    with _checkpointer() as ckpt:
+        tree = ckpt.restore(arrays)  # on an error the quieting stays: its reads land later
+    undo()
+    return tree
 
 
-def _quiet_late_reads() -> None:
+def _quiet_late_reads() -> Callable[[], None]:
     """After a failed restore, orbax's other reads of it are still in flight: each completes
     later into its closed event loop, and Python reports every one as an unraisable
     ``RuntimeError: Event loop is closed`` — or, when tensorstore's thread calls back into
     asyncio, through ``sys.excepthook`` (``PyErr_Print``) — a traceback on stderr after the
     one-line error. A read that failed on the same damaged bytes leaves its task's exception
     unretrieved, which asyncio logs (``Task exception was never retrieved``) when the task is
-    collected. From then on those reports, and only those, are dropped."""
+    collected. While installed, those reports, and only those, are dropped; the returned
+    function uninstalls it (a no-op where an earlier call's quieting is still in place)."""
     previous = sys.unraisablehook
     if getattr(previous, "quiets_late_reads", False):
-        return
+        return lambda: None
     logging.getLogger("asyncio").addFilter(_drop_unretrieved_reads)
 
     def hook(unraisable) -> None:
@@ -166,6 +167,15 @@ def _quiet_late_reads() -> None:
 
     hook.quiets_late_reads = True
     sys.unraisablehook, sys.excepthook = hook, excepthook
+
+    def undo() -> None:
+        logging.getLogger("asyncio").removeFilter(_drop_unretrieved_reads)
+        if sys.unraisablehook is hook:
+            sys.unraisablehook = previous
+        if sys.excepthook is excepthook:
+            sys.excepthook = previous_except
+
+    return undo
 
 
 def _drop_unretrieved_reads(record: logging.LogRecord) -> bool:
