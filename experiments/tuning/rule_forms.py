@@ -1,0 +1,106 @@
+"""Run: ``python -m experiments.tuning.rule_forms 100 101 [-- OVERRIDES]``.
+
+Which side of the soft nuisance rule moves recall@1 (issue 30): the default ranks by
+``z(a) − w z(n)`` (both standardised per query), which demotes a likely nuisance *and* promotes
+a feature the predictor calls surely static. Scored once per validation city, each form is
+ranked and evaluated the pipeline's way: the rule off, the linear form at several weights, a
+hinge ``z(a) − w max(z(n), c)`` (nuisance evidence only demotes), its mirror ``z(a) − w min(z(n),
+c)`` (only promotes) and the linear form on the nuisance score's within-query percentile. Prints
+each form's mean rank, recall@1, recall@10, AP and AUROC over the pooled queries, and the paired
+95 % bootstrap CI of its recall@1 and mean-rank difference against the default form. About
+1 min per city warm. Never run on the report cities.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from placechange_jax import pipeline as P
+from placechange_jax import ranking
+from placechange_jax.config import compose_config
+from placechange_jax.evaluation import evaluate_queries, query_batch
+from placechange_jax.ranking import Ranked, Scorer
+from placechange_jax.ranking.rule import standardise
+from placechange_jax.ranking.select import reference_places
+
+DEFAULT = "linear w0.5"
+
+
+def percentile(z: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Each real feature's share of its query's real features below it, centred on 0."""
+    order = np.argsort(np.where(mask, z, np.inf), axis=1, kind="stable")
+    r = np.empty_like(order)
+    np.put_along_axis(r, order, np.arange(z.shape[1])[None], axis=1)
+    n = np.maximum(mask.sum(1, keepdims=True), 1)
+    return np.where(mask, (r + 0.5) / n - 0.5, 0.0)
+
+
+def forms(za: np.ndarray, zn: np.ndarray, mask: np.ndarray) -> dict[str, np.ndarray]:
+    """Every ranking score the study compares, by name."""
+    out = {"off": za}
+    out |= {f"linear w{w:g}": za - w * zn for w in (0.25, 0.5, 0.75, 1.0)}
+    for w in (0.5, 1.0):
+        out |= {f"hinge w{w:g} c{c:g}": za - w * np.maximum(zn, c) for c in (-1.0, -0.5, 0.0)}
+        out |= {f"promote w{w:g} c{c:g}": za - w * np.minimum(zn, c) for c in (0.0, 0.5, 1.0)}
+    out |= {f"percentile w{w:g}": za - w * percentile(zn, mask) for w in (1.0, 2.0)}
+    return out
+
+
+def _city(city: int, extra: list[str]) -> dict[str, dict[str, np.ndarray]]:
+    cfg = compose_config([f"dataset.city_seed={city}", "experiment.figures=false", *extra])
+    inputs, feats, places, banks = P.train_stages(cfg)
+    family = P.make_family(cfg.classifier)
+    place = reference_places(inputs.queries.refs, places.of_frame, places.table.n_places,
+                             cfg.selection.name, cfg.selection.seed)  # fmt: skip
+    b = query_batch(inputs.seq, feats.sift, inputs.queries, np.asarray(place),
+                    cfg.classifier.scaling)  # fmt: skip
+    preds = ranking.Predictors(cfg.classifier.scaling, family, banks.anomaly, banks.memory,
+                               family, banks.nuisance)  # fmt: skip
+    s = ranking.score(Scorer.of(cfg.anomaly), preds, b.x, b.mask, b.place, kp=b.xy)
+    mask = np.asarray(b.mask)
+    za, zn = standardise(s.anomaly, mask), standardise(s.nuisance, mask)
+    out = {}
+    for name, score in forms(za, zn, mask).items():
+        idx = ranking.survivor_order(score, mask)
+        rank = np.zeros(score.shape, np.int64)
+        np.put_along_axis(rank, idx, np.arange(1, score.shape[1] + 1)[None], axis=1)
+        r = evaluate_queries(b, Ranked(s.anomaly, s.nuisance, mask, score, np.where(mask, rank, 0)))
+        out[name] = {k: np.asarray(r[k], np.float64) for k in ("rank", "ap", "auroc")}
+        out[name]["positive"] = (np.asarray(b.inside) & mask).any(1)
+    return out
+
+
+def _ci(diff: np.ndarray, rng: np.random.Generator, n: int = 2000) -> tuple[float, float]:
+    means = diff[rng.integers(0, len(diff), (n, len(diff)))].mean(1)
+    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("cities", nargs="+", type=int)
+    ap.add_argument("--", dest="extra", nargs="*", default=[])
+    args, extra = ap.parse_known_args()
+    per_city = [_city(c, extra) for c in args.cities]
+    pooled = {name: {k: np.concatenate([c[name][k] for c in per_city]) for k in ("rank", "ap",
+              "auroc", "positive")} for name in per_city[0]}  # fmt: skip
+    rng = np.random.default_rng(0)
+    base = pooled[DEFAULT]
+    found = base["positive"].astype(bool)  # the queries with a change to find
+    print(f"{len(found)} queries, {int(found.sum())} with a change; paired against {DEFAULT}")
+    print(f"{'form':22s} {'rank':>6s} {'R@1':>6s} {'R@10':>6s} {'AP':>6s} {'AUROC':>6s}"
+          "   ΔR@1 [95 % CI]        Δrank [95 % CI]")  # fmt: skip
+    for name, m in pooled.items():
+        rank = m["rank"][found]
+        r1, r1b = (rank == 1).astype(float), (base["rank"][found] == 1).astype(float)
+        lo1, hi1 = _ci(r1 - r1b, rng)
+        lor, hir = _ci(rank - base["rank"][found], rng)
+        print(f"{name:22s} {rank.mean():6.1f} {r1.mean():6.3f} {(rank <= 10).mean():6.3f} "
+              f"{np.nanmean(m['ap']):6.3f} {np.nanmean(m['auroc']):6.3f}   "
+              f"{(r1 - r1b).mean():+.3f} [{lo1:+.3f}, {hi1:+.3f}]   "
+              f"{(rank - base['rank'][found]).mean():+6.1f} [{lor:+.1f}, {hir:+.1f}]")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
