@@ -19,11 +19,12 @@ positives too), both banks, the 109 queries. Printed per stage: seconds, peak RS
 feature pages included) and peak anonymous memory; then each stage's growth exponent (least
 squares of log time on log frames). Writes ``bench_scale.json`` / ``.md`` into ``--out``.
 
-``--coreset`` times only the place memory's k-centre build (``anomaly.coreset=0.1``, the
-pipeline's own ``build_place_memory`` on the 10-frame places) twice in one process: as the
-pipeline runs it (one device) and with each chunk's places sharded over one CPU device per core
-(``runtime.shard.shard_places`` around ``kcenter_batch``: the change proposed for
-``predictors/memory.py`` in issue 31), checks that both pick the same rows and writes
+``--coreset`` times only the place memory's k-centre build (``anomaly.coreset=0.1`` with the
+self-novelty off, the pipeline's own ``build_place_memory`` on the 10-frame places) three ways in
+one process: as the pipeline runs it (each chunk's places in one slice per core, a thread each:
+``runtime.spread.thread_place_slices``), as it ran before (one call per chunk) and with each
+chunk's places sharded over one CPU device per core (``runtime.shard.shard_places`` around
+``kcenter_batch``); checks that all three pick the same rows and writes
 ``bench_scale_coreset.json`` into ``--out``.
 """
 
@@ -250,7 +251,7 @@ def _kcenter_share(x, mask, counts, *, n_select):
 
 
 def run_coreset(fraction: float, per_frame: int, root: str | None, share: float = 0.1) -> dict:
-    """The k-centre memory build at one size: one device, then sharded over the devices."""
+    """The k-centre memory build at one size: threaded (the pipeline), one call, sharded."""
     import os
 
     import jax
@@ -270,32 +271,38 @@ def run_coreset(fraction: float, per_frame: int, root: str | None, share: float 
         seq, sift, lcf = synthesise(n, per_frame, src, work)
         base = src[0]
         cfg = replace(base, **{"paths.cache_dir": str(work / "cache"), "experiment.figures": False,
-                               "anomaly.scorer": "memory", "anomaly.coreset": share})  # fmt: skip
+                               "anomaly.scorer": "memory", "anomaly.coreset": share,
+                               "anomaly.normalise": "none"})  # fmt: skip
         inputs = P.Inputs(seq, seq, select_queries(seq, n_queries=109, seed=0), np.arange(n))
         feats = P.Features(sift, src[3], lcf)
         base_upd = replace(cfg.upd, name="baseline", chunk=10)
         table, info = make_places(base_upd, n, seq.xy)
         places = P.Places(table, info, table.place.astype(np.int64))
-        one = M.kcenter_batch
+        one, threaded = M.kcenter_batch, M.thread_place_slices
 
         def sharded(x, mask, counts, n_select):
             return shard.shard_places(_kcenter_share, (x, mask, counts), int(counts.shape[0]),
                                       static=(("n_select", n_select),))  # fmt: skip
 
-        load = {}
-        mems = {}
-        for tag, fn in (("one_device", one), ("sharded", sharded)):
-            M.kcenter_batch = fn  # what predictors.memory._coresets calls for each chunk
+        def one_call(fn, args, n_places, threads=None):
+            return fn(*args)
+
+        ways = {"threads": (one, threaded), "one_call": (one, one_call),
+                "sharded": (sharded, one_call)}  # fmt: skip
+        load, mems = {}, {}
+        for tag, (kernel, spread) in ways.items():
+            M.kcenter_batch, M.thread_place_slices = kernel, spread  # what _coresets calls
             try:
                 load[tag] = os.getloadavg()
                 mems[tag] = meter(f"coreset_{tag}", lambda: P.build_place_memory(
                     cfg, inputs, feats, places))  # fmt: skip
             finally:
-                M.kcenter_batch = one
-        same = bool(np.array_equal(mems["one_device"].rows, mems["sharded"].rows))
+                M.kcenter_batch, M.thread_place_slices = one, threaded
+        rows = [m.rows for m in mems.values()]
+        same = all(np.array_equal(rows[0], r) for r in rows[1:])
         return {
             "fraction": fraction, "frames": n, "places": int(table.n_places),
-            "rows_kept": int(mems["one_device"].rows.shape[0]), "coreset": share,
+            "rows_kept": int(mems["threads"].rows.shape[0]), "coreset": share,
             "devices": jax.device_count(), "same_rows": same,
             "load_avg_before": load, "stages": meter.rows,
         }  # fmt: skip

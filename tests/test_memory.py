@@ -67,6 +67,24 @@ def test_coreset_is_greedy_k_centre_per_place(coreset):
         np.testing.assert_array_equal(mem.rows[mem.offsets[p] : mem.offsets[p + 1]], want)
 
 
+def test_coreset_threads_pick_the_rows_of_one_call(monkeypatch):
+    """Each chunk's places go through the kernel in one slice per core, a thread each (the last
+    slice overlapping its neighbour where the cores do not divide the places): the rows kept
+    are those of one call, whatever the core count."""
+    from placechange_jax.runtime import spread
+
+    desc, offsets, place, n = _map(np.random.default_rng(5), frames=22, per_place=3)
+    kept = {}
+    for cores in (1, 2, 3):
+        monkeypatch.setattr(spread.os, "cpu_count", lambda cores=cores: cores)
+        kept[cores] = build_memory(desc, offsets, place, n, coreset=0.3)
+    for cores in (2, 3):
+        np.testing.assert_array_equal(kept[cores].rows, kept[1].rows)
+        np.testing.assert_array_equal(kept[cores].offsets, kept[1].offsets)
+    sizes = [coreset_size(len(_place_rows(offsets, place, p)), 0.3) for p in range(n)]
+    assert n == 7 and kept[1].sizes().tolist() == sizes
+
+
 def _brute(mem: PlaceMemory, x, mask, place, k, scope):
     out = np.zeros(mask.shape)
     for i, p in enumerate(place):

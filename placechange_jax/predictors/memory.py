@@ -37,6 +37,7 @@ from placechange_jax.predictors.projection import project
 from placechange_jax.predictors.scaling import scale_descriptors
 from placechange_jax.predictors.sets import rows_by_place
 from placechange_jax.runtime.budget import budget_bytes, per_chunk
+from placechange_jax.runtime.spread import thread_place_slices
 
 __all__ = [
     "PER_ROW",
@@ -501,8 +502,11 @@ def _coresets(descriptors, per_place, coreset, scaling, max_bytes) -> list[np.nd
             mask[i, : len(r)] = True
         want = np.zeros(chunk, np.int32)
         want[: len(group)] = counts[start : start + len(group)]
-        idx = np.asarray(kcenter_batch(jnp.asarray(x), jnp.asarray(mask), jnp.asarray(want),
-                                       n_select))  # fmt: skip
+        # the chunk's places in one slice per core, each slice's call from its own thread: one
+        # place's loop keeps one core busy (its steps are too small to split), and the places
+        # are independent, so the rows chosen are the one call's
+        idx = np.asarray(thread_place_slices(
+            lambda *a: kcenter_batch(*a, n_select), (x, mask, want), chunk))  # fmt: skip
         for i, r in enumerate(group):
             chosen = idx[i][idx[i] >= 0]
             out.append(r[np.sort(chosen)])
