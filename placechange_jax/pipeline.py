@@ -156,7 +156,7 @@ def cached_self_novelty(
     spec = {"sift": dataclasses.asdict(cfg.features.sift), "scaling": cfg.classifier.scaling,
             "gap": a.gap, "k": a.k, "places": placed}  # fmt: skip
     if sample is not None:  # every row's entry keeps its key from before samples existed
-        spec |= {"sample": sample, "seed": a.seed}
+        spec |= {"sample": sample, "seed": a.seed, "reach": "nan where sampled"}
     name = f"novelty-{cache_key(seq, 'self_novelty', spec, sift.extractor)}.npz"
     path = Path(cfg.paths.cache_dir) / name
     n_rows = int(sum(len(r) for r in S.rows_by_place(np.asarray(sift.offsets), places.of_frame,

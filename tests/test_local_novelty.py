@@ -162,8 +162,8 @@ def _map(seed=3, n_frames=8, per_frame=40, d=128):
 
 def test_a_sample_measures_those_rows_exactly_and_leaves_the_rest_unmeasured():
     """``sample`` rows per place (a seeded draw): each measured row's self-novelty is the full
-    pass's, bit for bit (the same blocks' arithmetic); the others are NaN; a place no larger
-    than the sample is measured whole."""
+    pass's, bit for bit (the same blocks' arithmetic); the others are NaN, and so is every reach
+    of a sampled place; a place no larger than the sample is measured whole."""
     _, desc, _, offsets, pof = _map()
     full = full_self_novelty(desc, offsets, pof, 2, gap=1)
     nov, reach = full_self_novelty(desc, offsets, pof, 2, gap=1, sample=150, seed=7)
@@ -172,7 +172,10 @@ def test_a_sample_measures_those_rows_exactly_and_leaves_the_rest_unmeasured():
     picked = measured_rows(200, 150, place=0, seed=7)
     np.testing.assert_array_equal(measured[:200], np.isin(np.arange(200), picked))
     np.testing.assert_array_equal(nov[measured], full[0][measured])
-    assert np.array_equal(np.isfinite(reach), measured)
+    # a reach reads its neighbours' self-novelty: unmeasured in a sampled place, the full
+    # pass's in a place measured whole
+    assert np.isnan(reach[:200]).all()
+    np.testing.assert_array_equal(reach[200:], full[1][200:])
     again = full_self_novelty(desc, offsets, pof, 2, gap=1, sample=150, seed=7)[0]
     other = full_self_novelty(desc, offsets, pof, 2, gap=1, sample=150, seed=8)[0]
     np.testing.assert_array_equal(np.isfinite(again), measured)

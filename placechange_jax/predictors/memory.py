@@ -254,7 +254,12 @@ def _full_novelty(descriptors, offsets, full, scaling, gap, k, max_bytes, sample
     if sample is None:
         return out
     unmeasured = ~np.concatenate(measured) if measured else np.zeros(0, bool)
-    return tuple(np.where(unmeasured, np.float32(np.nan), v) for v in out)
+    # a reach reads its neighbours' self-novelty, which a sampled place has only for some of
+    # them: not measured there (only lof reads it, and lof refuses a sampled memory)
+    thinned = np.repeat([len(r) > sample for r in full], [len(r) for r in full]).astype(bool)
+    novelty, reach = out
+    return (np.where(unmeasured, np.float32(np.nan), novelty),
+            np.where(unmeasured | thinned, np.float32(np.nan), reach))  # fmt: skip
 
 
 def _place_groups(sizes, dim: int, max_bytes: int | None) -> list[list[int]]:
