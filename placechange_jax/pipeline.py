@@ -20,7 +20,6 @@ import logging
 import resource
 import sys
 import time
-import zipfile
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -44,7 +43,7 @@ from placechange_jax.features import (
     extract_sift,
     n_workers,
 )
-from placechange_jax.features.store import cache_key
+from placechange_jax.features.store import cache_key, read_cached
 from placechange_jax.names import PLACED
 from placechange_jax.outputs.provenance import provenance
 from placechange_jax.outputs.writers import print_summary, write_queries_csv
@@ -125,17 +124,6 @@ def make_family(cfg: ClassifierConfig, family: str | None = None) -> ClassifierF
         raise ConfigError(f"classifier.{err}") from err
 
 
-def _cached(path: Path, read):
-    """``read(path)`` of a cache entry beside the features, or None where there is none or it is
-    damaged (truncated, garbage, a key missing): the caller measures it again and replaces it."""
-    if not path.is_file():
-        return None
-    try:
-        return read(path)
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
-        return None
-
-
 def novelty_sample(a) -> int | None:
     """Rows per place whose self-novelty is measured: ``anomaly.novelty_rows`` under
     ``normalise=local`` (a map over the image needs a sample of positions); every row for the
@@ -166,7 +154,7 @@ def cached_self_novelty(
         with np.load(path) as z:
             return z["novelty"], z["reach"]
 
-    out = _cached(path, read)
+    out = read_cached(path, read)
     if out is not None and all(v.shape == (n_rows,) and v.dtype == np.float32 for v in out):
         return out
     out = full_self_novelty(sift.descriptors, sift.offsets, places.of_frame, places.table.n_places,
@@ -226,7 +214,7 @@ def cached_links(
             "map": hashlib.sha256(map_frames.tobytes()).hexdigest()[:16]}  # fmt: skip
     name = f"links-{cache_key(seq, 'match_links', spec, sift.extractor)}.npy"
     path = Path(cfg.paths.cache_dir) / name
-    links = _cached(path, np.load)
+    links = read_cached(path, np.load)
     if links is None or links.shape != (sift.n_features,) or links.dtype.kind != "i":
         links = S.match_links(
             sift.descriptors, sift.offsets, map_frames, ratio=ratio,

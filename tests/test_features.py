@@ -378,3 +378,32 @@ def test_lcf_settings_errors(tmp_path):
         extract_lcf(seq, _cfg(lcf=LCFConfig(extractor="vgg16")), tmp_path / "c")
     with pytest.raises(FeatureError, match=r"features\.lcf\.dtype"):
         extract_lcf(seq, _cfg(lcf=LCFConfig(dtype="int8")), tmp_path / "c")
+
+
+def test_a_banks_keyframe_grids_are_cached_beside_the_features(tmp_path, monkeypatch):
+    """A run without the appearance cue extracts its keyframes' LCF grids for the bank once and
+    reads them from the feature cache after: the same grids as an uncached extraction; a
+    damaged entry, or other keyframes, are extracted again."""
+    from placechange_jax.bank import model
+    from placechange_jax.config import compose_config, replace
+    from placechange_jax.features import lcf as L
+
+    seq = _make_seq(tmp_path / "seq", 5)
+    cfg = replace(compose_config([]), **{"paths.cache_dir": str(tmp_path / "cache"),
+                                         "upd.name": "baseline"})  # fmt: skip
+    calls = []
+    extract = model.lcf_images
+    monkeypatch.setattr(model, "lcf_images", lambda *a: calls.append(1) or extract(*a))
+    size = L.frame_size(cfg.features.lcf, seq.path(0))
+    fixed = dataclasses.replace(cfg.features.lcf, image_width=size[0], image_height=size[1])
+    want = np.asarray(L.lcf_images([seq.path(k) for k in (0, 2, 4)], fixed).grid)
+    first, _ = model._keyframe_grids(cfg, seq, np.array([0, 2, 4]))
+    again, _ = model._keyframe_grids(cfg, seq, np.array([0, 2, 4]))
+    assert len(calls) == 1
+    np.testing.assert_array_equal(first, want)
+    np.testing.assert_array_equal(again, want)
+    (entry,) = (tmp_path / "cache").glob("lcf-keyframes-*.npy")
+    entry.write_bytes(b"\x93NUMPY cut")
+    np.testing.assert_array_equal(model._keyframe_grids(cfg, seq, np.array([0, 2, 4]))[0], want)
+    other, _ = model._keyframe_grids(cfg, seq, np.array([1, 3]))
+    assert len(calls) == 3 and other.shape[0] == 2

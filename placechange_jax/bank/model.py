@@ -26,10 +26,12 @@ from placechange_jax.errors import BankError
 from placechange_jax.features.extract import extract_lcf
 from placechange_jax.features.lcf import frame_size, lcf_grid_shape, lcf_identity, lcf_images
 from placechange_jax.features.sift import sift_identity
+from placechange_jax.features.store import cache_key, read_cached
 from placechange_jax.places import PlaceTable
 from placechange_jax.predictors.families import ClassifierFamily, family_from
 from placechange_jax.predictors.memory import PlaceMemory
 from placechange_jax.predictors.train import ClassifierBank
+from placechange_jax.runtime.files import atomic_write
 
 BANK_DIR_FORMAT = 1  # the bank/ directory: manifest, places.npz, anomaly/, nuisance/
 SIFT_DIM = 128  # OpenCV SIFT descriptors: the dimension of banks written before meta["dim"]
@@ -378,8 +380,7 @@ def _keyframe_grids(cfg: Config, seq: Sequence, keyframes: np.ndarray) -> tuple[
     if cfg.upd.name == "appearance":  # already in the feature cache: a load, no extraction
         grid = np.asarray(extract_lcf(seq, cfg.features, cfg.paths.cache_dir).grid[keyframes])
     else:
-        fixed = dataclasses.replace(lcf_cfg, image_width=size[0], image_height=size[1])
-        grid = lcf_images([seq.path(int(k)) for k in keyframes], fixed).grid
+        grid = _cached_keyframe_grids(cfg, seq, keyframes, size)
     info = {
         "identity": lcf_identity(lcf_cfg, size),
         "config": dataclasses.asdict(lcf_cfg),
@@ -388,3 +389,23 @@ def _keyframe_grids(cfg: Config, seq: Sequence, keyframes: np.ndarray) -> tuple[
         "dim": int(grid.shape[-1]),
     }
     return grid, info
+
+
+def _cached_keyframe_grids(cfg: Config, seq: Sequence, keyframes, size) -> np.ndarray:
+    """The keyframes' LCF grids, extracted (about a second for 36 keyframes on a CPU) or read
+    from the cache beside the features, where a run without the appearance cue keeps them: a
+    function of the images, the LCF settings and the keyframes alone."""
+    lcf_cfg = dataclasses.replace(cfg.features.lcf, image_width=size[0], image_height=size[1])
+    keyframes = np.asarray(keyframes, np.int64)
+    spec = {**dataclasses.asdict(lcf_cfg), "keyframes": keyframes.tolist()}
+    key = cache_key(seq, "lcf_keyframes", spec, lcf_identity(cfg.features.lcf, size))
+    path = Path(cfg.paths.cache_dir) / f"lcf-keyframes-{key}.npy"
+    grid = read_cached(path, np.load)
+    cells = int(np.prod(lcf_grid_shape(lcf_cfg, size)))
+    if grid is not None and grid.ndim == 3 and grid.shape[:2] == (len(keyframes), cells) \
+            and grid.dtype.kind == "f":  # fmt: skip
+        return grid
+    grid = np.asarray(lcf_images([seq.path(int(k)) for k in keyframes], lcf_cfg).grid)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(path, lambda f: np.save(f, grid))
+    return grid

@@ -61,6 +61,7 @@ __all__ = [
     "load_lcf",
     "load_sift",
     "pad_frames",
+    "read_cached",
     "read_meta",
     "sift_from_frames",
 ]
@@ -243,6 +244,17 @@ def concat_frames(feats: SiftFeatures, frames: Any) -> tuple[np.ndarray, np.ndar
 
 # ----------------------------------------------------------------------------------------------
 # Cache keys and entries.
+
+
+def read_cached(path: Path, read):
+    """``read(path)`` of a cache entry beside the features, or None where there is none or it is
+    damaged (truncated, garbage, a key missing): the caller measures it again and replaces it."""
+    if not path.is_file():
+        return None
+    try:
+        return read(path)
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        return None
 
 
 def cache_key(seq: Sequence, what: str, extractor_cfg: Any, identity: str = "") -> str:
