@@ -5,7 +5,9 @@ Which side of the soft nuisance rule moves recall@1 (issue 30): the default rank
 a feature the predictor calls surely static. Scored once per validation city, each form is
 ranked and evaluated the pipeline's way: the rule off, the linear form at several weights, a
 hinge ``z(a) − w max(z(n), c)`` (nuisance evidence only demotes), its mirror ``z(a) − w min(z(n),
-c)`` (only promotes) and the linear form on the nuisance score's within-query percentile. Prints
+c)`` (only promotes) and the linear form on the nuisance score's within-query percentile; with
+``--border`` also the default less a prior on the distance to the image border, ``β max(0, 1 −
+border / τ)`` (the wrong top-1s lie nearer the border: ``top1_failures``). Prints
 each form's mean rank, recall@1, recall@10, AP and AUROC over the pooled queries, and the paired
 95 % bootstrap CI of its recall@1 and mean-rank difference against the default form. About
 1 min per city warm. Never run on the report cities.
@@ -14,7 +16,9 @@ each form's mean rank, recall@1, recall@10, AP and AUROC over the pooled queries
 from __future__ import annotations
 
 import argparse
+import sys
 
+import cv2
 import numpy as np
 
 from placechange_jax import pipeline as P
@@ -37,18 +41,23 @@ def percentile(z: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return np.where(mask, (r + 0.5) / n - 0.5, 0.0)
 
 
-def forms(za: np.ndarray, zn: np.ndarray, mask: np.ndarray) -> dict[str, np.ndarray]:
-    """Every ranking score the study compares, by name."""
+def forms(za, zn, mask, border=None) -> dict[str, np.ndarray]:
+    """Every ranking score the study compares, by name (``border``: (Q, F) px to the image's
+    edge, for the border prior's forms)."""
     out = {"off": za}
     out |= {f"linear w{w:g}": za - w * zn for w in (0.25, 0.5, 0.75, 1.0)}
     for w in (0.5, 1.0):
         out |= {f"hinge w{w:g} c{c:g}": za - w * np.maximum(zn, c) for c in (-1.0, -0.5, 0.0)}
         out |= {f"promote w{w:g} c{c:g}": za - w * np.minimum(zn, c) for c in (0.0, 0.5, 1.0)}
     out |= {f"percentile w{w:g}": za - w * percentile(zn, mask) for w in (1.0, 2.0)}
+    if border is not None:
+        for tau in (48, 96, 160):
+            near = np.clip(1 - border / tau, 0, 1)
+            out |= {f"border t{tau} b{b:g}": za - 0.5 * zn - b * near for b in (0.5, 1.0)}
     return out
 
 
-def _city(city: int, extra: list[str]) -> dict[str, dict[str, np.ndarray]]:
+def _city(city: int, extra: list[str], border: bool) -> dict[str, dict[str, np.ndarray]]:
     cfg = compose_config([f"dataset.city_seed={city}", "experiment.figures=false", *extra])
     inputs, feats, places, banks = P.train_stages(cfg)
     family = P.make_family(cfg.classifier)
@@ -60,9 +69,15 @@ def _city(city: int, extra: list[str]) -> dict[str, dict[str, np.ndarray]]:
                                family, banks.nuisance)  # fmt: skip
     s = ranking.score(Scorer.of(cfg.anomaly), preds, b.x, b.mask, b.place, kp=b.xy)
     mask = np.asarray(b.mask)
-    za, zn = standardise(s.anomaly, mask), standardise(s.nuisance, mask)
+    za = standardise(s.anomaly, mask)
+    zn = np.zeros_like(za) if s.nuisance is None else standardise(s.nuisance, mask)
+    edge = None
+    if border:
+        h, w = cv2.imread(str(inputs.seq.path(int(b.frames[0]))), cv2.IMREAD_GRAYSCALE).shape
+        x, y = np.asarray(b.xy)[..., 0], np.asarray(b.xy)[..., 1]
+        edge = np.minimum.reduce([x, y, w - x, h - y])
     out = {}
-    for name, score in forms(za, zn, mask).items():
+    for name, score in forms(za, zn, mask, edge).items():
         idx = ranking.survivor_order(score, mask)
         rank = np.zeros(score.shape, np.int64)
         np.put_along_axis(rank, idx, np.arange(1, score.shape[1] + 1)[None], axis=1)
@@ -80,9 +95,11 @@ def _ci(diff: np.ndarray, rng: np.random.Generator, n: int = 2000) -> tuple[floa
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("cities", nargs="+", type=int)
-    ap.add_argument("--", dest="extra", nargs="*", default=[])
-    args, extra = ap.parse_known_args()
-    per_city = [_city(c, extra) for c in args.cities]
+    ap.add_argument("--border", action="store_true", help="also the border prior's forms")
+    argv = sys.argv[1:]
+    cut = argv.index("--") if "--" in argv else len(argv)
+    args, extra = ap.parse_args(argv[:cut]), argv[cut + 1 :]  # after "--": config overrides
+    per_city = [_city(c, extra, args.border) for c in args.cities]
     pooled = {name: {k: np.concatenate([c[name][k] for c in per_city]) for k in ("rank", "ap",
               "auroc", "positive")} for name in per_city[0]}  # fmt: skip
     rng = np.random.default_rng(0)

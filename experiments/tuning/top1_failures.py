@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import sys
 
 import cv2
 import numpy as np
@@ -71,8 +72,9 @@ def _props(b, arrays: dict, i: int, j: int, hw: tuple[int, int]) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("cities", nargs="+", type=int)
-    ap.add_argument("--", dest="extra", nargs="*", default=[])
-    args, extra = ap.parse_known_args()
+    argv = sys.argv[1:]
+    cut = argv.index("--") if "--" in argv else len(argv)
+    args, extra = ap.parse_args(argv[:cut]), argv[cut + 1 :]  # after "--": config overrides
     rows = [r for c in args.cities for r in _city(c, extra)]
     print("top-1:", dict(collections.Counter(r[0] for r in rows)), "of", len(rows), "queries")
 
