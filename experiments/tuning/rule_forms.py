@@ -21,13 +21,11 @@ import sys
 import cv2
 import numpy as np
 
-from placechange_jax import pipeline as P
+from experiments.tuning.top1_failures import scored_city
 from placechange_jax import ranking
-from placechange_jax.config import compose_config
-from placechange_jax.evaluation import evaluate_queries, query_batch
-from placechange_jax.ranking import Ranked, Scorer
+from placechange_jax.evaluation import evaluate_queries
+from placechange_jax.ranking import Ranked
 from placechange_jax.ranking.rule import standardise
-from placechange_jax.ranking.select import reference_places
 
 DEFAULT = "linear w0.5"
 
@@ -58,16 +56,7 @@ def forms(za, zn, mask, border=None) -> dict[str, np.ndarray]:
 
 
 def _city(city: int, extra: list[str], border: bool) -> dict[str, dict[str, np.ndarray]]:
-    cfg = compose_config([f"dataset.city_seed={city}", "experiment.figures=false", *extra])
-    inputs, feats, places, banks = P.train_stages(cfg)
-    family = P.make_family(cfg.classifier)
-    place = reference_places(inputs.queries.refs, places.of_frame, places.table.n_places,
-                             cfg.selection.name, cfg.selection.seed)  # fmt: skip
-    b = query_batch(inputs.seq, feats.sift, inputs.queries, np.asarray(place),
-                    cfg.classifier.scaling)  # fmt: skip
-    preds = ranking.Predictors(cfg.classifier.scaling, family, banks.anomaly, banks.memory,
-                               family, banks.nuisance)  # fmt: skip
-    s = ranking.score(Scorer.of(cfg.anomaly), preds, b.x, b.mask, b.place, kp=b.xy)
+    _, inputs, _, b, s = scored_city(city, extra)
     mask = np.asarray(b.mask)
     za = standardise(s.anomaly, mask)
     zn = np.zeros_like(za) if s.nuisance is None else standardise(s.nuisance, mask)

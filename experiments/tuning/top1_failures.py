@@ -27,7 +27,9 @@ from placechange_jax.ranking import Rule, Scorer
 from placechange_jax.ranking.select import reference_places
 
 
-def _city(city: int, extra: list[str]) -> list[tuple[str, dict, dict]]:
+def scored_city(city: int, extra: list[str]):
+    """One validation city trained and its queries scored the pipeline's way: ``(cfg, inputs,
+    banks, batch, scores)`` (the tuning scripts' common start)."""
     cfg = compose_config([f"dataset.city_seed={city}", "experiment.figures=false", *extra])
     inputs, feats, places, banks = P.train_stages(cfg)
     family = P.make_family(cfg.classifier)
@@ -38,6 +40,11 @@ def _city(city: int, extra: list[str]) -> list[tuple[str, dict, dict]]:
     preds = ranking.Predictors(cfg.classifier.scaling, family, banks.anomaly, banks.memory,
                                family, banks.nuisance)  # fmt: skip
     scores = ranking.score(Scorer.of(cfg.anomaly), preds, b.x, b.mask, b.place, kp=b.xy)
+    return cfg, inputs, banks, b, scores
+
+
+def _city(city: int, extra: list[str]) -> list[tuple[str, dict, dict]]:
+    cfg, inputs, banks, b, scores = scored_city(city, extra)
     result = evaluate_queries(b, ranking.order(scores, Rule.of_config(cfg.nuisance), b.mask))
     final = np.where(b.mask, np.asarray(result["score"]), -np.inf)
     plain = np.asarray(memory_scores(banks.memory, b.x, b.mask, b.place))
