@@ -67,6 +67,7 @@ def test_dcd_matches_liblinear(p, n, d, sep, loss):
     assert np.all(np.asarray(info.rel_gap) <= 1e-4)
 
 
+@pytest.mark.slow  # 8-10 s; .ci/run runs it
 def test_places_of_very_different_sizes():
     rng = np.random.default_rng(1)
     sizes = [2, 3, 40, 250]
@@ -99,6 +100,7 @@ def test_untrainable_places_flagged_and_finite():
     assert np.all(np.isfinite(np.asarray(svm.svm_objective(params, x, y, mask, 1.0))))
 
 
+@pytest.mark.slow  # 7-8 s a case; .ci/run runs it
 @pytest.mark.parametrize(
     "solver, grouping", [("dcd", "dcd_block"), ("optax", "place_chunk")]
 )  # dcd groups places in blocks; place_chunk only chunks the optax solver
@@ -111,6 +113,7 @@ def test_chunking_does_not_change_results(solver, grouping):
     np.testing.assert_allclose(np.asarray(chunked.b), np.asarray(full.b), rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow  # 8-10 s; .ci/run runs it
 def test_a_place_trains_the_same_alone_as_in_a_bank():
     # The working-set sweeps run as long as the block's longest unsettled list; a place only
     # moves within its own, in an order that does not depend on the others' lengths.
@@ -127,6 +130,7 @@ def test_a_place_trains_the_same_alone_as_in_a_bank():
         np.testing.assert_allclose(float(one.b[0]), float(bank.b[i]), rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow  # 8-10 s; .ci/run runs it
 def test_uint8_input_matches_float():
     rng = np.random.default_rng(4)
     x8 = rng.integers(0, 40, (3, 60, 16)).astype(np.uint8)
@@ -170,6 +174,7 @@ def test_compiles_once_and_c_sweep_vmaps():
         np.testing.assert_allclose(np.asarray(out.w[k]), np.asarray(one.w), rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.slow  # 8-10 s; .ci/run runs it
 def test_float64_matches_float32():
     rng = np.random.default_rng(7)
     x, y, mask = _data(rng, 2, 60, 5, 1.0)
@@ -284,6 +289,7 @@ def test_smallest_selects_the_k_smallest(k):
         assert np.all(s[r][got] <= kth + res)
 
 
+@pytest.mark.slow  # 8-10 s; .ci/run runs it
 def test_smallest_puts_the_lead_entries_first():
     rng = np.random.default_rng(5)
     s = rng.standard_normal((5, 300)).astype(np.float32)
