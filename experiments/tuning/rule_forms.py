@@ -67,10 +67,8 @@ def _city(city: int, extra: list[str], border: bool) -> dict[str, dict[str, np.n
         edge = np.minimum.reduce([x, y, w - x, h - y])
     out = {}
     for name, score in forms(za, zn, mask, edge).items():
-        idx = ranking.survivor_order(score, mask)
-        rank = np.zeros(score.shape, np.int64)
-        np.put_along_axis(rank, idx, np.arange(1, score.shape[1] + 1)[None], axis=1)
-        r = evaluate_queries(b, Ranked(s.anomaly, s.nuisance, mask, score, np.where(mask, rank, 0)))
+        ranks = ranking.survivor_ranks(score, mask)
+        r = evaluate_queries(b, Ranked(s.anomaly, s.nuisance, mask, score, ranks))
         out[name] = {k: np.asarray(r[k], np.float64) for k in ("rank", "ap", "auroc")}
         out[name]["positive"] = (np.asarray(b.inside) & mask).any(1)
     return out

@@ -36,6 +36,7 @@ __all__ = [
     "rank",
     "score",
     "survivor_order",
+    "survivor_ranks",
 ]
 
 
@@ -109,14 +110,19 @@ def score(
     return Scores(anomaly, nuisance)
 
 
+def survivor_ranks(score: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """(Q, F) 1-based rank of each survivor by ``score`` (:func:`survivor_order`), 0 elsewhere."""
+    idx = survivor_order(score, keep)  # (Q, F) survivors first, best first
+    rank = np.zeros(score.shape, np.int64)
+    np.put_along_axis(rank, idx, np.arange(1, score.shape[1] + 1)[None], axis=1)
+    return np.where(keep, rank, 0)
+
+
 def order(scores: Scores, rule: Rule, mask) -> Ranked:
     """The rule's survivors, the scores they are ranked by and their ranks."""
     keep = np.asarray(survivors(rule, scores.nuisance, mask))
     ranked = np.asarray(ranking_scores(rule, scores.anomaly, scores.nuisance, mask))
-    idx = survivor_order(ranked, keep)  # (Q, F) survivors first, best first
-    rank = np.zeros(ranked.shape, np.int64)
-    np.put_along_axis(rank, idx, np.arange(1, ranked.shape[1] + 1)[None], axis=1)
-    return Ranked(scores.anomaly, scores.nuisance, keep, ranked, np.where(keep, rank, 0))
+    return Ranked(scores.anomaly, scores.nuisance, keep, ranked, survivor_ranks(ranked, keep))
 
 
 def rank(
