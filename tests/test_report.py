@@ -77,6 +77,28 @@ def test_bootstrap_vs_plain_loop():
     np.testing.assert_array_equal(compare.bootstrap_sums([const], groups, 50, 0)[:, 0], 9.0)
 
 
+def test_rule_forms_pairs_each_metric_within_cities_and_skips_undefined_queries():
+    from experiments.tuning.rule_forms import METRICS, paired
+
+    rng = np.random.default_rng(3)
+    n = 40
+    city = np.repeat([100, 101], [25, 15])
+    base = {"rank": rng.integers(1, 30, n).astype(float), "AP": rng.random(n)}
+    form = {"rank": base["rank"] - rng.integers(0, 3, n), "AP": base["AP"] + 0.1}
+    form["AP"][[3, 30]] = np.nan  # a query whose AP is undefined is left out of AP's pair
+    for m in (base, form):
+        m["R@1"], m["R@10"] = (m["rank"] == 1).astype(float), (m["rank"] <= 10).astype(float)
+        m["AUROC"] = m["AP"]
+    got = paired(form, base, city)
+    assert list(got) == list(METRICS)
+    d = form["rank"] - base["rank"]
+    sums = compare.bootstrap_sums([d], city)[:, 0] / n  # the reports' stratified bootstrap
+    assert got["rank"] == pytest.approx((d.mean(), *np.percentile(sums, [2.5, 97.5])))
+    assert got["rank"][2] <= 0  # the form never ranks worse: the CI cannot lie above 0
+    mean, lo, hi = got["AP"]
+    assert mean == pytest.approx(0.1) and lo == pytest.approx(0.1) and hi == pytest.approx(0.1)
+
+
 def test_paired_alignment_rows_with_different_queries(tmp_path):
     # baseline has frames 1..4 of city-0 and 1..2 of city-1; "better" lacks frame 4 of city-0,
     # has an extra frame 9, and city-1's frame 1 -- only (city, frame) present in both count.

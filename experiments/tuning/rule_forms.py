@@ -8,8 +8,9 @@ hinge ``z(a) − w max(z(n), c)`` (nuisance evidence only demotes), its mirror `
 c)`` (only promotes) and the linear form on the nuisance score's within-query percentile; with
 ``--border`` also the default less a prior on the distance to the image border, ``β max(0, 1 −
 border / τ)`` (the wrong top-1s lie nearer the border: ``top1_failures``). Prints
-each form's mean rank, recall@1, recall@10, AP and AUROC over the pooled queries, and the paired
-95 % bootstrap CI of its recall@1 and mean-rank difference against the default form. About
+each form's mean rank, recall@1, recall@10, AP and AUROC over the pooled queries, and its paired
+difference from the default form in each, with the 95 % CI of the stratified bootstrap the
+reports use (queries resampled within their city, ``evaluation.compare.bootstrap_sums``). About
 1 min per city warm. Never run on the report cities.
 """
 
@@ -18,12 +19,12 @@ from __future__ import annotations
 import argparse
 import sys
 
-import cv2
 import numpy as np
 
-from experiments.tuning.top1_failures import scored_city
+from experiments.tuning.top1_failures import border_px, scored_city
 from placechange_jax import ranking
 from placechange_jax.evaluation import evaluate_queries
+from placechange_jax.evaluation.compare import bootstrap_sums
 from placechange_jax.ranking import Ranked
 from placechange_jax.ranking.rule import standardise
 
@@ -60,23 +61,36 @@ def _city(city: int, extra: list[str], border: bool) -> dict[str, dict[str, np.n
     mask = np.asarray(b.mask)
     za = standardise(s.anomaly, mask)
     zn = np.zeros_like(za) if s.nuisance is None else standardise(s.nuisance, mask)
-    edge = None
-    if border:
-        h, w = cv2.imread(str(inputs.seq.path(int(b.frames[0]))), cv2.IMREAD_GRAYSCALE).shape
-        x, y = np.asarray(b.xy)[..., 0], np.asarray(b.xy)[..., 1]
-        edge = np.minimum.reduce([x, y, w - x, h - y])
     out = {}
-    for name, score in forms(za, zn, mask, edge).items():
+    for name, score in forms(za, zn, mask, border_px(inputs, b) if border else None).items():
         ranks = ranking.survivor_ranks(score, mask)
         r = evaluate_queries(b, Ranked(s.anomaly, s.nuisance, mask, score, ranks))
         out[name] = {k: np.asarray(r[k], np.float64) for k in ("rank", "ap", "auroc")}
         out[name]["positive"] = (np.asarray(b.inside) & mask).any(1)
+        out[name]["city"] = np.full(len(b.frames), city)
     return out
 
 
-def _ci(diff: np.ndarray, rng: np.random.Generator, n: int = 2000) -> tuple[float, float]:
-    means = diff[rng.integers(0, len(diff), (n, len(diff)))].mean(1)
-    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+METRICS = ("rank", "R@1", "R@10", "AP", "AUROC")
+
+
+def _per_query(m: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Each metric per query with a change to find (AP / AUROC NaN where undefined)."""
+    rank = m["rank"]
+    return {"rank": rank, "R@1": (rank == 1).astype(float), "R@10": (rank <= 10).astype(float),
+            "AP": m["ap"], "AUROC": m["auroc"]}  # fmt: skip
+
+
+def paired(form: dict, base: dict, city: np.ndarray) -> dict[str, tuple[float, float, float]]:
+    """Each metric's mean difference form − base over the queries where both are defined, and
+    its 95 % stratified-bootstrap CI (queries resampled within their city)."""
+    out = {}
+    for k in METRICS:
+        d = form[k] - base[k]
+        ok = np.isfinite(d)
+        sums = bootstrap_sums([d[ok]], city[ok])[:, 0] / max(int(ok.sum()), 1)
+        out[k] = (float(d[ok].mean()), *map(float, np.percentile(sums, [2.5, 97.5])))
+    return out
 
 
 def main() -> None:
@@ -88,22 +102,20 @@ def main() -> None:
     args, extra = ap.parse_args(argv[:cut]), argv[cut + 1 :]  # after "--": config overrides
     per_city = [_city(c, extra, args.border) for c in args.cities]
     pooled = {name: {k: np.concatenate([c[name][k] for c in per_city]) for k in ("rank", "ap",
-              "auroc", "positive")} for name in per_city[0]}  # fmt: skip
-    rng = np.random.default_rng(0)
-    base = pooled[DEFAULT]
-    found = base["positive"].astype(bool)  # the queries with a change to find
-    print(f"{len(found)} queries, {int(found.sum())} with a change; paired against {DEFAULT}")
-    print(f"{'form':22s} {'rank':>6s} {'R@1':>6s} {'R@10':>6s} {'AP':>6s} {'AUROC':>6s}"
-          "   ΔR@1 [95 % CI]        Δrank [95 % CI]")  # fmt: skip
-    for name, m in pooled.items():
-        rank = m["rank"][found]
-        r1, r1b = (rank == 1).astype(float), (base["rank"][found] == 1).astype(float)
-        lo1, hi1 = _ci(r1 - r1b, rng)
-        lor, hir = _ci(rank - base["rank"][found], rng)
-        print(f"{name:22s} {rank.mean():6.1f} {r1.mean():6.3f} {(rank <= 10).mean():6.3f} "
-              f"{np.nanmean(m['ap']):6.3f} {np.nanmean(m['auroc']):6.3f}   "
-              f"{(r1 - r1b).mean():+.3f} [{lo1:+.3f}, {hi1:+.3f}]   "
-              f"{(rank - base['rank'][found]).mean():+6.1f} [{lor:+.1f}, {hir:+.1f}]")  # fmt: skip
+              "auroc", "positive", "city")} for name in per_city[0]}  # fmt: skip
+    found = pooled[DEFAULT]["positive"].astype(bool)  # the queries with a change to find
+    city = pooled[DEFAULT]["city"][found]
+    per = {name: _per_query({k: v[found] for k, v in m.items()}) for name, m in pooled.items()}
+    print(f"{len(found)} queries, {int(found.sum())} with a change; each metric's paired "
+          f"difference from {DEFAULT} [95 % CI, resampled within each city]")  # fmt: skip
+    print(f"{'form':22s} " + " ".join(f"{k:>6s}" for k in METRICS)
+          + "".join(f"   Δ{k} [95 % CI]".ljust(29) for k in METRICS))  # fmt: skip
+    for name, m in per.items():
+        means = " ".join(f"{np.nanmean(m[k]):6.3f}" if k != "rank" else f"{m[k].mean():6.1f}"
+                         for k in METRICS)  # fmt: skip
+        diffs = "".join(f"   {d:+.3f} [{lo:+.3f}, {hi:+.3f}]".ljust(29)
+                        for d, lo, hi in paired(m, per[DEFAULT], city).values())  # fmt: skip
+        print(f"{name:22s} {means}{diffs}")
 
 
 if __name__ == "__main__":

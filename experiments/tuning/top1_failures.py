@@ -43,6 +43,14 @@ def scored_city(city: int, extra: list[str]):
     return cfg, inputs, banks, b, scores
 
 
+def border_px(inputs, b) -> np.ndarray:
+    """(Q, F) each query feature's distance in pixels to its image's nearest edge (the batch's
+    images share one size: the first query's)."""
+    h, w = cv2.imread(str(inputs.seq.path(int(b.frames[0]))), cv2.IMREAD_GRAYSCALE).shape
+    x, y = np.asarray(b.xy)[..., 0], np.asarray(b.xy)[..., 1]
+    return np.minimum.reduce([x, y, w - x, h - y])
+
+
 def _city(city: int, extra: list[str]) -> list[tuple[str, dict, dict]]:
     cfg, inputs, banks, b, scores = scored_city(city, extra)
     result = evaluate_queries(b, ranking.order(scores, Rule.of_config(cfg.nuisance), b.mask))
@@ -50,7 +58,7 @@ def _city(city: int, extra: list[str]) -> list[tuple[str, dict, dict]]:
     plain = np.asarray(memory_scores(banks.memory, b.x, b.mask, b.place))
     normalised = np.asarray(scores.anomaly)
     nuisance = np.zeros_like(plain) if scores.nuisance is None else np.asarray(scores.nuisance)
-    h, w = cv2.imread(str(inputs.seq.path(int(b.frames[0])))).shape[:2]
+    border = border_px(inputs, b)
     arrays = {"plain d": plain, "normalised": normalised, "nuisance": nuisance}
     rows = []
     for i in range(len(b.frames)):
@@ -61,15 +69,15 @@ def _city(city: int, extra: list[str]) -> list[tuple[str, dict, dict]]:
         first = int(np.argmax(np.where(inside, final[i], -np.inf)))
         on = b.on_nuisance is not None and bool(b.on_nuisance[i, top])
         kind = "change" if inside[top] else ("nuisance" if on else "static")
-        rows.append((kind, _props(b, arrays, i, top, (h, w)), _props(b, arrays, i, first, (h, w))))
+        rows.append((kind, _props(b, arrays, border, i, top), _props(b, arrays, border, i, first)))
     return rows
 
 
-def _props(b, arrays: dict, i: int, j: int, hw: tuple[int, int]) -> dict:
-    """Feature ``j`` of query ``i``: its size, its distance to the border, each score and the
-    share of the query's features below it."""
-    (x, y), (h, w), m = b.xy[i, j], hw, b.mask[i]
-    out = {"size px": float(b.sizes[i, j]), "border px": float(min(x, y, w - x, h - y))}
+def _props(b, arrays: dict, border: np.ndarray, i: int, j: int) -> dict:
+    """Feature ``j`` of query ``i``: its size, its distance to the border (``border_px``), each
+    score and the share of the query's features below it."""
+    m = b.mask[i]
+    out = {"size px": float(b.sizes[i, j]), "border px": float(border[i, j])}
     for name, a in arrays.items():
         out[name] = float(a[i, j])
         out[f"{name} pct"] = float((a[i][m] < a[i, j]).mean())
