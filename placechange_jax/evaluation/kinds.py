@@ -42,10 +42,12 @@ def on_nuisance(seq: Any, frames, xy: np.ndarray, valid: np.ndarray):
     return on, marked
 
 
-def _found(box: np.ndarray, xy: np.ndarray, top: np.ndarray) -> bool:
-    """Whether one of the ``top`` features (bool (F,)) lies inside ``box``."""
-    inside = np.asarray(metrics.inside_boxes(xy[None], box[None, None], np.ones((1, 1), bool)))[0]
-    return bool((inside & top).any())
+def _found(boxes: np.ndarray, query: np.ndarray, xy: np.ndarray, top: np.ndarray) -> np.ndarray:
+    """(N,) bool: whether one of query ``query[n]``'s ``top`` features (bool (Q, F)) lies inside
+    ``boxes[n]`` (``metrics.inside_boxes``' rule), every box in one call."""
+    one = np.ones((len(boxes), 1), bool)
+    inside = np.asarray(metrics.inside_boxes(xy[query], boxes[:, None], one))  # (N, F)
+    return (inside & top[query]).any(1)
 
 
 def kind_metrics(
@@ -67,10 +69,13 @@ def kind_metrics(
       k: the head of the ranking read.
     """
     top = (rank >= 1) & (rank <= k)  # (Q, F)
+    listed = [(kind, q, box) for q, per in enumerate(boxes) for kind, box in per]
     found: dict[str, list[bool]] = {}
-    for q, per in enumerate(boxes):
-        for kind, box in per:
-            found.setdefault(kind, []).append(_found(np.asarray(box, np.float32), xy[q], top[q]))
+    if listed:
+        hit = _found(np.array([b for *_, b in listed], np.float32).reshape(-1, 4),
+                     np.array([q for _, q, _ in listed]), xy, top)  # fmt: skip
+        for (kind, _, _), h in zip(listed, hit, strict=True):
+            found.setdefault(kind, []).append(bool(h))
     out: dict[str, Any] = {
         "per_kind": {
             kind: {"n_boxes": len(v), f"recall@{k}": float(np.mean(v))}
