@@ -229,15 +229,17 @@ def test_kcenter_batch_counts_and_compiles_once():
 
 @pytest.mark.parametrize("k", [1, 3])
 def test_knn_padding_is_skipped_without_changing_a_distance(k):
-    """A batch padded far beyond its queries (features to 1,300 of which ~600 valid, rows to
-    5,000 of which ~1,500 valid, holes inside both) gives each query what it gets alone on its
-    own valid rows and features, and the float64 reference's distances."""
+    """A batch padded far beyond its queries (features to 1,300, rows to 5,000 of which
+    ~1,500 valid, holes inside both) gives each query what it gets alone on its own valid rows
+    and features, and the float64 reference's distances: queries that end inside the first
+    1,024-feature block, exactly at its end, and past it (a whole block, then tail blocks)."""
     rng = np.random.default_rng(310)
-    n_q, f, m, d = 3, 1300, 5000, 16
+    n_q, f, m, d = 5, 1300, 5000, 16
     mem = rng.standard_normal((4000, d)).astype(np.float32)
     q = rng.standard_normal((n_q, f, d)).astype(np.float32)
-    nf, nm = np.array([640, 1, 520]), np.array([1500, 2100, 700])
+    nf, nm = np.array([640, 1, 520, 1024, 1290]), np.array([1500, 2100, 700, 900, 1200])
     q_mask = (np.arange(f)[None] < nf[:, None]) & (rng.random((n_q, f)) < 0.9)
+    q_mask[np.arange(n_q), nf - 1] = True  # each query's last feature where nf says
     rows = rng.integers(0, 4000, (n_q, m)).astype(np.int32)
     rows_mask = (np.arange(m)[None] < nm[:, None]) & (rng.random((n_q, m)) < 0.9)
     got = np.asarray(knn_distances(q, q_mask, mem, rows, rows_mask, k=k, m_chunk=256))

@@ -7,8 +7,9 @@ A query feature far from every feature its place's memory holds is likely a chan
   names its rows with ``rows[i]`` (``(M,)`` indices + mask), so one compiled call serves queries
   of different places without materialising a ``(Q, M, D)`` copy: a loop gathers ``m_chunk``
   rows per step and keeps a running top-k (``k = 1``: a running min) of the squared distances
-  ``|q|² + (|m|² − 2 q·m)``, 512 query features at a time, and stops at the query's own last
-  valid row and feature (a batch's padding costs nothing); ``lax.map`` walks the queries.
+  ``|q|² + (|m|² − 2 q·m)``, 1,024 query features at a time (256 for a query's last ones), and
+  stops at the query's own last valid row and feature (a batch's padding costs nothing);
+  ``lax.map`` walks the queries.
 * :func:`kcenter` / :func:`kcenter_batch` pick a memory's coreset by greedy farthest-point
   (k-centre) selection: a ``lax.while_loop`` keeps each row's squared distance to its nearest
   chosen centre, ``O(count · N · D)``; the batch walks its places one at a time (``lax.map``),
@@ -33,7 +34,8 @@ from .matching import _first_copies, _first_extreme
 __all__ = ["knn_distances", "kcenter", "kcenter_batch"]
 
 _F32 = jnp.float32
-_F_BLOCK = 512  # query features per k-NN product: a (512, D) @ (D, m_chunk) tile
+_F_BLOCK = 1024  # query features per k-NN product: a (1024, D) @ (D, m_chunk) tile ...
+_F_TAIL = 256  # ... and per product of a query's last features, past its last whole block
 
 
 def _check_ndim(fn: str, name: str, x, ndim: int) -> None:
@@ -112,12 +114,15 @@ def _knn_one(q, q_mask, memory, rows_c, rows_mask_c, k: int) -> jax.Array:
     """:func:`knn_distances` for one query.
 
     A query computes only what its masks leave: the chunks of memory rows up to its last valid
-    row and, in each, the blocks of ``_F_BLOCK`` features up to its last valid feature (both
-    ``fori_loop``s with the query's own trip counts). A skipped chunk or block has no valid row
-    or feature, so it could not change a valid feature's top-k: the distances are the full
-    product's, while the padding of a batch (features padded to its longest query, rows to its
-    largest memory) costs nothing. Each step multiplies a (block, D) slice by the gathered
-    (m_chunk, D) rows, a tile small enough to stay in cache.
+    row and, in each, its features up to its last valid one, in whole blocks of ``_F_BLOCK`` and
+    then blocks of ``_F_TAIL`` for the rest (``fori_loop``s with the query's own trip counts). A
+    skipped chunk or block has no valid row or feature, so it could not change a valid
+    feature's top-k: the distances are the full product's, while the padding of a batch
+    (features padded to its longest query, rows to its largest memory) costs nothing and a
+    query's last block is at most ``_F_TAIL − 1`` features longer than it. Each step multiplies
+    a (block, D) slice by the gathered (m_chunk, D) rows, a tile small enough to stay in cache;
+    the large blocks run nearer the matmul rate (K = D is short), the tail keeps the rounding
+    small.
 
     Args:
       q: (F, D) the query's features.
@@ -131,12 +136,15 @@ def _knn_one(q, q_mask, memory, rows_c, rows_mask_c, k: int) -> jax.Array:
       (F,) float32 mean distance to the ``k`` nearest valid rows (+inf: none), 0 where padded.
     """
     f = q.shape[0]
-    fb = min(_F_BLOCK, f)
-    f_pad = -(-f // fb) * fb
+    tail = min(_F_TAIL, f)
+    fb = min(_F_BLOCK, -(-f // tail) * tail)  # a multiple of the tail's blocks
+    f_pad = -(-f // fb) * fb  # so the tail's blocks never run past the padding
     qf = q.astype(_F32)
     nq = (qf * qf).sum(1)  # (F,)
     q2 = jnp.pad(-2.0 * qf, ((0, f_pad - f), (0, 0)))  # fold the −2 into the query once
-    n_blocks = _leading_blocks(q_mask, fb)
+    extent = _leading_blocks(q_mask, 1)  # the last valid feature + 1 (0: none)
+    n_blocks = extent // fb
+    n_tail = (extent - n_blocks * fb + tail - 1) // tail  # within the next block: fb % tail == 0
     n_chunks = _leading_blocks(jnp.any(rows_mask_c, axis=1), 1)
 
     def chunk(c, best):
@@ -144,14 +152,18 @@ def _knn_one(q, q_mask, memory, rows_c, rows_mask_c, k: int) -> jax.Array:
         mc = jnp.take(memory, r, axis=0, mode="clip").astype(_F32)  # (m_chunk, D) gathered here
         nm = jnp.where(rm, (mc * mc).sum(1), jnp.inf)  # (m_chunk,): masked rows never win
 
-        def block(i, best):
-            qb = jax.lax.dynamic_slice_in_dim(q2, i * fb, fb)  # (fb, D)
-            s = nm[None, :] + qb @ mc.T  # (fb, D) @ (D, m_chunk) -> (fb, m_chunk) = |m|² − 2 q·m
-            cur = jax.lax.dynamic_slice_in_dim(best, i * fb, fb)
-            new = jnp.minimum(cur, s.min(1)) if k == 1 else _merge_top_k(cur, s, k)
-            return jax.lax.dynamic_update_slice_in_dim(best, new, i * fb, 0)
+        def blocks(size, start, count, best):
+            def block(i, best):
+                at = start + i * size
+                qb = jax.lax.dynamic_slice_in_dim(q2, at, size)  # (size, D)
+                s = nm[None, :] + qb @ mc.T  # (size, D) @ (D, m_chunk) = |m|² − 2 q·m
+                cur = jax.lax.dynamic_slice_in_dim(best, at, size)
+                new = jnp.minimum(cur, s.min(1)) if k == 1 else _merge_top_k(cur, s, k)
+                return jax.lax.dynamic_update_slice_in_dim(best, new, at, 0)
 
-        return jax.lax.fori_loop(0, n_blocks, block, best)
+            return jax.lax.fori_loop(0, count, block, best)
+
+        return blocks(tail, n_blocks * fb, n_tail, blocks(fb, 0, n_blocks, best))
 
     best0 = jnp.full((f_pad,) if k == 1 else (f_pad, k), jnp.inf, _F32)
     best = jax.lax.fori_loop(0, n_chunks, chunk, best0)[:f]
