@@ -15,6 +15,7 @@ places: null
 top_k: 100
 tn: null
 drop: null
+head: null  # survivors re-ordered by their support (default: the bank's; 0: off)
 figures: true
 progress: true
 output_dir: outputs/query/${now:%Y-%m-%d}/${now:%H-%M-%S}  # hydra.run.dir follows it

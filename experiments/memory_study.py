@@ -32,7 +32,7 @@ from placechange_jax.config import Config, compose_config, register_configs
 from placechange_jax.evaluation import evaluate_queries, query_batch
 from placechange_jax.names import PLACED
 from placechange_jax.outputs.writers import write_queries_csv
-from placechange_jax.ranking import Rule, Scorer
+from placechange_jax.ranking import Head, Rule, Scorer
 from placechange_jax.ranking.select import reference_places
 from placechange_jax.runtime.files import write_json
 
@@ -49,6 +49,8 @@ RULES = {
     "tn10": ["nuisance.drop=percent", "nuisance.tn=10"],
     "tn30": ["nuisance.drop=percent", "nuisance.tn=30"],
     "tn50": ["nuisance.drop=percent", "nuisance.tn=50"],
+    "nohead": ["head.size=0"],  # the default rule without the head's re-ordering (ranking/head.py)
+    "off_nohead": ["nuisance=off", "head.size=0"],  # a real walk's default before the head
 }
 SCORERS = {  # in the order they run: the cheapest and most telling first
     "memory": (["anomaly=memory"], list(RULES)),
@@ -76,7 +78,7 @@ SCORERS = {  # in the order they run: the cheapest and most telling first
     **{
         f"memory_{n}{tag}": (
             ["anomaly=memory", f"anomaly.normalise={n}", *extra],
-            ["off", "default", "soft0.25"],
+            ["off", "default", "soft0.25", "nohead", "off_nohead"],
         )
         for n, tag, extra in (
             ("ratio", "", []),
@@ -187,7 +189,8 @@ def study_city(city: int, extra: list[str], out: Path, only: set[str] | None) ->
             with_nuisance = scores[skey]._replace(
                 nuisance=nuisance if rcfg.nuisance.enabled else None
             )
-            ranked = ranking.order(with_nuisance, Rule.of_config(rcfg.nuisance), batch.mask)
+            ranked = ranking.order(with_nuisance, Rule.of_config(rcfg.nuisance), batch.mask,
+                                   Head.of_config(rcfg.head), batch.xy)  # fmt: skip
             result = evaluate_queries(batch, ranked)
             label = "_".join([name, rule_name])
             _write(out / label / tag, [*overrides, *base], rcfg, inputs, batch, result)
@@ -210,7 +213,8 @@ def study_city(city: int, extra: list[str], out: Path, only: set[str] | None) ->
                              pcfg.classifier.scaling)  # fmt: skip
         ranked = ranking.rank(Scorer("svm"), Rule.of_config(pcfg.nuisance)._replace(tn=0.0),
                               ranking.Predictors(pcfg.classifier.scaling, pfam, pbank),
-                              pbatch.x, pbatch.mask, pbatch.place)  # fmt: skip
+                              pbatch.x, pbatch.mask, pbatch.place, head=Head.of_config(pcfg.head),
+                              kp=pbatch.xy)  # fmt: skip
         result = evaluate_queries(pbatch, ranked)
         _write(out / "paper_baseline" / tag, [*PAPER_BASELINE, *base], pcfg, inputs, pbatch, result)
         m = result["metrics"]

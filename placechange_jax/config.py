@@ -239,6 +239,15 @@ class AnomalyConfig:
 
 
 @dataclass(frozen=True)
+class HeadConfig:
+    # after the nuisance rule, each query's best `size` survivors re-ordered by their support:
+    # the Gaussian-weighted (`sigma` px) mean ranking score of the survivors around each
+    # (ranking/head.py); 0 = off. Chosen on validation (docs/results.md, "Issue 30")
+    size: int = 10
+    sigma: float = 32.0
+
+
+@dataclass(frozen=True)
 class SelectionConfig:
     name: str = "pose"  # pose | random
     seed: int = 0
@@ -278,6 +287,7 @@ class Config:
     upd: UPDConfig = field(default_factory=UPDConfig)
     nuisance: NuisanceConfig = field(default_factory=NuisanceConfig)
     anomaly: AnomalyConfig = field(default_factory=AnomalyConfig)
+    head: HeadConfig = field(default_factory=HeadConfig)
     classifier: ClassifierConfig = field(default_factory=ClassifierConfig)
     selection: SelectionConfig = field(default_factory=SelectionConfig)
     paths: PathsConfig = field(default_factory=PathsConfig)
@@ -293,6 +303,7 @@ _GROUPS: dict[str, type] = {
     "upd": UPDConfig,
     "nuisance": NuisanceConfig,
     "anomaly": AnomalyConfig,
+    "head": HeadConfig,
     "classifier": ClassifierConfig,
     "selection": SelectionConfig,
     "paths": PathsConfig,
@@ -447,17 +458,31 @@ def validate(cfg: Config) -> Config:
     if not a.ratio > 0:
         _fail("anomaly.ratio", a.ratio, "must be > 0")
     _choice("selection.name", s.name)
-    for tn in cfg.experiment.tn_sweep:
+    _validate_sweeps(cfg.experiment)
+    _validate_compute(cfg.compute)
+    _validate_head(cfg.head)
+    return cfg
+
+
+def _validate_sweeps(e: ExperimentConfig) -> None:
+    for tn in e.tn_sweep:
         if not 0 <= tn < 100:
             _fail("experiment.tn_sweep", tn, "every Tn is a percentage in [0, 100)")
-    for share in cfg.experiment.max_drop_sweep:
+    for share in e.max_drop_sweep:
         if not 0 < share <= 1:
             _fail("experiment.max_drop_sweep", share, "every share lies in (0, 1]")
-    for w in cfg.experiment.weight_sweep:
+    for w in e.weight_sweep:
         if not (math.isfinite(w) and w >= 0):
             _fail("experiment.weight_sweep", w, "every weight is finite and >= 0")
-    _validate_compute(cfg.compute)
-    return cfg
+
+
+def _validate_head(h: HeadConfig) -> None:
+    if isinstance(h.size, bool) or not isinstance(h.size, int) or h.size < 0:
+        _fail(
+            "head.size", h.size, "the survivors re-ordered by their support: an int >= 0 (0: off)"
+        )
+    if not (math.isfinite(h.sigma) and h.sigma > 0):
+        _fail("head.sigma", h.sigma, "the support's Gaussian in pixels, > 0 and finite")
 
 
 def _validate_compute(m: ComputeConfig) -> None:

@@ -60,7 +60,7 @@ from placechange_jax.predictors.projection import match_pairs, train_projection
 from placechange_jax.predictors.train import (
     train_sets,
 )
-from placechange_jax.ranking import Rule, Scorer
+from placechange_jax.ranking import Head, Rule, Scorer
 from placechange_jax.ranking.rule import ignored_settings
 from placechange_jax.ranking.select import reference_places
 from placechange_jax.runtime.compile_cache import use_compile_cache
@@ -454,10 +454,11 @@ def run_queries(
                                     nuisance_family or family, banks.nuisance)  # fmt: skip
     scores = ranking.score(Scorer.of(cfg.anomaly), predictors, batch.x, batch.mask, batch.place,
                            kp=batch.xy, shard=use_sharding(cfg.compute.shard))  # fmt: skip
-    rule = Rule.of_config(cfg.nuisance)
+    rule, head = Rule.of_config(cfg.nuisance), Head.of_config(cfg.head)
 
     def metrics_at(**change: float) -> dict[str, Any]:
-        return evaluate_queries(batch, ranking.order(scores, rule._replace(**change), batch.mask))
+        ranked = ranking.order(scores, rule._replace(**change), batch.mask, head, batch.xy)
+        return evaluate_queries(batch, ranked)
 
     result = metrics_at()
     e, n = cfg.experiment, len(batch.frames)
@@ -564,6 +565,7 @@ def _settings_summary(cfg: Config, places: Places, tn: float) -> dict[str, Any]:
             "tn": tn,
         },
         "anomaly": dataclasses.asdict(cfg.anomaly),
+        "head": dataclasses.asdict(cfg.head),
         "selection": dataclasses.asdict(cfg.selection),
         "classifier": dataclasses.asdict(cfg.classifier),
         "loop_closing": {"min_travel_m": d.min_travel_m, "max_ref_dist_m": d.max_ref_dist_m},

@@ -1,6 +1,7 @@
 """The method works on a synthetic city, not only its invariants: the pose prior beats random
 place selection, the default's change ranking beats chance, and the default's local
-self-novelty ranks better than the plain memory distance it divides (issue 23's default).
+self-novelty ranks better than the plain memory distance it divides (issue 23's default), and the
+head's re-ordering by spatial support puts a change first more often than the rule's order.
 
 The default city 0 (360 frames) under the defaults, through the pipeline's own stages; every
 selection scores the same banks and memory. Cold (city generated, SIFT extracted) about 3 min
@@ -28,6 +29,9 @@ RANDOM_SEEDS = (0, 1)
 POSE_OVER_RANDOM = 0.8  # the pose prior's mean rank below 80 % of random selection's (0.62 now)
 CHANCE_AUROC = 0.52  # above chance (0.5) by a margin; 0.747 now
 LOCAL_OVER_PLAIN_AP = 1.05  # the local self-novelty's mean AP above 105 % of the plain's (1.16 now)
+# the head's re-ordering (head.size 10) raises recall@1 by at least 2 of the 91 queries
+# (0.088 -> 0.165 now, mean rank 15.9 -> 15.5)
+HEAD_RECALL_GAIN = 2 / 91
 
 
 @pytest.mark.slow
@@ -58,3 +62,8 @@ def test_the_pose_prior_beats_random_places_and_the_ranking_beats_chance(tmp_pat
     print(f"plain memory: mean rank {plain['mean_rank']:.2f}, AP {plain['mean_ap']:.4f}")
     assert pose["mean_ap"] > LOCAL_OVER_PLAIN_AP * plain["mean_ap"], (pose, plain)
     assert pose["mean_rank"] < plain["mean_rank"], (pose["mean_rank"], plain["mean_rank"])
+    assert cfg.head.size > 0
+    rule_order = metrics(**{"head.size": 0})  # the same scores, the head not re-ordered
+    print(f"head off: recall@1 {rule_order['recall@1']:.3f} against {pose['recall@1']:.3f}")
+    assert pose["recall@1"] >= rule_order["recall@1"] + HEAD_RECALL_GAIN, (pose, rule_order)
+    assert pose["mean_rank"] <= rule_order["mean_rank"]  # only the head moves: never worse here

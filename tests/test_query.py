@@ -40,12 +40,12 @@ def trained(tmp_path_factory):
     stage = P.run_queries(cfg, family, inputs, feats, places, banks)
     P.write_outputs(cfg, home / "run", inputs, places, banks, stage)
     # ... and a memory bank (a k-centre coreset of half of each place's features, 3 neighbours,
-    # the places around it, the learned metric; ranked by the soft nuisance rule), whose
-    # queries must read nothing of the map either
+    # the places around it, the learned metric; ranked by the soft nuisance rule, each query's
+    # head re-ordered by its support), whose queries must read nothing of the map either
     mcfg = replace(cfg, **{"anomaly.scorer": "memory", "anomaly.coreset": 0.5, "anomaly.k": 3,
                            "anomaly.scope": "neighbours", "anomaly.projection": "learned",
                            "anomaly.projection_steps": 50, "nuisance.drop": "soft",
-                           "output_dir": str(home / "mrun")})  # fmt: skip
+                           "head.size": 10, "output_dir": str(home / "mrun")})  # fmt: skip
     mbanks = P.Banks(None, banks.nuisance, P.build_place_memory(mcfg, inputs, feats, places))
     mstage = P.run_queries(mcfg, family, inputs, feats, places, mbanks)
     P.write_outputs(mcfg, home / "mrun", inputs, places, mbanks, mstage)
@@ -81,6 +81,9 @@ def test_query_equals_the_pipeline_given_positions(trained, tmp_path, which):
         np.testing.assert_allclose(s["nuisance"][i, :n], np.asarray(st.nuisance)[i, :n],
                                    rtol=1e-5, atol=1e-6)  # fmt: skip
         np.testing.assert_array_equal(s["keep"][i, :n], st.result["keep"][i, :n])
+        # what the survivors are ranked by, the head's re-ordering included (the bank's head)
+        np.testing.assert_allclose(s["score"][i, :n], st.result["score"][i, :n], rtol=1e-4,
+                                   atol=1e-5)  # fmt: skip
         # the pipeline's rank = the first survivor inside a change, by the query's own ranks; a
         # miss ranks every feature + 1
         inside = st.batch.inside[i, :n] & s["keep"][i, :n]

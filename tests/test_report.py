@@ -118,6 +118,19 @@ def test_paired_alignment_rows_with_different_queries(tmp_path):
     assert better["wilcoxon_p"] == pytest.approx(compare.wilcoxon_p([-5, 0, 10, -4]))
 
 
+def test_recall_at_1_is_paired_like_the_other_metrics(tmp_path):
+    """``--metric recall@1``: the share of paired queries whose first survivor is a change (a
+    miss, rank 41 here, never is), its relative gain and the share of queries each row wins."""
+    _write_run(tmp_path / "b", {1: 1, 2: 3, 3: 1, 4: 41, 5: 2}, overrides=["row=baseline"])
+    _write_run(tmp_path / "a", {1: 1, 2: 1, 3: 2, 4: 41, 5: 1}, overrides=["row=better"])
+    table = compare.build_report(compare.find_runs([tmp_path]), metric="recall@1", n_boot=500)
+    base, better = table
+    assert base["recall@1"] == pytest.approx(2 / 5) and better["recall@1"] == pytest.approx(3 / 5)
+    assert better["gain"] == pytest.approx(3 / 2 - 1)
+    assert (better["win"], better["tie"], better["loss"]) == (0.4, 0.4, 0.2)
+    assert better["ci_low"] <= better["gain"] <= better["ci_high"]
+
+
 def test_multirun_dir_names_rows_and_pools_seeds(tmp_path, capsys):
     sweep = tmp_path / "multirun" / "2025-01-01"
     rng = np.random.default_rng(2)

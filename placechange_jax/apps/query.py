@@ -32,7 +32,8 @@ from placechange_jax.config import ConfigError
 from placechange_jax.data.readers import IMAGE_SUFFIXES
 from placechange_jax.features import lcf as L
 from placechange_jax.outputs.page import write_query_index
-from placechange_jax.ranking import Rule, Scorer
+from placechange_jax.ranking import Head, Rule, Scorer
+from placechange_jax.ranking.head import OFF
 from placechange_jax.ranking.images import extract, extractors
 from placechange_jax.ranking.select import Selection, keyframe_places, pose_places
 from placechange_jax.runtime.files import atomic_write, write_json
@@ -54,6 +55,7 @@ class QueryConfig:
     drop: str | None = None  # nuisance drop rule override: percent | decision | soft
     max_drop: float | None = None  # decision rule's cap override (default: the bank's)
     weight: float | None = None  # soft rule's nuisance weight override (default: the bank's)
+    head: int | None = None  # survivors re-ordered by their support override (0: off)
     figures: bool = True
     progress: bool = True
     output_dir: str | None = None  # Hydra's runtime.output_dir
@@ -100,8 +102,11 @@ def position_array(positions: Any, n: int) -> np.ndarray | None:
 # ----------------------------------------------------------------------------- scoring
 
 
-def score(bank: B.Bank, feats, place: np.ndarray, rule: Rule) -> dict[str, np.ndarray]:
-    """Every feature's scores and ranks under the bank's scorer and ``rule`` (``ranking.rank``).
+def score(
+    bank: B.Bank, feats, place: np.ndarray, rule: Rule, head: Head = OFF
+) -> dict[str, np.ndarray]:
+    """Every feature's scores and ranks under the bank's scorer, ``rule`` and ``head``
+    (``ranking.rank``).
 
     Returns (Q, F) arrays ``anomaly``, ``nuisance`` (NaN without a nuisance predictor),
     ``keep``, ``score`` (what the survivors are ranked by), ``rank`` (1-based among survivors,
@@ -110,7 +115,7 @@ def score(bank: B.Bank, feats, place: np.ndarray, rule: Rule) -> dict[str, np.nd
     predictors = ranking.Predictors.of_bank(bank)
     x, padded = ranking.query_descriptors(feats, np.arange(feats.n_frames), predictors.scaling)
     scorer = Scorer.of(B.scorer_entry(bank.manifest))
-    r = ranking.rank(scorer, rule, predictors, x, padded.mask, place,
+    r = ranking.rank(scorer, rule, predictors, x, padded.mask, place, head=head,
                      kp=padded.keypoints[..., :2])  # fmt: skip
     anomaly = np.asarray(r.anomaly)
     nuisance = np.full(anomaly.shape, np.nan, np.float32) if r.nuisance is None else r.nuisance
@@ -176,6 +181,7 @@ def query(cfg: QueryConfig) -> dict[str, Any]:
         raise ConfigError(f"top_k={cfg.top_k}: must be >= 1")
     rule = Rule.of_manifest(bank.manifest["nuisance"], drop=cfg.drop, tn=cfg.tn,
                             max_drop=cfg.max_drop, weight=cfg.weight)  # fmt: skip
+    head = Head.of_manifest(bank.manifest.get("head"), size=cfg.head)
     feats, grids = extract(paths, sift_cfg, None if xy is not None else lcf_cfg, size,
                            cfg.progress)  # fmt: skip
     if xy is not None:
@@ -183,7 +189,7 @@ def query(cfg: QueryConfig) -> dict[str, Any]:
     else:
         normalized = bool(bank.manifest["config"]["upd"]["normalized"])
         sel = keyframe_places(bank, grids, normalized, cfg.places)
-    s = score(bank, feats, sel.place, rule)
+    s = score(bank, feats, sel.place, rule, head)
     out = Path(cfg.output_dir or "outputs/query").absolute()
     out.mkdir(parents=True, exist_ok=True)
     write_changes(out / "changes.csv", paths, sel, s)

@@ -351,6 +351,7 @@ def from_run(
             "weight": float(cfg.nuisance.weight),
             "family": cfg.nuisance.family or cfg.classifier.family,
         },
+        "head": {"size": int(cfg.head.size), "sigma": float(cfg.head.sigma)},
         "anomaly": {
             "scorer": a.scorer,
             "k": a.k,

@@ -50,7 +50,7 @@ __all__ = [
 ]
 
 SEED_KEYS = ("seed", "dataset.city_seed", "dataset.experience_seed")
-LOWER_IS_BETTER = {"rank": True, "ap": False, "auroc": False}
+LOWER_IS_BETTER = {"rank": True, "ap": False, "auroc": False, "recall@1": False}
 N_BOOT = 10_000
 
 
@@ -267,6 +267,8 @@ def pool_rows(runs: Sequence[RunDir]) -> dict[str, Row]:
         first = np.sort(first)
         values = {c: np.concatenate([r.queries[c] for r in rs])[first]
                   for c in ("rank", "miss", "ap", "auroc")}  # fmt: skip
+        # 1 where the query's first survivor is a change (a miss never is)
+        values["recall@1"] = ((values["rank"] == 1) & ~values["miss"].astype(bool)).astype(float)
         pf1 = [float(r.summary["pixel_f1"]) for r in rs if r.summary.get("pixel_f1") is not None]
         rows[name] = Row(name, keys[first], group[first], values, pf1, len(rs))
     return rows
@@ -342,7 +344,7 @@ def compare(a: Row, b: Row, metric: str = "rank", n_boot: int = N_BOOT, seed: in
     """Row ``a`` against reference ``b`` on the queries both have (paired by group and frame).
 
     ``gain`` is ``1 - mean(a)/mean(b)`` for rank (lower is better), ``mean(a)/mean(b) - 1`` for
-    AP / AUROC; its 95 % CI is the percentile interval of :func:`bootstrap_sums`. ``win`` /
+    AP / AUROC / recall@1 (the share of queries whose first survivor is a change); its 95 % CI is the percentile interval of :func:`bootstrap_sums`. ``win`` /
     ``tie`` / ``loss`` are the shares of paired queries where ``a`` is better / equal / worse.
     """
     lower = LOWER_IS_BETTER[metric]

@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from placechange_jax.outputs.figures import TRUTH, _read
-from placechange_jax.outputs.writers import rule_text, scorer_text
+from placechange_jax.outputs.writers import head_text, rule_text, scorer_text
 from placechange_jax.ranking import Rule, survivor_order
 from placechange_jax.ranking.rule import USES
 from placechange_jax.runtime.progress import track
@@ -403,7 +403,8 @@ def _settings_line(summary: Mapping[str, Any]) -> str:
         nuis = f"{how} positives={n.get('positives')} matcher={n.get('matcher')}"
     return (
         f"{summary.get('n_places')} places ({s.get('upd', {}).get('upd')}), nuisance {nuis}, "
-        f"change scorer {scorer_text(s)}, selection {s.get('selection', {}).get('name')}, "
+        f"change scorer {scorer_text(s)}, head {head_text(s)}, "
+        f"selection {s.get('selection', {}).get('name')}, "
         f"seed {s.get('seed')}"
     )
 

@@ -144,6 +144,14 @@ def nuisance_rule(s: Mapping) -> str:
     return rule_text(Rule.of_manifest(n))
 
 
+def head_text(settings: Mapping) -> str:
+    """How each query's head was re-ordered (``off`` for a summary written before it existed)."""
+    h = settings.get("head") or {}
+    if not h.get("size"):
+        return "off"
+    return f"the best {h['size']} by their support ({h.get('sigma', 32.0):g} px)"
+
+
 def scorer_text(settings: Mapping) -> str:
     """The change scorer of a run's settings: ``memory (...)`` (``memory, learned metric`` with
     ``anomaly.projection=learned``), ``svm (...)`` or ``fused: svm (...) + memory (...)``, with
@@ -187,6 +195,7 @@ def print_summary(s: dict) -> None:
         ("places (UPD)", f"{s['n_places']} ({upd.get('upd')}" + _ts(upd.get("threshold")) + ")"),
         ("nuisance", nuisance_rule(s)),
         ("change scorer", scorer_text(s["settings"])),
+        ("head re-ordered", head_text(s["settings"])),
         ("selection", s["settings"]["selection"]["name"]),
         ("queries", str(s["n_queries"])),
         (

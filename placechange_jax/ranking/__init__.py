@@ -6,7 +6,8 @@ The run (``pipeline.run_queries``), ``placechange-query``, ``experiments/memory_
 :func:`score` — the expensive part — then :func:`order`, so a study evaluates many rules on one
 scoring). :mod:`.select` picks the place, :mod:`.score` holds the change scorers and the
 classifier banks' scoring, :mod:`.rule` the nuisance rules (read from the config or a bank's
-manifest), :mod:`.keep` their kernels.
+manifest), :mod:`.keep` their kernels, :mod:`.head` the re-ordering of each query's best
+survivors by their spatial support.
 """
 
 from __future__ import annotations
@@ -22,10 +23,12 @@ from placechange_jax.predictors.families import ClassifierFamily
 from placechange_jax.predictors.memory import PlaceMemory
 from placechange_jax.predictors.scaling import scale_descriptors
 from placechange_jax.predictors.train import ClassifierBank
+from placechange_jax.ranking.head import OFF, Head, head_order
 from placechange_jax.ranking.rule import Rule, ranking_scores, survivors
 from placechange_jax.ranking.score import Scorer, anomaly_scores, score_queries
 
 __all__ = [
+    "Head",
     "Predictors",
     "Ranked",
     "Rule",
@@ -118,10 +121,13 @@ def survivor_ranks(score: np.ndarray, keep: np.ndarray) -> np.ndarray:
     return np.where(keep, rank, 0)
 
 
-def order(scores: Scores, rule: Rule, mask) -> Ranked:
-    """The rule's survivors, the scores they are ranked by and their ranks."""
+def order(scores: Scores, rule: Rule, mask, head: Head = OFF, kp=None) -> Ranked:
+    """The rule's survivors, the scores they are ranked by (each query's ``head`` re-ordered by
+    its spatial support, :mod:`.head`; ``kp`` (Q, F, 2) the features' keypoints) and their
+    ranks."""
     keep = np.asarray(survivors(rule, scores.nuisance, mask))
     ranked = np.asarray(ranking_scores(rule, scores.anomaly, scores.nuisance, mask))
+    ranked = head_order(head, ranked, keep, kp)
     return Ranked(scores.anomaly, scores.nuisance, keep, ranked, survivor_ranks(ranked, keep))
 
 
@@ -133,9 +139,12 @@ def rank(
     mask,
     place,
     *,
+    head: Head = OFF,
     kp=None,
     shard: bool = False,
 ) -> Ranked:
     """The query-time method: score each query's features with its place's predictors, apply the
-    nuisance rule, order the survivors (the run, ``placechange-query`` and the studies call it)."""
-    return order(score(scorer, predictors, x, mask, place, kp=kp, shard=shard), rule, mask)
+    nuisance rule, re-order each query's head, order the survivors (the run, ``placechange-query``
+    and the studies call it)."""
+    scores = score(scorer, predictors, x, mask, place, kp=kp, shard=shard)
+    return order(scores, rule, mask, head, kp)

@@ -1,0 +1,97 @@
+"""Run: ``python -m experiments.tuning.head_forms 100 101 [-- OVERRIDES]``.
+
+Which re-ordering of each query's head raises recall@1 (issue 30): the rule's order ranks first
+a static feature that scores high alone (``top1_failures``), while a change is an object whose
+features are novel together. Scored once per validation city, each query's best ``size``
+survivors under the default rule are re-ordered by their spatial support (``ranking/head.py``):
+``mean``, the Gaussian-weighted (σ px) mean ranking score of the survivors around each (the
+shipped rule, ``head.size`` / ``head.sigma``), or ``top50``, the Gaussian-weighted count of the
+query's 50 best survivors around each, for σ 16 / 32 / 64 and heads of 5 / 10 / 20. Prints each
+form's mean rank, recall@1, recall@10, AP and AUROC over the queries with a change and its
+paired difference from the rule's own order (``head.size=0``) with the 95 % CI of the reports'
+stratified bootstrap (``rule_forms.paired``). About 1 min per city warm. Never run on the report
+cities.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+from experiments.tuning.rule_forms import METRICS, _per_query, paired
+from experiments.tuning.top1_failures import scored_city
+from placechange_jax import ranking
+from placechange_jax.evaluation import evaluate_queries
+from placechange_jax.ranking import Head, Rule
+from placechange_jax.ranking.head import head_order
+
+SIGMAS, HEADS, TOP = (16, 32, 64), (5, 10, 20), 50
+BASE = "rule order (head off)"
+
+
+def top_support(score, keep, xy, size: int, sigma: float) -> np.ndarray:
+    """The ``top50`` form: the head re-ordered by the Gaussian-weighted count of the query's
+    ``TOP`` best survivors around each (itself not counted); the head keeps its own values."""
+    out = score.copy()
+    for q in range(len(score)):
+        s = np.where(keep[q], score[q], -np.inf)
+        order = np.argsort(-s, kind="stable")
+        head = order[: min(size, int(keep[q].sum()))]
+        best = order[: min(TOP, int(keep[q].sum()))]
+        d2 = ((xy[q, head][:, None] - xy[q, best][None]) ** 2).sum(-1)
+        support = np.exp(-d2 / (2 * sigma**2)).sum(1) - 1.0
+        out[q, head[np.argsort(-support, kind="stable")]] = s[head]
+    return out
+
+
+def forms(score, keep, xy) -> dict[str, np.ndarray]:
+    out = {BASE: score}
+    for sigma in SIGMAS:
+        for size in HEADS:
+            out[f"mean s{sigma} head{size}"] = head_order(Head(size, sigma), score, keep, xy)
+            out[f"top{TOP} s{sigma} head{size}"] = top_support(score, keep, xy, size, sigma)
+    return out
+
+
+def _city(city: int, extra: list[str]) -> dict[str, dict[str, np.ndarray]]:
+    cfg, _, _, b, s = scored_city(city, extra)
+    ranked = ranking.order(s, Rule.of_config(cfg.nuisance), b.mask)  # the rule, head off
+    keep, xy = np.asarray(ranked.keep), np.nan_to_num(np.asarray(b.xy, np.float32))
+    out = {}
+    for name, score in forms(np.asarray(ranked.score), keep, xy).items():
+        r = evaluate_queries(b, ranked._replace(score=score,
+                                                rank=ranking.survivor_ranks(score, keep)))  # fmt: skip
+        out[name] = {k: np.asarray(r[k], np.float64) for k in ("rank", "ap", "auroc")}
+        out[name]["positive"] = (np.asarray(b.inside) & np.asarray(b.mask)).any(1)
+        out[name]["city"] = np.full(len(b.frames), city)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("cities", nargs="+", type=int)
+    argv = sys.argv[1:]
+    cut = argv.index("--") if "--" in argv else len(argv)
+    args, extra = ap.parse_args(argv[:cut]), argv[cut + 1 :]  # after "--": config overrides
+    per_city = [_city(c, extra) for c in args.cities]
+    pooled = {name: {k: np.concatenate([c[name][k] for c in per_city]) for k in ("rank", "ap",
+              "auroc", "positive", "city")} for name in per_city[0]}  # fmt: skip
+    found = pooled[BASE]["positive"].astype(bool)
+    city = pooled[BASE]["city"][found]
+    per = {name: _per_query({k: v[found] for k, v in m.items()}) for name, m in pooled.items()}
+    print(f"{int(found.sum())} queries with a change; each metric's paired difference from the "
+          f"{BASE} [95 % CI, resampled within each city]")  # fmt: skip
+    print(f"{'form':22s} " + " ".join(f"{k:>6s}" for k in METRICS)
+          + "".join(f"   Δ{k} [95 % CI]".ljust(29) for k in METRICS))  # fmt: skip
+    for name, m in per.items():
+        means = " ".join(f"{np.nanmean(m[k]):6.3f}" if k != "rank" else f"{m[k].mean():6.1f}"
+                         for k in METRICS)  # fmt: skip
+        diffs = "".join(f"   {d:+.3f} [{lo:+.3f}, {hi:+.3f}]".ljust(29)
+                        for d, lo, hi in paired(m, per[BASE], city).values())  # fmt: skip
+        print(f"{name:22s} {means}{diffs}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

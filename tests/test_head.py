@@ -1,0 +1,85 @@
+"""The head's re-ordering by spatial support (ranking/head.py) against a plain NumPy loop, its
+off switch, what a cluster does to an isolated top feature, and its settings."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from placechange_jax.config import ConfigError, compose_config, validate
+from placechange_jax.ranking import Head, survivor_ranks
+from placechange_jax.ranking.head import head_order
+
+
+def _loop(score, keep, xy, size, sigma):
+    """The rule in plain NumPy, one query and one head feature at a time."""
+    out = score.copy()
+    for q in range(score.shape[0]):
+        s = np.where(keep[q], score[q], -np.inf)
+        head = [j for j in np.argsort(-s, kind="stable")[:size] if keep[q, j]]
+        support = []
+        for j in head:
+            w = [np.exp(-((xy[q, i] - xy[q, j]) ** 2).sum() / (2 * sigma**2))
+                 for i in range(score.shape[1]) if keep[q, i]]  # fmt: skip
+            r = [score[q, i] for i in range(score.shape[1]) if keep[q, i]]
+            support.append(np.dot(w, r) / np.sum(w))
+        by_support = [head[t] for t in np.argsort(-np.array(support), kind="stable")]
+        values = sorted((score[q, j] for j in head), reverse=True)
+        for j, v in zip(by_support, values, strict=True):
+            out[q, j] = v
+    return out
+
+
+@pytest.mark.parametrize("size", [1, 5, 12])
+def test_the_head_is_reordered_as_a_plain_loop_does(size):
+    rng = np.random.default_rng(size)
+    q, f = 4, 30
+    score = rng.normal(size=(q, f)).astype(np.float32)
+    keep = rng.random((q, f)) < 0.8
+    keep[3, 6:] = False  # fewer survivors than the head: only they move
+    xy = rng.uniform(0, 200, (q, f, 2)).astype(np.float32)
+    xy[~keep] = np.nan  # padded keypoints may hold anything
+    got = head_order(Head(size, 40.0), score, keep, xy)
+    want = _loop(score, keep, np.nan_to_num(xy), size, 40.0)
+    np.testing.assert_allclose(got[keep], want[keep], rtol=0, atol=0)
+    np.testing.assert_array_equal(got[~keep], score[~keep])
+    ranks, before = survivor_ranks(got, keep), survivor_ranks(score, keep)
+    outside = keep & (before > size)
+    np.testing.assert_array_equal(ranks[outside], before[outside])  # only the head moves
+    np.testing.assert_array_equal(ranks > 0, keep)
+
+
+def test_off_is_the_rule_order_bit_for_bit():
+    rng = np.random.default_rng(0)
+    score = rng.normal(size=(2, 9)).astype(np.float32)
+    keep = np.ones((2, 9), bool)
+    assert head_order(Head(0), score, keep, None) is not None
+    np.testing.assert_array_equal(head_order(Head(0), score, keep, None), score)
+
+
+def test_a_cluster_of_novel_features_outranks_a_lone_one():
+    """The best score stands alone at (10, 10) among ordinary features (score 0); the next four
+    sit together at (300, 200): the re-ordered head puts a cluster member first, and the lone
+    feature stays in the head."""
+    score = np.array([[5.0, 4.0, 3.9, 3.8, 3.7, 0.0, 0.0, 0.0]], np.float32)
+    xy = np.array([[[10, 10], [300, 200], [305, 200], [300, 205], [295, 198],
+                    [14, 10], [10, 16], [6, 8]]], np.float32)  # fmt: skip
+    keep = np.ones(score.shape, bool)
+    rank = survivor_ranks(head_order(Head(5, 32.0), score, keep, xy), keep)[0]
+    assert rank[0] == 5 and set(rank[1:5]) == {1, 2, 3, 4}
+    assert (rank[5:] == survivor_ranks(score, keep)[0][5:]).all()
+
+
+def test_settings_are_checked_and_an_older_bank_ranks_without_a_head():
+    assert Head.of_manifest(None) == Head(0)  # a bank written before the head existed
+    assert Head.of_manifest({"size": 10, "sigma": 32.0}, size=0) == Head(0, 32.0)
+    with pytest.raises(ConfigError, match="head.size"):
+        Head(-1).checked()
+    with pytest.raises(ConfigError, match="head.sigma"):
+        Head(5, 0.0).checked()
+    with pytest.raises(ConfigError, match="head.sigma"):
+        validate(compose_config(["head.sigma=-3"]))
+    with pytest.raises(ConfigError, match="keypoints"):
+        head_order(Head(3), np.zeros((1, 4), np.float32), np.ones((1, 4), bool), None)
+    for pinned in ("paper", "memory_soft"):  # the pinned configurations rank by the rule alone
+        assert compose_config([f"experiment={pinned}"]).head.size == 0
