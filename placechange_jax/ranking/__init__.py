@@ -85,8 +85,8 @@ def query_descriptors(sift: SiftFeatures, frames: np.ndarray, scaling: str):
       (:func:`placechange_jax.features.pad_frames`: descriptors, keypoints, mask).
     """
     padded = pad_frames(sift, frames, multiple=128)
-    x = jnp.asarray(scale_descriptors(padded.descriptors, scaling)) * padded.mask[..., None]
-    return x, padded
+    # padded slots hold 0, and every scaling keeps a zero row zero
+    return jnp.asarray(scale_descriptors(padded.descriptors, scaling)), padded
 
 
 def survivor_order(score: np.ndarray, keep: np.ndarray) -> np.ndarray:
