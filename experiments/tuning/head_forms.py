@@ -20,7 +20,7 @@ import sys
 
 import numpy as np
 
-from experiments.tuning.rule_forms import METRICS, _per_query, paired
+from experiments.tuning.rule_forms import METRICS, paired, per_query
 from experiments.tuning.top1_failures import scored_city
 from placechange_jax import ranking
 from placechange_jax.evaluation import evaluate_queries
@@ -80,7 +80,7 @@ def main() -> None:
               "auroc", "positive", "city")} for name in per_city[0]}  # fmt: skip
     found = pooled[BASE]["positive"].astype(bool)
     city = pooled[BASE]["city"][found]
-    per = {name: _per_query({k: v[found] for k, v in m.items()}) for name, m in pooled.items()}
+    per = {name: per_query({k: v[found] for k, v in m.items()}) for name, m in pooled.items()}
     print(f"{int(found.sum())} queries with a change; each metric's paired difference from the "
           f"{BASE} [95 % CI, resampled within each city]")  # fmt: skip
     print(f"{'form':22s} " + " ".join(f"{k:>6s}" for k in METRICS)

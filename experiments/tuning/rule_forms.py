@@ -74,7 +74,7 @@ def _city(city: int, extra: list[str], border: bool) -> dict[str, dict[str, np.n
 METRICS = ("rank", "R@1", "R@10", "AP", "AUROC")
 
 
-def _per_query(m: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+def per_query(m: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Each metric per query with a change to find (AP / AUROC NaN where undefined)."""
     rank = m["rank"]
     return {"rank": rank, "R@1": (rank == 1).astype(float), "R@10": (rank <= 10).astype(float),
@@ -105,7 +105,7 @@ def main() -> None:
               "auroc", "positive", "city")} for name in per_city[0]}  # fmt: skip
     found = pooled[DEFAULT]["positive"].astype(bool)  # the queries with a change to find
     city = pooled[DEFAULT]["city"][found]
-    per = {name: _per_query({k: v[found] for k, v in m.items()}) for name, m in pooled.items()}
+    per = {name: per_query({k: v[found] for k, v in m.items()}) for name, m in pooled.items()}
     print(f"{len(found)} queries, {int(found.sum())} with a change; each metric's paired "
           f"difference from {DEFAULT} [95 % CI, resampled within each city]")  # fmt: skip
     print(f"{'form':22s} " + " ".join(f"{k:>6s}" for k in METRICS)
