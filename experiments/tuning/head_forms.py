@@ -16,14 +16,12 @@ cities.
 from __future__ import annotations
 
 import argparse
-import sys
 
 import numpy as np
 
-from experiments.tuning.rule_forms import METRICS, paired, per_query
-from experiments.tuning.top1_failures import scored_city
+from experiments.tuning.rule_forms import evaluated, report
+from experiments.tuning.top1_failures import cities_and_overrides, scored_city
 from placechange_jax import ranking
-from placechange_jax.evaluation import evaluate_queries
 from placechange_jax.ranking import Head, Rule
 from placechange_jax.ranking.head import head_order
 
@@ -59,38 +57,13 @@ def _city(city: int, extra: list[str]) -> dict[str, dict[str, np.ndarray]]:
     cfg, _, _, b, s = scored_city(city, extra)
     ranked = ranking.order(s, Rule.of_config(cfg.nuisance), b.mask)  # the rule, head off
     keep, xy = np.asarray(ranked.keep), np.nan_to_num(np.asarray(b.xy, np.float32))
-    out = {}
-    for name, score in forms(np.asarray(ranked.score), keep, xy).items():
-        r = evaluate_queries(b, ranked._replace(score=score,
-                                                rank=ranking.survivor_ranks(score, keep)))  # fmt: skip
-        out[name] = {k: np.asarray(r[k], np.float64) for k in ("rank", "ap", "auroc")}
-        out[name]["positive"] = (np.asarray(b.inside) & np.asarray(b.mask)).any(1)
-        out[name]["city"] = np.full(len(b.frames), city)
-    return out
+    return {name: evaluated(b, ranked, score, city)
+            for name, score in forms(np.asarray(ranked.score), keep, xy).items()}  # fmt: skip
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("cities", nargs="+", type=int)
-    argv = sys.argv[1:]
-    cut = argv.index("--") if "--" in argv else len(argv)
-    args, extra = ap.parse_args(argv[:cut]), argv[cut + 1 :]  # after "--": config overrides
-    per_city = [_city(c, extra) for c in args.cities]
-    pooled = {name: {k: np.concatenate([c[name][k] for c in per_city]) for k in ("rank", "ap",
-              "auroc", "positive", "city")} for name in per_city[0]}  # fmt: skip
-    found = pooled[BASE]["positive"].astype(bool)
-    city = pooled[BASE]["city"][found]
-    per = {name: per_query({k: v[found] for k, v in m.items()}) for name, m in pooled.items()}
-    print(f"{int(found.sum())} queries with a change; each metric's paired difference from the "
-          f"{BASE} [95 % CI, resampled within each city]")  # fmt: skip
-    print(f"{'form':22s} " + " ".join(f"{k:>6s}" for k in METRICS)
-          + "".join(f"   Δ{k} [95 % CI]".ljust(29) for k in METRICS))  # fmt: skip
-    for name, m in per.items():
-        means = " ".join(f"{np.nanmean(m[k]):6.3f}" if k != "rank" else f"{m[k].mean():6.1f}"
-                         for k in METRICS)  # fmt: skip
-        diffs = "".join(f"   {d:+.3f} [{lo:+.3f}, {hi:+.3f}]".ljust(29)
-                        for d, lo, hi in paired(m, per[BASE], city).values())  # fmt: skip
-        print(f"{name:22s} {means}{diffs}", flush=True)
+    args, extra = cities_and_overrides(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
+    report([_city(c, extra) for c in args.cities], BASE)
 
 
 if __name__ == "__main__":

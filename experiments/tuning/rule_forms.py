@@ -17,11 +17,10 @@ reports use (queries resampled within their city, ``evaluation.compare.bootstrap
 from __future__ import annotations
 
 import argparse
-import sys
 
 import numpy as np
 
-from experiments.tuning.top1_failures import border_px, scored_city
+from experiments.tuning.top1_failures import border_px, cities_and_overrides, scored_city
 from placechange_jax import ranking
 from placechange_jax.evaluation import evaluate_queries
 from placechange_jax.evaluation.compare import bootstrap_sums
@@ -61,13 +60,19 @@ def _city(city: int, extra: list[str], border: bool) -> dict[str, dict[str, np.n
     mask = np.asarray(b.mask)
     za = standardise(s.anomaly, mask)
     zn = np.zeros_like(za) if s.nuisance is None else standardise(s.nuisance, mask)
-    out = {}
-    for name, score in forms(za, zn, mask, border_px(inputs, b) if border else None).items():
-        ranks = ranking.survivor_ranks(score, mask)
-        r = evaluate_queries(b, Ranked(s.anomaly, s.nuisance, mask, score, ranks))
-        out[name] = {k: np.asarray(r[k], np.float64) for k in ("rank", "ap", "auroc")}
-        out[name]["positive"] = (np.asarray(b.inside) & mask).any(1)
-        out[name]["city"] = np.full(len(b.frames), city)
+    kept = Ranked(s.anomaly, s.nuisance, mask, za, None)  # every form keeps every feature
+    forms_ = forms(za, zn, mask, border_px(inputs, b) if border else None)
+    return {name: evaluated(b, kept, score, city) for name, score in forms_.items()}
+
+
+def evaluated(b, ranked: Ranked, score: np.ndarray, city: int) -> dict[str, np.ndarray]:
+    """One form of a city: its per-query rank, AP and AUROC when ``ranked``'s survivors are
+    ranked by ``score``, whether each query has a change to find and its city."""
+    keep = np.asarray(ranked.keep)
+    r = evaluate_queries(b, ranked._replace(score=score, rank=ranking.survivor_ranks(score, keep)))
+    out = {k: np.asarray(r[k], np.float64) for k in ("rank", "ap", "auroc")}
+    out["positive"] = (np.asarray(b.inside) & np.asarray(b.mask)).any(1)
+    out["city"] = np.full(len(b.frames), city)
     return out
 
 
@@ -93,29 +98,31 @@ def paired(form: dict, base: dict, city: np.ndarray) -> dict[str, tuple[float, f
     return out
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("cities", nargs="+", type=int)
-    ap.add_argument("--border", action="store_true", help="also the border prior's forms")
-    argv = sys.argv[1:]
-    cut = argv.index("--") if "--" in argv else len(argv)
-    args, extra = ap.parse_args(argv[:cut]), argv[cut + 1 :]  # after "--": config overrides
-    per_city = [_city(c, extra, args.border) for c in args.cities]
+def report(per_city: list[dict[str, dict[str, np.ndarray]]], base: str) -> None:
+    """Pools the cities' forms and prints each one's metrics over the queries with a change and
+    its paired difference from the form ``base``."""
     pooled = {name: {k: np.concatenate([c[name][k] for c in per_city]) for k in ("rank", "ap",
               "auroc", "positive", "city")} for name in per_city[0]}  # fmt: skip
-    found = pooled[DEFAULT]["positive"].astype(bool)  # the queries with a change to find
-    city = pooled[DEFAULT]["city"][found]
+    found = pooled[base]["positive"].astype(bool)  # the queries with a change to find
+    city = pooled[base]["city"][found]
     per = {name: per_query({k: v[found] for k, v in m.items()}) for name, m in pooled.items()}
     print(f"{len(found)} queries, {int(found.sum())} with a change; each metric's paired "
-          f"difference from {DEFAULT} [95 % CI, resampled within each city]")  # fmt: skip
+          f"difference from {base} [95 % CI, resampled within each city]")  # fmt: skip
     print(f"{'form':22s} " + " ".join(f"{k:>6s}" for k in METRICS)
           + "".join(f"   Δ{k} [95 % CI]".ljust(29) for k in METRICS))  # fmt: skip
     for name, m in per.items():
         means = " ".join(f"{np.nanmean(m[k]):6.3f}" if k != "rank" else f"{m[k].mean():6.1f}"
                          for k in METRICS)  # fmt: skip
         diffs = "".join(f"   {d:+.3f} [{lo:+.3f}, {hi:+.3f}]".ljust(29)
-                        for d, lo, hi in paired(m, per[DEFAULT], city).values())  # fmt: skip
-        print(f"{name:22s} {means}{diffs}")
+                        for d, lo, hi in paired(m, per[base], city).values())  # fmt: skip
+        print(f"{name:22s} {means}{diffs}", flush=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--border", action="store_true", help="also the border prior's forms")
+    args, extra = cities_and_overrides(ap)
+    report([_city(c, extra, args.border) for c in args.cities], DEFAULT)
 
 
 if __name__ == "__main__":

@@ -43,6 +43,15 @@ def scored_city(city: int, extra: list[str]):
     return cfg, inputs, banks, b, scores
 
 
+def cities_and_overrides(ap: argparse.ArgumentParser) -> tuple[argparse.Namespace, list[str]]:
+    """The tuning scripts' command line: ``CITIES [OPTIONS] [-- CONFIG OVERRIDES]`` (argparse
+    alone would read the overrides as cities)."""
+    ap.add_argument("cities", nargs="+", type=int)
+    argv = sys.argv[1:]
+    cut = argv.index("--") if "--" in argv else len(argv)
+    return ap.parse_args(argv[:cut]), argv[cut + 1 :]
+
+
 def border_px(inputs, b) -> np.ndarray:
     """(Q, F) each query feature's distance in pixels to its image's nearest edge (the batch's
     images share one size: the first query's)."""
@@ -85,11 +94,7 @@ def _props(b, arrays: dict, border: np.ndarray, i: int, j: int) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("cities", nargs="+", type=int)
-    argv = sys.argv[1:]
-    cut = argv.index("--") if "--" in argv else len(argv)
-    args, extra = ap.parse_args(argv[:cut]), argv[cut + 1 :]  # after "--": config overrides
+    args, extra = cities_and_overrides(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     rows = [r for c in args.cities for r in _city(c, extra)]
     print("top-1:", dict(collections.Counter(r[0] for r in rows)), "of", len(rows), "queries")
 
