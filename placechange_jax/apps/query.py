@@ -33,7 +33,6 @@ from placechange_jax.data.readers import IMAGE_SUFFIXES
 from placechange_jax.features import lcf as L
 from placechange_jax.outputs.page import write_query_index
 from placechange_jax.ranking import Head, Rule, Scorer
-from placechange_jax.ranking.head import OFF
 from placechange_jax.ranking.images import extract, extractors
 from placechange_jax.ranking.select import Selection, keyframe_places, pose_places
 from placechange_jax.runtime.files import atomic_write, write_json
@@ -103,16 +102,17 @@ def position_array(positions: Any, n: int) -> np.ndarray | None:
 
 
 def score(
-    bank: B.Bank, feats, place: np.ndarray, rule: Rule, head: Head = OFF
+    bank: B.Bank, feats, place: np.ndarray, rule: Rule, head: Head | None = None
 ) -> dict[str, np.ndarray]:
-    """Every feature's scores and ranks under the bank's scorer, ``rule`` and ``head``
-    (``ranking.rank``).
+    """Every feature's scores and ranks under the bank's scorer, ``rule`` and ``head`` (None:
+    the bank's own re-ordering of each query's head) (``ranking.rank``).
 
     Returns (Q, F) arrays ``anomaly``, ``nuisance`` (NaN without a nuisance predictor),
     ``keep``, ``score`` (what the survivors are ranked by), ``rank`` (1-based among survivors,
     0 where dropped or padding), ``mask``, ``xy``, ``size``.
     """
     predictors = ranking.Predictors.of_bank(bank)
+    head = Head.of_manifest(bank.manifest.get("head")) if head is None else head
     x, padded = ranking.query_descriptors(feats, np.arange(feats.n_frames), predictors.scaling)
     scorer = Scorer.of(B.scorer_entry(bank.manifest))
     r = ranking.rank(scorer, rule, predictors, x, padded.mask, place, head=head,
