@@ -53,7 +53,6 @@ def test_off_is_the_rule_order_bit_for_bit():
     rng = np.random.default_rng(0)
     score = rng.normal(size=(2, 9)).astype(np.float32)
     keep = np.ones((2, 9), bool)
-    assert head_order(Head(0), score, keep, None) is not None
     np.testing.assert_array_equal(head_order(Head(0), score, keep, None), score)
 
 

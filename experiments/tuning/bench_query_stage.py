@@ -4,11 +4,12 @@ Where the default city's query stage spends its time (issue 31), about 3-5 minut
 training stages run once (``pipeline.train_stages``), then ``--rounds`` rounds each time the
 stage's pieces as ``pipeline.run_queries`` calls them (the query batch, the place memory's k-NN
 kernel on the batch ``predictors.memory.memory_scores`` builds, the nuisance scores, the
-ordering and metrics) and the whole stage. With a normalised memory it also times what issue 30 adds: the
-rows' self-novelty at bank build (``anomaly.novelty_rows``; ``--full-novelty`` every row too) and
-the local map ``u(p)`` at query time. Printed beside them: the batch's shapes (padded and
-valid), the matmul floor of the valid (feature, memory row) pairs and of the padded shape, at
-the float32 matmul rate measured in the same round, and the load average (the CPU is shared).
+ordering with and without the head's re-ordering, the metrics) and the whole stage. With a
+normalised memory it also times what issue 30 adds: the rows' self-novelty at bank build
+(``anomaly.novelty_rows``; ``--full-novelty`` every row too) and the local map ``u(p)`` at query
+time. Printed beside them: the batch's shapes (padded and valid), the matmul floor of the valid
+(feature, memory row) pairs and of the padded shape, at the float32 matmul rate measured in the
+same round, and the load average (the CPU is shared).
 ``--base`` also times another version's ``knn_distances`` (a path to its ``ops/memory.py``) on
 the same batch, interleaved with ours, and checks both give the same bits.
 """
@@ -56,7 +57,7 @@ def main() -> None:
     from placechange_jax.config import compose_config
     from placechange_jax.evaluation import evaluate_queries, query_batch
     from placechange_jax.predictors import memory as M
-    from placechange_jax.ranking import Rule, Scorer
+    from placechange_jax.ranking import Head, Rule, Scorer
     from placechange_jax.ranking.score import score_queries
     from placechange_jax.ranking.select import reference_places
     from placechange_jax.runtime.shard import use_sharding
@@ -112,9 +113,12 @@ def main() -> None:
         if banks.nuisance is not None:
             tick("  nuisance scores", lambda: score_queries(
                 family, banks.nuisance, batch.x, batch.place, shard=shard))  # fmt: skip
-        rule = Rule.of_config(cfg.nuisance)
+        rule, head = Rule.of_config(cfg.nuisance), Head.of_config(cfg.head)
+        tick("order (head off)", lambda: ranking.order(scores, rule, batch.mask))
+        tick(f"order (head {head.size})", lambda: ranking.order(scores, rule, batch.mask, head,
+                                                                batch.xy))  # fmt: skip
         tick("order + metrics", lambda: evaluate_queries(
-            batch, ranking.order(scores, rule, batch.mask)))  # fmt: skip
+            batch, ranking.order(scores, rule, batch.mask, head, batch.xy)))  # fmt: skip
         tick("run_queries (the stage)", lambda: P.run_queries(
             cfg, family, inputs, feats, places, banks))  # fmt: skip
         fv, mv = np.asarray(batch.mask).sum(1), np.asarray(valid).sum(1)
