@@ -298,7 +298,7 @@ def _leaves(rng: np.random.Generator, w: int, h: int, crown: bool) -> np.ndarray
     g = 95 + 35 * shade + 30 * blobs
     img = np.stack([g * 0.35, g, g * 0.45], -1)
     leaf = blobs > (-0.1 if crown else -0.6)
-    img[~leaf] *= 0.35
+    np.multiply(img, 0.35, out=img, where=~leaf[..., None])  # in place, no gathered copy
     if crown:
         shape = np.zeros((h, w), np.uint8)
         cv2.ellipse(shape, (w // 2, h // 2), (w // 2 - 1, h // 2 - 1), 0, 0, 360, 255, -1)
@@ -438,7 +438,7 @@ def _draw_quad(
             return False
     H = cam.K @ np.stack([bu, bv, a], 1)  # texel (i, j, 1) -> image (homogeneous)
     P = np.array(poly)
-    ph = np.c_[P, np.ones(len(P))] @ H.T
+    ph = np.hstack([P, np.ones((len(P), 1))]) @ H.T
     pts = ph[:, :2] / ph[:, 2:3]
     x0, y0 = np.floor(pts.min(0)).astype(int)
     x1, y1 = np.ceil(pts.max(0)).astype(int)
@@ -451,9 +451,8 @@ def _draw_quad(
 
     # mipmap level: texels per pixel from the areas of the clipped polygon
     def area(p):
-        return 0.5 * abs(
-            float(np.dot(p[:, 0], np.roll(p[:, 1], 1)) - np.dot(p[:, 1], np.roll(p[:, 0], 1)))
-        )
+        prev = np.concatenate([p[-1:], p[:-1]])  # each vertex's predecessor (np.roll by 1)
+        return 0.5 * abs(float(np.dot(p[:, 0], prev[:, 1]) - np.dot(p[:, 1], prev[:, 0])))
 
     ratio = area(P) / max(area(pts), 1e-6)
     level = int(np.clip(np.floor(0.5 * math.log2(max(ratio, 1e-12))), 0, len(pyr) - 1))
@@ -476,8 +475,9 @@ def _draw_quad(
     sel = mask > 0
     if not sel.any():
         return False
-    img[y0:y1, x0:x1][sel] = warped[sel]
-    ids[y0:y1, x0:x1][sel] = label
+    # in place through the mask (boolean indexing would gather and scatter copies)
+    np.copyto(img[y0:y1, x0:x1], warped, where=sel[..., None])
+    np.copyto(ids[y0:y1, x0:x1], label, where=sel)
     return True
 
 
