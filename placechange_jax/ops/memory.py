@@ -259,16 +259,14 @@ def _kcenter_core(x: jax.Array, mask: jax.Array, n_select: int, count=None) -> j
     limit = n_valid if count is None else jnp.minimum(n_valid, count)
     steps = jnp.minimum(limit, n_select)  # slots the loop fills; the rest stay −1
 
-    group = jnp.zeros((n,), jnp.int32).at[first].add(1)  # (N,) copies of each group's first row
-
     def add_centre(c, mind):
         """Distances to centre ``c`` folded into ``mind``; every copy of ``c`` at exactly 0."""
         d = nx + nx[c] - 2.0 * (xf @ xf[c])  # (N, D) @ (D,) -> (N,)
         mind = jnp.minimum(mind, jnp.maximum(d, 0.0))
-        # min(mind, max(d, 0), 0) = min(mind, 0) on c's copies: set only when c has any
-        # (a pass over ``first`` that most centres skip).
-        copies = lambda m: jnp.where(first == first[c], jnp.minimum(m, 0.0), m)
-        mind = jax.lax.cond(group[first[c]] > 1, copies, lambda m: m, mind)
+        # min(mind, 0) on c's copies (rounding may leave them above 0), in the same pass: a
+        # lax.cond that skipped it for centres without copies cost more than the pass (~9 µs
+        # a step on XLA:CPU); for c itself the set below wins
+        mind = jnp.where(first == first[c], jnp.minimum(mind, 0.0), mind)
         return mind.at[c].set(-jnp.inf)  # a chosen row is never chosen again
 
     def body(carry):
