@@ -111,7 +111,7 @@ SCORERS = {  # in the order they run: the cheapest and most telling first
             ["anomaly=memory", "anomaly.geometry=homography", f"anomaly.geometry_weight={w}"],
             ["off", "default"],
         )
-        for w in (0.1, 0.25)
+        for w in (0.1, 0.25, 0.5, 1.0)
     },
 }
 PAPER_BASELINE = ["experiment=paper", "row=baseline"]  # Table A's baseline (its own banks)

@@ -263,9 +263,9 @@ def _kcenter_core(x: jax.Array, mask: jax.Array, n_select: int, count=None) -> j
         """Distances to centre ``c`` folded into ``mind``; every copy of ``c`` at exactly 0."""
         d = nx + nx[c] - 2.0 * (xf @ xf[c])  # (N, D) @ (D,) -> (N,)
         mind = jnp.minimum(mind, jnp.maximum(d, 0.0))
-        # min(mind, 0) on c's copies (rounding may leave them above 0), in the same pass: a
-        # lax.cond that skipped it for centres without copies cost more than the pass (~9 µs
-        # a step on XLA:CPU); for c itself the set below wins
+        # min(mind, 0) on c's copies (rounding may leave them above 0), in the same pass (a
+        # lax.cond that skipped it for centres without copies was no faster); for c itself the
+        # set below wins
         mind = jnp.where(first == first[c], jnp.minimum(mind, 0.0), mind)
         return mind.at[c].set(-jnp.inf)  # a chosen row is never chosen again
 
