@@ -184,7 +184,8 @@ def study_city(city: int, extra: list[str], out: Path, only: set[str] | None) ->
             scores[skey] = ranking.score(scorer, predictors, batch.x, batch.mask, batch.place,
                                          kp=batch.xy)  # fmt: skip
         for rule_name in rules:
-            overrides = [*scorer_over, *([] if rule_name == "off" else on), *RULES[rule_name]]
+            rule = RULES[rule_name]  # a rule that turns the stage off needs no nuisance=on
+            overrides = [*scorer_over, *([] if "nuisance=off" in rule else on), *rule]
             rcfg = compose_config([*base, *overrides])
             with_nuisance = scores[skey]._replace(
                 nuisance=nuisance if rcfg.nuisance.enabled else None
