@@ -100,6 +100,9 @@ SCORERS = {  # in the order they run: the cheapest and most telling first
                 )
                 for n in (1024, 2048)
             ),
+            # the default's scorer with the places before and after the query's in its memory
+            ("local", "_s64_a50_r1024_nb", ["anomaly.sigma=64", "anomaly.alpha=0.5",
+                                            "anomaly.novelty_rows=1024", "anomaly.scope=neighbours"]),
             ("both", "", ["anomaly.sigma=32"]),  # as a descriptor and where it stands
             ("both", "_s64", ["anomaly.sigma=64"]),
         )  # fmt: skip
