@@ -51,6 +51,9 @@ RULES = {
     "tn50": ["nuisance.drop=percent", "nuisance.tn=50"],
     "nohead": ["head.size=0"],  # the default rule without the head's re-ordering (ranking/head.py)
     "off_nohead": ["nuisance=off", "head.size=0"],  # a real walk's default before the head
+    # the fifth pass's candidate head: 20 survivors by the others' mean (docs/results.md)
+    "neighbours20": ["head.size=20", "head.form=neighbours"],
+    "off_neighbours20": ["nuisance=off", "head.size=20", "head.form=neighbours"],
 }
 SCORERS = {  # in the order they run: the cheapest and most telling first
     "memory": (["anomaly=memory"], list(RULES)),
@@ -78,7 +81,8 @@ SCORERS = {  # in the order they run: the cheapest and most telling first
     **{
         f"memory_{n}{tag}": (
             ["anomaly=memory", f"anomaly.normalise={n}", *extra],
-            ["off", "default", "soft0.25", "nohead", "off_nohead"],
+            ["off", "default", "soft0.25", "nohead", "off_nohead", "neighbours20",
+             "off_neighbours20"],
         )
         for n, tag, extra in (
             ("ratio", "", []),

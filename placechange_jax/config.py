@@ -238,13 +238,21 @@ class AnomalyConfig:
     geometry_weight: float = 1.0
 
 
+HEAD_FORMS = ("mean", "neighbours")
+
+
 @dataclass(frozen=True)
 class HeadConfig:
     # after the nuisance rule, each query's best `size` survivors re-ordered by their support:
     # the Gaussian-weighted (`sigma` px) mean ranking score of the survivors around each
-    # (ranking/head.py); 0 = off. Chosen on validation (docs/results.md, "Issue 30")
+    # (ranking/head.py); 0 = off. form: mean = itself included | neighbours = of the others, itself
+    # left out, shrunk to the query's median survivor score by `prior` pseudo-counts (a lone
+    # feature gets the median; at size 20 it raises AP and recall@10 but doubles the top-10's
+    # share on foliage). Chosen on validation (docs/results.md, "Issue 30")
     size: int = 10
     sigma: float = 32.0
+    form: str = "mean"
+    prior: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -483,6 +491,10 @@ def _validate_head(h: HeadConfig) -> None:
         )
     if not (math.isfinite(h.sigma) and h.sigma > 0):
         _fail("head.sigma", h.sigma, "the support's Gaussian in pixels, > 0 and finite")
+    if h.form not in HEAD_FORMS:
+        _fail("head.form", h.form, f"expected {' | '.join(HEAD_FORMS)}")
+    if not (math.isfinite(h.prior) and h.prior >= 0):
+        _fail("head.prior", h.prior, "pseudo-counts of the query's median survivor score, >= 0")
 
 
 def _validate_compute(m: ComputeConfig) -> None:

@@ -11,18 +11,23 @@ from placechange_jax.ranking import Head, survivor_ranks
 from placechange_jax.ranking.head import head_order
 
 
-def _loop(score, keep, xy, size, sigma):
+def _loop(score, keep, xy, size, sigma, form="mean", prior=2.0):
     """The rule in plain NumPy, one query and one head feature at a time."""
     out = score.copy()
     for q in range(score.shape[0]):
         s = np.where(keep[q], score[q], -np.inf)
         head = [j for j in np.argsort(-s, kind="stable")[:size] if keep[q, j]]
+        others = form == "neighbours"
+        median = np.median(score[q][keep[q]]) if keep[q].any() else 0.0
         support = []
         for j in head:
-            w = [np.exp(-((xy[q, i] - xy[q, j]) ** 2).sum() / (2 * sigma**2))
-                 for i in range(score.shape[1]) if keep[q, i]]  # fmt: skip
-            r = [score[q, i] for i in range(score.shape[1]) if keep[q, i]]
-            support.append(np.dot(w, r) / np.sum(w))
+            near = [i for i in range(score.shape[1]) if keep[q, i] and not (others and i == j)]
+            w = [np.exp(-((xy[q, i] - xy[q, j]) ** 2).sum() / (2 * sigma**2)) for i in near]
+            r = [score[q, i] for i in near]
+            if others:
+                support.append((np.dot(w, r) + prior * median) / (np.sum(w) + prior))
+            else:
+                support.append(np.dot(w, r) / np.sum(w))
         by_support = [head[t] for t in np.argsort(-np.array(support), kind="stable")]
         values = sorted((score[q, j] for j in head), reverse=True)
         for j, v in zip(by_support, values, strict=True):
@@ -30,8 +35,9 @@ def _loop(score, keep, xy, size, sigma):
     return out
 
 
+@pytest.mark.parametrize("form", ["mean", "neighbours"])
 @pytest.mark.parametrize("size", [1, 5, 12])
-def test_the_head_is_reordered_as_a_plain_loop_does(size):
+def test_the_head_is_reordered_as_a_plain_loop_does(size, form):
     rng = np.random.default_rng(size)
     q, f = 4, 30
     score = rng.normal(size=(q, f)).astype(np.float32)
@@ -39,8 +45,8 @@ def test_the_head_is_reordered_as_a_plain_loop_does(size):
     keep[3, 6:] = False  # fewer survivors than the head: only they move
     xy = rng.uniform(0, 200, (q, f, 2)).astype(np.float32)
     xy[~keep] = np.nan  # padded keypoints may hold anything
-    got = head_order(Head(size, 40.0), score, keep, xy)
-    want = _loop(score, keep, np.nan_to_num(xy), size, 40.0)
+    got = head_order(Head(size, 40.0, form, 1.5), score, keep, xy)
+    want = _loop(score, keep, np.nan_to_num(xy), size, 40.0, form, 1.5)
     np.testing.assert_allclose(got[keep], want[keep], rtol=0, atol=0)
     np.testing.assert_array_equal(got[~keep], score[~keep])
     ranks, before = survivor_ranks(got, keep), survivor_ranks(score, keep)
@@ -69,9 +75,32 @@ def test_a_cluster_of_novel_features_outranks_a_lone_one():
     assert (rank[5:] == survivor_ranks(score, keep)[0][5:]).all()
 
 
+def test_a_feature_with_no_neighbours_gets_the_median_not_its_own_score():
+    """The best score stands far from every other survivor; three weaker ones stand together,
+    ordinary features 80 px around them. Its own mean (itself included) is its own score, so the mean form
+    keeps it first; the neighbours form gives it the median and puts a cluster member first."""
+    score = np.array([[5.0, 3.0, 2.9, 2.8, 0.0, 0.0, 0.0, 0.0]], np.float32)
+    xy = np.array([[[600, 20], [100, 300], [104, 300], [100, 304], [180, 300], [20, 300],
+                    [100, 380], [100, 220]]], np.float32)  # fmt: skip
+    keep = np.ones(score.shape, bool)
+    mean = survivor_ranks(head_order(Head(4, 32.0, "mean"), score, keep, xy), keep)[0]
+    others = survivor_ranks(head_order(Head(4, 32.0, "neighbours", 2.0), score, keep, xy),
+                            keep)[0]  # fmt: skip
+    assert mean[0] == 1
+    assert others[0] == 4 and set(others[1:4]) == {1, 2, 3}
+
+
 def test_settings_are_checked_and_an_older_bank_ranks_without_a_head():
     assert Head.of_manifest(None) == Head(0)  # a bank written before the head existed
     assert Head.of_manifest({"size": 10, "sigma": 32.0}, size=0) == Head(0, 32.0)
+    # a bank written before the forms: the mean, itself included
+    assert Head.of_manifest({"size": 10, "sigma": 32.0}) == Head(10, 32.0, "mean")
+    cfg = compose_config([])
+    assert Head.of_config(cfg.head) == Head(10, 32.0, "mean", 2.0)  # the run's default
+    with pytest.raises(ConfigError, match="head.form"):
+        validate(compose_config(["head.form=median"]))
+    with pytest.raises(ConfigError, match="head.prior"):
+        Head(5, 32.0, "neighbours", -1.0).checked()
     with pytest.raises(ConfigError, match="head.size"):
         Head(-1).checked()
     with pytest.raises(ConfigError, match="head.sigma"):

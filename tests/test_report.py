@@ -89,7 +89,9 @@ def test_rule_forms_pairs_each_metric_within_cities_and_skips_undefined_queries(
     for m in (base, form):
         m["R@1"], m["R@10"] = (m["rank"] == 1).astype(float), (m["rank"] <= 10).astype(float)
         m["AUROC"] = m["AP"]
+        m["N@10"] = np.full(n, np.nan)  # a dataset that marks no nuisance
     got = paired(form, base, city)
+    assert np.isnan(got["N@10"]).all()  # no pair: NaN, not a bootstrap of nothing
     assert list(got) == list(METRICS)
     d = form["rank"] - base["rank"]
     sums = compare.bootstrap_sums([d], city)[:, 0] / n  # the reports' stratified bootstrap

@@ -67,23 +67,31 @@ def _city(city: int, extra: list[str], border: bool) -> dict[str, dict[str, np.n
 
 def evaluated(b, ranked: Ranked, score: np.ndarray, city: int) -> dict[str, np.ndarray]:
     """One form of a city: its per-query rank, AP and AUROC when ``ranked``'s survivors are
-    ranked by ``score``, whether each query has a change to find and its city."""
+    ranked by ``score``, the share of its 10 best survivors on known nuisances (NaN where the
+    dataset marks none), whether each query has a change to find and its city."""
     keep = np.asarray(ranked.keep)
-    r = evaluate_queries(b, ranked._replace(score=score, rank=ranking.survivor_ranks(score, keep)))
+    ranks = ranking.survivor_ranks(score, keep)
+    r = evaluate_queries(b, ranked._replace(score=score, rank=ranks))
     out = {k: np.asarray(r[k], np.float64) for k in ("rank", "ap", "auroc")}
+    top = (ranks > 0) & (ranks <= 10)
+    if b.on_nuisance is None:
+        out["nuisance10"] = np.full(len(b.frames), np.nan)
+    else:
+        share = (top & np.asarray(b.on_nuisance)).sum(1) / np.maximum(top.sum(1), 1)
+        out["nuisance10"] = np.where(np.asarray(b.nuisance_marked), share, np.nan)
     out["positive"] = (np.asarray(b.inside) & np.asarray(b.mask)).any(1)
     out["city"] = np.full(len(b.frames), city)
     return out
 
 
-METRICS = ("rank", "R@1", "R@10", "AP", "AUROC")
+METRICS = ("rank", "R@1", "R@10", "AP", "AUROC", "N@10")  # N@10: top-10 share on nuisances
 
 
 def per_query(m: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Each metric per query with a change to find (AP / AUROC NaN where undefined)."""
     rank = m["rank"]
     return {"rank": rank, "R@1": (rank == 1).astype(float), "R@10": (rank <= 10).astype(float),
-            "AP": m["ap"], "AUROC": m["auroc"]}  # fmt: skip
+            "AP": m["ap"], "AUROC": m["auroc"], "N@10": m["nuisance10"]}  # fmt: skip
 
 
 def paired(form: dict, base: dict, city: np.ndarray) -> dict[str, tuple[float, float, float]]:
@@ -93,16 +101,23 @@ def paired(form: dict, base: dict, city: np.ndarray) -> dict[str, tuple[float, f
     for k in METRICS:
         d = form[k] - base[k]
         ok = np.isfinite(d)
+        if not ok.any():  # e.g. N@10 where the dataset marks no nuisance
+            out[k] = (float("nan"),) * 3
+            continue
         sums = bootstrap_sums([d[ok]], city[ok])[:, 0] / max(int(ok.sum()), 1)
         out[k] = (float(d[ok].mean()), *map(float, np.percentile(sums, [2.5, 97.5])))
     return out
+
+
+def _mean(v: np.ndarray) -> float:
+    return float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
 
 
 def report(per_city: list[dict[str, dict[str, np.ndarray]]], base: str) -> None:
     """Pools the cities' forms and prints each one's metrics over the queries with a change and
     its paired difference from the form ``base``."""
     pooled = {name: {k: np.concatenate([c[name][k] for c in per_city]) for k in ("rank", "ap",
-              "auroc", "positive", "city")} for name in per_city[0]}  # fmt: skip
+              "auroc", "nuisance10", "positive", "city")} for name in per_city[0]}  # fmt: skip
     found = pooled[base]["positive"].astype(bool)  # the queries with a change to find
     city = pooled[base]["city"][found]
     per = {name: per_query({k: v[found] for k, v in m.items()}) for name, m in pooled.items()}
@@ -111,7 +126,7 @@ def report(per_city: list[dict[str, dict[str, np.ndarray]]], base: str) -> None:
     print(f"{'form':22s} " + " ".join(f"{k:>6s}" for k in METRICS)
           + "".join(f"   Δ{k} [95 % CI]".ljust(29) for k in METRICS))  # fmt: skip
     for name, m in per.items():
-        means = " ".join(f"{np.nanmean(m[k]):6.3f}" if k != "rank" else f"{m[k].mean():6.1f}"
+        means = " ".join(f"{_mean(m[k]):6.3f}" if k != "rank" else f"{m[k].mean():6.1f}"
                          for k in METRICS)  # fmt: skip
         diffs = "".join(f"   {d:+.3f} [{lo:+.3f}, {hi:+.3f}]".ljust(29)
                         for d, lo, hi in paired(m, per[base], city).values())  # fmt: skip

@@ -149,7 +149,8 @@ def head_text(settings: Mapping) -> str:
     h = settings.get("head") or {}
     if not h.get("size"):
         return "off"
-    return f"the best {h['size']} by their support ({h.get('sigma', 32.0):g} px)"
+    others = "the others' mean, " if h.get("form") == "neighbours" else ""
+    return f"the best {h['size']} by their support ({others}{h.get('sigma', 32.0):g} px)"
 
 
 def scorer_text(settings: Mapping) -> str:
