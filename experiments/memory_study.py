@@ -81,8 +81,15 @@ SCORERS = {  # in the order they run: the cheapest and most telling first
     **{
         f"memory_{n}{tag}": (
             ["anomaly=memory", f"anomaly.normalise={n}", *extra],
-            ["off", "default", "soft0.25", "nohead", "off_nohead", "neighbours20",
-             "off_neighbours20"],
+            [
+                "off",
+                "default",
+                "soft0.25",
+                "nohead",
+                "off_nohead",
+                "neighbours20",
+                "off_neighbours20",
+            ],
         )
         for n, tag, extra in (
             ("ratio", "", []),
@@ -105,8 +112,16 @@ SCORERS = {  # in the order they run: the cheapest and most telling first
                 for n in (1024, 2048)
             ),
             # the default's scorer with the places before and after the query's in its memory
-            ("local", "_s64_a50_r1024_nb", ["anomaly.sigma=64", "anomaly.alpha=0.5",
-                                            "anomaly.novelty_rows=1024", "anomaly.scope=neighbours"]),
+            (
+                "local",
+                "_s64_a50_r1024_nb",
+                [
+                    "anomaly.sigma=64",
+                    "anomaly.alpha=0.5",
+                    "anomaly.novelty_rows=1024",
+                    "anomaly.scope=neighbours",
+                ],
+            ),
             ("both", "", ["anomaly.sigma=32"]),  # as a descriptor and where it stands
             ("both", "_s64", ["anomaly.sigma=64"]),
         )  # fmt: skip

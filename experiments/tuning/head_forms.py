@@ -68,26 +68,32 @@ def _gauss(d2, sigma):
 def neighbours_only(sigma: float, prior: float):
     """The mean of the survivors around each, itself left out, shrunk to the query's median
     survivor by ``prior`` pseudo-counts (a lone feature gets the median, not its own score)."""
+
     def support(d2, sv, sh, own):
         w = np.where(own, 0.0, _gauss(d2, sigma))
         return (w @ sv + prior * np.median(sv)) / (w.sum(1) + prior)
+
     return support
 
 
 def centre_surround(inner: float, outer: float):
     """The mean around each at ``inner`` px less the mean at ``outer`` px (an object stands out
     of its surroundings; a foliage patch does not)."""
+
     def support(d2, sv, sh, own):
         wi, wo = _gauss(d2, inner), _gauss(d2, outer)
         return (wi @ sv) / wi.sum(1) - (wo @ sv) / wo.sum(1)
+
     return support
 
 
 def blended(sigma: float, lam: float):
     """``lam`` × the mean support + (1 − ``lam``) × the feature's own score."""
+
     def support(d2, sv, sh, own):
         w = _gauss(d2, sigma)
         return lam * (w @ sv) / w.sum(1) + (1 - lam) * sh
+
     return support
 
 
@@ -100,10 +106,12 @@ def forms(score, keep, xy) -> dict[str, np.ndarray]:
     for size in (10, 20):  # the fifth pass's forms (docs/results.md)
         for prior in (0.5, 1.0, 2.0):
             out[f"neighbours p{prior} s32 head{size}"] = reordered(
-                score, keep, xy, size, neighbours_only(32, prior))
+                score, keep, xy, size, neighbours_only(32, prior)
+            )
         for outer in (96, 128):
             out[f"centre-surround 32/{outer} head{size}"] = reordered(
-                score, keep, xy, size, centre_surround(32, outer))
+                score, keep, xy, size, centre_surround(32, outer)
+            )
         out[f"blend 0.5 s32 head{size}"] = reordered(score, keep, xy, size, blended(32, 0.5))
     return out
 

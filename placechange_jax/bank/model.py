@@ -351,8 +351,12 @@ def from_run(
             "weight": float(cfg.nuisance.weight),
             "family": cfg.nuisance.family or cfg.classifier.family,
         },
-        "head": {"size": int(cfg.head.size), "sigma": float(cfg.head.sigma),
-                 "form": cfg.head.form, "prior": float(cfg.head.prior)},
+        "head": {
+            "size": int(cfg.head.size),
+            "sigma": float(cfg.head.sigma),
+            "form": cfg.head.form,
+            "prior": float(cfg.head.prior),
+        },
         "anomaly": {
             "scorer": a.scorer,
             "k": a.k,
