@@ -8,8 +8,10 @@ head's top feature by the signal is a change. Signals: the ranking score itself,
 weighted mean of the survivors' scores around each feature at σ 16 / 32 / 64 / 128 px (the
 shipped head at 32), the same over their percentile ranks or the pre-rule change scores, the
 weighted count of survivors nearby, the nuisance score, the keypoint's size, its distance to the
-image border and its image row; then the σ 32 and 64 means blended with a per-head z-score of
-size, border or row. About 1 min per city warm. Never run on the report cities.
+image border and its image row (``--geometry``: also the geometry-verified memory's distance and
+its ratio to the plain one, each city scored twice more); then the σ 32 and 64 means blended
+with a per-head z-score of size, border or row. About 1 min per city warm. Never run on the
+report cities.
 """
 
 from __future__ import annotations
@@ -36,10 +38,22 @@ def _percentiles(v: np.ndarray) -> np.ndarray:
     return np.argsort(np.argsort(v, kind="stable"), kind="stable") / max(len(v) - 1, 1)
 
 
-def head_signals(city: int, extra: list[str]) -> list[tuple[np.ndarray, dict] | None]:
+GEOMETRY = ["anomaly.normalise=none", "anomaly.geometry=homography"]
+
+
+def head_signals(
+    city: int, extra: list[str], geometry: bool = False
+) -> list[tuple[np.ndarray, dict] | None]:
     """Per query with a full head: (which head features are changes, {signal: (K,) values}),
-    or None where the head is all changes or all static (no signal can reorder it usefully)."""
+    or None where the head is all changes or all static (no signal can reorder it usefully).
+    With ``geometry`` also the geometry-verified memory's distance (the nearest row its query's
+    model places at the feature: "seen here") and its ratio to the plain distance."""
     cfg, inputs, _, b, s = scored_city(city, extra)
+    placed = plain = None
+    if geometry:
+        placed = np.asarray(scored_city(city, [*extra, *GEOMETRY])[4].anomaly)
+        w0 = [*extra, *GEOMETRY, "anomaly.geometry_weight=0"]
+        plain = np.asarray(scored_city(city, w0)[4].anomaly)
     ranked = ranking.order(s, Rule.of_config(cfg.nuisance), b.mask)
     keep, score = np.asarray(ranked.keep), np.asarray(ranked.score)
     anomaly = np.asarray(ranked.anomaly)
@@ -66,6 +80,9 @@ def head_signals(city: int, extra: list[str]) -> list[tuple[np.ndarray, dict] | 
         if nuisance is not None:
             sig["-nuisance"] = -nuisance[q, head]
         sig["size"], sig["border"], sig["row"] = sizes[q, head], border[q, head], at[:, 1]
+        if placed is not None:
+            sig["placed distance"] = placed[q, head]
+            sig["placed / plain"] = placed[q, head] / np.maximum(plain[q, head], 1e-6)
         out.append((label, sig))
     return out
 
@@ -81,8 +98,10 @@ def _z(v: np.ndarray) -> np.ndarray:
 
 
 def main() -> None:
-    args, extra = cities_and_overrides(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
-    rows = [r for c in args.cities for r in head_signals(c, extra)]
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--geometry", action="store_true", help="also the placed distance's signals")
+    args, extra = cities_and_overrides(ap)
+    rows = [r for c in args.cities for r in head_signals(c, extra, args.geometry)]
     mixed = [r for r in rows if r is not None]
     print(f"{len(rows)} queries with a full head of {HEAD}; {len(mixed)} mix changes and static")
     print(f"{'signal':28s} {'AUC':>6s} {'top-1 a change':>15s}")
@@ -90,8 +109,9 @@ def main() -> None:
         auc = np.mean([_auc(label, sig[name]) for label, sig in mixed])
         top = np.mean([label[np.argmax(sig[name])] for label, sig in mixed])
         print(f"{name:28s} {auc:6.3f} {top:15.3f}")
+    blends = ("size", "border", "row") + (("placed / plain",) if args.geometry else ())
     for base in ("mean32", "mean64"):
-        for other in ("size", "border", "row"):
+        for other in blends:
             for lam in (0.25, 0.5, 1.0):
                 top = np.mean([label[np.argmax(_z(sig[base]) + lam * _z(sig[other]))]
                                for label, sig in mixed])  # fmt: skip
