@@ -238,9 +238,6 @@ class AnomalyConfig:
     geometry_weight: float = 1.0
 
 
-HEAD_FORMS = ("mean", "neighbours")
-
-
 @dataclass(frozen=True)
 class HeadConfig:
     # after the nuisance rule, each query's best `size` survivors re-ordered by their support:
@@ -468,7 +465,7 @@ def validate(cfg: Config) -> Config:
     _choice("selection.name", s.name)
     _validate_sweeps(cfg.experiment)
     _validate_compute(cfg.compute)
-    _validate_head(cfg.head)
+    check_head(cfg.head.size, cfg.head.sigma, cfg.head.form, cfg.head.prior)
     return cfg
 
 
@@ -484,17 +481,16 @@ def _validate_sweeps(e: ExperimentConfig) -> None:
             _fail("experiment.weight_sweep", w, "every weight is finite and >= 0")
 
 
-def _validate_head(h: HeadConfig) -> None:
-    if isinstance(h.size, bool) or not isinstance(h.size, int) or h.size < 0:
-        _fail(
-            "head.size", h.size, "the survivors re-ordered by their support: an int >= 0 (0: off)"
-        )
-    if not (math.isfinite(h.sigma) and h.sigma > 0):
-        _fail("head.sigma", h.sigma, "the support's Gaussian in pixels, > 0 and finite")
-    if h.form not in HEAD_FORMS:
-        _fail("head.form", h.form, f"expected {' | '.join(HEAD_FORMS)}")
-    if not (math.isfinite(h.prior) and h.prior >= 0):
-        _fail("head.prior", h.prior, "pseudo-counts of the query's median survivor score, >= 0")
+def check_head(size: Any, sigma: Any, form: Any, prior: Any) -> None:
+    """The head's settings, from a run's config or a bank's manifest (``ranking.Head.checked``):
+    a ConfigError naming the first one out of range."""
+    if isinstance(size, bool) or not isinstance(size, int) or size < 0:
+        _fail("head.size", size, "the survivors re-ordered by their support: an int >= 0 (0: off)")
+    if not (math.isfinite(sigma) and sigma > 0):
+        _fail("head.sigma", sigma, "the support's Gaussian in pixels, > 0 and finite")
+    _choice("head.form", form)
+    if not (math.isfinite(prior) and prior >= 0):
+        _fail("head.prior", prior, "pseudo-counts of the query's median survivor score, >= 0")
 
 
 def _validate_compute(m: ComputeConfig) -> None:

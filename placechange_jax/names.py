@@ -33,6 +33,7 @@ GEOMETRY = ("none", "homography", "fundamental")  # anomaly.geometry: "seen here
 SELECTIONS = ("pose", "random")  # selection.name: the run's place selection
 POSE_MODES = ("frame", "mean", "keyframe")  # placechange-query's pose prior
 SHARD_MODES = ("auto", "on", "off")  # compute.shard
+HEAD_FORMS = ("mean", "neighbours")  # head.form: the support, itself included or the others'
 
 # setting -> its names, for the checks that have nothing else to say than "expected ..."
 CHOICES: dict[str, tuple[str, ...]] = {
@@ -55,4 +56,5 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "anomaly.geometry": GEOMETRY,
     "selection.name": SELECTIONS,
     "compute.shard": SHARD_MODES,
+    "head.form": HEAD_FORMS,
 }

@@ -77,8 +77,9 @@ def test_a_cluster_of_novel_features_outranks_a_lone_one():
 
 def test_a_feature_with_no_neighbours_gets_the_median_not_its_own_score():
     """The best score stands far from every other survivor; three weaker ones stand together,
-    ordinary features 80 px around them. Its own mean (itself included) is its own score, so the mean form
-    keeps it first; the neighbours form gives it the median and puts a cluster member first."""
+    ordinary features 80 px around them. Its own mean (itself included) is its own score, so the
+    mean form keeps it first; the neighbours form gives it the median and puts a cluster member
+    first."""
     score = np.array([[5.0, 3.0, 2.9, 2.8, 0.0, 0.0, 0.0, 0.0]], np.float32)
     xy = np.array([[[600, 20], [100, 300], [104, 300], [100, 304], [180, 300], [20, 300],
                     [100, 380], [100, 220]]], np.float32)  # fmt: skip

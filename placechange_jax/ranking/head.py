@@ -3,13 +3,13 @@
 A change is an object: several of its features are novel together, while a static feature that
 scores high by chance (a corner seen from a new angle, content entering at the frame's edge)
 stands alone. After the nuisance rule, each query's ``size`` best survivors are re-ordered by
-their *support*, the Gaussian-weighted (``sigma`` px) mean ranking score of the query's other
-survivors around each one, shrunk to the query's median survivor score by ``prior``
-pseudo-counts (``form="neighbours"``: a feature with no neighbours gets the median, not its own
-score), or of all of them, itself included (``"mean"``). The head keeps its own score values: the best value
-goes to the best-supported feature, the second to the next, and so on, so the head stays the
-head and every other feature keeps its score and rank (only the order inside the head moves,
-hence AUROC hardly can). ``size`` 0 is the rule's order, bit for bit. Chosen on validation
+their *support*, the Gaussian-weighted (``sigma`` px) mean ranking score of the query's
+survivors around each one, itself included (``form="mean"``), or of the others only, shrunk to
+the query's median survivor score by ``prior`` pseudo-counts (``"neighbours"``: a feature with
+no neighbours gets the median, not its own score). The head keeps its own score values: the
+best value goes to the best-supported feature, the second to the next, and so on, so the head
+stays the head and every other feature keeps its score and rank (only the order inside the head
+moves, hence AUROC hardly can). ``size`` 0 is the rule's order, bit for bit. Chosen on validation
 (``docs/results.md``, "Issue 30"); ``docs/design.md`` §3.17 states the rule.
 """
 
@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from placechange_jax.config import HEAD_FORMS
+from placechange_jax.config import check_head
 from placechange_jax.errors import ConfigError
 
 __all__ = ["OFF", "Head", "head_order"]
@@ -52,15 +52,9 @@ class Head(NamedTuple):
                    float(read["prior"])).checked()  # fmt: skip
 
     def checked(self) -> Head:
-        """``self``, or a ConfigError naming the setting that is out of range."""
-        if self.size < 0:
-            raise ConfigError(f"head.size={self.size}: survivors re-ordered, an int >= 0 (0: off)")
-        if not (np.isfinite(self.sigma) and self.sigma > 0):
-            raise ConfigError(f"head.sigma={self.sigma}: the support's Gaussian in px, > 0")
-        if self.form not in HEAD_FORMS:
-            raise ConfigError(f"head.form={self.form!r}: expected {' | '.join(HEAD_FORMS)}")
-        if not (np.isfinite(self.prior) and self.prior >= 0):
-            raise ConfigError(f"head.prior={self.prior}: pseudo-counts of the median, >= 0")
+        """``self``, or a ConfigError naming the setting that is out of range (the run's own
+        check, ``config.check_head``)."""
+        check_head(*self)
         return self
 
 
