@@ -24,6 +24,7 @@ from experiments.tuning.top1_failures import border_px, cities_and_overrides, sc
 from placechange_jax import ranking
 from placechange_jax.evaluation import evaluate_queries
 from placechange_jax.evaluation.compare import bootstrap_sums
+from placechange_jax.evaluation.kinds import nuisance_shares
 from placechange_jax.ranking import Ranked
 from placechange_jax.ranking.rule import standardise
 
@@ -73,12 +74,11 @@ def evaluated(b, ranked: Ranked, score: np.ndarray, city: int) -> dict[str, np.n
     ranks = ranking.survivor_ranks(score, keep)
     r = evaluate_queries(b, ranked._replace(score=score, rank=ranks))
     out = {k: np.asarray(r[k], np.float64) for k in ("rank", "ap", "auroc")}
-    top = (ranks > 0) & (ranks <= 10)
-    if b.on_nuisance is None:
-        out["nuisance10"] = np.full(len(b.frames), np.nan)
-    else:
-        share = (top & np.asarray(b.on_nuisance)).sum(1) / np.maximum(top.sum(1), 1)
-        out["nuisance10"] = np.where(np.asarray(b.nuisance_marked), share, np.nan)
+    out["nuisance10"] = (
+        np.full(len(b.frames), np.nan)
+        if b.on_nuisance is None
+        else nuisance_shares(ranks, b.on_nuisance, b.nuisance_marked, 10)
+    )
     out["positive"] = (np.asarray(b.inside) & np.asarray(b.mask)).any(1)
     out["city"] = np.full(len(b.frames), city)
     return out

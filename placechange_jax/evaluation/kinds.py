@@ -85,7 +85,13 @@ def kind_metrics(
         "n_nuisance_queries": 0 if marked is None else int(np.sum(marked)),
     }
     if on is not None and marked is not None and marked.any():
-        n_top = np.maximum(top.sum(1), 1)
-        share = (on & top).sum(1) / n_top  # (Q,)
-        out[f"top{k}_nuisance_share"] = float(share[marked].mean())
+        out[f"top{k}_nuisance_share"] = float(np.nanmean(nuisance_shares(rank, on, marked, k)))
     return out
+
+
+def nuisance_shares(rank: np.ndarray, on: np.ndarray, marked: np.ndarray, k: int = TOP_K):
+    """(Q,) each query's share of its top-k survivors on known nuisances (``rank`` as in
+    :func:`kind_metrics`), NaN where the frame marks none."""
+    top = (rank >= 1) & (rank <= k)
+    share = (np.asarray(on) & top).sum(1) / np.maximum(top.sum(1), 1)
+    return np.where(np.asarray(marked), share, np.nan)
