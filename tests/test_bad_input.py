@@ -365,6 +365,7 @@ def test_cli_bad_setting_is_one_line(tmp_path):
     assert full.returncode != 0 and "Traceback" in full.stderr and "ConfigError" in full.stderr
 
 
+@pytest.mark.slow
 def test_cli_bad_folder_csv_is_one_line_and_multirun_goes_on(tmp_path):
     root = tmp_path / "folder"
     _png(root / "a.png")
@@ -615,6 +616,7 @@ def test_a_damaged_bank_is_one_line_in_the_apps(two_versions, tmp_path, case):
         _says_damaged(lines[0], file, root)
 
 
+@pytest.mark.slow
 def test_versions_and_restore_work_on_a_damaged_current_version(two_versions, tmp_path):
     import json
 
@@ -665,6 +667,7 @@ def test_late_orbax_reads_after_a_failed_restore_print_nothing(monkeypatch, caps
     failed = ValueError('Error opening "zarr" driver: Error reading "trained/.zarray"')
     with caplog.at_level(logging.ERROR, logger="asyncio"):
         log.error("Task exception was never retrieved\nfuture: <Task>", exc_info=failed)
+        log.error("Future exception was never retrieved\nfuture: <Future>", exc_info=failed)
         assert caplog.records == []
         log.error("Exception in callback <Handle>", exc_info=failed)
         assert [r.getMessage() for r in caplog.records] == ["Exception in callback <Handle>"]

@@ -145,10 +145,11 @@ def _quiet_late_reads() -> Callable[[], None]:
     later into its closed event loop, and Python reports every one as an unraisable
     ``RuntimeError: Event loop is closed`` — or, when tensorstore's thread calls back into
     asyncio, through ``sys.excepthook`` (``PyErr_Print``) — a traceback on stderr after the
-    one-line error. A read that failed on the same damaged bytes leaves its task's exception
-    unretrieved, which asyncio logs (``Task exception was never retrieved``) when the task is
-    collected. While installed, those reports, and only those, are dropped; the returned
-    function uninstalls it (a no-op where an earlier call's quieting is still in place)."""
+    one-line error. A read that failed on the same damaged bytes leaves its task's or future's
+    exception unretrieved, which asyncio logs (``Task exception was never retrieved``, or
+    ``Future ...``) when it is collected. While installed, those reports, and only those, are
+    dropped; the returned function uninstalls it (a no-op where an earlier call's quieting is
+    still in place)."""
     previous = sys.unraisablehook
     if getattr(previous, "quiets_late_reads", False):
         return lambda: None
@@ -179,8 +180,13 @@ def _quiet_late_reads() -> Callable[[], None]:
 
 
 def _drop_unretrieved_reads(record: logging.LogRecord) -> bool:
-    """A logging filter: False (drop) for asyncio's report of a failed read's task."""
-    return not str(record.msg).startswith("Task exception was never retrieved")
+    """A logging filter: False (drop) for asyncio's report of a failed read's task or future
+    (``Future.__del__`` names the class: ``Task`` or ``Future``)."""
+    first = str(record.msg).split("\n", 1)[0]
+    return first not in (
+        "Task exception was never retrieved",
+        "Future exception was never retrieved",
+    )
 
 
 def _late_read(exc: BaseException | None) -> bool:
