@@ -7,6 +7,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 SNIPPET = """
 import json, sys
 import jax, jax.numpy as jnp
@@ -26,6 +28,7 @@ def _run(arg, env_dir=None):
     return json.loads(out.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_the_cache_is_written_where_paths_compile_cache_says(tmp_path):
     target = tmp_path / "root" / "jax"
     got = _run(target)
@@ -36,6 +39,7 @@ def test_the_cache_is_written_where_paths_compile_cache_says(tmp_path):
     assert again["got"] == str(target) and sorted(p.name for p in target.iterdir()) == written
 
 
+@pytest.mark.slow
 def test_a_users_cache_wins_and_null_turns_it_off(tmp_path):
     users, ours = tmp_path / "users", tmp_path / "ours"
     got = _run(ours, env_dir=users)

@@ -187,6 +187,7 @@ def _cli(*args: str) -> str:
     return done.stdout
 
 
+@pytest.mark.slow
 def test_help_names_the_app_and_offers_no_schema():
     text = _cli("--help")
     assert text.startswith("placechange:") and "powered by Hydra" not in text

@@ -27,6 +27,7 @@ def test_factories_are_cached_and_hashable():
     assert hash(families.mlp(16)) != hash(families.mlp(32))
 
 
+@pytest.mark.slow
 def test_linear_family_auto_uses_exact_solver():
     rng = np.random.default_rng(0)
     x, y, mask = _two_class(rng, 3, 90, 4)

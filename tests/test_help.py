@@ -43,12 +43,14 @@ def test_each_app_help_names_its_own_arguments(module, prog, schema):
         assert not any(ln.lstrip().startswith(other) for ln in lines), other
 
 
+@pytest.mark.slow
 def test_query_help_lists_the_names_of_its_choices():
     text = _help("query")
     assert "frame | mean | keyframe" in text  # pose=, from names.POSE_MODES
     assert "percent | decision | soft" in text  # drop=, from names.DROP_RULES
 
 
+@pytest.mark.slow
 def test_bank_help_lists_its_operations_and_dataset_options():
     text = _help("bank")
     for op in ("info", "versions", "restore", "remove", "add", "retrain"):

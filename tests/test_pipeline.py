@@ -169,6 +169,7 @@ def test_a_place_without_features_is_named():
         pipeline.check_places(sift, table.place.astype(np.int64), table)
 
 
+@pytest.mark.slow
 def test_mlp_family_runs_end_to_end(home):
     s = pipeline.run(
         _cfg(home, home / "mlp", **{"classifier.family": "mlp", "classifier.hidden": 8,
@@ -329,6 +330,7 @@ def test_each_query_option_changes_the_survivors(stages):
     assert not np.array_equal(np.asarray(pose), np.asarray(random))
 
 
+@pytest.mark.slow
 def test_c_points_gives_every_point_the_same_weight():
     """classifier.c_points: a place of n points is trained with C * c_points / n — the same bank
     as training each place alone with that C (a plain per-place reference)."""

@@ -37,6 +37,7 @@ def _views(rng, n_points=256, dim=24, noise=4.0):
     return np.clip(np.concatenate([va, vb]), 0, 255).astype(np.uint8)
 
 
+@pytest.mark.slow
 def test_training_brings_each_points_views_together():
     rng = np.random.default_rng(0)
     n = 256

@@ -192,6 +192,7 @@ def test_pad_places_adds_empty_places_the_svm_leaves_untrained():
     assert (np.asarray(fit.w[5:]) == 0).all() and (np.asarray(info.epochs[5:]) == 0).all()
 
 
+@pytest.mark.slow
 def test_one_device_mesh_gives_the_unsharded_bank_bit_for_bit():
     rng = np.random.default_rng(4)
     x = rng.standard_normal((6, 60, 5)).astype(np.float32)

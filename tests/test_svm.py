@@ -43,7 +43,7 @@ def _liblinear(x, y, c, loss="hinge"):
     "p,n,d,sep,loss",
     [
         (3, 80, 5, 6.0, "hinge"),  # separable
-        (4, 150, 12, 1.0, "hinge"),  # overlapping
+        pytest.param(4, 150, 12, 1.0, "hinge", marks=pytest.mark.slow),  # overlapping
         pytest.param(2, 64, 30, 2.0, "hinge", marks=pytest.mark.slow),
         pytest.param(3, 100, 8, 1.0, "squared_hinge", marks=pytest.mark.slow),
     ],
@@ -338,7 +338,9 @@ def test_uniform_values_are_distinct_and_in_range():
     assert abs(np.corrcoef(u, v)[0, 1]) < 0.1  # another key, other values
 
 
-@pytest.mark.parametrize("margin", [0.0, 0.25, 10.0])
+@pytest.mark.parametrize(
+    "margin", [0.0, *(pytest.param(m, marks=pytest.mark.slow) for m in (0.25, 10.0))]
+)
 def test_working_set_margin_reaches_the_same_optimum(margin):
     rng = np.random.default_rng(12)
     x, y, mask = _data(rng, 6, 400, 10, 1.0)
@@ -360,6 +362,7 @@ def test_working_set_margin_out_of_range_raises(bad):
         svm.train_svm_bank(x, np.ones((2, 50)), None, 1.0, ws_margin=bad)
 
 
+@pytest.mark.slow
 def test_working_set_phases_reach_the_full_sweep_optimum():
     rng = np.random.default_rng(12)
     x, y, mask = _data(rng, 6, 400, 10, 1.0)  # overlapping classes: many bounded α
@@ -445,6 +448,7 @@ def test_place_chunks_are_balanced_and_cover_every_place(p, chunk, multiple, siz
                                   2 * np.arange(p))  # fmt: skip
 
 
+@pytest.mark.slow
 def test_working_set_converges_when_free_points_outnumber_it():
     # Low-dimensional, heavily overlapping places: after the first sweeps most α are free, many
     # more than the working set holds. Choosing the free ones by |g| then picked one class's

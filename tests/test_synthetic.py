@@ -168,6 +168,7 @@ def test_malaga_size_plans_without_rendering_everything():
     assert img.shape == (768, 1024, 3) and (ids == LABEL_FACADE).mean() > 0.1
 
 
+@pytest.mark.slow
 def test_ensure_city_idempotent_resumable_and_experience(tiny_city, tmp_path):
     mtimes = {p: p.stat().st_mtime_ns for p in tiny_city.rglob("*") if p.is_file()}
     assert ensure_city(tiny_city.parent, "tiny", 0) == tiny_city
@@ -204,6 +205,7 @@ def test_bad_settings():
 # --------------------------------------------------------------------------- exported truth
 
 
+@pytest.mark.slow
 def test_rendering_and_boxes_unchanged_by_the_truth_export(tiny_city):
     plan = plan_city("tiny", 0)
     h = {k: hashlib.sha256() for k in ("render", "ids", "boxes")}
@@ -296,6 +298,7 @@ def test_nuisance_masks_are_the_vegetation(tiny_city):
     assert veg > 0
 
 
+@pytest.mark.slow
 def test_a_city_written_before_the_truth_gets_it_without_new_images(tiny_city, tmp_path):
     root = tmp_path / tiny_city.name
     shutil.copytree(tiny_city, root)
