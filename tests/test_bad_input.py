@@ -598,7 +598,10 @@ def test_a_damaged_bank_is_one_bank_error(two_versions, tmp_path, case):
     assert B.restore(root, 1) == 3 and B.load(root).n_places == B.load(root, 1).n_places
 
 
-@pytest.mark.parametrize("case", THROUGH_THE_APPS)
+@pytest.mark.parametrize(  # the checkpoint by default (orbax's late reads), the rest slow
+    "case", [c if c == "corrupted checkpoint" else pytest.param(c, marks=pytest.mark.slow)
+             for c in THROUGH_THE_APPS],
+)  # fmt: skip
 def test_a_damaged_bank_is_one_line_in_the_apps(two_versions, tmp_path, case):
     root, file = _damaged(two_versions, tmp_path, case)
     img = _png(tmp_path / "q.png")

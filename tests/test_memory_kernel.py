@@ -227,7 +227,7 @@ def test_kcenter_batch_counts_and_compiles_once():
         f(x[:, :30], mask[:, :30], counts, n_select=10)
 
 
-@pytest.mark.parametrize("k", [1, 3])
+@pytest.mark.parametrize("k", [1, pytest.param(3, marks=pytest.mark.slow)])
 def test_knn_padding_is_skipped_without_changing_a_distance(k):
     """A batch padded far beyond its queries (features to 1,300, rows to 5,000 of which
     ~1,500 valid, holes inside both) gives each query what it gets alone on its own valid rows

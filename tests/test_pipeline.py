@@ -238,8 +238,10 @@ def stages(home) -> _Stages:
 @pytest.mark.parametrize(
     "change",
     [{"nuisance.positives": "farthest_experience"}, {"nuisance.positives": "random_experience"},
-     {"nuisance.matcher": "mutual"}, {"nuisance.matcher": "track"},
-     {"nuisance.max_negatives": 16}, {"nuisance.family": "mlp", "classifier.steps": 20}],
+     pytest.param({"nuisance.matcher": "mutual"}, marks=pytest.mark.slow),
+     {"nuisance.matcher": "track"},
+     pytest.param({"nuisance.max_negatives": 16}, marks=pytest.mark.slow),
+     pytest.param({"nuisance.family": "mlp", "classifier.steps": 20}, marks=pytest.mark.slow)],
 )  # fmt: skip
 def test_each_nuisance_option_changes_the_nuisance_bank(stages, change):
     """Every nuisance-training option trains another nuisance bank than the default's; a
