@@ -20,11 +20,11 @@ feature pages included) and peak anonymous memory; then each stage's growth expo
 squares of log time on log frames). Writes ``bench_scale.json`` / ``.md`` into ``--out``.
 
 ``--coreset`` times only the place memory's k-centre build (``anomaly.coreset=0.1`` with the
-self-novelty off, the pipeline's own ``build_place_memory`` on the 10-frame places) three ways in
-one process: as the pipeline runs it (each chunk's places in one slice per core, a thread each:
-``runtime.spread.thread_place_slices``), as it ran before (one call per chunk) and with each
-chunk's places sharded over one CPU device per core (``runtime.shard.shard_places`` around
-``kcenter_batch``); checks that all three pick the same rows and writes
+self-novelty off, the pipeline's own ``build_place_memory`` on the 10-frame places) both ways the
+pipeline has, in one process with one CPU device per core: ``compute.shard=off`` (each chunk's
+places in one slice per core, a thread each: ``runtime.spread.thread_place_slices``; what a
+plain ``placechange`` run does) and ``compute.shard=on`` (each chunk's places sharded over the
+devices: ``runtime.shard.shard_places``); checks that both pick the same rows and writes
 ``bench_scale_coreset.json`` into ``--out``.
 """
 
@@ -243,15 +243,8 @@ def run_one(fraction: float, per_frame: int, root: str | None) -> dict:
         }  # fmt: skip
 
 
-def _kcenter_share(x, mask, counts, *, n_select):
-    """One device's places of a coreset chunk (inside ``shard_map``)."""
-    from placechange_jax.ops.memory import kcenter_batch
-
-    return kcenter_batch(x, mask, counts, n_select)
-
-
 def run_coreset(fraction: float, per_frame: int, root: str | None, share: float = 0.1) -> dict:
-    """The k-centre memory build at one size: threaded (the pipeline), one call, sharded."""
+    """The k-centre memory build at one size: threaded (``compute.shard=off``) and sharded."""
     import os
 
     import jax
@@ -260,8 +253,6 @@ def run_coreset(fraction: float, per_frame: int, root: str | None, share: float 
     from placechange_jax.config import replace
     from placechange_jax.data.queries import select_queries
     from placechange_jax.places import make_places
-    from placechange_jax.predictors import memory as M
-    from placechange_jax.runtime import shard
 
     src = _source(root)
     n = round(MALAGA_FRAMES * fraction)
@@ -278,26 +269,12 @@ def run_coreset(fraction: float, per_frame: int, root: str | None, share: float 
         base_upd = replace(cfg.upd, name="baseline", chunk=10)
         table, info = make_places(base_upd, n, seq.xy)
         places = P.Places(table, info, table.place.astype(np.int64))
-        one, threaded = M.kcenter_batch, M.thread_place_slices
-
-        def sharded(x, mask, counts, n_select):
-            return shard.shard_places(_kcenter_share, (x, mask, counts), int(counts.shape[0]),
-                                      static=(("n_select", n_select),))  # fmt: skip
-
-        def one_call(fn, args, n_places, threads=None):
-            return fn(*args)
-
-        ways = {"threads": (one, threaded), "one_call": (one, one_call),
-                "sharded": (sharded, one_call)}  # fmt: skip
         load, mems = {}, {}
-        for tag, (kernel, spread) in ways.items():
-            M.kcenter_batch, M.thread_place_slices = kernel, spread  # what _coresets calls
-            try:
-                load[tag] = os.getloadavg()
-                mems[tag] = meter(f"coreset_{tag}", lambda: P.build_place_memory(
-                    cfg, inputs, feats, places))  # fmt: skip
-            finally:
-                M.kcenter_batch, M.thread_place_slices = one, threaded
+        for tag, mode in (("threads", "off"), ("sharded", "on")):
+            load[tag] = os.getloadavg()
+            way = replace(cfg, **{"compute.shard": mode})
+            mems[tag] = meter(f"coreset_{tag}", lambda w=way: P.build_place_memory(
+                w, inputs, feats, places))  # fmt: skip
         rows = [m.rows for m in mems.values()]
         same = all(np.array_equal(rows[0], r) for r in rows[1:])
         return {

@@ -271,8 +271,8 @@ class ExperimentConfig:
 
 @dataclass(frozen=True)
 class ComputeConfig:
-    # The place axis of training and scoring sharded over every visible device (a 1-D mesh
-    # named `places`): auto = when more than one device is visible | on | off.
+    # The place axis of training, the memory's coreset and scoring sharded over every visible
+    # device (a 1-D mesh named `places`): auto = when more than one device is visible | on | off.
     shard: str = "auto"
     # jax.distributed.initialize at the start of the run (several hosts); the three settings
     # below are passed on, null = detected from the cluster (SLURM, Open MPI).

@@ -417,6 +417,7 @@ def build_place_memory(cfg: Config, inputs: Inputs, feats: Features, places: Pla
         keypoints=sift.keypoints if a.geometry != "none" or a.normalise in PLACED else None,
         gap=None if a.normalise == "none" else a.gap, k=a.k,
         full_novelty=cached_self_novelty(inputs.seq, sift, places, cfg) if novel else None,
+        shard=use_sharding(cfg.compute.shard),
     )  # fmt: skip
     if a.projection == "none":
         return memory

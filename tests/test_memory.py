@@ -85,6 +85,17 @@ def test_coreset_threads_pick_the_rows_of_one_call(monkeypatch):
     assert n == 7 and kept[1].sizes().tolist() == sizes
 
 
+def test_coreset_sharded_picks_the_rows_of_the_threads():
+    """``compute.shard`` splits each chunk's places over the devices, as the banks are: the
+    rows kept are the threads' (one device here; four forced devices in test_sharding)."""
+    desc, offsets, place, n = _map(np.random.default_rng(6), frames=22, per_place=3)
+    threads = build_memory(desc, offsets, place, n, coreset=0.3)
+    sharded = build_memory(desc, offsets, place, n, coreset=0.3, shard=True)
+    np.testing.assert_array_equal(sharded.rows, threads.rows)
+    np.testing.assert_array_equal(sharded.offsets, threads.offsets)
+    assert len(threads.rows) < offsets[np.flatnonzero(place >= 0)[-1] + 1]  # a real coreset
+
+
 def _brute(mem: PlaceMemory, x, mask, place, k, scope):
     out = np.zeros(mask.shape)
     for i, p in enumerate(place):

@@ -87,6 +87,16 @@ FOUR_DEVICES = textwrap.dedent(
     q12, place12 = np.concatenate([q, q[:2]]), np.concatenate([place, place[:2]])
     scored12 = shard.score_sharded(lin.apply, params, q12, place12)
     info["score_shards"] = [s.data.shape[0] for s in scored12.addressable_shards]
+    from placechange_jax.predictors.memory import build_memory
+    rng = np.random.default_rng(4)  # 30 places of 4 frames of 8..39 rows: a coreset of 0.3
+    counts = rng.integers(8, 40, size=120)
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    desc = rng.integers(0, 255, size=(offsets[-1], 16), dtype=np.uint8)
+    of_frame = np.arange(120) // 4
+    for way, on in (("one", False), ("many", True)):
+        mem = build_memory(desc, offsets, of_frame, 30, coreset=0.3, shard=on)
+        out[f"coreset_{way}_rows"], out[f"coreset_{way}_offsets"] = mem.rows, mem.offsets
+    info["coreset_map_rows"] = int(offsets[-1])
     np.savez(sys.argv[1], **out)
     print(json.dumps(info))
     """
@@ -167,6 +177,14 @@ def test_sharded_scores_equal_one_device_scores(four_devices):
     out, info = four_devices
     np.testing.assert_allclose(out["score_many"], out["score_one"], rtol=1e-6, atol=1e-6)
     assert info["score_shards"] == [3, 3, 3, 3]  # 12 queries over 4 devices
+
+
+@pytest.mark.slow  # one subprocess on four forced CPU devices (~1 min)
+def test_sharded_coreset_keeps_the_rows_of_one_device(four_devices):
+    out, info = four_devices
+    for k in ("rows", "offsets"):
+        np.testing.assert_array_equal(out[f"coreset_many_{k}"], out[f"coreset_one_{k}"])
+    assert 0 < len(out["coreset_one_rows"]) < 0.5 * info["coreset_map_rows"]  # a real coreset
 
 
 # ------------------------------------------------------------------ one device (in process)

@@ -24,8 +24,6 @@ import time
 
 import numpy as np
 
-from placechange_jax.runtime.shard import one_cpu_device_per_core
-
 
 def _load_base(path: str):
     """``knn_distances`` of another ``ops/memory.py`` (its relative imports from this tree)."""
@@ -47,7 +45,6 @@ def main() -> None:
     )
     ap.add_argument("overrides", nargs="*", default=[])
     args = ap.parse_args()
-    one_cpu_device_per_core()  # as placechange does
     import jax
     import jax.numpy as jnp
 

@@ -37,6 +37,7 @@ from placechange_jax.predictors.projection import project
 from placechange_jax.predictors.scaling import scale_descriptors
 from placechange_jax.predictors.sets import rows_by_place
 from placechange_jax.runtime.budget import budget_bytes, per_chunk
+from placechange_jax.runtime.shard import shard_places
 from placechange_jax.runtime.spread import thread_place_slices
 
 __all__ = [
@@ -155,6 +156,7 @@ def build_memory(
     full_novelty: tuple[np.ndarray, np.ndarray] | None = None,
     sample: int | None = None,
     seed: int = 0,
+    shard: bool = False,
 ) -> PlaceMemory:
     """Every place's memory from its map frames' SIFT rows (CSR ``descriptors``/``offsets``).
 
@@ -162,7 +164,8 @@ def build_memory(
     selection on the scaled rows seen through :func:`projection` (first centre its first row;
     then the row farthest from the chosen ones; ties to the lower index), in their frame order.
     Places go through the kernel in chunks of one padded shape (one compile), as many per chunk
-    as ``max_bytes`` allows.
+    as ``max_bytes`` allows; each chunk's places in one slice per core, or with ``shard``
+    (``compute.shard``) split over every device as the banks are. Either way the same rows.
 
     With ``keypoints`` ((F, 5), the SIFT keypoints beside ``descriptors``) each row keeps its
     keypoint and map frame; with ``gap`` its frame and its :func:`self_novelty` (``k``
@@ -176,7 +179,7 @@ def build_memory(
     per_place = rows_by_place(np.asarray(offsets), np.asarray(place_of_frame), n_places)
     full = per_place
     if coreset < 1:
-        per_place = _coresets(descriptors, per_place, coreset, scaling, max_bytes)
+        per_place = _coresets(descriptors, per_place, coreset, scaling, max_bytes, shard)
     sizes = np.array([len(r) for r in per_place], np.int64)
     rows = np.concatenate(per_place) if per_place else np.zeros(0, np.int64)
     out = np.asarray(descriptors[rows])
@@ -488,7 +491,12 @@ def projection(dim: int, out: int = PROJECTION_DIM) -> np.ndarray:
     return (rng.standard_normal((dim, out)) / np.sqrt(out)).astype(np.float32)
 
 
-def _coresets(descriptors, per_place, coreset, scaling, max_bytes) -> list[np.ndarray]:
+def _kcenter_share(x, mask, counts, *, n_select):
+    """One device's places of a coreset chunk (``shard_places`` wants a module-level function)."""
+    return kcenter_batch(x, mask, counts, n_select)
+
+
+def _coresets(descriptors, per_place, coreset, scaling, max_bytes, shard) -> list[np.ndarray]:
     """Each place's k-centre rows (sorted), in padded chunks of places through the kernel."""
     n_max = _round_up(max(len(r) for r in per_place))
     counts = np.array([coreset_size(len(r), coreset) for r in per_place], np.int32)
@@ -507,11 +515,16 @@ def _coresets(descriptors, per_place, coreset, scaling, max_bytes) -> list[np.nd
             mask[i, : len(r)] = True
         want = np.zeros(chunk, np.int32)
         want[: len(group)] = counts[start : start + len(group)]
-        # the chunk's places in one slice per core, each slice's call from its own thread: one
-        # place's loop keeps one core busy (its steps are too small to split), and the places
-        # are independent, so the rows chosen are the one call's
-        idx = np.asarray(thread_place_slices(
-            lambda *a: kcenter_batch(*a, n_select), (x, mask, want), chunk))  # fmt: skip
+        # the chunk's places in one slice per core, each slice's call from its own thread (one
+        # place's loop keeps one core busy: its steps are too small to split), or one share per
+        # device; the places are independent, so the rows chosen are the one call's
+        if shard:
+            idx = shard_places(_kcenter_share, (x, mask, want), chunk,
+                               static=(("n_select", n_select),))  # fmt: skip
+        else:
+            idx = thread_place_slices(lambda *a: kcenter_batch(*a, n_select), (x, mask, want),
+                                      chunk)  # fmt: skip
+        idx = np.asarray(idx)
         for i, r in enumerate(group):
             chosen = idx[i][idx[i] >= 0]
             out.append(r[np.sort(chosen)])

@@ -9,8 +9,9 @@ under ``jax.shard_map``; :func:`score_sharded` scores queries with a bank spread
 With ``jax.distributed`` (:func:`initialize_distributed`) the mesh spans every process's devices
 and each process gets the whole result back. On a CPU-only machine :func:`one_cpu_device_per_core`
 (called before JAX starts) makes one device per core, so the same path can spread a bank over the
-cores of one process. ``compute.shard`` picks it (:func:`use_sharding`);
-the banks (``predictors.train.train_bank_sharded``) and ``bank.score_queries`` use it. How to run on many
+cores of one process. ``compute.shard`` picks it (:func:`use_sharding`); the banks
+(``predictors.train.train_bank_sharded``), the memory's coreset (``predictors.memory``) and
+``bank.score_queries`` use it. How to run on many
 devices and hosts: ``docs/scaling.md``.
 """
 
