@@ -360,6 +360,11 @@ def test_cli_bad_setting_is_one_line(tmp_path):
     assert p.returncode == EXIT_STATUS, p.stderr
     assert _last_line(p) == "placechange: error: nuisance.tn=100.0: Tn is a percentage in [0, 100)"
     assert "Traceback" not in p.stderr
+
+
+@pytest.mark.slow
+def test_cli_bad_setting_with_hydra_full_error_shows_the_traceback(tmp_path):
+    cmd = _script("placechange", "placechange_jax.apps.main")
     full = _run([*cmd, "dataset.size=tiny", "nuisance.tn=100", f"hydra.run.dir={tmp_path}/f"],
                 tmp_path, HYDRA_FULL_ERROR="1")  # fmt: skip
     assert full.returncode != 0 and "Traceback" in full.stderr and "ConfigError" in full.stderr
@@ -384,7 +389,9 @@ def test_cli_bad_folder_csv_is_one_line_and_multirun_goes_on(tmp_path):
     assert _last_line(p) == "placechange: error: 2 of 2 jobs failed (job 0, job 1)"
 
 
-@pytest.mark.parametrize("case", ["port taken", "no address, no cluster"])
+@pytest.mark.parametrize(
+    "case", [pytest.param("port taken", marks=pytest.mark.slow), "no address, no cluster"]
+)
 def test_a_coordinator_that_cannot_start_is_one_line(tmp_path, case):
     """compute.distributed=true whose coordinator cannot start: its port is taken (refused
     before JAX tries, whose service can crash the process then), or no address is given and no

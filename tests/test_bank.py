@@ -53,6 +53,7 @@ def test_round_trip(tmp_path):
         load_bank(tmp_path / "bank", mlp(), D)
 
 
+@pytest.mark.slow
 def test_mlp_bank_round_trip(tmp_path):
     import jax
 

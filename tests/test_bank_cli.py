@@ -155,6 +155,7 @@ def test_info_prints_json_alone_on_stdout(tmp_path):
     assert info["n_places"] == 4 and info["version"] == 1
 
 
+@pytest.mark.slow
 def test_remove_says_which_places_were_renumbered(tmp_path):
     root = _small_bank(tmp_path / "bank", k=6)
     before = B.load(root)

@@ -6,6 +6,8 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import pytest
+
 from placechange_jax import pipeline
 from placechange_jax.config import Config, PathsConfig, replace, resolve_paths
 
@@ -26,6 +28,7 @@ def test_resolve_paths_resolves_templates_env_and_home(monkeypatch, tmp_path):
         str(tmp_path / "user" / "x"), str(tmp_path / "user" / "x" / "data"), str(tmp_path / "user" / "c"))  # fmt: skip
 
 
+@pytest.mark.slow
 def test_a_python_run_writes_data_and_features_under_the_root(monkeypatch, tmp_path):
     """Before the fix, ``Config(paths=PathsConfig(root=X))`` put the city under ``X/data`` but the
     features in a literal ``./${.root}/features`` folder of the working directory."""

@@ -237,7 +237,8 @@ def stages(home) -> _Stages:
 
 @pytest.mark.parametrize(
     "change",
-    [{"nuisance.positives": "farthest_experience"}, {"nuisance.positives": "random_experience"},
+    [pytest.param({"nuisance.positives": "farthest_experience"}, marks=pytest.mark.slow),
+     {"nuisance.positives": "random_experience"},
      pytest.param({"nuisance.matcher": "mutual"}, marks=pytest.mark.slow),
      {"nuisance.matcher": "track"},
      pytest.param({"nuisance.max_negatives": 16}, marks=pytest.mark.slow),
@@ -409,6 +410,7 @@ def test_only_process_zero_writes_the_run_dir(tiny_summary, home, monkeypatch):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_nuisance_family_differs_from_the_anomaly_family(home):
     """nuisance.family=mlp trains an MLP nuisance bank beside a linear anomaly bank; the bank
     records both, reads back, and placechange-query's scoring gives the run's survivors."""

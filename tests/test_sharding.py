@@ -328,6 +328,7 @@ def test_slurm_launcher_config_composes():
     assert launcher.cpus_per_task == 8
 
 
+@pytest.mark.slow
 def test_one_cpu_device_per_core_before_jax_starts():
     """The benchmarks set one CPU device per core before JAX starts
     (``runtime.shard.one_cpu_device_per_core``), so ``compute.shard=auto`` spreads the banks over

@@ -56,6 +56,7 @@ def tiny_city(tmp_path_factory) -> Path:
     return ensure_city(tmp_path_factory.mktemp("data"), "tiny", 0)
 
 
+@pytest.mark.slow
 def test_deterministic_and_seeded(tiny_city, tmp_path):
     again = ensure_city(tmp_path, "tiny", 0, workers=2)  # a process pool gives the same bytes
     assert again.name == tiny_city.name == "city-tiny-s0"
