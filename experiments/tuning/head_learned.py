@@ -1,4 +1,5 @@
-"""Run: ``python -m experiments.tuning.head_learned 100 101 102 103 104 [-- OVERRIDES]``.
+"""Run: ``python -m experiments.tuning.head_learned 100 101 102 103 104 [--drop border] [--on
+'dataset=pcd dataset.root=PATH dataset.pairs=0:50'] [-- OVERRIDES]``.
 
 Whether the head signals of ``head_signals`` order a head better together than the shipped
 support alone (issue 30's recall@1): in every query whose 10 best survivors mix true changes and
@@ -9,13 +10,16 @@ at σ 16 / 32 / 64 / 128 px and its count form, the σ 32 support of percentiles
 scores, the nuisance score, the keypoint's size and its distance to the border; not the image
 row, a property of the synthetic camera (``docs/results.md``, fifth pass). Prints each fold's
 coefficients and the share of held-out heads whose first feature is a change, shipped (the σ 32
-mean) against learned, with the paired difference's 95 % bootstrap CI over heads. About 1 min
-per city warm. Never run on the report cities.
+mean) against learned, with the paired difference's 95 % bootstrap CI over heads. ``--drop``
+leaves signals out; each ``--on OVERRIDES`` (a validation set of another dataset, scored as
+city 0) is ordered by a model fitted on all the cities' heads, with the signals both have (a
+real walk has no nuisance score). About 1 min per city warm. Never run on the report sets.
 """
 
 from __future__ import annotations
 
 import argparse
+import shlex
 
 import numpy as np
 
@@ -38,32 +42,58 @@ def head_matrix(sig: dict, names: tuple[str, ...]) -> np.ndarray:
     return np.stack(cols, 1)
 
 
-def main() -> None:
+def _fit(heads: list, names: tuple[str, ...]):
     from sklearn.linear_model import LogisticRegression
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    args, extra = cities_and_overrides(ap)
-    heads = {c: [r for r in head_signals(c, extra) if r is not None] for c in args.cities}
-    names = tuple(n for n in SIGNALS if all(n in s for c in heads for _, s in heads[c]))
-    shipped, learned = [], []
-    for held in args.cities:
-        train = [r for c in args.cities if c != held for r in heads[c]]
-        x = np.concatenate([head_matrix(s, names) for _, s in train])
-        y = np.concatenate([label for label, _ in train])
-        model = LogisticRegression(C=1.0, max_iter=2000).fit(x, y)
-        for label, sig in heads[held]:
-            shipped.append(label[np.argmax(sig[SHIPPED])])
-            learned.append(label[np.argmax(model.decision_function(head_matrix(sig, names)))])
-        coef = ", ".join(f"{n} {w:+.2f}" for n, w in zip(names, model.coef_[0], strict=True))
-        print(f"held out {held} ({len(heads[held])} mixed heads): {coef}")
+    x = np.concatenate([head_matrix(s, names) for _, s in heads])
+    y = np.concatenate([label for label, _ in heads])
+    return LogisticRegression(C=1.0, max_iter=2000).fit(x, y)
+
+
+def _compare(model, heads: list, names: tuple[str, ...]) -> tuple[list, list]:
+    """Per head, whether its first feature is a change: by the shipped support, by ``model``."""
+    shipped = [label[np.argmax(sig[SHIPPED])] for label, sig in heads]
+    learned = [label[np.argmax(model.decision_function(head_matrix(sig, names)))]
+               for label, sig in heads]  # fmt: skip
+    return shipped, learned
+
+
+def _summary(what: str, shipped: list, learned: list) -> str:
     a, b = np.asarray(shipped, float), np.asarray(learned, float)
     rng = np.random.default_rng(0)
     boot = [(b[i] - a[i]).mean() for i in (rng.integers(0, len(a), len(a)) for _ in range(4000))]
     lo, hi = np.percentile(boot, [2.5, 97.5])
-    print(
-        f"{len(a)} mixed heads, top-1 a change: shipped {a.mean():.3f}, learned {b.mean():.3f}, "
-        f"difference {(b - a).mean():+.3f} [{lo:+.3f}, {hi:+.3f}]"
-    )
+    return (f"{what}: {len(a)} mixed heads, top-1 a change: shipped {a.mean():.3f}, learned "
+            f"{b.mean():.3f}, difference {(b - a).mean():+.3f} [{lo:+.3f}, {hi:+.3f}]")  # fmt: skip
+
+
+def _names(*head_sets, drop=()) -> tuple[str, ...]:
+    """The signals every head of every set has, less ``drop``."""
+    every = [s for heads in head_sets for _, s in heads]
+    return tuple(n for n in SIGNALS if n not in drop and all(n in s for s in every))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--drop", action="append", default=[], help="a signal to leave out")
+    ap.add_argument("--on", action="append", default=[], help="overrides of another set")
+    args, extra = cities_and_overrides(ap)
+    heads = {c: [r for r in head_signals(c, extra) if r is not None] for c in args.cities}
+    names = _names(*heads.values(), drop=args.drop)
+    shipped, learned = [], []
+    for held in args.cities:
+        model = _fit([r for c in args.cities if c != held for r in heads[c]], names)
+        a, b = _compare(model, heads[held], names)
+        shipped, learned = shipped + a, learned + b
+        coef = ", ".join(f"{n} {w:+.2f}" for n, w in zip(names, model.coef_[0], strict=True))
+        print(f"held out {held} ({len(heads[held])} mixed heads): {coef}")
+    print(_summary("cities, each held out", shipped, learned))
+    everything = [r for c in args.cities for r in heads[c]]
+    for on in args.on:
+        other = [r for r in head_signals(0, shlex.split(on)) if r is not None]
+        both = _names(everything, other, drop=args.drop)
+        print(_summary(f"{on} (signals {', '.join(both)})",
+                       *_compare(_fit(everything, both), other, both)))  # fmt: skip
 
 
 if __name__ == "__main__":
