@@ -11,8 +11,7 @@ and each process gets the whole result back. On a CPU-only machine :func:`one_cp
 (called before JAX starts) makes one device per core, so the same path can spread a bank over the
 cores of one process. ``compute.shard`` picks it (:func:`use_sharding`); the banks
 (``predictors.train.train_bank_sharded``), the memory's coreset (``predictors.memory``) and
-``bank.score_queries`` use it. How to run on many
-devices and hosts: ``docs/scaling.md``.
+``bank.score_queries`` use it. How to run on many devices and hosts: ``docs/scaling.md``.
 """
 
 from __future__ import annotations
