@@ -10,10 +10,11 @@ at σ 16 / 32 / 64 / 128 px and its count form, the σ 32 support of percentiles
 scores, the nuisance score, the keypoint's size and its distance to the border; not the image
 row, a property of the synthetic camera (``docs/results.md``, fifth pass). Prints each fold's
 coefficients and the share of held-out heads whose first feature is a change, shipped (the σ 32
-mean) against learned, with the paired difference's 95 % bootstrap CI over heads. ``--drop``
-leaves signals out; each ``--on OVERRIDES`` (a validation set of another dataset, scored as
-city 0) is ordered by a model fitted on all the cities' heads, with the signals both have (a
-real walk has no nuisance score). About 1 min per city warm. Never run on the report sets.
+mean) against learned, with the paired difference's 95 % CI (the reports' bootstrap, heads
+resampled within their city). ``--drop`` also runs everything again without those signals; each
+``--on OVERRIDES`` (a validation set of another dataset, scored as city 0) is ordered by a model
+fitted on all the cities' heads, with the signals both have (a real walk has no nuisance
+score). About 1 min per city warm. Never run on the report sets.
 """
 
 from __future__ import annotations
@@ -23,8 +24,9 @@ import shlex
 
 import numpy as np
 
-from experiments.tuning.head_signals import head_signals
+from experiments.tuning.head_signals import _z, head_signals
 from experiments.tuning.top1_failures import cities_and_overrides
+from placechange_jax.evaluation.compare import bootstrap_sums
 
 SIGNALS = ("score", "change score", "mean16", "mean32", "mean64", "mean128", "count16",
            "count32", "count64", "mean32 of percentiles", "mean32 of change scores",
@@ -33,13 +35,8 @@ SHIPPED = "mean32"
 
 
 def head_matrix(sig: dict, names: tuple[str, ...]) -> np.ndarray:
-    """(K, S) the head's signals, each z-scored within the head (0 where constant)."""
-    cols = []
-    for name in names:
-        v = np.asarray(sig[name], np.float64)
-        sd = v.std()
-        cols.append((v - v.mean()) / sd if sd > 0 else np.zeros_like(v))
-    return np.stack(cols, 1)
+    """(K, S) the head's signals, each z-scored within the head (``head_signals._z``)."""
+    return np.stack([_z(np.asarray(sig[n], np.float64)) for n in names], 1)
 
 
 def _fit(heads: list, names: tuple[str, ...]):
@@ -58,11 +55,11 @@ def _compare(model, heads: list, names: tuple[str, ...]) -> tuple[list, list]:
     return shipped, learned
 
 
-def _summary(what: str, shipped: list, learned: list) -> str:
+def _summary(what: str, shipped: list, learned: list, group) -> str:
+    """The two shares and their paired difference's 95 % CI (the reports' bootstrap, heads
+    resampled within their ``group``: the city)."""
     a, b = np.asarray(shipped, float), np.asarray(learned, float)
-    rng = np.random.default_rng(0)
-    boot = [(b[i] - a[i]).mean() for i in (rng.integers(0, len(a), len(a)) for _ in range(4000))]
-    lo, hi = np.percentile(boot, [2.5, 97.5])
+    lo, hi = np.percentile(bootstrap_sums([b - a], group)[:, 0] / len(a), [2.5, 97.5])
     return (f"{what}: {len(a)} mixed heads, top-1 a change: shipped {a.mean():.3f}, learned "
             f"{b.mean():.3f}, difference {(b - a).mean():+.3f} [{lo:+.3f}, {hi:+.3f}]")  # fmt: skip
 
@@ -79,21 +76,26 @@ def main() -> None:
     ap.add_argument("--on", action="append", default=[], help="overrides of another set")
     args, extra = cities_and_overrides(ap)
     heads = {c: [r for r in head_signals(c, extra) if r is not None] for c in args.cities}
-    names = _names(*heads.values(), drop=args.drop)
-    shipped, learned = [], []
-    for held in args.cities:
-        model = _fit([r for c in args.cities if c != held for r in heads[c]], names)
-        a, b = _compare(model, heads[held], names)
-        shipped, learned = shipped + a, learned + b
-        coef = ", ".join(f"{n} {w:+.2f}" for n, w in zip(names, model.coef_[0], strict=True))
-        print(f"held out {held} ({len(heads[held])} mixed heads): {coef}")
-    print(_summary("cities, each held out", shipped, learned))
+    city = np.concatenate([np.full(len(heads[c]), c) for c in args.cities])
     everything = [r for c in args.cities for r in heads[c]]
-    for on in args.on:
-        other = [r for r in head_signals(0, shlex.split(on)) if r is not None]
-        both = _names(everything, other, drop=args.drop)
-        print(_summary(f"{on} (signals {', '.join(both)})",
-                       *_compare(_fit(everything, both), other, both)))  # fmt: skip
+    others = [[r for r in head_signals(0, shlex.split(on)) if r is not None] for on in args.on]
+    # every signal, then (with --drop) the same without the dropped ones
+    for drop in ((), tuple(args.drop)) if args.drop else ((),):
+        names = _names(*heads.values(), drop=drop)
+        print(f"-- signals: {', '.join(names)}")
+        shipped, learned = [], []
+        for held in args.cities:
+            model = _fit([r for c in args.cities if c != held for r in heads[c]], names)
+            a, b = _compare(model, heads[held], names)
+            shipped, learned = shipped + a, learned + b
+            coef = ", ".join(f"{n} {w:+.2f}" for n, w in zip(names, model.coef_[0], strict=True))
+            print(f"held out {held} ({len(heads[held])} mixed heads): {coef}")
+        print(_summary("cities, each held out", shipped, learned, city))
+        for on, other in zip(args.on, others, strict=True):
+            both = _names(everything, other, drop=drop)
+            fitted = _fit(everything, both)
+            print(_summary(f"{on} (without {', '.join(n for n in SIGNALS if n not in both)})",
+                           *_compare(fitted, other, both), np.zeros(len(other))))  # fmt: skip
 
 
 if __name__ == "__main__":
