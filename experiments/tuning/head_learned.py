@@ -94,8 +94,9 @@ def main() -> None:
         for on, other in zip(args.on, others, strict=True):
             both = _names(everything, other, drop=drop)
             fitted = _fit(everything, both)
-            print(_summary(f"{on} (without {', '.join(n for n in SIGNALS if n not in both)})",
-                           *_compare(fitted, other, both), np.zeros(len(other))))  # fmt: skip
+            left = ", ".join(n for n in SIGNALS if n not in both) or "nothing"
+            print(_summary(f"{on} (without {left})", *_compare(fitted, other, both),
+                           np.zeros(len(other))))  # fmt: skip
 
 
 if __name__ == "__main__":
