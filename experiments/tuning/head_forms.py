@@ -34,29 +34,23 @@ BASE = "rule order (head off)"
 def top_support(score, keep, xy, size: int, sigma: float) -> np.ndarray:
     """The ``top50`` form: the head re-ordered by the Gaussian-weighted count of the query's
     ``TOP`` best survivors around each (itself not counted); the head keeps its own values."""
-    out = score.copy()
-    for q in range(len(score)):
-        s = np.where(keep[q], score[q], -np.inf)
-        order = np.argsort(-s, kind="stable")
-        head = order[: min(size, int(keep[q].sum()))]
-        best = order[: min(TOP, int(keep[q].sum()))]
-        d2 = ((xy[q, head][:, None] - xy[q, best][None]) ** 2).sum(-1)
-        support = np.exp(-d2 / (2 * sigma**2)).sum(1) - 1.0
-        out[q, head[np.argsort(-support, kind="stable")]] = s[head]
-    return out
+    count = lambda d2, sv, sh, own: _gauss(d2, sigma).sum(1) - 1.0  # noqa: E731
+    return reordered(score, keep, xy, size, count, pool=TOP)
 
 
-def reordered(score, keep, xy, size: int, support) -> np.ndarray:
-    """Each query's head re-ordered by ``support(d2, survivors' scores, head's scores, is_self)``
-    ((K,) values, higher first); the head keeps its own values."""
+def reordered(score, keep, xy, size: int, support, pool: int | None = None) -> np.ndarray:
+    """Each query's head re-ordered by ``support(d2, pool's scores, head's scores, is_self)``
+    ((K,) values, higher first) over its ``pool`` best survivors (all of them if None); the
+    head keeps its own values."""
     out = score.copy()
     for q in range(len(score)):
         surv = np.flatnonzero(keep[q])
         if not len(surv):
             continue
-        head = surv[np.argsort(-score[q, surv], kind="stable")][:size]
-        d2 = ((xy[q, head][:, None] - xy[q, surv][None]) ** 2).sum(-1)
-        sup = support(d2, score[q, surv], score[q, head], head[:, None] == surv[None])
+        ranked = surv[np.argsort(-score[q, surv], kind="stable")]
+        head, near = ranked[:size], ranked[:pool] if pool is not None else surv
+        d2 = ((xy[q, head][:, None] - xy[q, near][None]) ** 2).sum(-1)
+        sup = support(d2, score[q, near], score[q, head], head[:, None] == near[None])
         out[q, head[np.argsort(-sup, kind="stable")]] = score[q, head]
     return out
 

@@ -27,11 +27,16 @@ from placechange_jax.ranking import Rule
 HEAD = 10
 
 
-def _weighted_mean(at: np.ndarray, xy: np.ndarray, values: np.ndarray, sigma: float):
-    """(K,) the Gaussian-weighted mean of ``values`` around each of ``at`` (itself included)
-    and (K,) the weights' sum less its own (the count form)."""
-    w = np.exp(-((at[:, None] - xy[None]) ** 2).sum(-1) / (2 * sigma**2))
-    return (w @ values) / w.sum(1), w.sum(1) - 1.0
+def _weights(at: np.ndarray, xy: np.ndarray, sigmas) -> dict[int, np.ndarray]:
+    """{σ: (K, N) Gaussian weights of the survivors ``xy`` around each of ``at``}, the
+    distances computed once."""
+    d2 = ((at[:, None] - xy[None]) ** 2).sum(-1)
+    return {sigma: np.exp(-d2 / (2 * sigma**2)) for sigma in sigmas}
+
+
+def _weighted_mean(w: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """(K,) the ``w``-weighted mean of ``values`` around each head feature (itself included)."""
+    return (w @ values) / w.sum(1)
 
 
 def _percentiles(v: np.ndarray) -> np.ndarray:
@@ -70,13 +75,14 @@ def head_signals(
         if label.all() or not label.any():
             out.append(None)
             continue
-        at, near = xy[q, head], xy[q, surv]
+        at = xy[q, head]
         sig = {"score": score[q, head], "change score": anomaly[q, head]}
-        for sigma in (16, 32, 64, 128):
-            sig[f"mean{sigma}"], sig[f"count{sigma}"] = _weighted_mean(at, near, score[q, surv],
-                                                                       sigma)  # fmt: skip
-        sig["mean32 of percentiles"] = _weighted_mean(at, near, _percentiles(score[q, surv]), 32)[0]
-        sig["mean32 of change scores"] = _weighted_mean(at, near, anomaly[q, surv], 32)[0]
+        w = _weights(at, xy[q, surv], (16, 32, 64, 128))
+        for sigma, ws in w.items():
+            sig[f"mean{sigma}"] = _weighted_mean(ws, score[q, surv])
+            sig[f"count{sigma}"] = ws.sum(1) - 1.0  # the weights less its own
+        sig["mean32 of percentiles"] = _weighted_mean(w[32], _percentiles(score[q, surv]))
+        sig["mean32 of change scores"] = _weighted_mean(w[32], anomaly[q, surv])
         if nuisance is not None:
             sig["-nuisance"] = -nuisance[q, head]
         sig["size"], sig["border"], sig["row"] = sizes[q, head], border[q, head], at[:, 1]

@@ -42,6 +42,11 @@ def on_nuisance(seq: Any, frames, xy: np.ndarray, valid: np.ndarray):
     return on, marked
 
 
+def _top(rank: np.ndarray, k: int) -> np.ndarray:
+    """(Q, F) bool: the survivors ranked 1..k (``rank`` as in :func:`kind_metrics`)."""
+    return (rank >= 1) & (rank <= k)
+
+
 def _found(boxes: np.ndarray, query: np.ndarray, xy: np.ndarray, top: np.ndarray) -> np.ndarray:
     """(N,) bool: whether one of query ``query[n]``'s ``top`` features (bool (Q, F)) lies inside
     ``boxes[n]`` (``metrics.inside_boxes``' rule), every box in one call."""
@@ -68,7 +73,7 @@ def kind_metrics(
       on, marked: :func:`on_nuisance`'s output, or None.
       k: the head of the ranking read.
     """
-    top = (rank >= 1) & (rank <= k)  # (Q, F)
+    top = _top(rank, k)  # (Q, F)
     listed = [(kind, q, box) for q, per in enumerate(boxes) for kind, box in per]
     found: dict[str, list[bool]] = {}
     if listed:
@@ -85,13 +90,16 @@ def kind_metrics(
         "n_nuisance_queries": 0 if marked is None else int(np.sum(marked)),
     }
     if on is not None and marked is not None and marked.any():
-        out[f"top{k}_nuisance_share"] = float(np.nanmean(nuisance_shares(rank, on, marked, k)))
+        out[f"top{k}_nuisance_share"] = float(np.nanmean(_shares(top, on, marked)))
     return out
 
 
 def nuisance_shares(rank: np.ndarray, on: np.ndarray, marked: np.ndarray, k: int = TOP_K):
     """(Q,) each query's share of its top-k survivors on known nuisances (``rank`` as in
     :func:`kind_metrics`), NaN where the frame marks none."""
-    top = (rank >= 1) & (rank <= k)
+    return _shares(_top(rank, k), on, marked)
+
+
+def _shares(top: np.ndarray, on, marked) -> np.ndarray:
     share = (np.asarray(on) & top).sum(1) / np.maximum(top.sum(1), 1)
     return np.where(np.asarray(marked), share, np.nan)

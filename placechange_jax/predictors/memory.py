@@ -238,25 +238,23 @@ def measured_rows(n: int, sample: int | None, *, place: int, seed: int = 0) -> n
 
 def _full_novelty(descriptors, offsets, full, scaling, gap, k, max_bytes, sample=None, seed=0):
     raw = []  # (novelty, reach) of every full row, NaN where no far row, place by place
-    measured = []  # (R_full,) bool, place by place
+    picked = {}  # place -> the positions among its rows that are measured
     for group in _place_groups([len(r) for r in full], descriptors.shape[1], max_bytes):
         rows_g = np.concatenate([full[p] for p in group])
         offsets_g = np.concatenate([[0], np.cumsum([len(full[p]) for p in group])])
         frame_g = np.searchsorted(np.asarray(offsets), rows_g, side="right") - 1
         x = scale_descriptors(np.asarray(descriptors[rows_g]), scaling)  # these places only
-        picked = [measured_rows(len(full[p]), sample, place=p, seed=seed) for p in group]
+        picked.update({p: measured_rows(len(full[p]), sample, place=p, seed=seed) for p in group})
         raw.append(_raw_novelty(x, frame_g, offsets_g, int(k), int(gap), 1024, max_bytes,
-                                None if sample is None else picked))  # fmt: skip
-        for p, at in zip(group, picked, strict=True):
-            m = np.zeros(len(full[p]), bool)
-            m[at] = True
-            measured.append(m)
+                                None if sample is None else [picked[p] for p in group]))  # fmt: skip
     full_offsets = np.concatenate([[0], np.cumsum([len(r) for r in full])]).astype(np.int64)
     out = tuple(_fill(np.concatenate([g[j] for g in raw]) if raw else np.zeros(0), full_offsets)
                 for j in (0, 1))  # fmt: skip
     if sample is None:
         return out
-    unmeasured = ~np.concatenate(measured) if measured else np.zeros(0, bool)
+    unmeasured = np.ones(int(full_offsets[-1]), bool)
+    for p, at in picked.items():
+        unmeasured[full_offsets[p] + at] = False
     # a reach reads its neighbours' self-novelty, which a sampled place has only for some of
     # them: not measured there (only lof reads it, and lof refuses a sampled memory)
     thinned = np.repeat([len(r) > sample for r in full], [len(r) for r in full]).astype(bool)
