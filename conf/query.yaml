@@ -16,6 +16,7 @@ top_k: 100
 tn: null
 drop: null
 head: null  # survivors re-ordered by their support (default: the bank's; 0: off)
+rest_weight: null  # the survivors past the head blended with their neighbourhood (default: the bank's; 0: off)
 figures: true
 progress: true
 output_dir: outputs/query/${now:%Y-%m-%d}/${now:%H-%M-%S}  # hydra.run.dir follows it

@@ -54,6 +54,9 @@ RULES = {
     # the fifth pass's candidate head: 20 survivors by the others' mean (docs/results.md)
     "neighbours20": ["head.size=20", "head.form=neighbours"],
     "off_neighbours20": ["nuisance=off", "head.size=20", "head.form=neighbours"],
+    # the default before the blend past the head (the seventh pass, docs/results.md)
+    "norest": ["head.rest_weight=0"],
+    "off_norest": ["nuisance=off", "head.rest_weight=0"],
 }
 SCORERS = {  # in the order they run: the cheapest and most telling first
     "memory": (["anomaly=memory"], list(RULES)),
@@ -89,6 +92,8 @@ SCORERS = {  # in the order they run: the cheapest and most telling first
                 "off_nohead",
                 "neighbours20",
                 "off_neighbours20",
+                "norest",
+                "off_norest",
             ],
         )
         for n, tag, extra in (

@@ -250,6 +250,13 @@ class HeadConfig:
     sigma: float = 32.0
     form: str = "mean"
     prior: float = 2.0
+    # the survivors past the head ranked by their change score blended with the Gaussian-weighted
+    # (`rest_sigma` px) mean change score of the query's features around each:
+    # (1 - rest_weight) x own + rest_weight x the mean, then the nuisance rule; the head stays
+    # first (ranking/head.py). 0 = off. It raises AP and AUROC and leaves the head alone;
+    # larger weights lose the mean rank. Chosen on validation (docs/results.md, "Issue 30")
+    rest_weight: float = 0.25
+    rest_sigma: float = 16.0
 
 
 @dataclass(frozen=True)
@@ -465,7 +472,8 @@ def validate(cfg: Config) -> Config:
     _choice("selection.name", s.name)
     _validate_sweeps(cfg.experiment)
     _validate_compute(cfg.compute)
-    check_head(cfg.head.size, cfg.head.sigma, cfg.head.form, cfg.head.prior)
+    h = cfg.head
+    check_head(h.size, h.sigma, h.form, h.prior, h.rest_weight, h.rest_sigma)
     return cfg
 
 
@@ -481,7 +489,9 @@ def _validate_sweeps(e: ExperimentConfig) -> None:
             _fail("experiment.weight_sweep", w, "every weight is finite and >= 0")
 
 
-def check_head(size: Any, sigma: Any, form: Any, prior: Any) -> None:
+def check_head(
+    size: Any, sigma: Any, form: Any, prior: Any, rest_weight: Any = 0.0, rest_sigma: Any = 16.0
+) -> None:
     """The head's settings, from a run's config or a bank's manifest (``ranking.Head.checked``):
     a ConfigError naming the first one out of range."""
     if isinstance(size, bool) or not isinstance(size, int) or size < 0:
@@ -491,6 +501,12 @@ def check_head(size: Any, sigma: Any, form: Any, prior: Any) -> None:
     _choice("head.form", form)
     if not (math.isfinite(prior) and prior >= 0):
         _fail("head.prior", prior, "pseudo-counts of the query's median survivor score, >= 0")
+    if not (math.isfinite(rest_weight) and 0 <= rest_weight <= 1):
+        _fail("head.rest_weight", rest_weight, "the neighbourhood's share past the head, in [0, 1]")
+    if not (math.isfinite(rest_sigma) and rest_sigma > 0):
+        _fail(
+            "head.rest_sigma", rest_sigma, "the neighbourhood's Gaussian in pixels, > 0 and finite"
+        )
 
 
 def _validate_compute(m: ComputeConfig) -> None:

@@ -1,5 +1,7 @@
 """The head's re-ordering by spatial support (ranking/head.py) against a plain NumPy loop, its
-off switch, what a cluster does to an isolated top feature, and its settings."""
+off switch, what a cluster does to an isolated top feature, and its settings; the blend past
+the head against a plain loop, its order (the head first, untouched) and what it does to a
+query whose change is a region."""
 
 from __future__ import annotations
 
@@ -7,8 +9,9 @@ import numpy as np
 import pytest
 
 from placechange_jax.config import ConfigError, compose_config, validate
-from placechange_jax.ranking import Head, survivor_ranks
-from placechange_jax.ranking.head import head_order
+from placechange_jax.evaluation.metrics import ap_auroc
+from placechange_jax.ranking import Head, Rule, Scores, order, survivor_ranks
+from placechange_jax.ranking.head import below_head, head_order, rest_scores
 
 
 def _loop(score, keep, xy, size, sigma, form="mean", prior=2.0):
@@ -97,7 +100,16 @@ def test_settings_are_checked_and_an_older_bank_ranks_without_a_head():
     # a bank written before the forms: the mean, itself included
     assert Head.of_manifest({"size": 10, "sigma": 32.0}) == Head(10, 32.0, "mean")
     cfg = compose_config([])
-    assert Head.of_config(cfg.head) == Head(10, 32.0, "mean", 2.0)  # the run's default
+    assert Head.of_config(cfg.head) == Head(10, 32.0, "mean", 2.0, 0.25, 16.0)  # the run's default
+    # a bank written before the blend past the head ranks without it
+    assert (
+        Head.of_manifest({"size": 10, "sigma": 32.0, "form": "mean", "prior": 2.0}).rest_weight == 0
+    )
+    for bad, setting in (("head.rest_weight=1.5", "head.rest_weight"),
+                         ("head.rest_weight=-0.1", "head.rest_weight"),
+                         ("head.rest_sigma=0", "head.rest_sigma")):  # fmt: skip
+        with pytest.raises(ConfigError, match=setting):
+            validate(compose_config([bad]))
     with pytest.raises(ConfigError, match="head.form"):
         validate(compose_config(["head.form=median"]))
     with pytest.raises(ConfigError, match="head.prior"):
@@ -111,4 +123,75 @@ def test_settings_are_checked_and_an_older_bank_ranks_without_a_head():
     with pytest.raises(ConfigError, match="keypoints"):
         head_order(Head(3), np.zeros((1, 4), np.float32), np.ones((1, 4), bool), None)
     for pinned in ("paper", "memory_soft"):  # the pinned configurations rank by the rule alone
-        assert compose_config([f"experiment={pinned}"]).head.size == 0
+        h = compose_config([f"experiment={pinned}"]).head
+        assert h.size == 0 and h.rest_weight == 0
+
+
+def _blend_loop(a, valid, xy, sigma, weight):
+    """The blend past the head in plain NumPy, one feature at a time."""
+    out = a.astype(np.float64)
+    for q in range(a.shape[0]):
+        near = np.flatnonzero(valid[q])
+        for j in near:
+            w = np.exp(-((xy[q, near] - xy[q, j]) ** 2).sum(1) / (2 * sigma**2))
+            out[q, j] = (1 - weight) * a[q, j] + weight * np.dot(w, a[q, near]) / w.sum()
+    return out
+
+
+@pytest.mark.parametrize("weight", [0.25, 1.0])
+def test_the_blend_past_the_head_is_a_plain_loop(weight):
+    rng = np.random.default_rng(7)
+    a = rng.normal(size=(3, 40)).astype(np.float32)
+    valid = rng.random((3, 40)) < 0.85
+    xy = rng.uniform(0, 120, (3, 40, 2)).astype(np.float32)
+    xy[~valid] = np.nan  # padded keypoints may hold anything
+    got = rest_scores(Head(10, rest_weight=weight, rest_sigma=20.0), a, valid, xy)
+    want = _blend_loop(a, valid, np.nan_to_num(xy), 20.0, weight)
+    np.testing.assert_allclose(got[valid], want[valid], rtol=1e-5, atol=2e-5)  # d² expanded
+    np.testing.assert_array_equal(got[~valid], a[~valid])
+    assert rest_scores(Head(10), a, valid, None) is not None  # off: no keypoints needed
+    with pytest.raises(ConfigError, match="keypoints"):
+        rest_scores(Head(10, rest_weight=0.5), a, valid, None)
+
+
+def test_the_head_stays_first_and_the_rest_follow_their_blend():
+    rng = np.random.default_rng(3)
+    score = rng.normal(size=(4, 25)).astype(np.float32)
+    rest = (10 * rng.normal(size=(4, 25))).astype(np.float32)  # another scale altogether
+    keep = rng.random((4, 25)) < 0.8
+    keep[2, 3:] = False  # fewer survivors than the head
+    keep[3] = False  # none at all
+    got = below_head(score, rest, keep, 5)
+    ranks, before = survivor_ranks(got, keep), survivor_ranks(score, keep)
+    head = keep & (before >= 1) & (before <= 5)
+    np.testing.assert_array_equal(got[head], score[head])  # the head keeps its values ...
+    np.testing.assert_array_equal(ranks[head], before[head])  # ... and its order
+    np.testing.assert_array_equal(got[~keep], score[~keep])
+    for q in range(4):  # every other survivor after the head, in the blend's order
+        others = np.flatnonzero(keep[q] & ~head[q])
+        if len(others):
+            want = others[np.argsort(-rest[q, others], kind="stable")]
+            assert ranks[q, want].tolist() == list(range(head[q].sum() + 1, keep[q].sum() + 1))
+    # no head: the whole ranking is the blend's
+    np.testing.assert_array_equal(survivor_ranks(below_head(score, rest, keep, 0), keep),
+                                  survivor_ranks(rest, keep))  # fmt: skip
+
+
+def test_the_blend_lifts_a_changed_region_past_the_head():
+    """A query whose changed features stand together in one corner with scores a little above
+    the rest, and whose static features have the same spread: the blend pools each region's
+    evidence, so the whole ranking separates the change better (AUROC), while the head of 5
+    keeps its features and its order."""
+    rng = np.random.default_rng(0)
+    f = 400
+    xy = rng.uniform(0, 400, (1, f, 2)).astype(np.float32)
+    change = (xy[0, :, 0] < 120) & (xy[0, :, 1] < 120)
+    a = (rng.normal(size=(1, f)) + 0.8 * change).astype(np.float32)
+    mask = np.ones((1, f), bool)
+    rule = Rule("soft", 0.0, 1.0, 0.5)  # no nuisance predictor: the change score alone
+    plain = order(Scores(a, None), rule, mask, Head(5), xy)
+    blended = order(Scores(a, None), rule, mask, Head(5, rest_weight=0.25, rest_sigma=32.0), xy)
+    head = (plain.rank >= 1) & (plain.rank <= 5)
+    np.testing.assert_array_equal(blended.rank[head], plain.rank[head])
+    auc = [float(ap_auroc(r.score, r.keep, mask, change[None])[1][0]) for r in (plain, blended)]
+    assert auc[1] - auc[0] > 0.03, auc  # 0.715 -> 0.762

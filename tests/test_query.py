@@ -110,6 +110,20 @@ def test_query_equals_the_pipeline_given_positions(trained, tmp_path, which):
     assert len(list(tmp_path.glob("*.png"))) == len(trained["paths"])
 
 
+def test_the_blend_past_the_head_is_the_banks_and_can_be_turned_off(trained, tmp_path):
+    """The memory bank records the run's blend past the head; ``rest_weight=0`` turns it off
+    for a query: the head is the same, the ranking past it is the rule's."""
+    bank = trained["memory_bank"]
+    assert B.load(bank).manifest["head"]["rest_weight"] == 0.25  # the run's default
+    run = dict(bank=str(bank), images=[str(p) for p in trained["paths"]], figures=False,
+               positions=trained["xy_ref"].tolist(), progress=False)  # fmt: skip
+    blended = query(QueryConfig(**run, output_dir=str(tmp_path / "a")))["scores"]
+    off = query(QueryConfig(**run, rest_weight=0.0, output_dir=str(tmp_path / "b")))["scores"]
+    head = (off["rank"] >= 1) & (off["rank"] <= 10)
+    np.testing.assert_array_equal(blended["rank"][head], off["rank"][head])
+    assert (blended["rank"][~head] != off["rank"][~head]).any()
+
+
 def test_nbnn_fallback_finds_the_pose_priors_place(trained, tmp_path):
     st = trained["stage"]
     r = query(QueryConfig(bank=str(trained["bank"]), images=str(trained["home"] / "images"),

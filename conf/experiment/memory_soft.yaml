@@ -7,6 +7,6 @@
 anomaly: {scorer: memory, coreset: 1.0, k: 1, scope: place, projection: none, normalise: none,
           geometry: none}
 nuisance: {enabled: true, tn: 30.0, drop: soft, weight: 0.5, matcher: ratio, positives: unmatched}
-head: {size: 0}  # the rule's own order (no re-ordering of the head by spatial support)
+head: {size: 0, rest_weight: 0.0}  # the rule's own order (no head re-ordering, no blend past it)
 experiment:
   name: memory_soft

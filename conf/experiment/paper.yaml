@@ -8,7 +8,7 @@
 upd: {name: appearance, threshold: null, target_places: null, places_per_frame: 0.038, normalized: true}
 anomaly: {scorer: svm, mining: other_places, ratio: 1.0}
 selection: {name: pose}
-head: {size: 0}  # the paper ranks by the scores alone
+head: {size: 0, rest_weight: 0.0}  # the paper ranks by the scores alone
 experiment:
   name: paper
   figures: true

@@ -55,6 +55,7 @@ class QueryConfig:
     max_drop: float | None = None  # decision rule's cap override (default: the bank's)
     weight: float | None = None  # soft rule's nuisance weight override (default: the bank's)
     head: int | None = None  # survivors re-ordered by their support override (0: off)
+    rest_weight: float | None = None  # the blend past the head override (0: off; the bank's)
     figures: bool = True
     progress: bool = True
     output_dir: str | None = None  # Hydra's runtime.output_dir
@@ -181,7 +182,7 @@ def query(cfg: QueryConfig) -> dict[str, Any]:
         raise ConfigError(f"top_k={cfg.top_k}: must be >= 1")
     rule = Rule.of_manifest(bank.manifest["nuisance"], drop=cfg.drop, tn=cfg.tn,
                             max_drop=cfg.max_drop, weight=cfg.weight)  # fmt: skip
-    head = Head.of_manifest(bank.manifest.get("head"), size=cfg.head)
+    head = Head.of_manifest(bank.manifest.get("head"), size=cfg.head, rest_weight=cfg.rest_weight)
     feats, grids = extract(paths, sift_cfg, None if xy is not None else lcf_cfg, size,
                            cfg.progress)  # fmt: skip
     if xy is not None:

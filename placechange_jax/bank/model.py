@@ -356,6 +356,8 @@ def from_run(
             "sigma": float(cfg.head.sigma),
             "form": cfg.head.form,
             "prior": float(cfg.head.prior),
+            "rest_weight": float(cfg.head.rest_weight),
+            "rest_sigma": float(cfg.head.rest_sigma),
         },
         "anomaly": {
             "scorer": a.scorer,

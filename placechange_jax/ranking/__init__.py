@@ -23,7 +23,7 @@ from placechange_jax.predictors.families import ClassifierFamily
 from placechange_jax.predictors.memory import PlaceMemory
 from placechange_jax.predictors.scaling import scale_descriptors
 from placechange_jax.predictors.train import ClassifierBank
-from placechange_jax.ranking.head import OFF, Head, head_order
+from placechange_jax.ranking.head import OFF, Head, below_head, head_order, rest_scores
 from placechange_jax.ranking.rule import Rule, ranking_scores, survivors
 from placechange_jax.ranking.score import Scorer, anomaly_scores, score_queries
 
@@ -123,11 +123,15 @@ def survivor_ranks(score: np.ndarray, keep: np.ndarray) -> np.ndarray:
 
 def order(scores: Scores, rule: Rule, mask, head: Head = OFF, kp=None) -> Ranked:
     """The rule's survivors, the scores they are ranked by (each query's ``head`` re-ordered by
-    its spatial support, :mod:`.head`; ``kp`` (Q, F, 2) the features' keypoints) and their
-    ranks."""
+    its spatial support and the survivors past it ranked by their scores blended with their
+    neighbourhood's, :mod:`.head`; ``kp`` (Q, F, 2) the features' keypoints) and their ranks."""
     keep = np.asarray(survivors(rule, scores.nuisance, mask))
     ranked = np.asarray(ranking_scores(rule, scores.anomaly, scores.nuisance, mask))
     ranked = head_order(head, ranked, keep, kp)
+    if head.rest_weight > 0:
+        blended = rest_scores(head, scores.anomaly, mask, kp)
+        rest = np.asarray(ranking_scores(rule, blended, scores.nuisance, mask))
+        ranked = below_head(ranked, rest, keep, head.size)
     return Ranked(scores.anomaly, scores.nuisance, keep, ranked, survivor_ranks(ranked, keep))
 
 

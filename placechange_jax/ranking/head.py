@@ -9,7 +9,15 @@ the query's median survivor score by ``prior`` pseudo-counts (``"neighbours"``: 
 no neighbours gets the median, not its own score). The head keeps its own score values: the
 best value goes to the best-supported feature, the second to the next, and so on, so the head
 stays the head and every other feature keeps its score and rank (only the order inside the head
-moves, hence AUROC hardly can). ``size`` 0 is the rule's order, bit for bit. Chosen on validation
+moves, hence AUROC hardly can). ``size`` 0 is the rule's order, bit for bit.
+
+Past the head (``rest_weight`` > 0), the survivors are ranked by their change score blended with
+its neighbourhood's: ``(1 − w) · a + w · ā``, ``ā`` the Gaussian-weighted (``rest_sigma`` px)
+mean change score of the query's valid features around each, itself included, then the nuisance
+rule as before (:func:`rest_scores`). A change is a region, so the bulk of the ranking (what AP
+and AUROC read) gains from its neighbours' evidence, while the head — where a lone strong
+feature decides the first place — is left as it was: :func:`below_head` keeps the head's values
+and order and shifts the rest's scores below its lowest. Chosen on validation
 (``docs/results.md``, "Issue 30"); ``docs/design.md`` §3.17 states the rule.
 """
 
@@ -25,22 +33,26 @@ import numpy as np
 from placechange_jax.config import check_head
 from placechange_jax.errors import ConfigError
 
-__all__ = ["OFF", "Head", "head_order"]
+__all__ = ["OFF", "Head", "below_head", "head_order", "rest_scores"]
 
 
 class Head(NamedTuple):
     """The re-ordering of a run or a bank (``head.size`` survivors, ``head.sigma`` px,
-    ``head.form``, ``head.prior``). The defaults here are what a bank written before a setting
-    existed used (no head; then the ``mean`` form); a run's defaults are ``HeadConfig``'s."""
+    ``head.form``, ``head.prior``; past the head ``head.rest_weight`` and ``head.rest_sigma``).
+    The defaults here are what a bank written before a setting existed used (no head; then the
+    ``mean`` form; no blend past the head); a run's defaults are ``HeadConfig``'s."""
 
     size: int = 0
     sigma: float = 32.0
     form: str = "mean"
     prior: float = 2.0
+    rest_weight: float = 0.0
+    rest_sigma: float = 16.0
 
     @classmethod
     def of_config(cls, h: Any) -> Head:
-        return cls(int(h.size), float(h.sigma), str(h.form), float(h.prior)).checked()
+        return cls(int(h.size), float(h.sigma), str(h.form), float(h.prior),
+                   float(h.rest_weight), float(h.rest_sigma)).checked()  # fmt: skip
 
     @classmethod
     def of_manifest(cls, entry: dict | None, **overrides: Any) -> Head:
@@ -49,7 +61,8 @@ class Head(NamedTuple):
         read = {**cls._field_defaults, **(entry or {})}
         read |= {k: v for k, v in overrides.items() if v is not None}
         return cls(int(read["size"]), float(read["sigma"]), str(read["form"]),
-                   float(read["prior"])).checked()  # fmt: skip
+                   float(read["prior"]), float(read["rest_weight"]),
+                   float(read["rest_sigma"])).checked()  # fmt: skip
 
     def checked(self) -> Head:
         """``self``, or a ConfigError naming the setting that is out of range (the run's own
@@ -111,3 +124,66 @@ def head_order(head: Head, score, keep, xy) -> np.ndarray:
     return np.asarray(_batched(jnp.asarray(score), jnp.asarray(keep, bool), xy, size=size,
                                sigma=float(head.sigma), form=head.form,
                                prior=float(head.prior)))  # fmt: skip
+
+
+def _blend_one(a, valid, xy, *, sigma: float, weight: float):
+    """One query: (F,) change scores, (F,) bool valid, (F, 2) keypoints -> (F,) blended."""
+    xy = jnp.where(valid[:, None], xy, 0.0)  # padded keypoints may hold anything
+    centre = xy.sum(0) / jnp.maximum(valid.sum(), 1)
+    xy = jnp.where(valid[:, None], xy - centre, 0.0)  # centred: less cancellation below
+    sq = (xy * xy).sum(1)
+    d2 = sq[:, None] + sq[None, :] - 2.0 * (xy @ xy.T)  # (F, F) by the matmul expansion
+    w = jnp.exp(-jnp.maximum(d2, 0.0) / (2.0 * sigma * sigma))  # rounding may leave d2 < 0
+    # the weighted sums of the scores and of the valid features in one product
+    sums = w @ jnp.stack([jnp.where(valid, a, 0.0), valid.astype(a.dtype)], axis=1)  # (F, 2)
+    mean = sums[:, 0] / jnp.maximum(sums[:, 1], 1e-30)  # itself included
+    return jnp.where(valid, (1.0 - weight) * a + weight * mean, a)
+
+
+@functools.partial(jax.jit, static_argnames=("sigma", "weight"))
+def _blended(a, valid, xy, *, sigma: float, weight: float):
+    one = functools.partial(_blend_one, sigma=sigma, weight=weight)
+    # one query at a time: each holds an (F, F) weight matrix
+    return jax.lax.map(lambda q: one(*q), (a, valid, xy))
+
+
+def rest_scores(head: Head, anomaly, mask, xy) -> np.ndarray:
+    """(Q, F) each valid feature's change score blended with its neighbourhood's (the module
+    docstring): ``(1 − rest_weight) · a + rest_weight · ā``; ``anomaly`` itself when off.
+
+    Args:
+      head: the ranking's shape (``rest_weight``, ``rest_sigma``).
+      anomaly: (Q, F) change scores.
+      mask: (Q, F) bool valid features (the mean runs over these).
+      xy: (Q, F, 2+) the features' keypoints in pixels (x, y first).
+    """
+    anomaly = np.asarray(anomaly, np.float32)
+    if head.rest_weight == 0 or anomaly.size == 0:
+        return anomaly
+    if xy is None:
+        raise ConfigError(
+            f"head.rest_weight={head.rest_weight} blends each score with where the features "
+            "stand, and the caller passed no keypoints (ranking.order(..., kp=batch.xy)); or "
+            "set head.rest_weight=0"
+        )
+    xy = jnp.asarray(np.nan_to_num(np.asarray(xy, np.float32)[..., :2]))
+    return np.asarray(_blended(jnp.asarray(anomaly), jnp.asarray(mask, bool), xy,
+                               sigma=float(head.rest_sigma),
+                               weight=float(head.rest_weight)))  # fmt: skip
+
+
+def below_head(score, rest, keep, size: int) -> np.ndarray:
+    """(Q, F) ``score`` for each query's ``size`` best survivors (by ``score``, ties to the lower
+    index) and, for its other survivors, ``rest`` shifted by one constant so that their best lies
+    1 below the head's lowest value: the head first in its own order, the others after it in
+    ``rest``'s. Non-survivors keep ``score``."""
+    score, rest, keep = np.asarray(score), np.asarray(rest, score.dtype), np.asarray(keep, bool)
+    order = np.argsort(-np.where(keep, score, -np.inf), axis=1, kind="stable")
+    n_head = np.minimum(keep.sum(1), size)  # (Q,)
+    head = np.zeros(keep.shape, bool)
+    np.put_along_axis(head, order, np.arange(keep.shape[1])[None] < n_head[:, None], axis=1)
+    others = keep & ~head
+    top = np.max(np.where(others, rest, -np.inf), axis=1, keepdims=True)  # (Q, 1)
+    floor = np.min(np.where(head, score, np.inf), axis=1, keepdims=True)
+    shift = np.where(np.isfinite(top) & np.isfinite(floor), floor - 1 - top, 0)
+    return np.where(others, rest + shift.astype(score.dtype), score)
