@@ -49,11 +49,17 @@ RULES = {
     "tn10": ["nuisance.drop=percent", "nuisance.tn=10"],
     "tn30": ["nuisance.drop=percent", "nuisance.tn=30"],
     "tn50": ["nuisance.drop=percent", "nuisance.tn=50"],
-    "nohead": ["head.size=0"],  # the default rule without the head's re-ordering (ranking/head.py)
-    "off_nohead": ["nuisance=off", "head.size=0"],  # a real walk's default before the head
+    # the rows below are the rankings they measured when written: no blend past the head
+    "nohead": ["head.size=0", "head.rest_weight=0"],  # the rule's own order (ranking/head.py)
+    "off_nohead": ["nuisance=off", "head.size=0", "head.rest_weight=0"],  # a walk's, before
     # the fifth pass's candidate head: 20 survivors by the others' mean (docs/results.md)
-    "neighbours20": ["head.size=20", "head.form=neighbours"],
-    "off_neighbours20": ["nuisance=off", "head.size=20", "head.form=neighbours"],
+    "neighbours20": ["head.size=20", "head.form=neighbours", "head.rest_weight=0"],
+    "off_neighbours20": [
+        "nuisance=off",
+        "head.size=20",
+        "head.form=neighbours",
+        "head.rest_weight=0",
+    ],
     # the default before the blend past the head (the seventh pass, docs/results.md)
     "norest": ["head.rest_weight=0"],
     "off_norest": ["nuisance=off", "head.rest_weight=0"],

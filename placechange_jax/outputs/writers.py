@@ -145,12 +145,17 @@ def nuisance_rule(s: Mapping) -> str:
 
 
 def head_text(settings: Mapping) -> str:
-    """How each query's head was re-ordered (``off`` for a summary written before it existed)."""
+    """How each query's head was re-ordered and the rest blended (``off`` for a summary written
+    before either existed)."""
     h = settings.get("head") or {}
-    if not h.get("size"):
-        return "off"
-    others = "the others' mean, " if h.get("form") == "neighbours" else ""
-    return f"the best {h['size']} by their support ({others}{h.get('sigma', 32.0):g} px)"
+    parts = []
+    if h.get("size"):
+        others = "the others' mean, " if h.get("form") == "neighbours" else ""
+        parts.append(f"the best {h['size']} by their support ({others}{h.get('sigma', 32.0):g} px)")
+    if h.get("rest_weight"):
+        parts.append(f"the rest blended with their neighbours ({h['rest_weight']:g} at "
+                     f"{h.get('rest_sigma', 16.0):g} px)")  # fmt: skip
+    return "; ".join(parts) or "off"
 
 
 def scorer_text(settings: Mapping) -> str:
@@ -196,7 +201,7 @@ def print_summary(s: dict) -> None:
         ("places (UPD)", f"{s['n_places']} ({upd.get('upd')}" + _ts(upd.get("threshold")) + ")"),
         ("nuisance", nuisance_rule(s)),
         ("change scorer", scorer_text(s["settings"])),
-        ("head re-ordered", head_text(s["settings"])),
+        ("head, rest", head_text(s["settings"])),
         ("selection", s["settings"]["selection"]["name"]),
         ("queries", str(s["n_queries"])),
         (

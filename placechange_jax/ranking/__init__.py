@@ -7,7 +7,7 @@ The run (``pipeline.run_queries``), ``placechange-query``, ``experiments/memory_
 scoring). :mod:`.select` picks the place, :mod:`.score` holds the change scorers and the
 classifier banks' scoring, :mod:`.rule` the nuisance rules (read from the config or a bank's
 manifest), :mod:`.keep` their kernels, :mod:`.head` the re-ordering of each query's best
-survivors by their spatial support.
+survivors by their spatial support and the blend of the rest with their neighbourhood.
 """
 
 from __future__ import annotations
