@@ -41,11 +41,13 @@ def trained(tmp_path_factory):
     P.write_outputs(cfg, home / "run", inputs, places, banks, stage)
     # ... and a memory bank (a k-centre coreset of half of each place's features, 3 neighbours,
     # the places around it, the learned metric; ranked by the soft nuisance rule, each query's
-    # head re-ordered by its support), whose queries must read nothing of the map either
+    # head re-ordered by its support and the rest blended with their neighbours), whose queries
+    # must read nothing of the map either
     mcfg = replace(cfg, **{"anomaly.scorer": "memory", "anomaly.coreset": 0.5, "anomaly.k": 3,
                            "anomaly.scope": "neighbours", "anomaly.projection": "learned",
                            "anomaly.projection_steps": 50, "nuisance.drop": "soft",
-                           "head.size": 10, "output_dir": str(home / "mrun")})  # fmt: skip
+                           "head.size": 10, "head.rest_weight": 0.25,
+                           "output_dir": str(home / "mrun")})  # fmt: skip
     mbanks = P.Banks(None, banks.nuisance, P.build_place_memory(mcfg, inputs, feats, places))
     mstage = P.run_queries(mcfg, family, inputs, feats, places, mbanks)
     P.write_outputs(mcfg, home / "mrun", inputs, places, mbanks, mstage)
@@ -114,7 +116,7 @@ def test_the_blend_past_the_head_is_the_banks_and_can_be_turned_off(trained, tmp
     """The memory bank records the run's blend past the head; ``rest_weight=0`` turns it off
     for a query: the head is the same, the ranking past it is the rule's."""
     bank = trained["memory_bank"]
-    assert B.load(bank).manifest["head"]["rest_weight"] == 0.25  # the run's default
+    assert B.load(bank).manifest["head"]["rest_weight"] == 0.25  # the memory run's
     run = dict(bank=str(bank), images=[str(p) for p in trained["paths"]], figures=False,
                positions=trained["xy_ref"].tolist(), progress=False)  # fmt: skip
     blended = query(QueryConfig(**run, output_dir=str(tmp_path / "a")))["scores"]
