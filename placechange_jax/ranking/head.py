@@ -102,6 +102,17 @@ def _batched(score, keep, xy, *, size: int, sigma: float, form: str, prior: floa
     return jax.vmap(one)(score, keep, xy)
 
 
+def _keypoints(setting: str, value, xy) -> jax.Array:
+    """(Q, F, 2) float32 keypoints (x, y; padded NaN as 0), or a ConfigError naming ``setting``
+    when the caller passed none."""
+    if xy is None:
+        raise ConfigError(
+            f"{setting}={value} reads where the features stand, and the caller passed no "
+            f"keypoints (ranking.order(..., kp=batch.xy)); or set {setting}=0"
+        )
+    return jnp.asarray(np.nan_to_num(np.asarray(xy, np.float32)[..., :2]))
+
+
 def head_order(head: Head, score, keep, xy) -> np.ndarray:
     """(Q, F) the ranking scores with each query's head re-ordered (``score`` itself when off).
 
@@ -114,13 +125,8 @@ def head_order(head: Head, score, keep, xy) -> np.ndarray:
     score = np.asarray(score)
     if head.size == 0 or score.size == 0:
         return score
-    if xy is None:
-        raise ConfigError(
-            f"head.size={head.size} re-orders by where the features stand, and the caller passed "
-            "no keypoints (ranking.order(..., kp=batch.xy)); or set head.size=0"
-        )
+    xy = _keypoints("head.size", head.size, xy)
     size = min(int(head.size), score.shape[1])
-    xy = jnp.asarray(np.asarray(xy, np.float32)[..., :2])
     return np.asarray(_batched(jnp.asarray(score), jnp.asarray(keep, bool), xy, size=size,
                                sigma=float(head.sigma), form=head.form,
                                prior=float(head.prior)))  # fmt: skip
@@ -160,13 +166,7 @@ def rest_scores(head: Head, anomaly, mask, xy) -> np.ndarray:
     anomaly = np.asarray(anomaly, np.float32)
     if head.rest_weight == 0 or anomaly.size == 0:
         return anomaly
-    if xy is None:
-        raise ConfigError(
-            f"head.rest_weight={head.rest_weight} blends each score with where the features "
-            "stand, and the caller passed no keypoints (ranking.order(..., kp=batch.xy)); or "
-            "set head.rest_weight=0"
-        )
-    xy = jnp.asarray(np.nan_to_num(np.asarray(xy, np.float32)[..., :2]))
+    xy = _keypoints("head.rest_weight", head.rest_weight, xy)
     return np.asarray(_blended(jnp.asarray(anomaly), jnp.asarray(mask, bool), xy,
                                sigma=float(head.rest_sigma),
                                weight=float(head.rest_weight)))  # fmt: skip
