@@ -149,7 +149,7 @@ def test_the_blend_past_the_head_is_a_plain_loop(weight):
     want = _blend_loop(a, valid, np.nan_to_num(xy), 20.0, weight)
     np.testing.assert_allclose(got[valid], want[valid], rtol=1e-5, atol=2e-5)  # d² expanded
     np.testing.assert_array_equal(got[~valid], a[~valid])
-    assert rest_scores(Head(10), a, valid, None) is not None  # off: no keypoints needed
+    np.testing.assert_array_equal(rest_scores(Head(10), a, valid, None), a)  # off: a itself
     with pytest.raises(ConfigError, match="keypoints"):
         rest_scores(Head(10, rest_weight=0.5), a, valid, None)
 

@@ -132,7 +132,7 @@ def head_order(head: Head, score, keep, xy) -> np.ndarray:
                                prior=float(head.prior)))  # fmt: skip
 
 
-def _blend_one(a, valid, xy, *, sigma: float, weight: float):
+def _blend_one(a, valid, xy, sigma, weight):
     """One query: (F,) change scores, (F,) bool valid, (F, 2) keypoints -> (F,) blended."""
     xy = jnp.where(valid[:, None], xy, 0.0)  # padded keypoints may hold anything
     centre = xy.sum(0) / jnp.maximum(valid.sum(), 1)
@@ -146,11 +146,11 @@ def _blend_one(a, valid, xy, *, sigma: float, weight: float):
     return jnp.where(valid, (1.0 - weight) * a + weight * mean, a)
 
 
-@functools.partial(jax.jit, static_argnames=("sigma", "weight"))
-def _blended(a, valid, xy, *, sigma: float, weight: float):
-    one = functools.partial(_blend_one, sigma=sigma, weight=weight)
-    # one query at a time: each holds an (F, F) weight matrix
-    return jax.lax.map(lambda q: one(*q), (a, valid, xy))
+@jax.jit
+def _blended(a, valid, xy, sigma, weight):
+    # one query at a time: each holds an (F, F) weight matrix; sigma and weight are traced, so a
+    # sweep over them compiles once
+    return jax.lax.map(lambda q: _blend_one(*q, sigma, weight), (a, valid, xy))
 
 
 def rest_scores(head: Head, anomaly, mask, xy) -> np.ndarray:
@@ -168,8 +168,7 @@ def rest_scores(head: Head, anomaly, mask, xy) -> np.ndarray:
         return anomaly
     xy = _keypoints("head.rest_weight", head.rest_weight, xy)
     return np.asarray(_blended(jnp.asarray(anomaly), jnp.asarray(mask, bool), xy,
-                               sigma=float(head.rest_sigma),
-                               weight=float(head.rest_weight)))  # fmt: skip
+                               jnp.float32(head.rest_sigma), jnp.float32(head.rest_weight)))  # fmt: skip
 
 
 def below_head(score, rest, keep, size: int) -> np.ndarray:
