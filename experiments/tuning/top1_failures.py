@@ -30,6 +30,13 @@ from placechange_jax.ranking.select import reference_places
 def scored_city(city: int, extra: list[str]):
     """One validation city trained and its queries scored the pipeline's way: ``(cfg, inputs,
     banks, batch, scores)`` (the tuning scripts' common start)."""
+    cfg, inputs, _, _, banks, b, scores = scored_city_stages(city, extra)
+    return cfg, inputs, banks, b, scores
+
+
+def scored_city_stages(city: int, extra: list[str]):
+    """:func:`scored_city` with the features and places too: ``(cfg, inputs, features, places,
+    banks, batch, scores)``."""
     cfg = compose_config([f"dataset.city_seed={city}", "experiment.figures=false", *extra])
     inputs, feats, places, banks = P.train_stages(cfg)
     family = P.make_family(cfg.classifier)
@@ -40,7 +47,7 @@ def scored_city(city: int, extra: list[str]):
     preds = ranking.Predictors(cfg.classifier.scaling, family, banks.anomaly, banks.memory,
                                family, banks.nuisance)  # fmt: skip
     scores = ranking.score(Scorer.of(cfg.anomaly), preds, b.x, b.mask, b.place, kp=b.xy)
-    return cfg, inputs, banks, b, scores
+    return cfg, inputs, feats, places, banks, b, scores
 
 
 def cities_and_overrides(ap: argparse.ArgumentParser) -> tuple[argparse.Namespace, list[str]]:
