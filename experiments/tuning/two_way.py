@@ -8,7 +8,8 @@ the neighbouring map frames of the same place (the ``diff`` the place's own fram
 a leaf no frame sees twice is no news; the four other frames of the place nearest by index). That evidence is spread over the query's features by a
 Gaussian (σ px) around each map keypoint (``--align``: mapped into the query by a RANSAC
 homography on mutual-NN matches; raw image coordinates otherwise), z-scored over the query and
-added to the change score at weight λ (in units of the score's own spread over the query).
+added to the change score at weight λ (in units of the score's own spread over the query);
+also centre-surround, the evidence at σ less the evidence at 128 px.
 Each form keeps the shipped ranking after it (the rule, the head of 10 by support, the blend past
 it); ``past head`` keeps the shipped head and re-ranks only the survivors after it. Prints the
 metrics of ``rule_forms.report``, paired against the shipped default. About 2 min per city warm.
@@ -33,7 +34,7 @@ from placechange_jax.ranking.head import below_head, head_order, rest_scores
 from placechange_jax.ranking.rule import ranking_scores
 
 BASE = "default"
-SIGMAS, WEIGHTS = (32.0, 64.0), (0.5, 1.0)
+SIGMAS, WEIGHTS, SURROUND = (32.0, 64.0), (0.5, 1.0), 128.0
 
 
 @jax.jit
@@ -134,15 +135,19 @@ def forms(s, rule: Rule, keep, mask, xy, e, p) -> dict[str, np.ndarray]:
     a = np.asarray(s.anomaly, np.float32)
     spread_a = np.nanstd(np.where(mask, a, np.nan), 1, keepdims=True)
     out = {BASE: shipped(a)}
-    for sigma in SIGMAS:
-        r = np.asarray(_spread(jnp.asarray(e), jnp.asarray(p), jnp.asarray(xy), sigma))
+    spread = {s: np.asarray(_spread(*map(jnp.asarray, (e, p, xy)), s)) for s in (*SIGMAS, SURROUND)}
+    # the evidence itself at each σ, and centre-surround: a hole in a region the query matches
+    # stands out, a region it matches nowhere (another season, another side of the path) not
+    evidences = {f"s{s:g}": spread[s] for s in SIGMAS}
+    evidences.update({f"s{s:g}-{SURROUND:g}": spread[s] - spread[SURROUND] for s in SIGMAS})
+    for name, r in evidences.items():
         rm = np.where(mask, r, np.nan)
         mean, sd = np.nanmean(rm, 1, keepdims=True), np.nanstd(rm, 1, keepdims=True)
         z = np.nan_to_num((r - mean) / np.maximum(sd, 1e-6))  # a query without evidence: 0
         for w in WEIGHTS:
             a2 = np.where(mask, a + w * spread_a * np.where(mask, z, 0.0), a).astype(np.float32)
-            out[f"s{sigma:g} w{w:g}"] = shipped(a2)
-            out[f"s{sigma:g} w{w:g} past head"] = shipped(a2, head_from=a)
+            out[f"{name} w{w:g}"] = shipped(a2)
+            out[f"{name} w{w:g} past head"] = shipped(a2, head_from=a)
     return out
 
 
