@@ -1,19 +1,21 @@
-"""Run: ``python -m experiments.tuning.two_way 100 101 [--align] [--frames H] [-- OVERRIDES]``.
+"""Run: ``python -m experiments.tuning.two_way 100 101 [--align] [--frames H] [--gate T]
+[-- OVERRIDES]``.
 
 Two-way novelty (issue 30's "where things stand"): what the query no longer shows. Scored once
-per validation set, each query's reference map frame (and, with ``--frames H``, the ``H``
-frames of its place nearest to it on each side) is matched back against the query: every map
-feature's distance to its nearest query feature, less its distance to the nearest feature of
-the neighbouring map frames of the same place (the ``diff`` the place's own frames already show:
-a leaf no frame sees twice is no news; the four other frames of the place nearest by index). That evidence is spread over the query's features by a
-Gaussian (σ px) around each map keypoint (``--align``: mapped into the query by a RANSAC
-homography on mutual-NN matches; raw image coordinates otherwise), z-scored over the query and
-added to the change score at weight λ (in units of the score's own spread over the query);
-also centre-surround, the evidence at σ less the evidence at 128 px.
-Each form keeps the shipped ranking after it (the rule, the head of 10 by support, the blend past
-it); ``past head`` keeps the shipped head and re-ranks only the survivors after it. Prints the
-metrics of ``rule_forms.report``, paired against the shipped default. About 2 min per city warm.
-Never run on the report sets.
+per validation set, each query's reference map frame (and, with ``--frames H``, the ``2H`` other
+frames of its place nearest to it) is matched back against the query. Every map feature's
+evidence is its distance to its nearest query feature less its distance to the nearest feature
+of the four other frames of its place nearest to it by index (the ``diff``: a leaf no frame of
+the place sees twice is no news). The evidence is spread over the query's features by a Gaussian
+(σ px) around each map keypoint (raw image coordinates; ``--align``: mapped into the query by
+the geometry-verified memory's RANSAC homographies), also as centre-surround (at σ less at
+128 px), z-scored over the query and added to the change score at weight w (in units of the
+score's own spread over the query); ``--gate T`` adds it only to the queries whose reference
+frame's median evidence lies below ``T``. Each form is then ranked the shipped way
+(``ranking.order`` with the run's head); ``past head`` keeps the shipped head and ranks the
+survivors after it by the form. Prints each set's median evidence per query and the metrics of
+``rule_forms.report``, paired against the shipped default. About 1–2 min per city warm. Never
+run on the report sets.
 """
 
 from __future__ import annotations
@@ -27,11 +29,10 @@ import numpy as np
 from experiments.tuning.rule_forms import evaluated, report
 from experiments.tuning.top1_failures import cities_and_overrides, scored_city_stages
 from placechange_jax import ranking
-from placechange_jax.ops.matching import mutual_nn_batch
-from placechange_jax.ops.ransac import matched_points, ransac
 from placechange_jax.ranking import Head, Rule, query_descriptors
-from placechange_jax.ranking.head import below_head, head_order, rest_scores
-from placechange_jax.ranking.rule import ranking_scores
+from placechange_jax.ranking.geometry import _fit_models
+from placechange_jax.ranking.head import below_head
+from placechange_jax.ranking.rule import survivors
 
 BASE = "default"
 SIGMAS, WEIGHTS, SURROUND = (32.0, 64.0), (0.5, 1.0), 128.0
@@ -80,29 +81,41 @@ def place_frames(refs, of_frame, n: int) -> np.ndarray:
     return out
 
 
-def _homographies(xm, mm, xy_m, b, seed: int):
-    """Map keypoints ``xy_m`` (Q, N, 2) into each query by a RANSAC homography on mutual-NN
-    matches (NaN where the fit fails) and the share of ok fits."""
-    n = max(xm.shape[1], b.x.shape[1])
-    pad = lambda a: jnp.pad(a, [(0, 0), (0, n - a.shape[1])] + [(0, 0)] * (a.ndim - 2))  # noqa: E731
-    qxy = jnp.nan_to_num(jnp.asarray(b.xy, jnp.float32))
-    match = mutual_nn_batch(pad(xm), pad(jnp.asarray(b.x)), pad(mm), pad(jnp.asarray(b.mask)))
-    src, dst, valid = matched_points(pad(jnp.asarray(xy_m)), pad(qxy), match)
-    fit = ransac(jax.random.key(seed), src, dst, valid, threshold=8.0, hypotheses=256,
-                 min_inliers=12)  # fmt: skip
-    h, ok = np.asarray(fit.model), np.asarray(fit.ok)
-    ph = np.concatenate([xy_m, np.ones_like(xy_m[..., :1])], -1) @ np.swapaxes(h, 1, 2)
-    z = ph[..., 2:]
-    mapped = ph[..., :2] / np.where(np.abs(z) > 1e-9, z, 1e-9)
-    return np.where(ok[:, None, None], mapped, np.nan), float(ok.mean())
+def _homographies(frames: list, b) -> tuple[list[np.ndarray], float]:
+    """Each used frame's keypoints mapped into its query by the geometry-verified memory's own
+    fits (``ranking.geometry._fit_models``: mutual-NN matches, a RANSAC homography at its
+    defaults, 4 px and ≥ 15 inliers; NaN where the fit fails), and the share of ok fits.
+    ``frames``: per used frame, ``(descriptors (Q, N, D), mask (Q, N), keypoints (Q, N, 2))``."""
+    q, k = b.x.shape[0], len(frames)
+    n = max(x.shape[1] for x, _, _ in frames)
+    pad = lambda a: np.pad(np.asarray(a), [(0, 0), (0, n - a.shape[1])] + [(0, 0)] * (a.ndim - 2))  # noqa: E731
+    x = np.stack([pad(x) for x, _, _ in frames], 1)  # (Q, K, N, D)
+    xy = np.stack([pad(p) for _, _, p in frames], 1)  # (Q, K, N, 2)
+    mask = np.stack([pad(m) for _, m, _ in frames], 1)
+    rows = np.arange(q * k * n, dtype=np.int32).reshape(q, k, n)  # the frames' rows, in order
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(0), i))(jnp.arange(q))
+    models, ok = _fit_models(keys, jnp.asarray(b.x), jnp.asarray(b.mask),
+                             jnp.nan_to_num(jnp.asarray(b.xy, jnp.float32)), jnp.asarray(rows),
+                             jnp.asarray(mask), jnp.asarray(x.reshape(-1, x.shape[-1])),
+                             jnp.asarray(xy.reshape(-1, 2)), 4.0, 15, kind="homography",
+                             hypotheses=500, ratio=None, chunk=64, batch_size=1)  # fmt: skip
+    h, ok = np.asarray(models), np.asarray(ok)  # (Q, K, 3, 3), (Q, K)
+    out = []
+    for j, (_, _, p) in enumerate(frames):
+        ph = np.concatenate([p, np.ones_like(p[..., :1])], -1) @ np.swapaxes(h[:, j], 1, 2)
+        z = ph[..., 2:]
+        mapped = ph[..., :2] / np.where(np.abs(z) > 1e-9, z, 1e-9)
+        out.append(np.where(ok[:, j, None, None], mapped, np.nan))
+    return out, float(ok.mean())
 
 
 def evidence(b, sift, of_frame, scaling: str, frames: int, align: bool) -> tuple:
-    """``(e, p, ok share)``: the ``diff`` evidence of every used map feature (Q, N) and its
-    position in the query (Q, N, 2), the used frames' features side by side."""
+    """``(e, p, ok share, level)``: the ``diff`` evidence of every used map feature (Q, N) and its
+    position in the query (Q, N, 2), the used frames' features side by side (the reference
+    frame's first), and each query's median evidence over its reference frame."""
     used = place_frames(np.asarray(b.refs), of_frame, 2 * frames + 1)
     xq, mq = jnp.asarray(b.x), jnp.asarray(b.mask)
-    es, ps, oks = [], [], []
+    es, fr = [], []
     for k in range(used.shape[1]):
         f = np.where(used[:, k] >= 0, used[:, k], used[:, 0])
         xm, pm = query_descriptors(sift, f, scaling)
@@ -113,64 +126,68 @@ def evidence(b, sift, of_frame, scaling: str, frames: int, align: bool) -> tuple
         xo, po = query_descriptors(sift, np.where(own >= 0, own, f[:, None]).reshape(-1), scaling)
         xo = xo.reshape(len(f), -1, xo.shape[-1])
         mo = (po.mask.reshape(len(f), 4, -1) & (own >= 0)[..., None]).reshape(len(f), -1)
-        e = seen - np.asarray(_nearest(xm, mm, xo, jnp.asarray(mo)))
-        xy = np.asarray(pm.keypoints[..., :2], np.float32)
-        if align:
-            xy, ok = _homographies(xm, mm, xy, b, k)
-            oks.append(ok)
-        es.append(e)
-        ps.append(xy)
-    return np.concatenate(es, 1), np.concatenate(ps, 1), (np.mean(oks) if oks else None)
+        es.append(seen - np.asarray(_nearest(xm, mm, xo, jnp.asarray(mo))))
+        fr.append((xm, mm, np.asarray(pm.keypoints[..., :2], np.float32)))
+    ps, ok = _homographies(fr, b) if align else ([p for _, _, p in fr], None)
+    with np.errstate(all="ignore"):  # a query whose reference frame has no feature: NaN
+        level = np.nanmedian(es[0], 1)  # (Q,) the reference frame's median evidence
+    return np.concatenate(es, 1), np.concatenate(ps, 1), ok, level
 
 
-def forms(s, rule: Rule, keep, mask, xy, e, p) -> dict[str, np.ndarray]:
-    """{name: (Q, F) ranking scores}: the shipped default, then each weight and σ."""
-    head = Head(10, 32.0, rest_weight=0.25, rest_sigma=16.0)  # the shipped ranking
-
-    def shipped(a, head_from=None):
-        h = ranking_scores(rule, a if head_from is None else head_from, s.nuisance, mask)
-        rest = ranking_scores(rule, rest_scores(head, a, mask, xy), s.nuisance, mask)
-        return below_head(head_order(head, h, keep, xy), np.asarray(rest), keep, head.size)
-
+def forms(s, rule: Rule, head: Head, mask, xy, e, p, gate) -> dict[str, np.ndarray]:
+    """{name: (Q, F) ranking scores}: the shipped default (``ranking.order`` with the run's
+    head), then each evidence, weight and σ, over the whole ranking and past the head only.
+    ``gate`` (Q,) bool: the queries that take the evidence."""
+    ranked = lambda a: ranking.order(s._replace(anomaly=a), rule, mask, head, xy).score  # noqa: E731
     a = np.asarray(s.anomaly, np.float32)
+    shipped = ranked(a)
+    keep = np.asarray(survivors(rule, s.nuisance, mask))
     spread_a = np.nanstd(np.where(mask, a, np.nan), 1, keepdims=True)
-    out = {BASE: shipped(a)}
-    spread = {s: np.asarray(_spread(*map(jnp.asarray, (e, p, xy)), s)) for s in (*SIGMAS, SURROUND)}
+    out = {BASE: shipped}
+    spread = {g: np.asarray(_spread(*map(jnp.asarray, (e, p, xy)), g)) for g in (*SIGMAS, SURROUND)}
     # the evidence itself at each σ, and centre-surround: a hole in a region the query matches
     # stands out, a region it matches nowhere (another season, another side of the path) not
-    evidences = {f"s{s:g}": spread[s] for s in SIGMAS}
-    evidences.update({f"s{s:g}-{SURROUND:g}": spread[s] - spread[SURROUND] for s in SIGMAS})
+    evidences = {f"s{g:g}": spread[g] for g in SIGMAS}
+    evidences.update({f"s{g:g}-{SURROUND:g}": spread[g] - spread[SURROUND] for g in SIGMAS})
     for name, r in evidences.items():
         rm = np.where(mask, r, np.nan)
         mean, sd = np.nanmean(rm, 1, keepdims=True), np.nanstd(rm, 1, keepdims=True)
         z = np.nan_to_num((r - mean) / np.maximum(sd, 1e-6))  # a query without evidence: 0
         for w in WEIGHTS:
-            a2 = np.where(mask, a + w * spread_a * np.where(mask, z, 0.0), a).astype(np.float32)
-            out[f"{name} w{w:g}"] = shipped(a2)
-            out[f"{name} w{w:g} past head"] = shipped(a2, head_from=a)
+            take = mask & gate[:, None]
+            a2 = np.where(take, a + w * spread_a * z, a).astype(np.float32)
+            out[f"{name} w{w:g}"] = ranked(a2)
+            # the shipped head (its features, values and order), the rest from the evidence
+            out[f"{name} w{w:g} past head"] = below_head(shipped, ranked(a2), keep, head.size)
     return out
 
 
-def _city(city: int, extra: list[str], frames: int, align: bool):
+def _city(city: int, extra: list[str], frames: int, align: bool, gate: float):
     cfg, _, feats, places, _, b, s = scored_city_stages(city, extra)
     rule = Rule.of_config(cfg.nuisance)
     ranked = ranking.order(s, rule, b.mask)  # the rule's survivors (the head off)
-    keep, mask = np.asarray(ranked.keep), np.asarray(b.mask)
+    mask = np.asarray(b.mask)
     xy = np.nan_to_num(np.asarray(b.xy, np.float32))
-    e, p, ok = evidence(b, feats.sift, np.asarray(places.of_frame), cfg.classifier.scaling,
-                        frames, align)  # fmt: skip
-    if ok is not None:
-        print(f"set {city}: homography ok for {ok:.0%} of the (query, frame) pairs", flush=True)
-    return {name: evaluated(b, ranked, score, city)
-            for name, score in forms(s, rule, keep, mask, xy, e, p).items()}  # fmt: skip
+    e, p, ok, level = evidence(b, feats.sift, np.asarray(places.of_frame),
+                               cfg.classifier.scaling, frames, align)  # fmt: skip
+    on = level < gate  # NaN (no evidence) is never below
+    q10, q50, q90 = np.nanpercentile(level, [10, 50, 90])
+    print(f"set {city}: the reference frame's median evidence per query {q50:.3f} (10-90 %: "
+          f"{q10:.3f}-{q90:.3f}); {on.mean():.0%} of the queries below --gate {gate:g}"
+          + ("" if ok is None else f"; homography ok for {ok:.0%} of the (query, frame) pairs"),
+          flush=True)  # fmt: skip
+    scores = forms(s, rule, Head.of_config(cfg.head), mask, xy, e, p, on)
+    return {name: evaluated(b, ranked, score, city) for name, score in scores.items()}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--align", action="store_true", help="map keypoints by a RANSAC homography")
     ap.add_argument("--frames", type=int, default=0, help="place frames each side of the ref")
+    ap.add_argument("--gate", type=float, default=np.inf,
+                    help="the evidence only for queries whose median evidence lies below this")  # fmt: skip
     args, extra = cities_and_overrides(ap)
-    report([_city(c, extra, args.frames, args.align) for c in args.cities], BASE)
+    report([_city(c, extra, args.frames, args.align, args.gate) for c in args.cities], BASE)
 
 
 if __name__ == "__main__":
