@@ -490,7 +490,7 @@ def _validate_sweeps(e: ExperimentConfig) -> None:
 
 
 def check_head(
-    size: Any, sigma: Any, form: Any, prior: Any, rest_weight: Any = 0.0, rest_sigma: Any = 16.0
+    size: Any, sigma: Any, form: Any, prior: Any, rest_weight: Any, rest_sigma: Any
 ) -> None:
     """The head's settings, from a run's config or a bank's manifest (``ranking.Head.checked``):
     a ConfigError naming the first one out of range."""
