@@ -20,10 +20,12 @@ from placechange_jax.outputs.writers import QUERY_COLUMNS
 
 
 def _write_run(d: Path, ranks: dict[int, int], *, seed=0, city="city-0", overrides=None,
-               pixel_f1=None, ap=None) -> Path:  # fmt: skip
-    """A fake run folder: summary.json, queries.csv and (optionally) .hydra/overrides.yaml."""
+               pixel_f1=None, ap=None, summary=None) -> Path:  # fmt: skip
+    """A fake run folder: summary.json (with the keys of ``summary`` added), queries.csv and
+    (optionally) .hydra/overrides.yaml."""
     d.mkdir(parents=True)
-    summary = {"dataset": {"sequence": city}, "settings": {"seed": seed}, "pixel_f1": pixel_f1}
+    summary = {"dataset": {"sequence": city}, "settings": {"seed": seed}, "pixel_f1": pixel_f1,
+               **(summary or {})}  # fmt: skip
     (d / "summary.json").write_text(json.dumps(summary))
     with open(d / "queries.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=QUERY_COLUMNS)  # the columns the pipeline writes
@@ -421,3 +423,99 @@ def test_a_query_with_nothing_to_find_is_counted_apart_from_the_misses(tmp_path)
     (row,) = compare.pool_rows(compare.find_runs([run])).values()
     m = compare.row_metrics(row, n_boot=10)
     assert (m["misses"], m["n_no_positive"], m["mean_rank"]) == (1, 1, 85 / 3)
+
+
+def _kinds(**per_kind) -> dict:
+    """summary.json's ``per_kind``: kind -> (n_boxes, recall@10)."""
+    return {k: {"n_boxes": n, "recall@10": r} for k, (n, r) in per_kind.items()}
+
+
+def test_per_kind_recall_nuisance_share_and_chance_ap_pool_by_their_weights(tmp_path, capsys):
+    """Two seeds of one row: each run's recall@10 of a kind weighted by its boxes of it, its
+    nuisance share by the queries that mark nuisances, its chance AP by its queries with an AP."""
+    _write_run(tmp_path / "a0", {1: 1, 2: 3, 3: 41, 4: 7}, seed=0, overrides=["row=a", "seed=0"],
+               ap=[0.5, 0.4, "", 0.3],  # 3 queries with an AP
+               summary={"per_kind": _kinds(added=(6, 0.5), moved=(2, 1.0)), "chance_ap": 0.1,
+                        "top10_nuisance_share": 0.2, "n_nuisance_queries": 3})  # fmt: skip
+    _write_run(tmp_path / "a1", {1: 2, 2: 5}, seed=1, overrides=["row=a", "seed=1"],
+               ap=[0.6, 0.2],  # 2 queries with an AP
+               summary={"per_kind": _kinds(added=(2, 0.0), removed=(4, 0.25)), "chance_ap": 0.2,
+                        "top10_nuisance_share": 0.5, "n_nuisance_queries": 1})  # fmt: skip
+    # the reference: one run, only added boxes, no frame marks a nuisance
+    _write_run(tmp_path / "b0", {1: 4, 2: 6}, seed=0, overrides=["row=baseline", "seed=0"],
+               ap=[0.3, 0.1],
+               summary={"per_kind": _kinds(added=(8, 0.25)), "chance_ap": 0.05,
+                        "top10_nuisance_share": None, "n_nuisance_queries": 0})  # fmt: skip
+    base, a = compare.build_report(compare.find_runs([tmp_path]), n_boot=50)
+    assert (base["row"], a["row"]) == ("baseline", "a")
+    assert a["recall@10.added"] == pytest.approx((6 * 0.5 + 2 * 0.0) / 8)  # 0.375, not 0.25
+    assert a["n_boxes.added"] == 8
+    assert (a["recall@10.moved"], a["n_boxes.moved"]) == (1.0, 2)
+    assert (a["recall@10.removed"], a["n_boxes.removed"]) == (0.25, 4)
+    assert a["top10_nuisance_share"] == pytest.approx((3 * 0.2 + 1 * 0.5) / 4)  # 0.275
+    assert a["n_nuisance_queries"] == 4
+    assert a["chance_ap"] == pytest.approx((3 * 0.1 + 2 * 0.2) / 5)  # 0.14
+    assert a["mean_ap"] == pytest.approx((0.5 + 0.4 + 0.3 + 0.6 + 0.2) / 5)  # over the same 5
+    # a kind that only the other row has: None with no box, never NaN
+    assert (base["recall@10.moved"], base["n_boxes.moved"]) == (None, 0)
+    assert (base["recall@10.added"], base["chance_ap"]) == (0.25, 0.05)
+    assert (base["top10_nuisance_share"], base["n_nuisance_queries"]) == (None, 0)
+    assert compare.report_kinds([base, a]) == ["added", "moved", "removed"]
+
+    assert report.main([str(tmp_path), "--html"]) == 0
+    printed = capsys.readouterr().out
+    with open(tmp_path / "report.csv") as f:
+        reader = csv.DictReader(f)
+        rows, header = list(reader), reader.fieldnames
+    # the new keys come after the columns the report always had
+    assert header.index("chance_ap") > header.index("wilcoxon_p")
+    assert float(rows[1]["recall@10.added"]) == pytest.approx(0.375)
+    assert float(rows[1]["top10_nuisance_share"]) == pytest.approx(0.275)
+    assert float(rows[1]["chance_ap"]) == pytest.approx(0.14)
+    assert rows[0]["recall@10.moved"] == "" and rows[0]["top10_nuisance_share"] == ""
+    md = (tmp_path / "report.md").read_text()
+    page = (tmp_path / SWEEP_PAGE).read_text()
+    for text in (md, printed, page):
+        for want in ("chance AP", "0.140", "added R@10", "moved R@10", "removed R@10",
+                     "top-10 on nuisances", "0.375 (8)", "27.5% (4)", "0.250 (4)"):  # fmt: skip
+            assert want in text, (want, text[:2000])
+    # the markdown's AP and chance AP stand side by side; the kinds table has one line a row
+    head = next(x for x in md.splitlines() if x.startswith("| row | n |"))
+    assert "| AP | chance AP |" in head
+    kinds_head = "| row | added R@10 | moved R@10 | removed R@10 | top-10 on nuisances |"
+    assert kinds_head in md.splitlines()
+    assert "| a | 0.375 (8) | 1.000 (2) | 0.250 (4) | 27.5% (4) |" in md.splitlines()
+    assert "| baseline | 0.250 (8) | — | — | — |" in md.splitlines()
+
+
+def test_an_older_summary_still_reports_with_empty_columns(tmp_path, capsys):
+    """A run written before summary.json had ``per_kind``, ``top10_nuisance_share`` and
+    ``chance_ap`` reports as before, its new columns empty ("—" / ""), never NaN; beside it a
+    newer run's kinds."""
+    _write_run(tmp_path / "old", {1: 3, 2: 5}, overrides=["row=baseline"], ap=[0.5, 0.25])
+    _write_run(tmp_path / "new", {1: 2, 2: 5}, overrides=["row=new"], ap=[0.5, 0.5],
+               summary={"per_kind": _kinds(added=(3, 1 / 3)), "chance_ap": 0.1,
+                        "top10_nuisance_share": 0.1, "n_nuisance_queries": 2})  # fmt: skip
+    old, new = compare.build_report(compare.find_runs([tmp_path]), n_boot=50)
+    assert old["row"] == "baseline" and old["mean_ap"] == 0.375 and old["gain"] is None
+    for k in ("chance_ap", "top10_nuisance_share", "n_nuisance_queries", "recall@10.added"):
+        assert old[k] is None, k
+    assert old["n_boxes.added"] == 0 and new["recall@10.added"] == pytest.approx(1 / 3)
+    # only old runs: no kind at all, and the rest of the report as it always was
+    table = compare.build_report(compare.find_runs([tmp_path / "old"]), n_boot=50)
+    assert compare.report_kinds(table) == [] and table[0]["chance_ap"] is None
+    assert sweep.kind_table(table) == (["row", "top-10 on nuisances"], [["baseline", "—"]])
+
+    assert report.main([str(tmp_path)]) == 0
+    printed = capsys.readouterr().out
+    csv_text = (tmp_path / "report.csv").read_text()
+    md = (tmp_path / "report.md").read_text()
+    for text in (csv_text, md, printed):
+        assert "nan" not in text.lower() and "none" not in text.lower()
+    rows = list(csv.DictReader(csv_text.splitlines()))
+    assert rows[0]["chance_ap"] == "" and rows[0]["recall@10.added"] == ""
+    assert rows[0]["n_nuisance_queries"] == "" and float(rows[0]["mean_ap"]) == 0.375
+    line = next(x for x in md.splitlines() if x.startswith("| baseline | 2 |"))
+    assert "| 0.375 | — |" in line  # AP, then its chance level: not recorded
+    assert "| baseline | — | — |" in md.splitlines()  # added R@10, top-10 on nuisances
+    assert "| new | 0.333 (3) | 10.0% (2) |" in md.splitlines()

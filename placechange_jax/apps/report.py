@@ -5,10 +5,18 @@ Reads every finished run below the given folders (a ``summary.json`` beside a wh
 with one line), pools each distinct config's runs into one row (runs that answered the same
 queries twice are kept apart, labelled by folder), and compares every row with a reference row
 on the queries both ran: the mean-rank gain ``1 - mean(A)/mean(B)`` with a stratified 95 %
-bootstrap CI, the per-query win share and a Wilcoxon signed-rank p. Writes ``report.md``,
-``report.csv`` and ``report.png`` (each row's mean rank and its gain, with CIs) into ``--out``
-(default: the one DIR, else the folder holding them all), and with ``--html`` a
-``sweep_report.html`` whose rows link to their runs' pages (never a run's own ``report.html``).
+bootstrap CI, the per-query win share and a Wilcoxon signed-rank p. Each row also gives its
+mean rank, median, misses, recall@1/10/100, mean AP beside the chance AP (a random ranking's,
+from the runs' ``summary.json``), AUROC and pixel F1; a second table gives per row the
+recall@10 of each kind of change's boxes (added, moved, moved_from, removed ...: those the runs
+record, pooled over the runs by their boxes) and the share of a query's top-10 on known
+nuisances (pooled by the queries that mark any) — "—" for runs written before they were
+measured. Writes ``report.md`` (both tables), ``report.csv`` (one line per row, every figure:
+``chance_ap``, ``recall@10.KIND`` / ``n_boxes.KIND``, ``top10_nuisance_share`` /
+``n_nuisance_queries`` after the paired columns) and ``report.png`` (each row's mean rank and
+its gain, with CIs) into ``--out`` (default: the one DIR, else the folder holding them all), and
+with ``--html`` a ``sweep_report.html`` whose rows link to their runs' pages (never a run's own
+``report.html``).
 
 A config's name is its ``row=`` override (if any) followed by its other method overrides —
 every override but the group keys, ``experiment`` and the settings that do not change results
@@ -33,9 +41,11 @@ from placechange_jax.evaluation.compare import (
 )
 from placechange_jax.outputs.sweep import (
     COLUMNS,
+    KIND_TITLE,
     SWEEP_PAGE,
     _cell,
     default_out,
+    kind_table,
     write_html,
     write_report,
 )
@@ -53,8 +63,16 @@ def _print(table: list[dict]) -> None:
     for e in table:
         t.add_row(*(_cell(e, k) for k, _ in COLUMNS))
     console = Console()
-    console.width = max(console.width, 200)  # 16 columns: never squash them into 80
+    console.width = max(console.width, 210)  # 17 columns: never squash them into 80
     console.print(t)
+    heads, cells = kind_table(table)
+    kinds = Table(title=f"{KIND_TITLE}: recall by kind of change (boxes), on known nuisances "
+                  "(queries)")  # fmt: skip
+    for h in heads:
+        kinds.add_column(h)
+    for row in cells:
+        kinds.add_row(*row)
+    console.print(kinds)
 
 
 @script_boundary("placechange-report")

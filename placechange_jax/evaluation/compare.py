@@ -7,10 +7,12 @@ that answered the same queries twice are kept apart, labelled by folder); :func:
 two rows on the queries both ran: the gain ``1 - mean(A)/mean(B)`` (rank; the other way round
 for AP / AUROC) with a 95 % bootstrap CI stratified by query group (city / seed / split), the
 per-query win share and a Wilcoxon signed-rank p; :func:`build_report` compares every row with a
-reference. A config's name is its ``row=`` override and its other method overrides (not the
-settings that do not change results: :func:`_is_result_neutral`); the seed-like keys and any
-``dataset.*`` name the queries' group. ``placechange-report`` and the studies under
-``experiments/`` call it (``docs/design.md`` §3 "Comparisons").
+reference and adds what :func:`summary_metrics` pools from the runs' ``summary.json`` (recall@10
+by kind of change, the top-10's share on known nuisances, the chance AP). A config's name is its
+``row=`` override and its other method overrides (not the settings that do not change results:
+:func:`_is_result_neutral`); the seed-like keys and any ``dataset.*`` name the queries' group.
+``placechange-report`` and the studies under ``experiments/`` call it (``docs/design.md`` §3
+"Comparisons").
 """
 
 from __future__ import annotations
@@ -28,10 +30,13 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from placechange_jax.errors import ReportError
+from placechange_jax.evaluation.kinds import TOP_K
 from placechange_jax.outputs.writers import QueriesCsvError, read_queries_csv
 
 __all__ = [
+    "KIND_RECALL",
     "LOWER_IS_BETTER",
+    "NUISANCE_SHARE",
     "N_BOOT",
     "SEED_KEYS",
     "Row",
@@ -43,15 +48,20 @@ __all__ = [
     "find_runs",
     "group_key",
     "keep_repeats_apart",
+    "kind_key",
     "pool_rows",
     "read_queries",
+    "report_kinds",
     "row_metrics",
+    "summary_metrics",
     "wilcoxon_p",
 ]
 
 SEED_KEYS = ("seed", "dataset.city_seed", "dataset.experience_seed")
 LOWER_IS_BETTER = {"rank": True, "ap": False, "auroc": False, "recall@1": False}
 N_BOOT = 10_000
+KIND_RECALL = f"recall@{TOP_K}"  # summary.json's per_kind figure (evaluation.kinds.kind_metrics)
+NUISANCE_SHARE = f"top{TOP_K}_nuisance_share"  # summary.json's key, and the report's
 
 
 class RunDir(NamedTuple):
@@ -69,6 +79,7 @@ class Row(NamedTuple):
     values: dict[str, np.ndarray]  # "rank", "miss", "ap", "auroc" -> (Q,) float64
     pixel_f1: list[float]  # the runs' pooled pixel F1, where they have one
     n_runs: int
+    runs: tuple[RunDir, ...] = ()  # the runs pooled (their summary.json: summary_metrics)
 
 
 # ----------------------------------------------------------------------------- reading runs
@@ -270,7 +281,7 @@ def pool_rows(runs: Sequence[RunDir]) -> dict[str, Row]:
         # 1 where the query's first survivor is a change (a miss never is)
         values["recall@1"] = ((values["rank"] == 1) & ~values["miss"].astype(bool)).astype(float)
         pf1 = [float(r.summary["pixel_f1"]) for r in rs if r.summary.get("pixel_f1") is not None]
-        rows[name] = Row(name, keys[first], group[first], values, pf1, len(rs))
+        rows[name] = Row(name, keys[first], group[first], values, pf1, len(rs), tuple(rs))
     return rows
 
 
@@ -399,11 +410,72 @@ def row_metrics(row: Row, n_boot: int = N_BOOT, seed: int = 0) -> dict:
     return out
 
 
+def kind_key(kind: str, what: str = KIND_RECALL) -> str:
+    """The report's key of one kind of change's figure: ``recall@10.added``, ``n_boxes.added``."""
+    return f"{what}.{kind}"
+
+
+def report_kinds(table: Sequence[dict]) -> list[str]:
+    """The kinds of change that a report's rows have a recall for (:func:`kind_key`), sorted."""
+    prefix = kind_key("")
+    return sorted({k[len(prefix) :] for e in table for k in e if k.startswith(prefix)})
+
+
+def _weighted_mean(pairs) -> float | None:
+    """``sum(w * v) / sum(w)`` over the (value, weight) pairs with a finite value and a positive
+    weight; None where none has one."""
+    kept = [(float(v), float(w)) for v, w in pairs
+            if v is not None and np.isfinite(v) and w is not None and w > 0]  # fmt: skip
+    if not kept:
+        return None
+    v, w = np.array(kept).T  # (2, n)
+    return float((v * w).sum() / w.sum())
+
+
+def summary_metrics(runs: Sequence[RunDir], kinds: Sequence[str] = ()) -> dict:
+    """What a row pools from its runs' ``summary.json``: the figures ``queries.csv`` lacks.
+
+    - ``recall@10.KIND`` (:func:`kind_key`) for each kind in ``kinds`` or in a run's
+      ``per_kind``: each run's recall@10 of that kind's boxes weighted by its number of them
+      (``n_boxes``), so the share of all the row's boxes of that kind found; ``n_boxes.KIND``
+      their number. None / 0 where no run has a box of that kind.
+    - ``top10_nuisance_share``: each run's mean share of a query's top-10 on known nuisances
+      weighted by its ``n_nuisance_queries`` (the queries it averages over: those that mark
+      nuisances), so the mean over the row's marked queries; None where no run marks any.
+      ``n_nuisance_queries``: their sum.
+    - ``chance_ap``: each run's chance AP (the AP a random ranking expects: the mean share of a
+      query's features inside a change) weighted by its queries with an AP, the queries both it
+      and ``mean_ap`` average over.
+
+    A run whose ``summary.json`` predates a key adds nothing to its figure; a row of such runs
+    has None there (``n_nuisance_queries`` too), never NaN.
+    """
+    boxes: dict[str, list[tuple[Any, Any]]] = {kind: [] for kind in kinds}
+    for r in runs:
+        for kind, m in (r.summary.get("per_kind") or {}).items():
+            boxes.setdefault(kind, []).append((m.get(KIND_RECALL), m.get("n_boxes")))
+    out: dict[str, Any] = {}
+    for kind in sorted(boxes):
+        out[kind_key(kind)] = _weighted_mean(boxes[kind])
+        out[kind_key(kind, "n_boxes")] = int(sum(n or 0 for _, n in boxes[kind]))
+    marked = [r.summary.get("n_nuisance_queries") for r in runs]  # None: from before it
+    out[NUISANCE_SHARE] = _weighted_mean(
+        (r.summary.get(NUISANCE_SHARE), n) for r, n in zip(runs, marked, strict=True)
+    )
+    counted = [n for n in marked if n is not None]
+    out["n_nuisance_queries"] = int(sum(counted)) if counted else None
+    out["chance_ap"] = _weighted_mean(
+        (r.summary.get("chance_ap"), int(np.isfinite(r.queries["ap"]).sum())) for r in runs
+    )
+    return out
+
+
 def build_report(
     runs: Sequence[RunDir], ref: str | None = None, metric: str = "rank",
     n_boot: int = N_BOOT, seed: int = 0,
 ) -> list[dict]:  # fmt: skip
-    """One dict per row (the reference first): :func:`row_metrics` + :func:`compare` vs ``ref``."""
+    """One dict per row (the reference first): :func:`row_metrics`, :func:`compare` vs ``ref``,
+    then :func:`summary_metrics` (every row with a key for each kind of change any row has)."""
     if metric not in LOWER_IS_BETTER:
         raise ReportError(f"--metric {metric!r}: expected one of {sorted(LOWER_IS_BETTER)}")
     rows = pool_rows(runs)
@@ -413,6 +485,7 @@ def build_report(
         ref = ref or next((n for n in names if "baseline" in n), names[0])
     if ref not in rows:
         raise ReportError(f"--ref {ref!r}: no such row; the rows are {names}")
+    kinds = sorted({k for r in runs for k in r.summary.get("per_kind") or {}})
     table = []
     for name in [ref] + [n for n in names if n != ref]:
         entry = {**row_metrics(rows[name], n_boot, seed), "ref": ref, "metric": metric,
@@ -421,5 +494,6 @@ def build_report(
             entry.update(compare(rows[name], rows[ref], metric, n_boot, seed))
         else:  # the reference row: the paired columns stay empty
             entry.update({k: None for k in compare(rows[ref], rows[ref], metric, 1, seed)})
+        entry.update(summary_metrics(rows[name].runs, kinds))  # after the columns it always had
         table.append(entry)
     return table

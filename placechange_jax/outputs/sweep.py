@@ -2,6 +2,9 @@
 
 :func:`write_report` writes the table of :func:`placechange_jax.evaluation.compare.build_report`
 as Markdown and CSV and draws each row's mean rank and gain with their CIs (``report.png``);
+the Markdown, the page and the console give it as two tables: :data:`COLUMNS` (ranks, AP beside
+its chance level, the paired comparison) and :func:`kind_table` (recall@10 by kind of change, the
+top-10 on known nuisances); the CSV has every key of both in one row per config.
 :func:`write_html` a page whose rows link to their runs' own ``report.html`` (never replacing
 one: the sweep page is :data:`SWEEP_PAGE`); :func:`default_out` where they go without ``--out``.
 """
@@ -18,12 +21,17 @@ from typing import Any
 import numpy as np
 
 from placechange_jax.errors import ReportError
+from placechange_jax.evaluation.compare import NUISANCE_SHARE, kind_key, report_kinds
+from placechange_jax.evaluation.kinds import TOP_K
 
 __all__ = [
     "COLUMNS",
+    "KIND_NOTE",
+    "KIND_TITLE",
     "SWEEP_PAGE",
     "default_out",
     "forest_figure",
+    "kind_table",
     "markdown",
     "write_html",
     "write_report",
@@ -35,7 +43,8 @@ SWEEP_PAGE = "sweep_report.html"  # --html's page: a name no run writes (a run's
 COLUMNS = [
     ("row", "row"), ("n_queries", "n"), ("mean_rank", "mean rank"), ("median_rank", "median"),
     ("misses", "misses"), ("recall@1", "R@1"), ("recall@10", "R@10"), ("recall@100", "R@100"),
-    ("mean_ap", "AP"), ("mean_auroc", "AUROC"), ("pixel_f1", "pixel F1"),
+    ("mean_ap", "AP"), ("chance_ap", "chance AP"), ("mean_auroc", "AUROC"),
+    ("pixel_f1", "pixel F1"),
     ("n_paired", "paired"), ("gain", "gain"), ("ci", "95 % CI"), ("wlt", "win/tie/loss"),
     ("wilcoxon_p", "Wilcoxon p"),
 ]  # fmt: skip
@@ -55,14 +64,40 @@ def _cell(entry: dict, key: str) -> str:
         w = entry.get("win")
         return "" if w is None else f"{w:.0%} / {entry['tie']:.0%} / {entry['loss']:.0%}"
     if v is None:
-        return "—" if key in ("mean_ap", "mean_auroc", "pixel_f1") else ""
+        return "—" if key in ("mean_ap", "chance_ap", "mean_auroc", "pixel_f1") else ""
     if key == "gain":
         return f"{v:+.1%}"
     if key == "wilcoxon_p":
         return f"{v:.2g}"
     if isinstance(v, float):
-        return f"{v:.3f}" if key.startswith(("recall", "mean_a", "pixel")) else f"{v:.2f}"
+        return f"{v:.3f}" if key.startswith(("recall", "mean_a", "chance", "pixel")) else f"{v:.2f}"
     return str(v)
+
+
+KIND_TITLE = f"Where the top {TOP_K} lands"  # the second table's title
+KIND_NOTE = (f"By kind of change: recall@{TOP_K} of each kind's boxes (a box is found when one "
+             f"of its query's top-{TOP_K} survivors lies inside it; in brackets the boxes), "
+             f"pooled over the row's runs by their boxes; top-{TOP_K} on nuisances: the mean "
+             f"share of a query's top-{TOP_K} on known nuisances over the queries that mark any "
+             "(in brackets). — where no run records it.")  # fmt: skip
+
+
+def kind_table(table: list[dict]) -> tuple[list[str], list[list[str]]]:
+    """The report's second table (headers, one row of cells per row): each kind of change's
+    recall@10 with its boxes, and the top-10's share on known nuisances with its queries."""
+
+    def cell(value, n, form: str) -> str:
+        return "—" if value is None else f"{value:{form}} ({n})"
+
+    kinds = report_kinds(table)
+    head = ["row", *(f"{k} R@{TOP_K}" for k in kinds), f"top-{TOP_K} on nuisances"]
+    body = [
+        [e["row"],
+         *(cell(e.get(kind_key(k)), e.get(kind_key(k, "n_boxes")), ".3f") for k in kinds),
+         cell(e.get(NUISANCE_SHARE), e.get("n_nuisance_queries"), ".1%")]
+        for e in table
+    ]  # fmt: skip
+    return head, body
 
 
 def markdown(table: list[dict]) -> str:
@@ -73,8 +108,13 @@ def markdown(table: list[dict]) -> str:
     ref, metric = table[0]["ref"], table[0]["metric"]
     note = (f"Paired against `{ref}` on {metric} over the queries both rows ran (group, frame); "
             "gain CI: stratified bootstrap within each city/seed, "
-            f"{table[0]['n_boot']:,} resamples.")  # fmt: skip
-    return "\n".join([head, rule, *body, "", note, ""])
+            f"{table[0]['n_boot']:,} resamples. Chance AP: the AP of a random ranking "
+            "(the mean share of a query's features inside a change).")  # fmt: skip
+    kinds, cells = kind_table(table)
+    second = ["| " + " | ".join(kinds) + " |", "|" + "|".join("---" for _ in kinds) + "|",
+              *("| " + " | ".join(c) + " |" for c in cells)]  # fmt: skip
+    return "\n".join([head, rule, *body, "", note, "", f"**{KIND_TITLE}**", "", *second, "",
+                      KIND_NOTE, ""])  # fmt: skip
 
 
 def forest_figure(table: list[dict]):
@@ -166,11 +206,25 @@ def write_html(table: list[dict], runs: Sequence[Any], out: Path) -> Path:
     intro = (
         f"<p>Paired against <b>{html.escape(ref)}</b> on {html.escape(metric)} over the queries "
         "both rows ran (group, frame); gain CI: stratified bootstrap within each city/seed, "
-        f"{table[0]['n_boot']:,} resamples. Click a header to sort; a row's runs link to their pages.</p>"
+        f"{table[0]['n_boot']:,} resamples. Chance AP: the AP of a random ranking. "
+        "Click a header to sort; a row's runs link to their pages.</p>"
         '<p><a href="report.png"><img src="report.png" alt="forest plot" '
         'style="max-width:100%"></a></p>'
     )
-    return write_table_page(out / SWEEP_PAGE, "placechange report", columns, rows, intro=intro)
+    kinds, cells = kind_table(table)
+    heads = "".join(f"<th>{html.escape(h)}</th>" for h in kinds)
+    body = "".join(
+        "<tr>" + "".join(f'<td class="{"name" if i == 0 else "num"}">{html.escape(c)}</td>'
+                         for i, c in enumerate(row)) + "</tr>"
+        for row in cells
+    )  # fmt: skip
+    after = (
+        f'<h2>{KIND_TITLE}</h2><div class="wide"><table class="kinds"><thead>'
+        f"<tr>{heads}</tr></thead><tbody>{body}</tbody></table></div>"
+        f'<p class="small">{html.escape(KIND_NOTE)}</p>'
+    )
+    return write_table_page(out / SWEEP_PAGE, "placechange report", columns, rows, intro=intro,
+                            after=after)  # fmt: skip
 
 
 def default_out(dirs: Sequence[Path]) -> Path:
