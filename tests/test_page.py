@@ -89,7 +89,8 @@ def run(tmp_path_factory):
     def spy(out, summary, inputs, places, stage):
         before = {k: np.array(stage.result[k], copy=True) for k in ("keep", "rank", "ap", "auroc")}
         before["anomaly"] = np.array(stage.anomaly, copy=True)
-        seen.update(stage=stage, before=before, seconds=dict(summary["seconds"]))
+        seen.update(stage=stage, before=before, seconds=dict(summary["seconds"]), inputs=inputs,
+                    places=places)  # fmt: skip
         return real(out, summary, inputs, places, stage)
 
     with pytest.MonkeyPatch.context() as mp:
@@ -166,6 +167,101 @@ def test_query_order_and_thumbnail():
         (2, 2), bool)), top_k=10)  # fmt: skip
     assert out.shape[1] == page_mod.THUMB_WIDTH
     assert (out == page_mod.GT).all(axis=2).sum() > 100  # the mask's outline
+
+
+class Cells(HTMLParser):
+    """The text of each cell of the table with class ``kinds`` (a cell's pieces joined by " ")."""
+
+    def __init__(self) -> None:
+        super().__init__(convert_charrefs=True)
+        self.rows: list[list[str]] = []
+        self._in = False
+        self._cell: list[str] | None = None
+
+    def handle_starttag(self, tag, attrs):
+        if tag == "table":
+            self._in = "kinds" in (dict(attrs).get("class") or "")
+        elif self._in and tag == "tr":
+            self.rows.append([])
+        elif self._in and tag in ("td", "th"):
+            self._cell = []
+
+    def handle_endtag(self, tag):
+        if tag == "table":
+            self._in = False
+        elif self._in and tag in ("td", "th") and self._cell is not None:
+            self.rows[-1].append(" ".join(self._cell))
+            self._cell = None
+
+    def handle_data(self, data):
+        if self._cell is not None and data.strip():
+            self._cell.append(data.strip())
+
+
+def _rewrite(run, out: Path, summary) -> str:
+    """The run's page written again into ``out`` over ``summary`` (the same queries)."""
+    from placechange_jax import pipeline as p
+
+    p.write_page(out, summary, run["inputs"], run["places"], run["stage"])
+    parse_page(out / "report.html")  # balanced, every file it names exists
+    return (out / "report.html").read_text(encoding="utf-8")
+
+
+def _summary_part(text: str) -> str:
+    """The page's summary (metrics, by kind), before the settings."""
+    return text.split("<details>")[0]
+
+
+NEW_KEYS = ("per_kind", "top10_nuisance_share", "n_nuisance_queries", "chance_ap")
+
+
+def test_the_page_gives_recall_by_kind_the_nuisance_share_and_chance_ap(run, tmp_path):
+    # issue 30 §0: per kind the recall@10 of its boxes, the share of the top 10 on known
+    # nuisances and the chance AP beside the mean AP; summary.json had them, the page did not
+    per_kind = {"added": {"n_boxes": 7, "recall@10": 4 / 7},
+                "moved_from": {"n_boxes": 1200, "recall@10": 0.0},
+                "<b>odd</b>": {"n_boxes": 2, "recall@10": 0.5}}  # fmt: skip
+    summary = {**run["summary"], "per_kind": per_kind, "top10_nuisance_share": 0.41666,
+               "n_nuisance_queries": 12, "mean_ap": 0.11349, "chance_ap": 0.0351}  # fmt: skip
+    text = _rewrite(run, tmp_path, summary)
+    cells = Cells()
+    cells.feed(text)
+    assert cells.rows == [
+        ["kind of change", "boxes", "recall@10"],
+        [f"added {page_mod.KINDS['added']}", "7", "0.571"],
+        [f"moved_from {page_mod.KINDS['moved_from']}", "1,200", "0.000"],
+        ["<b>odd</b>", "2", "0.500"],  # a kind the page has no words for: its name, escaped
+    ]
+    assert "&lt;b&gt;odd&lt;/b&gt;" in text and "<b>odd</b>" not in text
+    assert "<td>mean AP</td><td>0.113 (chance 0.035)</td>" in text
+    assert "<b>0.417</b>, over the 12 queries that mark nuisances" in text
+    # no query marks a nuisance: said in words, never None / NaN
+    summary.update(top10_nuisance_share=None, n_nuisance_queries=0, chance_ap=None)
+    part = _summary_part(_rewrite(run, tmp_path, summary))
+    assert "— no known nuisances" in part and "chance" not in part
+    assert "None" not in part and "NaN" not in part
+
+
+def test_a_summary_from_before_the_kinds_renders_without_them(run, tmp_path):
+    old = {k: v for k, v in run["summary"].items() if k not in NEW_KEYS}
+    text = _rewrite(run, tmp_path, old)
+    part = _summary_part(text)
+    assert "<h2>Metrics</h2>" in part and "mean AP" in part
+    assert "Where the top" not in part and "class='kinds'" not in part and "chance" not in part
+    assert "nuisances" not in part and "None" not in part and "NaN" not in part
+    # per_kind present but empty (a dataset whose queries have no boxes): no table
+    text = _rewrite(run, tmp_path, {**old, "per_kind": {}})
+    assert "Where the top" not in _summary_part(text)
+
+
+def test_the_runs_own_page_shows_its_kinds(run):
+    # the tiny city states the kinds of its boxes and marks its trees and hedges
+    s = run["summary"]
+    cells = Cells()
+    cells.feed((run["dir"] / "report.html").read_text(encoding="utf-8"))
+    assert s["per_kind"] and [r[0].split()[0] for r in cells.rows[1:]] == list(s["per_kind"])
+    for row, m in zip(cells.rows[1:], s["per_kind"].values(), strict=True):
+        assert row[-2:] == [f"{m['n_boxes']:,}", f"{m['recall@10']:.3f}"]
 
 
 # ----------------------------------------------------------------------------- in a browser

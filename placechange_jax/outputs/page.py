@@ -27,6 +27,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from placechange_jax.evaluation.kinds import TOP_K
 from placechange_jax.outputs.figures import TRUTH, _read
 from placechange_jax.outputs.writers import head_text, rule_text, scorer_text
 from placechange_jax.ranking import Rule, survivor_order
@@ -370,9 +371,69 @@ FIGURES = {
 }
 
 
+# What each kind of box in ``summary["per_kind"]`` is (``evaluation.kinds``); another kind is
+# shown by its name alone.
+KINDS = {
+    "added": "an object the map does not have",
+    "moved": "a moved object, where it stands now",
+    "moved_from": "where a moved object stood in the map",
+    "removed": "where an object of the map is gone",
+    "unknown": "a change of no stated kind",
+}
+
+
 def _metrics_html(summary: Mapping[str, Any]) -> str:
-    pairs = [(label, _num(summary[k], f)) for k, label, f in METRICS if k in summary]
-    return _kv_table(pairs)
+    """The metrics table; the chance level beside the mean AP where the summary has it."""
+    chance = _num(summary.get("chance_ap"))  # "—" in a summary from before chance_ap
+    beside = {"mean_ap": f" (chance {chance})"} if chance != "—" else {}
+    pairs = [(label, _num(summary[k], f) + beside.get(k, ""))
+             for k, label, f in METRICS if k in summary]  # fmt: skip
+    if not beside or "mean_ap" not in summary:
+        return _kv_table(pairs)
+    note = (
+        "<p class='small'>chance: the AP of a random ranking, the mean share of a query's "
+        "features that lie inside a change.</p>"
+    )
+    return _kv_table(pairs) + note
+
+
+def _failures_html(summary: Mapping[str, Any]) -> str:
+    """Where the top of the ranking lands: recall@k of each kind's boxes and the share of the
+    top-k on known nuisances (``evaluation.kinds.kind_metrics``); "" for a summary without them
+    (one from before they were measured, or a dataset that states no kinds)."""
+    per_kind = summary.get("per_kind") or {}
+    share_key = f"top{TOP_K}_nuisance_share"
+    if not per_kind and share_key not in summary:
+        return ""
+    parts = [f"<h2>Where the top {TOP_K} lands</h2>"]
+    if per_kind:
+        what = {k: f"<br><span class='small'>{_e(v)}</span>" for k, v in KINDS.items()}
+        rows = "".join(
+            f"<tr><td>{_e(kind)}{what.get(kind, '')}</td>"
+            f"<td class='num'>{_num(m.get('n_boxes'))}</td>"
+            f"<td class='num'>{_num(m.get(f'recall@{TOP_K}'))}</td></tr>"
+            for kind, m in per_kind.items()
+        )
+        parts.append(
+            f"<table class='kinds'><thead><tr><th>kind of change</th><th>boxes</th>"
+            f"<th>recall@{TOP_K}</th></tr></thead><tbody>{rows}</tbody></table>"
+            f"<p class='small'>recall@{TOP_K}: the share of the kind's boxes with one of its "
+            f"query's top {TOP_K} surviving features inside (higher is better).</p>"
+        )
+    if share_key in summary:
+        share, n = summary[share_key], summary.get("n_nuisance_queries")
+        if _num(share) == "—":
+            text = "— no known nuisances: no query's frame marks any"
+        else:
+            over = "" if n is None else f", over the {_num(n)} queries that mark nuisances"
+            text = f"<b>{_num(share)}</b>{_e(over)}"
+        parts.append(
+            f"<p>top {TOP_K} on known nuisances: {text}</p>"
+            f"<p class='small'>the mean share of a query's top {TOP_K} surviving features that "
+            "lie on what the dataset marks as a nuisance (trees, hedges: what looks new in every "
+            "pass without being a change); lower is better.</p>"
+        )
+    return "<div>" + "".join(parts) + "</div>"
 
 
 def _settings_html(summary: Mapping[str, Any]) -> str:
@@ -578,6 +639,7 @@ def write_run_page(
         f"<p class='small'>{_e(d.get('name', ''))} · {_e(summary.get('output_dir', ''))}</p>"
         '<div class="grid">'
         f"<div><h2>Metrics</h2>{_metrics_html(summary)}</div>"
+        f"{_failures_html(summary)}"
         f"<div><h2>Seconds and peak RSS per stage</h2>{_stages_html(summary)}</div></div>"
         f"<details><summary>Settings: {_e(_settings_line(summary))}</summary>"
         f"{_settings_html(summary)}</details>"
