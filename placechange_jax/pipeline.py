@@ -274,6 +274,8 @@ class QueryStage(NamedTuple):
     max_drop_sweep: dict[str, dict[str, Any]] = {}
     # metrics at every ``experiment.weight_sweep`` value (the soft rule's nuisance weight)
     weight_sweep: dict[str, dict[str, Any]] = {}
+    # queries whose ``anomaly.geometry`` fit failed (the plain distance scored them); None: off
+    geometry_fallbacks: int | None = None
 
 
 def uses_nuisance(cfg: Config) -> bool:
@@ -469,7 +471,7 @@ def run_queries(
     weights = {f"{w:g}": metrics_at(weight=w)["metrics"]
                for w in track(e.weight_sweep, "queries at each weight")}  # fmt: skip
     return QueryStage(batch, scores.anomaly, scores.nuisance, rule.tn, result, sweep, shares,
-                      weights)  # fmt: skip
+                      weights, scores.geometry_fallbacks)  # fmt: skip
 
 
 def write_outputs(
@@ -520,6 +522,7 @@ def summarize(
         },
         "n_places": int(places.table.n_places),
         "frames_without_features": _frames_without_features(inputs.seq, feats.sift),
+        "geometry_fallbacks": stage.geometry_fallbacks,
         **stage.result["metrics"],
         "tn_sweep": stage.sweep,
         "max_drop_sweep": stage.max_drop_sweep,

@@ -173,6 +173,21 @@ def test_fallback_counted_and_logged(scene, caplog):
     assert len(lines) == 1 and "3 of 3 queries" in lines[0]
 
 
+def test_the_fallback_count_reaches_the_scores(scene, homography):
+    """ranking.score carries how many queries fell back (what a run's summary.json records as
+    ``geometry_fallbacks``); None when the geometry is off."""
+    from placechange_jax.ranking import Predictors, score
+    from placechange_jax.ranking.score import Scorer
+
+    memory, x, qkp, mask = scene
+    p = Predictors("l2", None, None, memory, None, None)
+    fitted = score(Scorer("memory", geometry="homography", radius=RADIUS), p, x, mask,
+                   np.zeros(3, int), kp=qkp)  # fmt: skip
+    assert fitted.geometry_fallbacks == homography.n_fallback
+    np.testing.assert_array_equal(np.asarray(fitted.anomaly), homography.scores)
+    assert score(Scorer("memory"), p, x, mask, np.zeros(3, int), kp=qkp).geometry_fallbacks is None
+
+
 @pytest.mark.slow  # ~50 s at load 9: the fundamental matrix's own compile
 def test_fundamental_places_static_rows(scene):
     memory, x, qkp, mask = scene
@@ -238,6 +253,7 @@ def test_a_geometry_run_and_its_bank_rank_the_same(tmp_path):
                      "anomaly.geometry_weight": 0.25})  # fmt: skip
     s = pipeline.run(cfg)
     assert s["settings"]["anomaly"]["geometry"] == "homography" and np.isfinite(s["mean_rank"])
+    assert 0 <= s["geometry_fallbacks"] <= s["n_queries"]  # counted, never dropped
     bank = B.load(tmp_path / "run" / "bank")
     assert B.scorer_entry(bank.manifest)["geometry_weight"] == 0.25
     assert bank.memory.keypoints is not None and bank.memory.frame is not None

@@ -25,7 +25,7 @@ from placechange_jax.predictors.scaling import scale_descriptors
 from placechange_jax.predictors.train import ClassifierBank
 from placechange_jax.ranking.head import OFF, Head, below_head, head_order, rest_scores
 from placechange_jax.ranking.rule import Rule, ranking_scores, survivors
-from placechange_jax.ranking.score import Scorer, anomaly_scores, score_queries
+from placechange_jax.ranking.score import Scorer, change_scores, score_queries
 
 __all__ = [
     "Head",
@@ -67,6 +67,8 @@ class Predictors(NamedTuple):
 class Scores(NamedTuple):
     anomaly: jax.Array  # (Q, F) change scores, higher = change
     nuisance: jax.Array | None  # (Q, F) nuisance scores, or None without a nuisance predictor
+    # queries whose ``anomaly.geometry`` fit failed (scored by the plain distance); None: off
+    geometry_fallbacks: int | None = None
 
 
 class Ranked(NamedTuple):
@@ -104,13 +106,13 @@ def score(
     scores; ``place`` (Q,) is each query's selected place, ``kp`` (Q, F, 2) the features'
     keypoints (what ``anomaly.geometry`` reads)."""
     p = predictors
-    anomaly = anomaly_scores(scorer, x, mask, place, family=p.family, bank=p.anomaly,
-                             memory=p.memory, scaling=p.scaling, source=p.source, kp=kp,
-                             shard=shard)  # fmt: skip
+    anomaly, fallbacks = change_scores(scorer, x, mask, place, family=p.family, bank=p.anomaly,
+                                       memory=p.memory, scaling=p.scaling, source=p.source,
+                                       kp=kp, shard=shard)  # fmt: skip
     nuisance = None
     if p.nuisance is not None:
         nuisance = score_queries(p.nuisance_family or p.family, p.nuisance, x, place, shard=shard)
-    return Scores(anomaly, nuisance)
+    return Scores(anomaly, nuisance, fallbacks)
 
 
 def survivor_ranks(score: np.ndarray, keep: np.ndarray) -> np.ndarray:

@@ -26,7 +26,7 @@ from placechange_jax.ranking.geometry import geometric_memory_scores
 from placechange_jax.ranking.rule import standardise
 from placechange_jax.runtime.shard import score_sharded
 
-__all__ = ["Scorer", "anomaly_scores", "fuse", "score_queries"]
+__all__ = ["Scorer", "anomaly_scores", "change_scores", "fuse", "score_queries"]
 
 log = logging.getLogger(__name__)
 
@@ -115,7 +115,7 @@ def check_k(scorer: Scorer, memory: PlaceMemory, place) -> None:
                     scorer.k, int((sizes < scorer.k).sum()), int(sizes.min()))  # fmt: skip
 
 
-def anomaly_scores(
+def change_scores(
     scorer: Scorer,
     x: jax.Array,
     mask,
@@ -128,8 +128,10 @@ def anomaly_scores(
     source=None,
     shard: bool = False,
     kp=None,
-) -> jax.Array:
-    """(Q, F) change scores of the queries' features under ``scorer`` (higher = change).
+) -> tuple[jax.Array, int | None]:
+    """(Q, F) change scores of the queries' features under ``scorer`` (higher = change), and
+    how many queries ``anomaly.geometry``'s fit failed for, which fall back to the plain distance
+    (None when the geometry is off).
 
     ``svm`` needs ``family`` and ``bank`` (the anomaly predictors), ``memory`` the place memory,
     ``fused`` both; ``scaling`` is the descriptor scaling of ``x`` (the memory is scaled alike),
@@ -138,7 +140,7 @@ def anomaly_scores(
     """
     if scorer.name not in SCORERS:
         raise ConfigError(f"anomaly.scorer={scorer.name!r}: expected {' | '.join(SCORERS)}")
-    learned = remembered = None
+    learned = remembered = fallbacks = None
     if scorer.uses_predictor:
         learned = score_queries(family, bank, x, place, shard=shard)
     if scorer.uses_memory:
@@ -149,13 +151,20 @@ def anomaly_scores(
             remembered = memory_scores(memory, x, mask, place, k=scorer.k, scope=scorer.scope,
                                        scaling=scaling, source=source, **extra)  # fmt: skip
         else:  # "seen here": the nearest row the query's fitted geometry places at the feature
-            remembered = geometric_memory_scores(
+            fitted = geometric_memory_scores(
                 memory, x, mask, kp, place, kind=scorer.geometry, radius=scorer.radius,
                 scaling=scaling, k=scorer.k, scope=scorer.scope, source=source,
                 normalise=scorer.normalise, weight=scorer.geometry_weight,
-            ).scores  # fmt: skip
+            )  # fmt: skip
+            remembered, fallbacks = fitted.scores, fitted.n_fallback
     if scorer.name == "svm":
-        return learned
+        return learned, fallbacks
     if scorer.name == "memory":
-        return jnp.asarray(remembered)
-    return fuse(learned, remembered, mask)
+        return jnp.asarray(remembered), fallbacks
+    return fuse(learned, remembered, mask), fallbacks
+
+
+def anomaly_scores(scorer: Scorer, x: jax.Array, mask, place, **kw: Any) -> jax.Array:
+    """(Q, F) change scores of the queries' features under ``scorer``: :func:`change_scores`
+    without the geometry's fallback count (the same keyword arguments)."""
+    return change_scores(scorer, x, mask, place, **kw)[0]
