@@ -184,6 +184,7 @@ def _queries(rng, q=3, f=5):
 
 def test_memory_bank_round_trip_keeps_frames_keypoints_and_novelty(tmp_path):
     from placechange_jax import bank as B
+    from placechange_jax.bank.info import info
     from placechange_jax.predictors.memory import PER_ROW, memory_scores
 
     bank = _memory_bank()
@@ -195,6 +196,10 @@ def test_memory_bank_round_trip_keeps_frames_keypoints_and_novelty(tmp_path):
     per_row = sum(getattr(bank.memory, f).nbytes for f in PER_ROW)
     assert back.memory.nbytes() == bank.memory.rows.nbytes + bank.memory.offsets.nbytes + per_row
     assert back.bytes_per_place()["memory"] == back.memory.nbytes() / 3  # what `info` reports
+    parts = info(tmp_path / "bank")["memory_bytes_per_place"]  # and split by part
+    assert parts["novelty"] == bank.memory.novelty.nbytes / 3 > 0
+    assert parts["rows"] == (bank.memory.rows.nbytes + bank.memory.offsets.nbytes) / 3
+    assert sum(parts.values()) == pytest.approx(back.bytes_per_place()["memory"])
     x, mask, sel = _queries(np.random.default_rng(8))
     for how in ("none", "lof"):
         np.testing.assert_array_equal(memory_scores(back.memory, x, mask, sel, normalise=how),
