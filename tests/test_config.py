@@ -113,6 +113,26 @@ def test_a_real_walk_turns_the_nuisance_stage_off_unless_asked(walk):
     assert _compose([]).nuisance.enabled  # the synthetic cities keep it
 
 
+def test_memory_soft_pins_issue_23s_default():
+    """``experiment=memory_soft`` is the default every later one is paired against: the plain
+    memory (every row, k 1, the selected place, no metric, no self-normalisation, no geometry),
+    the soft rule at weight 0.5 and the rule's own order, whatever today's defaults are."""
+    cfg = _compose(["experiment=memory_soft"])
+    a = cfg.anomaly
+    assert (a.scorer, a.coreset, a.k, a.scope, a.projection) == ("memory", 1.0, 1, "place", "none")
+    assert (a.normalise, a.geometry) == ("none", "none")
+    n = cfg.nuisance
+    assert (n.enabled, n.drop, n.weight, n.matcher, n.positives) == (
+        True,
+        "soft",
+        0.5,
+        "ratio",
+        "unmatched",
+    )
+    assert (cfg.head.size, cfg.head.rest_weight) == (0, 0.0)
+    assert (_compose([]).anomaly.normalise, _compose([]).head.size) != ("none", 0)  # not today's
+
+
 @pytest.mark.parametrize("walk", REAL_WALKS)
 def test_the_bank_app_still_takes_a_real_walk(walk):
     """``placechange-bank add dataset=folder ...`` composes (the walk's nuisance choice lands in
