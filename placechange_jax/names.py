@@ -10,6 +10,12 @@ from __future__ import annotations
 
 __all__ = ["CHOICES"]
 
+# the head of a query's ranking that per-kind recall and the nuisance share read, and their keys
+# in summary.json, the report and the page (evaluation.kinds measures them)
+TOP_K = 10
+KIND_RECALL = f"recall@{TOP_K}"
+NUISANCE_SHARE = f"top{TOP_K}_nuisance_share"
+
 DATASETS = ("synthetic", "folder", "malaga", "pcd")
 SIZES = ("tiny", "default", "malaga")  # the synthetic city's and PCD's sizes
 CAMERAS = ("left", "right")

@@ -460,7 +460,7 @@ def test_per_kind_recall_nuisance_share_and_chance_ap_pool_by_their_weights(tmp_
     assert (base["recall@10.moved"], base["n_boxes.moved"]) == (None, 0)
     assert (base["recall@10.added"], base["chance_ap"]) == (0.25, 0.05)
     assert (base["top10_nuisance_share"], base["n_nuisance_queries"]) == (None, 0)
-    assert compare.report_kinds([base, a]) == ["added", "moved", "removed"]
+    assert sweep.report_kinds([base, a]) == ["added", "moved", "removed"]
 
     assert report.main([str(tmp_path), "--html"]) == 0
     printed = capsys.readouterr().out
@@ -503,7 +503,7 @@ def test_an_older_summary_still_reports_with_empty_columns(tmp_path, capsys):
     assert old["n_boxes.added"] == 0 and new["recall@10.added"] == pytest.approx(1 / 3)
     # only old runs: no kind at all, and the rest of the report as it always was
     table = compare.build_report(compare.find_runs([tmp_path / "old"]), n_boot=50)
-    assert compare.report_kinds(table) == [] and table[0]["chance_ap"] is None
+    assert sweep.report_kinds(table) == [] and table[0]["chance_ap"] is None
     assert sweep.kind_table(table) == (["row", "top-10 on nuisances"], [["baseline", "—"]])
 
     assert report.main([str(tmp_path)]) == 0

@@ -30,13 +30,12 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from placechange_jax.errors import ReportError
-from placechange_jax.evaluation.kinds import TOP_K
+from placechange_jax.names import KIND_RECALL, NUISANCE_SHARE
+from placechange_jax.outputs.sweep import kind_key
 from placechange_jax.outputs.writers import QueriesCsvError, read_queries_csv
 
 __all__ = [
-    "KIND_RECALL",
     "LOWER_IS_BETTER",
-    "NUISANCE_SHARE",
     "N_BOOT",
     "SEED_KEYS",
     "Row",
@@ -48,10 +47,8 @@ __all__ = [
     "find_runs",
     "group_key",
     "keep_repeats_apart",
-    "kind_key",
     "pool_rows",
     "read_queries",
-    "report_kinds",
     "row_metrics",
     "summary_metrics",
     "wilcoxon_p",
@@ -60,8 +57,6 @@ __all__ = [
 SEED_KEYS = ("seed", "dataset.city_seed", "dataset.experience_seed")
 LOWER_IS_BETTER = {"rank": True, "ap": False, "auroc": False, "recall@1": False}
 N_BOOT = 10_000
-KIND_RECALL = f"recall@{TOP_K}"  # summary.json's per_kind figure (evaluation.kinds.kind_metrics)
-NUISANCE_SHARE = f"top{TOP_K}_nuisance_share"  # summary.json's key, and the report's
 
 
 class RunDir(NamedTuple):
@@ -408,17 +403,6 @@ def row_metrics(row: Row, n_boot: int = N_BOOT, seed: int = 0) -> dict:
         out[f"mean_{m}"] = float(v.mean()) if v.size else None
     out["pixel_f1"] = float(np.mean(row.pixel_f1)) if row.pixel_f1 else None
     return out
-
-
-def kind_key(kind: str, what: str = KIND_RECALL) -> str:
-    """The report's key of one kind of change's figure: ``recall@10.added``, ``n_boxes.added``."""
-    return f"{what}.{kind}"
-
-
-def report_kinds(table: Sequence[dict]) -> list[str]:
-    """The kinds of change that a report's rows have a recall for (:func:`kind_key`), sorted."""
-    prefix = kind_key("")
-    return sorted({k[len(prefix) :] for e in table for k in e if k.startswith(prefix)})
 
 
 def _weighted_mean(pairs) -> float | None:

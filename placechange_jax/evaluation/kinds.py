@@ -16,10 +16,9 @@ from typing import Any
 import numpy as np
 
 from placechange_jax.evaluation import metrics
+from placechange_jax.names import TOP_K
 
 __all__ = ["TOP_K", "kind_boxes", "kind_metrics", "on_nuisance"]
-
-TOP_K = 10  # the head of a query's ranking that per-kind recall and the nuisance share read
 
 
 def kind_boxes(seq: Any, frame: int) -> list[tuple[str, np.ndarray]]:

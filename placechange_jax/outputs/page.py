@@ -27,7 +27,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from placechange_jax.evaluation.kinds import TOP_K
+from placechange_jax.names import NUISANCE_SHARE, TOP_K
 from placechange_jax.outputs.figures import TRUTH, _read
 from placechange_jax.outputs.writers import head_text, rule_text, scorer_text
 from placechange_jax.ranking import Rule, survivor_order
@@ -402,7 +402,7 @@ def _failures_html(summary: Mapping[str, Any]) -> str:
     top-k on known nuisances (``evaluation.kinds.kind_metrics``); "" for a summary without them
     (one from before they were measured, or a dataset that states no kinds)."""
     per_kind = summary.get("per_kind") or {}
-    share_key = f"top{TOP_K}_nuisance_share"
+    share_key = NUISANCE_SHARE
     if not per_kind and share_key not in summary:
         return ""
     parts = [f"<h2>Where the top {TOP_K} lands</h2>"]

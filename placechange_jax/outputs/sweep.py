@@ -21,8 +21,7 @@ from typing import Any
 import numpy as np
 
 from placechange_jax.errors import ReportError
-from placechange_jax.evaluation.compare import NUISANCE_SHARE, kind_key, report_kinds
-from placechange_jax.evaluation.kinds import TOP_K
+from placechange_jax.names import KIND_RECALL, NUISANCE_SHARE, TOP_K
 
 __all__ = [
     "COLUMNS",
@@ -31,8 +30,10 @@ __all__ = [
     "SWEEP_PAGE",
     "default_out",
     "forest_figure",
+    "kind_key",
     "kind_table",
     "markdown",
+    "report_kinds",
     "write_html",
     "write_report",
 ]
@@ -72,6 +73,17 @@ def _cell(entry: dict, key: str) -> str:
     if isinstance(v, float):
         return f"{v:.3f}" if key.startswith(("recall", "mean_a", "chance", "pixel")) else f"{v:.2f}"
     return str(v)
+
+
+def kind_key(kind: str, what: str = KIND_RECALL) -> str:
+    """The report's key of one kind of change's figure: ``recall@10.added``, ``n_boxes.added``."""
+    return f"{what}.{kind}"
+
+
+def report_kinds(table: Sequence[dict]) -> list[str]:
+    """The kinds of change that a report's rows have a recall for (:func:`kind_key`), sorted."""
+    prefix = kind_key("")
+    return sorted({k[len(prefix) :] for e in table for k in e if k.startswith(prefix)})
 
 
 KIND_TITLE = f"Where the top {TOP_K} lands"  # the second table's title
