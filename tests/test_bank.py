@@ -326,3 +326,34 @@ def test_appending_memory_banks_keeps_each_rows_extras():
         )
     old = b._replace(memory=b.memory._replace(novelty=None, reach=None, gap=0, novelty_k=0))
     assert B.append(a, old).memory.novelty is None  # scores with normalise=none until rebuilt
+
+
+def test_the_track_carries_its_frames_and_the_selection_its_reference(tmp_path):
+    """The track stores each map pose's frame, which the pose prior hands on as the query's
+    reference frame (what the head's absence reads); a bank saved without it loads and selects
+    as before, with no reference (-1)."""
+    from placechange_jax import bank as B
+    from placechange_jax.ranking.select import pose_places
+
+    bank = _memory_bank()
+    bank = bank._replace(track=bank.track._replace(frame=np.arange(9, dtype=np.int64) + 100))
+    B.save(tmp_path / "with", bank, op="by hand")
+    back = B.load(tmp_path / "with")
+    np.testing.assert_array_equal(back.track.frame, bank.track.frame)
+    xy = bank.track.xy[[4, 7]] + 1e-3
+    sel = pose_places(back, xy, "frame")
+    assert sel.frame.tolist() == [104, 107] and sel.place.tolist() == [1, 2]
+    assert pose_places(back, xy, "keyframe").frame.tolist() == np.asarray(
+        bank.places.frames)[pose_places(back, xy, "keyframe").place, 1].tolist()  # fmt: skip
+    assert (pose_places(back, xy, "mean").frame == -1).all()
+    kept = B.remove(back, [0])  # the frames follow their poses
+    np.testing.assert_array_equal(kept.track.frame, bank.track.frame[3:])
+    assert B.append(kept, B.take(back, [0])).track.frame.tolist() == [
+        *range(103, 109),
+        100,
+        101,
+        102,
+    ]
+    B.save(tmp_path / "without", bank._replace(track=bank.track._replace(frame=None)), op="by hand")
+    old = B.load(tmp_path / "without")
+    assert old.track.frame is None and (pose_places(old, xy, "frame").frame == -1).all()

@@ -62,9 +62,14 @@ class Track(NamedTuple):
 
     xy: np.ndarray  # (N, 2) float64 position of every map frame
     place: np.ndarray  # (N,) int32 its place
+    # (N,) int64 its index in its source sequence (what the memory rows' frames count; the head's
+    # reference frame); None in a bank written before it was stored
+    frame: np.ndarray | None = None
 
     def nbytes(self) -> int:
-        return int(self.xy.nbytes + self.place.nbytes)
+        return int(
+            self.xy.nbytes + self.place.nbytes + (0 if self.frame is None else self.frame.nbytes)
+        )
 
 
 class Bank(NamedTuple):
@@ -196,7 +201,8 @@ def take(bank: Bank, ids) -> Bank:
     new_id[ids] = np.arange(len(ids))
     rows = np.flatnonzero(new_id[bank.track.place] >= 0)
     rows = rows[np.argsort(new_id[bank.track.place[rows]], kind="stable")]  # follow ``ids``
-    track = Track(bank.track.xy[rows], new_id[bank.track.place[rows]].astype(np.int32))
+    track = Track(bank.track.xy[rows], new_id[bank.track.place[rows]].astype(np.int32),
+                  None if bank.track.frame is None else bank.track.frame[rows])  # fmt: skip
     anomaly = None if bank.anomaly is None else take_places(bank.anomaly, ids)
     memory = None if bank.memory is None else bank.memory.take(ids)
     return Bank(anomaly, nb, places, track, bank.manifest, memory)
@@ -243,9 +249,11 @@ def append(bank: Bank, new: Bank) -> Bank:
     moved = new.places._replace(source=np.asarray(index, np.int32)[new.places.source])
     places = PlaceIndex(*(np.concatenate([a, b]) for a, b in zip(bank.places, moved, strict=True)))
     nb = None if bank.nuisance is None else concat_places(bank.nuisance, new.nuisance)
+    frames = (bank.track.frame, new.track.frame)
     track = Track(
         np.concatenate([bank.track.xy, new.track.xy]),
         np.concatenate([bank.track.place, new.track.place + bank.n_places]).astype(np.int32),
+        None if any(f is None for f in frames) else np.concatenate(frames),
     )
     manifest = {**bank.manifest, "sources": sources}
     anomaly = None if bank.anomaly is None else concat_places(bank.anomaly, new.anomaly)
@@ -358,6 +366,9 @@ def from_run(
             "prior": float(cfg.head.prior),
             "rest_weight": float(cfg.head.rest_weight),
             "rest_sigma": float(cfg.head.rest_sigma),
+            "absent_weight": float(cfg.head.absent_weight),
+            "absent_sigma": float(cfg.head.absent_sigma),
+            "absent_gate": float(cfg.head.absent_gate),
         },
         "anomaly": {
             "scorer": a.scorer,
@@ -377,7 +388,8 @@ def from_run(
         "config": dataclasses.asdict(cfg),
         "sources": [{"name": seq.name, "dataset": dataclasses.asdict(cfg.dataset)}],
     }
-    track = Track(np.asarray(seq.xy, np.float64)[map_frames], table.place.astype(np.int32))
+    track = Track(np.asarray(seq.xy, np.float64)[map_frames], table.place.astype(np.int32),
+                  np.asarray(map_frames, np.int64))  # fmt: skip
     return Bank(anomaly, nuisance, places, track, manifest, memory)
 
 

@@ -307,7 +307,7 @@ def save(root: str | Path, bank: Bank, *, op: str, parent: int | None = None) ->
         if bank.nuisance is not None:
             save_bank(tmp / "nuisance", bank.nuisance)
         np.savez(tmp / "places.npz", **bank.places._asdict(),
-                 **{f"track_{k}": v for k, v in bank.track._asdict().items()})  # fmt: skip
+                 **{f"track_{k}": v for k, v in bank.track._asdict().items() if v is not None})  # fmt: skip
         config = OmegaConf.to_yaml(OmegaConf.create(bank.manifest["config"]))
         (tmp / "config.yaml").write_text(config)
         history = {"op": op, "parent": parent,
@@ -366,7 +366,8 @@ def _load_version(path: Path) -> Bank:
         nuisance = load_bank(path / "nuisance", nuisance_family, dim)
     with _reading(path / "places.npz"), _npz(path / "places.npz") as z:
         places = PlaceIndex(**{k: z[k] for k in PlaceIndex._fields})
-        track = Track(**{k: z[f"track_{k}"] for k in Track._fields})
+        # a bank from before the track stored its frames has none (the head's absence is off)
+        track = Track(**{k: z[f"track_{k}"] for k in Track._fields if f"track_{k}" in z})
     bank = Bank(anomaly, nuisance, places, track, manifest, memory)
     with _reading(file):
         _check_loaded(path, bank)

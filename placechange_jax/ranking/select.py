@@ -27,6 +27,9 @@ class Selection(NamedTuple):
     place: np.ndarray  # (Q,) selected place
     how: str  # pose:<mode> | keyframe-nbnn
     distance: np.ndarray  # (Q,) metres (pose) or NBNN distance (keyframe) to the chosen place
+    # (Q,) int64 the reference map frame (the nearest map pose's, or the chosen keyframe) in its
+    # source sequence, what the head's absence reads; -1 where none (pose=mean, an older bank)
+    frame: np.ndarray | None = None
 
 
 @functools.partial(jax.jit, static_argnames=("q",))
@@ -86,14 +89,22 @@ def pose_places(bank: Any, xy: np.ndarray, mode: str = "frame", places: Any = No
     if mode == "frame":
         rows = np.flatnonzero(np.isin(bank.track.place, cand))
         ref_xy, ref_place = bank.track.xy[rows], bank.track.place[rows]
+        f = bank.track.frame
+        ref_frame = np.full(len(rows), -1, np.int64) if f is None else np.asarray(f)[rows]
     elif mode in ("mean", "keyframe"):
         pos = bank.places.mean_xy if mode == "mean" else bank.places.keyframe_xy
         ref_xy, ref_place = pos[cand], cand
+        ref_frame = (
+            np.asarray(bank.places.frames)[cand, 1]
+            if mode == "keyframe"
+            else np.full(len(cand), -1)
+        )
     else:
         raise ConfigError(f"pose={mode!r}: expected {' | '.join(POSE_MODES)}")
     d = np.linalg.norm(xy[:, None, :] - ref_xy[None, :, :], axis=-1)  # (Q, R)
     best = d.argmin(1)
-    return Selection(ref_place[best].astype(np.int64), f"pose:{mode}", d[np.arange(len(xy)), best])
+    return Selection(ref_place[best].astype(np.int64), f"pose:{mode}", d[np.arange(len(xy)), best],
+                     ref_frame[best].astype(np.int64))  # fmt: skip
 
 
 def keyframe_places(
@@ -120,5 +131,8 @@ def keyframe_places(
     ])  # fmt: skip  # (Q, K)
     best = dist.argmin(1)
     return Selection(
-        cand[best].astype(np.int64), "keyframe-nbnn", dist[np.arange(len(grids)), best]
+        cand[best].astype(np.int64),
+        "keyframe-nbnn",
+        dist[np.arange(len(grids)), best],
+        np.asarray(bank.places.frames)[cand[best], 1].astype(np.int64),
     )
