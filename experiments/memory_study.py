@@ -49,20 +49,30 @@ RULES = {
     "tn10": ["nuisance.drop=percent", "nuisance.tn=10"],
     "tn30": ["nuisance.drop=percent", "nuisance.tn=30"],
     "tn50": ["nuisance.drop=percent", "nuisance.tn=50"],
-    # the rows below are the rankings they measured when written: no blend past the head
+    # the rows below are the rankings they measured when written: no blend past the head, no
+    # absence in the head
     "nohead": ["head.size=0", "head.rest_weight=0"],  # the rule's own order (ranking/head.py)
     "off_nohead": ["nuisance=off", "head.size=0", "head.rest_weight=0"],  # a walk's, before
     # the fifth pass's candidate head: 20 survivors by the others' mean (docs/results.md)
-    "neighbours20": ["head.size=20", "head.form=neighbours", "head.rest_weight=0"],
+    "neighbours20": [
+        "head.size=20",
+        "head.form=neighbours",
+        "head.rest_weight=0",
+        "head.absent_weight=0",
+    ],
     "off_neighbours20": [
         "nuisance=off",
         "head.size=20",
         "head.form=neighbours",
         "head.rest_weight=0",
+        "head.absent_weight=0",
     ],
     # the default before the blend past the head (the seventh pass, docs/results.md)
-    "norest": ["head.rest_weight=0"],
-    "off_norest": ["nuisance=off", "head.rest_weight=0"],
+    "norest": ["head.rest_weight=0", "head.absent_weight=0"],
+    "off_norest": ["nuisance=off", "head.rest_weight=0", "head.absent_weight=0"],
+    # the default before the absence in the head (the ninth pass, docs/results.md)
+    "noabsent": ["head.absent_weight=0"],
+    "off_noabsent": ["nuisance=off", "head.absent_weight=0"],
 }
 SCORERS = {  # in the order they run: the cheapest and most telling first
     "memory": (["anomaly=memory"], list(RULES)),
@@ -100,6 +110,8 @@ SCORERS = {  # in the order they run: the cheapest and most telling first
                 "off_neighbours20",
                 "norest",
                 "off_norest",
+                "noabsent",
+                "off_noabsent",
             ],
         )
         for n, tag, extra in (
@@ -207,15 +219,18 @@ def study_city(city: int, extra: list[str], out: Path, only: set[str] | None) ->
         normalised = a.normalise != "none"  # a memory with its rows' self-novelty
         built = (a.coreset, a.projection, a.gap if normalised else None,
                  a.k if normalised else None,
-                 a.geometry != "none" or a.normalise in PLACED,  # rows' keypoints
+                 a.geometry != "none" or a.normalise in PLACED
+                 or Head.of_config(scfg.head).reads_absence,  # rows' keypoints
                  P.novelty_sample(a))  # fmt: skip
         if scorer.uses_memory and built not in memories:
             memories[built] = P.build_place_memory(scfg, inputs, feats, places)
         skey = (scorer, built)
         if skey not in scores:  # one scoring per scorer and memory; every rule re-orders it
             predictors = ranking.Predictors(scaling, family, svm, memories.get(built))
+            # the head's absence at the scorer's own head settings (the rules re-order with it)
             scores[skey] = ranking.score(scorer, predictors, batch.x, batch.mask, batch.place,
-                                         kp=batch.xy)  # fmt: skip
+                                         kp=batch.xy, head=Head.of_config(scfg.head),
+                                         ref=batch.refs)  # fmt: skip
         for rule_name in rules:
             rule = RULES[rule_name]  # a rule that turns the stage off needs no nuisance=on
             overrides = [*scorer_over, *([] if "nuisance=off" in rule else on), *rule]

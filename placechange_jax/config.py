@@ -257,6 +257,15 @@ class HeadConfig:
     # larger weights lose the mean rank. Chosen on validation (docs/results.md, "Issue 30")
     rest_weight: float = 0.25
     rest_sigma: float = 16.0
+    # inside the head, the order key gains absent_weight x what the query no longer shows of its
+    # reference map frame around each feature (ranking/absent.py: each reference row's distance to
+    # the query less its distance to the place's other frames, spread by a Gaussian of
+    # `absent_sigma` px, z-scored); a query whose reference frame's median absence is
+    # `absent_gate` or more (most of the frame not found at all) takes none. 0 = off. Chosen on
+    # validation (docs/results.md, "Ninth pass")
+    absent_weight: float = 1.0
+    absent_sigma: float = 32.0
+    absent_gate: float = 0.06
 
 
 @dataclass(frozen=True)
@@ -473,7 +482,8 @@ def validate(cfg: Config) -> Config:
     _validate_sweeps(cfg.experiment)
     _validate_compute(cfg.compute)
     h = cfg.head
-    check_head(h.size, h.sigma, h.form, h.prior, h.rest_weight, h.rest_sigma)
+    check_head(h.size, h.sigma, h.form, h.prior, h.rest_weight, h.rest_sigma, h.absent_weight,
+               h.absent_sigma, h.absent_gate)  # fmt: skip
     return cfg
 
 
@@ -490,8 +500,9 @@ def _validate_sweeps(e: ExperimentConfig) -> None:
 
 
 def check_head(
-    size: Any, sigma: Any, form: Any, prior: Any, rest_weight: Any, rest_sigma: Any
-) -> None:
+    size: Any, sigma: Any, form: Any, prior: Any, rest_weight: Any, rest_sigma: Any,
+    absent_weight: Any, absent_sigma: Any, absent_gate: Any,
+) -> None:  # fmt: skip
     """The head's settings, from a run's config or a bank's manifest (``ranking.Head.checked``):
     a ConfigError naming the first one out of range."""
     if isinstance(size, bool) or not isinstance(size, int) or size < 0:
@@ -507,6 +518,15 @@ def check_head(
         _fail(
             "head.rest_sigma", rest_sigma, "the neighbourhood's Gaussian in pixels, > 0 and finite"
         )
+    if not (math.isfinite(absent_weight) and absent_weight >= 0):
+        _fail(
+            "head.absent_weight", absent_weight, "the absence's weight in the head, >= 0 (0: off)"
+        )
+    if not (math.isfinite(absent_sigma) and absent_sigma > 0):
+        _fail("head.absent_sigma", absent_sigma, "the absence's Gaussian in pixels, > 0 and finite")
+    if math.isnan(absent_gate) or absent_gate <= 0:
+        _fail("head.absent_gate", absent_gate,
+              "the reference frame's median absence below which a query takes it, > 0 (inf: all)")  # fmt: skip
 
 
 def _validate_compute(m: ComputeConfig) -> None:

@@ -276,6 +276,8 @@ class QueryStage(NamedTuple):
     weight_sweep: dict[str, dict[str, Any]] = {}
     # queries whose ``anomaly.geometry`` fit failed (the plain distance scored them); None: off
     geometry_fallbacks: int | None = None
+    # queries whose head read what they no longer show of their reference frame; None: off
+    absent_queries: int | None = None
 
 
 def uses_nuisance(cfg: Config) -> bool:
@@ -416,7 +418,9 @@ def build_place_memory(cfg: Config, inputs: Inputs, feats: Features, places: Pla
         sift.descriptors, sift.offsets, places.of_frame, places.table.n_places,
         coreset=a.coreset, scaling=cfg.classifier.scaling, max_bytes=cfg.compute.max_bytes,
         # what the options read, only when they do: rows' keypoints (geometry), self-novelty
-        keypoints=sift.keypoints if a.geometry != "none" or a.normalise in PLACED else None,
+        # and the head's absence (what the query no longer shows of its reference frame)
+        keypoints=sift.keypoints if a.geometry != "none" or a.normalise in PLACED
+        or Head.of_config(cfg.head).reads_absence else None,
         gap=None if a.normalise == "none" else a.gap, k=a.k,
         full_novelty=cached_self_novelty(inputs.seq, sift, places, cfg) if novel else None,
         shard=use_sharding(cfg.compute.shard),
@@ -455,9 +459,10 @@ def run_queries(
                         cfg.classifier.scaling)  # fmt: skip
     predictors = ranking.Predictors(cfg.classifier.scaling, family, banks.anomaly, banks.memory,
                                     nuisance_family or family, banks.nuisance)  # fmt: skip
-    scores = ranking.score(Scorer.of(cfg.anomaly), predictors, batch.x, batch.mask, batch.place,
-                           kp=batch.xy, shard=use_sharding(cfg.compute.shard))  # fmt: skip
     rule, head = Rule.of_config(cfg.nuisance), Head.of_config(cfg.head)
+    scores = ranking.score(Scorer.of(cfg.anomaly), predictors, batch.x, batch.mask, batch.place,
+                           kp=batch.xy, shard=use_sharding(cfg.compute.shard), head=head,
+                           ref=batch.refs)  # fmt: skip
 
     def metrics_at(**change: float) -> dict[str, Any]:
         ranked = ranking.order(scores, rule._replace(**change), batch.mask, head, batch.xy)
@@ -471,7 +476,8 @@ def run_queries(
     weights = {f"{w:g}": metrics_at(weight=w)["metrics"]
                for w in track(e.weight_sweep, "queries at each weight")}  # fmt: skip
     return QueryStage(batch, scores.anomaly, scores.nuisance, rule.tn, result, sweep, shares,
-                      weights, scores.geometry_fallbacks)  # fmt: skip
+                      weights, scores.geometry_fallbacks,
+                      None if scores.absent is None else int(scores.absent.on.sum()))  # fmt: skip
 
 
 def write_outputs(
@@ -523,6 +529,7 @@ def summarize(
         "n_places": int(places.table.n_places),
         "frames_without_features": _frames_without_features(inputs.seq, feats.sift),
         "geometry_fallbacks": stage.geometry_fallbacks,
+        "absent_queries": stage.absent_queries,
         **stage.result["metrics"],
         "tn_sweep": stage.sweep,
         "max_drop_sweep": stage.max_drop_sweep,

@@ -69,6 +69,7 @@ def test_run_writes_summary_and_queries(tiny_summary, home):
     assert s["n_queries"] >= 1 and s["n_places"] >= 2
     assert s["frames_without_features"] == {"n": 0, "images": []}
     assert s["geometry_fallbacks"] is None  # anomaly.geometry is off by default
+    assert s["absent_queries"] is None  # the paper ranks without a head: nothing reads it
     assert 1 <= s["mean_rank"] and 0 <= s["recall@1"] <= s["recall@10"] <= s["recall@100"] <= 1
     assert s["extractor"]["sift"].startswith("opencv-sift") and s["extractor"]["lcf"]
     assert set(s["tn_sweep"]) == {"10", "50"}

@@ -47,9 +47,12 @@ def trained(tmp_path_factory):
                            "anomaly.scope": "neighbours", "anomaly.projection": "learned",
                            "anomaly.projection_steps": 50, "nuisance.drop": "soft",
                            "head.size": 10, "head.rest_weight": 0.25,
+                           # every query reads what it no longer shows of its reference frame
+                           "head.absent_weight": 1.0, "head.absent_gate": float("inf"),
                            "output_dir": str(home / "mrun")})  # fmt: skip
     mbanks = P.Banks(None, banks.nuisance, P.build_place_memory(mcfg, inputs, feats, places))
     mstage = P.run_queries(mcfg, family, inputs, feats, places, mbanks)
+    assert mstage.absent_queries == len(mstage.batch.frames)  # the gate open: every query
     P.write_outputs(mcfg, home / "mrun", inputs, places, mbanks, mstage)
     images = home / "images"  # the query images, copied out of the map
     images.mkdir()

@@ -7,7 +7,8 @@ kernel on the batch ``predictors.memory.memory_scores`` builds, the nuisance sco
 ordering with and without the head's re-ordering, the metrics) and the whole stage. With a
 normalised memory it also times what issue 30 adds: the rows' self-novelty at bank build
 (``anomaly.novelty_rows``; ``--full-novelty`` every row too) and the local map ``u(p)`` at query
-time. Printed beside them: the batch's shapes (padded and valid), the matmul floor of the valid
+time, and the head's absence (what a query no longer shows of its reference frame). Printed
+beside them: the batch's shapes (padded and valid), the matmul floor of the valid
 (feature, memory row) pairs and of the padded shape, at the float32 matmul rate measured in the
 same round, and the load average (the CPU is shared).
 ``--base`` also times another version's ``knn_distances`` (a path to its ``ops/memory.py``) on
@@ -55,6 +56,7 @@ def main() -> None:
     from placechange_jax.evaluation import evaluate_queries, query_batch
     from placechange_jax.predictors import memory as M
     from placechange_jax.ranking import Head, Rule, Scorer
+    from placechange_jax.ranking.absent import absence
     from placechange_jax.ranking.score import score_queries
     from placechange_jax.ranking.select import reference_places
     from placechange_jax.runtime.shard import use_sharding
@@ -105,8 +107,14 @@ def main() -> None:
                 local, batch.xy, batch.mask, idx, valid, a.sigma, a.normalise))  # fmt: skip
         preds = ranking.Predictors(cfg.classifier.scaling, family, banks.anomaly, banks.memory,
                                    family, banks.nuisance)  # fmt: skip
-        scores = tick("ranking.score (memory + nuisance)", lambda: ranking.score(
-            Scorer.of(a), preds, batch.x, batch.mask, batch.place, kp=batch.xy, shard=shard))  # fmt: skip
+        head = Head.of_config(cfg.head)
+        if head.reads_absence:  # the ninth pass's cost: what the head's absence adds
+            tick("the head's absence (ranking/absent.py)", lambda: absence(
+                banks.memory, batch.x, batch.mask, batch.xy, batch.place, batch.refs,
+                scaling=cfg.classifier.scaling, sigma=head.absent_sigma, gate=head.absent_gate).z)  # fmt: skip
+        scores = tick("ranking.score (memory + nuisance + the head's absence)", lambda: ranking.score(
+            Scorer.of(a), preds, batch.x, batch.mask, batch.place, kp=batch.xy, shard=shard,
+            head=head, ref=batch.refs))  # fmt: skip
         if banks.nuisance is not None:
             tick("  nuisance scores", lambda: score_queries(
                 family, banks.nuisance, batch.x, batch.place, shard=shard))  # fmt: skip

@@ -23,7 +23,7 @@ from placechange_jax import ranking
 from placechange_jax.config import compose_config
 from placechange_jax.evaluation import evaluate_queries, query_batch
 from placechange_jax.predictors.memory import memory_scores
-from placechange_jax.ranking import Rule, Scorer
+from placechange_jax.ranking import Head, Rule, Scorer
 from placechange_jax.ranking.select import reference_places
 
 
@@ -46,7 +46,8 @@ def scored_city_stages(city: int, extra: list[str]):
                     cfg.classifier.scaling)  # fmt: skip
     preds = ranking.Predictors(cfg.classifier.scaling, family, banks.anomaly, banks.memory,
                                family, banks.nuisance)  # fmt: skip
-    scores = ranking.score(Scorer.of(cfg.anomaly), preds, b.x, b.mask, b.place, kp=b.xy)
+    scores = ranking.score(Scorer.of(cfg.anomaly), preds, b.x, b.mask, b.place, kp=b.xy,
+                           head=Head.of_config(cfg.head), ref=b.refs)  # fmt: skip
     return cfg, inputs, feats, places, banks, b, scores
 
 

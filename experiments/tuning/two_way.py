@@ -13,7 +13,10 @@ the geometry-verified memory's RANSAC homographies), also as centre-surround (at
 score's own spread over the query); ``--gate T`` adds it only to the queries whose reference
 frame's median evidence lies below ``T``. Each form is then ranked the shipped way
 (``ranking.order`` with the run's head); ``past head`` keeps the shipped head and ranks the
-survivors after it by the form. Prints each set's median evidence per query and the metrics of
+survivors after it by the form; ``in head`` keeps the rest and re-orders only the shipped
+head by its score plus w · the evidence's z (what became the default's ``head.absent_weight``,
+ranking/absent.py: the eighth and ninth passes ran before it, so ``-- head.absent_weight=0``
+gives their base). Prints each set's median evidence per query and the metrics of
 ``rule_forms.report``, paired against the shipped default. About 1–2 min per city warm. Never
 run on the report sets.
 """
@@ -30,44 +33,21 @@ from experiments.tuning.rule_forms import evaluated, report
 from experiments.tuning.top1_failures import cities_and_overrides, scored_city_stages
 from placechange_jax import ranking
 from placechange_jax.ranking import Head, Rule, query_descriptors
+from placechange_jax.ranking.absent import nearest_distances, spread
 from placechange_jax.ranking.geometry import _fit_models
-from placechange_jax.ranking.head import below_head
+from placechange_jax.ranking.head import absent_order, below_head
 from placechange_jax.ranking.rule import survivors
 
 BASE = "default"
 SIGMAS, WEIGHTS, SURROUND = (32.0, 64.0), (0.5, 1.0), 128.0
+HEAD_WEIGHTS = (0.5, 1.0, 2.0)  # "in head": the evidence only re-orders the shipped head
 
 
-@jax.jit
-def _nearest(a, a_mask, b, b_mask):
-    """(Q, N) each valid row of ``a[i]``'s distance to its nearest valid row of ``b[i]`` (NaN:
-    an invalid row, or none in ``b[i]``)."""
-
-    def one(t):
-        a, am, b, bm = t
-        d = (a * a).sum(1)[:, None] + (b * b).sum(1)[None] - 2.0 * a @ b.T
-        d = jnp.where(bm[None], d, jnp.inf).min(1)
-        return jnp.where(am & jnp.isfinite(d), jnp.sqrt(jnp.maximum(d, 0.0)), jnp.nan)
-
-    return jax.lax.map(one, (a, a_mask, b, b_mask))
-
-
-@jax.jit
-def _spread(e, p, q, sigma):
-    """(Q, F) the Gaussian-weighted mean of the evidence ``e`` (Q, N; NaN: none) placed at ``p``
-    (Q, N, 2) around each query keypoint ``q`` (Q, F, 2), shrunk to the query's median by one
-    unit of weight (no map keypoint near: the median)."""
-
-    def one(t):
-        e, p, q = t
-        ok = jnp.isfinite(e) & jnp.isfinite(p).all(1)
-        e0, p0 = jnp.where(ok, e, 0.0), jnp.where(ok[:, None], p, 0.0)
-        prior = jnp.nanmedian(jnp.where(ok, e, jnp.nan))
-        d2 = ((q[:, None, :] - p0[None]) ** 2).sum(-1)
-        w = jnp.where(ok[None], jnp.exp(-d2 / (2.0 * sigma**2)), 0.0)
-        return ((w * e0[None]).sum(1) + prior) / (w.sum(1) + 1.0)
-
-    return jax.lax.map(one, (e, p, q))
+# the head's kernels (ranking/absent.py), one query after another
+_nearest = jax.jit(
+    lambda a, am, b, bm: jax.lax.map(lambda t: nearest_distances(*t), (a, am, b, bm))
+)
+_spread = jax.jit(lambda e, p, q, sigma: jax.lax.map(lambda t: spread(*t, sigma), (e, p, q)))
 
 
 def place_frames(refs, of_frame, n: int) -> np.ndarray:
@@ -159,6 +139,10 @@ def forms(s, rule: Rule, head: Head, mask, xy, e, p, gate) -> dict[str, np.ndarr
             out[f"{name} w{w:g}"] = ranked(a2)
             # the shipped head (its features, values and order), the rest from the evidence
             out[f"{name} w{w:g} past head"] = below_head(shipped, ranked(a2), keep, head.size)
+        if name in (f"s{g:g}" for g in SIGMAS):
+            for w in HEAD_WEIGHTS:
+                zg = np.where(gate[:, None], z, 0.0)
+                out[f"{name} w{w:g} in head"] = absent_order(shipped, zg, keep, head.size, w)
     return out
 
 

@@ -56,6 +56,7 @@ class QueryConfig:
     weight: float | None = None  # soft rule's nuisance weight override (default: the bank's)
     head: int | None = None  # survivors re-ordered by their support override (0: off)
     rest_weight: float | None = None  # the blend past the head override (0: off; the bank's)
+    absent_weight: float | None = None  # the head's absence override (0: off; the bank's)
     figures: bool = True
     progress: bool = True
     output_dir: str | None = None  # Hydra's runtime.output_dir
@@ -103,10 +104,11 @@ def position_array(positions: Any, n: int) -> np.ndarray | None:
 
 
 def score(
-    bank: B.Bank, feats, place: np.ndarray, rule: Rule, head: Head | None = None
+    bank: B.Bank, feats, place: np.ndarray, rule: Rule, head: Head | None = None, ref=None
 ) -> dict[str, np.ndarray]:
     """Every feature's scores and ranks under the bank's scorer, ``rule`` and ``head`` (None:
-    the bank's own re-ordering of each query's head) (``ranking.rank``).
+    the bank's own re-ordering of each query's head) (``ranking.rank``); ``ref`` (Q,) each
+    query's reference map frame, which the head's absence reads (None or −1: none).
 
     Returns (Q, F) arrays ``anomaly``, ``nuisance`` (NaN without a nuisance predictor),
     ``keep``, ``score`` (what the survivors are ranked by), ``rank`` (1-based among survivors,
@@ -116,8 +118,9 @@ def score(
     head = Head.of_manifest(bank.manifest.get("head")) if head is None else head
     x, padded = ranking.query_descriptors(feats, np.arange(feats.n_frames), predictors.scaling)
     scorer = Scorer.of(B.scorer_entry(bank.manifest))
+    ref = np.full(len(place), -1, np.int64) if ref is None else np.asarray(ref, np.int64)
     r = ranking.rank(scorer, rule, predictors, x, padded.mask, place, head=head,
-                     kp=padded.keypoints[..., :2])  # fmt: skip
+                     kp=padded.keypoints[..., :2], ref=ref)  # fmt: skip
     anomaly = np.asarray(r.anomaly)
     nuisance = np.full(anomaly.shape, np.nan, np.float32) if r.nuisance is None else r.nuisance
     return {"anomaly": anomaly, "nuisance": np.asarray(nuisance), "keep": r.keep,
@@ -182,7 +185,8 @@ def query(cfg: QueryConfig) -> dict[str, Any]:
         raise ConfigError(f"top_k={cfg.top_k}: must be >= 1")
     rule = Rule.of_manifest(bank.manifest["nuisance"], drop=cfg.drop, tn=cfg.tn,
                             max_drop=cfg.max_drop, weight=cfg.weight)  # fmt: skip
-    head = Head.of_manifest(bank.manifest.get("head"), size=cfg.head, rest_weight=cfg.rest_weight)
+    head = Head.of_manifest(bank.manifest.get("head"), size=cfg.head, rest_weight=cfg.rest_weight,
+                            absent_weight=cfg.absent_weight)  # fmt: skip
     feats, grids = extract(paths, sift_cfg, None if xy is not None else lcf_cfg, size,
                            cfg.progress)  # fmt: skip
     if xy is not None:
@@ -190,7 +194,7 @@ def query(cfg: QueryConfig) -> dict[str, Any]:
     else:
         normalized = bool(bank.manifest["config"]["upd"]["normalized"])
         sel = keyframe_places(bank, grids, normalized, cfg.places)
-    s = score(bank, feats, sel.place, rule, head)
+    s = score(bank, feats, sel.place, rule, head, sel.frame)
     out = Path(cfg.output_dir or "outputs/query").absolute()
     out.mkdir(parents=True, exist_ok=True)
     write_changes(out / "changes.csv", paths, sel, s)

@@ -7,23 +7,34 @@ The run (``pipeline.run_queries``), ``placechange-query``, ``experiments/memory_
 scoring). :mod:`.select` picks the place, :mod:`.score` holds the change scorers and the
 classifier banks' scoring, :mod:`.rule` the nuisance rules (read from the config or a bank's
 manifest), :mod:`.keep` their kernels, :mod:`.head` the re-ordering of each query's best
-survivors by their spatial support and the blend of the rest with their neighbourhood.
+survivors by their spatial support and the blend of the rest with their neighbourhood, and
+:mod:`.absent` what a query no longer shows of its reference map frame, which the head reads.
 """
 
 from __future__ import annotations
 
+import logging
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from placechange_jax.errors import ConfigError
 from placechange_jax.features import SiftFeatures, pad_frames
 from placechange_jax.predictors.families import ClassifierFamily
 from placechange_jax.predictors.memory import PlaceMemory
 from placechange_jax.predictors.scaling import scale_descriptors
 from placechange_jax.predictors.train import ClassifierBank
-from placechange_jax.ranking.head import OFF, Head, below_head, head_order, rest_scores
+from placechange_jax.ranking.absent import Absence, absence
+from placechange_jax.ranking.head import (
+    OFF,
+    Head,
+    absent_order,
+    below_head,
+    head_order,
+    rest_scores,
+)
 from placechange_jax.ranking.rule import Rule, ranking_scores, survivors
 from placechange_jax.ranking.score import Scorer, change_scores, score_queries
 
@@ -41,6 +52,8 @@ __all__ = [
     "survivor_order",
     "survivor_ranks",
 ]
+
+log = logging.getLogger(__name__)
 
 
 class Predictors(NamedTuple):
@@ -69,6 +82,8 @@ class Scores(NamedTuple):
     nuisance: jax.Array | None  # (Q, F) nuisance scores, or None without a nuisance predictor
     # queries whose ``anomaly.geometry`` fit failed (scored by the plain distance); None: off
     geometry_fallbacks: int | None = None
+    # what each query no longer shows of its reference frame (the head's absence); None: off
+    absent: Absence | None = None
 
 
 class Ranked(NamedTuple):
@@ -100,11 +115,22 @@ def survivor_order(score: np.ndarray, keep: np.ndarray) -> np.ndarray:
 
 
 def score(
-    scorer: Scorer, predictors: Predictors, x, mask, place, *, kp=None, shard: bool = False
+    scorer: Scorer,
+    predictors: Predictors,
+    x,
+    mask,
+    place,
+    *,
+    kp=None,
+    shard: bool = False,
+    head: Head = OFF,
+    ref=None,
 ) -> Scores:
     """The change scores of the queries' features and, with a nuisance bank, their nuisance
     scores; ``place`` (Q,) is each query's selected place, ``kp`` (Q, F, 2) the features'
-    keypoints (what ``anomaly.geometry`` reads)."""
+    keypoints (what ``anomaly.geometry`` and the head read). Where ``head`` reads what a query no
+    longer shows (``head.absent_weight``), ``ref`` (Q,) is each query's reference map frame (−1:
+    none) and the scores carry each query's :class:`.absent.Absence`."""
     p = predictors
     anomaly, fallbacks = change_scores(scorer, x, mask, place, family=p.family, bank=p.anomaly,
                                        memory=p.memory, scaling=p.scaling, source=p.source,
@@ -112,7 +138,25 @@ def score(
     nuisance = None
     if p.nuisance is not None:
         nuisance = score_queries(p.nuisance_family or p.family, p.nuisance, x, place, shard=shard)
-    return Scores(anomaly, nuisance, fallbacks)
+    return Scores(anomaly, nuisance, fallbacks, _absence(head, p.memory, x, mask, kp, place, ref,
+                                                         p.scaling))  # fmt: skip
+
+
+def _absence(head: Head, memory, x, mask, kp, place, ref, scaling: str) -> Absence | None:
+    if not head.reads_absence:
+        return None
+    if ref is None or kp is None:
+        raise ConfigError(
+            f"head.absent_weight={head.absent_weight:g} reads what each query no longer shows of "
+            f"its reference map frame, and the caller passed no reference frames or keypoints "
+            f"(ranking.score(..., kp=batch.xy, ref=batch.refs)); or set head.absent_weight=0"
+        )
+    if memory is None:  # the SVM scorer: no map rows to look back at
+        q = len(np.asarray(place))
+        log.info("head.absent_weight: the change scorer keeps no memory; no query takes it")
+        return Absence(np.zeros(np.shape(mask), np.float32), np.full(q, np.nan), np.zeros(q, bool))
+    return absence(memory, x, mask, kp, place, ref, scaling=scaling, sigma=head.absent_sigma,
+                   gate=head.absent_gate)  # fmt: skip
 
 
 def survivor_ranks(score: np.ndarray, keep: np.ndarray) -> np.ndarray:
@@ -134,6 +178,13 @@ def order(scores: Scores, rule: Rule, mask, head: Head = OFF, kp=None) -> Ranked
         blended = rest_scores(head, scores.anomaly, mask, kp)
         rest = np.asarray(ranking_scores(rule, blended, scores.nuisance, mask))
         ranked = below_head(ranked, rest, keep, head.size)
+    if head.reads_absence:
+        if scores.absent is None:
+            raise ConfigError(
+                f"head.absent_weight={head.absent_weight:g}: these scores carry no absence "
+                f"(ranking.score(..., head=head, ref=...)); or set head.absent_weight=0"
+            )
+        ranked = absent_order(ranked, scores.absent.z, keep, head.size, head.absent_weight)
     return Ranked(scores.anomaly, scores.nuisance, keep, ranked, survivor_ranks(ranked, keep))
 
 
@@ -148,9 +199,10 @@ def rank(
     head: Head = OFF,
     kp=None,
     shard: bool = False,
+    ref=None,
 ) -> Ranked:
     """The query-time method: score each query's features with its place's predictors, apply the
     nuisance rule, re-order each query's head, order the survivors (the run, ``placechange-query``
     and the studies call it)."""
-    scores = score(scorer, predictors, x, mask, place, kp=kp, shard=shard)
+    scores = score(scorer, predictors, x, mask, place, kp=kp, shard=shard, head=head, ref=ref)
     return order(scores, rule, mask, head, kp)

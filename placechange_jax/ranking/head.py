@@ -33,14 +33,16 @@ import numpy as np
 from placechange_jax.config import check_head
 from placechange_jax.errors import ConfigError
 
-__all__ = ["OFF", "Head", "below_head", "head_order", "rest_scores"]
+__all__ = ["OFF", "Head", "absent_order", "below_head", "head_order", "rest_scores"]
 
 
 class Head(NamedTuple):
     """The re-ordering of a run or a bank (``head.size`` survivors, ``head.sigma`` px,
-    ``head.form``, ``head.prior``; past the head ``head.rest_weight`` and ``head.rest_sigma``).
-    The defaults here are what a bank written before a setting existed used (no head; then the
-    ``mean`` form; no blend past the head); a run's defaults are ``HeadConfig``'s."""
+    ``head.form``, ``head.prior``; past the head ``head.rest_weight`` and ``head.rest_sigma``;
+    inside it what the query no longer shows, ``head.absent_weight``, ``head.absent_sigma``,
+    ``head.absent_gate``). The defaults here are what a bank written before a setting existed
+    used (no head; then the ``mean`` form; no blend past the head; no absence); a run's defaults
+    are ``HeadConfig``'s."""
 
     size: int = 0
     sigma: float = 32.0
@@ -48,11 +50,20 @@ class Head(NamedTuple):
     prior: float = 2.0
     rest_weight: float = 0.0
     rest_sigma: float = 16.0
+    absent_weight: float = 0.0
+    absent_sigma: float = 32.0
+    absent_gate: float = 0.06
+
+    @property
+    def reads_absence(self) -> bool:
+        """Whether the order reads what the query no longer shows (:mod:`.absent`)."""
+        return self.size > 0 and self.absent_weight > 0
 
     @classmethod
     def of_config(cls, h: Any) -> Head:
         return cls(int(h.size), float(h.sigma), str(h.form), float(h.prior),
-                   float(h.rest_weight), float(h.rest_sigma)).checked()  # fmt: skip
+                   float(h.rest_weight), float(h.rest_sigma), float(h.absent_weight),
+                   float(h.absent_sigma), float(h.absent_gate)).checked()  # fmt: skip
 
     @classmethod
     def of_manifest(cls, entry: dict | None, **overrides: Any) -> Head:
@@ -61,8 +72,9 @@ class Head(NamedTuple):
         read = {**cls._field_defaults, **(entry or {})}
         read |= {k: v for k, v in overrides.items() if v is not None}
         return cls(int(read["size"]), float(read["sigma"]), str(read["form"]),
-                   float(read["prior"]), float(read["rest_weight"]),
-                   float(read["rest_sigma"])).checked()  # fmt: skip
+                   float(read["prior"]), float(read["rest_weight"]), float(read["rest_sigma"]),
+                   float(read["absent_weight"]), float(read["absent_sigma"]),
+                   float(read["absent_gate"])).checked()  # fmt: skip
 
     def checked(self) -> Head:
         """``self``, or a ConfigError naming the setting that is out of range (the run's own
@@ -169,6 +181,28 @@ def rest_scores(head: Head, anomaly, mask, xy) -> np.ndarray:
     xy = _keypoints("head.rest_weight", head.rest_weight, xy)
     return np.asarray(_blended(jnp.asarray(anomaly), jnp.asarray(mask, bool), xy,
                                jnp.float32(head.rest_sigma), jnp.float32(head.rest_weight)))  # fmt: skip
+
+
+def absent_order(score, z, keep, size: int, weight: float) -> np.ndarray:
+    """(Q, F) ``score`` with each query's ``size`` best survivors (by ``score``, ties to the
+    lower index) re-ordered among themselves by ``score + weight · z`` (``z`` (Q, F): what the
+    query no longer shows of its reference frame around each feature, :mod:`.absent`), keeping
+    the head's values: the best value to the best key, and so on. Every other feature keeps its
+    score and rank."""
+    score, keep = np.asarray(score), np.asarray(keep, bool)
+    if size == 0 or weight == 0 or score.size == 0:
+        return score
+    size = min(int(size), score.shape[1])
+    head = np.argsort(-np.where(keep, score, -np.inf), axis=1, kind="stable")[:, :size]  # (Q, K)
+    in_head = np.arange(size)[None] < np.minimum(keep.sum(1), size)[:, None]  # (Q, K)
+    values = np.take_along_axis(score, head, 1)  # (Q, K) descending where in_head
+    key = np.where(in_head, values + weight * np.take_along_axis(np.asarray(z), head, 1), -np.inf)
+    perm = np.argsort(-key, axis=1, kind="stable")  # the head's slots in their new order
+    out = score.copy()
+    rows = np.broadcast_to(np.arange(score.shape[0])[:, None], head.shape)
+    moved = np.take_along_axis(head, perm, 1)
+    out[rows[in_head], moved[in_head]] = values[in_head]  # past the survivors: untouched
+    return out
 
 
 def below_head(score, rest, keep, size: int) -> np.ndarray:

@@ -1,0 +1,152 @@
+"""What the query no longer shows of its reference map frame (``head.absent_*``).
+
+A removed or moved object leaves map features that the revisit does not show, and the memory
+(which asks "has the place shown this query feature?") cannot see that. Here each memory row of
+the query's reference frame gets its *absence*: its distance to the nearest query feature less
+its distance to the nearest row of the place's ``FRAMES`` other frames nearest to it (a leaf no
+frame of the place sees twice is no news). The absences are spread over the query's features by
+a Gaussian (``head.absent_sigma`` px) around the rows' keypoints, in image coordinates (the
+revisit sees the place from about where the map did), shrunk to the frame's median absence by
+one unit of weight, and z-scored over the query. The head re-ordering adds ``absent_weight`` ×
+this z to its order (:func:`.head.absent_order`), so only the order inside the head can move.
+
+A query whose reference frame's median absence is ``head.absent_gate`` or more takes none: it
+does not find most of its frame at all (another side of the path, another season, light), and
+then the pattern is the scene's matchability, not the change (docs/results.md, "Ninth pass").
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from placechange_jax.errors import ConfigError
+from placechange_jax.predictors.memory import PlaceMemory
+from placechange_jax.predictors.scaling import scale_descriptors
+
+__all__ = ["FRAMES", "Absence", "absence", "nearest_distances", "place_neighbours", "spread"]
+
+FRAMES = 4  # the other frames of the place whose rows say what the place itself shows
+_MULTIPLE = 256  # padded row counts round up to this: few compiled shapes
+_CHUNK = 16  # queries per compiled call (bounds the padded rows held at once)
+
+
+class Absence(NamedTuple):
+    z: np.ndarray  # (Q, F) float32 the spread absence, z-scored over the query; 0 where off
+    level: np.ndarray  # (Q,) the reference frame's median absence (NaN: no row to measure)
+    on: np.ndarray  # (Q,) bool the queries that take it (level below the gate)
+
+
+def place_neighbours(frames: np.ndarray, ref: int, n: int = FRAMES) -> np.ndarray:
+    """The ``n`` frames of ``frames`` (a place's frame ids) nearest to ``ref`` by index, ``ref``
+    itself left out, ties to the lower index."""
+    f = np.unique(np.asarray(frames))
+    f = f[f != ref]
+    return f[np.argsort(np.abs(f - ref), kind="stable")][:n]
+
+
+def _round_up(n: int) -> int:
+    return max(_MULTIPLE, -(-n // _MULTIPLE) * _MULTIPLE)
+
+
+def nearest_distances(a, a_mask, b, b_mask):
+    """(R,) each valid row of ``a``'s distance to its nearest valid row of ``b`` (NaN: an
+    invalid row, or no valid row in ``b``), by the matmul expansion."""
+    d = (a * a).sum(1)[:, None] + (b * b).sum(1)[None] - 2.0 * a @ b.T
+    d = jnp.where(b_mask[None], d, jnp.inf).min(1)
+    return jnp.where(a_mask & jnp.isfinite(d), jnp.sqrt(jnp.maximum(d, 0.0)), jnp.nan)
+
+
+def spread(e, p, q, sigma):
+    """(F,) the Gaussian-weighted mean of the absences ``e`` (R,; NaN: none) placed at ``p``
+    (R, 2; NaN: nowhere in the query) around each query keypoint ``q`` (F, 2), shrunk to their
+    median by one unit of weight (a feature with no row near it gets the median)."""
+    ok = jnp.isfinite(e) & jnp.isfinite(p).all(1)
+    e0, p0 = jnp.where(ok, e, 0.0), jnp.where(ok[:, None], p, 0.0)
+    prior = jnp.nanmedian(jnp.where(ok, e, jnp.nan))
+    d2 = ((q[:, None, :] - p0[None]) ** 2).sum(-1)
+    w = jnp.where(ok[None], jnp.exp(-d2 / (2.0 * sigma * sigma)), 0.0)
+    return ((w * e0[None]).sum(1) + prior) / (w.sum(1) + 1.0)
+
+
+@jax.jit
+def _absences(xq, mq, kq, xr, mr, pr, xo, mo, sigma):
+    """One chunk of queries: each reference row's absence (Q, R), its median (Q,) and the spread
+    over the query's features (Q, F)."""
+
+    def one(t):
+        xq, mq, kq, xr, mr, pr, xo, mo = t
+        e = nearest_distances(xr, mr, xq, mq) - nearest_distances(xr, mr, xo, mo)
+        return jnp.nanmedian(e), spread(e, pr, kq, sigma)
+
+    return jax.lax.map(one, (xq, mq, kq, xr, mr, pr, xo, mo))
+
+
+def _rows(memory: PlaceMemory, place: int, ref: int) -> tuple[np.ndarray, np.ndarray]:
+    """The memory rows of ``place`` from frame ``ref`` and from its :func:`place_neighbours`."""
+    lo, hi = int(memory.offsets[place]), int(memory.offsets[place + 1])
+    frame = memory.frame[lo:hi]
+    own = np.isin(frame, place_neighbours(frame, ref))
+    return lo + np.flatnonzero(frame == ref), lo + np.flatnonzero(own)
+
+
+def _padded(memory: PlaceMemory, ids: list[np.ndarray], scaling: str, n: int):
+    x = np.zeros((len(ids), n, memory.rows.shape[1]), np.float32)
+    p = np.zeros((len(ids), n, 2), np.float32)
+    m = np.zeros((len(ids), n), bool)
+    for i, r in enumerate(ids):
+        x[i, : len(r)] = scale_descriptors(memory.rows[r], scaling)
+        p[i, : len(r)] = memory.keypoints[r, :2]
+        m[i, : len(r)] = True
+    return x, p, m
+
+
+def absence(
+    memory: PlaceMemory, x, mask, kp, place, ref, *, scaling: str, sigma: float, gate: float
+) -> Absence:
+    """Each query's absence map (the module docstring).
+
+    Args:
+      memory: the place memory; it must carry its rows' frames and keypoints.
+      x: (Q, F, D) the query features, scaled as ``scaling``; mask (Q, F) bool valid.
+      kp: (Q, F, 2+) the features' keypoints in pixels (x, y first).
+      place: (Q,) each query's selected place; ref (Q,) its reference map frame (−1: none; a
+        frame with no row in the place measures nothing).
+      sigma: the spread's Gaussian in pixels; gate: the reference frame's median absence below
+        which a query takes it.
+    """
+    if memory.frame is None or memory.keypoints is None:
+        raise ConfigError(
+            "head.absent_weight reads the memory rows' frames and keypoints, and this memory "
+            "carries none (a bank written without them); set head.absent_weight=0"
+        )
+    x, mask = np.asarray(x, np.float32), np.asarray(mask, bool)
+    kq = np.nan_to_num(np.asarray(kp, np.float32)[..., :2])
+    place, ref = np.asarray(place, np.int64), np.asarray(ref, np.int64)
+    q = len(place)
+    level = np.full(q, np.nan)
+    spread = np.zeros(mask.shape, np.float32)
+    for c in range(0, q, _CHUNK):
+        sl = slice(c, min(c + _CHUNK, q))
+        rows = [_rows(memory, int(p), int(r)) if r >= 0 else (np.zeros(0, int),) * 2
+                for p, r in zip(place[sl], ref[sl], strict=True)]  # fmt: skip
+        xr, pr, mr = _padded(
+            memory, [a for a, _ in rows], scaling, _round_up(max(len(a) for a, _ in rows))
+        )
+        xo, _, mo = _padded(
+            memory, [b for _, b in rows], scaling, _round_up(max(len(b) for _, b in rows))
+        )
+        lv, sp = _absences(jnp.asarray(x[sl]), jnp.asarray(mask[sl]), jnp.asarray(kq[sl]),
+                           xr, mr, pr, xo, mo, jnp.float32(sigma))  # fmt: skip
+        level[sl], spread[sl] = np.asarray(lv), np.asarray(sp)
+    on = level < gate  # NaN (nothing measured) is never below
+    s = np.where(mask, spread, np.nan)
+    with warnings.catch_warnings():  # a query without a valid feature: its z stays 0
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean, sd = np.nanmean(s, 1, keepdims=True), np.nanstd(s, 1, keepdims=True)
+    z = np.where(on[:, None] & mask, (spread - mean) / np.maximum(sd, 1e-6), 0.0)
+    return Absence(np.nan_to_num(z).astype(np.float32), level, on)
