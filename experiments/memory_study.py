@@ -50,7 +50,7 @@ RULES = {
     "tn30": ["nuisance.drop=percent", "nuisance.tn=30"],
     "tn50": ["nuisance.drop=percent", "nuisance.tn=50"],
     # the rows below are the rankings they measured when written: no blend past the head, no
-    # absence in the head
+    # absence in the head, a head of 10
     "nohead": ["head.size=0", "head.rest_weight=0"],  # the rule's own order (ranking/head.py)
     "off_nohead": ["nuisance=off", "head.size=0", "head.rest_weight=0"],  # a walk's, before
     # the fifth pass's candidate head: 20 survivors by the others' mean (docs/results.md)
@@ -68,11 +68,16 @@ RULES = {
         "head.absent_weight=0",
     ],
     # the default before the blend past the head (the seventh pass, docs/results.md)
-    "norest": ["head.rest_weight=0", "head.absent_weight=0"],
-    "off_norest": ["nuisance=off", "head.rest_weight=0", "head.absent_weight=0"],
-    # the default before the absence in the head (the ninth pass, docs/results.md)
-    "noabsent": ["head.absent_weight=0"],
-    "off_noabsent": ["nuisance=off", "head.absent_weight=0"],
+    "norest": ["head.size=10", "head.rest_weight=0", "head.absent_weight=0"],
+    "off_norest": ["nuisance=off", "head.size=10", "head.rest_weight=0", "head.absent_weight=0"],
+    # the default before the ninth pass (docs/results.md): a head of 10, no absence in it
+    "noabsent": ["head.size=10", "head.absent_weight=0"],
+    "off_noabsent": ["nuisance=off", "head.size=10", "head.absent_weight=0"],
+    # the ninth pass's other candidates: the absence in a head of 10, a head of 20 without it
+    "head10": ["head.size=10"],
+    "off_head10": ["nuisance=off", "head.size=10"],
+    "head20_noabsent": ["head.absent_weight=0"],
+    "off_head20_noabsent": ["nuisance=off", "head.absent_weight=0"],
 }
 SCORERS = {  # in the order they run: the cheapest and most telling first
     "memory": (["anomaly=memory"], list(RULES)),
@@ -112,6 +117,10 @@ SCORERS = {  # in the order they run: the cheapest and most telling first
                 "off_norest",
                 "noabsent",
                 "off_noabsent",
+                "head10",
+                "off_head10",
+                "head20_noabsent",
+                "off_head20_noabsent",
             ],
         )
         for n, tag, extra in (

@@ -245,8 +245,9 @@ class HeadConfig:
     # (ranking/head.py); 0 = off. form: mean = itself included | neighbours = of the others, itself
     # left out, shrunk to the query's median survivor score by `prior` pseudo-counts (a lone
     # feature gets the median; at size 20 it raises AP and recall@10 but doubles the top-10's
-    # share on foliage). Chosen on validation (docs/results.md, "Issue 30")
-    size: int = 10
+    # share on foliage). Chosen on validation (docs/results.md, "Issue 30"): 10 alone, 20 with
+    # the absence below (the ninth pass; 20 without it loses the cities' recall@1)
+    size: int = 20
     sigma: float = 32.0
     form: str = "mean"
     prior: float = 2.0
