@@ -68,9 +68,11 @@ def spread(e, p, q, sigma):
     ok = jnp.isfinite(e) & jnp.isfinite(p).all(1)
     e0, p0 = jnp.where(ok, e, 0.0), jnp.where(ok[:, None], p, 0.0)
     prior = jnp.nanmedian(jnp.where(ok, e, jnp.nan))
-    d2 = ((q[:, None, :] - p0[None]) ** 2).sum(-1)
-    w = jnp.where(ok[None], jnp.exp(-d2 / (2.0 * sigma * sigma)), 0.0)
-    return ((w * e0[None]).sum(1) + prior) / (w.sum(1) + 1.0)
+    c = q.mean(0)  # centred: less cancellation in the expansion below
+    qc, pc = q - c, p0 - c
+    d2 = (qc * qc).sum(1)[:, None] + (pc * pc).sum(1)[None] - 2.0 * qc @ pc.T  # (F, R)
+    w = jnp.where(ok[None], jnp.exp(-jnp.maximum(d2, 0.0) / (2.0 * sigma * sigma)), 0.0)
+    return (w @ e0 + prior) / (w.sum(1) + 1.0)
 
 
 @jax.jit
@@ -105,6 +107,11 @@ def _padded(memory: PlaceMemory, ids: list[np.ndarray], scaling: str, n: int):
     return x, p, m
 
 
+def _chunk(a: np.ndarray, start: int, n: int) -> np.ndarray:
+    """``a[start : start + n]`` padded with zeros to ``_CHUNK`` rows (the compiled shape)."""
+    return np.pad(a[start : start + n], [(0, _CHUNK - n)] + [(0, 0)] * (a.ndim - 1))
+
+
 def absence(
     memory: PlaceMemory, x, mask, kp, place, ref, *, scaling: str, sigma: float, gate: float
 ) -> Absence:
@@ -130,19 +137,19 @@ def absence(
     q = len(place)
     level = np.full(q, np.nan)
     spread = np.zeros(mask.shape, np.float32)
+    rows = [_rows(memory, int(p), int(r)) if r >= 0 else (np.zeros(0, int),) * 2
+            for p, r in zip(place, ref, strict=True)]  # fmt: skip
+    # the batch's largest frame and neighbourhood: every chunk one shape, one compile
+    n_ref = _round_up(max((len(a) for a, _ in rows), default=0))
+    n_own = _round_up(max((len(b) for _, b in rows), default=0))
     for c in range(0, q, _CHUNK):
-        sl = slice(c, min(c + _CHUNK, q))
-        rows = [_rows(memory, int(p), int(r)) if r >= 0 else (np.zeros(0, int),) * 2
-                for p, r in zip(place[sl], ref[sl], strict=True)]  # fmt: skip
-        xr, pr, mr = _padded(
-            memory, [a for a, _ in rows], scaling, _round_up(max(len(a) for a, _ in rows))
-        )
-        xo, _, mo = _padded(
-            memory, [b for _, b in rows], scaling, _round_up(max(len(b) for _, b in rows))
-        )
-        lv, sp = _absences(jnp.asarray(x[sl]), jnp.asarray(mask[sl]), jnp.asarray(kq[sl]),
-                           xr, mr, pr, xo, mo, jnp.float32(sigma))  # fmt: skip
-        level[sl], spread[sl] = np.asarray(lv), np.asarray(sp)
+        n = min(_CHUNK, q - c)
+        part = rows[c : c + n] + [(np.zeros(0, int),) * 2] * (_CHUNK - n)  # the last: padded
+        xr, pr, mr = _padded(memory, [a for a, _ in part], scaling, n_ref)
+        xo, _, mo = _padded(memory, [b for _, b in part], scaling, n_own)
+        xq, mq, kc = (_chunk(a, c, n) for a in (x, mask, kq))
+        lv, sp = _absences(xq, mq, kc, xr, mr, pr, xo, mo, jnp.float32(sigma))
+        level[c : c + n], spread[c : c + n] = np.asarray(lv)[:n], np.asarray(sp)[:n]
     on = level < gate  # NaN (nothing measured) is never below
     s = np.where(mask, spread, np.nan)
     with warnings.catch_warnings():  # a query without a valid feature: its z stays 0
