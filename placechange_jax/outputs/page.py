@@ -27,7 +27,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from placechange_jax.names import NUISANCE_SHARE, TOP_K
+from placechange_jax.names import KIND_RECALL, NUISANCE_SHARE, TOP_K
 from placechange_jax.outputs.figures import TRUTH, _read
 from placechange_jax.outputs.writers import head_text, rule_text, scorer_text
 from placechange_jax.ranking import Rule, survivor_order
@@ -402,8 +402,7 @@ def _failures_html(summary: Mapping[str, Any]) -> str:
     top-k on known nuisances (``evaluation.kinds.kind_metrics``); "" for a summary without them
     (one from before they were measured, or a dataset that states no kinds)."""
     per_kind = summary.get("per_kind") or {}
-    share_key = NUISANCE_SHARE
-    if not per_kind and share_key not in summary:
+    if not per_kind and NUISANCE_SHARE not in summary:
         return ""
     parts = [f"<h2>Where the top {TOP_K} lands</h2>"]
     if per_kind:
@@ -411,7 +410,7 @@ def _failures_html(summary: Mapping[str, Any]) -> str:
         rows = "".join(
             f"<tr><td>{_e(kind)}{what.get(kind, '')}</td>"
             f"<td class='num'>{_num(m.get('n_boxes'))}</td>"
-            f"<td class='num'>{_num(m.get(f'recall@{TOP_K}'))}</td></tr>"
+            f"<td class='num'>{_num(m.get(KIND_RECALL))}</td></tr>"
             for kind, m in per_kind.items()
         )
         parts.append(
@@ -420,8 +419,8 @@ def _failures_html(summary: Mapping[str, Any]) -> str:
             f"<p class='small'>recall@{TOP_K}: the share of the kind's boxes with one of its "
             f"query's top {TOP_K} surviving features inside (higher is better).</p>"
         )
-    if share_key in summary:
-        share, n = summary[share_key], summary.get("n_nuisance_queries")
+    if NUISANCE_SHARE in summary:
+        share, n = summary[NUISANCE_SHARE], summary.get("n_nuisance_queries")
         if _num(share) == "—":
             text = "— no known nuisances: no query's frame marks any"
         else:
