@@ -201,3 +201,12 @@ def test_settings_are_checked():
             validate(compose_config([bad]))
     assert Head.of_manifest({"size": 10}).absent_weight == 0  # a bank from before: off
     assert not Head(0, absent_weight=1.0).reads_absence  # no head, nothing to re-order
+
+
+def test_the_settings_line_names_the_absence_where_it_is_read():
+    from placechange_jax.outputs.writers import head_text
+
+    on = {"head": {"size": 20, "sigma": 32.0, "absent_weight": 1.0, "absent_sigma": 32.0,
+                   "absent_gate": 0.06}}  # fmt: skip
+    assert "no longer shows (1 at 32 px, gate 0.06)" in head_text(on)
+    assert "no longer shows" not in head_text({"head": {"size": 10, "sigma": 32.0}})  # before

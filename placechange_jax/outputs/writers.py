@@ -145,13 +145,16 @@ def nuisance_rule(s: Mapping) -> str:
 
 
 def head_text(settings: Mapping) -> str:
-    """How each query's head was re-ordered and the rest blended (``off`` for a summary written
-    before either existed)."""
+    """How each query's head was re-ordered (by support, and by the absence where it reads it)
+    and the rest blended (``off`` for a summary written before either existed)."""
     h = settings.get("head") or {}
     parts = []
     if h.get("size"):
         others = "the others' mean, " if h.get("form") == "neighbours" else ""
         parts.append(f"the best {h['size']} by their support ({others}{h.get('sigma', 32.0):g} px)")
+        if h.get("absent_weight"):
+            parts[-1] += (f" and what the query no longer shows ({h['absent_weight']:g} at "
+                          f"{h.get('absent_sigma', 32.0):g} px, gate {h.get('absent_gate', 0.06):g})")  # fmt: skip
     if h.get("rest_weight"):
         parts.append(f"the rest blended with their neighbours ({h['rest_weight']:g} at "
                      f"{h.get('rest_sigma', 16.0):g} px)")  # fmt: skip
