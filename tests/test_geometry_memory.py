@@ -262,10 +262,11 @@ def test_a_geometry_run_and_its_bank_rank_the_same(tmp_path):
     seq, _ = load_dataset(cfg.dataset, cfg.paths)
     feats = extract_sift(seq, cfg.features, cfg.paths.cache_dir)
     sub = sift_from_frames([feats.frame(int(r["frame"])) for r in rows], feats.extractor)
-    out = score(bank, sub, np.array([int(r["place"]) for r in rows]), Rule.of_config(cfg.nuisance))
+    refs = np.array([int(r["reference"]) for r in rows])  # what the head's absence reads
+    out = score(bank, sub, np.array([int(r["place"]) for r in rows]), Rule.of_config(cfg.nuisance),
+                ref=refs)  # fmt: skip
     # the run's rank of each query (its first hit among the ranked features), from the bank's
-    queries = Queries(np.array([int(r["frame"]) for r in rows]),
-                      np.array([int(r["reference"]) for r in rows]), np.zeros(len(rows)))  # fmt: skip
+    queries = Queries(np.array([int(r["frame"]) for r in rows]), refs, np.zeros(len(rows)))
     batch = query_batch(seq, feats, queries, np.array([int(r["place"]) for r in rows]), "l2")
     ranked = Ranked(out["anomaly"], out["nuisance"], out["keep"], out["score"], out["rank"])
     got = evaluate_queries(batch, ranked)["rank"]
