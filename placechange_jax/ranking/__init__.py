@@ -35,6 +35,7 @@ from placechange_jax.ranking.head import (
     head_order,
     rest_scores,
 )
+from placechange_jax.ranking.keep import survivor_order
 from placechange_jax.ranking.rule import Rule, ranking_scores, survivors
 from placechange_jax.ranking.score import Scorer, change_scores, score_queries
 
@@ -104,14 +105,6 @@ def query_descriptors(sift: SiftFeatures, frames: np.ndarray, scaling: str):
     padded = pad_frames(sift, frames, multiple=128)
     # padded slots hold 0, and every scaling keeps a zero row zero
     return jnp.asarray(scale_descriptors(padded.descriptors, scaling)), padded
-
-
-def survivor_order(score: np.ndarray, keep: np.ndarray) -> np.ndarray:
-    """Feature indices along the last axis, survivors first, best score first.
-
-    Ties keep the lower feature index first (a stable sort), as the rank metric orders them.
-    """
-    return np.argsort(-np.where(keep, score, -np.inf), axis=-1, kind="stable")
 
 
 def score(

@@ -32,6 +32,7 @@ import numpy as np
 
 from placechange_jax.config import check_head
 from placechange_jax.errors import ConfigError
+from placechange_jax.ranking.keep import survivor_order
 
 __all__ = ["OFF", "Head", "absent_order", "below_head", "head_order", "rest_scores"]
 
@@ -183,6 +184,15 @@ def rest_scores(head: Head, anomaly, mask, xy) -> np.ndarray:
                                jnp.float32(head.rest_sigma), jnp.float32(head.rest_weight)))  # fmt: skip
 
 
+def _head_of(score, keep, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each query's head: its ``size`` best survivors by ``score`` (:func:`.keep.survivor_order`,
+    ties to the lower index) as (Q, K) feature indices, and (Q, K) bool which of those slots hold
+    a survivor (a query with fewer survivors than K)."""
+    size = min(int(size), score.shape[1])
+    head = survivor_order(score, keep)[:, :size]
+    return head, np.arange(size)[None] < np.minimum(keep.sum(1), size)[:, None]
+
+
 def absent_order(score, z, keep, size: int, weight: float) -> np.ndarray:
     """(Q, F) ``score`` with each query's ``size`` best survivors (by ``score``, ties to the
     lower index) re-ordered among themselves by ``score + weight · z`` (``z`` (Q, F): what the
@@ -192,15 +202,12 @@ def absent_order(score, z, keep, size: int, weight: float) -> np.ndarray:
     score, keep = np.asarray(score), np.asarray(keep, bool)
     if size == 0 or weight == 0 or score.size == 0:
         return score
-    size = min(int(size), score.shape[1])
-    head = np.argsort(-np.where(keep, score, -np.inf), axis=1, kind="stable")[:, :size]  # (Q, K)
-    in_head = np.arange(size)[None] < np.minimum(keep.sum(1), size)[:, None]  # (Q, K)
+    head, in_head = _head_of(score, keep, size)
     values = np.take_along_axis(score, head, 1)  # (Q, K) descending where in_head
     key = np.where(in_head, values + weight * np.take_along_axis(np.asarray(z), head, 1), -np.inf)
-    perm = np.argsort(-key, axis=1, kind="stable")  # the head's slots in their new order
-    out = score.copy()
+    moved = np.take_along_axis(head, np.argsort(-key, axis=1, kind="stable"), 1)  # new order
     rows = np.broadcast_to(np.arange(score.shape[0])[:, None], head.shape)
-    moved = np.take_along_axis(head, perm, 1)
+    out = score.copy()
     out[rows[in_head], moved[in_head]] = values[in_head]  # past the survivors: untouched
     return out
 
@@ -211,10 +218,10 @@ def below_head(score, rest, keep, size: int) -> np.ndarray:
     1 below the head's lowest value: the head first in its own order, the others after it in
     ``rest``'s. Non-survivors keep ``score``."""
     score, rest, keep = np.asarray(score), np.asarray(rest, score.dtype), np.asarray(keep, bool)
-    order = np.argsort(-np.where(keep, score, -np.inf), axis=1, kind="stable")
-    n_head = np.minimum(keep.sum(1), size)  # (Q,)
     head = np.zeros(keep.shape, bool)
-    np.put_along_axis(head, order, np.arange(keep.shape[1])[None] < n_head[:, None], axis=1)
+    if size > 0 and score.size:
+        idx, in_head = _head_of(score, keep, size)
+        np.put_along_axis(head, idx, in_head, axis=1)
     others = keep & ~head
     top = np.max(np.where(others, rest, -np.inf), axis=1, keepdims=True)  # (Q, 1)
     floor = np.min(np.where(head, score, np.inf), axis=1, keepdims=True)

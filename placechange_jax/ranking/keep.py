@@ -16,7 +16,7 @@ import numpy as np
 
 from placechange_jax.errors import ConfigError
 
-__all__ = ["n_drop", "nuisance_keep", "nuisance_keep_decision"]
+__all__ = ["n_drop", "nuisance_keep", "nuisance_keep_decision", "survivor_order"]
 
 
 def _keep_one(scores, valid, tn):
@@ -126,3 +126,11 @@ def nuisance_keep_decision(scores, mask, max_drop: float = 1.0) -> jax.Array:
 def n_drop(n: int, tn: float) -> int:
     """Host-side ``ceil(tn/100 * n)`` as :func:`nuisance_keep` computes it (for reports)."""
     return int(math.ceil(tn * n / 100.0))
+
+
+def survivor_order(score: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """Feature indices along the last axis, survivors first, best score first.
+
+    Ties keep the lower feature index first (a stable sort), as the rank metric orders them.
+    """
+    return np.argsort(-np.where(keep, score, -np.inf), axis=-1, kind="stable")
