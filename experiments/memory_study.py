@@ -30,7 +30,6 @@ from placechange_jax import pipeline as P
 from placechange_jax import ranking
 from placechange_jax.config import Config, compose_config, register_configs
 from placechange_jax.evaluation import evaluate_queries, query_batch
-from placechange_jax.names import PLACED
 from placechange_jax.outputs.writers import write_queries_csv
 from placechange_jax.ranking import Head, Rule, Scorer
 from placechange_jax.ranking.select import reference_places
@@ -228,8 +227,7 @@ def study_city(city: int, extra: list[str], out: Path, only: set[str] | None) ->
         normalised = a.normalise != "none"  # a memory with its rows' self-novelty
         built = (a.coreset, a.projection, a.gap if normalised else None,
                  a.k if normalised else None,
-                 a.geometry != "none" or a.normalise in PLACED
-                 or Head.of_config(scfg.head).reads_absence,  # rows' keypoints
+                 P.memory_keypoints(scfg),  # rows' keypoints
                  P.novelty_sample(a))  # fmt: skip
         if scorer.uses_memory and built not in memories:
             memories[built] = P.build_place_memory(scfg, inputs, feats, places)

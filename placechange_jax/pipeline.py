@@ -405,6 +405,13 @@ def train_anomaly_bank(
     return train_sets(family, apool, asets, ccfg, key, "anomaly", shard, cfg.compute.max_bytes)
 
 
+def memory_keypoints(cfg: Config) -> bool:
+    """Whether the place memory keeps its rows' keypoints: the geometry, the local self-novelty
+    and the head's absence read where each row stands."""
+    a = cfg.anomaly
+    return a.geometry != "none" or a.normalise in PLACED or Head.of_config(cfg.head).reads_absence
+
+
 def build_place_memory(cfg: Config, inputs: Inputs, feats: Features, places: Places) -> PlaceMemory:
     """Memory stage: every place's own features, or their k-centre coreset (``anomaly.coreset``),
     with each row's self-novelty (``anomaly.normalise``), keypoint (``anomaly.geometry``) and
@@ -417,10 +424,8 @@ def build_place_memory(cfg: Config, inputs: Inputs, feats: Features, places: Pla
     memory = build_memory(
         sift.descriptors, sift.offsets, places.of_frame, places.table.n_places,
         coreset=a.coreset, scaling=cfg.classifier.scaling, max_bytes=cfg.compute.max_bytes,
-        # what the options read, only when they do: rows' keypoints (geometry), self-novelty
-        # and the head's absence (what the query no longer shows of its reference frame)
-        keypoints=sift.keypoints if a.geometry != "none" or a.normalise in PLACED
-        or Head.of_config(cfg.head).reads_absence else None,
+        # what the options read, only when they do: rows' keypoints, self-novelty
+        keypoints=sift.keypoints if memory_keypoints(cfg) else None,
         gap=None if a.normalise == "none" else a.gap, k=a.k,
         full_novelty=cached_self_novelty(inputs.seq, sift, places, cfg) if novel else None,
         shard=use_sharding(cfg.compute.shard),

@@ -182,6 +182,10 @@ def test_the_ranking_path_reads_it_and_says_when_it_cannot():
     )
     top = plain.rank[0] <= 10
     assert (ranked.rank[0][top] <= 10).all() and (ranked.rank[0][~top] == plain.rank[0][~top]).all()
+    # the order is the blend's, re-ordered in the head by this query's own absence
+    want = absent_order(plain.score, scores.absent.z, plain.keep, 10, 1.0)
+    np.testing.assert_array_equal(ranked.score, want)
+    assert (ranked.rank[0] != plain.rank[0]).any()  # here it moves the head
     with pytest.raises(ConfigError, match="head.absent_weight=1"):
         score(Scorer("memory"), p, x, mask, np.array([0]), kp=kp, head=head)  # no reference
     with pytest.raises(ConfigError, match="carry no absence"):

@@ -136,7 +136,7 @@ def absence(
     place, ref = np.asarray(place, np.int64), np.asarray(ref, np.int64)
     q = len(place)
     level = np.full(q, np.nan)
-    spread = np.zeros(mask.shape, np.float32)
+    u = np.zeros(mask.shape, np.float32)  # the spread absence of each feature
     rows = [_rows(memory, int(p), int(r)) if r >= 0 else (np.zeros(0, int),) * 2
             for p, r in zip(place, ref, strict=True)]  # fmt: skip
     # the batch's largest frame and neighbourhood: every chunk one shape, one compile
@@ -149,11 +149,11 @@ def absence(
         xo, _, mo = _padded(memory, [b for _, b in part], scaling, n_own)
         xq, mq, kc = (_chunk(a, c, n) for a in (x, mask, kq))
         lv, sp = _absences(xq, mq, kc, xr, mr, pr, xo, mo, jnp.float32(sigma))
-        level[c : c + n], spread[c : c + n] = np.asarray(lv)[:n], np.asarray(sp)[:n]
+        level[c : c + n], u[c : c + n] = np.asarray(lv)[:n], np.asarray(sp)[:n]
     on = level < gate  # NaN (nothing measured) is never below
-    s = np.where(mask, spread, np.nan)
+    s = np.where(mask, u, np.nan)
     with warnings.catch_warnings():  # a query without a valid feature: its z stays 0
         warnings.simplefilter("ignore", RuntimeWarning)
         mean, sd = np.nanmean(s, 1, keepdims=True), np.nanstd(s, 1, keepdims=True)
-    z = np.where(on[:, None] & mask, (spread - mean) / np.maximum(sd, 1e-6), 0.0)
+    z = np.where(on[:, None] & mask, (u - mean) / np.maximum(sd, 1e-6), 0.0)
     return Absence(np.nan_to_num(z).astype(np.float32), level, on)
