@@ -15,8 +15,8 @@ frame's median evidence lies below ``T``. Each form is then ranked the shipped w
 (``ranking.order`` with the run's head); ``past head`` keeps the shipped head and ranks the
 survivors after it by the form; ``in head`` keeps the rest and re-orders only the shipped
 head by its score plus w · the evidence's z (what became the default's ``head.absent_weight``,
-ranking/absent.py: the eighth and ninth passes ran before it, so ``-- head.absent_weight=0``
-gives their base). Prints each set's median evidence per query and the metrics of
+ranking/absent.py: the eighth and ninth passes ran before it and the head of 20, so
+``-- head.size=10 head.absent_weight=0`` gives their base). Prints each set's median evidence per query and the metrics of
 ``rule_forms.report``, paired against the shipped default. About 1–2 min per city warm. Never
 run on the report sets.
 """

@@ -1,0 +1,106 @@
+"""Run: ``python -m experiments.tuning.bench_absence [--repeats 3] [-- OVERRIDES]``.
+
+Where the head's absence (``ranking/absent.py``) spends its time on the default city (issue 30's
+cost): the whole ``absence`` call over the query batch, then, on its first chunk of 16 queries,
+its three parts — each reference row's distance to the query, its distance to the place's other
+frames, the spread over the query's features — and the spread's earlier form (the squared
+distances by a broadcast (F, R, 2) difference) beside the one the module uses (the matmul
+expansion on centred keypoints), with their largest difference. Medians of ``--repeats`` warm
+calls, the float32 matmul rate and the load average beside them. About 1-2 min warm.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+
+def _median_s(fn, repeats: int) -> float:
+    import jax
+
+    jax.block_until_ready(fn())  # compiled
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def _broadcast_spread(e, p, q, sigma):
+    """The spread as first written: the (F, R, 2) differences, squared and summed."""
+    import jax.numpy as jnp
+
+    ok = jnp.isfinite(e) & jnp.isfinite(p).all(1)
+    e0, p0 = jnp.where(ok, e, 0.0), jnp.where(ok[:, None], p, 0.0)
+    prior = jnp.nanmedian(jnp.where(ok, e, jnp.nan))
+    d2 = ((q[:, None, :] - p0[None]) ** 2).sum(-1)
+    w = jnp.where(ok[None], jnp.exp(-d2 / (2.0 * sigma * sigma)), 0.0)
+    return ((w * e0[None]).sum(1) + prior) / (w.sum(1) + 1.0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=3)
+    argv = sys.argv[1:]
+    cut = argv.index("--") if "--" in argv else len(argv)
+    args, overrides = ap.parse_args(argv[:cut]), argv[cut + 1 :]
+
+    import jax
+    import jax.numpy as jnp
+
+    from experiments.benchutil import matmul_gflops
+    from placechange_jax import pipeline as P
+    from placechange_jax.config import compose_config
+    from placechange_jax.evaluation import query_batch
+    from placechange_jax.ranking import Head
+    from placechange_jax.ranking import absent as A
+    from placechange_jax.ranking.select import reference_places
+
+    cfg = compose_config(["experiment.figures=false", *overrides])
+    inputs, feats, places, banks = P.train_stages(cfg)
+    place = reference_places(inputs.queries.refs, places.of_frame, places.table.n_places,
+                             cfg.selection.name, cfg.selection.seed)  # fmt: skip
+    b = query_batch(inputs.seq, feats.sift, inputs.queries, np.asarray(place),
+                    cfg.classifier.scaling)  # fmt: skip
+    head, mem, scaling = Head.of_config(cfg.head), banks.memory, cfg.classifier.scaling
+    load0, gflops = os.getloadavg()[0], matmul_gflops()
+    whole = _median_s(lambda: A.absence(mem, b.x, b.mask, b.xy, b.place, b.refs, scaling=scaling,
+                                        sigma=head.absent_sigma, gate=head.absent_gate).z,
+                      args.repeats)  # fmt: skip
+    # the first chunk, padded as absence pads it (the batch's largest frame and neighbourhood)
+    rows = [A._rows(mem, int(p), int(r)) for p, r in zip(b.place, b.refs, strict=True)]
+    n_ref = A._round_up(max(len(r) for r, _ in rows))
+    n_own = A._round_up(max(len(o) for _, o in rows))
+    xr, pr, mr = map(jnp.asarray, A._padded(mem, [r for r, _ in rows[: A._CHUNK]], scaling, n_ref))
+    xo, _, mo = map(jnp.asarray, A._padded(mem, [o for _, o in rows[: A._CHUNK]], scaling, n_own))
+    kp = np.nan_to_num(np.asarray(b.xy, np.float32)[..., :2])
+    xq, mq, kq = (jnp.asarray(A._chunk(np.asarray(a), 0, A._CHUNK)) for a in (b.x, b.mask, kp))
+    each = lambda f: jax.jit(lambda *t: jax.lax.map(lambda r: f(*r), t))  # noqa: E731
+    nearest = each(A.nearest_distances)
+    e = nearest(xr, mr, xq, mq) - nearest(xr, mr, xo, mo)
+    sigma = float(head.absent_sigma)
+    new = each(lambda e, p, q: A.spread(e, p, q, sigma))
+    old = each(lambda e, p, q: _broadcast_spread(e, p, q, sigma))
+    parts = {
+        "reference rows to the query": lambda: nearest(xr, mr, xq, mq),
+        "reference rows to the place's other frames": lambda: nearest(xr, mr, xo, mo),
+        "the spread (matmul expansion, the module's)": lambda: new(e, pr, kq),
+        "the spread (broadcast differences, before)": lambda: old(e, pr, kq),
+    }
+    print(f"load {load0:.1f} -> {os.getloadavg()[0]:.1f}, matmul {gflops:.1f} GFLOP/s; "
+          f"{len(rows)} queries, F {b.x.shape[1]}, reference rows padded to {n_ref}, "
+          f"the other frames' rows to {n_own}")  # fmt: skip
+    print(f"  absence, the whole batch         {whole:7.3f} s")
+    for name, fn in parts.items():
+        print(f"  first {A._CHUNK} queries: {name:45s} {_median_s(fn, args.repeats):7.3f} s")
+    diff = float(jnp.nanmax(jnp.abs(new(e, pr, kq) - old(e, pr, kq))))
+    print(f"  the two spreads' largest difference: {diff:.2e}")
+
+
+if __name__ == "__main__":
+    main()
