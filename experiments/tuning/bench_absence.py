@@ -3,10 +3,12 @@
 Where the head's absence (``ranking/absent.py``) spends its time on the default city (issue 30's
 cost): the whole ``absence`` call over the query batch, then, on its first chunk of 16 queries,
 its three parts — each reference row's distance to the query, its distance to the place's other
-frames, the spread over the query's features — and the spread's earlier form (the squared
-distances by a broadcast (F, R, 2) difference) beside the one the module uses (the matmul
-expansion on centred keypoints), with their largest difference. Medians of ``--repeats`` warm
-calls, the float32 matmul rate and the load average beside them. About 1-2 min warm.
+frames, the spread over the query's features — each beside its earlier form: the two distances
+as the memory's k-NN kernel (which skips each query's padding; the module's) and as the dense
+product over the batch's padded shape (before), the spread as the matmul expansion on centred
+keypoints (the module's) and by a broadcast (F, R, 2) difference (before), with the largest
+differences. Medians of ``--repeats`` warm calls, the float32 matmul rate and the load average
+beside them. About 1-2 min warm.
 """
 
 from __future__ import annotations
@@ -29,6 +31,15 @@ def _median_s(fn, repeats: int) -> float:
         jax.block_until_ready(fn())
         times.append(time.perf_counter() - t0)
     return float(np.median(times))
+
+
+def _dense_nearest(a, a_mask, b, b_mask):
+    """The distances as first written: the full padded (R, M) product, masked, its minimum."""
+    import jax.numpy as jnp
+
+    d = (a * a).sum(1)[:, None] + (b * b).sum(1)[None] - 2.0 * a @ b.T
+    d = jnp.where(b_mask[None], d, jnp.inf).min(1)
+    return jnp.where(a_mask & jnp.isfinite(d), jnp.sqrt(jnp.maximum(d, 0.0)), jnp.nan)
 
 
 def _broadcast_spread(e, p, q, sigma):
@@ -57,6 +68,8 @@ def main() -> None:
     from placechange_jax import pipeline as P
     from placechange_jax.config import compose_config
     from placechange_jax.evaluation import query_batch
+    from placechange_jax.ops.memory import knn_distances
+    from placechange_jax.predictors.scaling import scale_descriptors
     from placechange_jax.ranking import Head
     from placechange_jax.ranking import absent as A
     from placechange_jax.ranking.select import reference_places
@@ -76,28 +89,44 @@ def main() -> None:
     rows = [A._rows(mem, int(p), int(r)) for p, r in zip(b.place, b.refs, strict=True)]
     n_ref = A._round_up(max(len(r) for r, _ in rows))
     n_own = A._round_up(max(len(o) for _, o in rows))
-    xr, pr, mr = map(jnp.asarray, A._padded(mem, [r for r, _ in rows[: A._CHUNK]], scaling, n_ref))
-    xo, _, mo = map(jnp.asarray, A._padded(mem, [o for _, o in rows[: A._CHUNK]], scaling, n_own))
+    used = np.unique(np.concatenate([i for pair in rows[: A._CHUNK] for i in pair]))
+    table = jnp.asarray(scale_descriptors(mem.rows[used], scaling))
+    ri, rm = A._indexed([r for r, _ in rows[: A._CHUNK]], used, n_ref)
+    oi, om = A._indexed([o for _, o in rows[: A._CHUNK]], used, n_own)
+    ri, rm, oi, om = map(jnp.asarray, (ri, rm, oi, om))
+    xr = jnp.where(rm[..., None], table[ri], 0.0)
+    xo = jnp.where(om[..., None], table[oi], 0.0)
+    pr = jnp.where(rm[..., None], jnp.asarray(mem.keypoints[:, :2])[used[ri]], 0.0)
     kp = np.nan_to_num(np.asarray(b.xy, np.float32)[..., :2])
     xq, mq, kq = (jnp.asarray(A._chunk(np.asarray(a), 0, A._CHUNK)) for a in (b.x, b.mask, kp))
+    c, f, d = xq.shape
+    flat, features = xq.reshape(c * f, d), jnp.arange(c * f, dtype=jnp.int32).reshape(c, f)
     each = lambda f: jax.jit(lambda *t: jax.lax.map(lambda r: f(*r), t))  # noqa: E731
-    nearest = each(A.nearest_distances)
-    e = nearest(xr, mr, xq, mq) - nearest(xr, mr, xo, mo)
+    dense = each(_dense_nearest)
+    e = jnp.where(rm, knn_distances(xr, rm, flat, features, mq)
+                  - knn_distances(xr, rm, table, oi, om), jnp.nan)  # fmt: skip
     sigma = float(head.absent_sigma)
     new = each(lambda e, p, q: A.spread(e, p, q, sigma))
     old = each(lambda e, p, q: _broadcast_spread(e, p, q, sigma))
     parts = {
-        "reference rows to the query": lambda: nearest(xr, mr, xq, mq),
-        "reference rows to the place's other frames": lambda: nearest(xr, mr, xo, mo),
+        "reference rows to the query (k-NN kernel, the module's)":
+            lambda: knn_distances(xr, rm, flat, features, mq),
+        "reference rows to the query (dense padded, before)": lambda: dense(xr, rm, xq, mq),
+        "reference rows to the other frames (k-NN kernel)":
+            lambda: knn_distances(xr, rm, table, oi, om),
+        "reference rows to the other frames (dense padded)": lambda: dense(xr, rm, xo, om),
         "the spread (matmul expansion, the module's)": lambda: new(e, pr, kq),
         "the spread (broadcast differences, before)": lambda: old(e, pr, kq),
-    }
+    }  # fmt: skip
     print(f"load {load0:.1f} -> {os.getloadavg()[0]:.1f}, matmul {gflops:.1f} GFLOP/s; "
           f"{len(rows)} queries, F {b.x.shape[1]}, reference rows padded to {n_ref}, "
           f"the other frames' rows to {n_own}")  # fmt: skip
     print(f"  absence, the whole batch         {whole:7.3f} s")
     for name, fn in parts.items():
-        print(f"  first {A._CHUNK} queries: {name:45s} {_median_s(fn, args.repeats):7.3f} s")
+        print(f"  first {A._CHUNK} queries: {name:58s} {_median_s(fn, args.repeats):7.3f} s")
+    e_dense = dense(xr, rm, xq, mq) - dense(xr, rm, xo, om)
+    print(f"  the absences' largest difference, kernel vs dense: "
+          f"{float(jnp.nanmax(jnp.abs(e - e_dense))):.2e}")  # fmt: skip
     diff = float(jnp.nanmax(jnp.abs(new(e, pr, kq) - old(e, pr, kq))))
     print(f"  the two spreads' largest difference: {diff:.2e}")
 

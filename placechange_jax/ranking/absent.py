@@ -17,6 +17,7 @@ then the pattern is the scene's matchability, not the change (docs/results.md, "
 
 from __future__ import annotations
 
+import functools
 import warnings
 from typing import NamedTuple
 
@@ -25,10 +26,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from placechange_jax.errors import ConfigError
+from placechange_jax.ops.memory import knn_distances
 from placechange_jax.predictors.memory import PlaceMemory
 from placechange_jax.predictors.scaling import scale_descriptors
 
-__all__ = ["FRAMES", "Absence", "absence", "nearest_distances", "place_neighbours", "spread"]
+__all__ = ["FRAMES", "Absence", "absence", "place_neighbours", "spread"]
 
 FRAMES = 4  # the other frames of the place whose rows say what the place itself shows
 _MULTIPLE = 256  # padded row counts round up to this: few compiled shapes
@@ -53,14 +55,6 @@ def _round_up(n: int) -> int:
     return max(_MULTIPLE, -(-n // _MULTIPLE) * _MULTIPLE)
 
 
-def nearest_distances(a, a_mask, b, b_mask):
-    """(R,) each valid row of ``a``'s distance to its nearest valid row of ``b`` (NaN: an
-    invalid row, or no valid row in ``b``), by the matmul expansion."""
-    d = (a * a).sum(1)[:, None] + (b * b).sum(1)[None] - 2.0 * a @ b.T
-    d = jnp.where(b_mask[None], d, jnp.inf).min(1)
-    return jnp.where(a_mask & jnp.isfinite(d), jnp.sqrt(jnp.maximum(d, 0.0)), jnp.nan)
-
-
 def spread(e, p, q, sigma):
     """(F,) the Gaussian-weighted mean of the absences ``e`` (R,; NaN: none) placed at ``p``
     (R, 2; NaN: nowhere in the query) around each query keypoint ``q`` (F, 2), shrunk to their
@@ -75,17 +69,30 @@ def spread(e, p, q, sigma):
     return (w @ e0 + prior) / (w.sum(1) + 1.0)
 
 
+@functools.partial(jax.jit, static_argnames="scaling")
+def _scaled(rows, scaling: str):
+    return scale_descriptors(rows, scaling)
+
+
 @jax.jit
-def _absences(xq, mq, kq, xr, mr, pr, xo, mo, sigma):
-    """One chunk of queries: each reference row's absence (Q, R), its median (Q,) and the spread
-    over the query's features (Q, F)."""
+def _absences(table, ref, ref_mask, pr, own, own_mask, xq, mq, kq, sigma):
+    """One chunk of queries: each reference row's absence, its median (Q,) and the spread over
+    the query's features (Q, F). ``table`` (U, D) holds the batch's scaled map rows; ``ref`` and
+    ``own`` (Q, ·) index it. Both distances are the memory's k-NN kernel (k = 1), which skips
+    each query's padding, so a chunk costs its own frames' rows, not the batch's largest."""
+    c, f, d = xq.shape
+    xr = jnp.where(ref_mask[..., None], jnp.take(table, ref, axis=0, mode="clip"), 0.0)
+    features = jnp.arange(c * f, dtype=jnp.int32).reshape(c, f)  # query i's rows of the flat xq
+    to_query = knn_distances(xr, ref_mask, xq.reshape(c * f, d), features, mq)
+    to_own = knn_distances(xr, ref_mask, table, own, own_mask)
+    ok = ref_mask & jnp.isfinite(to_query) & jnp.isfinite(to_own)  # +inf: nothing to measure
+    e = jnp.where(ok, to_query - to_own, jnp.nan)
 
     def one(t):
-        xq, mq, kq, xr, mr, pr, xo, mo = t
-        e = nearest_distances(xr, mr, xq, mq) - nearest_distances(xr, mr, xo, mo)
-        return jnp.nanmedian(e), spread(e, pr, kq, sigma)
+        e, p, q = t
+        return jnp.nanmedian(e), spread(e, p, q, sigma)
 
-    return jax.lax.map(one, (xq, mq, kq, xr, mr, pr, xo, mo))
+    return jax.lax.map(one, (e, pr, kq))
 
 
 def _rows(memory: PlaceMemory, place: int, ref: int) -> tuple[np.ndarray, np.ndarray]:
@@ -96,15 +103,13 @@ def _rows(memory: PlaceMemory, place: int, ref: int) -> tuple[np.ndarray, np.nda
     return lo + np.flatnonzero(frame == ref), lo + np.flatnonzero(own)
 
 
-def _padded(memory: PlaceMemory, ids: list[np.ndarray], scaling: str, n: int):
-    x = np.zeros((len(ids), n, memory.rows.shape[1]), np.float32)
-    p = np.zeros((len(ids), n, 2), np.float32)
+def _indexed(ids: list[np.ndarray], used: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(len(ids), n) int32 positions of each list's rows in ``used`` (sorted), and their mask."""
+    idx = np.zeros((len(ids), n), np.int32)
     m = np.zeros((len(ids), n), bool)
     for i, r in enumerate(ids):
-        x[i, : len(r)] = scale_descriptors(memory.rows[r], scaling)
-        p[i, : len(r)] = memory.keypoints[r, :2]
-        m[i, : len(r)] = True
-    return x, p, m
+        idx[i, : len(r)], m[i, : len(r)] = np.searchsorted(used, r), True
+    return idx, m
 
 
 def _chunk(a: np.ndarray, start: int, n: int) -> np.ndarray:
@@ -137,18 +142,30 @@ def absence(
     q = len(place)
     level = np.full(q, np.nan)
     u = np.zeros(mask.shape, np.float32)  # the spread absence of each feature
-    rows = [_rows(memory, int(p), int(r)) if r >= 0 else (np.zeros(0, int),) * 2
+    none = np.zeros(0, np.int64)
+    rows = [_rows(memory, int(p), int(r)) if r >= 0 else (none, none)
             for p, r in zip(place, ref, strict=True)]  # fmt: skip
-    # the batch's largest frame and neighbourhood: every chunk one shape, one compile
+    # the batch's map rows, scaled once; every chunk one shape (the batch's largest frame and
+    # neighbourhood, the table rounded up), one compile
+    flags = np.zeros(len(memory.rows), bool)
+    for pair in rows:
+        for i in pair:
+            flags[i] = True
+    used = np.flatnonzero(flags)
+    raw = np.zeros((_round_up(len(used)), memory.rows.shape[1]), memory.rows.dtype)
+    raw[: len(used)] = memory.rows[used]
+    table = _scaled(jnp.asarray(raw), scaling)  # as extracted over the wire, scaled there
     n_ref = _round_up(max((len(a) for a, _ in rows), default=0))
     n_own = _round_up(max((len(b) for _, b in rows), default=0))
+    ref_idx, ref_mask = _indexed([a for a, _ in rows], used, n_ref)
+    own_idx, own_mask = _indexed([b for _, b in rows], used, n_own)
+    pr = np.zeros((q, n_ref, 2), np.float32)
+    for i, (a, _) in enumerate(rows):
+        pr[i, : len(a)] = memory.keypoints[a, :2]
     for c in range(0, q, _CHUNK):
         n = min(_CHUNK, q - c)
-        part = rows[c : c + n] + [(np.zeros(0, int),) * 2] * (_CHUNK - n)  # the last: padded
-        xr, pr, mr = _padded(memory, [a for a, _ in part], scaling, n_ref)
-        xo, _, mo = _padded(memory, [b for _, b in part], scaling, n_own)
-        xq, mq, kc = (_chunk(a, c, n) for a in (x, mask, kq))
-        lv, sp = _absences(xq, mq, kc, xr, mr, pr, xo, mo, jnp.float32(sigma))
+        part = (_chunk(a, c, n) for a in (ref_idx, ref_mask, pr, own_idx, own_mask, x, mask, kq))
+        lv, sp = _absences(table, *part, jnp.float32(sigma))
         level[c : c + n], u[c : c + n] = np.asarray(lv)[:n], np.asarray(sp)[:n]
     on = level < gate  # NaN (nothing measured) is never below
     s = np.where(mask, u, np.nan)
