@@ -60,7 +60,7 @@ from placechange_jax.predictors.projection import match_pairs, train_projection
 from placechange_jax.predictors.train import (
     train_sets,
 )
-from placechange_jax.ranking import Head, Rule, Scorer
+from placechange_jax.ranking import Head, Rule, Scorer, absent
 from placechange_jax.ranking.rule import ignored_settings
 from placechange_jax.ranking.select import reference_places
 from placechange_jax.runtime.compile_cache import use_compile_cache
@@ -163,6 +163,27 @@ def cached_self_novelty(
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(path, lambda f: np.savez(f, novelty=out[0], reach=out[1]))
     return out
+
+
+def cached_neighbour_distances(
+    seq: Sequence, sift: SiftFeatures, places: Places, memory: PlaceMemory, cfg: Config
+) -> np.ndarray:
+    """The memory rows' neighbour distances (:func:`~placechange_jax.ranking.absent.
+    neighbour_distances`, what the head's absence subtracts), cached beside the features: a
+    function of the SIFT arrays, the places, the scaling and the coreset alone, so a sweep over
+    the head, the rule or the scorer's other settings measures them once."""
+    placed = hashlib.sha256(np.asarray(places.of_frame, np.int64).tobytes()).hexdigest()[:16]
+    spec = {"sift": dataclasses.asdict(cfg.features.sift), "scaling": cfg.classifier.scaling,
+            "coreset": cfg.anomaly.coreset, "frames": absent.FRAMES, "places": placed}  # fmt: skip
+    name = f"near-{cache_key(seq, 'neighbour_distances', spec, sift.extractor)}.npy"
+    path = Path(cfg.paths.cache_dir) / name
+    near = read_cached(path, np.load)
+    if near is not None and near.shape == (len(memory.rows),) and near.dtype == np.float32:
+        return near
+    near = absent.neighbour_distances(memory, cfg.classifier.scaling)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(path, lambda f: np.save(f, near))
+    return near
 
 
 # ----------------------------------------------------------------------------- stages
@@ -430,6 +451,9 @@ def build_place_memory(cfg: Config, inputs: Inputs, feats: Features, places: Pla
         full_novelty=cached_self_novelty(inputs.seq, sift, places, cfg) if novel else None,
         shard=use_sharding(cfg.compute.shard),
     )  # fmt: skip
+    if Head.of_config(cfg.head).reads_absence:  # stored in the bank: a query need not measure it
+        near = cached_neighbour_distances(inputs.seq, sift, places, memory, cfg)
+        memory = memory._replace(near=near, near_frames=absent.FRAMES)
     if a.projection == "none":
         return memory
     links = cached_links(inputs.seq, sift, inputs.map_frames, cfg)

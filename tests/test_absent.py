@@ -10,7 +10,7 @@ from placechange_jax.errors import ConfigError
 from placechange_jax.predictors.memory import PlaceMemory
 from placechange_jax.predictors.scaling import scale_descriptors
 from placechange_jax.ranking import Head, Predictors, Rule, Scorer, Scores, order, score
-from placechange_jax.ranking.absent import absence, place_neighbours
+from placechange_jax.ranking.absent import FRAMES, absence, neighbour_distances, place_neighbours
 from placechange_jax.ranking.head import absent_order
 
 D = 128
@@ -89,6 +89,40 @@ def test_absence_against_a_plain_loop(gate):
     assert np.isfinite(got.z).all() and (got.z[~mask] == 0).all()
     if gate == np.inf:
         assert got.on[:3].all()  # the gate closes only where a reference frame is barely found
+
+
+def test_neighbour_distances_against_a_plain_loop():
+    memory = _random_case(1)[0]
+    got = neighbour_distances(memory, "l2")
+    x = scale_descriptors(memory.rows, "l2").astype(np.float64)
+    for p in range(memory.n_places):
+        lo, hi = memory.offsets[p], memory.offsets[p + 1]
+        frame = memory.frame[lo:hi]
+        for j in range(lo, hi):
+            others = sorted((g for g in set(frame.tolist()) if g != memory.frame[j]),
+                            key=lambda g: (abs(g - memory.frame[j]), g))[:FRAMES]  # fmt: skip
+            own = lo + np.flatnonzero(np.isin(frame, others))
+            want = np.linalg.norm(x[own] - x[j], axis=1).min()
+            np.testing.assert_allclose(got[j], want, rtol=1e-5, atol=1e-6)
+    lone = memory._replace(frame=np.zeros_like(memory.frame))  # one frame per place: no other
+    assert np.isnan(neighbour_distances(lone, "l2")).all()
+
+
+def test_a_memory_that_stores_them_gives_the_same_absence_bits():
+    """What the bank stores (``near``) is what the absence would measure, to the bit; one
+    measured on another number of frames is not read."""
+    memory, x, mask, kp, place, ref = _random_case(0)
+    near = memory._replace(near=neighbour_distances(memory, "l2"), near_frames=FRAMES)
+    args = (x, mask, kp, place, ref)
+    kw = {"scaling": "l2", "sigma": 40.0, "gate": np.inf}
+    measured, stored = absence(memory, *args, **kw), absence(near, *args, **kw)
+    np.testing.assert_array_equal(stored.z, measured.z)
+    np.testing.assert_array_equal(stored.level, measured.level)
+    shifted = near._replace(near=near.near + np.float32(0.01))  # it reads the stored values
+    np.testing.assert_allclose(absence(shifted, *args, **kw).level, measured.level - 0.01,
+                               rtol=0, atol=1e-5)  # fmt: skip
+    other = shifted._replace(near_frames=FRAMES + 1)  # not this module's measurement: ignored
+    np.testing.assert_array_equal(absence(other, *args, **kw).z, measured.z)
 
 
 def _removed_object_place():

@@ -146,12 +146,14 @@ def test_retrain_takes_each_named_place_once():
 
 
 def _memory_bank(k: int = 3, novelty: bool = True) -> Bank:
-    """A carried bank whose change scorer is the place memory (frames, keypoints, self-novelty)."""
+    """A carried bank whose change scorer is the place memory (frames, keypoints, self-novelty,
+    neighbour distances)."""
     import dataclasses
 
     from placechange_jax.bank import BANK_DIR_FORMAT
     from placechange_jax.config import ClassifierConfig
     from placechange_jax.predictors.memory import build_memory
+    from placechange_jax.ranking.absent import FRAMES, neighbour_distances
 
     rng = np.random.default_rng(7)
     counts = rng.integers(3, 7, size=3 * k)  # three frames per place
@@ -161,6 +163,7 @@ def _memory_bank(k: int = 3, novelty: bool = True) -> Bank:
     place = np.repeat(np.arange(k), 3)
     memory = build_memory(desc, offsets, place, k, keypoints=keypoints,
                           gap=2 if novelty else None)  # fmt: skip
+    memory = memory._replace(near=neighbour_distances(memory, "l2"), near_frames=FRAMES)
     first = np.arange(k, dtype=np.int64) * 3
     places = PlaceIndex(rng.standard_normal((k, 2)), rng.standard_normal((k, 2)),
                         np.zeros((k, 4, 3), np.float16), np.stack([first, first + 1, first + 2], 1),
@@ -193,11 +196,13 @@ def test_memory_bank_round_trip_keeps_frames_keypoints_and_novelty(tmp_path):
     for f in ("rows", "offsets", *PER_ROW):
         np.testing.assert_array_equal(getattr(back.memory, f), getattr(bank.memory, f))
     assert (back.memory.gap, back.memory.novelty_k) == (2, 1)
+    assert back.memory.near_frames == 4 and np.isfinite(back.memory.near).all()
     per_row = sum(getattr(bank.memory, f).nbytes for f in PER_ROW)
     assert back.memory.nbytes() == bank.memory.rows.nbytes + bank.memory.offsets.nbytes + per_row
     assert back.bytes_per_place()["memory"] == back.memory.nbytes() / 3  # what `info` reports
     parts = info(tmp_path / "bank")["memory_bytes_per_place"]  # and split by part
     assert parts["novelty"] == bank.memory.novelty.nbytes / 3 > 0
+    assert parts["near"] == bank.memory.near.nbytes / 3 > 0
     assert parts["rows"] == (bank.memory.rows.nbytes + bank.memory.offsets.nbytes) / 3
     assert sum(parts.values()) == pytest.approx(back.bytes_per_place()["memory"])
     x, mask, sel = _queries(np.random.default_rng(8))
@@ -254,7 +259,20 @@ def _garbage(path):
     path.write_bytes(b"\x93NUMPY garbage: not what save wrote" * 7)
 
 
+def _without(key: str):
+    """Rewrites a memory.npz without one of its arrays."""
+
+    def damage(path):
+        with np.load(path) as z:
+            kept = {k: z[k] for k in z.files if k != key}
+        with open(path, "wb") as f:
+            np.savez(f, **kept)
+
+    return damage
+
+
 MEMORY_DAMAGE = {
+    "near without its settings": _without("near_settings"),
     "deleted": lambda p: p.unlink(),
     "garbage": _garbage,
     "emptied": lambda p: p.write_bytes(b""),
@@ -319,13 +337,17 @@ def test_appending_memory_banks_keeps_each_rows_extras():
     b = b._replace(manifest={**b.manifest, "sources": [{"name": "other"}]})
     both = B.append(a, b)
     assert both.n_places == 5 and both.memory.n_places == 5
-    for f in ("frame", "keypoints", "novelty", "reach"):
+    for f in ("frame", "keypoints", "novelty", "reach", "near"):
         np.testing.assert_array_equal(
             getattr(both.memory, f),
             np.concatenate([getattr(a.memory, f), getattr(b.memory, f)]),
         )
+    assert both.memory.near_frames == 4
     old = b._replace(memory=b.memory._replace(novelty=None, reach=None, gap=0, novelty_k=0))
     assert B.append(a, old).memory.novelty is None  # scores with normalise=none until rebuilt
+    other = b._replace(memory=b.memory._replace(near_frames=2))  # measured on other frames
+    joined = B.append(a, other).memory
+    assert joined.near is None and joined.near_frames == 0  # the absence measures it again
 
 
 def test_the_track_carries_its_frames_and_the_selection_its_reference(tmp_path):

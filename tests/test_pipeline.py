@@ -545,6 +545,38 @@ def test_self_novelty_is_cached_beside_the_features(stages, tmp_path, monkeypatc
         np.testing.assert_array_equal(damaged.novelty, first.novelty)
 
 
+def test_neighbour_distances_are_stored_and_cached_beside_the_features(
+    stages, tmp_path, monkeypatch
+):
+    """The default head reads the absence, so the memory stores its rows' neighbour distances
+    (measured once per map, then read from the cache with the same bits); a head without the
+    absence builds a memory without them, and a damaged entry is measured again."""
+    from placechange_jax.ranking import absent
+
+    inputs, feats, places = stages.inputs, stages.feats, stages.places
+    cfg = replace(stages.cfg, **{"paths.cache_dir": str(tmp_path / "cache")})
+    calls = []
+    real = absent.neighbour_distances
+    monkeypatch.setattr(absent, "neighbour_distances",
+                        lambda *a, **k: calls.append(1) or real(*a, **k))  # fmt: skip
+    first = pipeline.build_place_memory(cfg, inputs, feats, places)
+    assert first.near_frames == absent.FRAMES and len(calls) == 1
+    np.testing.assert_array_equal(first.near, real(first._replace(near=None), "l2"))
+    assert np.isfinite(first.near).mean() > 0.99  # a place of one frame has none
+    again = pipeline.build_place_memory(cfg, inputs, feats, places)
+    assert len(calls) == 1
+    np.testing.assert_array_equal(again.near, first.near)
+    np.testing.assert_array_equal(stages.banks.memory.near, first.near)  # the fixture's
+    off = pipeline.build_place_memory(replace(cfg, **{"head.absent_weight": 0.0}), inputs, feats,
+                                      places)  # fmt: skip
+    assert off.near is None and off.near_frames == 0 and len(calls) == 1
+    (entry,) = (tmp_path / "cache").glob("near-*.npy")
+    entry.write_bytes(b"not an array")
+    damaged = pipeline.build_place_memory(cfg, inputs, feats, places)
+    assert len(calls) == 2
+    np.testing.assert_array_equal(damaged.near, first.near)
+
+
 def test_the_links_cache_replaces_a_damaged_entry(stages, tmp_path, monkeypatch):
     """The mutual-NN links of successive map frames are cached beside the features; a garbage,
     cut or wrong-typed entry is matched again and replaced, never a traceback from ``np.load``."""

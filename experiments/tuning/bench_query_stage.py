@@ -7,7 +7,8 @@ kernel on the batch ``predictors.memory.memory_scores`` builds, the nuisance sco
 ordering with and without the head's re-ordering, the metrics) and the whole stage. With a
 normalised memory it also times what issue 30 adds: the rows' self-novelty at bank build
 (``anomaly.novelty_rows``; ``--full-novelty`` every row too) and the local map ``u(p)`` at query
-time, and the head's absence (what a query no longer shows of its reference frame). Printed
+time, and the head's absence (what a query no longer shows of its reference frame), with the
+rows' neighbour distances the bank stores for it and without them (as an older bank). Printed
 beside them: the batch's shapes (padded and valid), the matmul floor of the valid
 (feature, memory row) pairs and of the padded shape, at the float32 matmul rate measured in the
 same round, and the load average (the CPU is shared).
@@ -56,7 +57,7 @@ def main() -> None:
     from placechange_jax.evaluation import evaluate_queries, query_batch
     from placechange_jax.predictors import memory as M
     from placechange_jax.ranking import Head, Rule, Scorer
-    from placechange_jax.ranking.absent import absence
+    from placechange_jax.ranking.absent import absence, neighbour_distances
     from placechange_jax.ranking.score import score_queries
     from placechange_jax.ranking.select import reference_places
     from placechange_jax.runtime.shard import use_sharding
@@ -109,9 +110,15 @@ def main() -> None:
                                    family, banks.nuisance)  # fmt: skip
         head = Head.of_config(cfg.head)
         if head.reads_absence:  # the ninth pass's cost: what the head's absence adds
-            tick("the head's absence (ranking/absent.py)", lambda: absence(
-                banks.memory, batch.x, batch.mask, batch.xy, batch.place, batch.refs,
-                scaling=cfg.classifier.scaling, sigma=head.absent_sigma, gate=head.absent_gate).z)  # fmt: skip
+            tick("the rows' neighbour distances (bank build, once per map)", lambda:
+                 neighbour_distances(banks.memory, cfg.classifier.scaling))  # fmt: skip
+            measuring = banks.memory._replace(near=None, near_frames=0)
+            for label, m in [("the head's absence, the bank's stored distances", banks.memory),
+                             ("the head's absence, measuring them (an older bank)", measuring)]:  # fmt: skip
+                tick(label, lambda m=m: absence(
+                    m, batch.x, batch.mask, batch.xy, batch.place, batch.refs,
+                    scaling=cfg.classifier.scaling, sigma=head.absent_sigma,
+                    gate=head.absent_gate).z)  # fmt: skip
         scores = tick("ranking.score (memory + nuisance + the head's absence)", lambda: ranking.score(
             Scorer.of(a), preds, batch.x, batch.mask, batch.place, kp=batch.xy, shard=shard,
             head=head, ref=batch.refs))  # fmt: skip

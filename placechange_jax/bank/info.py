@@ -48,8 +48,9 @@ def info(root: str | Path) -> dict[str, Any]:
 
 def _memory_parts(memory, n_places: int) -> dict[str, float] | None:
     """Bytes per place of the memory's rows (with their offsets), of each per-row extra it
-    carries (frames, keypoints, self-novelty, reachability) and of a learned projection; they
-    sum to ``bytes_per_place["memory"]``. None: the bank has no memory."""
+    carries (frames, keypoints, self-novelty, reachability, neighbour distances) and of a
+    learned projection; they sum to ``bytes_per_place["memory"]``. None: the bank has no
+    memory."""
     if memory is None:
         return None
     k = max(n_places, 1)

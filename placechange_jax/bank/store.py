@@ -405,12 +405,15 @@ def _npz(file: Path) -> Iterator[Any]:
 
 def _memory_arrays(memory: PlaceMemory) -> dict[str, np.ndarray]:
     """The arrays of ``memory.npz``: rows, offsets, the learned metric's params, the per-row
-    extras that were built (frame, keypoints, self-novelty and reach) and their settings."""
+    extras that were built (frame, keypoints, self-novelty and reach, neighbour distances) and
+    their settings."""
     out = {"rows": memory.rows, "offsets": memory.offsets}
     out |= {f"projection/{k}": v for k, v in (memory.projection or {}).items()}
     out |= {f: getattr(memory, f) for f in PER_ROW if getattr(memory, f) is not None}
     if memory.novelty is not None:
         out["novelty_settings"] = np.array([memory.gap, memory.novelty_k], np.int64)
+    if memory.near is not None:
+        out["near_settings"] = np.array([memory.near_frames], np.int64)
     return out
 
 
@@ -428,7 +431,13 @@ def _memory_of(file: Path, z) -> PlaceMemory:
     if (extras["novelty"] is None) != (extras["reach"] is None):
         raise BankDamaged(f"{file}: damaged (self-novelty without its reach, or the reverse)")
     gap, k = z["novelty_settings"].tolist() if "novelty_settings" in z.files else (0, 0)
-    return PlaceMemory(rows, offsets, learned or None, **extras, gap=int(gap), novelty_k=int(k))
+    if (extras["near"] is not None) != ("near_settings" in z.files):
+        raise BankDamaged(
+            f"{file}: damaged (neighbour distances without their settings, or the reverse)"
+        )
+    near_frames = int(z["near_settings"][0]) if extras["near"] is not None else 0
+    return PlaceMemory(rows, offsets, learned or None, **extras, gap=int(gap), novelty_k=int(k),
+                       near_frames=near_frames)  # fmt: skip
 
 
 def restore(root: str | Path, version: int) -> int:

@@ -66,8 +66,8 @@ PROJECTION_DIM = 32
 class PlaceMemory(NamedTuple):
     """Every place's memory: place ``p`` owns ``rows[offsets[p]:offsets[p + 1]]``.
 
-    The per-row extras (``frame``, ``keypoints``, ``novelty``, ``reach``) are None when not
-    built; where present each has one entry per row, aligned with ``rows`` through
+    The per-row extras (``frame``, ``keypoints``, ``novelty``, ``reach``, ``near``) are None
+    when not built; where present each has one entry per row, aligned with ``rows`` through
     :meth:`take` and :meth:`concat`.
     """
 
@@ -82,6 +82,11 @@ class PlaceMemory(NamedTuple):
     reach: np.ndarray | None = None  # (R,) float32 mean reachability distance to its neighbours
     gap: int = 0  # frames between a row and the rows its novelty is measured on (0: none)
     novelty_k: int = 0  # neighbours averaged in the self-novelty (0: none)
+    # (R,) float32 each row's distance to the nearest row of its place's ``near_frames`` other
+    # frames nearest to its own (NaN: none): what the head's absence subtracts
+    # (placechange_jax.ranking.absent.neighbour_distances), stored so a query need not measure it
+    near: np.ndarray | None = None
+    near_frames: int = 0  # the other frames ``near`` was measured on (0: none)
 
     @property
     def n_places(self) -> int:
@@ -111,22 +116,26 @@ class PlaceMemory(NamedTuple):
 
         The rows are raw descriptors, so one metric scores them all: this memory's projection
         (a learned one is a property of the bank, not of a place). An extra is kept only where
-        both sides have it (the self-novelty: measured with the same ``gap`` and ``novelty_k``);
-        otherwise the joined memory lacks it.
+        both sides have it (the self-novelty: measured with the same ``gap`` and ``novelty_k``;
+        ``near``: on as many frames); otherwise the joined memory lacks it.
         """
         offsets = np.concatenate([self.offsets, self.offsets[-1] + other.offsets[1:]])
         same = (self.gap, self.novelty_k) == (other.gap, other.novelty_k)
+        same_near = self.near_frames == other.near_frames
         extras = {}
         for f in PER_ROW:
             a, b = getattr(self, f), getattr(other, f)
             keep = a is not None and b is not None and (same or f not in _NOVELTY)
+            keep &= same_near or f != "near"
             extras[f] = np.concatenate([a, b]) if keep else None
         settings = (self.gap, self.novelty_k) if extras["novelty"] is not None else (0, 0)
+        near_frames = self.near_frames if extras["near"] is not None else 0
         return PlaceMemory(np.concatenate([self.rows, other.rows]), offsets.astype(np.int64),
-                           self.projection, **extras, gap=settings[0], novelty_k=settings[1])  # fmt: skip
+                           self.projection, **extras, gap=settings[0], novelty_k=settings[1],
+                           near_frames=near_frames)  # fmt: skip
 
 
-PER_ROW = ("frame", "keypoints", "novelty", "reach")  # PlaceMemory's (R, ...) extras
+PER_ROW = ("frame", "keypoints", "novelty", "reach", "near")  # PlaceMemory's (R, ...) extras
 _NOVELTY = ("novelty", "reach")
 
 

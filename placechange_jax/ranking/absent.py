@@ -30,7 +30,7 @@ from placechange_jax.ops.memory import knn_distances
 from placechange_jax.predictors.memory import PlaceMemory
 from placechange_jax.predictors.scaling import scale_descriptors
 
-__all__ = ["FRAMES", "Absence", "absence", "place_neighbours", "spread"]
+__all__ = ["FRAMES", "Absence", "absence", "neighbour_distances", "place_neighbours", "spread"]
 
 FRAMES = 4  # the other frames of the place whose rows say what the place itself shows
 _MULTIPLE = 256  # padded row counts round up to this: few compiled shapes
@@ -74,18 +74,27 @@ def _scaled(rows, scaling: str):
     return scale_descriptors(rows, scaling)
 
 
+def _gathered(table, ref, ref_mask):
+    return jnp.where(ref_mask[..., None], jnp.take(table, ref, axis=0, mode="clip"), 0.0)
+
+
 @jax.jit
-def _absences(table, ref, ref_mask, pr, own, own_mask, xq, mq, kq, sigma):
+def _to_own(table, ref, ref_mask, own, own_mask):
+    """(Q, n) each reference row's distance to its nearest own row (+inf: none; 0: padding):
+    the memory's k-NN kernel (k = 1), which skips each query's padding."""
+    return knn_distances(_gathered(table, ref, ref_mask), ref_mask, table, own, own_mask)
+
+
+@jax.jit
+def _absences(table, ref, ref_mask, pr, to_own, xq, mq, kq, sigma):
     """One chunk of queries: each reference row's absence, its median (Q,) and the spread over
-    the query's features (Q, F). ``table`` (U, D) holds the batch's scaled map rows; ``ref`` and
-    ``own`` (Q, ·) index it. Both distances are the memory's k-NN kernel (k = 1), which skips
-    each query's padding, so a chunk costs its own frames' rows, not the batch's largest."""
+    the query's features (Q, F). ``table`` (U, D) holds the batch's scaled map rows; ``ref``
+    (Q, n) indexes it; ``to_own`` (Q, n) is :func:`_to_own` or the memory's stored ``near``."""
     c, f, d = xq.shape
-    xr = jnp.where(ref_mask[..., None], jnp.take(table, ref, axis=0, mode="clip"), 0.0)
+    xr = _gathered(table, ref, ref_mask)
     features = jnp.arange(c * f, dtype=jnp.int32).reshape(c, f)  # query i's rows of the flat xq
     to_query = knn_distances(xr, ref_mask, xq.reshape(c * f, d), features, mq)
-    to_own = knn_distances(xr, ref_mask, table, own, own_mask)
-    ok = ref_mask & jnp.isfinite(to_query) & jnp.isfinite(to_own)  # +inf: nothing to measure
+    ok = ref_mask & jnp.isfinite(to_query) & jnp.isfinite(to_own)  # +inf / NaN: nothing to measure
     e = jnp.where(ok, to_query - to_own, jnp.nan)
 
     def one(t):
@@ -93,6 +102,53 @@ def _absences(table, ref, ref_mask, pr, own, own_mask, xq, mq, kq, sigma):
         return jnp.nanmedian(e), spread(e, p, q, sigma)
 
     return jax.lax.map(one, (e, pr, kq))
+
+
+def _table(
+    memory: PlaceMemory, ids, scaling: str, at_least: int = 0
+) -> tuple[np.ndarray, jax.Array]:
+    """The sorted union of the row lists ``ids`` and their scaled rows, padded to a round size
+    (of ``at_least`` rows or more)."""
+    flags = np.zeros(len(memory.rows), bool)
+    for i in ids:
+        flags[i] = True
+    used = np.flatnonzero(flags)
+    raw = np.zeros((_round_up(max(len(used), at_least)), memory.rows.shape[1]), memory.rows.dtype)
+    raw[: len(used)] = memory.rows[used]
+    return used, _scaled(jnp.asarray(raw), scaling)  # as extracted over the wire, scaled there
+
+
+def neighbour_distances(memory: PlaceMemory, scaling: str, frames: int = FRAMES) -> np.ndarray:
+    """(R,) float32 each memory row's distance to the nearest row of its place's ``frames``
+    other frames nearest to its own (:func:`place_neighbours`; NaN: none), in ``scaling``'s
+    space: what :func:`absence` subtracts, for every frame of the map at once, so a bank can
+    store it (``PlaceMemory.near``) and a query need not measure it. The same kernel, rows and
+    order as :func:`absence`'s own measurement."""
+    if memory.frame is None:
+        raise ConfigError("neighbour_distances reads the memory rows' frames; this memory has none")
+    out = np.full(len(memory.rows), np.nan, np.float32)
+    pairs = []  # per place: (its frame's rows, its neighbours' rows) of each of its frames
+    for p in range(memory.n_places):
+        lo, hi = int(memory.offsets[p]), int(memory.offsets[p + 1])
+        frame = memory.frame[lo:hi]
+        pairs.append([(lo + np.flatnonzero(frame == f),
+                       lo + np.flatnonzero(np.isin(frame, place_neighbours(frame, f, frames))))
+                      for f in np.unique(frame)])  # fmt: skip
+    # one shape for the whole map (its largest frame, neighbourhood and place): one compile
+    n_ref = _round_up(max((len(a) for place in pairs for a, _ in place), default=0))
+    n_own = _round_up(max((len(b) for place in pairs for _, b in place), default=0))
+    n_rows = int(np.diff(memory.offsets).max(initial=0))
+    for place in pairs:
+        used, table = _table(memory, [i for pair in place for i in pair], scaling, n_rows)
+        ref_idx, ref_mask = _indexed([a for a, _ in place], used, n_ref)
+        own_idx, own_mask = _indexed([b for _, b in place], used, n_own)
+        for c in range(0, len(place), _CHUNK):
+            n = min(_CHUNK, len(place) - c)
+            d = np.asarray(_to_own(table, *(_chunk(a, c, n) for a in (ref_idx, ref_mask, own_idx,
+                                                                       own_mask))))  # fmt: skip
+            for i, (a, _) in enumerate(place[c : c + n]):
+                out[a] = np.where(np.isfinite(d[i, : len(a)]), d[i, : len(a)], np.nan)
+    return out
 
 
 def _rows(memory: PlaceMemory, place: int, ref: int) -> tuple[np.ndarray, np.ndarray]:
@@ -146,26 +202,31 @@ def absence(
     rows = [_rows(memory, int(p), int(r)) if r >= 0 else (none, none)
             for p, r in zip(place, ref, strict=True)]  # fmt: skip
     # the batch's map rows, scaled once; every chunk one shape (the batch's largest frame and
-    # neighbourhood, the table rounded up), one compile
-    flags = np.zeros(len(memory.rows), bool)
-    for pair in rows:
-        for i in pair:
-            flags[i] = True
-    used = np.flatnonzero(flags)
-    raw = np.zeros((_round_up(len(used)), memory.rows.shape[1]), memory.rows.dtype)
-    raw[: len(used)] = memory.rows[used]
-    table = _scaled(jnp.asarray(raw), scaling)  # as extracted over the wire, scaled there
+    # neighbourhood, the table rounded up), one compile. A memory that stores its rows'
+    # neighbour distances needs only the reference rows.
+    stored = memory.near is not None and memory.near_frames == FRAMES
+    used, table = _table(memory, [i for pair in rows for i in pair[: 1 if stored else 2]], scaling)
     n_ref = _round_up(max((len(a) for a, _ in rows), default=0))
     n_own = _round_up(max((len(b) for _, b in rows), default=0))
     ref_idx, ref_mask = _indexed([a for a, _ in rows], used, n_ref)
-    own_idx, own_mask = _indexed([b for _, b in rows], used, n_own)
+    if stored:
+        near = np.full((q, n_ref), np.nan, np.float32)
+        for i, (a, _) in enumerate(rows):
+            near[i, : len(a)] = memory.near[a]
+    else:
+        own_idx, own_mask = _indexed([b for _, b in rows], used, n_own)
     pr = np.zeros((q, n_ref, 2), np.float32)
     for i, (a, _) in enumerate(rows):
         pr[i, : len(a)] = memory.keypoints[a, :2]
     for c in range(0, q, _CHUNK):
         n = min(_CHUNK, q - c)
-        part = (_chunk(a, c, n) for a in (ref_idx, ref_mask, pr, own_idx, own_mask, x, mask, kq))
-        lv, sp = _absences(table, *part, jnp.float32(sigma))
+        ri, rm = _chunk(ref_idx, c, n), _chunk(ref_mask, c, n)
+        if stored:
+            to_own = _chunk(near, c, n)
+        else:
+            to_own = _to_own(table, ri, rm, _chunk(own_idx, c, n), _chunk(own_mask, c, n))
+        part = (_chunk(a, c, n) for a in (pr, x, mask, kq))
+        lv, sp = _absences(table, ri, rm, next(part), to_own, *part, jnp.float32(sigma))
         level[c : c + n], u[c : c + n] = np.asarray(lv)[:n], np.asarray(sp)[:n]
     on = level < gate  # NaN (nothing measured) is never below
     s = np.where(mask, u, np.nan)
