@@ -1,7 +1,8 @@
 """Run: ``python -m experiments.tuning.bench_absence [--repeats 3] [-- OVERRIDES]``.
 
 Where the head's absence (``ranking/absent.py``) spends its time on the default city (issue 30's
-cost): the whole ``absence`` call over the query batch, then, on its first chunk of 16 queries,
+cost): the whole ``absence`` call over the query batch (reading the rows' neighbour distances the
+bank stores, and measuring them as for an older bank), then, on its first chunk of 16 queries,
 its three parts — each reference row's distance to the query, its distance to the place's other
 frames, the spread over the query's features — each beside its earlier form: the two distances
 as the memory's k-NN kernel (which skips each query's padding; the module's) and as the dense
@@ -82,9 +83,12 @@ def main() -> None:
                     cfg.classifier.scaling)  # fmt: skip
     head, mem, scaling = Head.of_config(cfg.head), banks.memory, cfg.classifier.scaling
     load0, gflops = os.getloadavg()[0], matmul_gflops()
-    whole = _median_s(lambda: A.absence(mem, b.x, b.mask, b.xy, b.place, b.refs, scaling=scaling,
-                                        sigma=head.absent_sigma, gate=head.absent_gate).z,
-                      args.repeats)  # fmt: skip
+    whole = {}
+    for label, m in [("the bank's stored distances", mem),
+                     ("measuring them", mem._replace(near=None, near_frames=0))]:  # fmt: skip
+        whole[label] = _median_s(lambda m=m: A.absence(
+            m, b.x, b.mask, b.xy, b.place, b.refs, scaling=scaling, sigma=head.absent_sigma,
+            gate=head.absent_gate).z, args.repeats)  # fmt: skip
     # the first chunk, padded as absence pads it (the batch's largest frame and neighbourhood)
     rows = [A._rows(mem, int(p), int(r)) for p, r in zip(b.place, b.refs, strict=True)]
     n_ref = A._round_up(max(len(r) for r, _ in rows))
@@ -121,7 +125,8 @@ def main() -> None:
     print(f"load {load0:.1f} -> {os.getloadavg()[0]:.1f}, matmul {gflops:.1f} GFLOP/s; "
           f"{len(rows)} queries, F {b.x.shape[1]}, reference rows padded to {n_ref}, "
           f"the other frames' rows to {n_own}")  # fmt: skip
-    print(f"  absence, the whole batch         {whole:7.3f} s")
+    for label, sec in whole.items():
+        print(f"  absence, the whole batch, {label:28s} {sec:7.3f} s")
     for name, fn in parts.items():
         print(f"  first {A._CHUNK} queries: {name:58s} {_median_s(fn, args.repeats):7.3f} s")
     e_dense = dense(xr, rm, xq, mq) - dense(xr, rm, xo, om)
