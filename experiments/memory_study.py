@@ -77,6 +77,19 @@ RULES = {
     "off_head10": ["nuisance=off", "head.size=10"],
     "head20_noabsent": ["head.absent_weight=0"],
     "off_head20_noabsent": ["nuisance=off", "head.absent_weight=0"],
+    # the tenth pass: the default's head (20, the absence at weight 1) against the top 10's
+    # share on known nuisances (issue 30: at least halve issue 23's): a shorter head, the
+    # absence lighter or heavier, the soft rule heavier
+    "head15": ["head.size=15"],
+    "off_head15": ["nuisance=off", "head.size=15"],
+    "absent0.5": ["head.absent_weight=0.5"],
+    "off_absent0.5": ["nuisance=off", "head.absent_weight=0.5"],
+    "absent1.5": ["head.absent_weight=1.5"],
+    "off_absent1.5": ["nuisance=off", "head.absent_weight=1.5"],
+    "absent2": ["head.absent_weight=2"],
+    "off_absent2": ["nuisance=off", "head.absent_weight=2"],
+    "absent3": ["head.absent_weight=3"],
+    "soft0.75": ["nuisance.weight=0.75"],
 }
 SCORERS = {  # in the order they run: the cheapest and most telling first
     "memory": (["anomaly=memory"], list(RULES)),
@@ -120,6 +133,17 @@ SCORERS = {  # in the order they run: the cheapest and most telling first
                 "off_head10",
                 "head20_noabsent",
                 "off_head20_noabsent",
+                "head15",
+                "off_head15",
+                "absent0.5",
+                "off_absent0.5",
+                "absent1.5",
+                "off_absent1.5",
+                "absent2",
+                "off_absent2",
+                "absent3",
+                "soft0.75",
+                "soft1",
             ],
         )
         for n, tag, extra in (

@@ -600,7 +600,7 @@ def test_a_query_with_nothing_to_find_is_not_a_miss():
 def test_kind_metrics_against_a_plain_loop():
     """recall@k of each kind's boxes (a box is found when a top-k survivor lies inside it) and
     the mean share of the top-k on known nuisances, against loops over boxes and features."""
-    from placechange_jax.evaluation.kinds import kind_metrics
+    from placechange_jax.evaluation.kinds import kind_metrics, nuisance_shares
 
     rng = np.random.default_rng(11)
     q, f, k = 6, 40, 10
@@ -635,5 +635,8 @@ def test_kind_metrics_against_a_plain_loop():
               / max(1, sum(1 <= rank[i, j] <= k for j in range(f))) for i in range(q) if marked[i]]  # fmt: skip
     assert got["top10_nuisance_share"] == pytest.approx(np.mean(shares))
     assert got["n_nuisance_queries"] == 4
+    per_query = nuisance_shares(rank, on, marked, k)  # queries.csv's column: NaN where unmarked
+    np.testing.assert_allclose(per_query[marked], shares)
+    assert np.isnan(per_query[~marked]).all()
     none = kind_metrics(boxes, xy, rank)
     assert none["top10_nuisance_share"] is None and none["n_nuisance_queries"] == 0

@@ -80,6 +80,10 @@ def test_run_writes_summary_and_queries(tiny_summary, home):
         n, kept, rank = int(r["n_features"]), int(r["n_survivors"]), int(r["rank"])
         miss = r["miss"] == "1"
         assert kept <= n and 1 <= rank and (rank == n + 1 if miss else rank <= kept)
+    # each query's top-10 share on known nuisances; the summary's is their mean
+    shares = [float(r["top10_nuisance_share"]) for r in rows if r["top10_nuisance_share"]]
+    assert len(shares) == s["n_nuisance_queries"] > 0
+    assert np.mean(shares) == pytest.approx(s["top10_nuisance_share"], abs=1e-5)
     # the method still finds changes: features survive the filter and some query ranks a hit
     assert s["mean_survivor_share"] > 0.3 and s["no_survivors"] == 0
     assert s["misses"] < s["n_queries"] and sum(r["miss"] == "0" for r in rows) >= 1

@@ -20,7 +20,7 @@ from placechange_jax.outputs.writers import QUERY_COLUMNS
 
 
 def _write_run(d: Path, ranks: dict[int, int], *, seed=0, city="city-0", overrides=None,
-               pixel_f1=None, ap=None, summary=None) -> Path:  # fmt: skip
+               pixel_f1=None, ap=None, summary=None, share=None) -> Path:  # fmt: skip
     """A fake run folder: summary.json (with the keys of ``summary`` added), queries.csv and
     (optionally) .hydra/overrides.yaml."""
     d.mkdir(parents=True)
@@ -32,9 +32,11 @@ def _write_run(d: Path, ranks: dict[int, int], *, seed=0, city="city-0", overrid
         w.writeheader()
         for i, (frame, rank) in enumerate(ranks.items()):
             a = "" if ap is None else ap[i]
+            n = "" if share is None else share[i]
             w.writerow({"frame": frame, "image": f"{frame}.png", "reference": 0, "place": 0,
                         "n_features": 50, "n_survivors": 40, "rank": rank,
-                        "miss": int(rank == 41), "ap": a, "auroc": "", "pixel_f1": ""})  # fmt: skip
+                        "miss": int(rank == 41), "ap": a, "auroc": "", "pixel_f1": "",
+                        "top10_nuisance_share": n})  # fmt: skip
     if overrides is not None:
         (d / ".hydra").mkdir()
         (d / ".hydra" / "overrides.yaml").write_text("".join(f"- {o}\n" for o in overrides))
@@ -133,6 +135,24 @@ def test_recall_at_1_is_paired_like_the_other_metrics(tmp_path):
     assert better["gain"] == pytest.approx(3 / 2 - 1)
     assert (better["win"], better["tie"], better["loss"]) == (0.4, 0.4, 0.2)
     assert better["ci_low"] <= better["gain"] <= better["ci_high"]
+
+
+def test_the_nuisance_share_is_paired_over_the_queries_that_mark_any(tmp_path):
+    """``--metric top10_nuisance_share``: lower is better; a query whose frame marks no nuisance
+    (an empty cell) is not paired, and a queries.csv written before the column pairs nothing."""
+    ranks = {1: 1, 2: 3, 3: 1, 4: 2, 5: 2}
+    _write_run(tmp_path / "b", ranks, overrides=["row=baseline"], share=[0.2, 0.4, "", 0.0, 0.4])
+    _write_run(tmp_path / "a", ranks, overrides=["row=better"], share=[0.1, 0.4, 0.9, 0.1, 0.1])
+    base, better = compare.build_report(compare.find_runs([tmp_path]),
+                                        metric="top10_nuisance_share", n_boot=500)  # fmt: skip
+    assert better["n_paired"] == 4  # query 3 marks none in the reference
+    assert better["gain"] == pytest.approx(1 - 0.7 / 1.0)  # the share's relative reduction
+    assert (better["win"], better["tie"], better["loss"]) == (0.5, 0.25, 0.25)
+    assert better["ci_low"] <= better["gain"] <= better["ci_high"]
+    _write_run(tmp_path / "old", ranks, overrides=["row=old"])  # no share column filled
+    table = compare.build_report(compare.find_runs([tmp_path]), ref="old",
+                                 metric="top10_nuisance_share", n_boot=200)  # fmt: skip
+    assert all(r["n_paired"] == 0 and r["gain"] is None for r in table if r["row"] != "old")
 
 
 def test_multirun_dir_names_rows_and_pools_seeds(tmp_path, capsys):

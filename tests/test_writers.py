@@ -24,7 +24,8 @@ def _batch_and_result(n: int = 4):
                             place=np.arange(n) % 2, mask=rng.random((n, 30)) < 0.8)  # fmt: skip
     result = {"n_kept": np.full(n, 20), "rank": np.arange(1, n + 1), "miss": np.arange(n) == 2,
               "ap": np.r_[rng.random(n - 1), np.nan], "auroc": rng.random(n),
-              "pixel_f1": np.full(n, np.nan)}  # fmt: skip
+              "pixel_f1": np.full(n, np.nan),
+              "top10_nuisance_share": np.r_[np.nan, rng.random(n - 1)]}  # fmt: skip
     images = [f"img_{i:03d}.png" for i in range(10 + n)]
     return images, batch, result
 
@@ -35,7 +36,7 @@ def _reference_csv(images, batch, result) -> bytes:
     w = csv.writer(f)
     w.writerow(writers.QUERY_COLUMNS)
     for i, q in enumerate(batch.frames):
-        cells = [result[k][i] for k in ("ap", "auroc", "pixel_f1")]
+        cells = [result[k][i] for k in ("ap", "auroc", "pixel_f1", "top10_nuisance_share")]
         w.writerow([int(q), images[int(q)], int(batch.refs[i]), int(batch.place[i]),
                     int(batch.mask[i].sum()), int(result["n_kept"][i]), int(result["rank"][i]),
                     int(result["miss"][i]),

@@ -55,7 +55,10 @@ __all__ = [
 ]
 
 SEED_KEYS = ("seed", "dataset.city_seed", "dataset.experience_seed")
-LOWER_IS_BETTER = {"rank": True, "ap": False, "auroc": False, "recall@1": False}
+# the paired metrics; the top 10's share on known nuisances pairs the queries whose frame marks
+# any (a queries.csv written before the column has none: nothing to pair)
+LOWER_IS_BETTER = {"rank": True, "ap": False, "auroc": False, "recall@1": False,
+                   NUISANCE_SHARE: True}  # fmt: skip
 N_BOOT = 10_000
 
 
@@ -71,7 +74,7 @@ class Row(NamedTuple):
     name: str
     keys: np.ndarray  # (Q,) str "group|frame", unique
     group: np.ndarray  # (Q,) str
-    values: dict[str, np.ndarray]  # "rank", "miss", "ap", "auroc" -> (Q,) float64
+    values: dict[str, np.ndarray]  # "rank", "miss", "ap", "auroc", the share -> (Q,) float64
     pixel_f1: list[float]  # the runs' pooled pixel F1, where they have one
     n_runs: int
     runs: tuple[RunDir, ...] = ()  # the runs pooled (their summary.json: summary_metrics)
@@ -272,7 +275,7 @@ def pool_rows(runs: Sequence[RunDir]) -> dict[str, Row]:
         _, first = np.unique(keys, return_index=True)
         first = np.sort(first)
         values = {c: np.concatenate([r.queries[c] for r in rs])[first]
-                  for c in ("rank", "miss", "ap", "auroc")}  # fmt: skip
+                  for c in ("rank", "miss", "ap", "auroc", NUISANCE_SHARE)}  # fmt: skip
         # 1 where the query's first survivor is a change (a miss never is)
         values["recall@1"] = ((values["rank"] == 1) & ~values["miss"].astype(bool)).astype(float)
         pf1 = [float(r.summary["pixel_f1"]) for r in rs if r.summary.get("pixel_f1") is not None]
@@ -349,7 +352,8 @@ def _finite(x) -> float | None:
 def compare(a: Row, b: Row, metric: str = "rank", n_boot: int = N_BOOT, seed: int = 0) -> dict:
     """Row ``a`` against reference ``b`` on the queries both have (paired by group and frame).
 
-    ``gain`` is ``1 - mean(a)/mean(b)`` for rank (lower is better), ``mean(a)/mean(b) - 1`` for
+    ``gain`` is ``1 - mean(a)/mean(b)`` for rank and the top 10's nuisance share (lower is
+    better), ``mean(a)/mean(b) - 1`` for
     AP / AUROC / recall@1 (the share of queries whose first survivor is a change); its 95 % CI is the percentile interval of :func:`bootstrap_sums`. ``win`` /
     ``tie`` / ``loss`` are the shares of paired queries where ``a`` is better / equal / worse.
     """

@@ -19,6 +19,7 @@ from placechange_jax.data.sequence import Sequence
 from placechange_jax.evaluation import kinds as K
 from placechange_jax.evaluation import metrics
 from placechange_jax.features import SiftFeatures
+from placechange_jax.names import NUISANCE_SHARE
 from placechange_jax.ranking import Ranked, query_descriptors
 
 __all__ = ["QueryBatch", "evaluate_queries", "query_batch"]
@@ -110,7 +111,8 @@ def evaluate_queries(batch: QueryBatch, ranked: Ranked) -> dict[str, Any]:
     the scores they are ranked by) against the batch's ground truth.
 
     Returns per-query arrays (``keep``, ``score`` the survivors are ranked by, ``rank``,
-    ``miss``, ``n_kept``, ``ap``, ``auroc``, ``pixel_f1``) and ``metrics``:
+    ``miss``, ``n_kept``, ``ap``, ``auroc``, ``pixel_f1``, ``top10_nuisance_share``: NaN where
+    the frame marks no nuisance) and ``metrics``:
     :func:`metrics.rank_metrics`, :func:`metrics.anomaly_metrics` and, where queries have change
     masks, the pooled pixel F1 of their dense change maps.
     """
@@ -135,9 +137,13 @@ def evaluate_queries(batch: QueryBatch, ranked: Ranked) -> dict[str, Any]:
         "chance_ap": _chance_ap(inside, batch.mask),
         **pixel["metrics"],
     }
+    share = np.full(len(rank), np.nan)  # each query's top-10 share on known nuisances
     if batch.kinds:  # by kind of change, and the head of the ranking on known nuisances
         summary.update(K.kind_metrics(list(batch.kinds), batch.xy, np.asarray(ranked.rank),
                                       batch.on_nuisance, batch.nuisance_marked))  # fmt: skip
+        if batch.on_nuisance is not None and batch.nuisance_marked is not None:
+            share = K.nuisance_shares(np.asarray(ranked.rank), batch.on_nuisance,
+                                      batch.nuisance_marked)  # fmt: skip
     return {"keep": keep, "score": np.asarray(anomaly), "rank": rank, "miss": miss,
-            "n_kept": n_kept, "ap": ap,
-            "auroc": auroc, "pixel_f1": pixel["query_f1"], "metrics": summary}  # fmt: skip
+            "n_kept": n_kept, "ap": ap, "auroc": auroc, "pixel_f1": pixel["query_f1"],
+            NUISANCE_SHARE: share, "metrics": summary}  # fmt: skip

@@ -17,6 +17,7 @@ from rich.console import Console
 from rich.table import Table
 
 from placechange_jax.errors import QueriesCsvError
+from placechange_jax.names import NUISANCE_SHARE
 from placechange_jax.runtime.files import atomic_write
 
 __all__ = [
@@ -31,7 +32,7 @@ __all__ = [
 ]
 
 QUERY_COLUMNS = ("frame", "image", "reference", "place", "n_features", "n_survivors", "rank",
-                 "miss", "ap", "auroc", "pixel_f1")  # fmt: skip
+                 "miss", "ap", "auroc", "pixel_f1", NUISANCE_SHARE)  # fmt: skip
 
 TEXT_COLUMNS = ("image",)  # every other column of QUERY_COLUMNS holds a number
 
@@ -39,7 +40,8 @@ console = Console(stderr=True)
 
 
 def write_queries_csv(path: Path, images, batch, result: dict) -> None:
-    """One row per query; ``ap`` / ``auroc`` / ``pixel_f1`` are empty where undefined.
+    """One row per query; ``ap`` / ``auroc`` / ``pixel_f1`` are empty where undefined, the top
+    10's share on known nuisances where the frame marks none.
 
     Written whole or not at all (:func:`~placechange_jax.runtime.files.atomic_write`): a run
     killed while writing it leaves no partial ``queries.csv`` for ``placechange-report``.
@@ -48,6 +50,7 @@ def write_queries_csv(path: Path, images, batch, result: dict) -> None:
     ap = result.get("ap", np.full(nq, np.nan))
     auroc = result.get("auroc", np.full(nq, np.nan))
     pf1 = result.get("pixel_f1", np.full(nq, np.nan))
+    share = result.get(NUISANCE_SHARE, np.full(nq, np.nan))
 
     def num(v) -> str:
         return f"{float(v):.6g}" if np.isfinite(v) else ""
@@ -59,7 +62,7 @@ def write_queries_csv(path: Path, images, batch, result: dict) -> None:
             w.writerow([
                 int(q), images[int(q)], int(batch.refs[i]), int(batch.place[i]),
                 int(batch.mask[i].sum()), int(result["n_kept"][i]), int(result["rank"][i]),
-                int(result["miss"][i]), num(ap[i]), num(auroc[i]), num(pf1[i]),
+                int(result["miss"][i]), num(ap[i]), num(auroc[i]), num(pf1[i]), num(share[i]),
             ])  # fmt: skip
 
     atomic_write(path, write, text=True)
