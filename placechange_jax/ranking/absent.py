@@ -10,6 +10,10 @@ revisit sees the place from about where the map did), shrunk to the frame's medi
 one unit of weight, and z-scored over the query. The head re-ordering adds ``absent_weight`` ×
 this z to its order (:func:`.head.absent_order`), so only the order inside the head can move.
 
+The second distance is a property of the map: :func:`neighbour_distances` measures it for every
+row once (the memory stage; the bank stores it as ``PlaceMemory.near``), and a query then
+measures only the first. Both go through the memory's k-NN kernel, which skips padding.
+
 A query whose reference frame's median absence is ``head.absent_gate`` or more takes none: it
 does not find most of its frame at all (another side of the path, another season, light), and
 then the pattern is the scene's matchability, not the change (docs/results.md, "Ninth pass").
@@ -129,11 +133,8 @@ def neighbour_distances(memory: PlaceMemory, scaling: str, frames: int = FRAMES)
     out = np.full(len(memory.rows), np.nan, np.float32)
     pairs = []  # per place: (its frame's rows, its neighbours' rows) of each of its frames
     for p in range(memory.n_places):
-        lo, hi = int(memory.offsets[p]), int(memory.offsets[p + 1])
-        frame = memory.frame[lo:hi]
-        pairs.append([(lo + np.flatnonzero(frame == f),
-                       lo + np.flatnonzero(np.isin(frame, place_neighbours(frame, f, frames))))
-                      for f in np.unique(frame)])  # fmt: skip
+        frame = memory.frame[memory.offsets[p] : memory.offsets[p + 1]]
+        pairs.append([_rows(memory, p, int(f), frames) for f in np.unique(frame)])
     # one shape for the whole map (its largest frame, neighbourhood and place): one compile
     n_ref = _round_up(max((len(a) for place in pairs for a, _ in place), default=0))
     n_own = _round_up(max((len(b) for place in pairs for _, b in place), default=0))
@@ -151,11 +152,13 @@ def neighbour_distances(memory: PlaceMemory, scaling: str, frames: int = FRAMES)
     return out
 
 
-def _rows(memory: PlaceMemory, place: int, ref: int) -> tuple[np.ndarray, np.ndarray]:
+def _rows(
+    memory: PlaceMemory, place: int, ref: int, frames: int = FRAMES
+) -> tuple[np.ndarray, np.ndarray]:
     """The memory rows of ``place`` from frame ``ref`` and from its :func:`place_neighbours`."""
     lo, hi = int(memory.offsets[place]), int(memory.offsets[place + 1])
     frame = memory.frame[lo:hi]
-    own = np.isin(frame, place_neighbours(frame, ref))
+    own = np.isin(frame, place_neighbours(frame, ref, frames))
     return lo + np.flatnonzero(frame == ref), lo + np.flatnonzero(own)
 
 
