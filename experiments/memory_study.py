@@ -73,15 +73,17 @@ RULES = {
     "noabsent": ["head.size=10", "head.absent_weight=0"],
     "off_noabsent": ["nuisance=off", "head.size=10", "head.absent_weight=0"],
     # the ninth pass's other candidates: the absence in a head of 10, a head of 20 without it
-    "head10": ["head.size=10"],
-    "off_head10": ["nuisance=off", "head.size=10"],
+    "head10": ["head.size=10", "head.absent_weight=1"],
+    "off_head10": ["nuisance=off", "head.size=10", "head.absent_weight=1"],
     "head20_noabsent": ["head.absent_weight=0"],
     "off_head20_noabsent": ["nuisance=off", "head.absent_weight=0"],
-    # the tenth pass: the default's head (20, the absence at weight 1) against the top 10's
+    # the tenth pass: the ninth pass's head (20, the absence at weight 1) against the top 10's
     # share on known nuisances (issue 30: at least halve issue 23's): a shorter head, the
-    # absence lighter or heavier, the soft rule heavier
-    "head15": ["head.size=15"],
-    "off_head15": ["nuisance=off", "head.size=15"],
+    # absence lighter or heavier (the default now 1.5), the soft rule heavier
+    "absent1": ["head.absent_weight=1"],
+    "off_absent1": ["nuisance=off", "head.absent_weight=1"],
+    "head15": ["head.size=15", "head.absent_weight=1"],
+    "off_head15": ["nuisance=off", "head.size=15", "head.absent_weight=1"],
     "absent0.5": ["head.absent_weight=0.5"],
     "off_absent0.5": ["nuisance=off", "head.absent_weight=0.5"],
     "absent1.5": ["head.absent_weight=1.5"],
@@ -89,7 +91,7 @@ RULES = {
     "absent2": ["head.absent_weight=2"],
     "off_absent2": ["nuisance=off", "head.absent_weight=2"],
     "absent3": ["head.absent_weight=3"],
-    "soft0.75": ["nuisance.weight=0.75"],
+    "soft0.75": ["nuisance.weight=0.75", "head.absent_weight=1"],
 }
 SCORERS = {  # in the order they run: the cheapest and most telling first
     "memory": (["anomaly=memory"], list(RULES)),
@@ -133,6 +135,8 @@ SCORERS = {  # in the order they run: the cheapest and most telling first
                 "off_head10",
                 "head20_noabsent",
                 "off_head20_noabsent",
+                "absent1",
+                "off_absent1",
                 "head15",
                 "off_head15",
                 "absent0.5",

@@ -263,8 +263,9 @@ class HeadConfig:
     # the query less its distance to the place's other frames, spread by a Gaussian of
     # `absent_sigma` px, z-scored); a query whose reference frame's median absence is
     # `absent_gate` or more (most of the frame not found at all) takes none. 0 = off. Chosen on
-    # validation (docs/results.md, "Ninth pass")
-    absent_weight: float = 1.0
+    # validation (docs/results.md, "Ninth pass"; the weight 1.5 in the "Tenth pass": fewer
+    # known nuisances in the top 10, every other measure tied)
+    absent_weight: float = 1.5
     absent_sigma: float = 32.0
     absent_gate: float = 0.06
 
