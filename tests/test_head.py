@@ -101,7 +101,7 @@ def test_settings_are_checked_and_an_older_bank_ranks_without_a_head():
     assert Head.of_manifest({"size": 10, "sigma": 32.0}) == Head(10, 32.0, "mean")
     cfg = compose_config([])
     assert Head.of_config(cfg.head) == Head(
-        20, 32.0, "mean", 2.0, 0.25, 16.0, 1.0, 32.0, 0.06
+        20, 32.0, "mean", 2.0, 0.25, 16.0, 1.5, 32.0, 0.06
     )  # the run's default
     # a bank written before the blend past the head ranks without it
     assert (

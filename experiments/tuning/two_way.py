@@ -32,8 +32,9 @@ import numpy as np
 from experiments.tuning.rule_forms import evaluated, report
 from experiments.tuning.top1_failures import cities_and_overrides, scored_city_stages
 from placechange_jax import ranking
+from placechange_jax.ops.memory import knn_distances
 from placechange_jax.ranking import Head, Rule, query_descriptors
-from placechange_jax.ranking.absent import nearest_distances, spread
+from placechange_jax.ranking.absent import spread
 from placechange_jax.ranking.geometry import _fit_models
 from placechange_jax.ranking.head import absent_order, below_head
 from placechange_jax.ranking.rule import survivors
@@ -43,10 +44,19 @@ SIGMAS, WEIGHTS, SURROUND = (32.0, 64.0), (0.5, 1.0), 128.0
 HEAD_WEIGHTS = (0.5, 1.0, 2.0)  # "in head": the evidence only re-orders the shipped head
 
 
-# the head's kernels (ranking/absent.py), one query after another
-_nearest = jax.jit(
-    lambda a, am, b, bm: jax.lax.map(lambda t: nearest_distances(*t), (a, am, b, bm))
-)
+# the head's kernels (ranking/absent.py): the memory's k-NN kernel, the spread
+
+
+@jax.jit
+def _nearest(a, am, b, bm):
+    """(Q, R) each valid row of ``a[i]``'s distance to its nearest valid row of ``b[i]``; NaN for
+    an invalid row or no valid row in ``b[i]``."""
+    q, m, d = b.shape
+    rows = jnp.arange(q * m, dtype=jnp.int32).reshape(q, m)
+    dist = knn_distances(a, am, b.reshape(q * m, d), rows, bm)
+    return jnp.where(am & jnp.isfinite(dist), dist, jnp.nan)
+
+
 _spread = jax.jit(lambda e, p, q, sigma: jax.lax.map(lambda t: spread(*t, sigma), (e, p, q)))
 
 
