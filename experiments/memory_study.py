@@ -48,10 +48,14 @@ RULES = {
     "tn10": ["nuisance.drop=percent", "nuisance.tn=10"],
     "tn30": ["nuisance.drop=percent", "nuisance.tn=30"],
     "tn50": ["nuisance.drop=percent", "nuisance.tn=50"],
+    "absent3": ["head.absent_weight=3"],  # the tenth pass (below)
+    "soft0.75": ["nuisance.weight=0.75", "head.absent_weight=1"],
+}
+# The heads: each row also runs as ``off_<row>``, the nuisance stage off (a real walk's).
+HEADS = {
     # the rows below are the rankings they measured when written: no blend past the head, no
     # absence in the head, a head of 10
     "nohead": ["head.size=0", "head.rest_weight=0"],  # the rule's own order (ranking/head.py)
-    "off_nohead": ["nuisance=off", "head.size=0", "head.rest_weight=0"],  # a walk's, before
     # the fifth pass's candidate head: 20 survivors by the others' mean (docs/results.md)
     "neighbours20": [
         "head.size=20",
@@ -59,40 +63,24 @@ RULES = {
         "head.rest_weight=0",
         "head.absent_weight=0",
     ],
-    "off_neighbours20": [
-        "nuisance=off",
-        "head.size=20",
-        "head.form=neighbours",
-        "head.rest_weight=0",
-        "head.absent_weight=0",
-    ],
     # the default before the blend past the head (the seventh pass, docs/results.md)
     "norest": ["head.size=10", "head.rest_weight=0", "head.absent_weight=0"],
-    "off_norest": ["nuisance=off", "head.size=10", "head.rest_weight=0", "head.absent_weight=0"],
     # the default before the ninth pass (docs/results.md): a head of 10, no absence in it
     "noabsent": ["head.size=10", "head.absent_weight=0"],
-    "off_noabsent": ["nuisance=off", "head.size=10", "head.absent_weight=0"],
     # the ninth pass's other candidates: the absence in a head of 10, a head of 20 without it
     "head10": ["head.size=10", "head.absent_weight=1"],
-    "off_head10": ["nuisance=off", "head.size=10", "head.absent_weight=1"],
     "head20_noabsent": ["head.absent_weight=0"],
-    "off_head20_noabsent": ["nuisance=off", "head.absent_weight=0"],
     # the tenth pass: the ninth pass's head (20, the absence at weight 1) against the top 10's
     # share on known nuisances (issue 30: at least halve issue 23's): a shorter head, the
-    # absence lighter or heavier (the default now 1.5), the soft rule heavier
+    # absence lighter or heavier (the default now 1.5), the soft rule heavier (above)
     "absent1": ["head.absent_weight=1"],
-    "off_absent1": ["nuisance=off", "head.absent_weight=1"],
     "head15": ["head.size=15", "head.absent_weight=1"],
-    "off_head15": ["nuisance=off", "head.size=15", "head.absent_weight=1"],
     "absent0.5": ["head.absent_weight=0.5"],
-    "off_absent0.5": ["nuisance=off", "head.absent_weight=0.5"],
     "absent1.5": ["head.absent_weight=1.5"],
-    "off_absent1.5": ["nuisance=off", "head.absent_weight=1.5"],
     "absent2": ["head.absent_weight=2"],
-    "off_absent2": ["nuisance=off", "head.absent_weight=2"],
-    "absent3": ["head.absent_weight=3"],
-    "soft0.75": ["nuisance.weight=0.75", "head.absent_weight=1"],
 }
+RULES |= {name: rule for head, rule in HEADS.items()
+          for name, rule in ((head, rule), (f"off_{head}", ["nuisance=off", *rule]))}  # fmt: skip
 SCORERS = {  # in the order they run: the cheapest and most telling first
     "memory": (["anomaly=memory"], list(RULES)),
     "svm": (["anomaly=other_places"], ["off", "default", "decision"]),
@@ -123,32 +111,11 @@ SCORERS = {  # in the order they run: the cheapest and most telling first
                 "off",
                 "default",
                 "soft0.25",
-                "nohead",
-                "off_nohead",
-                "neighbours20",
-                "off_neighbours20",
-                "norest",
-                "off_norest",
-                "noabsent",
-                "off_noabsent",
-                "head10",
-                "off_head10",
-                "head20_noabsent",
-                "off_head20_noabsent",
-                "absent1",
-                "off_absent1",
-                "head15",
-                "off_head15",
-                "absent0.5",
-                "off_absent0.5",
-                "absent1.5",
-                "off_absent1.5",
-                "absent2",
-                "off_absent2",
+                *(name for head in HEADS for name in (head, f"off_{head}")),
                 "absent3",
                 "soft0.75",
                 "soft1",
-            ],
+            ],  # fmt: skip
         )
         for n, tag, extra in (
             ("ratio", "", []),
