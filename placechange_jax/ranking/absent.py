@@ -108,18 +108,19 @@ def _absences(table, ref, ref_mask, pr, to_own, xq, mq, kq, sigma):
     return jax.lax.map(one, (e, pr, kq))
 
 
-def _table(
-    memory: PlaceMemory, ids, scaling: str, at_least: int = 0
-) -> tuple[np.ndarray, jax.Array]:
-    """The sorted union of the row lists ``ids`` and their scaled rows, padded to a round size
-    (of ``at_least`` rows or more)."""
-    flags = np.zeros(len(memory.rows), bool)
+def _table(memory: PlaceMemory, used: np.ndarray, scaling: str, n: int) -> jax.Array:
+    """(n, D) the memory rows ``used`` scaled (on the device), zero-padded to ``n`` rows."""
+    raw = np.zeros((n, memory.rows.shape[1]), memory.rows.dtype)
+    raw[: len(used)] = memory.rows[used]
+    return _scaled(jnp.asarray(raw), scaling)  # as extracted over the wire, scaled there
+
+
+def _union(ids: list[np.ndarray], n_rows: int) -> np.ndarray:
+    """The sorted union of the row lists ``ids`` (each within ``range(n_rows)``)."""
+    flags = np.zeros(n_rows, bool)
     for i in ids:
         flags[i] = True
-    used = np.flatnonzero(flags)
-    raw = np.zeros((_round_up(max(len(used), at_least)), memory.rows.shape[1]), memory.rows.dtype)
-    raw[: len(used)] = memory.rows[used]
-    return used, _scaled(jnp.asarray(raw), scaling)  # as extracted over the wire, scaled there
+    return np.flatnonzero(flags)
 
 
 def neighbour_distances(memory: PlaceMemory, scaling: str, frames: int = FRAMES) -> np.ndarray:
@@ -138,9 +139,10 @@ def neighbour_distances(memory: PlaceMemory, scaling: str, frames: int = FRAMES)
     # one shape for the whole map (its largest frame, neighbourhood and place): one compile
     n_ref = _round_up(max((len(a) for place in pairs for a, _ in place), default=0))
     n_own = _round_up(max((len(b) for place in pairs for _, b in place), default=0))
-    n_rows = int(np.diff(memory.offsets).max(initial=0))
-    for place in pairs:
-        used, table = _table(memory, [i for pair in place for i in pair], scaling, n_rows)
+    n_rows = _round_up(int(np.diff(memory.offsets).max(initial=0)))
+    for p, place in enumerate(pairs):  # every row of the place is some frame's: its own table
+        used = np.arange(memory.offsets[p], memory.offsets[p + 1])
+        table = _table(memory, used, scaling, n_rows)
         ref_idx, ref_mask = _indexed([a for a, _ in place], used, n_ref)
         own_idx, own_mask = _indexed([b for _, b in place], used, n_own)
         for c in range(0, len(place), _CHUNK):
@@ -204,32 +206,31 @@ def absence(
     none = np.zeros(0, np.int64)
     rows = [_rows(memory, int(p), int(r)) if r >= 0 else (none, none)
             for p, r in zip(place, ref, strict=True)]  # fmt: skip
-    # the batch's map rows, scaled once; every chunk one shape (the batch's largest frame and
-    # neighbourhood, the table rounded up), one compile. A memory that stores its rows'
-    # neighbour distances needs only the reference rows.
+    refs = [a for a, _ in rows]
+    n_ref = _round_up(max(map(len, refs), default=0))
+    # A memory that stores its rows' neighbour distances needs only the reference rows; one
+    # without them measures them here against the place's other frames' rows.
     stored = memory.near is not None and memory.near_frames == FRAMES
-    used, table = _table(memory, [i for pair in rows for i in pair[: 1 if stored else 2]], scaling)
-    n_ref = _round_up(max((len(a) for a, _ in rows), default=0))
-    n_own = _round_up(max((len(b) for _, b in rows), default=0))
-    ref_idx, ref_mask = _indexed([a for a, _ in rows], used, n_ref)
-    if stored:
-        near = np.full((q, n_ref), np.nan, np.float32)
-        for i, (a, _) in enumerate(rows):
-            near[i, : len(a)] = memory.near[a]
-    else:
-        own_idx, own_mask = _indexed([b for _, b in rows], used, n_own)
+    owns = [] if stored else [b for _, b in rows]
+    # the batch's map rows, scaled once; every chunk one shape (the batch's largest frame and
+    # neighbourhood, the table rounded up), one compile
+    used = _union(refs + owns, len(memory.rows))
+    table = _table(memory, used, scaling, _round_up(len(used)))
+    ref_idx, ref_mask = _indexed(refs, used, n_ref)
     pr = np.zeros((q, n_ref, 2), np.float32)
-    for i, (a, _) in enumerate(rows):
+    near = np.full((q, n_ref), np.nan, np.float32)
+    for i, a in enumerate(refs):
         pr[i, : len(a)] = memory.keypoints[a, :2]
+        if stored:
+            near[i, : len(a)] = memory.near[a]
+    if not stored:
+        own_idx, own_mask = _indexed(owns, used, _round_up(max(map(len, owns), default=0)))
     for c in range(0, q, _CHUNK):
         n = min(_CHUNK, q - c)
-        ri, rm = _chunk(ref_idx, c, n), _chunk(ref_mask, c, n)
-        if stored:
-            to_own = _chunk(near, c, n)
-        else:
-            to_own = _to_own(table, ri, rm, _chunk(own_idx, c, n), _chunk(own_mask, c, n))
-        part = (_chunk(a, c, n) for a in (pr, x, mask, kq))
-        lv, sp = _absences(table, ri, rm, next(part), to_own, *part, jnp.float32(sigma))
+        ri, rm, pc, xc, mc, kc = (_chunk(a, c, n) for a in (ref_idx, ref_mask, pr, x, mask, kq))
+        to_own = (_chunk(near, c, n) if stored else
+                  _to_own(table, ri, rm, _chunk(own_idx, c, n), _chunk(own_mask, c, n)))  # fmt: skip
+        lv, sp = _absences(table, ri, rm, pc, to_own, xc, mc, kc, jnp.float32(sigma))
         level[c : c + n], u[c : c + n] = np.asarray(lv)[:n], np.asarray(sp)[:n]
     on = level < gate  # NaN (nothing measured) is never below
     s = np.where(mask, u, np.nan)
