@@ -140,9 +140,8 @@ def cached_self_novelty(
     ``anomaly.sigma`` / ``alpha`` / ``normalise`` or the coreset measures it once."""
     a = cfg.anomaly
     sample = novelty_sample(a)
-    placed = hashlib.sha256(np.asarray(places.of_frame, np.int64).tobytes()).hexdigest()[:16]
     spec = {"sift": dataclasses.asdict(cfg.features.sift), "scaling": cfg.classifier.scaling,
-            "gap": a.gap, "k": a.k, "places": placed}  # fmt: skip
+            "gap": a.gap, "k": a.k, "places": _places_key(places)}  # fmt: skip
     if sample is not None:  # every row's entry keeps its key from before samples existed
         spec |= {"sample": sample, "seed": a.seed, "reach": "nan where sampled"}
     name = f"novelty-{cache_key(seq, 'self_novelty', spec, sift.extractor)}.npz"
@@ -172,18 +171,34 @@ def cached_neighbour_distances(
     neighbour_distances`, what the head's absence subtracts), cached beside the features: a
     function of the SIFT arrays, the places, the scaling and the coreset alone, so a sweep over
     the head, the rule or the scorer's other settings measures them once."""
-    placed = hashlib.sha256(np.asarray(places.of_frame, np.int64).tobytes()).hexdigest()[:16]
     spec = {"sift": dataclasses.asdict(cfg.features.sift), "scaling": cfg.classifier.scaling,
-            "coreset": cfg.anomaly.coreset, "frames": absent.FRAMES, "places": placed}  # fmt: skip
-    name = f"near-{cache_key(seq, 'neighbour_distances', spec, sift.extractor)}.npy"
-    path = Path(cfg.paths.cache_dir) / name
-    near = read_cached(path, np.load)
-    if near is not None and near.shape == (len(memory.rows),) and near.dtype == np.float32:
-        return near
-    near = absent.neighbour_distances(memory, cfg.classifier.scaling)
+            "coreset": cfg.anomaly.coreset, "frames": absent.FRAMES,
+            "places": _places_key(places)}  # fmt: skip
+    path = (
+        Path(cfg.paths.cache_dir)
+        / f"near-{cache_key(seq, 'neighbour_distances', spec, sift.extractor)}.npy"
+    )
+    return _cached_array(
+        path, lambda a: a.shape == (len(memory.rows),) and a.dtype == np.float32,
+        lambda: absent.neighbour_distances(memory, cfg.classifier.scaling),
+    )  # fmt: skip
+
+
+def _places_key(places: Places) -> str:
+    """A short hash of the map's cut into places (what the place-wise caches depend on)."""
+    return hashlib.sha256(np.asarray(places.of_frame, np.int64).tobytes()).hexdigest()[:16]
+
+
+def _cached_array(path: Path, ok, compute) -> np.ndarray:
+    """The array cached at ``path`` beside the features where it is there and ``ok``; else
+    ``compute()``, written whole (a reader never sees half a file) and returned."""
+    a = read_cached(path, np.load)
+    if a is not None and ok(a):
+        return a
+    a = compute()
     path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(path, lambda f: np.save(f, near))
-    return near
+    atomic_write(path, lambda f: np.save(f, a))
+    return a
 
 
 # ----------------------------------------------------------------------------- stages
@@ -233,17 +248,15 @@ def cached_links(
     spec = {"sift": dataclasses.asdict(cfg.features.sift), "ratio": ratio,
             "symmetric": n.matcher == "ratio",
             "map": hashlib.sha256(map_frames.tobytes()).hexdigest()[:16]}  # fmt: skip
-    name = f"links-{cache_key(seq, 'match_links', spec, sift.extractor)}.npy"
-    path = Path(cfg.paths.cache_dir) / name
-    links = read_cached(path, np.load)
-    if links is None or links.shape != (sift.n_features,) or links.dtype.kind != "i":
-        links = S.match_links(
-            sift.descriptors, sift.offsets, map_frames, ratio=ratio,
-            symmetric=n.matcher == "ratio", max_bytes=cfg.compute.max_bytes,
-        )  # fmt: skip
-        path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write(path, lambda f: np.save(f, links))  # a reader never sees half a file
-    return links
+    path = (
+        Path(cfg.paths.cache_dir)
+        / f"links-{cache_key(seq, 'match_links', spec, sift.extractor)}.npy"
+    )
+    return _cached_array(
+        path, lambda a: a.shape == (sift.n_features,) and a.dtype.kind == "i",
+        lambda: S.match_links(sift.descriptors, sift.offsets, map_frames, ratio=ratio,
+                              symmetric=n.matcher == "ratio", max_bytes=cfg.compute.max_bytes),
+    )  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- stages
