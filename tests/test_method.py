@@ -21,9 +21,10 @@ from placechange_jax import pipeline as P
 from placechange_jax.config import Config, replace
 
 # Measured on city 0 (2-core VM). Today's defaults (the place memory over its local self-novelty
-# of 1024 rows per place, the soft rule at weight 0.5, the head of 20 with its absence, the blend
-# past it): pose prior mean rank 14.9 over 91 queries, AUROC 0.764, random selection 61.0 / 55.0;
-# the same memory's plain distance 20.1 / AP 0.099 (2026-12-25). Before the head and the blend
+# of 1024 rows per place, the soft rule at weight 0.5, the head of 20 with its absence at weight
+# 1.5, the blend past it): pose prior mean rank 15.0 over 91 queries (14.9, AUROC 0.764, random
+# selection 61.0 / 55.0 at weight 1); the same memory's plain distance 20.1 / AP 0.099
+# (2026-12-25). Before the head and the blend
 # (2026-12-24): 15.9 / AP 0.089; issue 23's default 19.0 / 0.077 / 0.731.
 # Under the earlier default (decision rule capped at 0.7): pose prior 33.69, random selection
 # 55.56 / 52.58 (seeds 0-1), AUROC 0.626 (random 0.555-0.563). Each selection's scoring ~17 s.
@@ -32,9 +33,10 @@ POSE_OVER_RANDOM = 0.8  # the pose prior's mean rank below 80 % of random select
 CHANCE_AUROC = 0.52  # above chance (0.5) by a margin; 0.747 now
 LOCAL_OVER_PLAIN_AP = 1.05  # the local self-novelty's mean AP above 105 % of the plain's (1.16 now)
 # the head's re-ordering (head.size 20, the absence in it) raises recall@1 by at least 2 of the
-# 91 queries (0.077 -> 0.242 now)
+# 91 queries (0.077 -> 0.220 now)
 HEAD_RECALL_GAIN = 2 / 91
-# the absence alone (the same head without it): recall@1 0.165 -> 0.242, AP 0.106 -> 0.113 now
+# the absence alone (the same head without it): recall@1 0.165 -> 0.220, AP 0.106 -> 0.112 now
+# (at weight 1, the ninth pass: 0.242 / 0.113)
 ABSENT_RECALL_GAIN = 3 / 91
 
 
