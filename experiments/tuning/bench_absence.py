@@ -124,7 +124,9 @@ def main() -> None:
     }  # fmt: skip
     print(f"load {load0:.1f} -> {os.getloadavg()[0]:.1f}, matmul {gflops:.1f} GFLOP/s; "
           f"{len(rows)} queries, F {b.x.shape[1]}, reference rows padded to {n_ref}, "
-          f"the other frames' rows to {n_own}")  # fmt: skip
+          f"the other frames' rows to {n_own}; the valid (reference, other) pairs "
+          f"{sum(len(r) * len(o) for r, o in rows) / (len(rows) * n_ref * n_own):.0%} "
+          "of the padded ones")  # fmt: skip
     for label, sec in whole.items():
         print(f"  absence, the whole batch, {label:28s} {sec:7.3f} s")
     for name, fn in parts.items():
