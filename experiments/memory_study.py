@@ -78,6 +78,9 @@ HEADS = {
     "absent0.5": ["head.absent_weight=0.5"],
     "absent1.5": ["head.absent_weight=1.5"],
     "absent2": ["head.absent_weight=2"],
+    # the eleventh pass: the nuisance score inside the head only (head.nuisance_weight), at the
+    # tenth pass's default (the absence at 1.5)
+    **{f"hnuis{w:g}": [f"head.nuisance_weight={w}"] for w in (0.5, 1, 2)},
 }
 RULES |= {name: rule for head, rule in HEADS.items()
           for name, rule in ((head, rule), (f"off_{head}", ["nuisance=off", *rule]))}  # fmt: skip
