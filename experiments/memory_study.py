@@ -32,6 +32,7 @@ from placechange_jax.config import Config, compose_config, register_configs
 from placechange_jax.evaluation import evaluate_queries, query_batch
 from placechange_jax.outputs.writers import write_queries_csv
 from placechange_jax.ranking import Head, Rule, Scorer
+from placechange_jax.ranking.absent import absence
 from placechange_jax.ranking.select import reference_places
 from placechange_jax.runtime.files import write_json
 
@@ -78,9 +79,12 @@ HEADS = {
     "absent0.5": ["head.absent_weight=0.5"],
     "absent1.5": ["head.absent_weight=1.5"],
     "absent2": ["head.absent_weight=2"],
-    # the eleventh pass: the nuisance score inside the head only (head.nuisance_weight), at the
-    # tenth pass's default (the absence at 1.5)
-    **{f"hnuis{w:g}": [f"head.nuisance_weight={w}"] for w in (0.5, 1, 2)},
+    # the eleventh pass (docs/results.md): the absence's weight between 1.5 and 2, its Gaussian
+    # narrower or wider (the nuisance score in the head, head.nuisance_weight, lived in ce64d29)
+    "absent1.75": ["head.absent_weight=1.75"],
+    **{f"asig{s}": [f"head.absent_sigma={s}"] for s in (16, 24, 48, 64)},
+    # the support's Gaussian: a compact object's support against a wide stand of foliage's
+    **{f"hsig{s}": [f"head.sigma={s}"] for s in (16, 24, 48)},
 }
 RULES |= {name: rule for head, rule in HEADS.items()
           for name, rule in ((head, rule), (f"off_{head}", ["nuisance=off", *rule]))}  # fmt: skip
@@ -243,6 +247,16 @@ def study_city(city: int, extra: list[str], out: Path, only: set[str] | None) ->
             with_nuisance = scores[skey]._replace(
                 nuisance=nuisance if rcfg.nuisance.enabled else None
             )
+            h, scored = Head.of_config(rcfg.head), Head.of_config(scfg.head)
+            spread = (h.absent_sigma, h.absent_gate)
+            if h.reads_absence and spread != (scored.absent_sigma, scored.absent_gate):
+                # a rule that spreads or gates the absence otherwise: its own absence maps
+                if (skey, spread) not in scores:
+                    scores[skey, spread] = absence(memories[built], batch.x, batch.mask,
+                                                   batch.xy, batch.place, batch.refs,
+                                                   scaling=scaling, sigma=spread[0],
+                                                   gate=spread[1])  # fmt: skip
+                with_nuisance = with_nuisance._replace(absent=scores[skey, spread])
             ranked = ranking.order(with_nuisance, Rule.of_config(rcfg.nuisance), batch.mask,
                                    Head.of_config(rcfg.head), batch.xy)  # fmt: skip
             result = evaluate_queries(batch, ranked)

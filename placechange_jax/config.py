@@ -268,10 +268,6 @@ class HeadConfig:
     absent_weight: float = 1.5
     absent_sigma: float = 32.0
     absent_gate: float = 0.06
-    # inside the head, the order key loses nuisance_weight x the nuisance score (standardised over
-    # the query, as the soft rule does) where the nuisance stage is on: a likely nuisance leaves
-    # the head's first places, and no score past the head moves. 0 = off
-    nuisance_weight: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -489,7 +485,7 @@ def validate(cfg: Config) -> Config:
     _validate_compute(cfg.compute)
     h = cfg.head
     check_head(h.size, h.sigma, h.form, h.prior, h.rest_weight, h.rest_sigma, h.absent_weight,
-               h.absent_sigma, h.absent_gate, h.nuisance_weight)  # fmt: skip
+               h.absent_sigma, h.absent_gate)  # fmt: skip
     return cfg
 
 
@@ -507,7 +503,7 @@ def _validate_sweeps(e: ExperimentConfig) -> None:
 
 def check_head(
     size: Any, sigma: Any, form: Any, prior: Any, rest_weight: Any, rest_sigma: Any,
-    absent_weight: Any, absent_sigma: Any, absent_gate: Any, nuisance_weight: Any = 0.0,
+    absent_weight: Any, absent_sigma: Any, absent_gate: Any,
 ) -> None:  # fmt: skip
     """The head's settings, from a run's config or a bank's manifest (``ranking.Head.checked``):
     a ConfigError naming the first one out of range."""
@@ -533,9 +529,6 @@ def check_head(
     if math.isnan(absent_gate) or absent_gate <= 0:
         _fail("head.absent_gate", absent_gate,
               "the reference frame's median absence below which a query takes it, > 0 (inf: all)")  # fmt: skip
-    if not (math.isfinite(nuisance_weight) and nuisance_weight >= 0):
-        _fail("head.nuisance_weight", nuisance_weight,
-              "the nuisance score's weight in the head, >= 0 (0: off)")  # fmt: skip
 
 
 def _validate_compute(m: ComputeConfig) -> None:

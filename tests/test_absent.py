@@ -202,63 +202,6 @@ def test_absent_order_against_a_plain_loop():
     np.testing.assert_array_equal(got, want)
 
 
-def test_the_heads_nuisance_term_against_a_plain_loop():
-    rng = np.random.default_rng(6)
-    s = rng.normal(size=(5, 40)).astype(np.float32)
-    z = rng.normal(size=(5, 40)).astype(np.float32)
-    n = rng.normal(size=(5, 40)).astype(np.float32)
-    keep = rng.random((5, 40)) < 0.7
-    keep[3, 4:] = False  # fewer survivors than the head
-    for weight, wn in ((0.7, 1.3), (0.0, 2.0)):  # with the absence, and alone
-        got = absent_order(s, z, keep, 10, weight, n, wn)
-        want = s.copy()
-        for i in range(5):
-            head = np.argsort(-np.where(keep[i], s[i], -np.inf), kind="stable")[
-                : min(10, keep[i].sum())
-            ]
-            key = s[i, head].astype(np.float64) + weight * z[i, head] - wn * n[i, head]
-            want[i, head[np.argsort(-key, kind="stable")]] = s[i, head]
-        np.testing.assert_array_equal(got, want)
-        assert (got != s).any()  # it moves something here
-    # no nuisance scores, or weight 0: the absence's order, bit for bit
-    np.testing.assert_array_equal(absent_order(s, z, keep, 10, 0.7, None, 1.3),
-                                  absent_order(s, z, keep, 10, 0.7))  # fmt: skip
-    np.testing.assert_array_equal(absent_order(s, z, keep, 10, 0.7, n, 0.0),
-                                  absent_order(s, z, keep, 10, 0.7))  # fmt: skip
-
-
-def test_the_ranking_path_reads_the_nuisance_inside_the_head_only():
-    rng = np.random.default_rng(7)
-    q, f = 3, 48
-    anomaly = rng.normal(size=(q, f)).astype(np.float32)
-    nuisance = rng.normal(size=(q, f)).astype(np.float32)
-    mask = np.ones((q, f), bool)
-    mask[2, 30:] = False
-    kp = rng.uniform(0, 200, size=(q, f, 2)).astype(np.float32)
-    rule = Rule("soft", 0.0, 1.0, 0.5)
-    head = Head(10, nuisance_weight=2.0)
-    scores = Scores(anomaly, nuisance)
-    plain = order(scores, rule, mask, head._replace(nuisance_weight=0.0), kp)
-    ranked = order(scores, rule, mask, head, kp)
-    from placechange_jax.ranking.rule import standardise
-
-    want = absent_order(plain.score, None, plain.keep, 10, 0.0, standardise(nuisance, mask), 2.0)
-    np.testing.assert_array_equal(ranked.score, want)
-    top = plain.rank <= 10
-    assert ((ranked.rank <= 10) == top).all()  # the head keeps its members
-    np.testing.assert_array_equal(ranked.rank[~top], plain.rank[~top])  # nothing else moves
-    assert (ranked.rank != plain.rank).any()
-    # the head's first place goes to lower nuisance scores on average
-    first = lambda r: nuisance[np.arange(q), np.argmax(np.where(r.rank == 1, 1, 0), 1)]  # noqa: E731
-    assert first(ranked).mean() < first(plain).mean()
-    # without nuisance scores (the stage off) the term reads nothing
-    off = order(Scores(anomaly, None), rule, mask, head, kp)
-    np.testing.assert_array_equal(
-        off.score,
-        order(Scores(anomaly, None), rule, mask, head._replace(nuisance_weight=0.0), kp).score,
-    )
-
-
 def test_the_ranking_path_reads_it_and_says_when_it_cannot():
     memory, x, mask, kp = _removed_object_place()
     p = Predictors("l2", memory=memory)
@@ -291,12 +234,10 @@ def test_the_ranking_path_reads_it_and_says_when_it_cannot():
 def test_settings_are_checked():
     from placechange_jax.config import compose_config, validate
 
-    for bad in ("head.absent_weight=-1", "head.absent_sigma=0", "head.absent_gate=0",
-                "head.nuisance_weight=-1"):  # fmt: skip
+    for bad in ("head.absent_weight=-1", "head.absent_sigma=0", "head.absent_gate=0"):
         with pytest.raises(ConfigError, match=bad.split("=")[0]):
             validate(compose_config([bad]))
     assert Head.of_manifest({"size": 10}).absent_weight == 0  # a bank from before: off
-    assert Head.of_manifest({"size": 10}).nuisance_weight == 0
     assert not Head(0, absent_weight=1.0).reads_absence  # no head, nothing to re-order
 
 

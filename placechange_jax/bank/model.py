@@ -369,7 +369,6 @@ def from_run(
             "absent_weight": float(cfg.head.absent_weight),
             "absent_sigma": float(cfg.head.absent_sigma),
             "absent_gate": float(cfg.head.absent_gate),
-            "nuisance_weight": float(cfg.head.nuisance_weight),
         },
         "anomaly": {
             "scorer": a.scorer,

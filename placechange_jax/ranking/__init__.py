@@ -36,7 +36,7 @@ from placechange_jax.ranking.head import (
     rest_scores,
 )
 from placechange_jax.ranking.keep import survivor_order
-from placechange_jax.ranking.rule import Rule, ranking_scores, standardise, survivors
+from placechange_jax.ranking.rule import Rule, ranking_scores, survivors
 from placechange_jax.ranking.score import Scorer, change_scores, score_queries
 
 __all__ = [
@@ -171,19 +171,13 @@ def order(scores: Scores, rule: Rule, mask, head: Head = OFF, kp=None) -> Ranked
         blended = rest_scores(head, scores.anomaly, mask, kp)
         rest = np.asarray(ranking_scores(rule, blended, scores.nuisance, mask))
         ranked = below_head(ranked, rest, keep, head.size)
-    if head.reads_absence and scores.absent is None:
-        raise ConfigError(
-            f"head.absent_weight={head.absent_weight:g}: these scores carry no absence "
-            f"(ranking.score(..., head=head, ref=...)); or set head.absent_weight=0"
-        )
-    # inside the head: what the query no longer shows, and its nuisance scores where the stage
-    # is on (the rule's standardisation)
-    z = scores.absent.z if head.reads_absence else None
-    n = None
-    if head.reads_nuisance and scores.nuisance is not None:
-        n = standardise(scores.nuisance, mask)
-    weight = head.absent_weight if z is not None else 0.0
-    ranked = absent_order(ranked, z, keep, head.size, weight, n, head.nuisance_weight)
+    if head.reads_absence:
+        if scores.absent is None:
+            raise ConfigError(
+                f"head.absent_weight={head.absent_weight:g}: these scores carry no absence "
+                f"(ranking.score(..., head=head, ref=...)); or set head.absent_weight=0"
+            )
+        ranked = absent_order(ranked, scores.absent.z, keep, head.size, head.absent_weight)
     return Ranked(scores.anomaly, scores.nuisance, keep, ranked, survivor_ranks(ranked, keep))
 
 

@@ -41,7 +41,7 @@ class Head(NamedTuple):
     """The re-ordering of a run or a bank (``head.size`` survivors, ``head.sigma`` px,
     ``head.form``, ``head.prior``; past the head ``head.rest_weight`` and ``head.rest_sigma``;
     inside it what the query no longer shows, ``head.absent_weight``, ``head.absent_sigma``,
-    ``head.absent_gate``, and its nuisance score, ``head.nuisance_weight``). The defaults here are what a bank written before a setting existed
+    ``head.absent_gate``). The defaults here are what a bank written before a setting existed
     used (no head; then the ``mean`` form; no blend past the head; no absence); a run's defaults
     are ``HeadConfig``'s."""
 
@@ -54,24 +54,17 @@ class Head(NamedTuple):
     absent_weight: float = 0.0
     absent_sigma: float = 32.0
     absent_gate: float = 0.06
-    nuisance_weight: float = 0.0
 
     @property
     def reads_absence(self) -> bool:
         """Whether the order reads what the query no longer shows (:mod:`.absent`)."""
         return self.size > 0 and self.absent_weight > 0
 
-    @property
-    def reads_nuisance(self) -> bool:
-        """Whether the head's order key reads the nuisance score (where the stage is on)."""
-        return self.size > 0 and self.nuisance_weight > 0
-
     @classmethod
     def of_config(cls, h: Any) -> Head:
         return cls(int(h.size), float(h.sigma), str(h.form), float(h.prior),
                    float(h.rest_weight), float(h.rest_sigma), float(h.absent_weight),
-                   float(h.absent_sigma), float(h.absent_gate),
-                   float(h.nuisance_weight)).checked()  # fmt: skip
+                   float(h.absent_sigma), float(h.absent_gate)).checked()  # fmt: skip
 
     @classmethod
     def of_manifest(cls, entry: dict | None, **overrides: Any) -> Head:
@@ -82,7 +75,7 @@ class Head(NamedTuple):
         return cls(int(read["size"]), float(read["sigma"]), str(read["form"]),
                    float(read["prior"]), float(read["rest_weight"]), float(read["rest_sigma"]),
                    float(read["absent_weight"]), float(read["absent_sigma"]),
-                   float(read["absent_gate"]), float(read["nuisance_weight"])).checked()  # fmt: skip
+                   float(read["absent_gate"])).checked()  # fmt: skip
 
     def checked(self) -> Head:
         """``self``, or a ConfigError naming the setting that is out of range (the run's own
@@ -200,25 +193,18 @@ def _head_of(score, keep, size: int) -> tuple[np.ndarray, np.ndarray]:
     return head, np.arange(size)[None] < np.minimum(keep.sum(1), size)[:, None]
 
 
-def absent_order(score, z, keep, size: int, weight: float, nuisance=None, nuisance_weight=0.0):
+def absent_order(score, z, keep, size: int, weight: float) -> np.ndarray:
     """(Q, F) ``score`` with each query's ``size`` best survivors (by ``score``, ties to the
-    lower index) re-ordered among themselves by ``score + weight · z − nuisance_weight · n``
-    (``z`` (Q, F): what the query no longer shows of its reference frame around each feature,
-    :mod:`.absent`; ``n`` (Q, F): the nuisance scores standardised over the query, None: no
-    term), keeping the head's values: the best value to the best key, and so on. Every other
-    feature keeps its score and rank."""
+    lower index) re-ordered among themselves by ``score + weight · z`` (``z`` (Q, F): what the
+    query no longer shows of its reference frame around each feature, :mod:`.absent`), keeping
+    the head's values: the best value to the best key, and so on. Every other feature keeps its
+    score and rank."""
     score, keep = np.asarray(score), np.asarray(keep, bool)
-    with_n = nuisance is not None and nuisance_weight > 0
-    if size == 0 or (weight == 0 and not with_n) or score.size == 0:
+    if size == 0 or weight == 0 or score.size == 0:
         return score
     head, in_head = _head_of(score, keep, size)
     values = np.take_along_axis(score, head, 1)  # (Q, K) descending where in_head
-    key = values
-    if weight > 0:
-        key = key + weight * np.take_along_axis(np.asarray(z), head, 1)
-    if with_n:  # a likely nuisance leaves the head's first places (the tenth-pass study)
-        key = key - np.float32(nuisance_weight) * np.take_along_axis(np.asarray(nuisance), head, 1)
-    key = np.where(in_head, key, -np.inf)
+    key = np.where(in_head, values + weight * np.take_along_axis(np.asarray(z), head, 1), -np.inf)
     moved = np.take_along_axis(head, np.argsort(-key, axis=1, kind="stable"), 1)  # new order
     rows = np.broadcast_to(np.arange(score.shape[0])[:, None], head.shape)
     out = score.copy()
