@@ -144,6 +144,15 @@ SCORERS = {  # in the order they run: the cheapest and most telling first
                 )
                 for n in (1024, 2048)
             ),
+            # the eleventh pass: the default's scorer with more of the local normalisation
+            *(
+                (
+                    "local",
+                    f"_s64_a{tag}_r1024",
+                    ["anomaly.sigma=64", f"anomaly.alpha={a}", "anomaly.novelty_rows=1024"],
+                )
+                for a, tag in ((0.625, "62"), (0.75, "75"))
+            ),
             # the default's scorer with the places before and after the query's in its memory
             (
                 "local",
