@@ -266,8 +266,8 @@ def study_city(city: int, extra: list[str], out: Path, only: set[str] | None) ->
                                                    scaling=scaling, sigma=spread[0],
                                                    gate=spread[1])  # fmt: skip
                 with_nuisance = with_nuisance._replace(absent=scores[skey, spread])
-            ranked = ranking.order(with_nuisance, Rule.of_config(rcfg.nuisance), batch.mask,
-                                   Head.of_config(rcfg.head), batch.xy)  # fmt: skip
+            ranked = ranking.order(with_nuisance, Rule.of_config(rcfg.nuisance), batch.mask, h,
+                                   batch.xy)  # fmt: skip
             result = evaluate_queries(batch, ranked)
             label = "_".join([name, rule_name])
             _write(out / label / tag, [*overrides, *base], rcfg, inputs, batch, result)

@@ -161,7 +161,13 @@ def _rows(
     lo, hi = int(memory.offsets[place]), int(memory.offsets[place + 1])
     frame = memory.frame[lo:hi]
     own = np.isin(frame, place_neighbours(frame, ref, frames))
-    return lo + np.flatnonzero(frame == ref), lo + np.flatnonzero(own)
+    return _ref_rows(memory, place, ref), lo + np.flatnonzero(own)
+
+
+def _ref_rows(memory: PlaceMemory, place: int, ref: int) -> np.ndarray:
+    """The memory rows of ``place`` from frame ``ref`` (:func:`_rows`' first half)."""
+    lo, hi = int(memory.offsets[place]), int(memory.offsets[place + 1])
+    return lo + np.flatnonzero(memory.frame[lo:hi] == ref)
 
 
 def _indexed(ids: list[np.ndarray], used: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -204,13 +210,18 @@ def absence(
     level = np.full(q, np.nan)
     u = np.zeros(mask.shape, np.float32)  # the spread absence of each feature
     none = np.zeros(0, np.int64)
-    rows = [_rows(memory, int(p), int(r)) if r >= 0 else (none, none)
-            for p, r in zip(place, ref, strict=True)]  # fmt: skip
-    refs = [a for a, _ in rows]
-    n_ref = _round_up(max(map(len, refs), default=0))
     # A memory that stores its rows' neighbour distances needs only the reference rows; one
     # without them measures them here against the place's other frames' rows.
     stored = memory.near is not None and memory.near_frames == FRAMES
+
+    def rows_of(p: int, r: int) -> tuple[np.ndarray, np.ndarray]:
+        if r < 0:
+            return none, none
+        return (_ref_rows(memory, p, r), none) if stored else _rows(memory, p, r)
+
+    rows = [rows_of(int(p), int(r)) for p, r in zip(place, ref, strict=True)]
+    refs = [a for a, _ in rows]
+    n_ref = _round_up(max(map(len, refs), default=0))
     owns = [] if stored else [b for _, b in rows]
     # the batch's map rows, scaled once; every chunk one shape (the batch's largest frame and
     # neighbourhood, the table rounded up), one compile
