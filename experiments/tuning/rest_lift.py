@@ -1,0 +1,94 @@
+"""Run: ``python -m experiments.tuning.rest_lift 100 101 102 103 104 [-- OVERRIDES]``
+(``PILOT_ONLY="up 1.0 down 0.25"``: that form and the default alone, as on the report sets).
+
+A pilot of the twelfth pass (docs/results.md): past the head, a blend that rises more than it
+sinks. The default blends each survivor past the head with its neighbourhood, ``a + w · (ā −
+a)``; the seventh pass found that a heavier weight raises AP and AUROC everywhere (TSUNAMI's
+AUROC, issue 30's last real target, most) but sinks a lone change feature among static ones,
+which costs the walk's mean rank. Here a neighbourhood above the feature counts ``up``, one
+below it ``down``: ``a + up · max(0, ā − a) − down · max(0, a − ā)`` ("lift": down 0). Each
+city is scored once with the shipped default (its head of 20, the absence); each form changes
+only the ranking past the head. Paired against the default (up = down = 0.25, 16 px) with the
+reports' stratified-bootstrap CI. Not a library option: the form validation chose (up 1, down
+0.25) lost the report cities' mean rank.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import placechange_jax.ranking.head as head_mod
+from experiments.tuning.rule_forms import evaluated, report
+from experiments.tuning.top1_failures import cities_and_overrides, scored_city
+from placechange_jax import ranking
+from placechange_jax.ranking import Head, Rule
+
+BASE = "default (linear 16 px, w 0.25)"
+_linear = head_mod._blended
+
+
+def _lift_one(a, valid, xy, sigma, weight, down=0.0):
+    xy = jnp.where(valid[:, None], xy, 0.0)
+    centre = xy.sum(0) / jnp.maximum(valid.sum(), 1)
+    xy = jnp.where(valid[:, None], xy - centre, 0.0)
+    sq = (xy * xy).sum(1)
+    d2 = sq[:, None] + sq[None, :] - 2.0 * (xy @ xy.T)
+    w = jnp.exp(-jnp.maximum(d2, 0.0) / (2.0 * sigma * sigma))
+    sums = w @ jnp.stack([jnp.where(valid, a, 0.0), valid.astype(a.dtype)], axis=1)
+    mean = sums[:, 0] / jnp.maximum(sums[:, 1], 1e-30)
+    up = weight * jnp.maximum(mean - a, 0.0) - down * jnp.maximum(a - mean, 0.0)
+    return jnp.where(valid, a + up, a)
+
+
+@jax.jit
+def _lifted(a, valid, xy, sigma, weight):
+    return jax.lax.map(lambda q: _lift_one(*q, sigma, weight), (a, valid, xy))
+
+
+def _two_way(down):
+    @jax.jit
+    def blended(a, valid, xy, sigma, weight):
+        return jax.lax.map(lambda q: _lift_one(*q, sigma, weight, down), (a, valid, xy))
+
+    return blended
+
+
+FORMS = {  # name: (blend, sigma, weight)
+    BASE: (_linear, 16.0, 0.25),
+    "linear 16 px w 0.5": (_linear, 16.0, 0.5),
+    **{f"lift {s} px w {w}": (_lifted, float(s), w) for s in (16, 32) for w in (0.25, 0.5, 1.0)},
+    **{f"lift {s} px w {w}": (_lifted, float(s), w) for s, w in ((16, 1.5), (16, 2.0), (24, 1.0))},
+    **{f"up {u} down {d}": (_two_way(d), 16.0, u) for u in (1.0, 1.5) for d in (0.25, 0.5)},
+}
+
+
+if os.environ.get("PILOT_ONLY"):  # e.g. the chosen form on the report sets: "up 1.0 down 0.25"
+    FORMS = {k: v for k, v in FORMS.items() if k in (BASE, os.environ["PILOT_ONLY"])}
+
+
+def _city(city: int, extra: list[str]) -> dict[str, dict[str, np.ndarray]]:
+    cfg, _, _, b, s = scored_city(city, extra)
+    rule, head = Rule.of_config(cfg.nuisance), Head.of_config(cfg.head)
+    out = {}
+    for name, (blend, sigma, w) in FORMS.items():
+        head_mod._blended = blend
+        ranked = ranking.order(s, rule, b.mask, head._replace(rest_sigma=sigma, rest_weight=w),
+                               b.xy)  # fmt: skip
+        out[name] = evaluated(b, ranked, np.asarray(ranked.score), city)
+    head_mod._blended = _linear
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    args, extra = cities_and_overrides(ap)
+    report([_city(c, extra) for c in args.cities], BASE)
+
+
+if __name__ == "__main__":
+    main()
