@@ -16,12 +16,10 @@ the report cities.
 
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
 
-from experiments.tuning.rule_forms import evaluated, report
-from experiments.tuning.top1_failures import cities_and_overrides, scored_city
+from experiments.tuning.rule_forms import evaluated, run_forms
+from experiments.tuning.top1_failures import scored_city
 from placechange_jax import ranking
 from placechange_jax.ranking import Head, Rule
 from placechange_jax.ranking.head import below_head, head_order, rest_scores
@@ -55,11 +53,5 @@ def _city(city: int, extra: list[str]) -> dict[str, dict[str, np.ndarray]]:
             for name, score in forms(s, rule, keep, np.asarray(b.mask), xy).items()}  # fmt: skip
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    args, extra = cities_and_overrides(ap)
-    report([_city(c, extra) for c in args.cities], BASE)
-
-
 if __name__ == "__main__":
-    main()
+    run_forms(__doc__, _city, BASE)

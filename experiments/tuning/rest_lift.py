@@ -15,7 +15,6 @@ reports' stratified-bootstrap CI. Not a library option: the form validation chos
 
 from __future__ import annotations
 
-import argparse
 import os
 
 import jax
@@ -23,8 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import placechange_jax.ranking.head as head_mod
-from experiments.tuning.rule_forms import evaluated, report
-from experiments.tuning.top1_failures import cities_and_overrides, scored_city
+from experiments.tuning.rule_forms import evaluated, run_forms
+from experiments.tuning.top1_failures import scored_city
 from placechange_jax import ranking
 from placechange_jax.ranking import Head, Rule
 
@@ -84,11 +83,5 @@ def _city(city: int, extra: list[str]) -> dict[str, dict[str, np.ndarray]]:
     return out
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    args, extra = cities_and_overrides(ap)
-    report([_city(c, extra) for c in args.cities], BASE)
-
-
 if __name__ == "__main__":
-    main()
+    run_forms(__doc__, _city, BASE)

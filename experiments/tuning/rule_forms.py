@@ -133,6 +133,13 @@ def report(per_city: list[dict[str, dict[str, np.ndarray]]], base: str) -> None:
         print(f"{name:22s} {means}{diffs}", flush=True)
 
 
+def run_forms(doc: str, city, base: str) -> None:
+    """A forms pilot's command line: ``CITIES [-- OVERRIDES]``, each city's forms by
+    ``city(c, overrides)``, reported against the form ``base``."""
+    args, extra = cities_and_overrides(argparse.ArgumentParser(description=doc.splitlines()[0]))
+    report([city(c, extra) for c in args.cities], base)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--border", action="store_true", help="also the border prior's forms")
