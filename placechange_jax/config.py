@@ -1,20 +1,16 @@
 """Typed, read-only configuration: the schema of every Hydra config group.
 
 Each group under ``conf/`` (``dataset/``, ``features/``, ``upd/`` ...) is validated against one
-frozen dataclass here, registered in Hydra's ``ConfigStore``; a wrong key or type fails at start
-with Hydra's own message. ``apps.main`` converts the composed config to a :class:`Config` with
-``OmegaConf.to_object`` at the boundary, and everything downstream reads these plain frozen
-dataclasses (never a ``DictConfig``). Derived values live in locals, never written back.
+frozen dataclass here, registered in Hydra's ``ConfigStore`` (:func:`register_configs`).
+``apps.main`` converts the composed config to a :class:`Config` with ``OmegaConf.to_object`` at
+the boundary, and everything downstream reads these plain frozen dataclasses (never a
+``DictConfig``). Derived values live in locals, never written back. Range checks that a type
+cannot express (``Tn`` in [0, 100), ``Ts`` > 0 ...) are done by :func:`validate`, which names
+the offending setting.
 
-Range checks that a type cannot express (``Tn`` in [0, 100), ``Ts`` > 0 ...) are done by
-:func:`validate`, which names the offending setting.
-
-The dataclass defaults are what ``conf/config.yaml`` composes (``tests/test_config.py`` holds
-them equal): the validated defaults — 10-frame places, the place memory as the change scorer,
-the nuisance stage on unmatched positives with the ratio matcher and the soft rule, strided sets.
-``conf/experiment/paper.yaml`` is the one place that pins the paper's settings (appearance
-places, the anomaly SVM, farthest-experience positives, mutual matcher, top Tn %, seeded sets);
-``paper_config`` composes it. ``names.py`` holds every setting's choices.
+The dataclass defaults are what ``conf/config.yaml`` composes, the validated defaults
+(:class:`Config`); ``conf/experiment/paper.yaml`` is the one place that pins the paper's settings
+(:func:`paper_config`). ``names.py`` holds every setting's choices.
 """
 
 from __future__ import annotations
@@ -305,6 +301,13 @@ class ComputeConfig:
 
 @dataclass(frozen=True)
 class Config:
+    """The whole configuration, one field per group.
+
+    The defaults are what ``conf/config.yaml`` composes (``tests/test_config.py`` holds them
+    equal): the validated defaults — 10-frame places, the place memory as the change scorer, the
+    nuisance stage on unmatched positives with the ratio matcher and the soft rule, strided sets.
+    """
+
     dataset: DatasetConfig = field(default_factory=DatasetConfig)
     features: FeaturesConfig = field(default_factory=FeaturesConfig)
     upd: UPDConfig = field(default_factory=UPDConfig)
@@ -336,7 +339,8 @@ _GROUPS: dict[str, type] = {
 
 
 def register_configs() -> None:
-    """Registers the schema of the top-level config and of every group with Hydra."""
+    """Registers the schema of the top-level config and of every group with Hydra, so that a
+    wrong key or type fails at start with Hydra's own message."""
     cs = ConfigStore.instance()
     cs.store(name="config_schema", node=_schema(Config))
     for group, node in _GROUPS.items():
@@ -638,5 +642,6 @@ def compose_config(overrides: Sequence[str] = (), config_name: str = "config") -
 
 def paper_config(**changes: Any) -> Any:
     """The paper's configuration (``experiment=paper``, composed from ``conf/``: the one place
-    that pins it), then ``changes`` as dotted keys (``config.replace``)."""
+    that pins it — appearance places, the anomaly SVM, farthest-experience positives, mutual
+    matcher, top Tn %, seeded sets), then ``changes`` as dotted keys (``config.replace``)."""
     return replace(compose_config(["experiment=paper"]), **changes)

@@ -2,20 +2,13 @@
 
 A *place* is a contiguous run of map frames. Every cue returns ``labels``: an (N,) int32 place id
 per frame, ``0..K-1``, non-decreasing and contiguous; :func:`place_table` turns labels into a
-:class:`PlaceTable` and :func:`make_places` dispatches on a :class:`~placechange_jax.config.UPDConfig`.
+:class:`PlaceTable` and :func:`make_places` dispatches on a
+:class:`~placechange_jax.config.UPDConfig`.
 
-Appearance cue. Keyframe ``k = 0``; for ``j = 1..N-1``: if ``D(j -> k) > Ts`` frame ``j`` starts a
-new place and becomes the keyframe. ``D`` is the L1 NBNN image-to-class distance between LCF grids
-(:mod:`placechange_jax.ops.nbnn`); with ``normalized=True`` it is the *mean* over ``j``'s valid grid
-cells instead of the sum (reported as ``"nbnn": "mean"``).
-
-The sequential rule is evaluated in *bands*: for the current keyframe ``k`` the distances
-``D(j -> k)`` for ``j = k+1 .. k+band`` come from ONE compiled, batched call with a fixed band shape
-(the tail of the map is padded and masked), so the kernel compiles once per ``(band, G, C)``. The
-first ``j`` above ``Ts`` (a cheap host-side scan of ``band`` numbers) becomes the next keyframe; if
-none exceeds ``Ts`` the next band is compared against the same keyframe. The number of compiled
-calls is therefore at most ``K + ceil(N / band)``. :class:`AppearanceDistances` holds the LCF and a
-cache of those bands keyed by ``(keyframe, block)``, so that the threshold search of
+The appearance cue (docs/design.md §3.8) cuts where the L1 NBNN image-to-class distance between
+LCF grids (:mod:`placechange_jax.ops.nbnn`, docs/design.md §3.7) to the current keyframe exceeds
+``Ts``. Its sequential rule is evaluated in fixed-shape *bands* of frames, one compiled call each
+(:meth:`AppearanceDistances.segment`), and the bands are cached, so that the threshold search of
 :func:`threshold_for_target` never recomputes an NBNN band it has seen.
 """
 
@@ -193,7 +186,17 @@ class AppearanceDistances:
         return out
 
     def segment(self, threshold: float) -> np.ndarray:
-        """Keyframes of the appearance segmentation at ``Ts = threshold`` -> (K,) int64."""
+        """Keyframes of the appearance segmentation at ``Ts = threshold`` -> (K,) int64.
+
+        Keyframe ``k = 0``; for ``j = 1..N-1``: if ``D(j -> k) > Ts`` frame ``j`` starts a new
+        place and becomes the keyframe. The rule is evaluated in bands: for the current keyframe
+        ``k`` the distances ``D(j -> k)`` for ``j = k+1 .. k+band`` come from ONE compiled,
+        batched call with a fixed band shape (:meth:`block`; the tail of the map is padded and
+        masked), so the kernel compiles once per ``(band, G, C)``. The first ``j`` above ``Ts``
+        (a cheap host-side scan of ``band`` numbers) becomes the next keyframe; if none exceeds
+        ``Ts`` the next band is compared against the same keyframe. The number of compiled calls
+        is therefore at most ``K + ceil(N / band)``.
+        """
         keyframes = [0]
         k, j0 = 0, 1  # current keyframe; first frame not yet compared with it
         while j0 < self.n:

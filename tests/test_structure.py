@@ -13,7 +13,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 PACKAGE = REPO / "placechange_jax"
 MAX_FUNCTION_LINES = 120
-MAX_DOCSTRING_LINES = 30
+MAX_DOCSTRING_LINES = 14  # "what a module is for in a dozen lines"
 # Host execution: threads, processes, hosts (jax.distributed) and the package's room for them.
 HOST_MODULES = ("threading", "_thread", "concurrent", "multiprocessing", "subprocess",
                 "jax.distributed", "jax.experimental.multihost_utils", "placechange_jax.runtime")  # fmt: skip

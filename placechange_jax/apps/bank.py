@@ -7,14 +7,10 @@
     placechange-bank add bank=DIR dataset=folder dataset.root=NEW_SEQ
     placechange-bank retrain bank=DIR dataset=synthetic ['places=[..]'] ['set=[classifier.c=0.5]']
 
-Every operation but ``info``/``versions`` writes a new version; ``remove`` says which places
-were renumbered (``"renumbered": "5..9 -> 3..7"``: ids stay 0..n-1). The result is JSON on
-stdout, the logs go to stderr (``conf/bank.yaml``). The bank keeps nothing of the
-map (no images, no features; only poses and keyframe LCF grids), so ``add`` and ``retrain``
-need the training data again: they run the pipeline's own stages (dataset, features, places,
-both predictors) on ``dataset=`` with the bank's recorded config (``set=`` overrides keys of
-it). ``retrain`` re-trains every place of that source in one vectorised call; with ``places``
-it keeps the others as they are. ``bank_op(cfg)`` is the plain function tests call.
+Every operation but ``info`` / ``versions`` writes a new version (:func:`bank_op`); the result is
+JSON on stdout, the logs go to stderr. The bank keeps nothing of the map but poses and keyframe
+LCF grids, so ``add`` and ``retrain`` train on ``dataset=`` again (:func:`train_places`), with the
+bank's recorded config (:func:`bank_config`).
 """
 
 from __future__ import annotations
@@ -68,7 +64,8 @@ class BankAppConfig:
 
 
 def bank_config(bank: B.Bank, dataset: DatasetConfig, paths: PathsConfig, sets: Any) -> Config:
-    """The config that trains places like the bank's: its recorded config, a new dataset."""
+    """The config that trains places like the bank's: its recorded config, a new dataset;
+    ``sets`` (``set=[KEY=VALUE, ...]``) overrides keys of it."""
     recorded = dict(bank.manifest["config"])
     for group, key in RETIRED_KEYS:
         if isinstance(recorded.get(group), dict) and key in recorded[group]:
@@ -93,7 +90,9 @@ def train_places(cfg: Config) -> B.Bank:
     """A bank of the places of ``cfg.dataset``: the pipeline's own training stages
     (``pipeline.train_stages``: dataset, features, places, both predictors).
 
-    No loop-closing queries are needed (a new sequence need not revisit itself).
+    ``add`` and ``retrain`` need it because the bank keeps nothing of the map (no images, no
+    features; only poses and keyframe LCF grids). No loop-closing queries are needed (a new
+    sequence need not revisit itself).
     """
     from placechange_jax import pipeline as P
 
@@ -124,7 +123,9 @@ def add(bank: B.Bank, new: B.Bank) -> B.Bank:
 def retrain(bank: B.Bank, new: B.Bank, places: Any = None) -> B.Bank:
     """``bank`` with the places of ``new``'s source replaced by ``new``'s (all, or ``places``).
 
-    The re-discovered places must be the bank's (same frames), else BankError.
+    ``new`` holds every place of that source, re-trained in one vectorised call
+    (:func:`train_places`); with ``places`` only those are replaced and the others are kept as
+    they are. The re-discovered places must be the bank's (same frames), else BankError.
     """
     name = new.manifest["sources"][0]["name"]
     names = [s["name"] for s in bank.manifest["sources"]]
@@ -185,7 +186,12 @@ def renumbering(n_places: int, removed: Any) -> str:
 
 
 def bank_op(cfg: BankAppConfig) -> dict[str, Any]:
-    """Runs one operation; returns what it did (``version`` written, ``n_places`` ...)."""
+    """Runs one operation; returns what it did (``version`` written, ``n_places`` ...).
+
+    Every operation but ``info`` / ``versions`` writes a new version; ``remove`` says which
+    places were renumbered (``"renumbered": "5..9 -> 3..7"``: ids stay 0..n-1,
+    :func:`renumbering`). The plain function the tests call; :func:`main` is its Hydra app.
+    """
     if cfg.op not in OPS:
         raise ConfigError(f"op={cfg.op!r}: expected {' | '.join(OPS)}")
     if not cfg.bank or cfg.bank == "???":
@@ -232,7 +238,8 @@ def _job(dcfg) -> None:
 
 def main() -> None:
     """``placechange-bank OP key=value ...`` (Hydra; config ``conf/bank.yaml``; OP = ``op=OP``);
-    the project's errors end it with one line (errors.py), not a traceback."""
+    the result is JSON on stdout, the logs go to stderr; the project's errors end it with one
+    line (errors.py), not a traceback."""
     if len(sys.argv) > 1 and sys.argv[1] in OPS:
         sys.argv[1] = f"op={sys.argv[1]}"
     register_schema("bank_schema", BankAppConfig)

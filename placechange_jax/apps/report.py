@@ -1,30 +1,16 @@
 """``placechange-report DIR...``: paired comparisons of runs (docs/design.md §3 "Comparisons").
 
-Reads every finished run below the given folders (a ``summary.json`` beside a whole
-``queries.csv``: single runs, Hydra runs and multiruns alike; a run killed mid-write is skipped
-with one line), pools each distinct config's runs into one row (runs that answered the same
-queries twice are kept apart, labelled by folder), and compares every row with a reference row
-on the queries both ran: the mean-rank gain ``1 - mean(A)/mean(B)`` with a stratified 95 %
-bootstrap CI, the per-query win share and a Wilcoxon signed-rank p. Each row also gives its
-mean rank, median, misses, recall@1/10/100, mean AP beside the chance AP (a random ranking's,
-from the runs' ``summary.json``), AUROC and pixel F1; a second table gives per row the
-recall@10 of each kind of change's boxes (added, moved, moved_from, removed ...: those the runs
-record, pooled over the runs by their boxes) and the share of a query's top-10 on known
-nuisances (pooled by the queries that mark any) — "—" for runs written before they were
-measured. Writes ``report.md`` (both tables), ``report.csv`` (one line per row, every figure:
-``chance_ap``, ``recall@10.KIND`` / ``n_boxes.KIND``, ``top10_nuisance_share`` /
-``n_nuisance_queries`` after the paired columns) and ``report.png`` (each row's mean rank and
-its gain, with CIs) into ``--out`` (default: the one DIR, else the folder holding them all), and
-with ``--html`` a ``sweep_report.html`` whose rows link to their runs' pages (never a run's own
-``report.html``).
+Reads every finished run below the given folders, pools each distinct config's runs into one
+row and compares every row with a reference row (``--ref``) on the queries both ran: the gain,
+its stratified 95 % bootstrap CI, the per-query win share and a Wilcoxon signed-rank p
+(docs/design.md §3.21, :mod:`placechange_jax.evaluation.compare`). A second table gives each
+row's recall@10 by kind of change and its top-10's share on known nuisances. Writes
+``report.md``, ``report.csv`` and ``report.png``, and with ``--html`` a ``sweep_report.html``
+(:func:`main`).
 
-A config's name is its ``row=`` override (if any) followed by its other method overrides —
-every override but the group keys, ``experiment`` and the settings that do not change results
-(:func:`_is_result_neutral`: ``paths.*``, ``hydra.*``, ``compute.*``, ``experiment.figures``,
-``features.workers`` / ``progress``) — or, with no ``.hydra/``, the run folder's name. The group keys (the seed-like :data:`SEED_KEYS` and any ``dataset.*``)
-name the queries: the dataset's sequence name and the seed-like values form the query's
-*group* (its city / seed / split); queries are paired by (group, query frame) and resampled
-within their group.
+A row's name is its ``row=`` override and its other method overrides (with no ``.hydra/``, the
+run folder's name); the dataset's sequence and the seed-like values name each query's group
+(:func:`~placechange_jax.evaluation.compare.config_name`, ``group_key``).
 """
 
 from __future__ import annotations
@@ -77,6 +63,23 @@ def _print(table: list[dict]) -> None:
 
 @script_boundary("placechange-report")
 def main(argv: Sequence[str] | None = None) -> int:
+    """The command; ``argv`` as on the command line (None: ``sys.argv[1:]``) -> exit status 0.
+
+    A finished run is a ``summary.json`` beside a whole ``queries.csv`` (single runs, Hydra runs
+    and multiruns alike); a run killed mid-write is skipped with one line, and runs that
+    answered the same queries twice are kept apart, labelled by folder (``find_runs``). Each row
+    gives its mean rank, median, misses, recall@1/10/100, mean AP beside the chance AP (a random
+    ranking's, from the runs' ``summary.json``), AUROC and pixel F1; the second table's recall@10
+    of each kind of change's boxes (added, moved, moved_from, removed ...: those the runs record)
+    is pooled over the runs by their boxes, the top-10's nuisance share by the queries that mark
+    any, and "—" stands for runs written before they were measured. ``report.md`` holds both
+    tables, ``report.csv`` one line per row with every figure (``chance_ap``,
+    ``recall@10.KIND`` / ``n_boxes.KIND``, ``top10_nuisance_share`` / ``n_nuisance_queries``
+    after the paired columns), ``report.png`` each row's mean rank and its gain, with CIs; they
+    go into ``--out`` (default: the one DIR, else the folder holding them all). ``--html``'s
+    ``sweep_report.html`` links each row to its runs' pages and never replaces a run's own
+    ``report.html``.
+    """
     p = argparse.ArgumentParser(prog="placechange-report", description=__doc__.splitlines()[0])
     p.add_argument("dirs", nargs="+", type=Path, help="run or Hydra multirun folders")
     p.add_argument("--ref", default=None, help="reference row (default: baseline, or the first)")

@@ -1,24 +1,15 @@
 """The folder dataset format (docs/design.md §5), the one layout every loader converts to.
 
-::
-
-    ROOT/sequence.csv   image,t,x,y[,split]   (image relative to ROOT; x, y metres; split: map|query)
-    ROOT/changes.csv    image,x0,y0,x1,y1[,kind][,from_x0,from_y0,from_x1,from_y1]
-                                              (optional; pixel boxes; rows may repeat an image)
-    ROOT/masks/<image>.png                    (optional; change mask of the image's size, non-zero
-                                               = changed; images/a.jpg -> masks/images/a.jpg.png)
-    ROOT/nuisance/<image>.png                 (optional; known nuisances, same layout as masks/)
-    ROOT/...            the images
-
-``kind`` (optional; empty = ``unknown``) says what a row is: ``added``, ``moved`` or ``unknown``
-rows are change truth (§3.4); a ``removed`` row marks where an object of the map is missing
-from the frame and a ``nuisance`` row a known unstable region (foliage, a pedestrian, glare):
-neither counts as a change, both are there for per-kind diagnostics (``Sequence.removed_of``,
-``Sequence.nuisance_of``). ``from_*`` (optional, all four or none, only on ``moved`` rows): the
-moved object's old position in the same frame's pixels (``Sequence.moved_from_of``).
-
-Every check names the file, the 1-based CSV line (line 1 is the header) and the column; the
-shared readers (image sizes, CSV fields, boxes, masks) are in :mod:`placechange_jax.data.readers`.
+``ROOT/sequence.csv`` (``image,t,x,y[,split]``) lists the frames; the optional
+``ROOT/changes.csv`` (``image,x0,y0,x1,y1[,kind][,from_x0,from_y0,from_x1,from_y1]``) holds
+their pixel boxes, ``ROOT/masks/<image>.png`` their change masks and
+``ROOT/nuisance/<image>.png`` their known nuisances. docs/design.md §5.2 states every rule:
+columns, units, bounds, mask names and the meaning of each ``kind`` (``added``, ``moved``,
+``unknown``: change truth, §3.4; ``removed``, ``nuisance``: diagnostics only, read back by
+``Sequence.removed_of`` and ``Sequence.nuisance_of``, a moved row's old place by
+``Sequence.moved_from_of``). Every check names the file, the 1-based CSV line (line 1 is the
+header) and the column (§6.3); the shared readers (image sizes, CSV fields, boxes, masks) are in
+:mod:`placechange_jax.data.readers`.
 """
 
 from __future__ import annotations

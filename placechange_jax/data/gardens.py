@@ -7,21 +7,10 @@ query traversal, and into about half of its frames real object cut-outs are past
 change masks and boxes (``kind=added``); everything else, the real nuisances included
 (foliage, people, sun and shadow, a sideways shift), is left as it was.
 
-The cut-outs are connected components of hand-labelled change masks (TSUNAMI's, :func:`cutouts`,
-from whichever of the pair's two images shows the object: the more textured one), their mask as
-alpha. A paste stands on the ground half of the frame; the lower its foot, the nearer and so the
-taller it is (``height = h_near * (foot - horizon) / (1 - horizon)`` in image fractions), its
-brightness matched to the ground behind it. Everything is seeded: frame ``i`` draws from
-``default_rng([seed, i])``, so a frame's pastes do not depend on which frames were converted.
-
-Layout written by :func:`convert_walk` (positions are the frame index times ``step_m``: no poses)::
-
-    OUT/sequence.csv                 image,t,x,y,split  map frames first (t = i), then the queries
-    OUT/changes.csv                  image,x0,y0,x1,y1,kind (kind = added; one row per paste)
-    OUT/images/map/<name>            the map traversal's frames, copied byte for byte
-    OUT/images/query/<name>          the revisit's frames, all re-encoded alike (JPEG quality 95)
-    OUT/masks/images/query/<name>.png  the change mask of each pasted frame (255 = pasted)
-    OUT/gardens.json                 the settings and every paste (cut-out, place, size)
+The cut-outs come from hand-labelled change masks (TSUNAMI's: :func:`cutouts`,
+:func:`component_cutouts`); :func:`plan_frame` places a frame's pastes, seeded by its index
+alone, :func:`paste` composites one, and :func:`convert_walk` writes the dataset (its docstring
+gives the layout).
 """
 
 from __future__ import annotations
@@ -194,8 +183,14 @@ def plan_frame(
 ) -> list[Paste]:
     """The pastes of revisit frame ``i`` (empty for about ``1 - share`` of the frames).
 
+    A paste stands on the ground half of the frame (its foot row drawn in ``cfg.foot``); the
+    lower its foot, the nearer and so the taller it is:
+    ``height = near_height * (foot - horizon) / (1 - horizon)`` in fractions of the frame's
+    height, times a factor drawn in ``[1 - jitter, 1 + jitter]``, and at most ``max_upscale``
+    times the cut-out's own height.
+
     Drawn from ``default_rng([cfg.seed, i])``: a frame's pastes depend on nothing but its
-    index, the frame size, the cut-outs and ``cfg``.
+    index, the frame size, the cut-outs and ``cfg`` (not on which frames were converted).
     """
     h, w = shape
     rng = np.random.default_rng([cfg.seed, int(i)])
@@ -281,8 +276,18 @@ def convert_walk(
     cfg: PasteConfig = PasteConfig(),
 ) -> Path:
     """Writes two traversals of one route as a folder dataset with objects pasted into the
-    revisit (module doc): the map is ``map_dir``, the queries ``revisit_dir``, frame ``i`` of one
-    at the place of frame ``i`` of the other (both listed in natural order).
+    revisit: the map is ``map_dir``, the queries ``revisit_dir``, frame ``i`` of one at the place
+    of frame ``i`` of the other (both listed in natural order). There are no poses: both frames
+    ``i`` are placed at ``x = i * cfg.step_m``, ``y = 0``. Layout::
+
+        OUT/sequence.csv        image,t,x,y,split  map frames first, then the queries; t = the
+                                row's index (0, 1, ...)
+        OUT/changes.csv         image,x0,y0,x1,y1,kind (kind = added; one row per paste)
+        OUT/images/map/<name>   the map traversal's frames, copied byte for byte
+        OUT/images/query/<name> the revisit's frames, all re-encoded alike as .jpg
+                                (JPEG quality ``cfg.quality``, 95 by default)
+        OUT/masks/images/query/<name>.png  the change mask of each pasted frame (255 = pasted)
+        OUT/gardens.json        the settings and every paste (cut-out, place, size)
 
     Args:
       map_dir, revisit_dir: folders of frames (the same count; frame i ~ frame i).

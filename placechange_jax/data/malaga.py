@@ -1,24 +1,13 @@
 """The Malaga Urban Dataset extracts as published (docs/design.md §5), with user-made change boxes.
 
-Layout of one extract (from the dataset's README_extracts and MRPT's ``rawlog-edit``, which wrote
-the GPS file)::
-
-    malaga-urban-dataset-extract-NN/
-      malaga-urban-dataset-extract-NN_rectified_1024x768_Images/
-          img_CAMERA1_<unix time>_left.jpg, img_CAMERA1_<unix time>_right.jpg   (20 Hz)
-      malaga-urban-dataset-extract-NN_all-sensors_IMAGES.txt   list of image names (optional here)
-      malaga-urban-dataset-extract-NN_all-sensors_GPS.txt      1 Hz GPS, see GPS_COLUMNS
-      changes.csv                                              user-made: image,x0,y0,x1,y1
-
-The GPS file is whitespace separated with one header line starting with ``%``; its column names
-contain spaces ("Local X", "rawlog ID"), so columns are taken by position (``GPS_COLUMNS``), and
-the header is only checked to start with ``Time Lat Lon Alt fix``. Lat/Lon are WGS84 radians.
-
-Positions: rows with ``fix == 0`` (signal lost) are dropped, then Local X/Y are linearly
-interpolated (``np.interp``) at each image's time (of the chosen camera, default left),
-parsed from its file name. Where Local
-X/Y are absent or all zero, lat/lon are projected to metres about the first trusted fix
-(equirectangular, with the WGS84 radii of curvature at that latitude).
+An extract ``malaga-urban-dataset-extract-NN/`` (layout of the dataset's README_extracts) holds
+``…_rectified_1024x768_Images/`` (``img_CAMERA1_<unix time>_left.jpg`` and ``_right.jpg``,
+20 Hz), an optional list of them (``…_all-sensors_IMAGES.txt``), the 1 Hz GPS file
+(``…_all-sensors_GPS.txt``, written by MRPT's ``rawlog-edit``; :data:`GPS_COLUMNS`,
+:func:`parse_gps`) and the user-made ``changes.csv`` (``image,x0,y0,x1,y1``). docs/design.md
+§5.3 states every rule: the GPS header check, Lat/Lon in WGS84 radians, which fixes are trusted,
+and how each image of the chosen camera (default left) gets its position at the time in its
+name (Local X/Y interpolated, or Lat/Lon projected by :func:`project_latlon`).
 """
 
 from __future__ import annotations
@@ -103,6 +92,10 @@ def _image_dir(root: Path) -> Path:
 
 def parse_gps(path: str | Path) -> np.ndarray:
     """Reads a Malaga ``*_GPS.txt`` -> (R, C) float64 rows (header and blank lines skipped).
+
+    Fields are split on whitespace. The column names of the ``%`` header line contain spaces
+    (``Local X``, ``rawlog ID``), so columns are taken by position (:data:`GPS_COLUMNS`) and the
+    header is only checked to start with ``Time Lat Lon Alt fix``.
 
     Raises DatasetError naming the line and column of a malformed value, a wrong header, or
     rows with differing column counts.
@@ -332,8 +325,11 @@ def load_malaga(
       camera: ``left`` or ``right``: which camera's images (``*_left.jpg`` / ``*_right.jpg``).
 
     Returns:
-      A Sequence of the camera's images in time order; ``t`` is UNIX time in seconds, ``xy``
-      is Local X/Y in metres.
+      A Sequence of the camera's images in time order; ``t`` is UNIX time in seconds, parsed
+      from the file name, and ``xy`` is Local X/Y in metres, linearly interpolated
+      (``np.interp``) at that time between the fixes with ``fix != 0`` (``fix == 0``: signal
+      lost). Where Local X/Y are absent or all zero, Lat/Lon are projected to metres about the
+      first trusted fix instead (:func:`project_latlon`).
     """
     if camera not in CAMERAS:
         raise DatasetError(f"dataset.camera={camera!r}: expected left | right")

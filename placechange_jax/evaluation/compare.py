@@ -1,15 +1,13 @@
 """Paired comparisons of runs: which runs answered which queries, and by how much A beats B.
 
-:func:`find_runs` reads every finished run below some folders (a ``summary.json`` beside a whole
-``queries.csv``: single runs, Hydra runs and multiruns alike; a run killed mid-write is skipped
-with one line); :func:`pool_rows` pools each distinct config's runs into one :class:`Row` (runs
-that answered the same queries twice are kept apart, labelled by folder); :func:`compare` pairs
-two rows on the queries both ran: the gain ``1 - mean(A)/mean(B)`` (rank; the other way round
-for AP / AUROC) with a 95 % bootstrap CI stratified by query group (city / seed / split), the
-per-query win share and a Wilcoxon signed-rank p; :func:`build_report` compares every row with a
-reference and adds what :func:`summary_metrics` pools from the runs' ``summary.json`` (recall@10
-by kind of change, the top-10's share on known nuisances, the chance AP). A config's name is its
-``row=`` override and its other method overrides (not the settings that do not change results:
+:func:`find_runs` reads every finished run below some folders; :func:`pool_rows` pools each
+distinct config's runs into one :class:`Row`; :func:`compare` pairs two rows on the queries both
+ran: the gain ``1 - mean(A)/mean(B)`` (rank; the other way round for AP / AUROC) with a 95 %
+bootstrap CI stratified by query group (city / seed / split), the per-query win share and a
+Wilcoxon signed-rank p; :func:`build_report` compares every row with a reference and adds what
+:func:`summary_metrics` pools from the runs' ``summary.json`` (recall@10 by kind of change, the
+top-10's share on known nuisances, the chance AP). A config's name is its ``row=`` override and
+its other method overrides (not the settings that do not change results:
 :func:`_is_result_neutral`); the seed-like keys and any ``dataset.*`` name the queries' group.
 ``placechange-report`` and the studies under ``experiments/`` call it (``docs/design.md`` §3
 "Comparisons").
@@ -128,7 +126,7 @@ def _is_name_key(key: str) -> bool:
 def config_name(overrides: list[str] | None, fallback: str) -> str:
     """The row a run belongs to: its ``row=`` choice, then its other method overrides
     (everything but the group keys, ``experiment`` and the result-neutral settings), sorted;
-    see the module docstring."""
+    ``fallback`` (the run folder's name) for a run with no ``.hydra/`` overrides."""
     if overrides is None:
         return fallback
     pairs = [_split(o) for o in overrides]
@@ -175,8 +173,8 @@ def _natural(path: Path) -> list:
 
 
 def find_runs(dirs: Sequence[str | Path]) -> list[RunDir]:
-    """Every complete run (``summary.json`` beside a whole ``queries.csv``) below ``dirs``, in
-    natural path order.
+    """Every complete run (``summary.json`` beside a whole ``queries.csv``: single runs, Hydra
+    runs and multiruns alike) below ``dirs``, in natural path order.
 
     A folder holding one of the two files without a complete other (a run killed while writing
     its outputs: no ``summary.json`` yet, or no / a partial ``queries.csv``) is skipped with one

@@ -4,15 +4,10 @@ Queries are batched: ``Q`` queries padded to ``F`` features and ``B`` change box
 Ground truth reaches the metrics as ``inside (Q, F) bool`` ("keypoint inside a change"), made
 from boxes (:func:`inside_boxes`) or from a change mask (:func:`inside_mask`).
 
-Tie-breaking (both documented here and used identically by the tests' references):
-
-* the nuisance rules (``ranking.keep``) drop features in the order *score descending, then
-  higher feature index first*, i.e. among equal nuisance scores the **lower index is kept**.
-* :func:`query_ranks` / :func:`ranks_from_inside` order surviving features by *anomaly score
-  descending, then lower feature index first*; a miss ranks the query's number of valid
-  features + 1, whatever the filter dropped. NaN scores are not supported.
-* :func:`ap_auroc` averages ties (scikit-learn's ``average_precision_score`` / ``roc_auc_score``);
-  features dropped by the nuisance filter score ``-inf``, so they tie with each other, last.
+Ties are broken as docs/design.md §3.17–§3.19 state, identically in the tests' references: the
+nuisance rules (``ranking.keep``) keep the lower index among equal scores, :func:`query_ranks`
+puts the lower index first, and :func:`ap_auroc` averages ties, the dropped features tied last
+at ``-inf``. NaN scores are not supported.
 """
 
 from __future__ import annotations

@@ -2,21 +2,11 @@
 
 ``extract_sift(seq, cfg, cache_dir)`` / ``extract_lcf(seq, cfg, cache_dir)`` return the arrays of
 a sequence, computing them only when their cache entry (``cache_dir/<what>-<key>/``, see
-:mod:`placechange_jax.features.store`) is not complete yet:
-
-1. A complete entry (meta.json present) is loaded at once: nothing is extracted, no worker starts.
-2. Otherwise frames are cut into chunks of ``cfg.chunk_size``; chunks already on disk from an
-   interrupted run are kept, the others are computed and each written atomically
-   (``chunks/chunk_000012.npz``) as soon as it is done.
-3. Chunks run in ``cfg.workers`` processes (0 = ``os.cpu_count()``) from a ``spawn`` context
-   (JAX does not survive ``fork``), each with ``cv2.setNumThreads(1)``. With one worker, or one
-   chunk to do, they run in this process. The ``vgg16`` LCF extractor always runs in this process:
-   the compiled trunk already uses every core / the accelerator.
-4. When all chunks exist they are merged into the final arrays (temporary names, then renamed),
-   meta.json is written last, and the chunks are deleted.
-
-A missing or corrupt image raises :class:`FeatureError` naming the file and frame; chunks finished
-before it stay on disk, so fixing the image and calling again resumes the run.
+:mod:`placechange_jax.features.store`) is not complete yet: the missing chunks are computed in
+``features.workers`` processes, each written as soon as it is done, then merged (the steps are
+in :func:`_extract`, the processes in :func:`_run_tasks`). A missing or corrupt image raises
+:class:`FeatureError` naming the file and frame; chunks finished before it stay on disk, so
+fixing the image and calling again resumes the run.
 
 As with any ``spawn`` pool, a script that calls these with ``workers != 1`` must guard its entry
 point with ``if __name__ == "__main__":`` (the workers re-import the main module).
@@ -142,6 +132,9 @@ def n_workers(cfg: FeaturesConfig) -> int:
 
 
 def _n_workers(cfg: FeaturesConfig, what: str, ext_cfg: Any, n_pending: int) -> int:
+    """Processes for ``n_pending`` chunks: :func:`n_workers`, at most one per chunk (1: this
+    process). The ``vgg16`` LCF extractor always runs in this process: the compiled trunk
+    already uses every core / the accelerator."""
     if what == "lcf" and ext_cfg.extractor == "vgg16":
         return 1
     return max(1, min(n_workers(cfg), n_pending))
@@ -157,6 +150,14 @@ def _extract(
     prepare: Callable[[], tuple[tuple, str, dict[str, Any]]],
 ) -> Path:
     """Makes sure the cache entry of ``what`` for ``seq`` is complete; returns its folder.
+
+    1. A complete entry (meta.json present) is returned at once: nothing is extracted, no
+       worker starts.
+    2. Otherwise frames are cut into chunks of ``cfg.chunk_size``; chunks already on disk from
+       an interrupted run are kept, the others are computed (:func:`_run_tasks`) and each
+       written atomically (``chunks/chunk_000012.npz``) as soon as it is done.
+    3. When all chunks exist they are merged into the final arrays (temporary names, then
+       renamed), meta.json is written last, and the chunks are deleted.
 
     Args:
       seq: the sequence.
@@ -227,6 +228,9 @@ def _extract(
 
 def _run_tasks(tasks: list[tuple], workers: int, advance: Callable[[int], None]) -> None:
     """Runs chunk tasks in-process (workers == 1) or in a spawn process pool.
+
+    The pool uses a ``spawn`` context (JAX does not survive ``fork``), and every worker runs
+    with ``cv2.setNumThreads(1)`` (:func:`_init_worker`).
 
     On the first failure no new chunk is started; chunks already running finish and are kept;
     the failure is re-raised.

@@ -1,23 +1,14 @@
 """LCF extractors: a (gh * gw, C) grid of local features per frame, for place discovery.
 
-Two extractors (``LCFConfig.extractor``); which one ran is recorded in ``LCFGrid.extractor``:
+Two extractors (``LCFConfig.extractor``, docs/design.md §3.6); which one ran is recorded in
+``LCFGrid.extractor`` (:func:`lcf_identity`). Every frame is resized to one size
+(:func:`resolve_size`: a 0 takes that dimension from the sequence's first frame), so all frames
+share one grid shape, its cells in row-major (y, x) order (:func:`dense_grid_keypoints`).
 
-Frame size ``(W, H)``: ``(image_width, image_height)``; a 0 takes that dimension from the
-sequence's FIRST frame (:func:`resolve_size`), and every frame is resized to the one size, so all
-frames share one grid shape.
-
-* ``dense_sift`` (default, training-free, needs no weights): the gray frame is resized to
-  ``(W, H)`` and SIFT descriptors are computed (``cv2.SIFT.compute``) at a regular grid of
-  keypoints of size ``patch_size``: centres ``x = step * (k + 1)`` for ``k = 0 .. gw - 1`` with
-  ``gw = (W - 1) // step`` (every multiple of ``step`` strictly inside the image), likewise for
-  ``y``. At 1024x768 with step 32 that is 31x23 (gw x gh) like the paper's VGG grid. C = 128, raw
-  OpenCV values (0..255) cast to ``LCFConfig.dtype``.
-* ``vgg16``: the pool5 grid of a VGG16 trunk (:mod:`placechange_jax.features.vgg16`;
-  ``(H // 32, W // 32)`` x 512, i.e. 24x32 at 1024x768), weights from the local
-  ``LCFConfig.weights`` .npz. Frames run through the compiled trunk in batches of
-  :data:`VGG_BATCH` (the last batch is padded, so one compile per image size).
-
-Cells are in row-major (y, x) order: cell ``g = r * gw + c`` is grid row ``r``, column ``c``.
+* ``dense_sift`` (default, training-free, needs no weights): SIFT descriptors at a regular grid
+  of keypoints (:func:`dense_sift`, :func:`dense_grid_shape`), C = 128.
+* ``vgg16``: the pool5 grid of a VGG16 trunk (:mod:`placechange_jax.features.vgg16`), weights
+  from the local ``LCFConfig.weights`` .npz, run in batches of :data:`VGG_BATCH`.
 
 This module imports JAX only when the vgg16 extractor runs, so SIFT workers stay light.
 """
@@ -105,7 +96,11 @@ def dense_grid_shape(cfg: LCFConfig, size: tuple[int, int] | None = None) -> tup
 
 
 def dense_grid_keypoints(cfg: LCFConfig, size: tuple[int, int] | None = None) -> list[cv2.KeyPoint]:
-    """The ``gh * gw`` grid keypoints in row-major (y, x) order."""
+    """The ``gh * gw`` grid keypoints in row-major (y, x) order, each of size ``patch_size``.
+
+    Centres are ``x = grid_step * (k + 1)`` for ``k = 0 .. gw - 1``, likewise ``y``; cell
+    ``g = r * gw + c`` is grid row ``r``, column ``c``.
+    """
     gh, gw = dense_grid_shape(cfg, size)
     s = cfg.grid_step
     return [
@@ -122,6 +117,11 @@ def dense_sift(
     size: tuple[int, int] | None = None,
 ) -> np.ndarray:
     """Dense SIFT grid of one uint8 gray image (any size) -> float32 (gh * gw, 128).
+
+    The image is resized to ``size`` and ``cv2.SIFT.compute`` describes the grid keypoints
+    (:func:`dense_grid_keypoints`); the values are OpenCV's raw ones (0..255), cast to
+    ``LCFConfig.dtype`` only when stored (:func:`lcf_chunk`). At 1024x768 with step 32 the grid
+    is 31x23 (gw x gh), like the paper's VGG grid.
 
     Args:
       gray: (h, w) uint8.
@@ -220,6 +220,9 @@ def _vgg_params(path: str, size: int, mtime_ns: int) -> tuple[Any, tuple[int, ..
 def _vgg_chunk(
     paths: Seq[str | Path], start: int, cfg: LCFConfig, size: tuple[int, int]
 ) -> np.ndarray:
+    """VGG16 pool5 grids of a chunk -> (n, G, C): RGB frames resized to ``size`` run through
+    the compiled trunk in batches of :data:`VGG_BATCH`; the last batch is padded with black
+    frames, so there is one compile per image size."""
     from placechange_jax.features.vgg16 import vgg16_features
 
     path = _weights_path(cfg)

@@ -1,16 +1,10 @@
 """OpenCV SIFT, one frame at a time (docs/design.md §3 "SIFT features").
 
-The grayscale image is resized by ``SiftConfig.image_scale`` (``INTER_AREA`` when shrinking,
-``INTER_LINEAR`` when enlarging), detected with
-``cv2.SIFT_create(nfeatures, nOctaveLayers=3, contrastThreshold, edgeThreshold, sigma)``, and the
-keypoints are mapped back to ORIGINAL image pixels with the pixel-centre convention of
-``cv2.resize`` (``x_orig = (x + 0.5) * W / W_resized - 0.5``; ``size`` divided by the scale;
-``angle`` and ``response`` unchanged).
-
-Descriptors: OpenCV returns float32 already in 0..255 (its internal ``512 *`` scaling then
-saturation; in OpenCV >= 4.4 the values are integers); they are stored as
-``np.clip(np.round(d), 0, 255).astype(uint8)``. Features of a frame are sorted by response,
-strongest first (a stable sort, so ties keep OpenCV's order). A frame may have no features.
+The grayscale image is resized by ``SiftConfig.image_scale``, described by the ``cv2.SIFT`` of
+:func:`make_detector`, and the keypoints are mapped back to original image pixels
+(:func:`detect`, :func:`keypoints_to_array`); descriptors are stored as uint8
+(:func:`quantize_descriptors`) and a frame's features sorted by response, strongest first. A
+frame may have no features.
 
 This module imports no JAX: it runs in the extraction worker processes.
 """
@@ -49,6 +43,8 @@ def sift_identity(cfg: SiftConfig) -> str:
 
 
 def make_detector(cfg: SiftConfig) -> cv2.SIFT:
+    """``cv2.SIFT_create(nfeatures, nOctaveLayers=3, contrastThreshold, edgeThreshold, sigma)``
+    with the values of ``cfg``."""
     return cv2.SIFT_create(
         nfeatures=cfg.nfeatures,
         nOctaveLayers=3,
@@ -76,7 +72,12 @@ def read_image(path: str | Path, frame: int, color: bool = False) -> np.ndarray:
 
 
 def quantize_descriptors(desc: np.ndarray | None) -> np.ndarray:
-    """OpenCV float32 descriptors (n, 128) in 0..255 -> uint8 (n, 128); None -> (0, 128)."""
+    """OpenCV float32 descriptors (n, 128) in 0..255 -> uint8 (n, 128); None -> (0, 128).
+
+    OpenCV's values are already in 0..255 (its internal ``512 *`` scaling, then saturation; in
+    OpenCV >= 4.4 they are integers); they are stored as
+    ``np.clip(np.round(d), 0, 255).astype(uint8)``.
+    """
     if desc is None or desc.size == 0:
         return np.zeros((0, 128), np.uint8)
     return np.clip(np.round(desc), 0, 255).astype(np.uint8)
@@ -87,7 +88,9 @@ def keypoints_to_array(
 ) -> np.ndarray:
     """cv2 keypoints detected on an image resized by ``(sx, sy)`` -> float32 (n, 5) in original pixels.
 
-    Columns: x, y, size, angle, response.
+    Columns: x, y, size, angle, response. Positions are mapped back with the pixel-centre
+    convention of ``cv2.resize`` (``x_orig = (x + 0.5) * W / W_resized - 0.5``, likewise ``y``);
+    ``size`` is divided by the scale; ``angle`` and ``response`` are unchanged.
     """
     if not keypoints:
         return np.zeros((0, 5), np.float32)
@@ -104,6 +107,10 @@ def detect(
     gray: np.ndarray, cfg: SiftConfig, detector: cv2.SIFT | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """SIFT on one uint8 grayscale image (H, W).
+
+    With ``cfg.image_scale != 1`` the image is resized first (``INTER_AREA`` when shrinking,
+    ``INTER_LINEAR`` when enlarging). Features are sorted by response, strongest first, with a
+    stable sort, so ties keep OpenCV's order.
 
     Returns:
       descriptors uint8 (n, 128) and keypoints float32 (n, 5) in original pixels, strongest first.

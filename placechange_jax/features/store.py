@@ -1,29 +1,13 @@
 """The feature store: ragged SIFT in CSR form, LCF grids, cache keys and resumable chunked writes.
 
 Feature extraction is the one stage that is not JAX: it runs once per (dataset, extractor config)
-and writes plain arrays that every later stage reads. This module holds the array types and the
-on-disk layout; :mod:`placechange_jax.features.extract` drives the extraction.
-
-CSR layout of SIFT (``F`` features over ``N`` frames)::
-
-    descriptors  uint8   (F, 128)
-    keypoints    float32 (F, 5)     x, y, size, angle, response (original image pixels)
-    offsets      int64   (N + 1,)   frame i owns rows offsets[i]:offsets[i + 1]
-
-Within a frame the features are sorted by response, strongest first (stable), so truncating a
-frame to its first ``fmax`` rows (:func:`pad_frames`) keeps its strongest features.
-
-Cache entry layout (``cache_dir/<what>-<key>/``)::
-
-    descriptors.npy keypoints.npy offsets.npy    (what = "sift")
-    grid.npy                                     (what = "lcf")
-    meta.json                                    written LAST: its presence marks a complete entry
-    chunks/layout.json chunks/chunk_000012.npz  only while extracting (deleted after the merge)
-
-Every file is written to a temporary name and renamed (:mod:`placechange_jax.runtime.files`),
-so a reader (or a resumed run) never sees half a file. A lock file (``.lock``, ``fcntl.flock``)
-serialises processes that extract the same entry at once (e.g. parallel Hydra multirun jobs):
-the second one waits and then finds the finished entry.
+and writes plain arrays that every later stage reads. This module holds the array types
+(:class:`SiftFeatures`, frame ``i`` owning rows ``offsets[i]:offsets[i + 1]``, strongest first;
+:class:`LCFGrid`) and the on-disk layout of a cache entry (:func:`entry_dir`), whose
+``meta.json``, written last, marks it complete; :mod:`placechange_jax.features.extract` drives
+the extraction. Every file is written to a temporary name and renamed
+(:mod:`placechange_jax.runtime.files`), so a reader (or a resumed run) never sees half a file;
+a lock (:func:`locked`) serialises processes that extract the same entry at once.
 """
 
 from __future__ import annotations
@@ -79,7 +63,10 @@ _CHUNK_RE = re.compile(r"^chunk_(\d{6})\.npz$")
 
 
 class SiftFeatures(NamedTuple):
-    """SIFT features of ``N`` frames in CSR form (see the module docstring).
+    """SIFT features of ``N`` frames in CSR form (``F`` features in all).
+
+    Within a frame the features are sorted by response, strongest first (stable), so truncating
+    a frame to its first ``fmax`` rows (:func:`pad_frames`) keeps its strongest features.
 
     Attributes:
       descriptors: uint8 (F, 128).
@@ -291,6 +278,15 @@ def cache_key(seq: Sequence, what: str, extractor_cfg: Any, identity: str = "") 
 
 
 def entry_dir(cache_dir: str | Path, what: str, key: str) -> Path:
+    """The folder of a cache entry, ``cache_dir/<what>-<key>/``.
+
+    It holds::
+
+        descriptors.npy keypoints.npy offsets.npy   (what = "sift")
+        grid.npy                                    (what = "lcf")
+        meta.json                                   written LAST: its presence marks it complete
+        chunks/layout.json chunks/chunk_000012.npz  only while extracting (deleted after merging)
+    """
     return Path(cache_dir) / f"{what}-{key}"
 
 
@@ -309,7 +305,11 @@ def read_meta(entry: Path) -> dict[str, Any]:
 
 @contextlib.contextmanager
 def locked(entry: Path) -> Iterator[None]:
-    """Holds an exclusive ``flock`` on ``entry/.lock`` (creating ``entry``)."""
+    """Holds an exclusive ``flock`` on ``entry/.lock`` (creating ``entry``).
+
+    It serialises processes that extract the same entry at once (e.g. parallel Hydra multirun
+    jobs): the second one waits and then finds the finished entry.
+    """
     entry.mkdir(parents=True, exist_ok=True)
     with open(entry / ".lock", "a") as f:
         fcntl.flock(f, fcntl.LOCK_EX)

@@ -6,24 +6,10 @@ torch installed (two lines)::
     import torch, torchvision, numpy as np; sd = torchvision.models.vgg16(weights="IMAGENET1K_V1").state_dict()
     np.savez("vgg16_features.npz", **{k: v.numpy() for k, v in sd.items() if k.startswith("features.")})
 
-and point ``features.lcf.weights`` at the file. The ``.npz`` holds ``features.<i>.weight``
-(O, I, 3, 3) OIHW and ``features.<i>.bias`` (O,) for the 13 convolutions of
-``torchvision.models.vgg16().features`` (indices 0, 2, 5, 7, 10, 12, 14, 17, 19, 21, 24, 26, 28);
-the ReLUs and max-pools have no weights.
-
-Network (exactly torchvision's ``vgg16().features``): five blocks of 2, 2, 3, 3, 3 conv3x3
-(padding 1) + ReLU layers, each block followed by a 2x2 stride-2 max-pool (floor); the output is
-pool5, i.e. conv5_3 after its ReLU, max-pooled once more. Output shape for an (H, W) input:
-``(H // 32, W // 32, 512)``, so 1024x768 gives a 24x32 (gh x gw) grid of 512-d vectors = 768
-cells. The paper reports 31x23; the one-cell difference per axis comes from how its toolbox
-handled borders (e.g. unpadded pooling / cropping in MatConvNet-era VGG), which we do not
-imitate: we output torchvision's exact pool5 grid.
-
-Input preprocessing (torchvision's ImageNet convention): RGB, ``/ 255``, minus mean
-(0.485, 0.456, 0.406), divided by std (0.229, 0.224, 0.225).
-
-The block widths are read from the ``.npz`` (64, 128, 256, 512, 512 for the real VGG16), so tests
-can use a narrow network through the very same code path and key layout.
+and point ``features.lcf.weights`` at the file (its keys: :func:`load_vgg16_npz`). The network
+is exactly torchvision's ``vgg16().features`` up to pool5 (:class:`VGG16Trunk`), fed
+ImageNet-normalised RGB (:func:`preprocess`): an (H, W) frame gives an
+``(H // 32, W // 32, 512)`` grid (docs/design.md §3.6).
 """
 
 from __future__ import annotations
@@ -67,7 +53,16 @@ def layer_names() -> list[str]:
 
 
 class VGG16Trunk(nn.Module):
-    """VGG16 ``features`` up to pool5. ``apply({"params": p}, x)``: (B, H, W, 3) -> (B, H//32, W//32, C)."""
+    """VGG16 ``features`` up to pool5: ``apply({"params": p}, x)`` maps (B, H, W, 3) to
+    (B, H // 32, W // 32, C).
+
+    Exactly torchvision's ``vgg16().features``: five blocks of 2, 2, 3, 3, 3 conv3x3 (padding 1)
+    + ReLU layers, each block followed by a 2x2 stride-2 max-pool (floor); the output is pool5,
+    i.e. conv5_3 after its ReLU, max-pooled once more. 1024x768 gives a 24x32 (gh x gw) grid of
+    512-d vectors = 768 cells. The paper reports 31x23; the one-cell difference per axis comes
+    from how its toolbox handled borders (e.g. unpadded pooling / cropping in MatConvNet-era
+    VGG), which is not imitated: this is torchvision's exact pool5 grid.
+    """
 
     widths: tuple[int, ...] = VGG16_WIDTHS
     precision: Any = None  # e.g. jax.lax.Precision.HIGHEST for float32-exact convs on GPU
@@ -89,7 +84,11 @@ class VGG16Trunk(nn.Module):
 
 
 def preprocess(rgb: jax.Array) -> jax.Array:
-    """uint8 RGB (B, H, W, 3) -> float32 ImageNet-normalised (B, H, W, 3)."""
+    """uint8 RGB (B, H, W, 3) -> float32 ImageNet-normalised (B, H, W, 3).
+
+    torchvision's ImageNet convention: ``/ 255``, minus the mean (0.485, 0.456, 0.406), divided
+    by the std (0.229, 0.224, 0.225).
+    """
     x = rgb.astype(jnp.float32) / 255.0
     return (x - jnp.asarray(IMAGENET_MEAN, jnp.float32)) / jnp.asarray(IMAGENET_STD, jnp.float32)
 
@@ -114,6 +113,13 @@ def vgg16_features(
 
 def load_vgg16_npz(path: str | Path | None) -> tuple[dict[str, Any], tuple[int, ...]]:
     """Reads torchvision-layout VGG16 ``features.*`` weights into flax params.
+
+    The ``.npz`` holds ``features.<i>.weight`` (O, I, 3, 3) OIHW and ``features.<i>.bias`` (O,)
+    for the 13 convolutions of ``torchvision.models.vgg16().features`` (indices
+    :data:`TORCH_CONV_INDICES`: 0, 2, 5, 7, 10, 12, 14, 17, 19, 21, 24, 26, 28); the ReLUs and
+    max-pools have no weights. The block widths are read from the file (64, 128, 256, 512, 512
+    for the real VGG16), so tests can use a narrow network through the very same code path and
+    key layout.
 
     Args:
       path: the ``.npz`` (``features.lcf.weights``).

@@ -1,22 +1,15 @@
 """Position-aware place-memory distances: "seen here", not only "seen anywhere" (issue 30 §2).
 
 :func:`geometric_distances` scores every query feature twice against its place's memory rows:
-
-* ``plain``: the Euclidean distance to the nearest valid row (:func:`.memory.knn_distances`
-  with ``k = 1``);
-* ``near``: the distance to the nearest valid row *that the geometry puts at the feature*. Each
-  memory row carries its keypoint and the map frame it came from; each query carries up to
-  ``K`` models from map frames to the query image (the :func:`.ransac.ransac` fits to its
-  reference frame, or to several of the place's frames) with an ok mask. A row counts when its
-  frame has an ok model and, for a homography ``H``, its keypoint maps within ``radius`` px of
-  the feature (``|π(H x_r) − x_f| ≤ radius``); for a fundamental matrix ``F``, the feature lies
-  within ``radius`` px of the row's epipolar line ``F x_r`` in the query. Rows of frames without
-  an ok model never count; a feature with no counting row gets +inf (the caller falls back).
-
-A row whose frame appears several times among a query's models uses the first ok one. Compute
-is float32; like :func:`.memory.knn_distances`, one ``lax.scan`` walks the query's rows in
-chunks of ``m_chunk`` (gathered inside the scan, squared distances by the matmul expansion) and
-``lax.map`` walks the queries. Padded features get 0.
+``plain``, the Euclidean distance to the nearest valid row (:func:`.memory.knn_distances` with
+``k = 1``), and ``near``, the distance to the nearest valid row *that the geometry puts at the
+feature*. Each memory row carries its keypoint and the map frame it came from; each query
+carries up to ``K`` models from map frames to the query image (the :func:`.ransac.ransac` fits
+to its reference frame, or to several of the place's frames) with an ok mask. A row counts when
+its frame's ok model maps its keypoint within ``radius`` px of the feature (homography) or its
+epipolar line passes that near (fundamental matrix); a feature with no counting row gets +inf
+and the caller falls back (docs/design.md §7, Geometry). :func:`geometric_distances` states the
+exact rules, the choice among a frame's models and the compute.
 """
 
 from __future__ import annotations
@@ -131,6 +124,15 @@ def geometric_distances(
     batch_size: int = 1,
 ) -> GeometricDistances:
     """Distances of every query feature to its nearest memory row placed at it, and to any row.
+
+    A row counts for ``near`` when its frame has an ok model and, for a homography ``H``, its
+    keypoint maps within ``radius`` px of the feature (``|π(H x_r) − x_f| ≤ radius``); for a
+    fundamental matrix ``F``, the feature lies within ``radius`` px of the row's epipolar line
+    ``F x_r`` in the query. Rows of frames without an ok model never count; a row whose frame
+    appears several times among a query's models uses the first ok one. Compute is float32;
+    like :func:`.memory.knn_distances`, one ``lax.scan`` walks the query's rows in chunks of
+    ``m_chunk`` (gathered inside the scan, squared distances by the matmul expansion) and
+    ``lax.map`` walks the queries.
 
     Args:
       q: (Q, F, D) query descriptors (scaled like the memory).

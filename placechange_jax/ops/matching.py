@@ -1,22 +1,15 @@
 """Mutual-NN matching and farthest-point mining (docs/design.md §3), as blocked matmul kernels.
 
 Both reduce a squared-L2 score matrix built with the matmul expansion
-``|a − b|² = |a|² − 2 a·b + |b|²`` without ever materialising it whole:
-
-* :func:`mutual_nn` walks the rows of ``a`` in tiles (``lax.scan``); each ``(tile, M)`` block
-  gives the row argmins directly and updates a running column (min, argmin) for ``b``'s side.
-* :func:`farthest_points` is two-phase. Phase 1 scans ``s`` in chunks and keeps, per query, only
-  the best score and *which chunk* holds it (a plain max per tile: the fastest reduction XLA's CPU
-  backend emits, no index pass over the big tile). Phase 2 recomputes the scores of each query
-  against its winning chunk alone (``chunk`` rows, <1 % of the work) and takes the argmax there.
-
-Ties go to the lowest index (NumPy ``argmin``/``argmax`` semantics): within a tile the first
-extremal index is taken, across tiles only a strictly better value replaces the running best.
-uint8 SIFT descriptors are cast to float32; for them every term of the expansion is an integer
-below 2**24, so float32 distances are exact and ties are resolved exactly. For float rows a
-matmul may round two identical rows differently, so ``farthest_points`` maps its winner to the
-first valid copy of that row (exact ties from duplicated rows, whatever the chunking). Masked-out
-rows never win and never count; rows with nothing valid to match get −1.
+``|a − b|² = |a|² − 2 a·b + |b|²`` without ever materialising it whole: :func:`mutual_nn` walks
+the rows of ``a`` in tiles, :func:`farthest_points` scans ``s`` in chunks in two phases (each
+one's docstring says how). Ties go to the lowest index (NumPy ``argmin``/``argmax``
+semantics): within a tile the first extremal index is taken, across tiles only a strictly
+better value replaces the running best. uint8 SIFT descriptors are cast to float32; for them
+every term of the expansion is an integer below 2**24, so float32 distances are exact and ties
+are resolved exactly. For float rows ``farthest_points`` maps its winner to the first valid
+copy of that row (§3.11). Masked-out rows never win and never count; rows with nothing valid
+to match get −1.
 """
 
 from __future__ import annotations
@@ -108,6 +101,9 @@ def _mutual_nn(
     over valid rows (ties: lowest index). With ``ratio`` (Lowe's test, a→b side) a match also
     needs ``|a_i − b_j| < ratio · |a_i − b_second|``; a row with a single valid candidate passes.
     With ``symmetric`` the test is also applied b→a: ``|a_i − b_j| < ratio · |a_second − b_j|``.
+
+    A ``lax.scan`` walks the rows of ``a`` in tiles; each ``(tile, M)`` block gives the row
+    argmins directly and updates a running column (min, argmin) for ``b``'s side.
 
     Args:
       a: (N, D) descriptors of the first frame (uint8 SIFT or float).
@@ -336,6 +332,14 @@ def _farthest_points(
 
     ``|q − s|² = |q|² + (|s|² − 2 q·s)`` and ``|q|²`` is constant per query, so the kernel
     maximises the score ``|s|² − 2 q·s`` (the inner product of ``[s, |s|²]`` with ``[−2q, 1]``).
+
+    Two phases. Phase 1 scans ``s`` in chunks and keeps, per query, only the best score and
+    *which chunk* holds it (a plain max per tile: the fastest reduction XLA's CPU backend
+    emits, no index pass over the big tile). Phase 2 recomputes the scores of each query
+    against its winning chunk alone (``s_chunk`` rows, <1 % of the work) and takes the first
+    argmax there. For float rows a matmul may round two identical rows differently, so the
+    winner is mapped to the first valid copy of its row: exact ties from duplicated rows,
+    whatever the chunking.
 
     Args:
       q: (N, D) queries (any real dtype; float32 compute, float64 under x64).

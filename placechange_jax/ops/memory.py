@@ -1,27 +1,15 @@
 """Place-memory kernels (PatchCore-style): k-NN distances to a memory bank, k-centre coresets.
 
-A query feature far from every feature its place's memory holds is likely a change. Two kernels:
-
-* :func:`knn_distances` scores every query feature by the mean Euclidean distance to its ``k``
-  nearest valid memory rows. All places' memories live in one ``(R, D)`` array; query ``i``
-  names its rows with ``rows[i]`` (``(M,)`` indices + mask), so one compiled call serves queries
-  of different places without materialising a ``(Q, M, D)`` copy: a loop gathers ``m_chunk``
-  rows per step and keeps a running top-k (``k = 1``: a running min) of the squared distances
-  ``|q|² + (|m|² − 2 q·m)``, 1,024 query features at a time (256 for a query's last ones), and
-  stops at the query's own last valid row and feature (a batch's padding costs nothing);
-  ``lax.map`` walks the queries.
-* :func:`kcenter` / :func:`kcenter_batch` pick a memory's coreset by greedy farthest-point
-  (k-centre) selection: a ``lax.while_loop`` keeps each row's squared distance to its nearest
-  chosen centre, ``O(count · N · D)``; the batch walks its places one at a time (``lax.map``),
-  so each place's rows stay in cache across its steps.
+A query feature far from every feature its place's memory holds is likely a change (docs/design.md
+§7). :func:`knn_distances` scores every query feature by the mean Euclidean distance to its ``k``
+nearest valid memory rows. All places' memories live in one ``(R, D)`` array; query ``i`` names
+its rows with ``rows[i]`` (``(M,)`` indices + mask), so one compiled call serves queries of
+different places without materialising a ``(Q, M, D)`` copy. :func:`kcenter` /
+:func:`kcenter_batch` pick a memory's coreset by greedy farthest-point (k-centre) selection. How
+each loops, and k-centre's exactness and ties on copied rows, are in their docstrings.
 
 Compute is float32 (uint8 / float16 / bfloat16 inputs are cast chunk by chunk). Squared
-distances are clamped at 0 before the square root. For uint8-valued rows every term of the
-expansion is an integer below 2**24, so k-centre's distances and ties are exact; for float rows
-identical rows may round differently inside a matmul, so k-centre maps a winner to the first
-valid copy of its row and sets every copy of a chosen row to distance 0 exactly (ties from
-duplicated rows go to the lowest index, whatever the rounding). Masked-out rows never win and
-never count.
+distances are clamped at 0 before the square root. Masked-out rows never win and never count.
 """
 
 from __future__ import annotations
@@ -192,7 +180,10 @@ def _knn_distances(
     """Mean Euclidean distance of every query feature to its ``k`` nearest memory rows.
 
     ``d(a, m)² = |a|² + |m|² − 2 a·m`` in float32, clamped at 0; the running top-k (``k = 1``: a
-    running min) is kept across chunks of ``m_chunk`` memory rows, gathered inside the scan.
+    running min) is kept across chunks of ``m_chunk`` memory rows, gathered inside the loop,
+    1,024 query features at a time (256 for a query's last ones); each query stops at its own
+    last valid row and feature, so a batch's padding costs nothing (:func:`_knn_one`).
+    ``lax.map`` walks the queries.
 
     Args:
       q: (Q, F, D) query features (any real dtype; already scaled like the memory).
@@ -295,7 +286,14 @@ def _kcenter(x: jax.Array, mask: jax.Array, n_select: int) -> jax.Array:
     The first centre is the lowest valid index; each next one is the valid, not yet chosen row
     with the largest squared distance to its nearest chosen centre (ties: lowest index; copies
     of a chosen row are at distance 0). Distances ``|x|² + |c|² − 2 x·c`` in float32, clamped
-    at 0.
+    at 0. A ``lax.while_loop`` keeps each row's squared distance to its nearest chosen centre:
+    ``O(count · N · D)``.
+
+    For uint8-valued rows every term of the expansion is an integer below 2**24, so distances
+    and ties are exact. For float rows identical rows may round differently inside a matmul, so
+    a winner is mapped to the first valid copy of its row and every copy of a chosen row is set
+    to distance 0 exactly: ties from duplicated rows go to the lowest index, whatever the
+    rounding.
 
     Args:
       x: (N, D) rows (any real dtype; float32 compute).
@@ -314,7 +312,10 @@ def _kcenter(x: jax.Array, mask: jax.Array, n_select: int) -> jax.Array:
 
 
 def _kcenter_batch(x: jax.Array, mask: jax.Array, counts: jax.Array, n_select: int) -> jax.Array:
-    """:func:`kcenter` for every place at once (``vmap``), each place keeping its own count.
+    """:func:`kcenter` for every place in one call, each place keeping its own count.
+
+    The places go one at a time (``lax.map``), so each place's rows stay in cache across its
+    steps.
 
     Args:
       x: (P, N, D) each place's rows, padded.

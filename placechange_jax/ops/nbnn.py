@@ -1,18 +1,10 @@
 """NBNN image-to-class distance (docs/design.md §3): ``D(j -> k) = Σ_{a ∈ j} min_{b ∈ k} |a − b|_1``.
 
 There is no matmul trick for L1, so the kernel is a blocked brute force whose inner loop is
-shaped for XLA's CPU backend:
-
-* both grids are transposed to put the feature axis ``C`` outermost, ``(C, M)`` and ``(C, K)``;
-* a ``lax.scan`` walks ``C`` in steps of ``unroll`` channels and accumulates the
-  ``(chunk_m, chunk_k)`` L1 distance tile, ``acc += Σ_{c in step} |q[c][:, None] − k[c][None, :]|``.
-  The ``unroll`` terms are one fused elementwise loop vectorised over ``K`` (one load/store of
-  the accumulator per ``unroll`` channels instead of one per channel). Measured on a 2-core
-  AVX-512 CPU (713×713×512): ``unroll=16`` (or 32) is 2-3× faster than ``unroll=1`` or than
-  reducing a ``(chunk_m, K, C)`` block over its minor axis, and ~13× faster than scipy's
-  float64 ``cdist``; ``unroll=4`` or ``8`` fuse badly and are ~8× slower than 16;
-* tiles over ``M`` (``lax.map``) and ``K`` (``lax.scan`` with a running min) keep the accumulator
-  under ``block_bytes`` whatever the grid sizes.
+shaped for XLA's CPU backend: the feature axis ``C`` outermost, a ``lax.scan`` over it in steps
+of ``unroll`` channels accumulating an L1 distance tile, and tiles over both grids' cells that
+keep the accumulator under ``block_bytes`` (:func:`nbnn_min_distances` says how, and what was
+measured).
 
 Compute is float32 (float64 when given float64 under ``jax.experimental.enable_x64``); uint8,
 float16 and bfloat16 inputs are cast. Masked-out cells never win and never count; a query with
@@ -94,6 +86,18 @@ def _nbnn_min_distances(
     chunk_k: int = _MAX_CHUNK_K,
 ) -> jax.Array:
     """``min_{valid b ∈ k} |a − b|_1`` for every row ``a`` of ``q``.
+
+    Both grids are transposed to put the feature axis ``C`` outermost, ``(C, M)`` and
+    ``(C, K)``; a ``lax.scan`` walks ``C`` in steps of ``unroll`` channels and accumulates the
+    ``(chunk_m, chunk_k)`` L1 distance tile,
+    ``acc += Σ_{c in step} |q[c][:, None] − k[c][None, :]|``.
+    The ``unroll`` terms are one fused elementwise loop vectorised over ``K`` (one load/store of
+    the accumulator per ``unroll`` channels instead of one per channel). Measured on a 2-core
+    AVX-512 CPU (713×713×512): ``unroll=16`` (or 32) is 2-3× faster than ``unroll=1`` or than
+    reducing a ``(chunk_m, K, C)`` block over its minor axis, and ~13× faster than scipy's
+    float64 ``cdist``; ``unroll=4`` or ``8`` fuse badly and are ~8× slower than 16. Tiles over
+    ``M`` (``lax.map``) and ``K`` (``lax.scan`` with a running min) keep the accumulator under
+    ``block_bytes`` whatever the grid sizes.
 
     Args:
       q: (M, C) query cells (any real dtype).

@@ -4,29 +4,12 @@
 keypoints, padded to a common ``M`` with a mask. Every pair draws the same fixed number of
 hypotheses from its own key (``fold_in(key, pair)``); the hypotheses are solved and scored as
 arrays, a ``lax.scan`` over chunks of them keeps each pair's best, and a few least-squares refits
-on the best model's inliers (the LO step) follow. No host loop, no early stop.
+on the best model's inliers (the LO step) follow. No host loop, no early stop. Float32
+throughout; the same key gives the same result, and padding (more matches masked out or more
+pairs) does not change a pair's draws.
 
-* **Coordinates.** Each pair's valid points are normalised (Hartley: centroid to the origin, mean
-  distance √2) before anything is solved; errors are converted back to pixels exactly.
-* **Minimal solvers.** Homography: the unique map of 4 correspondences, in closed form (each
-  side's 4 points define a projective basis; ``H = B · adj(A)``), the same solution as the
-  4-point DLT without an SVD. Fundamental matrix: the 8-point null vector by Gauss–Jordan with
-  complete pivoting (no entry of ``F`` is assumed non-zero), then rank 2 by removing the smallest
-  singular direction (``F ← F (I − v vᵀ)``, ``v`` by power iteration on ``adj(F)``).
-* **Errors (pixels²).** Homography: the symmetric transfer error, the mean of the forward and the
-  backward squared reprojection errors (OpenCV USAC's ``SYMM_REPR_ERR``). Fundamental matrix: the
-  Sampson error. A match is an inlier when its error ≤ ``threshold²``.
-* **Choice.** Each chunk of ``chunk`` hypotheses yields its best by the MSAC loss
-  ``Σ min(e / t², 1)`` over the pair's valid matches (ties: the first drawn); each of these
-  candidates gets ``refine`` LO steps (a least-squares refit of the normalised DLT / 8-point on
-  its inliers, the smallest eigenvector of ``AᵀA``, kept only if it lowers the loss), and the
-  lowest loss wins. A noisy minimal sample's model is a poor seed: LO on one seed alone left
-  1 fit in 9 at a wrong fundamental matrix.
-* **ok.** A pair is ok when it has at least the minimal sample (4 / 8 valid matches) and its
-  final model has ≥ ``min_inliers`` inliers; otherwise the caller falls back and counts it.
-
-Float32 throughout; the same key gives the same result, and padding (more matches masked out or
-more pairs) does not change a pair's draws.
+:func:`ransac`'s docstring states the rules (normalisation, solvers, errors, choice, ok); each
+solver's own docstring its algebra (:func:`_homography4`, :func:`_null_vector`, :func:`_rank2`).
 """
 
 from __future__ import annotations
@@ -364,6 +347,25 @@ def ransac(
     chunk: int = 128,
 ) -> RansacResult:
     """Robust homography / fundamental-matrix fits for ``P`` pairs of matches at once.
+
+    Each pair's valid points are normalised (Hartley: centroid to the origin, mean distance √2)
+    before anything is solved; errors are converted back to pixels exactly. Minimal solvers:
+    the homography through 4 correspondences in closed form, the 4-point DLT's solution
+    without an SVD (:func:`_homography4`); the fundamental matrix as the 8-point null vector by
+    Gauss–Jordan with column pivoting, no entry of ``F`` assumed non-zero (:func:`_null_vector`),
+    then rank 2 by removing the smallest singular direction (:func:`_rank2`). Errors (pixels²):
+    for a homography the symmetric transfer error, the mean of the forward and the backward
+    squared reprojection errors (OpenCV USAC's ``SYMM_REPR_ERR``); for a fundamental matrix the
+    Sampson error. A match is an inlier when its error ≤ ``threshold²``.
+
+    Choice: each chunk of ``chunk`` hypotheses yields its best by the MSAC loss
+    ``Σ min(e / t², 1)`` over the pair's valid matches (ties: the first drawn); each of these
+    candidates gets ``refine`` LO steps (a least-squares refit of the normalised DLT / 8-point
+    on its inliers, the smallest eigenvector of ``AᵀA``, kept only if it lowers the loss), and
+    the lowest loss wins. A noisy minimal sample's model is a poor seed: LO on one seed alone
+    left 1 fit in 9 at a wrong fundamental matrix (docs/notes/ransac.md). A pair is ok when it
+    has at least the minimal sample (4 / 8 valid matches) and its final model has
+    ≥ ``min_inliers`` inliers; otherwise the caller falls back and counts it.
 
     Args:
       key: a ``jax.random`` key; pair ``p`` draws from ``fold_in(key, p)``.

@@ -5,15 +5,9 @@ A memory row's self-novelty says how unstable its own descriptor was across the 
 query searches into a map over the image plane: the rows' self-novelty binned in cells of
 ``cell`` px, both the sums and the counts blurred with the same Gaussian (``sigma`` px, on the
 cell centres), their ratio read at each query feature's cell, shrunk towards the rows' mean by a
-prior of ``prior`` pseudo-rows:
-
-    u(p) = (Σ_j w_j g(c(p) − c(j)) s_j + prior · s̄) / (Σ_j w_j g(c(p) − c(j)) + prior),
-    g(Δ) = exp(−|Δ|² / (2 sigma²)),
-
-``c(·)`` the centre of a point's cell, ``w_j`` a row's weight (1; or, where only a sample of the
-rows was measured, the inverse of its place's sampling rate, so that the sums estimate the full
-ones), ``s̄ = Σ_j w_j s_j / Σ_j w_j`` the mean self-novelty of the query's rows. The
-blur is separable, two small matrix products per query; no (features × rows) array is formed.
+prior of ``prior`` pseudo-rows (its docstring gives the formula, ``u(p)`` of docs/design.md §7,
+Normalised score). The blur is separable, two small matrix products per query; no
+(features × rows) array is formed.
 """
 
 from __future__ import annotations
@@ -52,7 +46,15 @@ def _cells(kp, cell: float, shape: tuple[int, int]):
 @functools.partial(jax.jit, static_argnames=("cell", "shape", "sigma", "prior"))
 def local_novelty(q_kp, mask, rows_kp, novelty, idx, valid, *, cell: float,
                   shape: tuple[int, int], sigma: float, prior: float = 1.0):  # fmt: skip
-    """Each query feature's local self-novelty ``u(p)`` (see the module docstring).
+    """Each query feature's local self-novelty ``u(p)``:
+
+        u(p) = (Σ_j w_j g(c(p) − c(j)) s_j + prior · s̄) / (Σ_j w_j g(c(p) − c(j)) + prior),
+        g(Δ) = exp(−|Δ|² / (2 sigma²)),
+
+    ``c(·)`` the centre of a point's cell, ``s_j`` a row's self-novelty, ``w_j`` its weight (1;
+    or, where only a sample of the rows was measured, the inverse of its place's sampling rate,
+    so that the sums estimate the full ones), ``s̄ = Σ_j w_j s_j / Σ_j w_j`` the mean
+    self-novelty of the query's rows.
 
     Args:
       q_kp: (Q, F, 2) the query features' keypoints (x, y pixels).

@@ -1,11 +1,7 @@
 """HTML pages a person opens in a browser: the run's ``report.html``, the sweep's, the query's.
 
-* :func:`write_run_page` — ``RUN/report.html``: the summary (metrics, settings, seconds and peak
-  RSS per stage, provenance), Figs. A / C / D and the sweeps of the rule's settings, then one
-  row per query, worst rank first, with its thumbnail (top-k surviving features coloured by
-  anomaly score, the dropped ones marked apart, the ground truth; as wide as
-  :data:`THUMB_WIDTH` whatever the frame's width, every overlay scaled with it) and its
-  reference map frame. The thumbnails are JPEG files under ``RUN/page/`` drawn with OpenCV.
+* :func:`write_run_page` — ``RUN/report.html``: the run's summary and figures, then one row per
+  query, worst rank first, with its thumbnail (:func:`draw_query`) and its reference map frame.
 * :func:`write_table_page` — a plain sortable table with links and images (``placechange-report
   --html``'s ``sweep_report.html``, ``placechange-query``'s ``index.html``).
 
@@ -548,6 +544,12 @@ def write_run_page(
     top_k: int = 100,
 ) -> Path:
     """Writes ``out/report.html`` and its images under ``out/page/``; returns the page's path.
+
+    The page: the summary (metrics, settings, seconds and peak RSS per stage, provenance), Figs.
+    A / C / D and the sweeps of the rule's settings, then one row per query, worst rank first,
+    with its thumbnail (top-k surviving features coloured by anomaly score, the dropped ones
+    marked apart, the ground truth; as wide as :data:`THUMB_WIDTH` whatever the frame's width,
+    every overlay scaled with it; JPEG files drawn with OpenCV) and its reference map frame.
 
     Args:
       out: the run directory (the figures named in ``summary["figures"]`` are embedded).

@@ -1,21 +1,17 @@
 """Each place's memory of its own features: a change scorer with no training (docs/design.md §7).
 
 A place's memory is the SIFT rows of its map frames as extracted (uint8), or a greedy k-centre
-coreset of them (``anomaly.coreset``: the share kept; :func:`placechange_jax.ops.kcenter_batch`
-on the scaled rows, deterministic). A query feature's change score is its mean Euclidean
-distance, after the descriptor scaling, to the ``anomaly.k`` nearest rows of the selected
-place's memory (``anomaly.projection=learned``: between rows seen through one learned network,
-:mod:`.projection`); ``anomaly.scope=neighbours`` adds the places just before and after it along the
-map (a query near a place boundary sees part of the next place). A feature with no near
-neighbour is new there: a change, or an unstable feature the nuisance filter exists to remove.
+coreset of them (``anomaly.coreset``: the share kept; :func:`build_memory`). A query feature's
+change score is its mean Euclidean distance, after the descriptor scaling, to the ``anomaly.k``
+nearest rows of the selected place's memory, or of its neighbours along the map too
+(:func:`memory_scores`). A feature with no near neighbour is new there: a change, or an unstable
+feature the nuisance filter exists to remove.
 
 :class:`PlaceMemory` is CSR over places (rows, offsets): what the bank stores and slices like
-the predictors' params; :func:`build_memory` makes it, :func:`memory_scores` scores with it.
-Each row may carry its map frame and keypoint, and its *self-novelty* (:func:`self_novelty`):
-its distance to the place's rows from frames at least ``anomaly.gap`` away. Foliage or glare is
-novel in every pass, in the map as much as in a query; ``anomaly.normalise`` scores a query
-feature against the novelty of the rows it lands on (a ratio, a difference, or LOF's
-reachability; Breunig et al., SIGMOD 2000) instead of by its distance alone.
+the predictors' params. Each row may carry its map frame, keypoint and *self-novelty*
+(:func:`self_novelty`): foliage or glare is novel in every pass, in the map as much as in a
+query, so ``anomaly.normalise`` scores a query feature against the novelty of the rows it lands
+on instead of by its distance alone.
 """
 
 from __future__ import annotations
@@ -504,7 +500,8 @@ def _kcenter_share(x, mask, counts, *, n_select):
 
 
 def _coresets(descriptors, per_place, coreset, scaling, max_bytes, shard) -> list[np.ndarray]:
-    """Each place's k-centre rows (sorted), in padded chunks of places through the kernel."""
+    """Each place's k-centre rows (sorted), in padded chunks of places through the kernel
+    (:func:`placechange_jax.ops.kcenter_batch` on the scaled rows, deterministic)."""
     n_max = _round_up(max(len(r) for r in per_place))
     counts = np.array([coreset_size(len(r), coreset) for r in per_place], np.int32)
     n_select = _round_up(int(counts.max()), 64)
@@ -571,7 +568,9 @@ def memory_scores(
     sigma: float = 64.0,
 ) -> np.ndarray:
     """Each query feature's distance to its ``k`` nearest memory rows, as is or normalised by
-    those rows' own novelty -> (Q, F) float32.
+    those rows' own novelty -> (Q, F) float32. With a learned projection
+    (``anomaly.projection=learned``, :mod:`.projection`) both sides are seen through the
+    memory's one network first.
 
     With ``d`` the mean distance to the ``k`` nearest rows ``N(q)`` and ``s_o``, ``r_o`` the
     rows' self-novelty and reach (:func:`self_novelty`), ``s* = mean_{o in N(q)} s_o``:
@@ -580,8 +579,8 @@ def memory_scores(
     * ``ratio``: ``d / (s* + eps) ** alpha`` (``alpha = 1``: the plain ratio; ``alpha < 1`` a
       blend that keeps part of ``d``'s own scale);
     * ``diff``: ``d − s*``;
-    * ``lof``: LOF (Breunig et al. 2000) with ``s_o`` as ``o``'s k-distance: the query's mean
-      reachability distance ``mean_o max(s_o, d(q, o))`` times the rows' mean local
+    * ``lof``: LOF (Breunig et al., SIGMOD 2000) with ``s_o`` as ``o``'s k-distance: the
+      query's mean reachability distance ``mean_o max(s_o, d(q, o))`` times the rows' mean local
       reachability density ``mean_o 1 / (r_o + eps)``;
     * ``local``: ``d / (u(p) + eps) ** alpha``, ``u(p)`` the self-novelty of the rows the query
       searches *where the feature stands* in the image (a Gaussian of ``sigma`` px over the
@@ -597,7 +596,8 @@ def memory_scores(
       place: (Q,) the selected place of each query.
       k: neighbours averaged (``anomaly.k``).
       scope: ``place`` (the selected place's memory) or ``neighbours`` (with the places before
-        and after it along the map; of the same ``source`` map where one is given).
+        and after it along the map, so a query near a place boundary sees part of the next
+        place; of the same ``source`` map where one is given).
       scaling: the descriptor scaling the queries had (the memory is scaled the same way).
       source: optional (P,) map of each place (a bank joined from several maps).
       m_chunk: memory rows per kernel step.

@@ -5,16 +5,10 @@ A training set of P places is three padded arrays: ``rows (P, N)`` indexes a des
 ``mask (P, N)``. The descriptors themselves are gathered per chunk of places right before
 training (:func:`gather`), so memory stays bounded by one chunk whatever the place count.
 
-* **Nuisance set** of place P: negatives (-1) are P's *non-nuisance* features — those taking part
-  in a mutual-NN match between successive map frames — and pseudo-positives (+1) are, for each
-  negative ``q``, ``argmax_{s in S} |q - s|_2`` over the visual experience ``S`` (the paper; other
-  matchers and positives are options: ``nuisance.matcher``, ``nuisance.positives``).
-* **Anomaly set** of place P: normals (-1) are P's features; anomalies (+1) are mined from the map
-  outside P, leaving out the frames that revisit P (within ``max_ref_dist_m`` of one of P's frames
-  but at least ``min_travel_m`` of travel away from it), so a revisit is never taught as a change.
-
-Points beyond a cap are a ``seed``-keyed sample (the paper's runs) or, with ``sampling="strided"``,
-evenly spaced rows in frame order, so that retraining with another seed gives the same sets.
+:func:`nuisance_sets` pairs each place's matched (non-nuisance) features with pseudo-positives
+(docs/design.md §3.13); :func:`anomaly_sets` pairs its features with anomalies mined from the map
+outside the place and its revisits (:func:`revisit_frames`), so a revisit is never taught as a
+change (§3.14). Points beyond a cap are a seeded or a strided subsample (§3.12).
 """
 
 from __future__ import annotations

@@ -1,22 +1,14 @@
 """What the query no longer shows of its reference map frame (``head.absent_*``).
 
 A removed or moved object leaves map features that the revisit does not show, and the memory
-(which asks "has the place shown this query feature?") cannot see that. Here each memory row of
-the query's reference frame gets its *absence*: its distance to the nearest query feature less
-its distance to the nearest row of the place's ``FRAMES`` other frames nearest to it (a leaf no
-frame of the place sees twice is no news). The absences are spread over the query's features by
-a Gaussian (``head.absent_sigma`` px) around the rows' keypoints, in image coordinates (the
-revisit sees the place from about where the map did), shrunk to the frame's median absence by
-one unit of weight, and z-scored over the query. The head re-ordering adds ``absent_weight`` ×
-this z to its order (:func:`.head.absent_order`), so only the order inside the head can move.
-
-The second distance is a property of the map: :func:`neighbour_distances` measures it for every
-row once (the memory stage; the bank stores it as ``PlaceMemory.near``), and a query then
-measures only the first. Both go through the memory's k-NN kernel, which skips padding.
-
-A query whose reference frame's median absence is ``head.absent_gate`` or more takes none: it
-does not find most of its frame at all (another side of the path, another season, light), and
-then the pattern is the scene's matchability, not the change (docs/results.md, "Ninth pass").
+(which asks "has the place shown this query feature?") cannot see that. :func:`absence` gives
+each memory row of the query's reference frame its *absence* (its distance to the nearest query
+feature less its distance to the nearest row of the place's ``FRAMES`` other frames nearest to
+it), spreads it over the query's features and z-scores it over the query. The head re-ordering
+adds ``absent_weight`` × this z to its order (:func:`.head.absent_order`), so only the order
+inside the head can move. :func:`neighbour_distances` measures the second distance for every
+row of the map once, so that a bank can store it. The rule and its gate: docs/design.md §3.17
+("What the query no longer shows, inside the head").
 """
 
 from __future__ import annotations
@@ -187,7 +179,20 @@ def _chunk(a: np.ndarray, start: int, n: int) -> np.ndarray:
 def absence(
     memory: PlaceMemory, x, mask, kp, place, ref, *, scaling: str, sigma: float, gate: float
 ) -> Absence:
-    """Each query's absence map (the module docstring).
+    """Each query's absence map.
+
+    Each memory row of the query's reference frame gets its *absence*: its distance to the
+    nearest query feature less its distance to the nearest row of the place's :data:`FRAMES`
+    other frames nearest to it (a leaf no frame of the place sees twice is no news). The
+    absences are spread over the query's features by a Gaussian (``sigma`` px) around the rows'
+    keypoints, in image coordinates (the revisit sees the place from about where the map did),
+    shrunk to the frame's median absence by one unit of weight (:func:`spread`), and z-scored
+    over the query. The second distance is the memory's stored ``near``
+    (:func:`neighbour_distances`) where it has one, else measured here; both go through the
+    memory's k-NN kernel, which skips padding. A query whose reference frame's median absence
+    is ``gate`` or more takes none: it does not find most of its frame at all (another side of
+    the path, another season, light), and then the pattern is the scene's matchability, not the
+    change (docs/results.md, "Ninth pass").
 
     Args:
       memory: the place memory; it must carry its rows' frames and keypoints.

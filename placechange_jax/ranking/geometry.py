@@ -1,24 +1,14 @@
 """The geometry-verified place memory: "seen *here*", not only "seen in this place" (issue 30 §2).
 
 ``anomaly.geometry=homography|fundamental`` scores a query feature by its distance to the nearest
-memory row that the camera's motion puts at the feature. Per query, with only the bank's memory
-(rows, their keypoints and map frame ids; no map images or features):
-
-1. the frames of its selected place (every frame that left a row in the place's memory; with
-   ``anomaly.scope=neighbours`` the neighbouring places' frames too);
-2. mutual nearest neighbours between each such frame's memory rows and the query's features
-   (:func:`placechange_jax.ops.mutual_nn_batch`, scaled descriptors);
-3. one batched RANSAC (:func:`placechange_jax.ops.ransac.ransac`) over all (query, frame) pairs,
-   padded: a model per pair from the map frame to the query (``x_q ~ H x_r`` or
-   ``x_qᵀ F x_r = 0``), query ``i`` drawing from ``fold_in(key, index[i])``;
-4. :func:`placechange_jax.ops.geometry.geometric_distances` with those models: ``near`` (the
-   nearest row whose keypoint its frame's model maps within ``anomaly.radius`` px of the
-   feature, or whose epipolar line passes that near) and ``plain`` (the nearest row at all).
-
-A feature's score is ``near`` where some row is placed at it, else ``plain`` (it falls back to
-the plain memory, ``k = 1``); a query none of whose pairs gives an ok model falls back entirely
-and is counted. A moved object's parts match rows elsewhere in the place (small ``plain``) but
-no row at its new position (large ``near``); a static feature has its own row placed at it.
+memory row that the camera's motion puts at the feature, with only the bank's memory (rows,
+their keypoints and map frame ids; no map images or features). Per query,
+:func:`geometric_memory_scores` matches its features with the memory rows of each frame of its
+selected place, fits one model per (query, frame) pair by batched RANSAC and measures ``near``
+(the nearest row placed at the feature) and ``plain`` (the nearest row at all); a query with no
+ok model falls back to ``plain`` and is counted (docs/design.md §7, "Geometry"). A moved
+object's parts match rows elsewhere in the place (small ``plain``) but no row at its new
+position (large ``near``); a static feature has its own row placed at it.
 """
 
 from __future__ import annotations
@@ -55,7 +45,9 @@ class GeometricScores(NamedTuple):
 
 
 def query_frames(memory: PlaceMemory, idx: np.ndarray, valid: np.ndarray):
-    """Each query's map frames and, per frame, its memory rows, padded.
+    """Each query's map frames and, per frame, its memory rows, padded: every frame that left
+    a row among the rows the query searches (its selected place's; with
+    ``anomaly.scope=neighbours`` the neighbouring places' too).
 
     Args:
       memory: the memory ``idx`` indexes (with ``frame``).
@@ -84,7 +76,14 @@ def query_frames(memory: PlaceMemory, idx: np.ndarray, valid: np.ndarray):
 @functools.partial(jax.jit, static_argnames=("kind", "hypotheses", "ratio", "chunk", "batch_size"))
 def _fit_models(keys, x, mask, kp, rows, rows_mask, memory, memory_kp, threshold, min_inliers,
                 *, kind, hypotheses, ratio, chunk, batch_size):  # fmt: skip
-    """Per query, one model from each of its frames to it: (Q, K, 3, 3) models, (Q, K) ok."""
+    """Per query, one model from each of its frames to it: (Q, K, 3, 3) models, (Q, K) ok.
+
+    Mutual nearest neighbours between each frame's memory rows and the query's features
+    (:func:`placechange_jax.ops.mutual_nn_batch`, scaled descriptors), then one batched RANSAC
+    (:func:`placechange_jax.ops.ransac.ransac`) over all (query, frame) pairs, padded: a model
+    per pair from the map frame to the query (``x_q ~ H x_r`` or ``x_qᵀ F x_r = 0``), query
+    ``i`` drawing from its own key (``keys[i]``: the caller's ``fold_in(key, index[i])``).
+    """
 
     def one(a):  # one query's K pairs, vmapped inside ransac
         key, xq, qm, qkp, fr, fm = a  # (F, D), (F,), (F, 2), (K, N), (K, N)
@@ -154,6 +153,13 @@ def geometric_memory_scores(
     m_chunk: int = 1024,
 ) -> GeometricScores:
     """The geometry-verified memory distance of every query feature (``anomaly.geometry``).
+
+    Per query: its frames (:func:`query_frames`), one model per (query, frame) pair
+    (:func:`_fit_models`), then :func:`placechange_jax.ops.geometry.geometric_distances` with
+    those models: ``near`` (the nearest row whose keypoint its frame's model maps within
+    ``radius`` px of the feature, or whose epipolar line passes that near) and ``plain`` (the
+    nearest row at all). A feature with no row placed at it scores ``plain`` (the plain memory,
+    ``k = 1``); a query none of whose pairs gives an ok model falls back entirely and is counted.
 
     Args:
       memory: every place's memory, with each row's ``frame`` and ``keypoints`` (a bank built

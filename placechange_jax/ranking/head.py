@@ -2,23 +2,12 @@
 
 A change is an object: several of its features are novel together, while a static feature that
 scores high by chance (a corner seen from a new angle, content entering at the frame's edge)
-stands alone. After the nuisance rule, each query's ``size`` best survivors are re-ordered by
-their *support*, the Gaussian-weighted (``sigma`` px) mean ranking score of the query's
-survivors around each one, itself included (``form="mean"``), or of the others only, shrunk to
-the query's median survivor score by ``prior`` pseudo-counts (``"neighbours"``: a feature with
-no neighbours gets the median, not its own score). The head keeps its own score values: the
-best value goes to the best-supported feature, the second to the next, and so on, so the head
-stays the head and every other feature keeps its score and rank (only the order inside the head
-moves, hence AUROC hardly can). ``size`` 0 is the rule's order, bit for bit.
-
-Past the head (``rest_weight`` > 0), the survivors are ranked by their change score blended with
-its neighbourhood's: ``(1 − w) · a + w · ā``, ``ā`` the Gaussian-weighted (``rest_sigma`` px)
-mean change score of the query's valid features around each, itself included, then the nuisance
-rule as before (:func:`rest_scores`). A change is a region, so the bulk of the ranking (what AP
-and AUROC read) gains from its neighbours' evidence, while the head — where a lone strong
-feature decides the first place — is left as it was: :func:`below_head` keeps the head's values
-and order and shifts the rest's scores below its lowest. Chosen on validation
-(``docs/results.md``, "Issue 30"); ``docs/design.md`` §3.17 states the rule.
+stands alone. After the nuisance rule, each query's ``size`` best survivors are re-ordered among
+themselves by their Gaussian-weighted spatial support, keeping the head's values
+(:func:`head_order`); past the head the survivors are ranked by their change score blended with
+its neighbourhood's, since a change is a region (:func:`rest_scores`, :func:`below_head`); and
+:func:`absent_order` re-orders the head by what the query no longer shows (:mod:`.absent`).
+Chosen on validation (``docs/results.md``, "Issue 30"); ``docs/design.md`` §3.17 states the rule.
 """
 
 from __future__ import annotations
@@ -129,6 +118,15 @@ def _keypoints(setting: str, value, xy) -> jax.Array:
 def head_order(head: Head, score, keep, xy) -> np.ndarray:
     """(Q, F) the ranking scores with each query's head re-ordered (``score`` itself when off).
 
+    Each query's ``size`` best survivors are re-ordered by their *support*, the Gaussian-weighted
+    (``sigma`` px) mean ranking score of the query's survivors around each one, itself included
+    (``form="mean"``), or of the others only, shrunk to the query's median survivor score by
+    ``prior`` pseudo-counts (``"neighbours"``: a feature with no neighbours gets the median, not
+    its own score). The head keeps its own score values: the best value goes to the
+    best-supported feature, the second to the next, and so on, so the head stays the head and
+    every other feature keeps its score and rank (only the order inside the head moves, hence
+    AUROC hardly can). ``size`` 0 is the rule's order, bit for bit.
+
     Args:
       head: the re-ordering.
       score: (Q, F) what the survivors are ranked by (``rule.ranking_scores``).
@@ -167,8 +165,14 @@ def _blended(a, valid, xy, sigma, weight):
 
 
 def rest_scores(head: Head, anomaly, mask, xy) -> np.ndarray:
-    """(Q, F) each valid feature's change score blended with its neighbourhood's (the module
-    docstring): ``(1 − rest_weight) · a + rest_weight · ā``; ``anomaly`` itself when off.
+    """(Q, F) each valid feature's change score blended with its neighbourhood's:
+    ``(1 − rest_weight) · a + rest_weight · ā``, ``ā`` the Gaussian-weighted (``rest_sigma`` px)
+    mean change score of the query's valid features around it, itself included; ``anomaly``
+    itself when off. The nuisance rule's ranking score is then computed from it as before. A
+    change is a region, so the bulk of the ranking (what AP and AUROC read) gains from its
+    neighbours' evidence, while the head — where a lone strong feature decides the first place —
+    is left as it was (:func:`below_head` keeps the head's values and order and shifts the
+    rest's scores below its lowest).
 
     Args:
       head: the ranking's shape (``rest_weight``, ``rest_sigma``).
