@@ -85,6 +85,8 @@ HEADS = {
     **{f"asig{s}": [f"head.absent_sigma={s}"] for s in (16, 24, 48, 64)},
     # the support's Gaussian: a compact object's support against a wide stand of foliage's
     **{f"hsig{s}": [f"head.sigma={s}"] for s in (16, 24, 48)},
+    # the thirteenth pass: a longer head for the queries that take the absence
+    **{f"asize{n}": [f"head.absent_size={n}"] for n in (30, 40, 50)},
 }
 RULES |= {name: rule for head, rule in HEADS.items()
           for name, rule in ((head, rule), (f"off_{head}", ["nuisance=off", *rule]))}  # fmt: skip

@@ -264,6 +264,11 @@ class HeadConfig:
     absent_weight: float = 1.5
     absent_sigma: float = 32.0
     absent_gate: float = 0.06
+    # a query that takes the absence re-orders its `absent_size` best survivors instead (0 =
+    # `size`). 40 lowers the synthetic cities' mean rank and the top 10's known nuisances, and
+    # loses the real walk's mean rank, so it is not the default (docs/results.md, "Thirteenth
+    # pass")
+    absent_size: int = 0
 
 
 @dataclass(frozen=True)
@@ -489,7 +494,7 @@ def validate(cfg: Config) -> Config:
     _validate_compute(cfg.compute)
     h = cfg.head
     check_head(h.size, h.sigma, h.form, h.prior, h.rest_weight, h.rest_sigma, h.absent_weight,
-               h.absent_sigma, h.absent_gate)  # fmt: skip
+               h.absent_sigma, h.absent_gate, h.absent_size)  # fmt: skip
     return cfg
 
 
@@ -507,7 +512,7 @@ def _validate_sweeps(e: ExperimentConfig) -> None:
 
 def check_head(
     size: Any, sigma: Any, form: Any, prior: Any, rest_weight: Any, rest_sigma: Any,
-    absent_weight: Any, absent_sigma: Any, absent_gate: Any,
+    absent_weight: Any, absent_sigma: Any, absent_gate: Any, absent_size: Any = 0,
 ) -> None:  # fmt: skip
     """The head's settings, from a run's config or a bank's manifest (``ranking.Head.checked``):
     a ConfigError naming the first one out of range."""
@@ -533,6 +538,9 @@ def check_head(
     if math.isnan(absent_gate) or absent_gate <= 0:
         _fail("head.absent_gate", absent_gate,
               "the reference frame's median absence below which a query takes it, > 0 (inf: all)")  # fmt: skip
+    if isinstance(absent_size, bool) or not isinstance(absent_size, int) or absent_size < 0:
+        _fail("head.absent_size", absent_size,
+              "the head's length for a query that takes the absence: an int >= 0 (0: head.size)")  # fmt: skip
 
 
 def _validate_compute(m: ComputeConfig) -> None:

@@ -10,7 +10,13 @@ from placechange_jax.errors import ConfigError
 from placechange_jax.predictors.memory import PlaceMemory
 from placechange_jax.predictors.scaling import scale_descriptors
 from placechange_jax.ranking import Head, Predictors, Rule, Scorer, Scores, order, score
-from placechange_jax.ranking.absent import FRAMES, absence, neighbour_distances, place_neighbours
+from placechange_jax.ranking.absent import (
+    FRAMES,
+    Absence,
+    absence,
+    neighbour_distances,
+    place_neighbours,
+)
 from placechange_jax.ranking.head import absent_order
 
 D = 128
@@ -231,13 +237,49 @@ def test_the_ranking_path_reads_it_and_says_when_it_cannot():
     assert off.absent is None
 
 
+def test_a_query_that_takes_the_absence_reorders_a_longer_head():
+    """``head.absent_size``: each query that takes the absence is ranked as a head of that length
+    ranks it, every other query as ``head.size`` does; 0 or ``size`` itself change nothing."""
+    rng = np.random.default_rng(9)
+    q, f = 4, 60
+    a = rng.normal(size=(q, f)).astype(np.float32)
+    mask = np.ones((q, f), bool)
+    mask[3, 50:] = False
+    kp = (rng.random((q, f, 2)) * 200).astype(np.float32)
+    on = np.array([True, False, True, False])
+    z = np.where(on[:, None], rng.normal(size=(q, f)), 0.0).astype(np.float32)
+    scores = Scores(a, None, absent=Absence(z, np.zeros(q), on))
+    rule = Rule("percent", 0.0, 1.0, 0.5)
+    head = Head(10, 32.0, rest_weight=0.25, absent_weight=1.5)
+    longer = order(scores, rule, mask, head._replace(absent_size=25), kp)
+    as_25 = order(scores, rule, mask, head._replace(size=25), kp)
+    as_10 = order(scores, rule, mask, head, kp)
+    np.testing.assert_array_equal(longer.score[on], as_25.score[on])
+    np.testing.assert_array_equal(longer.score[~on], as_10.score[~on])
+    np.testing.assert_array_equal(longer.rank[~on], as_10.rank[~on])
+    assert (longer.rank[on] != as_10.rank[on]).any()  # the longer head moves these queries
+    same = order(scores, rule, mask, head._replace(absent_size=10), kp)
+    np.testing.assert_array_equal(same.score, as_10.score)
+    assert head._replace(absent_size=25, absent_weight=0.0).absent_length == 25
+    # without the absence in the order (weight 0) nothing reads it: the plain head of 10
+    off = order(scores, rule, mask, head._replace(absent_size=25, absent_weight=0.0), kp)
+    plain = order(scores, rule, mask, head._replace(absent_weight=0.0), kp)
+    np.testing.assert_array_equal(off.score, plain.score)
+
+
 def test_settings_are_checked():
     from placechange_jax.config import compose_config, validate
 
-    for bad in ("head.absent_weight=-1", "head.absent_sigma=0", "head.absent_gate=0"):
+    for bad in (
+        "head.absent_weight=-1",
+        "head.absent_sigma=0",
+        "head.absent_gate=0",
+        "head.absent_size=-1",
+    ):
         with pytest.raises(ConfigError, match=bad.split("=")[0]):
             validate(compose_config([bad]))
     assert Head.of_manifest({"size": 10}).absent_weight == 0  # a bank from before: off
+    assert Head.of_manifest({"size": 10}).absent_length == 10  # and its head of its own size
     assert not Head(0, absent_weight=1.0).reads_absence  # no head, nothing to re-order
 
 
@@ -247,4 +289,6 @@ def test_the_settings_line_names_the_absence_where_it_is_read():
     on = {"head": {"size": 20, "sigma": 32.0, "absent_weight": 1.0, "absent_sigma": 32.0,
                    "absent_gate": 0.06}}  # fmt: skip
     assert "no longer shows (1 at 32 px, gate 0.06)" in head_text(on)
+    assert "the best 40 where it reads it" in head_text({"head": {**on["head"], "absent_size": 40}})
+    assert "where it reads it" not in head_text(on)
     assert "no longer shows" not in head_text({"head": {"size": 10, "sigma": 32.0}})  # before

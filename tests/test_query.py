@@ -129,6 +129,21 @@ def test_the_blend_past_the_head_is_the_banks_and_can_be_turned_off(trained, tmp
     assert (blended["rank"][~head] != off["rank"][~head]).any()
 
 
+def test_the_heads_length_where_it_reads_the_absence_is_the_banks_and_overridable(
+    trained, tmp_path
+):
+    """The memory bank records ``head.absent_size`` (0: the head's own 10); ``absent_size=25``
+    lengthens the head of every query that reads the absence (here all: the gate is open)."""
+    bank = trained["memory_bank"]
+    assert B.load(bank).manifest["head"]["absent_size"] == 0
+    run = dict(bank=str(bank), images=[str(p) for p in trained["paths"]], figures=False,
+               positions=trained["xy_ref"].tolist(), progress=False)  # fmt: skip
+    plain = query(QueryConfig(**run, output_dir=str(tmp_path / "a")))["scores"]
+    longer = query(QueryConfig(**run, absent_size=25, output_dir=str(tmp_path / "b")))["scores"]
+    np.testing.assert_array_equal(longer["rank"] > 0, plain["rank"] > 0)  # the same survivors
+    assert (longer["rank"] != plain["rank"]).any()  # in another order (test_absent: which)
+
+
 def test_nbnn_fallback_finds_the_pose_priors_place(trained, tmp_path):
     st = trained["stage"]
     r = query(QueryConfig(bank=str(trained["bank"]), images=str(trained["home"] / "images"),

@@ -57,6 +57,7 @@ class QueryConfig:
     head: int | None = None  # survivors re-ordered by their support override (0: off)
     rest_weight: float | None = None  # the blend past the head override (0: off; the bank's)
     absent_weight: float | None = None  # the head's absence override (0: off; the bank's)
+    absent_size: int | None = None  # the head's length where it reads the absence (0: head)
     figures: bool = True
     progress: bool = True
     output_dir: str | None = None  # Hydra's runtime.output_dir
@@ -186,7 +187,8 @@ def query(cfg: QueryConfig) -> dict[str, Any]:
     rule = Rule.of_manifest(bank.manifest["nuisance"], drop=cfg.drop, tn=cfg.tn,
                             max_drop=cfg.max_drop, weight=cfg.weight)  # fmt: skip
     head = Head.of_manifest(bank.manifest.get("head"), size=cfg.head, rest_weight=cfg.rest_weight,
-                            absent_weight=cfg.absent_weight)  # fmt: skip
+                            absent_weight=cfg.absent_weight,
+                            absent_size=cfg.absent_size)  # fmt: skip
     feats, grids = extract(paths, sift_cfg, None if xy is not None else lcf_cfg, size,
                            cfg.progress)  # fmt: skip
     if xy is not None:

@@ -369,6 +369,7 @@ def from_run(
             "absent_weight": float(cfg.head.absent_weight),
             "absent_sigma": float(cfg.head.absent_sigma),
             "absent_gate": float(cfg.head.absent_gate),
+            "absent_size": int(cfg.head.absent_size),
         },
         "anomaly": {
             "scorer": a.scorer,

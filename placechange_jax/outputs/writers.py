@@ -158,6 +158,8 @@ def head_text(settings: Mapping) -> str:
         if h.get("absent_weight"):
             parts[-1] += (f" and what the query no longer shows ({h['absent_weight']:g} at "
                           f"{h.get('absent_sigma', 32.0):g} px, gate {h.get('absent_gate', 0.06):g})")  # fmt: skip
+            if h.get("absent_size") and h["absent_size"] != h["size"]:
+                parts[-1] += f", the best {h['absent_size']} where it reads it"
     if h.get("rest_weight"):
         parts.append(f"the rest blended with their neighbours ({h['rest_weight']:g} at "
                      f"{h.get('rest_sigma', 16.0):g} px)")  # fmt: skip

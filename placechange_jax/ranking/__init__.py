@@ -165,20 +165,37 @@ def order(scores: Scores, rule: Rule, mask, head: Head = OFF, kp=None) -> Ranked
     its spatial support and the survivors past it ranked by their scores blended with their
     neighbourhood's, :mod:`.head`; ``kp`` (Q, F, 2) the features' keypoints) and their ranks."""
     keep = np.asarray(survivors(rule, scores.nuisance, mask))
-    ranked = np.asarray(ranking_scores(rule, scores.anomaly, scores.nuisance, mask))
-    ranked = head_order(head, ranked, keep, kp)
+    base = np.asarray(ranking_scores(rule, scores.anomaly, scores.nuisance, mask))
+    rest = None
     if head.rest_weight > 0:
         blended = rest_scores(head, scores.anomaly, mask, kp)
         rest = np.asarray(ranking_scores(rule, blended, scores.nuisance, mask))
-        ranked = below_head(ranked, rest, keep, head.size)
+    z = None
     if head.reads_absence:
         if scores.absent is None:
             raise ConfigError(
                 f"head.absent_weight={head.absent_weight:g}: these scores carry no absence "
                 f"(ranking.score(..., head=head, ref=...)); or set head.absent_weight=0"
             )
-        ranked = absent_order(ranked, scores.absent.z, keep, head.size, head.absent_weight)
+        z = scores.absent.z
+    ranked = _ordered(head, head.size, base, rest, z, keep, kp)
+    if z is not None and head.absent_length != head.size and np.any(scores.absent.on):
+        # the queries that take the absence re-order a longer head (head.absent_size)
+        longer = _ordered(head, head.absent_length, base, rest, z, keep, kp)
+        ranked = np.where(np.asarray(scores.absent.on, bool)[:, None], longer, ranked)
     return Ranked(scores.anomaly, scores.nuisance, keep, ranked, survivor_ranks(ranked, keep))
+
+
+def _ordered(head: Head, size: int, base, rest, z, keep, kp) -> np.ndarray:
+    """(Q, F) ``base`` with a head of ``size`` re-ordered by its support, the survivors past it
+    ranked by ``rest`` (None: no blend) and the head re-ordered by the absence ``z`` (None:
+    off)."""
+    ranked = head_order(head._replace(size=size), base, keep, kp)
+    if rest is not None:
+        ranked = below_head(ranked, rest, keep, size)
+    if z is not None:
+        ranked = absent_order(ranked, z, keep, size, head.absent_weight)
+    return ranked
 
 
 def rank(

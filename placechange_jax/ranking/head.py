@@ -43,17 +43,24 @@ class Head(NamedTuple):
     absent_weight: float = 0.0
     absent_sigma: float = 32.0
     absent_gate: float = 0.06
+    absent_size: int = 0
 
     @property
     def reads_absence(self) -> bool:
         """Whether the order reads what the query no longer shows (:mod:`.absent`)."""
         return self.size > 0 and self.absent_weight > 0
 
+    @property
+    def absent_length(self) -> int:
+        """The head's length for a query that takes the absence (``absent_size``; 0: ``size``)."""
+        return self.absent_size or self.size
+
     @classmethod
     def of_config(cls, h: Any) -> Head:
         return cls(int(h.size), float(h.sigma), str(h.form), float(h.prior),
                    float(h.rest_weight), float(h.rest_sigma), float(h.absent_weight),
-                   float(h.absent_sigma), float(h.absent_gate)).checked()  # fmt: skip
+                   float(h.absent_sigma), float(h.absent_gate),
+                   int(h.absent_size)).checked()  # fmt: skip
 
     @classmethod
     def of_manifest(cls, entry: dict | None, **overrides: Any) -> Head:
@@ -64,7 +71,7 @@ class Head(NamedTuple):
         return cls(int(read["size"]), float(read["sigma"]), str(read["form"]),
                    float(read["prior"]), float(read["rest_weight"]), float(read["rest_sigma"]),
                    float(read["absent_weight"]), float(read["absent_sigma"]),
-                   float(read["absent_gate"])).checked()  # fmt: skip
+                   float(read["absent_gate"]), int(read["absent_size"])).checked()  # fmt: skip
 
     def checked(self) -> Head:
         """``self``, or a ConfigError naming the setting that is out of range (the run's own

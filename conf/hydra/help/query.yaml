@@ -27,6 +27,7 @@ template: |
   head=K              the best K survivors re-ordered by their spatial support (default: the bank's; 0: off)
   rest_weight=W       past the head, each score blended with its neighbours' by W (default: the bank's; 0: off)
   absent_weight=W     inside the head, what the query no longer shows of its reference frame, by W (default: the bank's; 0: off)
+  absent_size=K       the head's length for an image that reads the absence (default: the bank's; 0: head)
   figures=BOOL        one PNG per image with its top_k changes, and index.html over them
   progress=BOOL       a progress bar over the images
   output_dir=DIR      where changes.csv, query.json, the PNGs and index.html go
