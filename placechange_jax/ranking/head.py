@@ -30,8 +30,9 @@ class Head(NamedTuple):
     """The re-ordering of a run or a bank (``head.size`` survivors, ``head.sigma`` px,
     ``head.form``, ``head.prior``; past the head ``head.rest_weight`` and ``head.rest_sigma``;
     inside it what the query no longer shows, ``head.absent_weight``, ``head.absent_sigma``,
-    ``head.absent_gate``). The defaults here are what a bank written before a setting existed
-    used (no head; then the ``mean`` form; no blend past the head; no absence); a run's defaults
+    ``head.absent_gate``, and the head's length where it is read, ``head.absent_size``). The
+    defaults here are what a bank written before a setting existed used (no head; then the
+    ``mean`` form; no blend past the head; no absence; the head's own length); a run's defaults
     are ``HeadConfig``'s."""
 
     size: int = 0
