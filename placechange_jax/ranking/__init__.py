@@ -163,7 +163,8 @@ def survivor_ranks(score: np.ndarray, keep: np.ndarray) -> np.ndarray:
 def order(scores: Scores, rule: Rule, mask, head: Head = OFF, kp=None) -> Ranked:
     """The rule's survivors, the scores they are ranked by (each query's ``head`` re-ordered by
     its spatial support and the survivors past it ranked by their scores blended with their
-    neighbourhood's, :mod:`.head`; ``kp`` (Q, F, 2) the features' keypoints) and their ranks."""
+    neighbourhood's, :mod:`.head`; a query that takes the absence re-orders its
+    ``head.absent_length`` best; ``kp`` (Q, F, 2) the features' keypoints) and their ranks."""
     keep = np.asarray(survivors(rule, scores.nuisance, mask))
     base = np.asarray(ranking_scores(rule, scores.anomaly, scores.nuisance, mask))
     rest = None
@@ -180,7 +181,7 @@ def order(scores: Scores, rule: Rule, mask, head: Head = OFF, kp=None) -> Ranked
         z = scores.absent.z
     ranked = _ordered(head, head.size, base, rest, z, keep, kp)
     if z is not None and head.absent_length != head.size and np.any(scores.absent.on):
-        # the queries that take the absence re-order a longer head (head.absent_size)
+        # the queries that take the absence re-order a head of their own length
         longer = _ordered(head, head.absent_length, base, rest, z, keep, kp)
         ranked = np.where(np.asarray(scores.absent.on, bool)[:, None], longer, ranked)
     return Ranked(scores.anomaly, scores.nuisance, keep, ranked, survivor_ranks(ranked, keep))
