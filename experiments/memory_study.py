@@ -32,7 +32,6 @@ from placechange_jax.config import Config, compose_config, register_configs
 from placechange_jax.evaluation import evaluate_queries, query_batch
 from placechange_jax.outputs.writers import write_queries_csv
 from placechange_jax.ranking import Head, Rule, Scorer
-from placechange_jax.ranking.absent import absence
 from placechange_jax.ranking.select import reference_places
 from placechange_jax.runtime.files import write_json
 
@@ -260,13 +259,13 @@ def study_city(city: int, extra: list[str], out: Path, only: set[str] | None) ->
             )
             h, scored = Head.of_config(rcfg.head), Head.of_config(scfg.head)
             spread = (h.absent_sigma, h.absent_gate)
-            if h.reads_absence and spread != (scored.absent_sigma, scored.absent_gate):
-                # a rule that spreads or gates the absence otherwise: its own absence maps
+            if h.reads_absence and not (
+                scored.reads_absence and spread == (scored.absent_sigma, scored.absent_gate)
+            ):  # a rule that reads, spreads or gates the absence otherwise: its own maps
                 if (skey, spread) not in scores:
-                    scores[skey, spread] = absence(memories[built], batch.x, batch.mask,
-                                                   batch.xy, batch.place, batch.refs,
-                                                   scaling=scaling, sigma=spread[0],
-                                                   gate=spread[1])  # fmt: skip
+                    scores[skey, spread] = ranking.head_absence(
+                        h, memories.get(built), batch.x, batch.mask, batch.xy, batch.place,
+                        batch.refs, scaling)  # fmt: skip
                 with_nuisance = with_nuisance._replace(absent=scores[skey, spread])
             ranked = ranking.order(with_nuisance, Rule.of_config(rcfg.nuisance), batch.mask, h,
                                    batch.xy)  # fmt: skip

@@ -512,7 +512,7 @@ def _validate_sweeps(e: ExperimentConfig) -> None:
 
 def check_head(
     size: Any, sigma: Any, form: Any, prior: Any, rest_weight: Any, rest_sigma: Any,
-    absent_weight: Any, absent_sigma: Any, absent_gate: Any, absent_size: Any = 0,
+    absent_weight: Any, absent_sigma: Any, absent_gate: Any, absent_size: Any,
 ) -> None:  # fmt: skip
     """The head's settings, from a run's config or a bank's manifest (``ranking.Head.checked``):
     a ConfigError naming the first one out of range."""

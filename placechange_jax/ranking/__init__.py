@@ -46,6 +46,7 @@ __all__ = [
     "Rule",
     "Scorer",
     "Scores",
+    "head_absence",
     "order",
     "query_descriptors",
     "rank",
@@ -131,11 +132,14 @@ def score(
     nuisance = None
     if p.nuisance is not None:
         nuisance = score_queries(p.nuisance_family or p.family, p.nuisance, x, place, shard=shard)
-    return Scores(anomaly, nuisance, fallbacks, _absence(head, p.memory, x, mask, kp, place, ref,
-                                                         p.scaling))  # fmt: skip
+    return Scores(anomaly, nuisance, fallbacks, head_absence(head, p.memory, x, mask, kp, place,
+                                                             ref, p.scaling))  # fmt: skip
 
 
-def _absence(head: Head, memory, x, mask, kp, place, ref, scaling: str) -> Absence | None:
+def head_absence(head: Head, memory, x, mask, kp, place, ref, scaling: str) -> Absence | None:
+    """What each query no longer shows of its reference frame, as ``head`` spreads and gates it
+    (:func:`.absent.absence`); None where ``head`` does not read it, nothing taken where the
+    change scorer keeps no memory (:func:`score`'s arguments)."""
     if not head.reads_absence:
         return None
     if ref is None or kp is None:
