@@ -25,7 +25,8 @@ from placechange_jax import ranking
 from placechange_jax.ranking import Head, Rule
 
 BASE = "on 20, off 20"
-SIZES = [(20, 20), (25, 20), (30, 20), (40, 20), (50, 20), (60, 20), (20, 10), (40, 10)]
+# (on, off); (40, 40): the same length for every query
+SIZES = [(20, 20), (25, 20), (30, 20), (40, 20), (50, 20), (60, 20), (20, 10), (40, 10), (40, 40)]
 if os.environ.get("PILOT_ONLY"):  # the chosen form alone, e.g. "40,20" (as on the report sets)
     SIZES = [(20, 20), tuple(int(n) for n in os.environ["PILOT_ONLY"].split(","))]
 

@@ -31,37 +31,27 @@ BASE = "default (linear 16 px, w 0.25)"
 _linear = head_mod._blended
 
 
-def _lift_one(a, valid, xy, sigma, weight, down=0.0):
-    xy = jnp.where(valid[:, None], xy, 0.0)
-    centre = xy.sum(0) / jnp.maximum(valid.sum(), 1)
-    xy = jnp.where(valid[:, None], xy - centre, 0.0)
-    sq = (xy * xy).sum(1)
-    d2 = sq[:, None] + sq[None, :] - 2.0 * (xy @ xy.T)
-    w = jnp.exp(-jnp.maximum(d2, 0.0) / (2.0 * sigma * sigma))
-    sums = w @ jnp.stack([jnp.where(valid, a, 0.0), valid.astype(a.dtype)], axis=1)
-    mean = sums[:, 0] / jnp.maximum(sums[:, 1], 1e-30)
-    up = weight * jnp.maximum(mean - a, 0.0) - down * jnp.maximum(a - mean, 0.0)
-    return jnp.where(valid, a + up, a)
+def _two_way(down: float):
+    """The blend with a neighbourhood above counting ``weight`` and one below ``down``."""
 
+    def one(a, valid, xy, sigma, weight):
+        mean = head_mod.neighbourhood_mean(a, valid, xy, sigma)
+        up = weight * jnp.maximum(mean - a, 0.0) - down * jnp.maximum(a - mean, 0.0)
+        return jnp.where(valid, a + up, a)
 
-@jax.jit
-def _lifted(a, valid, xy, sigma, weight):
-    return jax.lax.map(lambda q: _lift_one(*q, sigma, weight), (a, valid, xy))
-
-
-def _two_way(down):
     @jax.jit
     def blended(a, valid, xy, sigma, weight):
-        return jax.lax.map(lambda q: _lift_one(*q, sigma, weight, down), (a, valid, xy))
+        return jax.lax.map(lambda q: one(*q, sigma, weight), (a, valid, xy))
 
     return blended
 
 
+LIFT = _two_way(0.0)  # down 0: a feature's score only rises
 FORMS = {  # name: (blend, sigma, weight)
     BASE: (_linear, 16.0, 0.25),
     "linear 16 px w 0.5": (_linear, 16.0, 0.5),
-    **{f"lift {s} px w {w}": (_lifted, float(s), w) for s in (16, 32) for w in (0.25, 0.5, 1.0)},
-    **{f"lift {s} px w {w}": (_lifted, float(s), w) for s, w in ((16, 1.5), (16, 2.0), (24, 1.0))},
+    **{f"lift {s} px w {w}": (LIFT, float(s), w) for s in (16, 32) for w in (0.25, 0.5, 1.0)},
+    **{f"lift {s} px w {w}": (LIFT, float(s), w) for s, w in ((16, 1.5), (16, 2.0), (24, 1.0))},
     **{f"up {u} down {d}": (_two_way(d), 16.0, u) for u in (1.0, 1.5) for d in (0.25, 0.5)},
 }
 

@@ -153,6 +153,13 @@ def head_order(head: Head, score, keep, xy) -> np.ndarray:
 
 def _blend_one(a, valid, xy, sigma, weight):
     """One query: (F,) change scores, (F,) bool valid, (F, 2) keypoints -> (F,) blended."""
+    mean = neighbourhood_mean(a, valid, xy, sigma)
+    return jnp.where(valid, (1.0 - weight) * a + weight * mean, a)
+
+
+def neighbourhood_mean(a, valid, xy, sigma):
+    """One query's (F,) Gaussian-weighted (``sigma`` px) mean of its valid features' scores
+    ``a`` around each feature, itself included (the blend past the head reads it)."""
     xy = jnp.where(valid[:, None], xy, 0.0)  # padded keypoints may hold anything
     centre = xy.sum(0) / jnp.maximum(valid.sum(), 1)
     xy = jnp.where(valid[:, None], xy - centre, 0.0)  # centred: less cancellation below
@@ -161,8 +168,7 @@ def _blend_one(a, valid, xy, sigma, weight):
     w = jnp.exp(-jnp.maximum(d2, 0.0) / (2.0 * sigma * sigma))  # rounding may leave d2 < 0
     # the weighted sums of the scores and of the valid features in one product
     sums = w @ jnp.stack([jnp.where(valid, a, 0.0), valid.astype(a.dtype)], axis=1)  # (F, 2)
-    mean = sums[:, 0] / jnp.maximum(sums[:, 1], 1e-30)  # itself included
-    return jnp.where(valid, (1.0 - weight) * a + weight * mean, a)
+    return sums[:, 0] / jnp.maximum(sums[:, 1], 1e-30)  # itself included
 
 
 @jax.jit
