@@ -52,7 +52,6 @@ import datetime
 import inspect
 import json
 import os
-import platform
 import sys
 from pathlib import Path
 
@@ -71,6 +70,7 @@ from placechange_jax.ops import (  # noqa: E402
     mutual_nn_batch,
     nbnn_distances,
 )
+from placechange_jax.outputs.provenance import cpu_id, cpu_model  # noqa: E402
 from placechange_jax.runtime.shard import one_cpu_device_per_core  # noqa: E402
 
 ALL_CASES = ("nbnn", "mnn", "memory", "svm256", "svm1731", "ransac", "far")
@@ -463,18 +463,13 @@ def markdown_table(rows: list[dict]) -> str:
 
 
 def machine() -> dict:
-    """Date, CPU model, cores and JAX devices of this run (the header of its table)."""
-    model = platform.processor() or "unknown CPU"
-    try:
-        with open("/proc/cpuinfo") as f:
-            model = next(
-                line.split(":", 1)[1].strip() for line in f if line.startswith("model name")
-            )
-    except (OSError, StopIteration):
-        pass
+    """Date, CPU (its model name and, to tell hosts of one name apart, family, model number and
+    L2), cores and JAX devices of this run (the header of its table)."""
+    ident = cpu_id()
     return {
         "date_utc": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M"),
-        "cpu": model,
+        "cpu": cpu_model() or "unknown CPU",
+        "cpu_id": ident,
         "cores": len(os.sched_getaffinity(0))
         if hasattr(os, "sched_getaffinity")
         else os.cpu_count(),
@@ -520,8 +515,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
         print(f"[bench_ops] after {name}: peak RSS {peak_rss_mb():.0f} MiB", flush=True)
 
     print()
-    print(f"{head['date_utc']} UTC, {head['cpu']} ({head['cores']} cores, {head['devices']}), "
-          f"matmul {gflops:.1f} GFLOP/s")  # fmt: skip
+    ident = ", ".join(f"{k} {v}" for k, v in head["cpu_id"].items() if v)
+    print(f"{head['date_utc']} UTC, {head['cpu']} ({ident}; {head['cores']} cores, "
+          f"{head['devices']}), matmul {gflops:.1f} GFLOP/s")  # fmt: skip
     print(markdown_table(rows))
     print(f"\npeak RSS of the whole run: {peak_rss_mb():.0f} MiB; matmul rate {gflops:.1f} GFLOP/s")
     out = Path(args.out)

@@ -113,6 +113,8 @@ def test_page_parses_and_every_file_it_names_exists(run):
         assert word.lower() in text.lower(), word
     commit = run["summary"]["provenance"]["git"]["commit"]
     assert commit is None or commit in text
+    l2 = run["summary"]["provenance"]["cpu"]["l2"]  # the host's L2: which of a kind's hosts ran
+    assert l2 is None or f"L2 {l2}" in text
     jpgs = [r for r in p.refs if r.endswith(".jpg")]
     assert jpgs and all(r.startswith("page/") for r in jpgs)
     assert all(cv2.imread(str(run["dir"] / r)) is not None for r in set(jpgs))

@@ -79,6 +79,23 @@ def test_cpu_model_from_cpuinfo_and_fallback(tmp_path):
     assert P.cpu_model(tmp_path / "missing") == fallback
 
 
+def test_cpu_id_reads_the_first_processor_and_its_l2(tmp_path):
+    info = tmp_path / "cpuinfo"
+    block = "processor\t: {i}\ncpu family\t: {f}\nmodel\t\t: {m}\nmodel name\t: AMD EPYC\n\n"
+    info.write_text(block.format(i=0, f=26, m=2) + block.format(i=1, f=25, m=1))
+    caches = tmp_path / "cache"
+    levels = [("1", "48K"), ("1", "32K"), ("2", "1024K"), ("3", "32768K")]
+    for i, (level, size) in enumerate(levels):
+        (caches / f"index{i}").mkdir(parents=True)
+        (caches / f"index{i}" / "level").write_text(level + "\n")
+        (caches / f"index{i}" / "size").write_text(size + "\n")
+    # "model name" is not "model"; the second processor's numbers are not read
+    assert P.cpu_id(info, caches) == {"family": "26", "model_id": "2", "l2": "1024K"}
+    assert P.cpu_id(tmp_path / "missing", tmp_path / "none") == {
+        "family": None, "model_id": None, "l2": None}  # fmt: skip
+    assert set(P.provenance()["cpu"]) >= {"model", "cores", "family", "model_id", "l2"}
+
+
 def test_provenance_is_json_and_names_this_checkout():
     p = json.loads(json.dumps(P.provenance()))
     assert set(p) >= {"git", "versions", "devices", "cpu"}

@@ -514,8 +514,11 @@ def _provenance_html(summary: Mapping[str, Any]) -> str:
         f"{d.get('count')} × {d.get('kind')}" for d in p.get("devices") or [] if isinstance(d, dict)
     )
     cpu = p.get("cpu") or {}
+    ident = [f"{name} {cpu[key]}" for key, name in (("family", "family"), ("model_id", "model"),
+             ("l2", "L2")) if cpu.get(key)]  # fmt: skip
+    model = f"{cpu.get('model')}" + (f" ({', '.join(ident)})" if ident else "")
     pairs = [("git commit", _e(state)), ("versions", _e(versions)), ("devices", _e(devices)),
-             ("cpu", _e(f"{cpu.get('model')}, {cpu.get('cores')} cores"))]  # fmt: skip
+             ("cpu", _e(f"{model}, {cpu.get('cores')} cores"))]  # fmt: skip
     return _kv_table(pairs)
 
 

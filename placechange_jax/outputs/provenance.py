@@ -16,7 +16,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-__all__ = ["cpu_model", "devices", "git_state", "provenance", "versions"]
+__all__ = ["cpu_id", "cpu_model", "devices", "git_state", "provenance", "versions"]
 
 PACKAGE_DIR = Path(__file__).resolve().parents[1]  # placechange_jax/, which holds __init__.py
 
@@ -91,12 +91,39 @@ def cpu_model(cpuinfo: str | Path = "/proc/cpuinfo") -> str | None:
     return platform.processor() or platform.machine() or None
 
 
+def cpu_id(
+    cpuinfo: str | Path = "/proc/cpuinfo", caches: str | Path = "/sys/devices/system/cpu/cpu0/cache"
+) -> dict[str, str | None]:
+    """What tells two hosts of one model name apart (a VM's "AMD EPYC" covers generations whose
+    matmul rates differ 2×): the first CPU's ``cpu family`` and ``model`` numbers (x86) and its
+    L2 cache size, None where the system does not say."""
+    found: dict[str, str] = {}
+    try:
+        for line in Path(cpuinfo).read_text(errors="replace").splitlines():
+            if not line.strip() and found:
+                break  # the first processor's block only
+            key, _, value = line.partition(":")
+            if key.strip() in ("cpu family", "model") and value.strip():
+                found.setdefault(key.strip(), value.strip())
+    except OSError:
+        pass
+    l2 = None
+    for index in sorted(Path(caches).glob("index*")):
+        try:
+            if (index / "level").read_text().strip() == "2":
+                l2 = (index / "size").read_text().strip()
+                break
+        except OSError:
+            continue
+    return {"family": found.get("cpu family"), "model_id": found.get("model"), "l2": l2}
+
+
 def provenance() -> dict[str, Any]:
     """Everything above in one JSON-ready dict, as ``summary.json`` records it."""
     return {
         "git": git_state(),
         "versions": versions(),
         "devices": devices(),
-        "cpu": {"model": cpu_model(), "cores": os.cpu_count()},
+        "cpu": {"model": cpu_model(), "cores": os.cpu_count(), **cpu_id()},
         "platform": platform.platform(),
     }
