@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import importlib.util
 import inspect
 import json
 import os
@@ -445,6 +446,15 @@ CASES = {
     "svm1731": _svm_case("svm1731"),
     "ransac": case_ransac,
 }
+# The peer each case imports (the ``bench`` extra: ``pip install -e ".[bench]"``), checked before
+# the first case runs, so a missing one is one line, not a traceback minutes into the run.
+PEERS = {"nbnn": "scipy", "mnn": "cv2", "far": "faiss", "memory": "faiss", "svm256": "sklearn",
+         "svm1731": "sklearn", "ransac": "cv2"}  # fmt: skip
+
+
+def missing_peers(names: list[str]) -> list[str]:
+    """``"case (module)"`` for each case in ``names`` whose peer module is not installed."""
+    return [f"{n} ({PEERS[n]})" for n in names if importlib.util.find_spec(PEERS[n]) is None]
 
 
 def markdown_table(rows: list[dict]) -> str:
@@ -495,6 +505,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     unknown = [c for c in names if c not in CASES]
     if unknown:
         ap.error(f"--cases: unknown case(s) {unknown}; choose from {sorted(CASES)}")
+    if missing := missing_peers(names):
+        ap.error(f"no peer for {', '.join(missing)}: pip install -e '.[bench]', or leave them "
+                 "out of --cases")  # fmt: skip
 
     globals()["REPEATS"] = max(1, args.repeats)  # read by every case
     one_cpu_device_per_core()  # before JAX starts: the SVM rows' sharded bank, a device per core
@@ -512,6 +525,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
             r["size"] = "quick" if quick else "full"
             print(json.dumps(r), flush=True)
         rows += new
+        _write(args.out, head, rows)  # after every case: a later failure loses none of them
         print(f"[bench_ops] after {name}: peak RSS {peak_rss_mb():.0f} MiB", flush=True)
 
     print()
@@ -520,11 +534,15 @@ def main(argv: list[str] | None = None) -> list[dict]:
           f"{head['devices']}), matmul {gflops:.1f} GFLOP/s")  # fmt: skip
     print(markdown_table(rows))
     print(f"\npeak RSS of the whole run: {peak_rss_mb():.0f} MiB; matmul rate {gflops:.1f} GFLOP/s")
-    out = Path(args.out)
+    print(f"[bench_ops] wrote {_write(args.out, head, rows)}")
+    return rows
+
+
+def _write(path: str, head: dict, rows: list[dict]) -> Path:
+    out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"machine": head, "rows": rows}, indent=2))
-    print(f"[bench_ops] wrote {out}")
-    return rows
+    return out
 
 
 if __name__ == "__main__":

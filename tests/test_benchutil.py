@@ -30,3 +30,25 @@ def test_bench_scale_fits_growth_exponents_and_meters_a_stage():
     meter = StageMeter()
     out = meter("alloc", lambda: np.ones(2**24, np.uint8).sum())  # 16 MiB touched
     assert out == 2**24 and meter.rows["alloc"]["peak_rss_mib"] >= 16
+
+
+def test_bench_ops_names_a_missing_peer_before_running_anything(monkeypatch, capsys):
+    """A case whose peer is not installed stops the run at once with one line naming the case,
+    the module and the extra that brings it (it once failed minutes in, losing the rows)."""
+    import importlib.util
+
+    import pytest
+
+    from experiments import bench_ops
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "faiss" else real(name, *a))  # fmt: skip
+    assert bench_ops.missing_peers(["nbnn", "memory", "far"]) == ["memory (faiss)", "far (faiss)"]
+    monkeypatch.setattr(bench_ops, "matmul_gflops", lambda: pytest.fail("a case started"))
+    with pytest.raises(SystemExit) as stop:
+        bench_ops.main(["--cases", "nbnn,memory"])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert "no peer for memory (faiss)" in err and ".[bench]" in err and "nbnn" not in err
+    assert set(bench_ops.PEERS) == set(bench_ops.CASES)  # every case names its peer
