@@ -2,7 +2,8 @@
 
 ``provenance()`` is recorded under ``"provenance"`` in every ``summary.json`` so that a number in
 a table can be traced to the commit (and whether the tree had uncommitted changes), the
-jax / jaxlib / opencv / numpy / flax / optax / python versions, and the machine it ran on.
+jax / jaxlib / opencv / numpy / flax / optax / python versions, and the machine it ran on (its
+CPU by name and by family, model number and L2, which tell apart hosts of one name).
 Nothing here raises: what cannot be found is recorded as ``None`` with the reason beside it.
 """
 
