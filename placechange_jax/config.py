@@ -214,7 +214,8 @@ class AnomalyConfig:
     # the geometric mean of ratio's and local's (docs/design.md §7); local chosen on validation
     # (docs/results.md, "Issue 30"), the default scorer's (conf/anomaly/memory_local.yaml)
     normalise: str = "local"
-    gap: int = 1  # chosen on validation city 100 (docs/notes/self-novelty.md: 1 > 2 > 5)
+    gap: int = 1  # validation city 100 (docs/notes/self-novelty.md: 1 > 2 > 5); for `local`, 2
+    # loses both real validation sets (docs/results.md, the fourteenth pass)
     # ratio / local / both: distance / (their self-novelty + eps) ** alpha (alpha < 1 keeps part
     # of the distance's own scale; conf/anomaly/memory.yaml keeps alpha 1 for the plain memory's
     # options); lof: eps in the reachability density's denominator
