@@ -1,4 +1,4 @@
-"""Run: ``python -m experiments.tuning.bench_kernel_steps [kcenter] [tile] [--places 4]``.
+"""Run: ``python -m experiments.tuning.bench_kernel_steps [kcenter] [tile] [shapes] [--places 4]``.
 
 Where the place memory's two kernels spend their time (issue 31), the figures
 ``docs/benchmarks.md`` quotes beside the coreset and the k-NN, about 2 minutes warm:
@@ -13,6 +13,10 @@ Where the place memory's two kernels spend their time (issue 31), the figures
 * ``tile``: the k-NN's step, a (1,024 × 128) @ (128 × 1,024) product with its running min over
   the rows, and the same tile the other way round (rows × features, min over the rows axis),
   beside the 2,048³ matmul rate the floors are measured with.
+* ``shapes`` (not run by default, ~5 minutes): the whole k-NN kernel on 30 queries of
+  ``bench_ops``' memory case (10 places × 14,000 rows, 3,000 features) with other tile shapes
+  (``--shapes``: feature block × tail × row chunk), rounds interleaved, each round's matmul
+  floor beside it, and whether each shape gives the default's bits.
 
 Prints the load average; the timings are medians of interleaved repeats (the CPU is shared).
 """
@@ -24,7 +28,7 @@ import os
 
 import numpy as np
 
-from experiments.benchutil import matmul_gflops, time_interleaved
+from experiments.benchutil import matmul_gflops, time_interleaved, time_median
 
 CORESET, BLOCKS = 0.1, 64
 
@@ -169,20 +173,66 @@ def tile_steps(repeats: int) -> None:
               f"({flops / s / 1e9 / rate:.2f}× the square matmul)")  # fmt: skip
 
 
+SHAPES = "1024x256x1024,1024x256x512,256x128x2048,512x128x2048"
+
+
+def shape_steps(shapes: str, rounds: int) -> None:
+    import jax
+    import jax.numpy as jnp
+
+    import placechange_jax.ops.memory as M
+
+    rng = np.random.default_rng(0)
+    places, m, n_q, f, f_pad = 10, 14_000, 30, 3_000, 3_072
+    memory = rng.random((places * m, 128), dtype=np.float32)
+    q = rng.random((n_q, f_pad, 128), dtype=np.float32)
+    q_mask = np.arange(f_pad)[None].repeat(n_q, 0) < f
+    rows = (np.arange(m)[None] + (np.arange(n_q)[:, None] % places) * m).astype(np.int32)
+    args = tuple(map(jnp.asarray, (q, q_mask, memory, rows, np.ones(rows.shape, bool))))
+    default = (M._F_BLOCK, M._F_TAIL)
+    fns, bits = {}, {}
+    for shape in shapes.split(","):
+        block, tail, chunk = map(int, shape.split("x"))
+        M._F_BLOCK, M._F_TAIL = block, tail  # read when the kernel is traced, just below
+        fns[shape] = jax.jit(lambda *a, c=chunk: M._knn_distances(*a, m_chunk=c))
+        bits[shape] = np.asarray(fns[shape](*args))
+    M._F_BLOCK, M._F_TAIL = default
+    first = next(iter(bits.values()))
+    flops, times = 2.0 * n_q * f * m * 128, {s: [] for s in fns}
+    for r in range(rounds):
+        floor = flops / (matmul_gflops() * 1e9)
+        for shape, fn in fns.items():
+            times[shape].append(time_median(lambda fn=fn: fn(*args), repeats=1, warmup=0))
+        print(
+            f"round {r}: floor {floor:.3f} s, load {os.getloadavg()[0]:.2f}: "
+            + ", ".join(f"{s} {t[-1]:.3f} s ({t[-1] / floor:.2f}×)" for s, t in times.items()),
+            flush=True,
+        )
+    for shape, t in times.items():
+        same = np.array_equal(bits[shape], first)
+        print(f"{shape:>14s}: median {np.median(t):.3f} s, the first shape's bits: {same}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("what", nargs="*", default=["kcenter", "tile"], help="kcenter and/or tile")
     ap.add_argument("--places", type=int, default=4, help="places the k-centre part times")
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=5, help="repeats; rounds for shapes")
+    ap.add_argument(
+        "--shapes", default=SHAPES, help="feature block x tail x row chunk, comma-separated"
+    )
     args = ap.parse_args()
     what = set(args.what)
-    if what - {"kcenter", "tile"}:
-        ap.error(f"unknown part(s) {sorted(what - {'kcenter', 'tile'})}: expected kcenter, tile")
+    if what - {"kcenter", "tile", "shapes"}:
+        ap.error(f"unknown part(s) {sorted(what - {'kcenter', 'tile', 'shapes'})}: "
+                 "expected kcenter, tile, shapes")  # fmt: skip
     print(f"load average {os.getloadavg()[0]:.2f}")
     if "kcenter" in what:
         kcenter_steps(args.places, args.repeats)
     if "tile" in what:
         tile_steps(args.repeats)
+    if "shapes" in what:
+        shape_steps(args.shapes, args.repeats)
     print(f"load average {os.getloadavg()[0]:.2f}")
 
 
