@@ -71,7 +71,7 @@ from placechange_jax.ops import (  # noqa: E402
     mutual_nn_batch,
     nbnn_distances,
 )
-from placechange_jax.outputs.provenance import cpu_id, cpu_model  # noqa: E402
+from placechange_jax.outputs.provenance import cpu_id, cpu_model, cpu_text  # noqa: E402
 from placechange_jax.runtime.shard import one_cpu_device_per_core  # noqa: E402
 
 ALL_CASES = ("nbnn", "mnn", "memory", "svm256", "svm1731", "ransac", "far")
@@ -529,20 +529,18 @@ def main(argv: list[str] | None = None) -> list[dict]:
         print(f"[bench_ops] after {name}: peak RSS {peak_rss_mb():.0f} MiB", flush=True)
 
     print()
-    ident = ", ".join(f"{k} {v}" for k, v in head["cpu_id"].items() if v)
-    print(f"{head['date_utc']} UTC, {head['cpu']} ({ident}; {head['cores']} cores, "
-          f"{head['devices']}), matmul {gflops:.1f} GFLOP/s")  # fmt: skip
+    cpu = cpu_text({"model": head["cpu"], "cores": head["cores"], **head["cpu_id"]})
+    print(f"{head['date_utc']} UTC, {cpu} ({head['devices']}), matmul {gflops:.1f} GFLOP/s")
     print(markdown_table(rows))
     print(f"\npeak RSS of the whole run: {peak_rss_mb():.0f} MiB; matmul rate {gflops:.1f} GFLOP/s")
-    print(f"[bench_ops] wrote {_write(args.out, head, rows)}")
+    print(f"[bench_ops] wrote {args.out}")  # after the last case, above
     return rows
 
 
-def _write(path: str, head: dict, rows: list[dict]) -> Path:
+def _write(path: str, head: dict, rows: list[dict]) -> None:
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"machine": head, "rows": rows}, indent=2))
-    return out
 
 
 if __name__ == "__main__":

@@ -77,6 +77,16 @@ def test_cpu_model_from_cpuinfo_and_fallback(tmp_path):
     assert P.cpu_model(info) == "Test CPU @ 1GHz"
     fallback = platform.processor() or platform.machine() or None
     assert P.cpu_model(tmp_path / "missing") == fallback
+    # an ARM board names its model after the processors' blocks, past a blank line
+    info.write_text("processor\t: 0\nBogoMIPS\t: 108.00\n\nHardware\t: BCM2835\nModel\t\t: Pi 4\n")
+    assert P.cpu_model(info) == "BCM2835"
+
+
+def test_cpu_text_names_what_is_known():
+    cpu = {"model": "AMD EPYC", "cores": 2, "family": "26", "model_id": "2", "l2": "1024K"}
+    assert P.cpu_text(cpu) == "AMD EPYC (family 26, model 2, L2 1024K), 2 cores"
+    assert P.cpu_text({"model": "AMD EPYC", "cores": 2, "l2": None}) == "AMD EPYC, 2 cores"
+    assert P.cpu_text({}) == "None"
 
 
 def test_cpu_id_reads_the_first_processor_and_its_l2(tmp_path):

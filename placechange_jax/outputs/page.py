@@ -25,6 +25,7 @@ import numpy as np
 
 from placechange_jax.names import KIND_RECALL, NUISANCE_SHARE, TOP_K
 from placechange_jax.outputs.figures import TRUTH, _read
+from placechange_jax.outputs.provenance import cpu_text
 from placechange_jax.outputs.writers import head_text, rule_text, scorer_text
 from placechange_jax.ranking import Rule, survivor_order
 from placechange_jax.ranking.rule import USES
@@ -513,12 +514,8 @@ def _provenance_html(summary: Mapping[str, Any]) -> str:
     devices = ", ".join(
         f"{d.get('count')} × {d.get('kind')}" for d in p.get("devices") or [] if isinstance(d, dict)
     )
-    cpu = p.get("cpu") or {}
-    ident = [f"{name} {cpu[key]}" for key, name in (("family", "family"), ("model_id", "model"),
-             ("l2", "L2")) if cpu.get(key)]  # fmt: skip
-    model = f"{cpu.get('model')}" + (f" ({', '.join(ident)})" if ident else "")
     pairs = [("git commit", _e(state)), ("versions", _e(versions)), ("devices", _e(devices)),
-             ("cpu", _e(f"{model}, {cpu.get('cores')} cores"))]  # fmt: skip
+             ("cpu", _e(cpu_text(p.get("cpu") or {})))]  # fmt: skip
     return _kv_table(pairs)
 
 

@@ -17,7 +17,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-__all__ = ["cpu_id", "cpu_model", "devices", "git_state", "provenance", "versions"]
+__all__ = ["cpu_id", "cpu_model", "cpu_text", "devices", "git_state", "provenance", "versions"]
 
 PACKAGE_DIR = Path(__file__).resolve().parents[1]  # placechange_jax/, which holds __init__.py
 
@@ -80,16 +80,23 @@ def devices() -> list[dict[str, Any]]:
     return [{"platform": p, "kind": k, "count": n} for (p, k), n in sorted(groups.items())]
 
 
+def _cpuinfo(cpuinfo: str | Path) -> list[tuple[str, str]]:
+    """``/proc/cpuinfo``'s lines as stripped ``(key, value)`` pairs (``("", "")``: a blank line,
+    which ends a processor's block); [] where it cannot be read."""
+    try:
+        text = Path(cpuinfo).read_text(errors="replace")
+    except OSError:
+        return []
+    return [
+        (k.strip(), v.strip()) for k, _, v in (line.partition(":") for line in text.splitlines())
+    ]
+
+
 def cpu_model(cpuinfo: str | Path = "/proc/cpuinfo") -> str | None:
     """The CPU's model name from ``/proc/cpuinfo``; ``platform.processor()`` where it is absent."""
-    try:
-        for line in Path(cpuinfo).read_text(errors="replace").splitlines():
-            key, _, value = line.partition(":")
-            if key.strip() in ("model name", "Model", "Hardware") and value.strip():
-                return value.strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine() or None
+    names = ("model name", "Model", "Hardware")  # x86; ARM boards give the last two, at the end
+    found = next((v for k, v in _cpuinfo(cpuinfo) if k in names and v), None)
+    return found or platform.processor() or platform.machine() or None
 
 
 def cpu_id(
@@ -99,15 +106,11 @@ def cpu_id(
     matmul rates differ 2×): the first CPU's ``cpu family`` and ``model`` numbers (x86) and its
     L2 cache size, None where the system does not say."""
     found: dict[str, str] = {}
-    try:
-        for line in Path(cpuinfo).read_text(errors="replace").splitlines():
-            if not line.strip() and found:
-                break  # the first processor's block only
-            key, _, value = line.partition(":")
-            if key.strip() in ("cpu family", "model") and value.strip():
-                found.setdefault(key.strip(), value.strip())
-    except OSError:
-        pass
+    for key, value in _cpuinfo(cpuinfo):
+        if not key and found:
+            break  # the first processor's block only
+        if key in ("cpu family", "model") and value:
+            found.setdefault(key, value)
     l2 = None
     for index in sorted(Path(caches).glob("index*")):
         try:
@@ -117,6 +120,15 @@ def cpu_id(
         except OSError:
             continue
     return {"family": found.get("cpu family"), "model_id": found.get("model"), "l2": l2}
+
+
+def cpu_text(cpu: dict[str, Any]) -> str:
+    """One line for a CPU as :func:`provenance` records it (``cpu`` may lack any key): its model
+    name, then its family, model number and L2 where known, then its cores where known."""
+    ident = [f"{name} {cpu[key]}" for key, name in (("family", "family"), ("model_id", "model"),
+             ("l2", "L2")) if cpu.get(key)]  # fmt: skip
+    text = f"{cpu.get('model')}" + (f" ({', '.join(ident)})" if ident else "")
+    return text + (f", {cpu['cores']} cores" if cpu.get("cores") else "")
 
 
 def provenance() -> dict[str, Any]:

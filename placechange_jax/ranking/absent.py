@@ -153,7 +153,7 @@ def _rows(
     lo, hi = int(memory.offsets[place]), int(memory.offsets[place + 1])
     frame = memory.frame[lo:hi]
     own = np.isin(frame, place_neighbours(frame, ref, frames))
-    return lo + np.flatnonzero(frame == ref), lo + np.flatnonzero(own)
+    return _ref_rows(memory, place, ref), lo + np.flatnonzero(own)
 
 
 def _ref_rows(memory: PlaceMemory, place: int, ref: int) -> np.ndarray:
