@@ -97,6 +97,47 @@ def test_absence_against_a_plain_loop(gate):
         assert got.on[:3].all()  # the gate closes only where a reference frame is barely found
 
 
+def test_only_the_queries_that_take_it_are_spread_across_chunks(monkeypatch):
+    """A gate between the queries' levels: those below it get the plain loop's z, the others 0,
+    with the taken queries regrouped into chunks of 2 (not their batch's chunks)."""
+    import placechange_jax.ranking.absent as A
+
+    memory, *case = _random_case(0)
+    x, mask, kp, place, ref = (a[::-1].copy() for a in case)  # the taken ones last: 3 and 4
+    levels = absence(memory, x, mask, kp, place, ref, scaling="l2", sigma=40.0, gate=np.inf).level
+    gate = float(np.sort(levels[np.isfinite(levels)])[1]) + 1e-6  # the two lowest take it
+    monkeypatch.setattr(A, "_CHUNK", 2)
+    got = absence(memory, x, mask, kp, place, ref, scaling="l2", sigma=40.0, gate=gate)
+    want, level = _reference(memory, x, mask, kp, place, ref, 40.0, gate)
+    assert got.on.tolist() == [False, False, False, True, True]
+    np.testing.assert_array_equal(got.on, level < gate)
+    np.testing.assert_allclose(got.z, want, rtol=2e-3, atol=2e-3)
+    assert (got.z[~got.on] == 0).all() and (np.abs(got.z[got.on]) > 0).any()
+
+
+def test_the_spread_over_several_tiles_is_a_plain_loop():
+    """600 query features (past the 256 of one tile) with their valid ones ending at 450:
+    the plain formula up to there, 0 past the tile that holds it (from 512); rows without an
+    absence or a place never count."""
+    from placechange_jax.ranking.absent import spread
+
+    rng = np.random.default_rng(4)
+    e = rng.normal(0.0, 0.1, 90).astype(np.float32)
+    e[:5] = np.nan  # nothing measured
+    p = rng.uniform(0, 300, (90, 2)).astype(np.float32)
+    p[5:8] = np.nan  # nowhere in the query
+    q = rng.uniform(0, 300, (600, 2)).astype(np.float32)
+    valid = np.arange(600) < 450
+    got = np.asarray(spread(e, p, q, 24.0, valid))
+    ok = np.isfinite(e) & np.isfinite(p).all(1)
+    prior = np.median(e[ok].astype(np.float64))
+    w = np.exp(-((q[:450, None, :] - p[None, ok, :]) ** 2).sum(-1) / (2 * 24.0**2))
+    want = (w @ e[ok] + prior) / (w.sum(1) + 1)
+    np.testing.assert_allclose(got[:450], want, rtol=1e-4, atol=1e-6)
+    assert (got[512:] == 0).all() and (got[450:512] != 0).all()
+    np.testing.assert_allclose(np.asarray(spread(e, p, q, 24.0))[:450], got[:450], atol=1e-6)
+
+
 def test_neighbour_distances_against_a_plain_loop():
     memory = _random_case(1)[0]
     got = neighbour_distances(memory, "l2")

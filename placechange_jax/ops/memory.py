@@ -19,7 +19,7 @@ import jax.numpy as jnp
 
 from .matching import _first_copies, _first_extreme
 
-__all__ = ["knn_distances", "kcenter", "kcenter_batch"]
+__all__ = ["knn_distances", "kcenter", "kcenter_batch", "leading_blocks"]
 
 _F32 = jnp.float32
 _F_BLOCK = 1024  # query features per k-NN product: a (1024, D) @ (D, m_chunk) tile ...
@@ -91,7 +91,7 @@ def _merge_top_k(best: jax.Array, s: jax.Array, k: int) -> jax.Array:
     return -jax.lax.top_k(-merged, k)[0]
 
 
-def _leading_blocks(valid: jax.Array, block: int) -> jax.Array:
+def leading_blocks(valid: jax.Array, block: int) -> jax.Array:
     """How many leading ``block``-sized pieces of ``valid`` (N,) hold its last True (0: none)."""
     iota = jnp.arange(valid.shape[0], dtype=jnp.int32)
     last = jnp.max(jnp.where(valid, iota, -1))
@@ -130,10 +130,10 @@ def _knn_one(q, q_mask, memory, rows_c, rows_mask_c, k: int) -> jax.Array:
     qf = q.astype(_F32)
     nq = (qf * qf).sum(1)  # (F,)
     q2 = jnp.pad(-2.0 * qf, ((0, f_pad - f), (0, 0)))  # fold the −2 into the query once
-    extent = _leading_blocks(q_mask, 1)  # the last valid feature + 1 (0: none)
+    extent = leading_blocks(q_mask, 1)  # the last valid feature + 1 (0: none)
     n_blocks = extent // fb
     n_tail = (extent - n_blocks * fb + tail - 1) // tail  # within the next block: fb % tail == 0
-    n_chunks = _leading_blocks(jnp.any(rows_mask_c, axis=1), 1)
+    n_chunks = leading_blocks(jnp.any(rows_mask_c, axis=1), 1)
 
     def chunk(c, best):
         r, rm = rows_c[c], rows_mask_c[c]  # (m_chunk,), (m_chunk,)

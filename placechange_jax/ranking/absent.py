@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from placechange_jax.errors import ConfigError
-from placechange_jax.ops.memory import knn_distances
+from placechange_jax.ops.memory import knn_distances, leading_blocks
 from placechange_jax.predictors.memory import PlaceMemory
 from placechange_jax.predictors.scaling import scale_descriptors
 
@@ -31,6 +31,7 @@ __all__ = ["FRAMES", "Absence", "absence", "neighbour_distances", "place_neighbo
 FRAMES = 4  # the other frames of the place whose rows say what the place itself shows
 _MULTIPLE = 256  # padded row counts round up to this: few compiled shapes
 _CHUNK = 16  # queries per compiled call (bounds the padded rows held at once)
+_TILE = 256  # query features per block of the spread's weights
 
 
 class Absence(NamedTuple):
@@ -51,18 +52,33 @@ def _round_up(n: int) -> int:
     return max(_MULTIPLE, -(-n // _MULTIPLE) * _MULTIPLE)
 
 
-def spread(e, p, q, sigma):
+def spread(e, p, q, sigma, valid=None):
     """(F,) the Gaussian-weighted mean of the absences ``e`` (R,; NaN: none) placed at ``p``
     (R, 2; NaN: nowhere in the query) around each query keypoint ``q`` (F, 2), shrunk to their
-    median by one unit of weight (a feature with no row near it gets the median)."""
+    median by one unit of weight (a feature with no row near it gets the median).
+
+    The (F, R) weights are built ``_TILE`` features at a time, up to the tile that holds the
+    last ``valid`` (F,) feature (every one when None; past that tile the spread is 0), so a
+    batch's padding costs nothing."""
     ok = jnp.isfinite(e) & jnp.isfinite(p).all(1)
     e0, p0 = jnp.where(ok, e, 0.0), jnp.where(ok[:, None], p, 0.0)
     prior = jnp.nanmedian(jnp.where(ok, e, jnp.nan))
     c = q.mean(0)  # centred: less cancellation in the expansion below
-    qc, pc = q - c, p0 - c
-    d2 = (qc * qc).sum(1)[:, None] + (pc * pc).sum(1)[None] - 2.0 * qc @ pc.T  # (F, R)
-    w = jnp.where(ok[None], jnp.exp(-jnp.maximum(d2, 0.0) / (2.0 * sigma * sigma)), 0.0)
-    return (w @ e0 + prior) / (w.sum(1) + 1.0)
+    f = q.shape[0]
+    tile = min(_TILE, max(f, 1))
+    pad = -(-f // tile) * tile - f
+    qc, pc = jnp.pad(q - c, ((0, pad), (0, 0))), p0 - c
+    sp = (pc * pc).sum(1)
+    n = -(-f // tile) if valid is None else leading_blocks(valid, tile)
+
+    def rows(i, out):
+        qi = jax.lax.dynamic_slice_in_dim(qc, i * tile, tile)
+        d2 = (qi * qi).sum(1)[:, None] + sp[None] - 2.0 * qi @ pc.T  # (tile, R)
+        w = jnp.where(ok[None], jnp.exp(-jnp.maximum(d2, 0.0) / (2.0 * sigma * sigma)), 0.0)
+        u = (w @ e0 + prior) / (w.sum(1) + 1.0)
+        return jax.lax.dynamic_update_slice_in_dim(out, u, i * tile, 0)
+
+    return jax.lax.fori_loop(0, n, rows, jnp.zeros(f + pad, e0.dtype))[:f]
 
 
 @functools.partial(jax.jit, static_argnames="scaling")
@@ -82,22 +98,24 @@ def _to_own(table, ref, ref_mask, own, own_mask):
 
 
 @jax.jit
-def _absences(table, ref, ref_mask, pr, to_own, xq, mq, kq, sigma):
-    """One chunk of queries: each reference row's absence, its median (Q,) and the spread over
-    the query's features (Q, F). ``table`` (U, D) holds the batch's scaled map rows; ``ref``
-    (Q, n) indexes it; ``to_own`` (Q, n) is :func:`_to_own` or the memory's stored ``near``."""
+def _absences(table, ref, ref_mask, to_own, xq, mq):
+    """One chunk of queries: each reference row's absence (Q, n; NaN: nothing to measure) and
+    its median (Q,). ``table`` (U, D) holds the batch's scaled map rows; ``ref`` (Q, n) indexes
+    it; ``to_own`` (Q, n) is :func:`_to_own` or the memory's stored ``near``."""
     c, f, d = xq.shape
     xr = _gathered(table, ref, ref_mask)
     features = jnp.arange(c * f, dtype=jnp.int32).reshape(c, f)  # query i's rows of the flat xq
     to_query = knn_distances(xr, ref_mask, xq.reshape(c * f, d), features, mq)
     ok = ref_mask & jnp.isfinite(to_query) & jnp.isfinite(to_own)  # +inf / NaN: nothing to measure
     e = jnp.where(ok, to_query - to_own, jnp.nan)
+    return e, jax.lax.map(jnp.nanmedian, e)
 
-    def one(t):
-        e, p, q = t
-        return jnp.nanmedian(e), spread(e, p, q, sigma)
 
-    return jax.lax.map(one, (e, pr, kq))
+@jax.jit
+def _spreads(e, pr, kq, mq, sigma):
+    """One chunk of queries: :func:`spread` of each query's absences over its valid features
+    (Q, F)."""
+    return jax.lax.map(lambda t: spread(*t[:3], sigma, t[3]), (e, pr, kq, mq))
 
 
 def _table(memory: PlaceMemory, used: np.ndarray, scaling: str, n: int) -> jax.Array:
@@ -187,9 +205,9 @@ def absence(
     absences are spread over the query's features by a Gaussian (``sigma`` px) around the rows'
     keypoints, in image coordinates (the revisit sees the place from about where the map did),
     shrunk to the frame's median absence by one unit of weight (:func:`spread`), and z-scored
-    over the query. The second distance is the memory's stored ``near``
-    (:func:`neighbour_distances`) where it has one, else measured here; both go through the
-    memory's k-NN kernel, which skips padding. A query whose reference frame's median absence
+    over the query (only for the queries that take it: the others' is 0). The second distance
+    is the memory's stored ``near`` (:func:`neighbour_distances`) where it has one, else
+    measured here; both go through the memory's k-NN kernel, which skips padding. A query whose reference frame's median absence
     is ``gate`` or more takes none: it does not find most of its frame at all (another side of
     the path, another season, light), and then the pattern is the scene's matchability, not the
     change (docs/results.md, "Ninth pass").
@@ -241,14 +259,21 @@ def absence(
             near[i, : len(a)] = memory.near[a]
     if not stored:
         own_idx, own_mask = _indexed(owns, used, _round_up(max(map(len, owns), default=0)))
+    e = np.full((q, n_ref), np.nan, np.float32)
     for c in range(0, q, _CHUNK):
         n = min(_CHUNK, q - c)
-        ri, rm, pc, xc, mc, kc = (_chunk(a, c, n) for a in (ref_idx, ref_mask, pr, x, mask, kq))
+        ri, rm, xc, mc = (_chunk(a, c, n) for a in (ref_idx, ref_mask, x, mask))
         to_own = (_chunk(near, c, n) if stored else
                   _to_own(table, ri, rm, _chunk(own_idx, c, n), _chunk(own_mask, c, n)))  # fmt: skip
-        lv, sp = _absences(table, ri, rm, pc, to_own, xc, mc, kc, jnp.float32(sigma))
-        level[c : c + n], u[c : c + n] = np.asarray(lv)[:n], np.asarray(sp)[:n]
+        ec, lv = _absences(table, ri, rm, to_own, xc, mc)
+        e[c : c + n], level[c : c + n] = np.asarray(ec)[:n], np.asarray(lv)[:n]
     on = level < gate  # NaN (nothing measured) is never below
+    taken = np.flatnonzero(on)  # only these are spread: the others' z is 0 whatever it is
+    parts = [a[taken] for a in (e, pr, kq, mask)]  # gathered once, chunked below
+    for c in range(0, len(taken), _CHUNK):
+        n = min(_CHUNK, len(taken) - c)
+        ec, pc, kc, mc = (_chunk(a, c, n) for a in parts)
+        u[taken[c : c + n]] = np.asarray(_spreads(ec, pc, kc, mc, jnp.float32(sigma)))[:n]
     s = np.where(mask, u, np.nan)
     with warnings.catch_warnings():  # a query without a valid feature: its z stays 0
         warnings.simplefilter("ignore", RuntimeWarning)
