@@ -156,6 +156,27 @@ def test_the_blend_past_the_head_is_a_plain_loop(weight):
         rest_scores(Head(10, rest_weight=0.5), a, valid, None)
 
 
+def test_the_blend_over_several_tiles_is_the_plain_loop_and_ignores_padding():
+    """Past one weight tile (256 features): 700 features with holes, a query whose valid ones
+    end early (its own trip counts), one with none; padding the batch to 1,200 changes only the
+    rounding."""
+    rng = np.random.default_rng(11)
+    q, f = 4, 700
+    a = rng.normal(size=(q, f)).astype(np.float32)
+    valid = rng.random((q, f)) < 0.8
+    valid[1, 300:] = False  # ends inside the second tile
+    valid[2] = False  # nothing valid: a itself
+    xy = rng.uniform(0, 200, (q, f, 2)).astype(np.float32)
+    head = Head(10, rest_weight=0.5, rest_sigma=16.0)
+    got = rest_scores(head, a, valid, xy)
+    want = _blend_loop(a, valid, xy, 16.0, 0.5)
+    np.testing.assert_allclose(got[valid], want[valid], rtol=1e-5, atol=2e-5)
+    np.testing.assert_array_equal(got[~valid], a[~valid])
+    wide = rest_scores(head, np.pad(a, ((0, 0), (0, 500))), np.pad(valid, ((0, 0), (0, 500))),
+                       np.pad(xy, ((0, 0), (0, 500), (0, 0)), constant_values=np.nan))  # fmt: skip
+    np.testing.assert_allclose(wide[:, :f], got, rtol=0, atol=2e-5)  # the centre's rounding
+
+
 def test_the_head_stays_first_and_the_rest_follow_their_blend():
     rng = np.random.default_rng(3)
     score = rng.normal(size=(4, 25)).astype(np.float32)
