@@ -453,6 +453,27 @@ def test_pixel_f1_hand_and_brute_force():
         evaluation.pixel_f1([m1], [g2])
 
 
+def test_value_counts_equal_one_unique_over_every_pixel():
+    """The uncovered pixels (-1) are counted apart from the sorted ones: the same values,
+    counts and dtypes as one ``np.unique`` over the whole map, whatever share is uncovered."""
+    from placechange_jax.evaluation.metrics import _value_counts
+
+    rng = np.random.default_rng(5)
+    levels = np.array([-2.0, -1.0, -0.5, 0.0, 0.25, 0.5, 1.0], np.float32)
+    for case in range(60):
+        m = rng.choice(levels, (7, 9), p=rng.dirichlet(np.ones(len(levels))))
+        if case % 3 == 0:
+            m[:] = -1.0  # nothing covered
+        if case % 4 == 0:
+            m[m == -1] = 0.5  # everything covered
+        g = rng.random((7, 9)) < 0.3
+        vals, inv = np.unique(m.reshape(-1), return_inverse=True)
+        want = (vals, np.bincount(inv).astype(np.float64), np.bincount(inv, weights=g.reshape(-1)))
+        for got, ref in zip(_value_counts(m, g), want, strict=True):
+            np.testing.assert_array_equal(got, ref)
+            assert got.dtype == ref.dtype
+
+
 # ------------------------------------------------------------ the query stage on a stub sequence
 
 

@@ -333,10 +333,21 @@ def change_map(kp_xy, sizes, scores, keep, shape, radius_scale: float = 1.0) -> 
 
 
 def _value_counts(cmap: np.ndarray, mask: np.ndarray):
-    """Distinct map values -> (values, pixels, changed pixels) per value."""
-    vals, inv = np.unique(cmap.reshape(-1), return_inverse=True)
+    """Distinct map values -> (values, pixels, changed pixels) per value, ascending.
+
+    The pixels no feature covers (:func:`change_map`'s ``-1``, most of a real frame) are
+    counted apart, so only the covered ones are sorted; the counts are integers either way."""
+    flat, changed = cmap.reshape(-1), mask.reshape(-1) != 0
+    covered = flat != -1
+    vals, inv = np.unique(flat[covered], return_inverse=True)
     tot = np.bincount(inv, minlength=len(vals)).astype(np.float64)
-    pos = np.bincount(inv, weights=(mask.reshape(-1) != 0), minlength=len(vals))
+    pos = np.bincount(inv, weights=changed[covered], minlength=len(vals)).astype(np.float64)
+    n_off = flat.size - int(covered.sum())
+    if n_off:  # -1 sorts below every covered value (>= 0 from change_map; any other map too)
+        below = np.searchsorted(vals, -1.0)
+        vals = np.insert(vals, below, np.asarray(-1.0, flat.dtype))
+        tot = np.insert(tot, below, float(n_off))
+        pos = np.insert(pos, below, float(changed[~covered].sum()))
     return vals, tot, pos
 
 
