@@ -86,7 +86,7 @@ def test_cpu_text_names_what_is_known():
     cpu = {"model": "AMD EPYC", "cores": 2, "family": "26", "model_id": "2", "l2": "1024K"}
     assert P.cpu_text(cpu) == "AMD EPYC (family 26, model 2, L2 1024K), 2 cores"
     assert P.cpu_text({"model": "AMD EPYC", "cores": 2, "l2": None}) == "AMD EPYC, 2 cores"
-    assert P.cpu_text({}) == "None"
+    assert P.cpu_text({}) == "unknown CPU"  # no model name found: not "None" on the page
 
 
 def test_cpu_id_reads_the_first_processor_and_its_l2(tmp_path):

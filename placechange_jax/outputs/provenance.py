@@ -127,7 +127,7 @@ def cpu_text(cpu: dict[str, Any]) -> str:
     name, then its family, model number and L2 where known, then its cores where known."""
     ident = [f"{name} {cpu[key]}" for key, name in (("family", "family"), ("model_id", "model"),
              ("l2", "L2")) if cpu.get(key)]  # fmt: skip
-    text = f"{cpu.get('model')}" + (f" ({', '.join(ident)})" if ident else "")
+    text = f"{cpu.get('model') or 'unknown CPU'}" + (f" ({', '.join(ident)})" if ident else "")
     return text + (f", {cpu['cores']} cores" if cpu.get("cores") else "")
 
 
