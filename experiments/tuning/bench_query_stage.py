@@ -1,4 +1,5 @@
-"""Run: ``python -m experiments.tuning.bench_query_stage [--rounds 3] [--base OLD/ops/memory.py]``.
+"""Run: ``python -m experiments.tuning.bench_query_stage [--rounds 3] [--base OLD/ops/memory.py]
+[--base-tree OLD] [OVERRIDES]``.
 
 Where the default city's query stage spends its time (issue 31), about 3-5 minutes warm: the
 training stages run once (``pipeline.train_stages``), then ``--rounds`` rounds each time the
@@ -13,7 +14,11 @@ beside them: the batch's shapes (padded and valid), the matmul floor of the vali
 (feature, memory row) pairs and of the padded shape, at the float32 matmul rate measured in the
 same round, and the load average (the CPU is shared).
 ``--base`` also times another version's ``knn_distances`` (a path to its ``ops/memory.py``) on
-the same batch, interleaved with ours, and checks both give the same bits.
+the same batch, interleaved with ours, and checks both give the same bits. ``--base-tree`` (an
+older checkout's root, e.g. ``git worktree add OLD 65e6d77``) does the same for its head's
+absence (``ranking/absent.py``), its blend past the head (``ranking/head.py``) and, where the
+queries have change masks, its pixel F1 (``evaluation/metrics.py``), printing the largest
+difference from ours.
 """
 
 from __future__ import annotations
@@ -27,19 +32,31 @@ import time
 import numpy as np
 
 
-def _load_base(path: str):
-    """``knn_distances`` of another ``ops/memory.py`` (its relative imports from this tree)."""
-    spec = importlib.util.spec_from_file_location("placechange_jax.ops._base_memory", path)
+def _load_base(path: str, package: str = "placechange_jax.ops"):
+    """Another version's module at ``path``, as a module of ``package`` (its relative and
+    absolute imports from this tree)."""
+    name = f"{package}._base_{os.path.splitext(os.path.basename(path))[0]}"
+    spec = importlib.util.spec_from_file_location(name, path)
     mod = importlib.util.module_from_spec(spec)
-    mod.__package__ = "placechange_jax.ops"
+    mod.__package__ = package
     spec.loader.exec_module(mod)
-    return mod.knn_distances
+    return mod
+
+
+def _largest_difference(a, b) -> str:
+    """``same bits`` or the largest absolute difference of two arrays (NaN where both are)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if np.array_equal(a, b, equal_nan=True):
+        return "same bits"
+    return f"largest difference {np.nanmax(np.abs(a - b)):.1e}"
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--base", default=None, help="another ops/memory.py to time beside ours")
+    ap.add_argument("--base-tree", default=None,
+                    help="an older checkout whose absence, blend and pixel F1 to time beside ours")  # fmt: skip
     ap.add_argument(
         "--full-novelty",
         action="store_true",
@@ -54,9 +71,11 @@ def main() -> None:
     from placechange_jax import pipeline as P
     from placechange_jax import ranking
     from placechange_jax.config import compose_config
-    from placechange_jax.evaluation import evaluate_queries, query_batch
+    from placechange_jax.evaluation import evaluate_queries, metrics, query_batch
     from placechange_jax.predictors import memory as M
     from placechange_jax.ranking import Head, Rule, Scorer
+    from placechange_jax.ranking import absent as A
+    from placechange_jax.ranking import head as H
     from placechange_jax.ranking.absent import absence, neighbour_distances
     from placechange_jax.ranking.score import score_queries
     from placechange_jax.ranking.select import reference_places
@@ -65,7 +84,12 @@ def main() -> None:
     cfg = compose_config(["experiment.figures=false", *args.overrides])
     inputs, feats, places, banks = P.train_stages(cfg)
     family = P.make_family(cfg.classifier)
-    base = _load_base(args.base) if args.base else None
+    base = _load_base(args.base).knn_distances if args.base else None
+    old = {}  # module name -> the base tree's version of it
+    if args.base_tree:
+        tree = os.path.join(args.base_tree, "placechange_jax")
+        old = {n: _load_base(os.path.join(tree, *n.split(".")) + ".py", "placechange_jax." + n.split(".")[0])
+               for n in ("ranking.absent", "ranking.head", "evaluation.metrics")}  # fmt: skip
     shard = use_sharding(cfg.compute.shard)
     a, m_chunk = cfg.anomaly, 1024  # memory_scores' default chunk
 
@@ -119,6 +143,30 @@ def main() -> None:
                     m, batch.x, batch.mask, batch.xy, batch.place, batch.refs,
                     scaling=cfg.classifier.scaling, sigma=head.absent_sigma,
                     gate=head.absent_gate).z)  # fmt: skip
+        if old:  # the base tree's pieces beside ours, interleaved (order flips every round)
+            kw = {"scaling": cfg.classifier.scaling, "sigma": head.absent_sigma,
+                  "gate": head.absent_gate}  # fmt: skip
+            an = np.asarray(M.memory_scores(banks.memory, batch.x, batch.mask, batch.place,
+                                            scaling=cfg.classifier.scaling))  # fmt: skip
+            calls = {  # label -> (the piece's call on a module, ours, the base tree's)
+                "the head's absence": (lambda mod: mod.absence(
+                    banks.memory, batch.x, batch.mask, batch.xy, batch.place, batch.refs, **kw).z,
+                    A, old["ranking.absent"]),
+                "the blend past the head": (lambda mod: mod.rest_scores(
+                    head, an, batch.mask, batch.xy), H, old["ranking.head"]),
+            }  # fmt: skip
+            masked = [i for i, m in enumerate(batch.gt_masks) if m is not None]
+            if masked:
+                maps = [metrics.change_map(batch.xy[i], batch.sizes[i], an[i], batch.mask[i],
+                                           batch.gt_masks[i].shape) for i in masked]  # fmt: skip
+                gts = [batch.gt_masks[i] for i in masked]
+                calls["the pixel F1"] = (lambda mod: mod.pixel_f1(maps, gts)["query_f1"], metrics,
+                                         old["evaluation.metrics"])  # fmt: skip
+            for label, (call, ours, theirs) in calls.items():
+                sides = [(label, ours), (label + " (base tree)", theirs)]
+                out = [tick(n, lambda call=call, mod=mod: call(mod))
+                       for n, mod in (sides if r % 2 == 0 else sides[::-1])]  # fmt: skip
+                print(f"  {label}: the base tree's against ours, {_largest_difference(*out)}")
         scores = tick("ranking.score (memory + nuisance + the head's absence)", lambda: ranking.score(
             Scorer.of(a), preds, batch.x, batch.mask, batch.place, kp=batch.xy, shard=shard,
             head=head, ref=batch.refs))  # fmt: skip
