@@ -76,23 +76,3 @@ def test_colour_forms_joint_distance_weighs_colour_against_texture():
     # joint: row 0 costs 0 + beta^2 * 10, row 1 costs 2 + 0
     assert got["1x1 f1 b1"][0, 0] == pytest.approx(np.sqrt(2.0), abs=1e-3)
     assert got["2x2 f0.5 b1"][0, 0] == pytest.approx(np.sqrt(2.0), abs=1e-3)
-
-
-def test_first_rank_counts_unchanged_features_above_the_best_change():
-    from experiments.tuning.colour_pilot import first_rank
-
-    score = np.array([0.9, 0.5, 0.7, 0.8, 0.95])
-    valid = np.array([True, True, True, True, False])  # the padded 0.95 never counts
-    assert first_rank(score, valid, np.array([False, False, True, False, True])) == 3.0
-    assert np.isnan(first_rank(score, valid, np.zeros(5, bool)))
-
-
-def test_top_share_reads_the_ten_best_valid_features():
-    from experiments.tuning.colour_pilot import top_share
-
-    score = np.arange(12, dtype=float)  # feature 11 best
-    valid = np.ones(12, bool)
-    valid[11] = False  # padded: not among the best
-    on = np.zeros(12, bool)
-    on[[10, 9, 0]] = True  # two of the ten best (10 .. 1) and one below them
-    assert top_share(score, valid, on) == pytest.approx(0.2)

@@ -6,25 +6,26 @@ changed surface from an unchanged one of the same texture. Every query feature a
 gets the opponent chromaticity ``(R − G, R + G − 2B) / (R + G + B)`` of its patch's mean colour
 (:func:`chroma`: a square of half-width ``f ×`` the keypoint's diameter, one cell or a 2 × 2
 grid) and is scored by the nearest row in the joint space ``d_sift² + β² d_colour²``, beside
-the plain SIFT distance and the colour distance alone (:func:`colour_forms`). Prints each
-form's mean AP, AUROC, first-hit rank and (cities) top 10's share on known nuisances, with the
-paired differences from the plain distance (95 % CIs, the reports' bootstrap). Validation sets
-only; ~1 min on TSUNAMI 0-49, ~4 min on the walk's validation half (2 vCPUs).
+the plain SIFT distance and the colour distance alone (:func:`colour_forms`). Every form keeps
+every feature and is evaluated and reported the forms pilots' way (``rule_forms.evaluated`` and
+``report``: rank, recall@1 / 10, AP, AUROC and the top 10's share on known nuisances over the
+queries with a change, each paired against the plain distance with the stratified bootstrap's
+95 % CI). Validation sets only; ~1 min on TSUNAMI 0-49, ~4 min on the walk's validation half
+(2 vCPUs).
 """
 
 from __future__ import annotations
 
-import argparse
 import functools
 from collections.abc import Callable
 
 import cv2
 import numpy as np
 
-from experiments.tuning.top1_failures import cities_and_overrides, scored_city
-from placechange_jax.evaluation.compare import bootstrap_sums
-from placechange_jax.evaluation.metrics import ap_auroc
+from experiments.tuning.rule_forms import evaluated, run_forms
+from experiments.tuning.top1_failures import scored_city
 from placechange_jax.predictors.scaling import scale_descriptors
+from placechange_jax.ranking import Ranked
 
 GRIDS = (1, 2)  # cells per side
 PATCHES = (0.5, 1.0, 2.0)  # half-width / keypoint diameter
@@ -97,60 +98,14 @@ def colour_forms(
     return out
 
 
-def first_rank(score: np.ndarray, valid: np.ndarray, inside: np.ndarray) -> float:
-    """1 + the number of valid unchanged features above the best changed one (NaN: none)."""
-    pos = valid & inside
-    if not pos.any():
-        return np.nan
-    return 1.0 + float(((score > score[pos].max()) & valid & ~inside).sum())
-
-
-def top_share(score: np.ndarray, valid: np.ndarray, on: np.ndarray, k: int = 10) -> float:
-    """The share of the ``k`` best valid features that lie on known nuisances."""
-    top = np.argsort(-np.where(valid, score, -np.inf), kind="stable")[: min(k, int(valid.sum()))]
-    return float(on[top].mean()) if len(top) else np.nan
-
-
-def _paired(a: np.ndarray, base: np.ndarray) -> str:
-    ok = np.isfinite(a) & np.isfinite(base)
-    d = a[ok] - base[ok]
-    sums = bootstrap_sums([d], np.zeros(int(ok.sum())))[:, 0] / max(int(ok.sum()), 1)
-    lo, hi = np.percentile(sums, [2.5, 97.5])
-    return f"{d.mean():+.3f} [{lo:+.3f}, {hi:+.3f}]"
-
-
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    args, extra = cities_and_overrides(ap)
-    metrics: dict[str, list[np.ndarray]] = {}
-    n_q, chance = 0, []
-    for city in args.cities:
-        cfg, inputs, banks, b, _ = scored_city(city, extra)
-        image = functools.cache(lambda f, seq=inputs.seq: cv2.imread(str(seq.path(f))))
-        mask, inside = np.asarray(b.mask), np.asarray(b.inside)
-        for name, s in colour_forms(b, banks.memory, image, cfg.classifier.scaling).items():
-            ap_, au = (np.asarray(v) for v in ap_auroc(s, mask, mask, inside))
-            rk = np.array([first_rank(s[i], mask[i], inside[i]) for i in range(len(s))])
-            nu = np.full(len(s), np.nan)
-            if b.on_nuisance is not None:
-                nu = np.array([top_share(s[i], mask[i], b.on_nuisance[i])
-                               if b.nuisance_marked[i] else np.nan for i in range(len(s))])  # fmt: skip
-            for j, v in enumerate((ap_, au, rk, nu)):
-                metrics.setdefault(name, [[], [], [], []])[j].append(v)
-        n_q, chance = n_q + len(mask), [*chance, inside[mask]]
-        print(f"city {city}: {len(mask)} queries", flush=True)
-    print(f"{n_q} queries, chance AP {np.concatenate(chance).mean():.3f}; "
-          "vs plain: AUROC, rank (negative: better), top 10 on known nuisances")  # fmt: skip
-    cat = {n: [np.concatenate(v) for v in vs] for n, vs in metrics.items()}
-    _, pau, prk, pnu = cat["plain"]
-    marked = bool(np.isfinite(pnu).any())
-    for name, (ap_, au, rk, nu) in cat.items():
-        line = (f"  {name:16s} AP {np.nanmean(ap_):.3f} AUROC {np.nanmean(au):.3f} "
-                f"rank {np.nanmean(rk):6.2f}  {_paired(au, pau)}  {_paired(rk, prk)}")  # fmt: skip
-        if marked:
-            line += f"  N@10 {100 * np.nanmean(nu):4.1f} % {_paired(nu, pnu)}"
-        print(line, flush=True)
+def _city(city: int, extra: list[str]) -> dict[str, dict[str, np.ndarray]]:
+    cfg, inputs, banks, b, _ = scored_city(city, extra)
+    image = functools.cache(lambda f: cv2.imread(str(inputs.seq.path(f))))
+    scores = colour_forms(b, banks.memory, image, cfg.classifier.scaling)
+    mask = np.asarray(b.mask)
+    kept = Ranked(scores["plain"], None, mask, scores["plain"], None)  # every feature kept
+    return {name: evaluated(b, kept, s, city) for name, s in scores.items()}
 
 
 if __name__ == "__main__":
-    main()
+    run_forms(__doc__, _city, "plain")
