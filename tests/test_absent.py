@@ -117,8 +117,8 @@ def test_only_the_queries_that_take_it_are_spread_across_chunks(monkeypatch):
 
 def test_the_spread_over_several_tiles_is_a_plain_loop():
     """600 query features (past the 256 of one tile) with their valid ones ending at 450:
-    the plain formula up to there, 0 past the tile that holds it (from 512); rows without an
-    absence or a place never count."""
+    the plain formula up to there, the median past the tile that holds it (from 512, as for a
+    feature with no row near it); rows without an absence or a place never count."""
     from placechange_jax.ranking.absent import spread
 
     rng = np.random.default_rng(4)
@@ -134,7 +134,7 @@ def test_the_spread_over_several_tiles_is_a_plain_loop():
     w = np.exp(-((q[:450, None, :] - p[None, ok, :]) ** 2).sum(-1) / (2 * 24.0**2))
     want = (w @ e[ok] + prior) / (w.sum(1) + 1)
     np.testing.assert_allclose(got[:450], want, rtol=1e-4, atol=1e-6)
-    assert (got[512:] == 0).all() and (got[450:512] != 0).all()
+    assert (got[512:] == np.float32(prior)).all() and (got[450:512] != np.float32(prior)).all()
     np.testing.assert_allclose(np.asarray(spread(e, p, q, 24.0))[:450], got[:450], atol=1e-6)
 
 

@@ -16,9 +16,9 @@ def test_a_base_module_is_loaded_apart_from_ours_and_runs(tmp_path):
 
     copy = tmp_path / "head.py"
     shutil.copy(Path(ours.__file__), copy)
-    copy.write_text(copy.read_text().replace("_TILE = 256", "_TILE = 8"))  # another version
+    copy.write_text(copy.read_text() + "\nBASE_COPY = True\n")  # another version
     base = _load_base(str(copy), "placechange_jax.ranking")
-    assert base is not ours and base._TILE == 8 and ours._TILE == 256
+    assert base is not ours and base.BASE_COPY and not hasattr(ours, "BASE_COPY")
     rng = np.random.default_rng(0)
     a, xy = rng.normal(size=(2, 30)).astype(np.float32), rng.uniform(0, 50, (2, 30, 2))
     valid = np.ones((2, 30), bool)

@@ -7,7 +7,8 @@ query searches into a map over the image plane: the rows' self-novelty binned in
 cell centres), their ratio read at each query feature's cell, shrunk towards the rows' mean by a
 prior of ``prior`` pseudo-rows (its docstring gives the formula, ``u(p)`` of docs/design.md §7,
 Normalised score). The blur is separable, two small matrix products per query; no
-(features × rows) array is formed.
+(features × rows) array is formed. :func:`gaussian_sums` is the exact, point-to-point form the
+query-time head reads (the absence's spread, the blend past the head), in tiles that skip padding.
 """
 
 from __future__ import annotations
@@ -18,9 +19,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["local_novelty", "grid_shape"]
+from .memory import leading_blocks
+
+__all__ = ["gaussian_sums", "grid_shape", "local_novelty"]
 
 _F32 = jnp.float32
+_TILE = 256  # points per side of gaussian_sums' weight tiles
 
 
 def grid_shape(*keypoints, cell: float, multiple: int = 8) -> tuple[int, int]:
@@ -30,6 +34,39 @@ def grid_shape(*keypoints, cell: float, multiple: int = 8) -> tuple[int, int]:
     x_max, y_max = np.max(top, axis=0) if top else (0.0, 0.0)
     rounded = (-(-(int(v // cell) + 1) // multiple) * multiple for v in (y_max, x_max))
     return tuple(max(multiple, n) for n in rounded)  # type: ignore[return-value]
+
+
+def gaussian_sums(q, p, values, sigma, q_valid=None, p_valid=None) -> jax.Array:
+    """(F, K) ``Σ_j g(q_i − p_j) values_j`` with ``g(Δ) = exp(−|Δ|² / (2 sigma²))``, for points
+    ``q`` (F, 2), points ``p`` (R, 2) and their ``values`` (R, K); traceable (jit, vmap, map).
+
+    The weights are built ``_TILE × _TILE`` at a time by the matmul expansion (d² clipped at 0),
+    row tiles up to the one that holds ``q``'s last ``q_valid`` point (the rows past it are 0)
+    and column tiles up to ``p``'s last ``p_valid`` one (the values past it must be 0: they are
+    not read), so a batch's padding costs nothing (None: every point). Centre ``q`` and ``p``
+    on one point and put padded ones there too: less cancellation in the expansion."""
+    f, r, k = q.shape[0], p.shape[0], values.shape[1]
+    if f == 0 or r == 0:
+        return jnp.zeros((f, k), values.dtype)
+    tq, tp = min(_TILE, f), min(_TILE, r)
+    q = jnp.pad(q, ((0, -(-f // tq) * tq - f), (0, 0)))
+    p, values = (jnp.pad(v, ((0, -(-r // tp) * tp - r), (0, 0))) for v in (p, values))
+    sq, sp = (q * q).sum(1), (p * p).sum(1)
+    n_q = -(-f // tq) if q_valid is None else leading_blocks(q_valid, tq)
+    n_p = -(-r // tp) if p_valid is None else leading_blocks(p_valid, tp)
+
+    def rows(i, out):
+        qi, si = (jax.lax.dynamic_slice_in_dim(v, i * tq, tq) for v in (q, sq))
+
+        def cols(j, acc):
+            pj, sj, vj = (jax.lax.dynamic_slice_in_dim(v, j * tp, tp) for v in (p, sp, values))
+            d2 = si[:, None] + sj[None, :] - 2.0 * (qi @ pj.T)
+            return acc + jnp.exp(-jnp.maximum(d2, 0.0) / (2.0 * sigma * sigma)) @ vj
+
+        acc = jax.lax.fori_loop(0, n_p, cols, jnp.zeros((tq, k), values.dtype))
+        return jax.lax.dynamic_update_slice_in_dim(out, acc, i * tq, 0)
+
+    return jax.lax.fori_loop(0, n_q, rows, jnp.zeros((q.shape[0], k), values.dtype))[:f]
 
 
 def _blur_matrix(n: int, sigma_cells: float) -> jax.Array:

@@ -22,7 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from placechange_jax.errors import ConfigError
-from placechange_jax.ops.memory import knn_distances, leading_blocks
+from placechange_jax.ops.memory import knn_distances
+from placechange_jax.ops.spatial import gaussian_sums
 from placechange_jax.predictors.memory import PlaceMemory
 from placechange_jax.predictors.scaling import scale_descriptors
 
@@ -31,7 +32,6 @@ __all__ = ["FRAMES", "Absence", "absence", "neighbour_distances", "place_neighbo
 FRAMES = 4  # the other frames of the place whose rows say what the place itself shows
 _MULTIPLE = 256  # padded row counts round up to this: few compiled shapes
 _CHUNK = 16  # queries per compiled call (bounds the padded rows held at once)
-_TILE = 256  # query features per block of the spread's weights
 
 
 class Absence(NamedTuple):
@@ -57,28 +57,15 @@ def spread(e, p, q, sigma, valid=None):
     (R, 2; NaN: nowhere in the query) around each query keypoint ``q`` (F, 2), shrunk to their
     median by one unit of weight (a feature with no row near it gets the median).
 
-    The (F, R) weights are built ``_TILE`` features at a time, up to the tile that holds the
-    last ``valid`` (F,) feature (every one when None; past that tile the spread is 0), so a
-    batch's padding costs nothing."""
+    By :func:`~placechange_jax.ops.spatial.gaussian_sums`, up to the tile that holds the last
+    ``valid`` (F,) feature (every one when None; past it every feature gets the median) and the
+    last row with an absence, so a batch's padding costs nothing."""
     ok = jnp.isfinite(e) & jnp.isfinite(p).all(1)
-    e0, p0 = jnp.where(ok, e, 0.0), jnp.where(ok[:, None], p, 0.0)
+    c = q.mean(0)  # centred: less cancellation in the expansion
+    e0, p0 = jnp.where(ok, e, 0.0), jnp.where(ok[:, None], p - c, 0.0)
     prior = jnp.nanmedian(jnp.where(ok, e, jnp.nan))
-    c = q.mean(0)  # centred: less cancellation in the expansion below
-    f = q.shape[0]
-    tile = min(_TILE, max(f, 1))
-    pad = -(-f // tile) * tile - f
-    qc, pc = jnp.pad(q - c, ((0, pad), (0, 0))), p0 - c
-    sp = (pc * pc).sum(1)
-    n = -(-f // tile) if valid is None else leading_blocks(valid, tile)
-
-    def rows(i, out):
-        qi = jax.lax.dynamic_slice_in_dim(qc, i * tile, tile)
-        d2 = (qi * qi).sum(1)[:, None] + sp[None] - 2.0 * qi @ pc.T  # (tile, R)
-        w = jnp.where(ok[None], jnp.exp(-jnp.maximum(d2, 0.0) / (2.0 * sigma * sigma)), 0.0)
-        u = (w @ e0 + prior) / (w.sum(1) + 1.0)
-        return jax.lax.dynamic_update_slice_in_dim(out, u, i * tile, 0)
-
-    return jax.lax.fori_loop(0, n, rows, jnp.zeros(f + pad, e0.dtype))[:f]
+    sums = gaussian_sums(q - c, p0, jnp.stack([e0, ok.astype(e0.dtype)], 1), sigma, valid, ok)
+    return (sums[:, 0] + prior) / (sums[:, 1] + 1.0)
 
 
 @functools.partial(jax.jit, static_argnames="scaling")
@@ -207,10 +194,10 @@ def absence(
     shrunk to the frame's median absence by one unit of weight (:func:`spread`), and z-scored
     over the query (only for the queries that take it: the others' is 0). The second distance
     is the memory's stored ``near`` (:func:`neighbour_distances`) where it has one, else
-    measured here; both go through the memory's k-NN kernel, which skips padding. A query whose reference frame's median absence
-    is ``gate`` or more takes none: it does not find most of its frame at all (another side of
-    the path, another season, light), and then the pattern is the scene's matchability, not the
-    change (docs/results.md, "Ninth pass").
+    measured here; both go through the memory's k-NN kernel, which skips padding. A query
+    whose reference frame's median absence is ``gate`` or more takes none: it does not find
+    most of its frame at all (another side of the path, another season, light), and then the
+    pattern is the scene's matchability, not the change (docs/results.md, "Ninth pass").
 
     Args:
       memory: the place memory; it must carry its rows' frames and keypoints.

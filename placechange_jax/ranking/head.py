@@ -21,12 +21,10 @@ import numpy as np
 
 from placechange_jax.config import check_head
 from placechange_jax.errors import ConfigError
-from placechange_jax.ops.memory import leading_blocks
+from placechange_jax.ops.spatial import gaussian_sums
 from placechange_jax.ranking.keep import survivor_order
 
 __all__ = ["OFF", "Head", "absent_order", "below_head", "head_order", "rest_scores"]
-
-_TILE = 256  # features per side of the blend's weight tiles (neighbourhood_mean)
 
 
 class Head(NamedTuple):
@@ -164,40 +162,17 @@ def neighbourhood_mean(a, valid, xy, sigma):
     """One query's (F,) Gaussian-weighted (``sigma`` px) mean of its valid features' scores
     ``a`` around each feature, itself included (the blend past the head reads it).
 
-    The (F, F) weights are built in (``_TILE`` × ``_TILE``) tiles up to the query's last valid
-    feature, row blocks outside and column blocks inside (``fori_loop``s with the query's own
-    trip counts), so a batch's padding costs nothing: a real walk pads its queries to the
-    largest frame's features (the Gardens Point walk: 7,936 for a mean of 2,408). Past its last
-    valid feature a row's mean is 0 (the blend keeps ``a`` there)."""
-    f = a.shape[0]
-    if f == 0:
-        return a
+    By :func:`~placechange_jax.ops.spatial.gaussian_sums`, whose tiles stop at the query's last
+    valid feature, so a batch's padding costs nothing: a real walk pads its queries to the
+    largest frame's features (the Gardens Point walk: 7,936 for a mean of 2,408). Past the tile
+    that holds its last valid feature a row's mean is 0 (the blend keeps ``a`` there)."""
     xy = jnp.where(valid[:, None], xy, 0.0)  # padded keypoints may hold anything
     centre = xy.sum(0) / jnp.maximum(valid.sum(), 1)
-    xy = jnp.where(valid[:, None], xy - centre, 0.0)  # centred: less cancellation below
-    tile = min(_TILE, f)
-    pad = -(-f // tile) * tile - f
-    xy = jnp.pad(xy, ((0, pad), (0, 0)))
-    sq = (xy * xy).sum(1)
+    xy = jnp.where(valid[:, None], xy - centre, 0.0)  # centred: less cancellation
     # the scores and the valid features, summed together by one product per tile
-    rhs = jnp.pad(jnp.stack([jnp.where(valid, a, 0.0), valid.astype(a.dtype)], axis=1),
-                  ((0, pad), (0, 0)))  # fmt: skip
-    n = leading_blocks(valid, tile)  # the tiles up to the last valid feature (0: none)
-
-    def rows(i, out):
-        xi, si = (jax.lax.dynamic_slice_in_dim(v, i * tile, tile) for v in (xy, sq))
-
-        def cols(j, sums):
-            xj, sj, rj = (jax.lax.dynamic_slice_in_dim(v, j * tile, tile) for v in (xy, sq, rhs))
-            d2 = si[:, None] + sj[None, :] - 2.0 * (xi @ xj.T)  # by the matmul expansion
-            w = jnp.exp(-jnp.maximum(d2, 0.0) / (2.0 * sigma * sigma))  # rounding: d2 < 0
-            return sums + w @ rj
-
-        sums = jax.lax.fori_loop(0, n, cols, jnp.zeros((tile, 2), a.dtype))
-        mean = sums[:, 0] / jnp.maximum(sums[:, 1], 1e-30)  # itself included
-        return jax.lax.dynamic_update_slice_in_dim(out, mean, i * tile, 0)
-
-    return jax.lax.fori_loop(0, n, rows, jnp.zeros(f + pad, a.dtype))[:f]
+    rhs = jnp.stack([jnp.where(valid, a, 0.0), valid.astype(a.dtype)], axis=1)
+    sums = gaussian_sums(xy, xy, rhs, sigma, valid, valid)
+    return sums[:, 0] / jnp.maximum(sums[:, 1], 1e-30)  # itself included
 
 
 @jax.jit
